@@ -1,0 +1,272 @@
+"""What the playground shows, computed from the edited scenario by the core (no viser here).
+
+``compute_plan`` turns a scenario document (the JSON shape of FORMATS.md) into a frozen
+:class:`Plan`: the CVF trajectory, its constraint margins and the occlusion-free regions;
+``run_baseline`` adds a baseline's run with the steps where it breaks a constraint. An edit that cannot be
+planned raises :class:`InvalidEdit` naming the object it is about, so the app can put the
+message next to that object while the last valid plan stays on screen.
+``vector_field`` samples the planner on a grid for the field layer.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+import visplan
+from visplan.fields.cvf import PlanningError
+from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
+from visplan.fields.vertical import height_band_batch
+from visplan.geometry import occlusion_free_region
+from visplan.metrics import state_margins, trajectory_margins
+from visplan.scenario import Scenario, ScenarioError, scenario_from_dict
+
+#: Margins above this count as violated (FORMATS.md: "zero violations" means <= 1e-9).
+VIOLATION_TOL_M = 1e-9
+
+#: The margins a trajectory is judged by, in the order the charts list them.
+MARGIN_KEYS = ("fov_h", "fov_v", "front", "occlusion", "collision")
+
+BASELINES = ("naive", "gvg", "occmpc", "straight")
+
+
+@dataclass(frozen=True)
+class ObjectRef:
+    """An editable object of the scene: ``kind`` in obstacle/poi/start/goal/mission, and its key."""
+
+    kind: str
+    key: str = ""
+
+
+class InvalidEdit(Exception):
+    """The edited scenario cannot be planned; ``target`` is the object the message is about."""
+
+    def __init__(self, target: ObjectRef | None, message: str):
+        super().__init__(message)
+        self.target = target
+        self.message = message
+
+
+@dataclass(frozen=True)
+class BaselineRun:
+    """A baseline planner's run; ``violated[k]`` is true where step k breaks a constraint."""
+
+    planner: str
+    p_world: np.ndarray
+    violated: np.ndarray
+    reached: bool
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Everything drawn from one valid scenario. Arrays are per step of the CVF run.
+
+    ``t_s`` (N,), ``state`` (N, 4) ``[x, y, z, yaw]``, ``input`` (N, 4), ``margins`` name ->
+    (N,) signed metres (positive = violated), ``active`` the watched PoI ids per step,
+    ``regions`` the exact occlusion-free polygon of each PoI, ``region_watched`` their
+    intersection over the first segment's PoIs, ``planners`` the CVF of each segment (for the
+    field layer).
+    """
+
+    scenario: Scenario
+    version: int
+    t_s: np.ndarray
+    state: np.ndarray
+    input: np.ndarray
+    margins: dict[str, np.ndarray]
+    active: tuple[tuple[str, ...], ...]
+    reached: bool
+    time_to_goal_s: float | None
+    regions: tuple[tuple[str, shapely.Polygon], ...]
+    region_watched: shapely.Polygon
+    baseline: BaselineRun | None
+    planners: tuple[visplan.Planner, ...]
+    plan_ms: float
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.t_s[-1]) if len(self.t_s) else 0.0
+
+    def step_at(self, t_s: float) -> int:
+        """Index of the last step at or before ``t_s`` (clamped to the run)."""
+        k = int(np.searchsorted(self.t_s, t_s, side="right")) - 1
+        return min(max(k, 0), len(self.t_s) - 1)
+
+    def segment_at(self, k: int) -> int:
+        """Index of the mission segment whose PoI set is watched at step ``k``."""
+        watched = set(self.active[k])
+        for index, segment in enumerate(self.scenario.segments()):
+            if set(segment.pois) == watched:
+                return index
+        return 0
+
+
+_INDEXED_FIELD = re.compile(r"^(obstacles|pois|mission)\[(\d+)\]")
+
+
+def target_of_field(doc: dict, field: str) -> ObjectRef | None:
+    """The object a scenario field path such as ``obstacles[2].polygon`` belongs to."""
+    match = _INDEXED_FIELD.match(field)
+    if match:
+        group, index = match.group(1), int(match.group(2))
+        if group == "mission":
+            return ObjectRef("mission", str(index))
+        items = doc.get(group) or []
+        if index < len(items) and isinstance(items[index], dict) and "id" in items[index]:
+            return ObjectRef("obstacle" if group == "obstacles" else "poi", str(items[index]["id"]))
+        return None
+    head = field.split(".", 1)[0].split("[", 1)[0]
+    if head in ("start", "goal"):
+        return ObjectRef(head)
+    return None
+
+
+def _violations(margins: dict[str, float]) -> str:
+    bad = [(name, value) for name, value in margins.items() if value > VIOLATION_TOL_M]
+    return ", ".join(f"{name} +{value:.3f} m" for name, value in sorted(bad, key=lambda item: -item[1]))
+
+
+def check_admissible(scn: Scenario) -> None:
+    """Raise :class:`InvalidEdit` if the start or a segment goal breaks a constraint."""
+    segments = scn.segments()
+    problems = _violations(state_margins(scn, np.asarray(scn.start, dtype=float), segments[0].pois))
+    if problems:
+        raise InvalidEdit(ObjectRef("start"), f"start not admissible: {problems}")
+    for index, segment in enumerate(segments):
+        problems = _violations(state_margins(scn, np.asarray(segment.goal, dtype=float), segment.pois))
+        if problems:
+            last = index == len(segments) - 1
+            target = ObjectRef("goal") if last or not scn.mission else ObjectRef("mission", str(index))
+            name = "goal" if target.kind == "goal" else f"mission[{index}].goal"
+            raise InvalidEdit(target, f"{name} not admissible: {problems}")
+
+
+def parse_document(doc: dict) -> Scenario:
+    """The scenario of a document, or :class:`InvalidEdit` naming the field's object."""
+    try:
+        return scenario_from_dict(doc)
+    except ScenarioError as error:
+        raise InvalidEdit(target_of_field(doc, getattr(error, "field", "")), str(error)) from error
+
+
+def _violated_steps(margins: dict[str, np.ndarray]) -> np.ndarray:
+    stacked = np.stack([np.asarray(margins[name], dtype=float) for name in MARGIN_KEYS if name in margins])
+    return np.any(stacked > VIOLATION_TOL_M, axis=0)
+
+
+def run_baseline(scn: Scenario, planner: str) -> BaselineRun:
+    """Simulate a baseline planner and mark the steps where it breaks a constraint."""
+    traj = visplan.simulate(scn, planner=planner)
+    states = np.asarray(traj.state, dtype=float)
+    margins = trajectory_margins(scn, states, traj.active_pois)
+    return BaselineRun(planner, states[:, :3].copy(), _violated_steps(margins), bool(traj.reached))
+
+
+def compute_plan(doc: dict, version: int) -> Plan:
+    """Plan the whole mission of ``doc``; raises :class:`InvalidEdit` for an unplannable edit."""
+    t0 = time.perf_counter()
+    scn = parse_document(doc)
+    check_admissible(scn)
+    try:
+        planners = tuple(visplan.Planner(scn, segment=segment) for segment in scn.segments())
+        traj = visplan.simulate(scn, planner="cvf")
+    except PlanningError as error:
+        raise InvalidEdit(target_of_field(doc, error.field), f"planner refused: {error}") from error
+    states = np.asarray(traj.state, dtype=float)
+    margins = {name: np.asarray(value, dtype=float) for name, value in trajectory_margins(scn, states, traj.active_pois).items()}
+    regions = tuple(
+        (poi.id, occlusion_free_region(np.asarray(poi.position[:2]), scn.obstacles, scn.workspace)) for poi in scn.pois
+    )
+    watched = set(scn.segments()[0].pois)
+    region_watched = shapely.intersection_all([region for poi_id, region in regions if poi_id in watched])
+    return Plan(
+        scenario=scn,
+        version=version,
+        t_s=np.asarray(traj.t, dtype=float),
+        state=states,
+        input=np.asarray(traj.input, dtype=float),
+        margins=margins,
+        active=tuple(tuple(ids) for ids in traj.active_pois),
+        reached=bool(traj.reached),
+        time_to_goal_s=None if traj.time_to_goal is None else float(traj.time_to_goal),
+        regions=regions,
+        region_watched=region_watched,
+        baseline=None,
+        planners=planners,
+        plan_ms=1e3 * (time.perf_counter() - t0),
+    )
+
+
+@dataclass(frozen=True)
+class Field:
+    """The field layer: arrows (N, 2, 3) with colours (N, 3) uint8, grey marks (M, 3)."""
+
+    arrows: np.ndarray
+    colors: np.ndarray
+    blocked: np.ndarray
+
+
+def yaw_rate_colors(w_yaw: np.ndarray, bound: float) -> np.ndarray:
+    """Diverging colours (N, 3) uint8: blue turning clockwise, white still, red counter-clockwise."""
+    s = np.clip(np.asarray(w_yaw, dtype=float) / max(bound, 1e-12), -1.0, 1.0)[:, None]
+    white = np.array([235.0, 235.0, 235.0])
+    red = np.array([210.0, 40.0, 40.0])
+    blue = np.array([40.0, 80.0, 210.0])
+    rgb = np.where(s >= 0.0, white + s * (red - white), white - s * (blue - white))
+    return rgb.astype(np.uint8)
+
+
+def grid_points(scn: Scenario, spacing_m: float) -> np.ndarray:
+    """Cell centres (N, 2) of a square grid over the workspace floor."""
+    (x0, y0, _), (x1, y1, _) = scn.workspace.min, scn.workspace.max
+    xs = np.arange(x0 + 0.5 * spacing_m, x1, spacing_m)
+    ys = np.arange(y0 + 0.5 * spacing_m, y1, spacing_m)
+    gx, gy = np.meshgrid(xs, ys, indexing="xy")
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def vector_field(plan: Plan, y_drone: np.ndarray, segment: int, spacing_m: float = 0.4) -> Field:
+    """Planar CVF velocity on a grid at the drone's height, each yaw at the drone's ``xi``.
+
+    A grid point gets a grey mark instead of an arrow where no yaw sees every watched PoI,
+    where no height does for that yaw, or where an obstacle hides a watched PoI; points inside
+    an obstacle or a stand-off disc get nothing.
+    """
+    scn = plan.scenario
+    seg = scn.segments()[segment]
+    planner = plan.planners[segment]
+    p_pois = np.array([scn.poi(poi_id).position for poi_id in seg.pois], dtype=float).reshape(-1, 3)
+    xy = grid_points(scn, spacing_m)
+    grown = shapely.union_all([shapely.Polygon(o.polygon).buffer(scn.vehicle_radius) for o in scn.obstacles])
+    standoff = shapely.union_all([shapely.Point(p[:2]).buffer(scn.standoff) for p in p_pois])
+    blocked_geometry = shapely.union(grown, standoff) if scn.obstacles else standoff
+    free = ~shapely.contains_xy(blocked_geometry, xy[:, 0], xy[:, 1])
+    xy = xy[free]
+    seen = shapely.contains_xy(planner.region, xy[:, 0], xy[:, 1])
+    xi = planner.xi(np.asarray(y_drone, dtype=float))
+    xi = 0.5 if not math.isfinite(xi) else min(max(xi, 0.0), 1.0)
+    # The window depends on position only; unwrapping it around yaw 0 is as good as any.
+    planar = np.column_stack([xy, np.zeros((len(xy), 2))])
+    f_lo, f_hi, _, _ = yaw_window_batch(planar, p_pois[:, :2], scn.camera.half_fov_h)
+    planar[:, 3] = wrap_angle_batch(f_lo + xi * (f_hi - f_lo))
+    z_lo, z_hi, _, _ = height_band_batch(
+        planar, p_pois, math.tan(scn.camera.half_fov_v), scn.workspace.min[2], scn.workspace.max[2]
+    )
+    ok = seen & (f_hi > f_lo) & (z_hi > z_lo)
+    planar[:, 2] = np.clip(float(y_drone[2]), z_lo, np.maximum(z_lo, z_hi))
+    Y = planar[ok]
+    W = np.asarray(planner.velocity_batch(Y), dtype=float) if len(Y) else np.zeros((0, 4))
+    finite = np.all(np.isfinite(W), axis=1)
+    Y, W = Y[finite], W[finite]
+    v_max = max(scn.input_bounds[0], scn.input_bounds[1])
+    length = 0.8 * spacing_m / max(v_max, 1e-12)
+    z_draw = float(y_drone[2])
+    start = np.column_stack([Y[:, :2], np.full(len(Y), z_draw)])
+    end = start + np.column_stack([W[:, :2] * length, np.zeros(len(W))])
+    blocked = np.column_stack([xy[~ok], np.full(int(np.sum(~ok)), z_draw)])
+    return Field(np.stack([start, end], axis=1), yaw_rate_colors(W[:, 3], scn.input_bounds[3]), blocked)

@@ -1,0 +1,361 @@
+"""The edited scenario, the edits waiting for the worker, and each browser's view, behind one lock.
+
+GUI and gizmo callbacks only call :meth:`PlaygroundState.record` (or the per-client setters):
+they append what changed and wake the worker. The worker drains the queue in arrival order,
+applies every edit to the document with the pure functions below, and plans once per burst.
+
+The document is the scenario in its JSON shape (FORMATS.md), so an edit that makes it invalid
+can still be held, shown and fixed; it is parsed into a ``Scenario`` only for planning.
+Obstacles are moved as rigid bodies: each keeps its polygon in a local frame at its centroid
+(:class:`ObstacleFrame`), and a gizmo pose ``(x, y, yaw)`` places that frame in the world.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import shapely
+
+from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, Camera
+from visplan_app.plan import ObjectRef, Plan
+
+#: Per-browser layers and whether each is on for a new browser.
+LAYER_DEFAULTS = {
+    "field": True,
+    "regions": True,
+    "virtual": True,
+    "trajectory": True,
+    "baseline": True,
+}
+
+
+@dataclass(frozen=True)
+class ObstacleFrame:
+    """An obstacle's polygon in its own frame: centred at ``origin_xy`` of the world, yaw 0."""
+
+    local_xy: tuple[tuple[float, float], ...]
+    origin_xy: tuple[float, float]
+
+    @classmethod
+    def of_polygon(cls, polygon_xy) -> "ObstacleFrame":
+        centroid = shapely.Polygon(polygon_xy).centroid
+        cx, cy = float(centroid.x), float(centroid.y)
+        return cls(tuple((float(x) - cx, float(y) - cy) for x, y in polygon_xy), (cx, cy))
+
+    def placed(self, x_m: float, y_m: float, yaw_rad: float) -> list[list[float]]:
+        """World polygon of the frame placed at ``(x_m, y_m)`` turned by ``yaw_rad``."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        return [[x_m + c * u - s * v, y_m + s * u + c * v] for u, v in self.local_xy]
+
+
+# Edits. Each carries absolute values, so replaying a burst in order equals applying its last
+# edit per object: this is what makes coalescing a drag safe.
+
+
+@dataclass(frozen=True)
+class MoveObject:
+    """A gizmo moved ``target`` to ``position`` (m) with heading ``yaw_rad``; ``final`` at release."""
+
+    target: ObjectRef
+    position: tuple[float, float, float]
+    yaw_rad: float
+    final: bool
+
+
+@dataclass(frozen=True)
+class SetValue:
+    """Set one scenario field, addressed by its path in the document (``("planner", "mu")``)."""
+
+    path: tuple[Any, ...]
+    value: Any
+
+
+@dataclass(frozen=True)
+class SetHalfFov:
+    """Set a half field of view (rad); ``axis`` is ``"h"`` or ``"v"``."""
+
+    axis: str
+    value_rad: float
+
+
+@dataclass(frozen=True)
+class ReplaceDocument:
+    """Replace the whole scenario (a preset, a loaded file); ``source`` says where it came from."""
+
+    doc: dict
+    source: str
+
+
+@dataclass(frozen=True)
+class AddObstacle:
+    pass
+
+
+@dataclass(frozen=True)
+class AddPoi:
+    pass
+
+
+@dataclass(frozen=True)
+class DeleteObject:
+    target: ObjectRef
+
+
+@dataclass(frozen=True)
+class SetBaseline:
+    """Which baseline to overlay (``None``: none)."""
+
+    planner: str | None
+
+
+Edit = MoveObject | SetValue | SetHalfFov | ReplaceDocument | AddObstacle | AddPoi | DeleteObject | SetBaseline
+
+
+def half_fovs(camera: dict) -> tuple[float, float]:
+    """The half fields of view (rad) a camera entry of a document stands for."""
+    if "half_fov_h" in camera and "half_fov_v" in camera:
+        return float(camera["half_fov_h"]), float(camera["half_fov_v"])
+    pinhole = Camera.from_intrinsics(
+        camera.get("intrinsics", AI_DECK_INTRINSICS), camera.get("resolution", AI_DECK_RESOLUTION)
+    )
+    return pinhole.half_fov_h, pinhole.half_fov_v
+
+
+def obstacle_frames(doc: dict) -> dict[str, ObstacleFrame]:
+    """A fresh frame for every obstacle of the document whose polygon is usable."""
+    frames = {}
+    for obstacle in doc.get("obstacles", []):
+        try:
+            frames[str(obstacle["id"])] = ObstacleFrame.of_polygon(obstacle["polygon"])
+        except (KeyError, TypeError, ValueError):
+            continue
+    return frames
+
+
+def _unused_id(prefix: str, taken: set[str]) -> str:
+    n = 1
+    while f"{prefix}{n}" in taken:
+        n += 1
+    return f"{prefix}{n}"
+
+
+def _workspace(doc: dict) -> tuple[list[float], list[float]]:
+    ws = doc.get("workspace", {})
+    return list(ws.get("min", [-4.0, -4.0, 0.0])), list(ws.get("max", [4.0, 4.0, 2.5]))
+
+
+def _set_pose4(doc: dict, key: str, position, yaw_rad: float) -> None:
+    doc[key] = [float(position[0]), float(position[1]), float(position[2]), float(yaw_rad)]
+
+
+def _goal_equals_last_mission(doc: dict) -> bool:
+    mission = doc.get("mission") or []
+    return bool(mission) and list(mission[-1].get("goal", [])) == list(doc.get("goal", []))
+
+
+def _rebuilt(doc: dict, frames: dict[str, ObstacleFrame]) -> tuple[dict, bool]:
+    frames.clear()
+    frames.update(obstacle_frames(doc))
+    return doc, True
+
+
+def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple[dict, bool]:
+    """The document after ``edit`` and whether the set of drawn objects changed.
+
+    When it changed, ``frames`` is re-derived in place from the new document: the redrawn
+    gizmos sit at the obstacles' centroids with yaw 0 again.
+    """
+    doc = copy.deepcopy(doc)
+    if isinstance(edit, MoveObject):
+        kind, key = edit.target.kind, edit.target.key
+        if kind == "obstacle":
+            for obstacle in doc.get("obstacles", []):
+                if str(obstacle.get("id")) == key and key in frames:
+                    obstacle["polygon"] = frames[key].placed(edit.position[0], edit.position[1], edit.yaw_rad)
+        elif kind == "poi":
+            for poi in doc.get("pois", []):
+                if str(poi.get("id")) == key:
+                    poi["position"] = [float(v) for v in edit.position]
+        elif kind == "start":
+            _set_pose4(doc, "start", edit.position, edit.yaw_rad)
+        elif kind == "goal":
+            if _goal_equals_last_mission(doc):
+                _set_pose4(doc["mission"][-1], "goal", edit.position, edit.yaw_rad)
+            _set_pose4(doc, "goal", edit.position, edit.yaw_rad)
+        elif kind == "mission":
+            _set_pose4(doc["mission"][int(key)], "goal", edit.position, edit.yaw_rad)
+        return doc, False
+    if isinstance(edit, SetValue):
+        node = doc
+        for part in edit.path[:-1]:
+            node = node.setdefault(part, {}) if isinstance(part, str) else node[part]
+        node[edit.path[-1]] = edit.value
+        return doc, False
+    if isinstance(edit, SetHalfFov):
+        camera = doc.setdefault("camera", {})
+        # Half-angles given next to intrinsics override the pinhole's own, so the slider keeps
+        # the image model and changes only the constraint (FORMATS.md, camera).
+        camera["half_fov_h"], camera["half_fov_v"] = half_fovs(camera)
+        camera["half_fov_" + edit.axis] = float(edit.value_rad)
+        return doc, False
+    if isinstance(edit, ReplaceDocument):
+        return _rebuilt(copy.deepcopy(edit.doc), frames)
+    if isinstance(edit, AddObstacle):
+        lo, hi = _workspace(doc)
+        obstacles = doc.setdefault("obstacles", [])
+        new_id = _unused_id("obstacle", {str(o.get("id")) for o in obstacles})
+        cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
+        half = 0.3
+        polygon = [[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]]
+        obstacles.append({"id": new_id, "polygon": polygon, "height": round(0.8 * hi[2], 3)})
+        return _rebuilt(doc, frames)
+    if isinstance(edit, AddPoi):
+        lo, hi = _workspace(doc)
+        pois = doc.setdefault("pois", [])
+        new_id = _unused_id("tag", {str(p.get("id")) for p in pois})
+        tag_id = 1 + max([int(p.get("tag_id", 0)) for p in pois] or [-1])
+        position = [0.5 * (lo[0] + hi[0]), hi[1] - 0.5, 0.5 * (lo[2] + hi[2])]
+        pois.append({"id": new_id, "position": position, "tag_id": tag_id, "tag_size": 0.16})
+        for segment in doc.get("mission") or []:
+            segment.setdefault("pois", []).append(new_id)
+        return _rebuilt(doc, frames)
+    if isinstance(edit, DeleteObject):
+        key = edit.target.key
+        if edit.target.kind == "obstacle":
+            doc["obstacles"] = [o for o in doc.get("obstacles", []) if str(o.get("id")) != key]
+        elif edit.target.kind == "poi":
+            doc["pois"] = [p for p in doc.get("pois", []) if str(p.get("id")) != key]
+            for segment in doc.get("mission") or []:
+                segment["pois"] = [poi_id for poi_id in segment.get("pois", []) if poi_id != key]
+        return _rebuilt(doc, frames)
+    if isinstance(edit, SetBaseline):
+        return doc, False
+    raise TypeError(f"unknown edit {edit!r}")
+
+
+class WorkdirError(ValueError):
+    """A file name the browser asked for that is not a scenario file inside the workdir."""
+
+
+def scenario_file(workdir: Path, name: str) -> Path:
+    """The path of scenario ``name`` in ``workdir/scenarios``; never a path outside it.
+
+    Accepts a bare file name (``.json`` added when missing); rejects separators, ``..``,
+    hidden names and anything that resolves outside the folder (a symlink included).
+    """
+    name = name.strip()
+    if not name:
+        raise WorkdirError("file name: empty")
+    if "/" in name or "\\" in name or name.startswith(".") or "\x00" in name:
+        raise WorkdirError(f"file name: {name!r} must be a plain name inside the scenarios folder")
+    if not name.endswith(".json"):
+        name += ".json"
+    folder = (workdir / "scenarios").resolve()
+    path = (folder / name).resolve()
+    if path.parent != folder:
+        raise WorkdirError(f"file name: {name!r} leaves the scenarios folder")
+    return path
+
+
+def saved_scenarios(workdir: Path) -> list[str]:
+    """Names of the scenario files in ``workdir/scenarios``, sorted."""
+    folder = workdir / "scenarios"
+    if not folder.is_dir():
+        return []
+    return sorted(p.name for p in folder.glob("*.json") if p.is_file() and not p.is_symlink())
+
+
+def write_json_atomic(path: Path, doc: dict) -> None:
+    """Write ``doc`` as JSON so that a crash mid-write leaves the old file whole."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=2))
+    os.replace(tmp, path)
+
+
+@dataclass
+class ClientView:
+    """One browser's own view: its time on the timeline, playback, and layer toggles."""
+
+    t_s: float = 0.0
+    playing: bool = False
+    layers: dict[str, bool] = field(default_factory=lambda: dict(LAYER_DEFAULTS))
+    dirty: bool = True
+
+
+@dataclass
+class Published:
+    """What the worker last produced; read by the GUI and by tests."""
+
+    plan: Plan | None = None
+    error: str | None = None
+    error_target: ObjectRef | None = None
+    plans_done: int = 0
+    faults: int = 0
+    replan_ms: list[float] = field(default_factory=list)
+
+
+class PlaygroundState:
+    """The shared document, the pending edits and the clients' views, behind one lock.
+
+    ``changed`` (a condition on the same lock) wakes the worker when something is recorded.
+    """
+
+    def __init__(self, doc: dict, workdir: Path):
+        self.lock = threading.Lock()
+        self.changed = threading.Condition(self.lock)
+        self.workdir = workdir
+        self.doc = copy.deepcopy(doc)
+        self.frames = obstacle_frames(doc)
+        self.doc_version = 0
+        self.baseline: str | None = None
+        self.pending: list[Edit] = [ReplaceDocument(copy.deepcopy(doc), "start")]
+        self.clients: dict[int, ClientView] = {}
+        self.published = Published()
+        self.stopping = False
+
+    def record(self, edit: Edit) -> None:
+        """Queue an edit for the worker (callbacks call only this)."""
+        with self.changed:
+            self.pending.append(edit)
+            self.changed.notify()
+
+    def connect(self, client_id: int) -> None:
+        with self.changed:
+            self.clients[client_id] = ClientView()
+            self.changed.notify()
+
+    def disconnect(self, client_id: int) -> None:
+        with self.changed:
+            self.clients.pop(client_id, None)
+
+    def update_view(self, client_id: int, **changes: Any) -> None:
+        """Change a browser's own view (``t_s``, ``playing``, or ``layers={name: on}``)."""
+        with self.changed:
+            view = self.clients.get(client_id)
+            if view is None:
+                return
+            for name, value in changes.items():
+                if name == "layers":
+                    view.layers.update(value)
+                else:
+                    setattr(view, name, value)
+            view.dirty = True
+            self.changed.notify()
+
+    def document(self) -> dict:
+        """A copy of the current document (for saving and downloading)."""
+        with self.lock:
+            return copy.deepcopy(self.doc)
+
+    def stop(self) -> None:
+        with self.changed:
+            self.stopping = True
+            self.changed.notify_all()

@@ -1,0 +1,128 @@
+"""Files that fly a planned run, or simulate it elsewhere: ``visplan export``.
+
+- ``crazyswarm-csv``: piecewise polynomials for Crazyswarm2 and cflib's high-level commander
+  (:mod:`visplan.export.crazyswarm`), fitted and re-checked by :mod:`visplan.export.flight`.
+- ``setpoints-csv``: the same re-checked flight sampled at ``rate_hz`` for streaming
+  (:mod:`visplan.export.setpoints`).
+- ``mjcf``: a MuJoCo scene of the scenario (:mod:`visplan.export.mjcf`).
+
+The two flight formats refuse (exit 1, the reason on stderr, no file written) when no fit
+within the trajectory memory's budget keeps every constraint the plan is held to; ``force``
+writes the best fit found anyway, with a warning, and exits 0.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from visplan.export.crazyswarm import write_csv_parts
+from visplan.export.flight import FitOptions, FlightFit, fit_flight
+from visplan.export.mjcf import scene_mjcf, tag_facing
+from visplan.export.poly import PlanSamples
+from visplan.export.setpoints import format_setpoints_csv, sample_setpoints
+
+FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
+
+_UNITS = {"input": "m/s or rad/s", "yaw_error": "rad"}
+
+
+def fit_trajectory(traj, options: FitOptions = FitOptions()) -> FlightFit:
+    """The re-checked flight fit of a :class:`visplan.simulate.Trajectory`."""
+    from visplan.metrics import trajectory_margins
+
+    scn = traj.scenario
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+
+    def margins(states: np.ndarray, active: list[list[str]]) -> dict[str, np.ndarray]:
+        return trajectory_margins(scn, states, active)
+
+    return fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins, options)
+
+
+def format_report(fit: FlightFit) -> str:
+    """The margins table ``visplan export`` prints: maxima over the dense re-check samples."""
+    check = fit.check
+    parts = fit.uploads
+    lines = [
+        f"fit: {fit.poly.n_pieces} pieces in {len(parts)} upload{'s' if len(parts) > 1 else ''} "
+        f"({', '.join(str(p.n_pieces) for p in parts)}), {fit.poly.duration_s:.2f} s of flight for "
+        f"{fit.retiming.plan_duration_s:.2f} s of plan (slowdown {fit.retiming.slowdown:g}, "
+        f"rest-to-speed ramps {fit.retiming.ramp_s:g} s), {fit.attempts} fits tried",
+        f"largest distance from the plan: {check.position_error_m * 100:.2f} cm, "
+        f"{math.degrees(check.yaw_error_rad):.3f} deg",
+        f"margins over {check.t_s.size} samples (max; positive = violated):",
+    ]
+    for name, value in check.max_margins.items():
+        if not math.isfinite(value):
+            continue  # no watched PoI or no obstacle: nothing to keep
+        unit = _UNITS.get(name, "m")
+        plan_value = fit.plan_max_margins.get(name)
+        plan_text = f"   (plan {plan_value:+.4f})" if plan_value is not None and math.isfinite(plan_value) else ""
+        lines.append(f"  {name:<16}{value:+.4f} {unit}{plan_text}")
+    return "\n".join(lines)
+
+
+def export(
+    traj_path: str | os.PathLike[str],
+    fmt: str,
+    out_path: str | os.PathLike[str],
+    force: bool = False,
+    rate_hz: float = 50.0,
+    options: FitOptions = FitOptions(),
+    stdout: TextIO | None = None,
+    stderr: TextIO | None = None,
+) -> int:
+    """Write ``fmt`` for the trajectory file ``traj_path`` to ``out_path``; the exit code.
+
+    0 written; 1 refused (no fit within the budget keeps every constraint, and not ``force``);
+    2 bad input (an unreadable trajectory, an unknown format, a bad rate, an unwritable path),
+    with one line on ``stderr`` that names the file.
+    """
+    from visplan.simulate import load_trajectory
+
+    stdout = stdout or sys.stdout
+    stderr = stderr or sys.stderr
+    if fmt not in FORMATS:
+        print(f"--format: unknown format {fmt!r}; expected one of {', '.join(FORMATS)}", file=stderr)
+        return 2
+    if fmt == "setpoints-csv" and not (math.isfinite(rate_hz) and rate_hz > 0.0):
+        print(f"--rate: must be a positive number of Hz, got {rate_hz}", file=stderr)
+        return 2
+    try:
+        traj = load_trajectory(traj_path)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(f"{traj_path}: {exc}", file=stderr)
+        return 2
+
+    out_path = Path(out_path)
+    try:
+        if fmt == "mjcf":
+            facing = tag_facing(traj.scenario, np.asarray(traj.state), traj.active_pois)
+            out_path.write_text(scene_mjcf(traj.scenario, facing))
+            print(f"wrote {out_path}", file=stdout)
+            return 0
+
+        fit = fit_trajectory(traj, options)
+        print(format_report(fit), file=stdout)
+        if not fit.ok:
+            if not force:
+                print(f"{traj_path}: refused: {fit.reason}", file=stderr)
+                return 1
+            print(f"{traj_path}: warning (--force): {fit.reason}", file=stderr)
+        if fmt == "crazyswarm-csv":
+            written = write_csv_parts(fit.uploads, out_path)
+        else:
+            out_path.write_text(format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
+            written = [out_path]
+    except OSError as exc:
+        print(f"{out_path}: {exc}", file=stderr)
+        return 2
+    for path in written:
+        print(f"wrote {path}", file=stdout)
+    return 0

@@ -1,0 +1,251 @@
+"""The flight fit: polynomials that fly the plan, refined until the re-check passes.
+
+A plan is a single-integrator run (``visplan.simulate``): it starts at full speed and its
+velocity jumps wherever the field switches. The fit follows the plan's path on a smooth clock
+(:class:`~visplan.export.poly.Retiming`) so that it starts and ends at rest, and is then sampled
+densely and checked against every constraint the plan kept: the visibility and safety margins
+(through the caller's ``margins_fn``, the one camera and geometry model of ``visplan.metrics``),
+the input bounds (the polynomial's velocity against ``input_bounds``), and its distance from
+the plan. A fit that breaks something is refined, where it breaks it: the pieces that carry a
+geometric failure are halved, and input-bound failures slow the clock down. The fit is refused
+only when the budget of pieces (the Crazyflie's trajectory memory, per upload) and the slowest
+allowed clock are exhausted.
+
+Budget: one upload holds 31 pieces (4 KiB, 132 bytes a piece). A flight that needs more is
+split into parts of at most 15 pieces, so that two consecutive parts fit in the memory at once
+and the next one can be uploaded while the current one flies (``examples/fly_with_cflib.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from visplan.export.poly import PiecewisePoly, PlanSamples, Retiming, fit_piecewise
+
+MarginsFn = Callable[[np.ndarray, list[list[str]]], dict[str, np.ndarray]]
+"""``(states (N, 4), active PoI ids per state) -> {name: (N,) margins}``, positive = violated."""
+
+TRAJECTORY_MEMORY_BYTES = 4096
+"""The Crazyflie 2.x trajectory memory."""
+
+PIECE_BYTES = 132
+"""One uncompressed piece in that memory: 32 float32 coefficients and a float32 duration."""
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Tolerances and budget of the flight fit."""
+
+    max_position_error_m: float = 0.02
+    """Largest allowed distance between the fit and the plan's path on the fit's clock (m)."""
+    max_yaw_error_rad: float = math.radians(2.0)
+    """Largest allowed yaw difference from the plan on the fit's clock (rad)."""
+    max_pieces_per_upload: int = TRAJECTORY_MEMORY_BYTES // PIECE_BYTES
+    """Pieces one upload may hold (31 fill the Crazyflie's memory; smaller for a coarser budget)."""
+    max_uploads: int = 4
+    """Consecutive uploads a flight may use; more than one splits it into double-buffered parts."""
+    slowdowns: tuple[float, ...] = (1.0, 1.05, 1.1, 1.2, 1.35, 1.5, 2.0)
+    """Clock slowdowns tried in turn when the fit's velocity exceeds the input bounds."""
+    ramp_s: float = 1.0
+    """Duration of the rest-to-speed ramps at the start and the end (s)."""
+    initial_piece_s: float = 2.0
+    """Piece duration of the first, coarsest fit (s)."""
+    continuity: int = 3
+    """Highest derivative kept continuous across joints (3: jerk, so body rates do not step)."""
+    check_rate_hz: float = 200.0
+    """Sampling rate of the re-check (Hz)."""
+    margin_tolerance: float = 1e-9
+    """A margin above this counts as a violation (FORMATS.md's "zero violations")."""
+
+    def __post_init__(self) -> None:
+        if self.max_pieces_per_upload < 2 or self.max_uploads < 1:
+            raise ValueError("the budget needs at least 2 pieces per upload and 1 upload")
+        if not self.slowdowns or min(self.slowdowns) < 1.0 or list(self.slowdowns) != sorted(self.slowdowns):
+            raise ValueError(f"slowdowns must be increasing and >= 1, got {self.slowdowns}")
+
+    def uploads(self, poly: PiecewisePoly) -> tuple[PiecewisePoly, ...]:
+        """The parts of ``poly`` to upload in turn (one when it fits in an upload)."""
+        if poly.n_pieces <= self.max_pieces_per_upload:
+            return (poly,)
+        return poly.split(self.pieces_per_part)
+
+    @property
+    def pieces_per_part(self) -> int:
+        """Pieces per upload when a flight needs several: two parts share the memory."""
+        return self.max_pieces_per_upload // 2
+
+    @property
+    def max_pieces(self) -> int:
+        """All the pieces the budget allows: one full upload, or the double-buffered parts."""
+        return max(self.max_pieces_per_upload, self.pieces_per_part * self.max_uploads)
+
+
+@dataclass(frozen=True)
+class FlightCheck:
+    """Dense re-check of a fit: per-sample margins (positive = violated) and their maxima.
+
+    ``margins`` holds the visibility and safety margins of ``margins_fn``, ``input`` (m/s or
+    rad/s above the bound), ``position_error`` (m) and ``yaw_error`` (rad) beyond their
+    tolerances, all on the samples ``t_s`` (s of flight time).
+    """
+
+    t_s: np.ndarray
+    margins: dict[str, np.ndarray]
+    position_error_m: float
+    yaw_error_rad: float
+    tolerance: float
+
+    @property
+    def max_margins(self) -> dict[str, float]:
+        return {name: float(np.max(values)) for name, values in self.margins.items()}
+
+    @property
+    def failures(self) -> tuple[str, ...]:
+        """Names of the broken constraints, worst first."""
+        broken = [(v, k) for k, v in self.max_margins.items() if v > self.tolerance]
+        return tuple(name for _, name in sorted(broken, reverse=True))
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures
+
+    def worst_time_s(self, name: str) -> float:
+        return float(self.t_s[int(np.argmax(self.margins[name]))])
+
+
+@dataclass(frozen=True)
+class FlightFit:
+    """The chosen fit, its clock, its re-check, and why it was refused (empty when accepted)."""
+
+    poly: PiecewisePoly
+    retiming: Retiming
+    check: FlightCheck
+    attempts: int
+    reason: str
+    uploads: tuple[PiecewisePoly, ...]
+    """The parts to upload in turn (one when the whole flight fits in one upload)."""
+    plan_max_margins: dict[str, float] = field(default_factory=dict)
+    """The plan's own margins (max over its steps), for comparison."""
+
+    @property
+    def ok(self) -> bool:
+        return not self.reason
+
+
+
+def check_fit(
+    poly: PiecewisePoly,
+    retiming: Retiming,
+    plan: PlanSamples,
+    active_pois: Sequence[Sequence[str]],
+    input_bounds: np.ndarray,
+    margins_fn: MarginsFn,
+    options: FitOptions,
+) -> FlightCheck:
+    """Sample ``poly`` at ``options.check_rate_hz`` (and at its joints) and measure every margin."""
+    n_samples = math.ceil(poly.duration_s * options.check_rate_hz) + 1
+    t_s = np.union1d(np.linspace(0.0, poly.duration_s, n_samples), poly.t_breaks_s)
+    sigma_s = retiming.plan_time(t_s)
+    states = poly.evaluate(t_s)
+    velocity = poly.evaluate(t_s, order=1)
+    active = [list(active_pois[k]) for k in plan.step_index(sigma_s)]
+
+    margins = {name: np.asarray(values, dtype=float) for name, values in margins_fn(states, active).items()}
+    margins["input"] = np.max(np.abs(velocity) - np.asarray(input_bounds, dtype=float), axis=1)
+    reference = plan.at(sigma_s)
+    position_error = np.linalg.norm(states[:, :3] - reference[:, :3], axis=1)
+    yaw_error = np.abs(states[:, 3] - reference[:, 3])
+    margins["position_error"] = position_error - options.max_position_error_m
+    margins["yaw_error"] = yaw_error - options.max_yaw_error_rad
+    return FlightCheck(t_s, margins, float(position_error.max()), float(yaw_error.max()), options.margin_tolerance)
+
+
+def _pieces_to_split(check: FlightCheck, poly: PiecewisePoly, names: Sequence[str]) -> np.ndarray:
+    """Pieces holding a violation of any of ``names``, worst first."""
+    breaks = poly.t_breaks_s
+    worst = np.full(poly.n_pieces, -np.inf)
+    piece = np.clip(np.searchsorted(breaks, check.t_s, side="right") - 1, 0, poly.n_pieces - 1)
+    for name in names:
+        values = check.margins[name]
+        bad = values > check.tolerance
+        np.maximum.at(worst, piece[bad], values[bad])
+    order = np.argsort(-worst)
+    return order[np.isfinite(worst[order])]
+
+
+def fit_flight(
+    plan: PlanSamples,
+    active_pois: Sequence[Sequence[str]],
+    input_bounds: np.ndarray,
+    margins_fn: MarginsFn,
+    options: FitOptions = FitOptions(),
+) -> FlightFit:
+    """The coarsest fit of ``plan`` that passes the re-check, or the finest tried and the reason.
+
+    ``active_pois[k]`` are the PoIs watched at plan step ``k``; ``input_bounds`` ``(4,)`` the
+    plan's ``wbar`` (m/s, m/s, m/s, rad/s).
+    """
+    plan_max_margins = {
+        name: float(np.max(values)) for name, values in margins_fn(plan.states, [list(a) for a in active_pois]).items()
+    }
+    plan_failures = tuple(name for name, value in plan_max_margins.items() if value > options.margin_tolerance)
+    max_pieces = options.max_pieces
+    slowdown_index = 0
+    retiming = Retiming.make(plan.duration_s, options.slowdowns[0], options.ramp_s)
+    n_initial = min(max_pieces, max(1, math.ceil(retiming.duration_s / options.initial_piece_s)))
+    # Breaks live on the plan's clock, so that a slower clock keeps each piece on the same stretch.
+    sigma_breaks = retiming.plan_time(np.linspace(0.0, retiming.duration_s, n_initial + 1))
+    attempts = 0
+    while True:
+        t_breaks = retiming.flight_time(sigma_breaks)
+        t_breaks[0], t_breaks[-1] = 0.0, retiming.duration_s
+
+        def target(t_s: np.ndarray, retiming: Retiming = retiming) -> np.ndarray:
+            return plan.at(retiming.plan_time(t_s))
+
+        poly = fit_piecewise(target, t_breaks, continuity=options.continuity)
+        check = check_fit(poly, retiming, plan, active_pois, input_bounds, margins_fn, options)
+        attempts += 1
+        if check.ok:
+            return FlightFit(poly, retiming, check, attempts, "", options.uploads(poly), plan_max_margins)
+
+        geometric = [name for name in check.failures if name != "input"]
+        split = _pieces_to_split(check, poly, geometric)
+        if not geometric and slowdown_index + 1 < len(options.slowdowns):
+            slowdown_index += 1
+            retiming = Retiming.make(plan.duration_s, options.slowdowns[slowdown_index], options.ramp_s)
+            continue
+        if not geometric:
+            split = _pieces_to_split(check, poly, ["input"])
+        room = max_pieces - poly.n_pieces
+        if room <= 0:
+            reason = _refusal(check, poly, retiming, max_pieces, plan_failures)
+            return FlightFit(poly, retiming, check, attempts, reason, options.uploads(poly), plan_max_margins)
+        split = np.sort(split[:room])
+        midpoints = 0.5 * (sigma_breaks[split] + sigma_breaks[split + 1])
+        sigma_breaks = np.sort(np.concatenate([sigma_breaks, midpoints]))
+
+
+def _refusal(
+    check: FlightCheck,
+    poly: PiecewisePoly,
+    retiming: Retiming,
+    max_pieces: int,
+    plan_failures: tuple[str, ...],
+) -> str:
+    """One sentence: which constraints the best fit within the budget still breaks, and where."""
+    worst = check.max_margins
+    broken = ", ".join(
+        f"{name} by {worst[name]:.4g} at t = {check.worst_time_s(name):.2f} s" for name in check.failures
+    )
+    text = (
+        f"no fit within {max_pieces} pieces and slowdown {retiming.slowdown:g} keeps every constraint: "
+        f"with {poly.n_pieces} pieces it breaks {broken}"
+    )
+    if plan_failures:
+        text += f" (the plan itself breaks {', '.join(plan_failures)})"
+    return text

@@ -1,0 +1,140 @@
+"""A MuJoCo (MJCF) scene of a scenario: floor, workspace, obstacle prisms, tags, start and goal.
+
+For simulators that read MJCF (crazyflow, CrazySim); they bring their own Crazyflie model, so
+the scene holds only the environment, all of it static. MuJoCo collides a mesh as its convex
+hull, so each obstacle's floor plan is cut into convex pieces (a constrained triangulation
+whose triangles are merged while they stay convex) and each piece becomes one prism mesh.
+
+Names, for a simulator or a test to find things by: body ``obstacle:<id>`` with geoms
+``obstacle:<id>:<k>``; body ``tag:<id>`` with geom ``tag:<id>`` (a thin box, ``tag_size``
+square, its front facing the mean position the plan watches it from); sites ``workspace``
+(the flight box, visual only), ``start`` and ``goal``. Quaternions in MJCF are w-first.
+"""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import shapely
+
+from visplan.scenario import Scenario
+
+TAG_THICKNESS_M = 0.004
+"""Thickness of a tag's plate (m): printed on card, standing just off its support."""
+
+
+def convex_pieces(polygon_xy: Sequence[Sequence[float]]) -> list[shapely.Polygon]:
+    """Convex polygons whose union is the simple polygon ``polygon_xy``, without overlaps.
+
+    Triangulates (constrained Delaunay) and merges neighbours across a shared edge while the
+    union stays convex, largest area first, so a convex polygon comes back as itself.
+    """
+    polygon = shapely.Polygon(polygon_xy).normalize()
+    if _is_convex(polygon):
+        return [polygon]
+    pieces = [tri.normalize() for tri in shapely.constrained_delaunay_triangles(polygon).geoms]
+    merged = True
+    while merged:
+        merged = False
+        pieces.sort(key=lambda piece: -piece.area)
+        for i in range(len(pieces)):
+            for j in range(i + 1, len(pieces)):
+                if pieces[i].intersection(pieces[j]).length <= 1e-12:
+                    continue
+                union = shapely.union(pieces[i], pieces[j]).normalize()
+                if isinstance(union, shapely.Polygon) and _is_convex(union):
+                    pieces[i] = shapely.simplify(union, 1e-12)
+                    del pieces[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return pieces
+
+
+def _is_convex(polygon: shapely.Polygon) -> bool:
+    return polygon.convex_hull.area - polygon.area <= 1e-9 * max(polygon.area, 1.0)
+
+
+def _fmt(values: Sequence[float] | np.ndarray) -> str:
+    return " ".join(f"{float(v):.6g}" for v in np.ravel(values))
+
+
+def tag_facing(scn: Scenario, states: np.ndarray | None, active_pois: Sequence[Sequence[str]] | None) -> dict[str, np.ndarray]:
+    """Horizontal unit vectors ``(2,)`` from each tag toward where the plan watches it from.
+
+    The mean position of the states that watch the PoI; without a plan (or never watched), the
+    start. A tag seen from its front is what the camera of the plan expects.
+    """
+    facing = {}
+    for poi in scn.pois:
+        p_xy = np.asarray(poi.position[:2])
+        viewpoints = np.asarray(scn.start[:2])[None, :]
+        if states is not None and active_pois is not None:
+            watching = np.array([poi.id in active for active in active_pois], dtype=bool)
+            if watching.any():
+                viewpoints = np.asarray(states)[watching, :2]
+        direction = viewpoints.mean(axis=0) - p_xy
+        norm = float(np.hypot(*direction))
+        facing[poi.id] = direction / norm if norm > 1e-9 else np.array([-1.0, 0.0])
+    return facing
+
+
+def scene_mjcf(scn: Scenario, facing_xy: Mapping[str, np.ndarray]) -> str:
+    """MJCF text of the scene; ``facing_xy[poi id]`` is the tag's horizontal front (``tag_facing``)."""
+    ws = scn.workspace
+    lo, hi = np.asarray(ws.min), np.asarray(ws.max)
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+    root = ET.Element("mujoco", model=f"visplan {scn.name}")
+    ET.SubElement(root, "compiler", angle="radian")
+    ET.SubElement(root, "option", timestep="0.002", gravity="0 0 -9.81")
+    asset = ET.SubElement(root, "asset")
+    ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="512", height="512",
+                  rgb1="0.75 0.75 0.75", rgb2="0.65 0.65 0.65")
+    ET.SubElement(asset, "material", name="floor", texture="grid", texrepeat="8 8", texuniform="true")
+    ET.SubElement(asset, "material", name="obstacle", rgba="0.55 0.45 0.35 1")
+    ET.SubElement(asset, "material", name="tag", rgba="0.95 0.95 0.95 1")
+
+    world = ET.SubElement(root, "worldbody")
+    ET.SubElement(world, "light", name="sun", pos=_fmt([centre[0], centre[1], hi[2] + 3.0]), dir="0 0 -1",
+                  directional="true")
+    # The floor is a plane (a half-space for contacts) at the workspace's floor height.
+    ET.SubElement(world, "geom", name="floor", type="plane", material="floor",
+                  pos=_fmt([centre[0], centre[1], lo[2]]), size=_fmt([half[0], half[1], 0.1]))
+    ET.SubElement(world, "site", name="workspace", type="box", pos=_fmt(centre), size=_fmt(half),
+                  rgba="0.3 0.5 0.9 0.05")
+
+    for obstacle in scn.obstacles:
+        body = ET.SubElement(world, "body", name=f"obstacle:{obstacle.id}")
+        top = obstacle.top(ws)
+        for k, piece in enumerate(convex_pieces(obstacle.polygon)):
+            ring = np.asarray(piece.exterior.coords)[:-1]
+            bottom = np.column_stack([ring, np.full(len(ring), lo[2])])
+            upper = np.column_stack([ring, np.full(len(ring), top)])
+            mesh_name = f"obstacle:{obstacle.id}:{k}"
+            ET.SubElement(asset, "mesh", name=mesh_name, vertex=_fmt(np.vstack([bottom, upper])))
+            ET.SubElement(body, "geom", name=mesh_name, type="mesh", mesh=mesh_name, material="obstacle")
+
+    for poi in scn.pois:
+        n_xy = np.asarray(facing_xy[poi.id], dtype=float)
+        right = np.array([-n_xy[1], n_xy[0], 0.0])  # up x normal: the tag's image x axis
+        # The plate stands just behind the PoI, so its printed face is the visible point.
+        centre_tag = np.asarray(poi.position) - 0.5 * TAG_THICKNESS_M * np.array([n_xy[0], n_xy[1], 0.0])
+        body = ET.SubElement(world, "body", name=f"tag:{poi.id}", pos=_fmt(centre_tag),
+                             xyaxes=_fmt(np.concatenate([right, [0.0, 0.0, 1.0]])))
+        ET.SubElement(body, "geom", name=f"tag:{poi.id}", type="box", material="tag",
+                      size=_fmt([0.5 * poi.tag_size, 0.5 * poi.tag_size, 0.5 * TAG_THICKNESS_M]))
+        ET.SubElement(body, "site", name=f"tag:{poi.id}:id{poi.tag_id}", type="sphere", size="0.01",
+                      rgba="0.1 0.1 0.1 1")
+
+    for name, state, rgba in (("start", scn.start, "0.1 0.7 0.2 0.6"), ("goal", scn.goal, "0.8 0.2 0.1 0.6")):
+        yaw = state[3]
+        ET.SubElement(world, "site", name=name, type="sphere", size="0.05", pos=_fmt(state[:3]),
+                      quat=_fmt([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]), rgba=rgba)
+
+    ET.indent(root)
+    return ET.tostring(root, encoding="unicode") + "\n"

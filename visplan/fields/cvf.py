@@ -1,0 +1,411 @@
+"""The composed control vector field (eq. 23 with the vertical law of eqs. 17-18) and its guard.
+
+Per update, for a state ``y = [x, y, z, psi]`` and goal ``y_g``:
+
+1. attraction in ``phi`` coordinates, ``f_a = k (phi(y_g) - phi(y))`` (METHOD.md: eq. (9) as
+   printed has the wrong sign), plus the yaw barrier ``f_r = [0, 0, -dP_r/dxi]``;
+2. the planar part modulated: around the occluders inside the PoI's star-shaped modulation set,
+   around the stand-off disc of each PoI, and along the workspace walls;
+3. back through ``(grad phi)^-1`` (lower triangular): the yaw rate keeps ``xi`` on its course
+   while the position slides;
+4. the height rate from the hybrid law, computed from the same planar and yaw rates;
+5. the input bound, direction-preserving: ``w = v / max(1, max_i |v_i| / wbar_i)``. The paper's
+   ``(1/eta) H v`` scales each axis by its own bound, which bends the designed direction (the yaw
+   rate no longer matches the motion that ``xi`` was computed for) and always drives at full speed,
+   so a discrete run chatters at the goal; the uniform scale keeps the direction, and with it the
+   forward invariance of ``xi`` and of the height band, and enforces every bound.
+
+:class:`CvfController` adds the discrete-time guard of METHOD.md: an input whose step would land
+outside the admissible set, or jump across a barrier's pole, is halved (``dt`` stays fixed).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from visplan import geometry
+from visplan.camera import fov_margins_scalar
+from visplan.fields import horizontal, modulation, vertical
+
+
+class PlanningError(ValueError):
+    """A start or goal the planner refuses; ``field`` names it (``start``, ``goal``, ...)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.message = message
+
+
+@dataclass(frozen=True)
+class ModulationGeometry:
+    """The star-shaped modulation set around one reference PoI, built once per plan."""
+
+    p_world_poi_xy: tuple[float, float]
+    region: object
+    radial: geometry.RadialFunction
+
+    def boundary(self, x: float, y: float):
+        """``(d, n_out, e_ref)`` for the boundary edge that the ray from the PoI through (x, y)
+        crosses: the distance to it in metres (positive inside), its outward normal and the
+        reference direction; ``None`` at the PoI or where no edge is crossed."""
+        dx = x - self.p_world_poi_xy[0]
+        dy = y - self.p_world_poi_xy[1]
+        r = math.hypot(dx, dy)
+        if r == 0.0:
+            return None
+        edge = self.radial.edge(math.atan2(dy, dx))
+        if edge is None:
+            return None
+        ax, ay, bx, by = edge
+        ex, ey = bx - ax, by - ay
+        length = math.hypot(ex, ey)
+        nx, ny = ey / length, -ex / length
+        h = nx * ax + ny * ay
+        if h < 0.0:
+            nx, ny, h = -nx, -ny, -h
+        return h - (nx * dx + ny * dy), (nx, ny), (dx / r, dy / r)
+
+    def boundary_batch(self, P: np.ndarray):
+        """Vectorised :meth:`boundary`: ``(d (N,), n_out (N, 2), e_ref (N, 2), found (N,))``."""
+        rel = P - np.asarray(self.p_world_poi_xy)
+        r = np.linalg.norm(rel, axis=-1)
+        edges, found = self.radial.edge_batch(np.arctan2(rel[:, 1], rel[:, 0]))
+        found &= r > 0.0
+        e = edges[:, 2:4] - edges[:, 0:2]
+        length = np.linalg.norm(e, axis=-1)
+        length = np.where(length > 0.0, length, 1.0)
+        n = np.stack([e[:, 1], -e[:, 0]], axis=-1) / length[:, None]
+        h = np.sum(n * edges[:, 0:2], axis=-1)
+        flip = np.where(h < 0.0, -1.0, 1.0)
+        n *= flip[:, None]
+        h *= flip
+        d = h - np.sum(n * rel, axis=-1)
+        e_ref = rel / np.where(r > 0.0, r, 1.0)[:, None]
+        return d, n, e_ref, found
+
+
+class Planner:
+    """The CVF for one mission segment: goal, watched PoIs, the scenario's obstacles and bounds.
+
+    ``segment``: a ``MissionSegment`` (goal and PoI ids); default: the scenario's first segment.
+    ``reference_poi``: the PoI whose star-shaped modulation set steers around occluders (default:
+    the first watched PoI).
+    """
+
+    def __init__(self, scn, segment=None, reference_poi: str | None = None):
+        self.scn = scn
+        segment = segment if segment is not None else scn.segments()[0]
+        self.segment = segment
+        self.goal = tuple(float(v) for v in segment.goal)
+        self.poi_ids = tuple(segment.pois)
+        pois = [scn.poi(pid) for pid in self.poi_ids]
+        self.pois_xyz = [tuple(float(v) for v in p.position) for p in pois]
+        self.pois_xy = [(p[0], p[1]) for p in self.pois_xyz]
+        self._pois_xyz_np = np.array(self.pois_xyz, dtype=float).reshape(-1, 3)
+        self._pois_xy_np = self._pois_xyz_np[:, :2]
+        params = scn.planner
+        self.params = params
+        self.half_fov_h = float(scn.camera.half_fov_h)
+        self.half_fov_v = float(scn.camera.half_fov_v)
+        self.tan_h = math.tan(self.half_fov_h)
+        self.tan_v = math.tan(self.half_fov_v)
+        self.bounds = tuple(float(b) for b in scn.input_bounds)
+        self.ws_min = tuple(float(v) for v in scn.workspace.min)
+        self.ws_max = tuple(float(v) for v in scn.workspace.max)
+        self.standoff_m = float(scn.standoff)
+        self.vehicle_radius_m = float(scn.vehicle_radius)
+        self.range_m = float(params.modulation_range)
+        self.margin_m = float(params.modulation_margin)
+        self.wall_margin_m = self.margin_m
+        self.disc_radius_m = self.standoff_m + self.margin_m
+
+        self.obstacle_polygons = geometry.obstacle_polygons(scn.obstacles)
+        self.regions = {
+            pid: geometry.occlusion_free_region(xy, self.obstacle_polygons, scn.workspace)
+            for pid, xy in zip(self.poi_ids, self.pois_xy)
+        }
+        self.radial = {pid: geometry.RadialFunction(self.pois_xy[i], self.regions[pid]) for i, pid in enumerate(self.poi_ids)}
+        ref = reference_poi if reference_poi is not None else self.poi_ids[0]
+        ref_xy = self.pois_xy[self.poi_ids.index(ref)]
+        region = geometry.modulation_region(
+            ref_xy,
+            self.obstacle_polygons,
+            self.ws_min[:2],
+            self.ws_max[:2],
+            grow_m=self.vehicle_radius_m + self.margin_m,
+            turn_rad=float(params.shadow_turn),
+        )
+        self.modulation_geometry = ModulationGeometry(ref_xy, region, geometry.RadialFunction(ref_xy, region))
+        union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
+        self.obstacle_features = geometry.BoundaryFeatures(
+            union, self.ws_min[:2], self.ws_max[:2], self.vehicle_radius_m + 0.05
+        )
+        self.xi_goal = self._xi_at(self.goal)
+        self._check_goal()
+
+    # ----------------------------------------------------------------- regions
+    @property
+    def region(self):
+        """Exact occlusion-free region of all watched PoIs (their intersection)."""
+        regions = list(self.regions.values())
+        out = regions[0]
+        for r in regions[1:]:
+            out = out.intersection(r)
+        return out
+
+    def _xi_at(self, y) -> float:
+        f_lo, f_hi, _, _ = horizontal.yaw_window(y[0], y[1], y[3], self.pois_xy, self.half_fov_h)
+        return (y[3] - f_lo) / (f_hi - f_lo) if f_hi > f_lo else math.nan
+
+    # ------------------------------------------------------------ admissibility
+    def violations(self, y, margin_m: float = 0.0) -> dict[str, float]:
+        """Exact constraints at a state (FORMATS.md): ``{name: margin}`` of those violated
+        (positive margins), checking each watched PoI; ``margin_m`` tightens every test."""
+        out: dict[str, float] = {}
+
+        def record(name: str, value: float) -> None:
+            if value > -margin_m and value > out.get(name, -math.inf):
+                out[name] = value
+
+        x, yy, z = y[0], y[1], y[2]
+        record("workspace", max(self.ws_min[0] - x, x - self.ws_max[0], self.ws_min[1] - yy, yy - self.ws_max[1], self.ws_min[2] - z, z - self.ws_max[2]))
+        for pid, poi in zip(self.poi_ids, self.pois_xyz):
+            fh, fv, front = fov_margins_scalar(poi, y, self.tan_h, self.tan_v)
+            record("fov_h", fh)
+            record("fov_v", fv)
+            record("front", front)
+            record("standoff", self.standoff_m - math.hypot(x - poi[0], yy - poi[1]))
+            rf = self.radial[pid]
+            dx, dy = x - poi[0], yy - poi[1]
+            r = math.hypot(dx, dy)
+            if r > 0.0:
+                record("occlusion", r - rf.radius(math.atan2(dy, dx)))
+        near = self.obstacle_features.nearest(x, yy)
+        if near is not None:
+            record("collision", self.vehicle_radius_m - near.distance_m)
+        return out
+
+    def planner_margins(self, y) -> dict[str, float]:
+        """How far inside the planner's working set a state is (m; negative = outside)."""
+        x, yy = y[0], y[1]
+        hit = self.modulation_geometry.boundary(x, yy)
+        occ = -math.inf if hit is None else hit[0]
+        disc = min(math.hypot(x - p[0], yy - p[1]) for p in self.pois_xy) - self.disc_radius_m
+        wall = min(
+            x - self.ws_min[0], self.ws_max[0] - x, yy - self.ws_min[1], self.ws_max[1] - yy
+        ) - self.wall_margin_m
+        return {"occlusion_set": occ, "standoff_disc": disc, "walls": wall}
+
+    def check_start(self, y) -> None:
+        """Raise :class:`PlanningError` unless the planner can start from ``y``."""
+        self._check_state("start", y, goal=False)
+
+    def _check_goal(self) -> None:
+        self._check_state("goal", self.goal, goal=True)
+
+    def _check_state(self, field: str, y, goal: bool) -> None:
+        bad = self.violations(y)
+        if bad:
+            detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
+            raise PlanningError(field, f"not admissible ({detail})")
+        for name, value in self.planner_margins(y).items():
+            if value <= 0.0:
+                raise PlanningError(
+                    field,
+                    f"admissible but {-value:.3g} m outside the planner's working set ({name}: the "
+                    f"planner keeps {self.margin_m:g} m beyond the vehicle radius and stand-off, "
+                    f"and turns shadow edges {math.degrees(self.params.shadow_turn):g} deg outward)",
+                )
+        if goal:
+            mu = float(self.params.mu)
+            if not (mu <= self.xi_goal <= 1.0 - mu):
+                raise PlanningError(
+                    field,
+                    f"yaw sits at {self.xi_goal:.3f} of the FoV window; the planner needs it in "
+                    f"[{mu:g}, {1 - mu:g}] (barrier parameter mu)",
+                )
+            z_lo, z_hi, _, _ = vertical.height_band(
+                y[0], y[1], y[3], self.pois_xyz, self.tan_v, self.ws_min[2], self.ws_max[2]
+            )
+            need = 2.0 * float(self.params.eps_z)
+            if min(y[2] - z_lo, z_hi - y[2]) < need:
+                raise PlanningError(
+                    field,
+                    f"height within {need:g} m of the vertical FoV band [{z_lo:.3f}, {z_hi:.3f}] m; "
+                    f"the planner needs 2 eps_z",
+                )
+
+    # -------------------------------------------------------------- the field
+    def velocity(self, y) -> tuple[float, float, float, float]:
+        """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y`` (scalar path)."""
+        x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
+        k = float(self.params.gain)
+        mu, chi = float(self.params.mu), float(self.params.chi)
+        xg, yg, zg, _ = self.goal
+
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, yy, psi, self.pois_xy, self.half_fov_h)
+        width = f_hi - f_lo
+        if width <= 0.0:
+            return 0.0, 0.0, 0.0, 0.0
+        xi = (psi - f_lo) / width
+
+        fx, fy = self._modulated_planar(x, yy, k * (xg - x), k * (yg - yy))
+
+        xi_rate = k * (self.xi_goal - xi) - horizontal.repulsion_slope(xi, mu, chi)
+        # Inverse of the lower-triangular Jacobian of phi = [x, y, xi]:
+        # xi' = (psi' - grad(f_lo).p' - xi grad(width).p') / width.
+        gx = (1.0 - xi) * g_lo[0] + xi * g_hi[0]
+        gy = (1.0 - xi) * g_lo[1] + xi * g_hi[1]
+        yaw_rate = width * xi_rate + gx * fx + gy * fy
+
+        z_lo, z_hi, gz_lo, gz_hi = vertical.height_band(
+            x, yy, psi, self.pois_xyz, self.tan_v, self.ws_min[2], self.ws_max[2]
+        )
+        rate_lo = gz_lo[0] * fx + gz_lo[1] * fy + gz_lo[2] * yaw_rate
+        rate_hi = gz_hi[0] * fx + gz_hi[1] * fy + gz_hi[2] * yaw_rate
+        z_rate = vertical.height_rate(
+            z,
+            k * (zg - z),
+            z_lo,
+            z_hi,
+            rate_lo,
+            rate_hi,
+            float(self.params.delta),
+            float(self.params.eps_z),
+            float(self.params.restore_rate),
+        )
+        b = self.bounds
+        scale = max(1.0, abs(fx) / b[0], abs(fy) / b[1], abs(z_rate) / b[2], abs(yaw_rate) / b[3])
+        return fx / scale, fy / scale, z_rate / scale, yaw_rate / scale
+
+    def _modulated_planar(self, x: float, yy: float, fx: float, fy: float) -> tuple[float, float]:
+        hit = self.modulation_geometry.boundary(x, yy)
+        if hit is not None:
+            fx, fy = modulation.modulate(fx, fy, hit[0], hit[1], hit[2], self.range_m, True)
+        for px, py in self.pois_xy:
+            dx, dy = x - px, yy - py
+            r = math.hypot(dx, dy)
+            if 0.0 < r < self.disc_radius_m + self.range_m:
+                e = (dx / r, dy / r)
+                fx, fy = modulation.modulate(
+                    fx, fy, r - self.disc_radius_m, (-e[0], -e[1]), e, self.range_m, True,
+                    float(self.params.tie_break),
+                )
+        lo_x = self.ws_min[0] + self.wall_margin_m
+        hi_x = self.ws_max[0] - self.wall_margin_m
+        lo_y = self.ws_min[1] + self.wall_margin_m
+        hi_y = self.ws_max[1] - self.wall_margin_m
+        for d, n in ((x - lo_x, (-1.0, 0.0)), (hi_x - x, (1.0, 0.0)), (yy - lo_y, (0.0, -1.0)), (hi_y - yy, (0.0, 1.0))):
+            if d < self.range_m:
+                fx, fy = modulation.modulate(fx, fy, d, n, (-n[0], -n[1]), self.range_m, False)
+        return fx, fy
+
+    def velocity_batch(self, Y: np.ndarray) -> np.ndarray:
+        """:meth:`velocity` over states ``(N, 4)``, vectorised; returns ``(N, 4)``."""
+        Y = np.asarray(Y, dtype=float).reshape(-1, 4)
+        k = float(self.params.gain)
+        mu, chi = float(self.params.mu), float(self.params.chi)
+        xg, yg, zg, _ = self.goal
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
+        width = f_hi - f_lo
+        ok = width > 0.0
+        safe_width = np.where(ok, width, 1.0)
+        xi = (Y[:, 3] - f_lo) / safe_width
+
+        f = self._modulated_planar_batch(Y[:, :2], k * (np.array([xg, yg]) - Y[:, :2]))
+        xi_rate = k * (self.xi_goal - xi) - horizontal.repulsion_slope_batch(xi, mu, chi)
+        g = (1.0 - xi)[:, None] * g_lo + xi[:, None] * g_hi
+        yaw_rate = safe_width * xi_rate + np.sum(g * f, axis=-1)
+
+        z_lo, z_hi, gz_lo, gz_hi = vertical.height_band_batch(
+            Y, self._pois_xyz_np, self.tan_v, self.ws_min[2], self.ws_max[2]
+        )
+        motion = np.concatenate([f, yaw_rate[:, None]], axis=-1)
+        rate_lo = np.sum(gz_lo * motion, axis=-1)
+        rate_hi = np.sum(gz_hi * motion, axis=-1)
+        z_rate = vertical.height_rate_batch(
+            Y[:, 2],
+            k * (zg - Y[:, 2]),
+            z_lo,
+            z_hi,
+            rate_lo,
+            rate_hi,
+            float(self.params.delta),
+            float(self.params.eps_z),
+            float(self.params.restore_rate),
+        )
+        W = np.stack([f[:, 0], f[:, 1], z_rate, yaw_rate], axis=-1)
+        scale = np.maximum(1.0, np.max(np.abs(W) / np.array(self.bounds), axis=-1))
+        return np.where(ok[:, None], W / scale[:, None], 0.0)
+
+    def _modulated_planar_batch(self, P: np.ndarray, f: np.ndarray) -> np.ndarray:
+        dist, n_out, e, found = self.modulation_geometry.boundary_batch(P)
+        f = modulation.modulate_batch(f, np.where(found, dist, self.range_m), n_out, e, self.range_m, True)
+        for px, py in self.pois_xy:
+            rel = P - np.array([px, py])
+            r = np.linalg.norm(rel, axis=-1)
+            e = rel / np.where(r > 0.0, r, 1.0)[:, None]
+            d = np.where((r > 0.0) & (r < self.disc_radius_m + self.range_m), r - self.disc_radius_m, self.range_m)
+            f = modulation.modulate_batch(f, d, -e, e, self.range_m, True, float(self.params.tie_break))
+        m = self.wall_margin_m
+        walls = (
+            (P[:, 0] - (self.ws_min[0] + m), (-1.0, 0.0)),
+            ((self.ws_max[0] - m) - P[:, 0], (1.0, 0.0)),
+            (P[:, 1] - (self.ws_min[1] + m), (0.0, -1.0)),
+            ((self.ws_max[1] - m) - P[:, 1], (0.0, 1.0)),
+        )
+        for d, n in walls:
+            n_arr = np.broadcast_to(np.array(n), f.shape)
+            f = modulation.modulate_batch(f, d, n_arr, -n_arr, self.range_m, False)
+        return f
+
+    def xi(self, y) -> float:
+        """Where the yaw sits in the current FoV window (0 and 1 are its edges)."""
+        return self._xi_at(y)
+
+
+class CvfController:
+    """The CVF as a controller for :func:`visplan.simulate.simulate`, with the discrete guard.
+
+    The guard halves an input (never the step ``dt``) whose step would leave the exact admissible
+    set (with a tolerance of ``1e-7`` m) or jump across the yaw barrier's pole at ``chi`` (below
+    which eq. (10) is zero again); after ``max_halvings`` it holds still, which is admissible.
+    """
+
+    def __init__(self, planner: Planner, dt_s: float, max_halvings: int = 12):
+        self.planner = planner
+        self.dt_s = float(dt_s)
+        self.max_halvings = max_halvings
+        self.guard_interventions = 0
+
+    def velocity(self, t_s: float, y) -> np.ndarray:
+        w = self.planner.velocity(y)
+        return np.array(self.guard(y, w))
+
+    def guard(self, y, w) -> tuple[float, float, float, float]:
+        """The largest ``w / 2^j`` whose step keeps the state admissible."""
+        planner = self.planner
+        chi = float(planner.params.chi)
+        xi_now = planner.xi(y)
+        for j in range(self.max_halvings + 1):
+            s = self.dt_s / (2**j)
+            y_next = (
+                y[0] + w[0] * s,
+                y[1] + w[1] * s,
+                y[2] + w[2] * s,
+                horizontal.wrap_angle(y[3] + w[3] * s),
+            )
+            if not planner.violations(y_next, margin_m=1e-7):
+                xi_next = planner.xi(y_next)
+                crosses = (xi_now > chi >= xi_next) or (xi_now < 1.0 - chi <= xi_next)
+                if not crosses:
+                    if j:
+                        self.guard_interventions += 1
+                    return tuple(v / (2**j) for v in w)
+        self.guard_interventions += 1
+        return 0.0, 0.0, 0.0, 0.0

@@ -1,0 +1,425 @@
+"""Planar geometry of occlusion (eqs. 20-21): obstacle prisms, shadows, occlusion-free regions.
+
+Obstacles are vertical prisms the robot can neither fly over nor see through (the paper's 2-D
+projection), so occlusion is decided in the floor plane. Two sets are built here:
+
+* the **exact** occlusion-free region ``S`` of a PoI: the workspace rectangle minus every
+  obstacle and its shadow. A shadow is the union of one quadrilateral per edge that faces the
+  PoI (the edge and its two ends pushed away from the PoI), which is exact for any simple polygon,
+  convex or not. ``S`` is star-shaped with the PoI in its kernel; :class:`RadialFunction` gives
+  its boundary distance along every ray from the PoI, exactly, and serves membership tests.
+* the **modulation set**: a smaller star-shaped set whose obstacles are grown with round corners and
+  whose shadow edges are turned outward by a small angle, so that the PoI lies strictly inside its
+  kernel and the distance to its boundary varies continuously (METHOD.md, "Occlusion").
+  :class:`BoundaryFeatures` answers nearest-boundary queries on it in metres.
+
+Units: metres and radians; frames: world x/y.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon, box
+
+
+def obstacle_polygon(vertices_world_xy) -> Polygon:
+    """A counter-clockwise shapely polygon of an obstacle's footprint."""
+    return shapely.geometry.polygon.orient(Polygon(vertices_world_xy), sign=1.0)
+
+
+def obstacle_polygons(obstacles) -> list[Polygon]:
+    """Footprints of scenario obstacles (anything with a ``polygon`` attribute)."""
+    return [obstacle_polygon(o.polygon) for o in obstacles]
+
+
+def _far_distance(ws_min_xy, ws_max_xy) -> float:
+    """A length past which every shadow leaves the workspace, from anywhere inside it."""
+    return 4.0 * math.hypot(ws_max_xy[0] - ws_min_xy[0], ws_max_xy[1] - ws_min_xy[1]) + 10.0
+
+
+def _rotate(u: np.ndarray, angle_rad: float) -> np.ndarray:
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+
+
+def shadow_pieces(
+    p_world_poi_xy, polygon: Polygon, far_m: float, turn_rad: float = 0.0
+) -> list[Polygon]:
+    """The polygon and one quadrilateral per PoI-facing edge; their union is the occluded set.
+
+    ``turn_rad`` > 0 turns each pushed-away side outward by that angle (away from the edge's
+    angular interior as seen from the PoI): the modulation set's widened shadows.
+    """
+    q = np.asarray(p_world_poi_xy, dtype=float)
+    ring = np.asarray(polygon.exterior.coords)[:-1]
+    pieces = [polygon]
+    for i in range(len(ring)):
+        a = ring[i]
+        b = ring[(i + 1) % len(ring)]
+        edge = b - a
+        # Counter-clockwise ring: the outward normal is the edge turned clockwise.
+        facing = (q - a) @ np.array([edge[1], -edge[0]])
+        if facing <= 1e-12 * (np.linalg.norm(edge) + 1.0):
+            continue
+        ua = (a - q) / np.linalg.norm(a - q)
+        ub = (b - q) / np.linalg.norm(b - q)
+        # Seen from the PoI, a counter-clockwise ring's facing edge runs clockwise (a is the
+        # angularly larger end), so turning outward means +turn at a and -turn at b.
+        a_far = a + far_m * _rotate(ua, turn_rad)
+        b_far = b + far_m * _rotate(ub, -turn_rad)
+        quad = Polygon([a, b, b_far, a_far])
+        if quad.is_valid and quad.area > 0.0:
+            pieces.append(quad)
+        else:
+            pieces.append(quad.buffer(0))
+    return pieces
+
+
+def occluded_union(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, turn_rad: float = 0.0):
+    """Union of all obstacles and their shadows from one PoI (unclipped)."""
+    far_m = _far_distance(ws_min_xy, ws_max_xy)
+    pieces = []
+    for polygon in polygons:
+        pieces.extend(shadow_pieces(p_world_poi_xy, polygon, far_m, turn_rad))
+    return shapely.union_all(pieces)
+
+
+def occlusion_free_region(p_world_poi_xy, obstacles, workspace) -> Polygon:
+    """Exact occlusion-free region ``S`` (eq. 21) of a PoI: star-shaped, PoI in its kernel.
+
+    ``obstacles``: scenario obstacles or shapely polygons; ``workspace``: a scenario
+    ``Workspace`` (its x/y extent is used).
+    """
+    polygons = [o if isinstance(o, Polygon) else obstacle_polygon(o.polygon) for o in obstacles]
+    ws_min_xy, ws_max_xy = workspace.min[:2], workspace.max[:2]
+    rect = box(ws_min_xy[0], ws_min_xy[1], ws_max_xy[0], ws_max_xy[1])
+    if not polygons:
+        return rect
+    region = rect.difference(occluded_union(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy))
+    return _piece_with_point(region, p_world_poi_xy)
+
+
+def occluded_region(p_world_poi_xy, obstacles, workspace):
+    """The workspace rectangle minus the occlusion-free region (obstacles included)."""
+    rect = box(*workspace.min[:2], *workspace.max[:2])
+    return rect.difference(occlusion_free_region(p_world_poi_xy, obstacles, workspace))
+
+
+def _piece_with_point(region, p_xy) -> Polygon:
+    """The polygon of a (multi)polygon that holds or touches a point; ``S`` is connected."""
+    if isinstance(region, Polygon):
+        return region
+    point = shapely.Point(p_xy)
+    parts = list(region.geoms) if isinstance(region, MultiPolygon) else []
+    if not parts:
+        return Polygon()
+    return min(parts, key=lambda part: part.distance(point))
+
+
+class RadialFunction:
+    """Distance from a PoI to the boundary of its star-shaped region along each ray, exactly.
+
+    Built from the region's boundary vertices sorted by angle around the PoI; a query finds the
+    boundary edge a ray crosses by bisection and intersects the ray with it: O(log n).
+    Directions the region does not reach (behind a face the PoI sits on) have radius 0.
+    Edge coordinates are relative to the PoI.
+    """
+
+    def __init__(self, p_world_poi_xy, region: Polygon):
+        self.q = (float(p_world_poi_xy[0]), float(p_world_poi_xy[1]))
+        if region.is_empty:
+            coords = np.zeros((0, 2))
+        else:
+            coords = np.asarray(shapely.geometry.polygon.orient(region, 1.0).exterior.coords)[:-1]
+        rel = coords - np.array(self.q)
+        rel = rel[np.hypot(rel[:, 0], rel[:, 1]) > 1e-12]
+        spans = []
+        n = len(rel)
+        for i in range(n):
+            a = rel[i]
+            b = rel[(i + 1) % n]
+            sweep = math.atan2(a[0] * b[1] - a[1] * b[0], a[0] * b[0] + a[1] * b[1])
+            if sweep > 1e-15:
+                spans.append((math.atan2(a[1], a[0]), sweep, a, b))
+        # Each edge is stored twice, shifted by -2 pi, so a query in (-pi, pi] finds an edge that
+        # starts before -pi as well as one that starts in [-pi, pi).
+        rows = []
+        for t0, sweep, a, b in spans:
+            for shift in (-2.0 * math.pi, 0.0):
+                rows.append((t0 + shift, t0 + shift + sweep, a[0], a[1], b[0], b[1]))
+        rows.sort(key=lambda row: row[0])
+        table = np.array(rows, dtype=float).reshape(-1, 6)
+        self._starts = table[:, 0].tolist()
+        self._rows = [tuple(row) for row in table.tolist()]
+        self._table = table
+
+    def edge(self, theta_rad: float) -> tuple[float, float, float, float] | None:
+        """The boundary edge ``(ax, ay, bx, by)`` (relative to the PoI) that the ray crosses."""
+        theta = math.atan2(math.sin(theta_rad), math.cos(theta_rad))
+        i = bisect.bisect_right(self._starts, theta) - 1
+        for j in (i, i - 1):
+            if j >= 0:
+                start, end, ax, ay, bx, by = self._rows[j]
+                if start - 1e-12 <= theta <= end + 1e-12:
+                    return ax, ay, bx, by
+        return None
+
+    def radius(self, theta_rad: float) -> float:
+        """Boundary distance (m) along the ray at world angle ``theta_rad`` from the PoI."""
+        edge = self.edge(theta_rad)
+        return 0.0 if edge is None else _ray_hit(theta_rad, *edge)
+
+    def contains(self, p_world_xy, margin_m: float = 0.0) -> bool:
+        """Whether a point lies in the region, at least ``margin_m`` inside along its ray."""
+        dx = p_world_xy[0] - self.q[0]
+        dy = p_world_xy[1] - self.q[1]
+        r = math.hypot(dx, dy)
+        if r == 0.0:
+            return True
+        return r <= self.radius(math.atan2(dy, dx)) - margin_m
+
+    def edge_batch(self, theta_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised :meth:`edge`: ``(edges (N, 4), found (N,))``."""
+        theta = np.arctan2(np.sin(theta_rad), np.cos(theta_rad)).ravel()
+        table = self._table
+        if not len(table):
+            return np.zeros((len(theta), 4)), np.zeros(len(theta), dtype=bool)
+        i = np.searchsorted(table[:, 0], theta, side="right") - 1
+        found = np.zeros(len(theta), dtype=bool)
+        pick = np.zeros(len(theta), dtype=int)
+        for j in (i - 1, i):
+            jj = np.clip(j, 0, len(table) - 1)
+            ok = (j >= 0) & (table[jj, 0] - 1e-12 <= theta) & (theta <= table[jj, 1] + 1e-12)
+            pick = np.where(ok, jj, pick)
+            found |= ok
+        return table[pick, 2:6], found
+
+    def radius_batch(self, theta_rad: np.ndarray) -> np.ndarray:
+        """Vectorised :meth:`radius`."""
+        theta = np.asarray(theta_rad, dtype=float)
+        edges, found = self.edge_batch(theta)
+        t = theta.ravel()
+        ux, uy = np.cos(t), np.sin(t)
+        ex = edges[:, 2] - edges[:, 0]
+        ey = edges[:, 3] - edges[:, 1]
+        denom = ux * ey - uy * ex
+        safe = np.where(denom == 0.0, 1.0, denom)
+        r = np.where(denom == 0.0, np.hypot(edges[:, 0], edges[:, 1]), (edges[:, 0] * ey - edges[:, 1] * ex) / safe)
+        return np.where(found, r, 0.0).reshape(theta.shape)
+
+
+def _ray_hit(theta: float, ax: float, ay: float, bx: float, by: float) -> float:
+    """Distance along the unit ray at ``theta`` from the origin to the line through a and b."""
+    ux, uy = math.cos(theta), math.sin(theta)
+    ex, ey = bx - ax, by - ay
+    denom = ux * ey - uy * ex
+    if denom == 0.0:
+        return math.hypot(ax, ay)
+    return (ax * ey - ay * ex) / denom
+
+
+@dataclass(frozen=True)
+class NearestBoundary:
+    """Signed distance (m, positive on the free side) and the outward unit normal there."""
+
+    distance_m: float
+    normal_out: tuple[float, float]
+
+
+class BoundaryFeatures:
+    """Exact nearest-boundary queries on a union of polygons (the region the robot keeps out of).
+
+    Every boundary segment is kept with the direction of the excluded side; a uniform grid of
+    buckets lists, per cell, the segments that can be within ``range_m`` of it, so a scalar
+    query looks at a handful of segments. Beyond ``range_m`` a query reports ``range_m``.
+    """
+
+    def __init__(self, excluded, ws_min_xy, ws_max_xy, range_m: float, cell_m: float = 0.25):
+        segments = []
+        for polygon in _polygons_of(excluded):
+            rings = [(polygon.exterior, True)] + [(hole, False) for hole in polygon.interiors]
+            for ring, is_exterior in rings:
+                coords = np.asarray(ring.coords)
+                # The excluded side lies left of a counter-clockwise exterior and of a clockwise
+                # hole; ``sign`` flips the left normal for the other two cases.
+                sign = 1.0 if ring.is_ccw == is_exterior else -1.0
+                for a, b in zip(coords[:-1], coords[1:]):
+                    if np.allclose(a, b):
+                        continue
+                    segments.append((*a, *b, sign))
+        self.range_m = float(range_m)
+        self.segments = np.array(segments, dtype=float).reshape(-1, 5)
+        lo = np.asarray(ws_min_xy, dtype=float) - cell_m
+        hi = np.asarray(ws_max_xy, dtype=float) + cell_m
+        self._origin = lo
+        self._cell_m = cell_m
+        self._shape = tuple(np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
+        centres = np.stack(
+            np.meshgrid(
+                lo[0] + (np.arange(self._shape[0]) + 0.5) * cell_m,
+                lo[1] + (np.arange(self._shape[1]) + 0.5) * cell_m,
+                indexing="ij",
+            ),
+            axis=-1,
+        ).reshape(-1, 2)
+        reach = self.range_m + cell_m * math.sqrt(0.5) + 1e-9
+        buckets: list[list[int]] = [[] for _ in range(len(centres))]
+        if len(self.segments):
+            dist = _point_segment_distance(centres[:, None, :], self.segments[None, :, :4])
+            cells, segs = np.nonzero(dist <= reach)
+            for c, s in zip(cells.tolist(), segs.tolist()):
+                buckets[c].append(s)
+        self._buckets = buckets
+        self._segment_tuples = [tuple(s) for s in self.segments.tolist()]
+        width = max((len(b) for b in buckets), default=0)
+        padded = np.full((len(buckets), max(width, 1)), -1, dtype=int)
+        for c, bucket in enumerate(buckets):
+            padded[c, : len(bucket)] = bucket
+        self._padded = padded
+
+    def _cell(self, x: float, y: float) -> int:
+        i = int((x - self._origin[0]) / self._cell_m)
+        j = int((y - self._origin[1]) / self._cell_m)
+        i = min(max(i, 0), self._shape[0] - 1)
+        j = min(max(j, 0), self._shape[1] - 1)
+        return i * self._shape[1] + j
+
+    def nearest(self, x: float, y: float) -> NearestBoundary | None:
+        """Nearest boundary within range of the point (x, y), or ``None`` beyond it."""
+        best_d2 = math.inf
+        best = None
+        for s in self._buckets[self._cell(x, y)]:
+            ax, ay, bx, by, sign = self._segment_tuples[s]
+            ex, ey = bx - ax, by - ay
+            t = ((x - ax) * ex + (y - ay) * ey) / (ex * ex + ey * ey)
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            cx, cy = ax + t * ex, ay + t * ey
+            d2 = (x - cx) ** 2 + (y - cy) ** 2
+            if d2 < best_d2:
+                best_d2 = d2
+                best = (cx, cy, ex, ey, sign, t)
+        if best is None:
+            return None
+        cx, cy, ex, ey, sign, t = best
+        d = math.sqrt(best_d2)
+        # The excluded side is to the left of the directed segment (times sign).
+        left_x, left_y = -ey * sign, ex * sign
+        side = (x - cx) * left_x + (y - cy) * left_y
+        if d > 1e-12 and 0.0 < t < 1.0:
+            n_len = math.hypot(left_x, left_y)
+            n_out = (left_x / n_len, left_y / n_len)
+            signed = -side / n_len
+        elif d > 1e-12:
+            # Nearest to a vertex: the normal is the direction to it; the side still comes
+            # from the segment, which is exact away from the vertex's own bisector.
+            n_out = ((cx - x) / d, (cy - y) / d)
+            signed = d if side <= 0.0 else -d
+            if signed < 0.0:
+                n_out = (-n_out[0], -n_out[1])
+        else:
+            n_len = math.hypot(left_x, left_y)
+            n_out = (left_x / n_len, left_y / n_len)
+            signed = 0.0
+        if signed >= self.range_m:
+            return None
+        return NearestBoundary(signed, n_out)
+
+    def nearest_batch(self, p_world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised :meth:`nearest`: signed distances ``(N,)`` (``range_m`` where none is
+        near) and outward normals ``(N, 2)``."""
+        p = np.asarray(p_world_xy, dtype=float).reshape(-1, 2)
+        n_pts = len(p)
+        dist = np.full(n_pts, self.range_m)
+        normal = np.zeros((n_pts, 2))
+        if not len(self.segments):
+            return dist, normal
+        i = np.clip(((p[:, 0] - self._origin[0]) / self._cell_m).astype(int), 0, self._shape[0] - 1)
+        j = np.clip(((p[:, 1] - self._origin[1]) / self._cell_m).astype(int), 0, self._shape[1] - 1)
+        cand = self._padded[i * self._shape[1] + j]
+        valid = cand >= 0
+        seg = self.segments[np.where(valid, cand, 0)]
+        a = seg[..., 0:2]
+        e = seg[..., 2:4] - a
+        rel = p[:, None, :] - a
+        t = np.clip(np.sum(rel * e, axis=-1) / np.sum(e * e, axis=-1), 0.0, 1.0)
+        c = a + t[..., None] * e
+        d2 = np.sum((p[:, None, :] - c) ** 2, axis=-1)
+        d2 = np.where(valid, d2, np.inf)
+        k = np.argmin(d2, axis=1)
+        rows = np.arange(n_pts)
+        has = np.isfinite(d2[rows, k])
+        d = np.sqrt(d2[rows, k])
+        ck = c[rows, k]
+        ek = e[rows, k]
+        tk = t[rows, k]
+        sign = seg[rows, k, 4]
+        left = np.stack([-ek[:, 1] * sign, ek[:, 0] * sign], axis=-1)
+        left_len = np.linalg.norm(left, axis=-1)
+        left_unit = left / left_len[:, None]
+        side = np.sum((p - ck) * left_unit, axis=-1)
+        interior = (tk > 0.0) & (tk < 1.0)
+        safe_d = np.where(d > 1e-12, d, 1.0)
+        to_c = (ck - p) / safe_d[:, None]
+        signed = np.where(interior, -side, np.where(side <= 0.0, d, -d))
+        n_out = np.where(
+            (interior | (d <= 1e-12))[:, None],
+            left_unit,
+            np.where((side <= 0.0)[:, None], to_c, -to_c),
+        )
+        near = has & (signed < self.range_m)
+        dist[near] = signed[near]
+        normal[near] = n_out[near]
+        return dist, normal
+
+
+def _polygons_of(geometry) -> list[Polygon]:
+    if isinstance(geometry, Polygon):
+        return [] if geometry.is_empty else [geometry]
+    if hasattr(geometry, "geoms"):
+        return [g for g in geometry.geoms if isinstance(g, Polygon) and not g.is_empty]
+    return []
+
+
+def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Distances between points ``(..., 2)`` and segments ``(..., 4)`` (broadcasting)."""
+    a = seg[..., 0:2]
+    e = seg[..., 2:4] - a
+    rel = p - a
+    t = np.clip(np.sum(rel * e, axis=-1) / np.maximum(np.sum(e * e, axis=-1), 1e-300), 0.0, 1.0)
+    c = a + t[..., None] * e
+    return np.linalg.norm(p - c, axis=-1)
+
+
+def modulation_region(
+    p_world_poi_xy,
+    polygons,
+    ws_min_xy,
+    ws_max_xy,
+    grow_m: float,
+    turn_rad: float,
+    quad_segs: int = 3,
+) -> Polygon:
+    """The star-shaped set the modulation keeps the robot in: a box around the workspace minus
+    the grown obstacles and their outward-turned shadows.
+
+    Growth is capped at half the PoI's distance from each obstacle so that the PoI stays outside
+    every grown obstacle (it must lie strictly inside the kernel). The box reaches 2 m past the
+    workspace, so that its own sides never count as a boundary nearby.
+    """
+    q = shapely.Point(p_world_poi_xy)
+    far_m = _far_distance(ws_min_xy, ws_max_xy)
+    pieces = []
+    for polygon in polygons:
+        grow = min(grow_m, 0.5 * polygon.distance(q))
+        grown = obstacle_polygon(polygon.buffer(grow, quad_segs=quad_segs).exterior.coords)
+        pieces.extend(shadow_pieces(p_world_poi_xy, grown, far_m, turn_rad))
+    margin = grow_m + 2.0
+    clip = box(ws_min_xy[0] - margin, ws_min_xy[1] - margin, ws_max_xy[0] + margin, ws_max_xy[1] + margin)
+    if not pieces:
+        return clip
+    return _piece_with_point(clip.difference(shapely.union_all(pieces)), p_world_poi_xy)

@@ -1,0 +1,94 @@
+"""Constraint margins of states and trajectories (FORMATS.md), through the one camera model.
+
+Every margin is signed in the constraint's own unit (m, or m/s and rad/s for inputs), positive
+when violated: ``fov_h = |xc| - tan(ah) zc``, ``fov_v = |yc| - tan(av) zc``, ``front = -zc``,
+``occlusion`` = minus the clearance of the line of sight from the obstacles (or the length of it
+inside them), ``collision`` = vehicle radius minus the distance to the nearest obstacle,
+``workspace`` = distance outside the box, ``standoff`` = stand-off radius minus the planar
+distance to the PoI, ``input`` = ``max_i |w_i| - wbar_i``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from visplan import geometry
+from visplan.camera import fov_margins
+
+STATE_MARGINS = ("fov_h", "fov_v", "front", "occlusion", "collision", "workspace", "standoff")
+
+
+def _obstacle_union(scn):
+    polygons = geometry.obstacle_polygons(scn.obstacles)
+    return shapely.union_all(polygons) if polygons else None
+
+
+def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.ndarray]:
+    """Per-step margins ``(N,)`` over a state sequence ``(N, 4)``; PoI margins are maxima over
+    each step's watched PoIs (``active_pois[k]``: ids)."""
+    states = np.asarray(states, dtype=float).reshape(-1, 4)
+    n = len(states)
+    out = {name: np.full(n, -np.inf) for name in STATE_MARGINS}
+    union = _obstacle_union(scn)
+    p_xy = states[:, :2]
+    lo = np.asarray(scn.workspace.min, dtype=float)
+    hi = np.asarray(scn.workspace.max, dtype=float)
+    out["workspace"] = np.max(np.concatenate([lo - states[:, :3], states[:, :3] - hi], axis=1), axis=1)
+    if union is not None:
+        points = shapely.points(p_xy)
+        dist = shapely.distance(points, union)
+        inside = shapely.contains(union, points)
+        depth = np.where(inside, shapely.distance(points, union.boundary), 0.0)
+        out["collision"] = scn.vehicle_radius - dist + depth
+    else:
+        out["collision"] = np.full(n, -np.inf)
+    for poi in scn.pois:
+        watched = np.array([poi.id in ids for ids in active_pois], dtype=bool)
+        if not watched.any():
+            continue
+        p_poi = np.asarray(poi.position, dtype=float)
+        fh, fv, front = fov_margins(p_poi, states, scn.camera.half_fov_h, scn.camera.half_fov_v)
+        standoff = scn.standoff - np.linalg.norm(p_xy - p_poi[:2], axis=1)
+        if union is not None:
+            coords = np.stack([p_xy, np.broadcast_to(p_poi[:2], p_xy.shape)], axis=1)
+            lines = shapely.linestrings(coords)
+            clearance = shapely.distance(lines, union)
+            inside_len = shapely.length(shapely.intersection(lines, union))
+            occlusion = np.where(inside_len > 0.0, inside_len, -clearance)
+        else:
+            occlusion = np.full(n, -np.inf)
+        for name, value in (("fov_h", fh), ("fov_v", fv), ("front", front), ("standoff", standoff), ("occlusion", occlusion)):
+            out[name] = np.where(watched, np.maximum(out[name], value), out[name])
+    return out
+
+
+def state_margins(scn, y, poi_ids) -> dict[str, float]:
+    """Margins of one state ``[x, y, z, yaw]`` for the PoIs ``poi_ids``."""
+    per_step = trajectory_margins(scn, np.asarray(y, dtype=float).reshape(1, 4), [list(poi_ids)])
+    return {name: float(values[0]) for name, values in per_step.items()}
+
+
+def input_margins(scn, inputs: np.ndarray) -> np.ndarray:
+    """Per-step ``max_i |w_i| - wbar_i`` over inputs ``(N, 4)``."""
+    inputs = np.asarray(inputs, dtype=float).reshape(-1, 4)
+    return np.max(np.abs(inputs) - np.asarray(scn.input_bounds, dtype=float), axis=1)
+
+
+def trajectory_metrics(scn, states, inputs, active_pois, update_times_s=()) -> dict:
+    """The ``metrics`` block of a trajectory file: maxima of every margin and update timings."""
+    per_step = trajectory_margins(scn, states, active_pois)
+    maxima = {name: _finite_max(values) for name, values in per_step.items()}
+    maxima["input"] = _finite_max(input_margins(scn, inputs)) if len(inputs) else None
+    times_us = np.asarray(update_times_s, dtype=float) * 1e6
+    timing = (
+        {"median": float(np.median(times_us)), "p95": float(np.percentile(times_us, 95))}
+        if len(times_us)
+        else {"median": None, "p95": None}
+    )
+    return {"max_violation": maxima, "update_time_us": timing}
+
+
+def _finite_max(values: np.ndarray) -> float | None:
+    finite = np.asarray(values)[np.isfinite(values)]
+    return float(finite.max()) if len(finite) else None

@@ -1,0 +1,928 @@
+"""Scenario files: frozen dataclasses, loading with validation, saving.
+
+A scenario is everything a run needs: the workspace box, the camera, the input bounds,
+the obstacle prisms, the points of interest (PoIs), start and goal states
+``[x, y, z, yaw]`` (m, m, m, rad) and the planner parameters. The file format is the
+``visplan-scenario`` version 1 of FORMATS.md; this module is its only reader and writer.
+
+Loading checks that a file is well formed and physically meaningful and names the field
+of the first problem it finds (``ScenarioError("obstacles[2].polygon", "not simple")``).
+Whether the start or the goal satisfies the visibility constraints is *not* checked
+here: such a scenario still loads, so that it can be shown and repaired.
+
+The dataclasses are frozen and built for ``dataclasses.replace``: their ``__post_init__``
+turns sequences (lists, numpy arrays) into tuples of floats, so a replaced scenario stays
+hashable and compares equal to its loaded twin. ``validate_scenario`` re-checks one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import tempfile
+import typing
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import shapely
+
+FORMAT = "visplan-scenario"
+VERSION = 1
+
+AI_DECK_RESOLUTION = (324, 324)
+"""Width and height of the AI-deck's front camera image [px]."""
+AI_DECK_INTRINSICS = (181.9, 182.6, 162.5, 160.8)
+"""fx, fy, cx, cy of the AI-deck's front camera [px] (FORMATS.md)."""
+
+APRILTAG_36H11_IDS = 587
+"""Number of markers in the AprilTag 36h11 family; valid ``tag_id`` are below it."""
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used, with the field that is wrong.
+
+    ``field`` is a path into the file (``pois[0].position``, ``planner.dt``) or, for a
+    file that cannot be read or parsed, the file name. ``path`` is the file the scenario
+    came from, when it came from one. ``str(err)`` is ``"field: message"``.
+    """
+
+    def __init__(self, field: str, message: str, path: str | None = None) -> None:
+        super().__init__(field, message)
+        self.field = field
+        self.message = message
+        self.path = path
+
+    def __str__(self) -> str:
+        return f"{self.field}: {self.message}"
+
+    def with_path(self, path: str) -> ScenarioError:
+        """The same error, located in the file ``path``."""
+        return ScenarioError(self.field, self.message, path)
+
+    def located(self) -> str:
+        """One line naming the file (when known) and the field: ``"a.json: start: ..."``."""
+        if self.path is None or self.path == self.field:
+            return str(self)
+        return f"{self.path}: {self}"
+
+
+def _floats(values: Iterable[Any]) -> tuple[float, ...]:
+    return tuple(float(v) for v in values)
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """The axis-aligned box the robot flies in (world frame, m)."""
+
+    min: tuple[float, float, float]
+    """Lower corner ``(x, y, z)``; ``min[2]`` is the floor [m]."""
+    max: tuple[float, float, float]
+    """Upper corner ``(x, y, z)``; ``max[2]`` is the ceiling [m]."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "min", _floats(self.min))
+        object.__setattr__(self, "max", _floats(self.max))
+
+    @property
+    def min_xy(self) -> tuple[float, float]:
+        """Lower corner of the floor plan ``(x, y)`` [m]."""
+        return (self.min[0], self.min[1])
+
+    @property
+    def max_xy(self) -> tuple[float, float]:
+        """Upper corner of the floor plan ``(x, y)`` [m]."""
+        return (self.max[0], self.max[1])
+
+    @property
+    def floor(self) -> float:
+        """Lowest allowed height [m]."""
+        return self.min[2]
+
+    @property
+    def ceiling(self) -> float:
+        """Highest allowed height [m]; also the default obstacle height."""
+        return self.max[2]
+
+    def contains(self, p_world: Sequence[float]) -> bool:
+        """Whether the point ``(x, y, z)`` [m] lies in the closed box."""
+        return all(lo <= v <= hi for lo, v, hi in zip(self.min, p_world, self.max, strict=True))
+
+
+@dataclass(frozen=True)
+class Camera:
+    """The forward camera: the planner's half-angles and the image's pinhole model.
+
+    A file gives the half-angles, the intrinsics, or both. With intrinsics only, the
+    half-angles are the conservative ones, ``atan(min(cx, W - cx) / fx)`` and likewise
+    vertically, so that the planner's FoV lies inside the image. With half-angles only,
+    ``intrinsics`` is ``None`` and the image is the centred pinhole of that FoV.
+    """
+
+    half_fov_h: float
+    """Horizontal half-angle of the FoV the planner keeps the PoIs in [rad]."""
+    half_fov_v: float
+    """Vertical half-angle [rad]."""
+    resolution: tuple[int, int] = AI_DECK_RESOLUTION
+    """Image width and height [px]."""
+    intrinsics: tuple[float, float, float, float] | None = None
+    """``(fx, fy, cx, cy)`` [px] as given, or ``None`` when the half-angles define the image."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "half_fov_h", float(self.half_fov_h))
+        object.__setattr__(self, "half_fov_v", float(self.half_fov_v))
+        object.__setattr__(self, "resolution", tuple(int(v) for v in self.resolution))
+        if self.intrinsics is not None:
+            object.__setattr__(self, "intrinsics", _floats(self.intrinsics))
+
+    @classmethod
+    def from_intrinsics(
+        cls,
+        intrinsics: Sequence[float],
+        resolution: Sequence[int] = AI_DECK_RESOLUTION,
+    ) -> Camera:
+        """A camera whose half-angles are the conservative ones of a pinhole model."""
+        fx, fy, cx, cy = _floats(intrinsics)
+        width, height = (int(v) for v in resolution)
+        return cls(
+            half_fov_h=math.atan(min(cx, width - cx) / fx),
+            half_fov_v=math.atan(min(cy, height - cy) / fy),
+            resolution=(width, height),
+            intrinsics=(fx, fy, cx, cy),
+        )
+
+    @classmethod
+    def ai_deck(cls) -> Camera:
+        """The default: the AI-deck's front camera, 324 x 324 grey."""
+        return cls.from_intrinsics(AI_DECK_INTRINSICS, AI_DECK_RESOLUTION)
+
+    @property
+    def width(self) -> int:
+        """Image width [px]."""
+        return self.resolution[0]
+
+    @property
+    def height(self) -> int:
+        """Image height [px]."""
+        return self.resolution[1]
+
+    @property
+    def fx(self) -> float:
+        """Horizontal focal length [px]."""
+        if self.intrinsics is not None:
+            return self.intrinsics[0]
+        return 0.5 * self.width / math.tan(self.half_fov_h)
+
+    @property
+    def fy(self) -> float:
+        """Vertical focal length [px]."""
+        if self.intrinsics is not None:
+            return self.intrinsics[1]
+        return 0.5 * self.height / math.tan(self.half_fov_v)
+
+    @property
+    def cx(self) -> float:
+        """Principal point, column [px]."""
+        if self.intrinsics is not None:
+            return self.intrinsics[2]
+        return 0.5 * self.width
+
+    @property
+    def cy(self) -> float:
+        """Principal point, row [px]."""
+        if self.intrinsics is not None:
+            return self.intrinsics[3]
+        return 0.5 * self.height
+
+    @property
+    def half_angles_follow_intrinsics(self) -> bool:
+        """Whether the half-angles are exactly the conservative ones of ``intrinsics``.
+
+        Then a file needs only the intrinsics; otherwise it states the half-angles too.
+        """
+        if self.intrinsics is None:
+            return False
+        derived = Camera.from_intrinsics(self.intrinsics, self.resolution)
+        return (derived.half_fov_h, derived.half_fov_v) == (self.half_fov_h, self.half_fov_v)
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A vertical prism standing on the floor.
+
+    For planning every obstacle blocks sight and motion up to the ceiling; ``height``
+    is where the camera view draws its top.
+    """
+
+    id: str
+    polygon: tuple[tuple[float, float], ...]
+    """Floor-plan outline ``((x, y), ...)`` [m], a simple polygon in either orientation."""
+    height: float | None = None
+    """Top of the prism [m], or ``None`` for the workspace ceiling."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "polygon", tuple(_floats(v) for v in self.polygon))
+        if self.height is not None:
+            object.__setattr__(self, "height", float(self.height))
+
+    def top(self, workspace: Workspace) -> float:
+        """Height of the prism's top [m]: its own, or the ceiling by default."""
+        return workspace.ceiling if self.height is None else self.height
+
+
+@dataclass(frozen=True)
+class Poi:
+    """A point of interest, drawn as an AprilTag 36h11 marker in the camera view."""
+
+    id: str
+    position: tuple[float, float, float]
+    """``p_world_poi`` [m], the point that must stay visible."""
+    tag_id: int
+    """Marker id in the 36h11 family (a file's default: the PoI's index)."""
+    tag_size: float = 0.16
+    """Side of the marker [m]."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", _floats(self.position))
+        object.__setattr__(self, "tag_id", int(self.tag_id))
+        object.__setattr__(self, "tag_size", float(self.tag_size))
+
+
+@dataclass(frozen=True)
+class MissionSegment:
+    """One leg of a mission: fly to ``goal`` keeping the PoIs ``pois`` visible."""
+
+    goal: tuple[float, float, float, float]
+    """``[x, y, z, yaw]`` (m, m, m, rad)."""
+    pois: tuple[str, ...]
+    """Ids of the PoIs watched on this leg."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "goal", _floats(self.goal))
+        object.__setattr__(self, "pois", tuple(str(p) for p in self.pois))
+
+
+def _param(default: Any, *, lower: float | None = 0.0, inclusive: bool = False) -> Any:
+    """A planner parameter with its default and the bound every one of its numbers obeys.
+
+    Keeping the bound in the field's metadata lets the reader, the writer and the
+    validator work over ``dataclasses.fields`` alone, so a new parameter is one line.
+    """
+    return field(default=default, metadata={"lower": lower, "inclusive": inclusive})
+
+
+@dataclass(frozen=True)
+class PlannerParams:
+    """Parameters of the control vector field (METHOD.md's symbols)."""
+
+    gain: float = _param(1.0)
+    """``k``, the gain of the attraction field [1/s]."""
+    mu: float = _param(0.05)
+    """Where the yaw-window barrier starts to act (fraction of the window)."""
+    chi: float = _param(0.025)
+    """Where the yaw-window barrier becomes infinite (fraction of the window, < mu)."""
+    delta: float = _param(0.1)
+    """Distance to a height bound at which the vertical barrier starts to act [m]."""
+    eps_z: float = _param(0.02)
+    """Distance to a height bound at which the vertical barrier becomes infinite [m]."""
+    dt: float = _param(0.02)
+    """Integration step [s]."""
+    t_max: float = _param(120.0)
+    """Longest simulated time before a run counts as not reaching the goal [s]."""
+    goal_tolerance: tuple[float, float] = _param((0.05, 0.05))
+    """Goal reached within ``(position [m], yaw [rad])``."""
+    modulation_range: float = _param(0.5)
+    """Distance from a boundary at which the occlusion/stand-off/wall modulation starts [m]."""
+    modulation_margin: float = _param(0.02)
+    """How far the modulation set keeps inside the exact one, beyond the vehicle radius and the
+    stand-off [m]."""
+    shadow_turn: float = _param(0.0175)
+    """Angle by which the modulation set's shadow edges turn outward [rad] (about 1 degree)."""
+    restore_rate: float = _param(1.0)
+    """``kappa``: rate at which the vertical slide restores the margin to ``eps_z`` [1/s]."""
+    tie_break: float = _param(0.05)
+    """Least tangential share of the attraction around a stand-off disc (breaks its saddle)."""
+
+    def __post_init__(self) -> None:
+        for f, hint in _planner_hints().items():
+            value = getattr(self, f)
+            if _is_tuple_hint(hint):
+                object.__setattr__(self, f, _floats(value))
+            else:
+                object.__setattr__(self, f, float(value))
+
+
+@functools.cache
+def _planner_hints() -> dict[str, Any]:
+    hints = typing.get_type_hints(PlannerParams)
+    return {f.name: hints[f.name] for f in dataclasses.fields(PlannerParams)}
+
+
+def _is_tuple_hint(hint: Any) -> bool:
+    return typing.get_origin(hint) is tuple
+
+
+def _tuple_length(hint: Any) -> int | None:
+    """Length fixed by ``tuple[float, float]``, or ``None`` for ``tuple[float, ...]``."""
+    args = typing.get_args(hint)
+    return None if len(args) == 2 and args[1] is Ellipsis else len(args)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """A whole scenario file. Build one with keywords; change one with ``replace``."""
+
+    workspace: Workspace
+    input_bounds: tuple[float, float, float, float]
+    """``wbar``: bounds on ``|vx|, |vy|, |vz|`` [m/s] and ``|wyaw|`` [rad/s]."""
+    standoff: float
+    """Radius of the disc around each PoI (floor plan) the robot keeps out of [m]."""
+    pois: tuple[Poi, ...]
+    start: tuple[float, float, float, float]
+    """``[x, y, z, yaw]`` (m, m, m, rad)."""
+    goal: tuple[float, float, float, float]
+    """``[x, y, z, yaw]`` (m, m, m, rad); the destination when there is no mission."""
+    name: str = "unnamed"
+    camera: Camera = field(default_factory=Camera.ai_deck)
+    vehicle_radius: float = 0.06
+    """How far the robot's centre keeps from every obstacle [m]."""
+    obstacles: tuple[Obstacle, ...] = ()
+    mission: tuple[MissionSegment, ...] = ()
+    """The legs of a mission; empty for one leg ``start -> goal`` watching every PoI."""
+    planner: PlannerParams = field(default_factory=PlannerParams)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "input_bounds", _floats(self.input_bounds))
+        object.__setattr__(self, "standoff", float(self.standoff))
+        object.__setattr__(self, "vehicle_radius", float(self.vehicle_radius))
+        object.__setattr__(self, "start", _floats(self.start))
+        object.__setattr__(self, "goal", _floats(self.goal))
+        object.__setattr__(self, "pois", tuple(self.pois))
+        object.__setattr__(self, "obstacles", tuple(self.obstacles))
+        object.__setattr__(self, "mission", tuple(self.mission))
+
+    def segments(self) -> tuple[MissionSegment, ...]:
+        """The legs to fly: the mission, or one leg to ``goal`` watching every PoI."""
+        if self.mission:
+            return self.mission
+        return (MissionSegment(goal=self.goal, pois=self.poi_ids),)
+
+    @property
+    def poi_ids(self) -> tuple[str, ...]:
+        """Ids of all PoIs, in file order."""
+        return tuple(p.id for p in self.pois)
+
+    def poi(self, poi_id: str) -> Poi:
+        """The PoI with id ``poi_id``; ``KeyError`` naming the known ids otherwise."""
+        for p in self.pois:
+            if p.id == poi_id:
+                return p
+        raise KeyError(f"no PoI {poi_id!r}; known: {', '.join(self.poi_ids) or 'none'}")
+
+    def obstacle(self, obstacle_id: str) -> Obstacle:
+        """The obstacle with id ``obstacle_id``; ``KeyError`` otherwise."""
+        for o in self.obstacles:
+            if o.id == obstacle_id:
+                return o
+        known = ", ".join(o.id for o in self.obstacles) or "none"
+        raise KeyError(f"no obstacle {obstacle_id!r}; known: {known}")
+
+    def with_poi(self, poi: Poi) -> Scenario:
+        """A copy with the PoI of ``poi.id`` replaced by ``poi``, or ``poi`` appended."""
+        return dataclasses.replace(self, pois=_replace_by_id(self.pois, poi))
+
+    def with_obstacle(self, obstacle: Obstacle) -> Scenario:
+        """A copy with the obstacle of ``obstacle.id`` replaced, or ``obstacle`` appended."""
+        return dataclasses.replace(self, obstacles=_replace_by_id(self.obstacles, obstacle))
+
+
+def _replace_by_id(items: tuple[Any, ...], new: Any) -> tuple[Any, ...]:
+    if any(item.id == new.id for item in items):
+        return tuple(new if item.id == new.id else item for item in items)
+    return (*items, new)
+
+
+# ---------------------------------------------------------------------------- reading
+
+
+def _json_type(value: Any) -> str:
+    if isinstance(value, bool):
+        return "a boolean"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if value is None:
+        return "null"
+    if isinstance(value, Mapping):
+        return "an object"
+    if isinstance(value, (list, tuple)):
+        return "an array"
+    return type(value).__name__
+
+
+def _mapping(value: Any, where: str) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ScenarioError(where, f"expected an object, got {_json_type(value)}")
+    return value
+
+
+def _check_keys(
+    d: Mapping[str, Any], where: str, required: Iterable[str], optional: Iterable[str] = ()
+) -> None:
+    required = tuple(required)
+    allowed = (*required, *optional)
+    prefix = f"{where}." if where else ""
+    for key in d:
+        if key not in allowed:
+            raise ScenarioError(
+                f"{prefix}{key}", f"unknown key (allowed here: {', '.join(allowed)})"
+            )
+    for key in required:
+        if key not in d:
+            raise ScenarioError(f"{prefix}{key}", "missing")
+
+
+def _number(value: Any, where: str) -> float:
+    # bool is an int subclass in Python, but `true` is not a number in a scenario.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(where, f"expected a number, got {_json_type(value)}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise ScenarioError(where, "not a finite number") from None
+
+
+def _integer(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ScenarioError(where, f"expected an integer, got {_json_type(value)}")
+    return value
+
+
+def _string(value: Any, where: str) -> str:
+    if not isinstance(value, str):
+        raise ScenarioError(where, f"expected a string, got {_json_type(value)}")
+    return value
+
+
+def _array(value: Any, where: str, length: int | None = None) -> Sequence[Any]:
+    if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Sequence):
+        raise ScenarioError(where, f"expected an array, got {_json_type(value)}")
+    if length is not None and len(value) != length:
+        raise ScenarioError(where, f"expected {length} values, got {len(value)}")
+    return value
+
+
+def _vector(value: Any, where: str, length: int | None) -> tuple[float, ...]:
+    return tuple(
+        _number(v, f"{where}[{i}]") for i, v in enumerate(_array(value, where, length))
+    )
+
+
+def _read_workspace(value: Any) -> Workspace:
+    d = _mapping(value, "workspace")
+    _check_keys(d, "workspace", ("min", "max"))
+    return Workspace(
+        min=_vector(d["min"], "workspace.min", 3), max=_vector(d["max"], "workspace.max", 3)
+    )
+
+
+def _read_camera(value: Any) -> Camera:
+    d = _mapping(value, "camera")
+    _check_keys(d, "camera", (), ("half_fov_h", "half_fov_v", "resolution", "intrinsics"))
+    resolution = AI_DECK_RESOLUTION
+    if "resolution" in d:
+        raw = _array(d["resolution"], "camera.resolution", 2)
+        resolution = tuple(_integer(v, f"camera.resolution[{i}]") for i, v in enumerate(raw))
+    intrinsics = None
+    if "intrinsics" in d:
+        intrinsics = _vector(d["intrinsics"], "camera.intrinsics", 4)
+    given = [k for k in ("half_fov_h", "half_fov_v") if k in d]
+    if len(given) == 1:
+        other = "half_fov_v" if given == ["half_fov_h"] else "half_fov_h"
+        raise ScenarioError(f"camera.{other}", f"missing (camera.{given[0]} is given)")
+    if not given:
+        if intrinsics is None:
+            raise ScenarioError("camera", "give half_fov_h and half_fov_v, or intrinsics")
+        _check_intrinsics(intrinsics, resolution)
+        return Camera.from_intrinsics(intrinsics, resolution)
+    return Camera(
+        half_fov_h=_number(d["half_fov_h"], "camera.half_fov_h"),
+        half_fov_v=_number(d["half_fov_v"], "camera.half_fov_v"),
+        resolution=resolution,
+        intrinsics=intrinsics,
+    )
+
+
+def _read_obstacle(value: Any, where: str) -> Obstacle:
+    d = _mapping(value, where)
+    _check_keys(d, where, ("id", "polygon"), ("height",))
+    vertices = _array(d["polygon"], f"{where}.polygon")
+    polygon = tuple(_vector(v, f"{where}.polygon[{i}]", 2) for i, v in enumerate(vertices))
+    height = _number(d["height"], f"{where}.height") if "height" in d else None
+    return Obstacle(id=_string(d["id"], f"{where}.id"), polygon=polygon, height=height)
+
+
+def _read_poi(value: Any, where: str, index: int) -> Poi:
+    d = _mapping(value, where)
+    _check_keys(d, where, ("id", "position"), ("tag_id", "tag_size"))
+    return Poi(
+        id=_string(d["id"], f"{where}.id"),
+        position=_vector(d["position"], f"{where}.position", 3),
+        tag_id=_integer(d["tag_id"], f"{where}.tag_id") if "tag_id" in d else index,
+        tag_size=_number(d["tag_size"], f"{where}.tag_size") if "tag_size" in d else 0.16,
+    )
+
+
+def _read_segment(value: Any, where: str) -> MissionSegment:
+    d = _mapping(value, where)
+    _check_keys(d, where, ("goal", "pois"))
+    pois = _array(d["pois"], f"{where}.pois")
+    return MissionSegment(
+        goal=_vector(d["goal"], f"{where}.goal", 4),
+        pois=tuple(_string(p, f"{where}.pois[{i}]") for i, p in enumerate(pois)),
+    )
+
+
+def _read_planner(value: Any) -> PlannerParams:
+    d = _mapping(value, "planner")
+    hints = _planner_hints()
+    _check_keys(d, "planner", (), hints)
+    values: dict[str, Any] = {}
+    for name, raw in d.items():
+        where = f"planner.{name}"
+        if _is_tuple_hint(hints[name]):
+            values[name] = _vector(raw, where, _tuple_length(hints[name]))
+        else:
+            values[name] = _number(raw, where)
+    return PlannerParams(**values)
+
+
+_TOP_REQUIRED = ("format", "version", "workspace", "input_bounds", "standoff", "pois",
+                 "start", "goal")
+_TOP_OPTIONAL = ("name", "camera", "vehicle_radius", "obstacles", "mission", "planner")
+
+
+def scenario_from_dict(d: Mapping[str, Any]) -> Scenario:
+    """The scenario a parsed JSON object describes; ``ScenarioError`` on the first problem."""
+    d = _mapping(d, "scenario")
+    if "format" in d and d["format"] != FORMAT:
+        raise ScenarioError("format", f"expected {FORMAT!r}, got {d['format']!r}")
+    if "version" in d and (isinstance(d["version"], bool) or d["version"] != VERSION):
+        raise ScenarioError("version", f"unsupported {d['version']!r} (this reads {VERSION})")
+    _check_keys(d, "", _TOP_REQUIRED, _TOP_OPTIONAL)
+    obstacles = _array(d.get("obstacles", []), "obstacles")
+    pois = _array(d["pois"], "pois")
+    if "mission" in d and not _array(d["mission"], "mission"):
+        raise ScenarioError("mission", "empty; leave it out for one leg start -> goal")
+    scn = Scenario(
+        name=_string(d.get("name", "unnamed"), "name"),
+        workspace=_read_workspace(d["workspace"]),
+        camera=_read_camera(d["camera"]) if "camera" in d else Camera.ai_deck(),
+        input_bounds=_vector(d["input_bounds"], "input_bounds", 4),
+        standoff=_number(d["standoff"], "standoff"),
+        vehicle_radius=_number(d.get("vehicle_radius", 0.06), "vehicle_radius"),
+        obstacles=tuple(_read_obstacle(o, f"obstacles[{i}]") for i, o in enumerate(obstacles)),
+        pois=tuple(_read_poi(p, f"pois[{i}]", i) for i, p in enumerate(pois)),
+        start=_vector(d["start"], "start", 4),
+        goal=_vector(d["goal"], "goal", 4),
+        mission=tuple(
+            _read_segment(s, f"mission[{i}]") for i, s in enumerate(d.get("mission", []))
+        ),
+        planner=_read_planner(d["planner"]) if "planner" in d else PlannerParams(),
+    )
+    validate_scenario(scn)
+    return scn
+
+
+# ------------------------------------------------------------------------- validation
+
+
+def _finite(values: Sequence[float], where: str) -> None:
+    for i, v in enumerate(values):
+        if not math.isfinite(v):
+            raise ScenarioError(f"{where}[{i}]", f"not a finite number ({v})")
+
+
+def _finite_scalar(value: float, where: str) -> None:
+    if not math.isfinite(value):
+        raise ScenarioError(where, f"not a finite number ({value})")
+
+
+def _positive(values: Sequence[float], where: str) -> None:
+    for i, v in enumerate(values):
+        if not v > 0.0:
+            raise ScenarioError(f"{where}[{i}]", f"must be positive, got {v}")
+
+
+def _unique_ids(items: Sequence[Obstacle] | Sequence[Poi], where: str) -> None:
+    seen: set[str] = set()
+    for i, item in enumerate(items):
+        if not item.id:
+            raise ScenarioError(f"{where}[{i}].id", "empty")
+        if item.id in seen:
+            raise ScenarioError(f"{where}[{i}].id", f"duplicate id {item.id!r}")
+        seen.add(item.id)
+
+
+def _inside(ws: Workspace, p_world: Sequence[float], where: str) -> None:
+    if not ws.contains(p_world[:3]):
+        shown = ", ".join(f"{v:g}" for v in p_world[:3])
+        raise ScenarioError(where, f"position ({shown}) is outside the workspace")
+
+
+def _check_intrinsics(intrinsics: Sequence[float], resolution: Sequence[int]) -> None:
+    _finite(intrinsics, "camera.intrinsics")
+    fx, fy, cx, cy = intrinsics
+    width, height = resolution
+    for i, (name, v) in enumerate((("fx", fx), ("fy", fy))):
+        if not v > 0.0:
+            raise ScenarioError(f"camera.intrinsics[{i}]", f"{name} must be positive, got {v}")
+    for i, name, v, size in ((2, "cx", cx, width), (3, "cy", cy, height)):
+        if not 0.0 < v < size:
+            raise ScenarioError(
+                f"camera.intrinsics[{i}]", f"{name} must lie inside the image (0, {size}), got {v}"
+            )
+
+
+def _validate_camera(cam: Camera) -> None:
+    for i, v in enumerate(cam.resolution):
+        if v <= 0:
+            raise ScenarioError(f"camera.resolution[{i}]", f"must be positive, got {v}")
+    if cam.intrinsics is not None:
+        _check_intrinsics(cam.intrinsics, cam.resolution)
+    for name in ("half_fov_h", "half_fov_v"):
+        v = getattr(cam, name)
+        if not 0.0 < v < 0.5 * math.pi:
+            raise ScenarioError(
+                f"camera.{name}", f"must lie in (0, pi/2) rad, got {v} ({math.degrees(v):g} deg)"
+            )
+
+
+def _validate_obstacle(obs: Obstacle, ws: Workspace, where: str) -> shapely.Polygon:
+    for i, vertex in enumerate(obs.polygon):
+        if len(vertex) != 2:
+            raise ScenarioError(f"{where}.polygon[{i}]", f"expected 2 values, got {len(vertex)}")
+        _finite(vertex, f"{where}.polygon[{i}]")
+    if len(set(obs.polygon)) < 3:
+        raise ScenarioError(f"{where}.polygon", "needs at least 3 distinct vertices")
+    if not shapely.LinearRing(obs.polygon).is_simple:
+        raise ScenarioError(f"{where}.polygon", "not simple (its edges cross or touch)")
+    polygon = shapely.Polygon(obs.polygon)
+    if not polygon.is_valid or polygon.area <= 0.0:
+        raise ScenarioError(f"{where}.polygon", "not a valid polygon with positive area")
+    if obs.height is not None:
+        _finite_scalar(obs.height, f"{where}.height")
+        if not obs.height > ws.floor:
+            raise ScenarioError(
+                f"{where}.height", f"must be above the floor ({ws.floor:g} m), got {obs.height}"
+            )
+    return polygon
+
+
+def _validate_planner(params: PlannerParams) -> None:
+    for f in dataclasses.fields(PlannerParams):
+        value = getattr(params, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        for i, v in enumerate(values):
+            where = f"planner.{f.name}" + (f"[{i}]" if isinstance(value, tuple) else "")
+            _finite_scalar(v, where)
+            lower = f.metadata.get("lower")
+            if lower is None:
+                continue
+            if f.metadata.get("inclusive") and not v >= lower:
+                raise ScenarioError(where, f"must be at least {lower:g}, got {v}")
+            if not f.metadata.get("inclusive") and not v > lower:
+                raise ScenarioError(where, f"must be above {lower:g}, got {v}")
+    if not params.chi < params.mu < 0.5:
+        raise ScenarioError(
+            "planner.chi", f"need chi < mu < 0.5, got chi {params.chi}, mu {params.mu}"
+        )
+    if not params.eps_z < params.delta:
+        raise ScenarioError(
+            "planner.eps_z", f"must be below delta ({params.delta}), got {params.eps_z}"
+        )
+    if not params.dt < params.t_max:
+        raise ScenarioError("planner.dt", f"must be below t_max ({params.t_max}), got {params.dt}")
+
+
+def validate_scenario(scn: Scenario) -> None:
+    """Raise ``ScenarioError`` for the first problem in ``scn`` (one built by ``replace``, say).
+
+    Checks values, not admissibility: a start that cannot see a PoI passes.
+    """
+    ws = scn.workspace
+    _finite(ws.min, "workspace.min")
+    _finite(ws.max, "workspace.max")
+    for i, (lo, hi) in enumerate(zip(ws.min, ws.max, strict=True)):
+        if not lo < hi:
+            raise ScenarioError(f"workspace.max[{i}]", f"must exceed workspace.min[{i}] ({lo} >= {hi})")
+    _validate_camera(scn.camera)
+    _finite(scn.input_bounds, "input_bounds")
+    _positive(scn.input_bounds, "input_bounds")
+    _finite_scalar(scn.standoff, "standoff")
+    if not scn.standoff > 0.0:
+        raise ScenarioError("standoff", f"must be positive, got {scn.standoff}")
+    _finite_scalar(scn.vehicle_radius, "vehicle_radius")
+    if not scn.vehicle_radius >= 0.0:
+        raise ScenarioError("vehicle_radius", f"must not be negative, got {scn.vehicle_radius}")
+
+    _unique_ids(scn.obstacles, "obstacles")
+    polygons = [
+        _validate_obstacle(obs, ws, f"obstacles[{i}]") for i, obs in enumerate(scn.obstacles)
+    ]
+
+    _unique_ids(scn.pois, "pois")
+    for i, poi in enumerate(scn.pois):
+        where = f"pois[{i}]"
+        _finite(poi.position, f"{where}.position")
+        _inside(ws, poi.position, f"{where}.position")
+        point = shapely.Point(poi.position[:2])
+        for obs, polygon in zip(scn.obstacles, polygons, strict=True):
+            # contains() is strict: a tag on an obstacle's wall is fine, one inside is not.
+            if polygon.contains(point):
+                raise ScenarioError(f"{where}.position", f"inside obstacle {obs.id!r}")
+        if not 0 <= poi.tag_id < APRILTAG_36H11_IDS:
+            raise ScenarioError(
+                f"{where}.tag_id", f"must lie in 0..{APRILTAG_36H11_IDS - 1}, got {poi.tag_id}"
+            )
+        _finite_scalar(poi.tag_size, f"{where}.tag_size")
+        if not poi.tag_size > 0.0:
+            raise ScenarioError(f"{where}.tag_size", f"must be positive, got {poi.tag_size}")
+
+    for name in ("start", "goal"):
+        _finite(getattr(scn, name), name)
+        _inside(ws, getattr(scn, name), name)
+    known = set(scn.poi_ids)
+    for k, segment in enumerate(scn.mission):
+        where = f"mission[{k}]"
+        _finite(segment.goal, f"{where}.goal")
+        _inside(ws, segment.goal, f"{where}.goal")
+        for j, poi_id in enumerate(segment.pois):
+            if poi_id not in known:
+                raise ScenarioError(f"{where}.pois[{j}]", f"unknown PoI {poi_id!r}")
+            if poi_id in segment.pois[:j]:
+                raise ScenarioError(f"{where}.pois[{j}]", f"PoI {poi_id!r} named twice")
+    _validate_planner(scn.planner)
+
+
+# ---------------------------------------------------------------------------- writing
+
+
+def _camera_to_dict(cam: Camera) -> dict[str, Any]:
+    d: dict[str, Any] = {}
+    if not cam.half_angles_follow_intrinsics:
+        d["half_fov_h"] = cam.half_fov_h
+        d["half_fov_v"] = cam.half_fov_v
+    d["resolution"] = list(cam.resolution)
+    if cam.intrinsics is not None:
+        d["intrinsics"] = list(cam.intrinsics)
+    return d
+
+
+def _obstacle_to_dict(obs: Obstacle) -> dict[str, Any]:
+    d: dict[str, Any] = {"id": obs.id, "polygon": [list(v) for v in obs.polygon]}
+    if obs.height is not None:
+        d["height"] = obs.height
+    return d
+
+
+def scenario_to_dict(scn: Scenario) -> dict[str, Any]:
+    """The JSON object of ``scn``, defaults filled in; ``scenario_from_dict`` inverts it."""
+    d: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "name": scn.name,
+        "workspace": {"min": list(scn.workspace.min), "max": list(scn.workspace.max)},
+        "camera": _camera_to_dict(scn.camera),
+        "input_bounds": list(scn.input_bounds),
+        "standoff": scn.standoff,
+        "vehicle_radius": scn.vehicle_radius,
+        "obstacles": [_obstacle_to_dict(o) for o in scn.obstacles],
+        "pois": [
+            {"id": p.id, "position": list(p.position), "tag_id": p.tag_id, "tag_size": p.tag_size}
+            for p in scn.pois
+        ],
+        "start": list(scn.start),
+        "goal": list(scn.goal),
+    }
+    if scn.mission:
+        d["mission"] = [{"goal": list(s.goal), "pois": list(s.pois)} for s in scn.mission]
+    d["planner"] = {
+        f.name: (list(v) if isinstance(v := getattr(scn.planner, f.name), tuple) else v)
+        for f in dataclasses.fields(PlannerParams)
+    }
+    return d
+
+
+def _dumps(value: Any, indent: int = 0) -> str:
+    """JSON with arrays of plain values on one line, so vertices and states read as rows."""
+    pad = "  " * (indent + 1)
+    if isinstance(value, Mapping):
+        if not value:
+            return "{}"
+        items = (f"{pad}{json.dumps(k)}: {_dumps(v, indent + 1)}" for k, v in value.items())
+        return "{\n" + ",\n".join(items) + "\n" + "  " * indent + "}"
+    if isinstance(value, list):
+        if all(not isinstance(v, (Mapping, list)) for v in value):
+            return "[" + ", ".join(json.dumps(v) for v in value) + "]"
+        if all(isinstance(v, list) and not any(isinstance(x, (Mapping, list)) for x in v)
+               for v in value):
+            return "[" + ", ".join(_dumps(v) for v in value) + "]"
+        items = (pad + _dumps(v, indent + 1) for v in value)
+        return "[\n" + ",\n".join(items) + "\n" + "  " * indent + "]"
+    return json.dumps(value, allow_nan=False)
+
+
+def dumps_scenario(scn: Scenario) -> str:
+    """The text of a scenario file for ``scn`` (validated first)."""
+    validate_scenario(scn)
+    return _dumps(scenario_to_dict(scn)) + "\n"
+
+
+def save_scenario(scn: Scenario, path: str | os.PathLike[str]) -> Path:
+    """Validate ``scn`` and write it to ``path`` atomically; returns the path.
+
+    The file is written next to its destination and renamed over it, so a reader (or an
+    autosave interrupted half-way) never sees a truncated scenario.
+    """
+    text = dumps_scenario(scn)
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _reject_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a JSON number")
+
+
+def _reject_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    d: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in d:
+            raise ValueError(f"duplicate key {key!r}")
+        d[key] = value
+    return d
+
+
+def parse_scenario_text(text: str, source: str) -> Scenario:
+    """The scenario in the JSON ``text``; errors name ``source`` (a file name)."""
+    try:
+        d = json.loads(
+            text, parse_constant=_reject_constant, object_pairs_hook=_reject_duplicates
+        )
+    except ValueError as err:
+        raise ScenarioError(source, f"not valid JSON: {err}", source) from None
+    try:
+        return scenario_from_dict(d)
+    except ScenarioError as err:
+        raise err.with_path(source) from None
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Read and validate the scenario file at ``path``; ``ScenarioError`` naming the field."""
+    source = os.fspath(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        raise ScenarioError(source, "not valid JSON: not UTF-8 text", source) from None
+    except OSError as err:
+        raise ScenarioError(source, f"cannot read: {err.strerror or err}", source) from None
+    return parse_scenario_text(text, source)
+
+
+def _bundled_dir() -> resources.abc.Traversable:
+    return resources.files("visplan_assets").joinpath("scenarios")
+
+
+def bundled_scenarios() -> tuple[str, ...]:
+    """Names of the scenarios shipped with visplan (``default``, ``fig6_fov45``, ...)."""
+    return tuple(
+        sorted(
+            entry.name.removesuffix(".json")
+            for entry in _bundled_dir().iterdir()
+            if entry.name.endswith(".json")
+        )
+    )
+
+
+def load_bundled_scenario(name: str = "default") -> Scenario:
+    """A scenario shipped with visplan, by name; ``ScenarioError`` for an unknown name."""
+    entry = _bundled_dir().joinpath(f"{name}.json")
+    if not entry.is_file():
+        raise ScenarioError(
+            "name", f"no bundled scenario {name!r}; bundled: {', '.join(bundled_scenarios())}"
+        )
+    return parse_scenario_text(entry.read_text(encoding="utf-8"), f"{name}.json")
