@@ -147,9 +147,11 @@ def simulate(scn: Scenario, planner: str = "cvf") -> Trajectory:
     segments = scn.segments()
     for index, segment in enumerate(segments):
         controller = CONTROLLERS[planner](scn, segment)
-        check = getattr(getattr(controller, "planner", None), "check_start", None)
-        if check is not None and index == 0:
-            check(y)
+        cvf = getattr(controller, "planner", None)
+        if cvf is not None:
+            if index == 0:
+                cvf.check_start(y)
+            cvf.check_goal("goal" if len(segments) == 1 else f"mission[{index}].goal")
         ids = list(segment.pois)
         goal = tuple(float(v) for v in segment.goal)
         segment_reached = goal_reached(y, goal, tolerance)

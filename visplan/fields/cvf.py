@@ -63,12 +63,18 @@ class ModulationGeometry:
             return None
         ax, ay, bx, by = edge
         ex, ey = bx - ax, by - ay
-        length = math.hypot(ex, ey)
+        length2 = ex * ex + ey * ey
+        length = math.sqrt(length2)
         nx, ny = ey / length, -ex / length
-        h = nx * ax + ny * ay
-        if h < 0.0:
-            nx, ny, h = -nx, -ny, -h
-        return h - (nx * dx + ny * dy), (nx, ny), (dx / r, dy / r)
+        if nx * ax + ny * ay < 0.0:
+            nx, ny = -nx, -ny
+        # Distance to the edge itself, not to its line: a far shadow edge's line can pass close
+        # to the PoI, and so close to a robot that is nowhere near the edge.
+        t = ((dx - ax) * ex + (dy - ay) * ey) / length2
+        t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+        gap = math.hypot(ax + t * ex - dx, ay + t * ey - dy)
+        inside = nx * (ax - dx) + ny * (ay - dy) >= 0.0
+        return (gap if inside else -gap), (nx, ny), (dx / r, dy / r)
 
     def boundary_batch(self, P: np.ndarray):
         """Vectorised :meth:`boundary`: ``(d (N,), n_out (N, 2), e_ref (N, 2), found (N,))``."""
@@ -76,15 +82,15 @@ class ModulationGeometry:
         r = np.linalg.norm(rel, axis=-1)
         edges, found = self.radial.edge_batch(np.arctan2(rel[:, 1], rel[:, 0]))
         found &= r > 0.0
-        e = edges[:, 2:4] - edges[:, 0:2]
-        length = np.linalg.norm(e, axis=-1)
-        length = np.where(length > 0.0, length, 1.0)
-        n = np.stack([e[:, 1], -e[:, 0]], axis=-1) / length[:, None]
-        h = np.sum(n * edges[:, 0:2], axis=-1)
-        flip = np.where(h < 0.0, -1.0, 1.0)
-        n *= flip[:, None]
-        h *= flip
-        d = h - np.sum(n * rel, axis=-1)
+        a = edges[:, 0:2]
+        e = edges[:, 2:4] - a
+        length2 = np.sum(e * e, axis=-1)
+        length2 = np.where(length2 > 0.0, length2, 1.0)
+        n = np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.sqrt(length2)[:, None]
+        n *= np.where(np.sum(n * a, axis=-1) < 0.0, -1.0, 1.0)[:, None]
+        t = np.clip(np.sum((rel - a) * e, axis=-1) / length2, 0.0, 1.0)
+        gap = np.linalg.norm(a + t[:, None] * e - rel, axis=-1)
+        d = np.where(np.sum(n * (a - rel), axis=-1) >= 0.0, gap, -gap)
         e_ref = rel / np.where(r > 0.0, r, 1.0)[:, None]
         return d, n, e_ref, found
 
@@ -146,7 +152,6 @@ class Planner:
             union, self.ws_min[:2], self.ws_max[:2], self.vehicle_radius_m + 0.05
         )
         self.xi_goal = self._xi_at(self.goal)
-        self._check_goal()
 
     # ----------------------------------------------------------------- regions
     @property
@@ -201,12 +206,13 @@ class Planner:
         ) - self.wall_margin_m
         return {"occlusion_set": occ, "standoff_disc": disc, "walls": wall}
 
-    def check_start(self, y) -> None:
+    def check_start(self, y, field: str = "start") -> None:
         """Raise :class:`PlanningError` unless the planner can start from ``y``."""
-        self._check_state("start", y, goal=False)
+        self._check_state(field, y, goal=False)
 
-    def _check_goal(self) -> None:
-        self._check_state("goal", self.goal, goal=True)
+    def check_goal(self, field: str = "goal") -> None:
+        """Raise :class:`PlanningError` unless the segment's goal is one the planner reaches."""
+        self._check_state(field, self.goal, goal=True)
 
     def _check_state(self, field: str, y, goal: bool) -> None:
         bad = self.violations(y)

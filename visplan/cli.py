@@ -1,0 +1,311 @@
+"""The ``visplan`` command: run, check, serve, compare, report, film, export, bench.
+
+This module owns argument parsing and the handling of bad input: a scenario or trajectory
+that cannot be used, a bad option or an unwritable output ends with one line on stderr
+that names the file and the field, and exit code 2, never a traceback. Exit codes
+(FORMATS.md): 0 done; 1 ran, but the goal was not reached or a constraint was violated
+(``check``: a state is not admissible); 2 bad input.
+
+The subcommands' work lives elsewhere and is imported only when that subcommand runs, so
+``visplan --help`` and ``visplan check`` stay light. Those functions return an exit code
+(``None`` counts as 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from visplan.scenario import Scenario, ScenarioError, load_scenario
+
+PLANNERS = ("cvf", "naive", "gvg", "occmpc", "straight")
+EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
+FILM_SUFFIXES = (".mp4", ".gif")
+TOL = 1e-9
+"""Margins at or below this count as satisfied ("zero violations", FORMATS.md)."""
+
+
+class BadInput(Exception):
+    """Input the command cannot use; its message is the one line printed on stderr."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose usage errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 < port < 65536:
+        raise argparse.ArgumentTypeError(f"port must lie in 1..65535, got {port}")
+    return port
+
+
+def _positive_hz(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a positive number of Hz, got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``visplan`` argument parser with all subcommands."""
+    parser = _Parser(
+        prog="visplan",
+        description="Visibility-aware planning for a camera drone (FORMATS.md).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("serve", help="the browser playground")
+    p.add_argument("scenario", nargs="?", type=Path, metavar="SCENARIO",
+                   help="scenario to open (default: resume the autosave, else the bundled default)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default %(default)s)")
+    p.add_argument("--port", type=_port, default=8080, help="port (default %(default)s)")
+    p.add_argument("--workdir", type=Path, default=Path("~/.visplan"),
+                   help="the only folder the browser reads and writes; autosaves go here "
+                        "(default %(default)s)")
+
+    p = sub.add_parser("run", help="simulate a scenario and write the trajectory")
+    p.add_argument("scenario", type=Path, metavar="SCENARIO")
+    p.add_argument("--planner", choices=PLANNERS, default="cvf",
+                   help="controller to fly (default %(default)s)")
+    p.add_argument("--out", type=Path, metavar="F", help="trajectory file to write")
+
+    p = sub.add_parser("check", help="is each start, goal and waypoint admissible?")
+    p.add_argument("scenario", type=Path, metavar="SCENARIO")
+
+    p = sub.add_parser("compare", help="every planner on one scenario: table and figures")
+    p.add_argument("scenario", type=Path, metavar="SCENARIO")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR")
+    p.add_argument("--planners", nargs="+", choices=PLANNERS, metavar="PLANNER",
+                   help=f"subset to run (default all: {' '.join(PLANNERS)})")
+
+    p = sub.add_parser("report", help="regenerate the evaluation report from the bundled scenarios")
+    p.add_argument("--out", type=Path, default=Path("docs"), metavar="DIR",
+                   help="folder to write (default %(default)s)")
+
+    p = sub.add_parser("film", help="the onboard camera view along a run")
+    p.add_argument("trajectory", type=Path, metavar="TRAJ")
+    p.add_argument("--out", type=Path, required=True, metavar="F.mp4|F.gif")
+
+    p = sub.add_parser("export", help="files that fly the run, or simulate it elsewhere")
+    p.add_argument("trajectory", type=Path, metavar="TRAJ")
+    p.add_argument("--format", choices=EXPORT_FORMATS, required=True, dest="fmt")
+    p.add_argument("--out", type=Path, required=True, metavar="F")
+    p.add_argument("--force", action="store_true",
+                   help="write the best flight fit even when it breaks a constraint")
+    p.add_argument("--rate", type=_positive_hz, default=50.0, metavar="HZ",
+                   help="setpoints-csv sample rate (default %(default)s)")
+
+    sub.add_parser("bench", help="the benchmark report (further arguments go to it)",
+                   add_help=False)
+    return parser
+
+
+def _load(path: Path) -> Scenario:
+    try:
+        return load_scenario(path)
+    except ScenarioError as err:
+        raise BadInput(err.located()) from None
+
+
+def _fmt_margin(name: str, value: float) -> str:
+    unit = "m/s or rad/s" if name == "input" else "m"
+    shown = f"{value:+.3f}"
+    # A margin that rounds to zero is "at the bound", not a violation: no sign for it.
+    return f"{name} {shown.lstrip('+-') if float(shown) == 0.0 else shown} {unit}"
+
+
+def _checkpoints(scn: Scenario) -> Iterator[tuple[str, tuple[float, ...], tuple[str, ...]]]:
+    """Each state a run must be able to start or end in, its name and its watched PoIs."""
+    segments = scn.segments()
+    yield "start", scn.start, segments[0].pois
+    if not scn.mission:
+        yield "goal", scn.goal, segments[0].pois
+        return
+    for k, segment in enumerate(segments):
+        yield f"mission[{k}].goal", segment.goal, segment.pois
+    if scn.goal != segments[-1].goal:
+        yield "goal", scn.goal, segments[-1].pois
+
+
+def _violations(scn: Scenario, y: Sequence[float], pois: Sequence[str]) -> dict[str, float]:
+    from visplan.metrics import state_margins
+
+    margins = state_margins(scn, y, pois)
+    return {k: v for k, v in margins.items() if v > TOL}
+
+
+def _smallest_clearance(scn: Scenario, y: Sequence[float], pois: Sequence[str]) -> str:
+    from visplan.metrics import state_margins
+
+    finite = {k: v for k, v in state_margins(scn, y, pois).items() if math.isfinite(v)}
+    if not finite:
+        return "nothing to keep"
+    name = max(finite, key=finite.__getitem__)
+    return f"closest: {_fmt_margin(name, finite[name])}"
+
+
+def _watching(pois: Sequence[str]) -> str:
+    return f"watching {', '.join(pois)}" if pois else "watching no PoI"
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    scn = _load(args.scenario)
+    all_ok = True
+    for name, y, pois in _checkpoints(scn):
+        bad = _violations(scn, y, pois)
+        if bad:
+            all_ok = False
+            worst = sorted(bad.items(), key=lambda kv: -kv[1])
+            print(f"{name} ({_watching(pois)}): NOT admissible: "
+                  + ", ".join(_fmt_margin(k, v) for k, v in worst))
+        else:
+            print(f"{name} ({_watching(pois)}): admissible ({_smallest_clearance(scn, y, pois)})")
+    return 0 if all_ok else 1
+
+
+def _writable_target(path: Path, option: str) -> None:
+    parent = path.expanduser().parent
+    if not parent.is_dir():
+        raise BadInput(f"{option} {path}: folder {parent} does not exist")
+    if path.is_dir():
+        raise BadInput(f"{option} {path}: is a folder, expected a file name")
+
+
+def _summary(traj: Any, out: Path | None) -> tuple[str, bool]:
+    maxima = {k: v for k, v in traj.metrics.get("max_violation", {}).items() if v is not None}
+    violated = {k: v for k, v in maxima.items() if v > TOL}
+    steps = len(traj.t) - 1
+    if traj.reached:
+        head = f"{traj.planner}: reached the goal in {traj.time_to_goal:.2f} s ({steps} steps)"
+    else:
+        head = f"{traj.planner}: did not reach the goal in {steps * traj.dt:.2f} s ({steps} steps)"
+    if violated:
+        body = "VIOLATED " + ", ".join(_fmt_margin(k, v) for k, v in violated.items())
+    elif maxima:
+        name = max(maxima, key=maxima.__getitem__)
+        body = f"no violation (closest: {_fmt_margin(name, maxima[name])})"
+    else:
+        body = "no constraint to keep"
+    tail = f"; wrote {out}" if out is not None else ""
+    return f"{head}; {body}{tail}", traj.reached and not violated
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from visplan import PlanningError, simulate
+    from visplan.simulate import save_trajectory
+
+    scn = _load(args.scenario)
+    if args.out is not None:
+        _writable_target(args.out, "--out")
+    for name, y, pois in _checkpoints(scn):
+        bad = _violations(scn, y, pois)
+        if bad:
+            raise BadInput(
+                f"{args.scenario}: {name}: not admissible ({_watching(pois)}): "
+                + ", ".join(_fmt_margin(k, v) for k, v in sorted(bad.items(), key=lambda kv: -kv[1]))
+            )
+    try:
+        traj = simulate(scn, planner=args.planner)
+    except (ScenarioError, PlanningError) as err:
+        raise BadInput(f"{args.scenario}: {err}") from None
+    if args.out is not None:
+        try:
+            save_trajectory(traj, args.out.expanduser())
+        except OSError as err:
+            raise BadInput(f"--out {args.out}: cannot write: {err.strerror or err}") from None
+    line, ok = _summary(traj, args.out)
+    print(line)
+    return 0 if ok else 1
+
+
+def cmd_serve(args: argparse.Namespace) -> int | None:
+    from visplan_app.server import serve
+
+    scn = _load(args.scenario) if args.scenario is not None else None
+    return serve(scn, host=args.host, port=args.port, workdir=args.workdir.expanduser())
+
+
+def cmd_compare(args: argparse.Namespace) -> int | None:
+    from visplan.compare import compare
+
+    scn = _load(args.scenario)
+    out = args.out.expanduser()
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {args.out}: exists and is not a folder")
+    return compare(scn, out_dir=out, planners=args.planners)
+
+
+def cmd_report(args: argparse.Namespace) -> int | None:
+    from visplan.report import report
+
+    out = args.out.expanduser()
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"--out {args.out}: exists and is not a folder")
+    return report(out_dir=out)
+
+
+def cmd_film(args: argparse.Namespace) -> int | None:
+    from visplan.film import film
+
+    if args.out.suffix.lower() not in FILM_SUFFIXES:
+        raise BadInput(f"--out {args.out}: expected a file name ending in .mp4 or .gif")
+    _writable_target(args.out, "--out")
+    return film(args.trajectory, args.out.expanduser())
+
+
+def cmd_export(args: argparse.Namespace) -> int | None:
+    from visplan.export import export
+
+    return export(
+        args.trajectory, args.fmt, args.out.expanduser(), force=args.force, rate_hz=args.rate
+    )
+
+
+def cmd_bench(argv: list[str]) -> int | None:
+    from visplan.bench import main as bench_main
+
+    return bench_main(argv)
+
+
+COMMANDS = {
+    "serve": cmd_serve,
+    "run": cmd_run,
+    "check": cmd_check,
+    "compare": cmd_compare,
+    "report": cmd_report,
+    "film": cmd_film,
+    "export": cmd_export,
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``visplan`` command; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    try:
+        # The benchmark parses its own options; everything after `bench` is handed on.
+        if argv[:1] == ["bench"]:
+            return cmd_bench(argv[1:]) or 0
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.error("choose a command")
+        return COMMANDS[args.command](args) or 0
+    except BadInput as err:
+        print(f"visplan {argv[0]}: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
