@@ -361,3 +361,56 @@ class OccMpcController:
             self.solve_times_s.append(time.perf_counter() - tic)
             self.statuses.append(self.problem.last_status)
         return self._w.copy()
+
+
+def closed_loop(scn: Scenario, params: OccMpcParams = OccMpcParams(),
+                t_max_s: float | None = None) -> tuple[np.ndarray, np.ndarray, OccMpcController]:
+    """Fly the first mission segment of ``scn`` with OccMPC: ``(states (K+1, 4), inputs (K, 4),
+    controller)``.
+
+    The same single integrator as :func:`visplan.simulate` (``dt`` of the scenario, yaw
+    wrapped), for runs with non-default ``params``; stops at the goal tolerance or at
+    ``t_max_s`` (default the scenario's ``t_max``).
+    """
+    segment = scn.segments()[0]
+    controller = OccMpcController(scn, segment, params)
+    dt = scn.planner.dt
+    n_steps = int(np.ceil((scn.planner.t_max if t_max_s is None else t_max_s) / dt - 1e-9))
+    tol_m, tol_yaw = scn.planner.goal_tolerance
+    goal = np.asarray(segment.goal, dtype=float)
+    y = np.asarray(scn.start, dtype=float)
+    states, inputs = [y], []
+    for k in range(n_steps):
+        if (np.linalg.norm(y[:3] - goal[:3]) <= tol_m
+                and abs(float(_wrap_angle(y[3] - goal[3]))) <= tol_yaw):
+            break
+        w = controller.velocity(k * dt, y)
+        y = y + w * dt
+        y[3] = float(_wrap_angle(y[3]))
+        states.append(y)
+        inputs.append(w)
+    return np.array(states), np.array(inputs).reshape(-1, 4), controller
+
+
+def _wrap_angle(a: float) -> float:
+    return float(np.remainder(a + np.pi, 2.0 * np.pi) - np.pi)
+
+
+def bench_solve_times(scn: Scenario, params: OccMpcParams = OccMpcParams(),
+                      t_max_s: float = 30.0) -> dict:
+    """OccMPC time per control step (one solve) over a closed-loop run of ``scn``.
+
+    Returns ``{"median_ms", "p95_ms", "n_solves", "horizon", "converged_share"}``; the
+    controller's construction (building the NLP) is not counted.
+    """
+    _, _, controller = closed_loop(scn, params, t_max_s)
+    times_ms = np.asarray(controller.solve_times_s) * 1e3
+    converged = [s in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+                 for s in controller.statuses]
+    return {
+        "median_ms": float(np.median(times_ms)),
+        "p95_ms": float(np.percentile(times_ms, 95)),
+        "n_solves": int(times_ms.size),
+        "horizon": params.horizon,
+        "converged_share": float(np.mean(converged)),
+    }

@@ -51,7 +51,13 @@ class FitOptions:
     slowdowns: tuple[float, ...] = (1.0, 1.05, 1.1, 1.2, 1.35, 1.5, 2.0)
     """Clock slowdowns tried in turn when the fit's velocity exceeds the input bounds."""
     ramp_s: float = 1.0
-    """Duration of the rest-to-speed ramps at the start and the end (s)."""
+    """Duration of the rest-to-speed ramps at the start, the end and every stop (s)."""
+    stop_jump: float = 0.5
+    """A jump of the plan's velocity above this fraction of the input bounds (the largest over
+    the axes, as at a mission's waypoint) becomes a stop: the flight comes to rest there, so the
+    fit turns the plan's corner exactly instead of rounding it."""
+    min_leg_s: float = 0.2
+    """Plan time (s) kept between stops; a sharp turn closer to the previous one is rounded."""
     initial_piece_s: float = 2.0
     """Piece duration of the first, coarsest fit (s)."""
     continuity: int = 3
@@ -194,20 +200,32 @@ def fit_flight(
     }
     plan_failures = tuple(name for name, value in plan_max_margins.items() if value > options.margin_tolerance)
     max_pieces = options.max_pieces
+    turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s, max_turns=max_pieces - 1)
+    stops = np.concatenate([[0.0], turns, [plan.duration_s]])
     slowdown_index = 0
-    retiming = Retiming.make(plan.duration_s, options.slowdowns[0], options.ramp_s)
-    n_initial = min(max_pieces, max(1, math.ceil(retiming.duration_s / options.initial_piece_s)))
+    retiming = Retiming.make(stops, options.slowdowns[0], options.ramp_s)
     # Breaks live on the plan's clock, so that a slower clock keeps each piece on the same stretch.
-    sigma_breaks = retiming.plan_time(np.linspace(0.0, retiming.duration_s, n_initial + 1))
+    flight_stops = retiming.flight_stops_s
+    leg_s = np.diff(flight_stops)
+    per_leg = np.maximum(1, np.ceil(leg_s / options.initial_piece_s)).astype(int)
+    while per_leg.sum() > max_pieces:
+        per_leg[np.argmax(per_leg)] -= 1
+    flight_breaks = np.concatenate(
+        [np.linspace(a, b, n, endpoint=False) for a, b, n in zip(flight_stops, flight_stops[1:], per_leg)]
+        + [flight_stops[-1:]]
+    )
+    sigma_breaks = retiming.plan_time(flight_breaks)
+    sigma_breaks[np.searchsorted(flight_breaks, flight_stops)] = stops
     attempts = 0
     while True:
         t_breaks = retiming.flight_time(sigma_breaks)
-        t_breaks[0], t_breaks[-1] = 0.0, retiming.duration_s
+        rest_breaks = np.searchsorted(sigma_breaks, stops)
+        t_breaks[rest_breaks] = retiming.flight_stops_s
 
         def target(t_s: np.ndarray, retiming: Retiming = retiming) -> np.ndarray:
             return plan.at(retiming.plan_time(t_s))
 
-        poly = fit_piecewise(target, t_breaks, continuity=options.continuity)
+        poly = fit_piecewise(target, t_breaks, continuity=options.continuity, rest_breaks=rest_breaks[1:-1])
         check = check_fit(poly, retiming, plan, active_pois, input_bounds, margins_fn, options)
         attempts += 1
         if check.ok:
@@ -217,7 +235,7 @@ def fit_flight(
         split = _pieces_to_split(check, poly, geometric)
         if not geometric and slowdown_index + 1 < len(options.slowdowns):
             slowdown_index += 1
-            retiming = Retiming.make(plan.duration_s, options.slowdowns[slowdown_index], options.ramp_s)
+            retiming = Retiming.make(stops, options.slowdowns[slowdown_index], options.ramp_s)
             continue
         if not geometric:
             split = _pieces_to_split(check, poly, ["input"])

@@ -100,24 +100,27 @@ def fit_piecewise(
     target: Callable[[np.ndarray], np.ndarray],
     t_breaks_s: np.ndarray,
     continuity: int = 3,
+    rest_breaks: np.ndarray | tuple[int, ...] = (),
     samples_per_s: float = 100.0,
 ) -> PiecewisePoly:
     """Least-squares fit of ``target`` with pieces between ``t_breaks_s``, at rest at both ends.
 
     ``target(t_s (N,)) -> (N, 4)`` is the signal to follow. The fit minimises the integral of
     the squared error (sampled per piece, at least 16 samples and ``samples_per_s`` each) subject
-    to, exactly: derivatives of orders 0..``continuity`` equal across every joint, the end
-    values equal to ``target`` at the first and last break, and derivatives 1..``continuity``
-    zero at both ends. Each piece is solved in normalised time ``u = tau / duration`` and
-    converted back, which keeps the KKT matrix well conditioned whatever the durations.
+    to, exactly: derivatives of orders 0..``continuity`` equal across every joint; at the first
+    and last break and at the interior breaks ``rest_breaks`` (indices into ``t_breaks_s``), the
+    value of ``target`` and derivatives 1..``continuity`` zero. Each piece is solved in
+    normalised time ``u = tau / duration`` and converted back, which keeps the KKT matrix well
+    conditioned whatever the durations.
     """
     t_breaks_s = np.asarray(t_breaks_s, dtype=float)
     durations = np.diff(t_breaks_s)
     n_pieces = durations.size
+    rest = sorted({0, n_pieces, *(int(i) for i in rest_breaks)})
     n_vars = N_COEFFS * n_pieces
-    n_cons = (continuity + 1) * (n_pieces + 1)
+    n_cons = (continuity + 1) * (n_pieces - 1) + (continuity + 1) * len(rest)
     if n_cons > n_vars:
-        raise ValueError(f"C{continuity} rest-to-rest needs at least {continuity + 1} pieces' freedom")
+        raise ValueError(f"C{continuity} with {len(rest)} rests leaves no freedom to {n_pieces} pieces")
 
     gram = np.zeros((n_vars, n_vars))
     rhs = np.zeros((n_vars, N_AXES))
@@ -132,7 +135,7 @@ def fit_piecewise(
 
     cons = np.zeros((n_cons, n_vars))
     cons_rhs = np.zeros((n_cons, N_AXES))
-    ends = target(t_breaks_s[[0, -1]])
+    rest_values = target(t_breaks_s[rest])
     row = 0
     for order in range(continuity + 1):
         at_start = _basis(np.zeros(1), order)[0]
@@ -143,12 +146,12 @@ def fit_piecewise(
             cons[row, N_COEFFS * p : N_COEFFS * (p + 1)] = at_end * scale / durations[p] ** order
             cons[row, N_COEFFS * (p + 1) : N_COEFFS * (p + 2)] = -at_start * scale / durations[p + 1] ** order
             row += 1
-        cons[row, :N_COEFFS] = at_start
-        cons_rhs[row] = ends[0] if order == 0 else 0.0
-        row += 1
-        cons[row, n_vars - N_COEFFS :] = at_end
-        cons_rhs[row] = ends[1] if order == 0 else 0.0
-        row += 1
+        # A rest is pinned on the piece that starts there (the last break: the piece ending there).
+        for value, i in zip(rest_values, rest):
+            p, basis = (i, at_start) if i < n_pieces else (n_pieces - 1, at_end)
+            cons[row, N_COEFFS * p : N_COEFFS * (p + 1)] = basis
+            cons_rhs[row] = value if order == 0 else 0.0
+            row += 1
 
     kkt = np.block([[gram, cons.T], [cons, np.zeros((n_cons, n_cons))]])
     solution = np.linalg.solve(kkt, np.vstack([rhs, cons_rhs]))[:n_vars]
@@ -165,45 +168,75 @@ def _smootherstep_integral(x: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Retiming:
-    """A monotone clock ``sigma(t)`` mapping flight time to plan time, at rest at both ends.
+    """A monotone clock ``sigma(t)`` mapping flight time to plan time, at rest at every stop.
 
-    The plan's clock rate ``d sigma / dt`` rises from 0 to ``1 / slowdown`` over ``ramp_s``
-    along a quintic smootherstep (so the rate's first two derivatives vanish at the ends too),
-    stays there, and falls back to 0 over the last ``ramp_s``. Each ramp costs ``ramp_s / 2``
-    of extra time: the flight lasts ``slowdown * plan_duration_s + ramp_s``. Following the plan
-    on this clock keeps its path and its yaw along the path, and slows every speed by at least
-    ``slowdown``.
+    The plan is cut at ``stops_s`` (plan times: 0, the plan's sharp turns, its end) into legs.
+    On each leg the plan's clock rate ``d sigma / dt`` rises from 0 to ``1 / slowdown`` along a
+    quintic smootherstep over ``ramp_s`` (so the rate's first two derivatives vanish at rest
+    too), stays there, and falls back to 0 over the last ``ramp_s``. A ramp costs ``ramp_s / 2``
+    of extra time: a leg of plan length ``L`` lasts ``slowdown * L + ramp_s`` (a short leg gets
+    shorter ramps, ``slowdown * L`` each). Following the plan on this clock keeps its path and its
+    yaw along the path, slows every speed by at least ``slowdown``, and turns a sharp turn of the
+    plan, where a single integrator's velocity jumps, into a smooth stop and start.
     """
 
-    plan_duration_s: float
+    stops_s: tuple[float, ...]
     slowdown: float
     ramp_s: float
 
     @classmethod
-    def make(cls, plan_duration_s: float, slowdown: float, ramp_s: float) -> Retiming:
-        """The retiming, with the ramp shortened when the plan is too short for two ramps."""
-        if plan_duration_s <= 0.0 or slowdown < 1.0 or ramp_s <= 0.0:
-            raise ValueError("need a positive plan duration and ramp, and a slowdown >= 1")
-        return cls(plan_duration_s, slowdown, min(ramp_s, slowdown * plan_duration_s))
+    def make(cls, stops_s, slowdown: float, ramp_s: float) -> Retiming:
+        """The retiming through the plan times ``stops_s`` (first 0, last the plan's duration)."""
+        stops = tuple(float(v) for v in stops_s)
+        if len(stops) < 2 or stops[0] != 0.0 or not all(b > a for a, b in zip(stops, stops[1:])):
+            raise ValueError(f"stops must increase from 0, got {stops}")
+        if slowdown < 1.0 or ramp_s <= 0.0:
+            raise ValueError("need a positive ramp and a slowdown >= 1")
+        return cls(stops, float(slowdown), float(ramp_s))
+
+    @property
+    def plan_duration_s(self) -> float:
+        return self.stops_s[-1]
+
+    @property
+    def _legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per leg: plan length, ramp and flight duration (s)."""
+        length = np.diff(self.stops_s)
+        ramp = np.minimum(self.ramp_s, self.slowdown * length)
+        return length, ramp, self.slowdown * length + ramp
+
+    @property
+    def flight_stops_s(self) -> np.ndarray:
+        """Flight times ``(K + 1,)`` at which the flight is at rest."""
+        return np.concatenate([[0.0], np.cumsum(self._legs[2])])
 
     @property
     def duration_s(self) -> float:
-        return self.slowdown * self.plan_duration_s + self.ramp_s
+        return float(np.sum(self._legs[2]))
 
     def plan_time(self, t_s: np.ndarray) -> np.ndarray:
         """``sigma(t)`` (s of plan time) at flight times ``t_s`` ``(N,)``, clipped to the flight."""
-        t_s = np.clip(np.asarray(t_s, dtype=float), 0.0, self.duration_s)
-        ramp, rate = self.ramp_s, 1.0 / self.slowdown
-        head = rate * ramp * _smootherstep_integral(np.clip(t_s / ramp, 0.0, 1.0))
-        middle = rate * np.clip(t_s - ramp, 0.0, self.duration_s - 2.0 * ramp)
-        from_end = np.clip((self.duration_s - t_s) / ramp, 0.0, 1.0)
-        tail = rate * ramp * (0.5 - _smootherstep_integral(from_end))
-        return head + middle + tail
+        _, ramp_all, duration_all = self._legs
+        flight_stops = self.flight_stops_s
+        t_s = np.clip(np.asarray(t_s, dtype=float), 0.0, flight_stops[-1])
+        leg = np.clip(np.searchsorted(flight_stops, t_s, side="right") - 1, 0, len(ramp_all) - 1)
+        tau, ramp, duration = t_s - flight_stops[leg], ramp_all[leg], duration_all[leg]
+        rate = 1.0 / self.slowdown
+        head = rate * ramp * _smootherstep_integral(np.clip(tau / ramp, 0.0, 1.0))
+        middle = rate * np.clip(tau - ramp, 0.0, duration - 2.0 * ramp)
+        tail = rate * ramp * (0.5 - _smootherstep_integral(np.clip((duration - tau) / ramp, 0.0, 1.0)))
+        return np.asarray(self.stops_s)[leg] + head + middle + tail
 
     def flight_time(self, sigma_s: np.ndarray) -> np.ndarray:
-        """Inverse of :meth:`plan_time`, to well under a millisecond (for placing breaks)."""
-        grid = np.linspace(0.0, self.duration_s, max(2, math.ceil(self.duration_s * 1e4)) + 1)
-        return np.interp(sigma_s, self.plan_time(grid), grid)
+        """Inverse of :meth:`plan_time` (bisection on the monotone clock, to 1e-12 s)."""
+        sigma_s = np.clip(np.asarray(sigma_s, dtype=float), 0.0, self.plan_duration_s)
+        lo = np.zeros_like(sigma_s)
+        hi = np.full_like(sigma_s, self.duration_s)
+        for _ in range(64):
+            mid = 0.5 * (lo + hi)
+            below = self.plan_time(mid) < sigma_s
+            lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+        return 0.5 * (lo + hi)
 
 
 @dataclass(frozen=True)
@@ -236,6 +269,26 @@ class PlanSamples:
         """States ``(N, 4)`` at plan times ``sigma_s`` ``(N,)``, linearly interpolated."""
         sigma_s = np.asarray(sigma_s, dtype=float)
         return np.stack([np.interp(sigma_s, self.t_s, self.states[:, a]) for a in range(N_AXES)], axis=-1)
+
+    def sharp_turns(
+        self, input_bounds: np.ndarray, min_jump: float, min_leg_s: float, max_turns: int
+    ) -> np.ndarray:
+        """Plan times (s), increasing, where the velocity jumps by more than ``min_jump``.
+
+        The jump is ``max_i |w_i(after) - w_i(before)| / wbar_i`` between consecutive steps.
+        The largest jumps are taken first, at most ``max_turns``, each at least ``min_leg_s``
+        from the ends and from the turns already taken, so every leg has room to start and stop.
+        """
+        velocity = np.diff(self.states, axis=0) / np.diff(self.t_s)[:, None]
+        jump = np.max(np.abs(np.diff(velocity, axis=0)) / np.asarray(input_bounds, dtype=float), axis=1)
+        taken = [0.0, self.duration_s]
+        for k in np.argsort(-jump, kind="stable"):
+            if jump[k] <= min_jump or len(taken) - 2 >= max_turns:
+                break
+            t = float(self.t_s[k + 1])
+            if min(abs(t - other) for other in taken) >= min_leg_s:
+                taken.append(t)
+        return np.sort(taken[2:])
 
     def step_index(self, sigma_s: np.ndarray) -> np.ndarray:
         """Index of the plan step that contains each plan time (for its active PoIs)."""

@@ -41,58 +41,62 @@ class PlanningError(ValueError):
         self.message = message
 
 
+# Least sine between the reference direction and the boundary it is modulated against.
+_MIN_REFERENCE_SINE = 0.05
+
+
 @dataclass(frozen=True)
 class ModulationGeometry:
-    """The star-shaped modulation set around one reference PoI, built once per plan."""
+    """The star-shaped modulation set around one reference PoI, built once per plan.
+
+    Queries use the nearest boundary point, in metres. The reference direction points away from
+    the PoI; where it points along or away from that boundary (beside a shadow edge, past the
+    edge's asymptote) it is tilted toward the boundary by ``_MIN_REFERENCE_SINE``, which keeps
+    ``E`` invertible and makes the slide along a shadow edge run toward the PoI, the way around
+    the occluder, rather than out to a dead end at the wall.
+    """
 
     p_world_poi_xy: tuple[float, float]
     region: object
-    radial: geometry.RadialFunction
+    features: geometry.BoundaryFeatures
+
+    @classmethod
+    def build(cls, p_world_poi_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> "ModulationGeometry":
+        excluded = shapely.box(*region.bounds).buffer(1.0, join_style="mitre").difference(region)
+        return cls(tuple(p_world_poi_xy), region, geometry.BoundaryFeatures(excluded, ws_min_xy, ws_max_xy, range_m))
 
     def boundary(self, x: float, y: float):
-        """``(d, n_out, e_ref)`` for the boundary edge that the ray from the PoI through (x, y)
-        crosses: the distance to it in metres (positive inside), its outward normal and the
-        reference direction; ``None`` at the PoI or where no edge is crossed."""
+        """``(d, n_out, e_ref)``: signed distance (m, positive inside) to the nearest boundary
+        point, its outward normal and the reference direction; ``None`` beyond range."""
+        near = self.features.nearest(x, y)
+        if near is None:
+            return None
         dx = x - self.p_world_poi_xy[0]
         dy = y - self.p_world_poi_xy[1]
         r = math.hypot(dx, dy)
         if r == 0.0:
             return None
-        edge = self.radial.edge(math.atan2(dy, dx))
-        if edge is None:
-            return None
-        ax, ay, bx, by = edge
-        ex, ey = bx - ax, by - ay
-        length2 = ex * ex + ey * ey
-        length = math.sqrt(length2)
-        nx, ny = ey / length, -ex / length
-        if nx * ax + ny * ay < 0.0:
-            nx, ny = -nx, -ny
-        # Distance to the edge itself, not to its line: a far shadow edge's line can pass close
-        # to the PoI, and so close to a robot that is nowhere near the edge.
-        t = ((dx - ax) * ex + (dy - ay) * ey) / length2
-        t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-        gap = math.hypot(ax + t * ex - dx, ay + t * ey - dy)
-        inside = nx * (ax - dx) + ny * (ay - dy) >= 0.0
-        return (gap if inside else -gap), (nx, ny), (dx / r, dy / r)
+        ex, ey = dx / r, dy / r
+        nx, ny = near.normal_out
+        c = ex * nx + ey * ny
+        if c < _MIN_REFERENCE_SINE:
+            ex += (_MIN_REFERENCE_SINE - c) * nx
+            ey += (_MIN_REFERENCE_SINE - c) * ny
+            norm = math.hypot(ex, ey)
+            ex, ey = ex / norm, ey / norm
+        return near.distance_m, (nx, ny), (ex, ey)
 
     def boundary_batch(self, P: np.ndarray):
         """Vectorised :meth:`boundary`: ``(d (N,), n_out (N, 2), e_ref (N, 2), found (N,))``."""
+        d, n = self.features.nearest_batch(P)
         rel = P - np.asarray(self.p_world_poi_xy)
         r = np.linalg.norm(rel, axis=-1)
-        edges, found = self.radial.edge_batch(np.arctan2(rel[:, 1], rel[:, 0]))
-        found &= r > 0.0
-        a = edges[:, 0:2]
-        e = edges[:, 2:4] - a
-        length2 = np.sum(e * e, axis=-1)
-        length2 = np.where(length2 > 0.0, length2, 1.0)
-        n = np.stack([e[:, 1], -e[:, 0]], axis=-1) / np.sqrt(length2)[:, None]
-        n *= np.where(np.sum(n * a, axis=-1) < 0.0, -1.0, 1.0)[:, None]
-        t = np.clip(np.sum((rel - a) * e, axis=-1) / length2, 0.0, 1.0)
-        gap = np.linalg.norm(a + t[:, None] * e - rel, axis=-1)
-        d = np.where(np.sum(n * (a - rel), axis=-1) >= 0.0, gap, -gap)
-        e_ref = rel / np.where(r > 0.0, r, 1.0)[:, None]
-        return d, n, e_ref, found
+        found = (d < self.features.range_m) & (r > 0.0)
+        e = rel / np.where(r > 0.0, r, 1.0)[:, None]
+        c = np.sum(e * n, axis=-1)
+        e = e + np.maximum(_MIN_REFERENCE_SINE - c, 0.0)[:, None] * n
+        e /= np.maximum(np.linalg.norm(e, axis=-1), 1e-300)[:, None]
+        return d, n, e, found
 
 
 class Planner:
@@ -146,7 +150,7 @@ class Planner:
             grow_m=self.vehicle_radius_m + self.margin_m,
             turn_rad=float(params.shadow_turn),
         )
-        self.modulation_geometry = ModulationGeometry(ref_xy, region, geometry.RadialFunction(ref_xy, region))
+        self.modulation_geometry = ModulationGeometry.build(ref_xy, region, self.ws_min[:2], self.ws_max[:2], self.range_m)
         union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
         self.obstacle_features = geometry.BoundaryFeatures(
             union, self.ws_min[:2], self.ws_max[:2], self.vehicle_radius_m + 0.05
@@ -199,7 +203,11 @@ class Planner:
         """How far inside the planner's working set a state is (m; negative = outside)."""
         x, yy = y[0], y[1]
         hit = self.modulation_geometry.boundary(x, yy)
-        occ = -math.inf if hit is None else hit[0]
+        if hit is None:
+            inside = self.modulation_geometry.region.covers(shapely.Point(x, yy))
+            occ = self.range_m if inside else -self.range_m
+        else:
+            occ = hit[0]
         disc = min(math.hypot(x - p[0], yy - p[1]) for p in self.pois_xy) - self.disc_radius_m
         wall = min(
             x - self.ws_min[0], self.ws_max[0] - x, yy - self.ws_min[1], self.ws_max[1] - yy
