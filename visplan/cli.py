@@ -235,8 +235,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int | None:
     from visplan_app.server import serve
 
-    scn = _load(args.scenario) if args.scenario is not None else None
-    return serve(scn, host=args.host, port=args.port, workdir=args.workdir.expanduser())
+    if args.scenario is not None:
+        _load(args.scenario)  # a bad file is reported here, before any server starts
+    try:
+        return serve(
+            None if args.scenario is None else str(args.scenario),
+            host=args.host,
+            port=args.port,
+            workdir=args.workdir.expanduser(),
+        )
+    except ScenarioError as err:
+        raise BadInput(err.located()) from None
 
 
 def cmd_compare(args: argparse.Namespace) -> int | None:

@@ -49,6 +49,8 @@ QUIET_CELLS = 1
 
 _SHIFT = 4
 """Fractional bits of the vertex coordinates given to OpenCV's polygon fills."""
+_GRID_M = 1e-9
+"""Precision grid of the obstacle overlay [m]."""
 _LIGHT = np.array([-0.45, -0.3, 0.84]) / np.linalg.norm([-0.45, -0.3, 0.84])
 """Direction towards the light in the world frame, for Lambert shading."""
 
@@ -107,7 +109,7 @@ def _convex_pieces(polygon: shapely.Polygon) -> list[shapely.Polygon]:
     """
     if polygon.convex_hull.area - polygon.area <= 1e-9 * max(polygon.area, 1.0):
         return [polygon]
-    pieces = list(shapely.get_parts(shapely.constrained_delaunay_triangles(polygon)))
+    pieces = _polygons(shapely.constrained_delaunay_triangles(polygon))
     merged = True
     while merged:
         merged = False
@@ -147,17 +149,22 @@ def _solid_regions(scn) -> list[tuple[shapely.Polygon, float, int]]:
     regions: list[tuple[shapely.Polygon, float, int]] = []
     for index, obstacle in enumerate(scn.obstacles):
         top = obstacle.top(scn.workspace)
-        rest = shapely.Polygon(obstacle.polygon)
+        # On a nanometre grid, so that cut lines meet in shared vertices, not in
+        # near-duplicates 1e-16 m apart that triangulate into slivers.
+        rest = shapely.set_precision(shapely.Polygon(obstacle.polygon), _GRID_M)
         split = []
         for shape, shape_top, label in regions:
-            common = shape.intersection(rest)
+            common = shapely.intersection(shape, rest, grid_size=_GRID_M)
             if common.area <= 1e-12:
                 split.append((shape, shape_top, label))
                 continue
             higher = (shape_top, label) if shape_top >= top else (top, index)
-            split += [(part, shape_top, label) for part in _polygons(shape.difference(rest))]
+            split += [
+                (part, shape_top, label)
+                for part in _polygons(shapely.difference(shape, rest, grid_size=_GRID_M))
+            ]
             split += [(part, *higher) for part in _polygons(common)]
-            rest = rest.difference(shape)
+            rest = shapely.difference(rest, shape, grid_size=_GRID_M)
         regions = split + [(part, top, index) for part in _polygons(rest)]
     return regions
 

@@ -26,16 +26,14 @@ from visplan.export.flight import FitOptions, FlightFit, fit_flight
 from visplan.export.mjcf import scene_mjcf, tag_facing
 from visplan.export.poly import PlanSamples
 from visplan.export.setpoints import format_setpoints_csv, sample_setpoints
+from visplan.metrics import trajectory_margins
+from visplan.simulate import Trajectory, load_trajectory
 
 FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 
-_UNITS = {"input": "m/s or rad/s", "yaw_error": "rad"}
 
-
-def fit_trajectory(traj, options: FitOptions = FitOptions()) -> FlightFit:
-    """The re-checked flight fit of a :class:`visplan.simulate.Trajectory`."""
-    from visplan.metrics import trajectory_margins
-
+def fit_trajectory(traj: Trajectory, options: FitOptions = FitOptions()) -> FlightFit:
+    """The re-checked flight fit of a planned run (``ValueError`` if it has nothing to fly)."""
     scn = traj.scenario
     plan = PlanSamples.from_arrays(traj.t, traj.state)
 
@@ -46,25 +44,27 @@ def fit_trajectory(traj, options: FitOptions = FitOptions()) -> FlightFit:
 
 
 def format_report(fit: FlightFit) -> str:
-    """The margins table ``visplan export`` prints: maxima over the dense re-check samples."""
-    check = fit.check
-    parts = fit.uploads
+    """What ``visplan export`` prints: the fit's size and clock, its distance from the plan, and
+    every margin of the dense re-check next to the plan's own (maxima; positive = violated)."""
+    check, clock = fit.check, fit.retiming
+    n_turns = len(clock.stops_s) - 2
     lines = [
-        f"fit: {fit.poly.n_pieces} pieces in {len(parts)} upload{'s' if len(parts) > 1 else ''} "
-        f"({', '.join(str(p.n_pieces) for p in parts)}), {fit.poly.duration_s:.2f} s of flight for "
-        f"{fit.retiming.plan_duration_s:.2f} s of plan (slowdown {fit.retiming.slowdown:g}, "
-        f"rest-to-speed ramps {fit.retiming.ramp_s:g} s), {fit.attempts} fits tried",
-        f"largest distance from the plan: {check.position_error_m * 100:.2f} cm, "
-        f"{math.degrees(check.yaw_error_rad):.3f} deg",
-        f"margins over {check.t_s.size} samples (max; positive = violated):",
+        f"fit: {fit.poly.n_pieces} pieces in {len(fit.uploads)} upload(s) "
+        f"({' + '.join(str(p.n_pieces) for p in fit.uploads)}), {fit.attempts} fit(s) tried",
+        f"clock: {fit.poly.duration_s:.2f} s of flight for {clock.plan_duration_s:.2f} s of plan "
+        f"(slowdown {clock.slowdown:g}, {clock.ramp_s:g} s ramps, at rest at the ends"
+        + (f" and at {n_turns} sharp turn(s))" if n_turns else ")"),
+        f"distance from the plan: {check.position_error_m * 100:.2f} cm and "
+        f"{math.degrees(check.yaw_error_rad):.3f} deg of yaw (allowed "
+        f"{check.max_position_error_m * 100:g} cm, {math.degrees(check.max_yaw_error_rad):g} deg)",
+        f"margins over {check.t_s.size} samples      fit       plan",
     ]
     for name, value in check.max_margins.items():
-        if not math.isfinite(value):
-            continue  # no watched PoI or no obstacle: nothing to keep
-        unit = _UNITS.get(name, "m")
-        plan_value = fit.plan_max_margins.get(name)
-        plan_text = f"   (plan {plan_value:+.4f})" if plan_value is not None and math.isfinite(plan_value) else ""
-        lines.append(f"  {name:<16}{value:+.4f} {unit}{plan_text}")
+        if name in ("position_error", "yaw_error") or not math.isfinite(value):
+            continue  # distances are reported above; -inf: nothing watched or no obstacle
+        plan_value = fit.plan_max_margins.get(name, math.nan)
+        unit = "m/s, rad/s" if name == "input" else "m"
+        lines.append(f"  {name:<12}{value:+11.4f}{plan_value:+11.4f}  {unit}")
     return "\n".join(lines)
 
 
@@ -84,8 +84,6 @@ def export(
     2 bad input (an unreadable trajectory, an unknown format, a bad rate, an unwritable path),
     with one line on ``stderr`` that names the file.
     """
-    from visplan.simulate import load_trajectory
-
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
     if fmt not in FORMATS:
@@ -96,29 +94,28 @@ def export(
         return 2
     try:
         traj = load_trajectory(traj_path)
+        fit = None if fmt == "mjcf" else fit_trajectory(traj, options)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"{traj_path}: {exc}", file=stderr)
         return 2
 
+    if fit is not None:
+        print(format_report(fit), file=stdout)
+        if not fit.ok and not force:
+            print(f"{traj_path}: refused: {fit.reason}", file=stderr)
+            return 1
+        if not fit.ok:
+            print(f"{traj_path}: warning (--force): {fit.reason}", file=stderr)
     out_path = Path(out_path)
     try:
-        if fmt == "mjcf":
-            facing = tag_facing(traj.scenario, np.asarray(traj.state), traj.active_pois)
-            out_path.write_text(scene_mjcf(traj.scenario, facing))
-            print(f"wrote {out_path}", file=stdout)
-            return 0
-
-        fit = fit_trajectory(traj, options)
-        print(format_report(fit), file=stdout)
-        if not fit.ok:
-            if not force:
-                print(f"{traj_path}: refused: {fit.reason}", file=stderr)
-                return 1
-            print(f"{traj_path}: warning (--force): {fit.reason}", file=stderr)
         if fmt == "crazyswarm-csv":
             written = write_csv_parts(fit.uploads, out_path)
-        else:
+        elif fmt == "setpoints-csv":
             out_path.write_text(format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
+            written = [out_path]
+        else:
+            facing = tag_facing(traj.scenario, np.asarray(traj.state), traj.active_pois)
+            out_path.write_text(scene_mjcf(traj.scenario, facing))
             written = [out_path]
     except OSError as exc:
         print(f"{out_path}: {exc}", file=stderr)

@@ -103,6 +103,8 @@ class FlightCheck:
     margins: dict[str, np.ndarray]
     position_error_m: float
     yaw_error_rad: float
+    max_position_error_m: float
+    max_yaw_error_rad: float
     tolerance: float
 
     @property
@@ -167,7 +169,10 @@ def check_fit(
     yaw_error = np.abs(states[:, 3] - reference[:, 3])
     margins["position_error"] = position_error - options.max_position_error_m
     margins["yaw_error"] = yaw_error - options.max_yaw_error_rad
-    return FlightCheck(t_s, margins, float(position_error.max()), float(yaw_error.max()), options.margin_tolerance)
+    return FlightCheck(
+        t_s, margins, float(position_error.max()), float(yaw_error.max()),
+        options.max_position_error_m, options.max_yaw_error_rad, options.margin_tolerance,
+    )
 
 
 def _pieces_to_split(check: FlightCheck, poly: PiecewisePoly, names: Sequence[str]) -> np.ndarray:
@@ -198,6 +203,8 @@ def fit_flight(
     plan_max_margins = {
         name: float(np.max(values)) for name, values in margins_fn(plan.states, [list(a) for a in active_pois]).items()
     }
+    plan_velocity = np.diff(plan.states, axis=0) / np.diff(plan.t_s)[:, None]
+    plan_max_margins["input"] = float(np.max(np.abs(plan_velocity) - np.asarray(input_bounds, dtype=float)))
     plan_failures = tuple(name for name, value in plan_max_margins.items() if value > options.margin_tolerance)
     max_pieces = options.max_pieces
     turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s, max_turns=max_pieces - 1)

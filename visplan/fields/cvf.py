@@ -116,6 +116,8 @@ class Planner:
         pois = [scn.poi(pid) for pid in self.poi_ids]
         self.pois_xyz = [tuple(float(v) for v in p.position) for p in pois]
         self.pois_xy = [(p[0], p[1]) for p in self.pois_xyz]
+        # Every PoI's stand-off disc is kept clear, watched or not.
+        self.disc_centres_xy = [(float(p.position[0]), float(p.position[1])) for p in scn.pois]
         self._pois_xyz_np = np.array(self.pois_xyz, dtype=float).reshape(-1, 3)
         self._pois_xy_np = self._pois_xyz_np[:, :2]
         params = scn.planner
@@ -188,12 +190,13 @@ class Planner:
             record("fov_h", fh)
             record("fov_v", fv)
             record("front", front)
-            record("standoff", self.standoff_m - math.hypot(x - poi[0], yy - poi[1]))
             rf = self.radial[pid]
             dx, dy = x - poi[0], yy - poi[1]
             r = math.hypot(dx, dy)
             if r > 0.0:
                 record("occlusion", r - rf.radius(math.atan2(dy, dx)))
+        for cx, cy in self.disc_centres_xy:
+            record("standoff", self.standoff_m - math.hypot(x - cx, yy - cy))
         near = self.obstacle_features.nearest(x, yy)
         if near is not None:
             record("collision", self.vehicle_radius_m - near.distance_m)
@@ -208,7 +211,7 @@ class Planner:
             occ = self.range_m if inside else -self.range_m
         else:
             occ = hit[0]
-        disc = min(math.hypot(x - p[0], yy - p[1]) for p in self.pois_xy) - self.disc_radius_m
+        disc = min(math.hypot(x - p[0], yy - p[1]) for p in self.disc_centres_xy) - self.disc_radius_m
         wall = min(
             x - self.ws_min[0], self.ws_max[0] - x, yy - self.ws_min[1], self.ws_max[1] - yy
         ) - self.wall_margin_m
@@ -301,7 +304,7 @@ class Planner:
         hit = self.modulation_geometry.boundary(x, yy)
         if hit is not None:
             fx, fy = modulation.modulate(fx, fy, hit[0], hit[1], hit[2], self.range_m, True)
-        for px, py in self.pois_xy:
+        for px, py in self.disc_centres_xy:
             dx, dy = x - px, yy - py
             r = math.hypot(dx, dy)
             if 0.0 < r < self.disc_radius_m + self.range_m:
@@ -360,7 +363,7 @@ class Planner:
     def _modulated_planar_batch(self, P: np.ndarray, f: np.ndarray) -> np.ndarray:
         dist, n_out, e, found = self.modulation_geometry.boundary_batch(P)
         f = modulation.modulate_batch(f, np.where(found, dist, self.range_m), n_out, e, self.range_m, True)
-        for px, py in self.pois_xy:
+        for px, py in self.disc_centres_xy:
             rel = P - np.array([px, py])
             r = np.linalg.norm(rel, axis=-1)
             e = rel / np.where(r > 0.0, r, 1.0)[:, None]
