@@ -233,10 +233,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int | None:
-    from visplan_app.server import serve
-
     if args.scenario is not None:
         _load(args.scenario)  # a bad file is reported here, before any server starts
+    from visplan_app.server import serve
+
     try:
         return serve(
             None if args.scenario is None else str(args.scenario),
@@ -249,9 +249,9 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
 
 
 def cmd_compare(args: argparse.Namespace) -> int | None:
+    scn = _load(args.scenario)
     from visplan.compare import compare
 
-    scn = _load(args.scenario)
     out = args.out.expanduser()
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {args.out}: exists and is not a folder")

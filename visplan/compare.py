@@ -316,8 +316,14 @@ def compare(scn: Scenario | str | os.PathLike, out_dir: str | os.PathLike,
     """
     if not isinstance(scn, Scenario):
         scn = load_scenario(scn)
+    run_comparison(scn, Path(out_dir), planners)
+    return 0
+
+
+def run_comparison(scn: Scenario, out: Path, planners: Sequence[str] | None = None
+                   ) -> tuple[list[Row], dict[str, Trajectory]]:
+    """What :func:`compare` writes, also returned: the rows and the trajectories by planner."""
     names = list(planners) if planners else list(CONTROLLERS)
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     trajs, refused = run_planners(scn, names)
     rows = []
@@ -330,7 +336,7 @@ def compare(scn: Scenario | str | os.PathLike, out_dir: str | os.PathLike,
         rows.append(row_of(trajs[name], file_name))
     write_tables(scn.name, rows, out)
     write_figures(scn, trajs, out)
-    return 0
+    return rows, trajs
 
 
 def write_tables(scenario_name: str, rows: Sequence[Row], out: Path) -> tuple[Path, Path]:

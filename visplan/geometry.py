@@ -58,10 +58,14 @@ def shadow_pieces(
     q = np.asarray(p_world_poi_xy, dtype=float)
     ring = np.asarray(polygon.exterior.coords)[:-1]
     pieces = [polygon]
+    if polygon.exterior.distance(shapely.Point(q)) <= 1e-12:
+        pieces.append(_inward_wedge(q, ring, far_m))
     for i in range(len(ring)):
         a = ring[i]
         b = ring[(i + 1) % len(ring)]
         edge = b - a
+        if min(np.linalg.norm(a - q), np.linalg.norm(b - q)) <= 1e-12:
+            continue
         # Counter-clockwise ring: the outward normal is the edge turned clockwise.
         facing = (q - a) @ np.array([edge[1], -edge[0]])
         if facing <= 1e-12 * (np.linalg.norm(edge) + 1.0):
@@ -78,6 +82,36 @@ def shadow_pieces(
         else:
             pieces.append(quad.buffer(0))
     return pieces
+
+
+def _inward_wedge(q: np.ndarray, ring: np.ndarray, far_m: float) -> Polygon:
+    """For a PoI on a polygon's boundary: the cone of directions that enter the polygon at once.
+
+    Every ray into it is blocked right away, so the whole cone is occluded: the half-plane behind
+    a face the PoI sits on, or the interior angle's wedge at a vertex it sits on.
+    """
+    n = len(ring)
+    for i in range(n):
+        a, b = ring[i], ring[(i + 1) % n]
+        if np.linalg.norm(a - q) <= 1e-12:
+            # At a vertex of a counter-clockwise ring the interior runs counter-clockwise from
+            # the next vertex's direction to the previous one's.
+            u_from = ring[(i + 1) % n] - q
+            u_to = ring[i - 1] - q
+            break
+        e = b - a
+        cross = e[0] * (q - a)[1] - e[1] * (q - a)[0]
+        t = np.dot(q - a, e) / np.dot(e, e)
+        if abs(cross) <= 1e-12 * np.linalg.norm(e) and 0.0 < t < 1.0:
+            u_from, u_to = e, -e
+            break
+    else:
+        return Polygon()
+    start = math.atan2(u_from[1], u_from[0])
+    sweep = (math.atan2(u_to[1], u_to[0]) - start) % (2.0 * math.pi)
+    steps = max(2, int(math.ceil(sweep / (math.pi / 4.0))) + 1)
+    fan = [q + far_m * np.array([math.cos(start + sweep * k / (steps - 1)), math.sin(start + sweep * k / (steps - 1))]) for k in range(steps)]
+    return Polygon([q, *fan])
 
 
 def occluded_union(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, turn_rad: float = 0.0):

@@ -145,13 +145,17 @@ def _solid_regions(scn) -> list[tuple[shapely.Polygon, float, int]]:
 
     Overlapping obstacles form one solid whose top is, at each point, the highest of those
     covering it; the region is labelled with that obstacle (the lower index on a tie).
+    Obstacles are cut to the workspace box.
     """
+    ws = scn.workspace
+    room = shapely.box(*ws.min_xy, *ws.max_xy)
     regions: list[tuple[shapely.Polygon, float, int]] = []
     for index, obstacle in enumerate(scn.obstacles):
-        top = obstacle.top(scn.workspace)
+        # What lies beyond the walls or above the ceiling is never seen from inside.
+        top = min(obstacle.top(ws), ws.ceiling)
         # On a nanometre grid, so that cut lines meet in shared vertices, not in
         # near-duplicates 1e-16 m apart that triangulate into slivers.
-        rest = shapely.set_precision(shapely.Polygon(obstacle.polygon), _GRID_M)
+        rest = shapely.intersection(shapely.Polygon(obstacle.polygon), room, grid_size=_GRID_M)
         split = []
         for shape, shape_top, label in regions:
             common = shapely.intersection(shape, rest, grid_size=_GRID_M)

@@ -1,0 +1,136 @@
+"""Properties of the field itself: bounds, the scalar/batch agreement, the FoV window and band,
+the barrier, and what the naive field does that the CVF does not."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import visplan
+from visplan.camera import fov_margins
+from visplan.fields import horizontal, vertical
+from visplan.random_scenarios import KINDS, random_scenario
+
+from tests.checker import check_trajectory
+from tests.conftest import SCENARIO_DIR
+
+states = st.tuples(
+    st.floats(-4.0, 4.0), st.floats(-4.0, 4.0), st.floats(0.0, 2.5), st.floats(-math.pi, math.pi)
+)
+
+
+@pytest.fixture(scope="module")
+def planners():
+    return [visplan.Planner(random_scenario(seed, KINDS[seed % 3])) for seed in range(6)]
+
+
+@settings(max_examples=200)
+@given(st.integers(0, 5), states)
+def test_the_input_is_always_within_its_bounds(planners, index, y):
+    planner = planners[index]
+    w = planner.velocity(y)
+    assert all(abs(wi) <= bi * (1 + 1e-12) for wi, bi in zip(w, planner.bounds))
+
+
+def test_scalar_and_batch_paths_agree(planners):
+    rng = np.random.default_rng(3)
+    for planner in planners:
+        Y = np.column_stack(
+            [rng.uniform(-4, 4, (4000, 2)), rng.uniform(0, 2.5, 4000), rng.uniform(-math.pi, math.pi, 4000)]
+        )
+        scalar = np.array([planner.velocity(y) for y in Y])
+        assert np.allclose(planner.velocity_batch(Y), scalar, rtol=0, atol=1e-9)
+
+
+def test_the_bound_keeps_the_direction(planners):
+    """Scaling is uniform: an input at the bound is the unbounded field scaled down."""
+    planner = planners[0]
+    y = (planner.goal[0] - 3.0, planner.goal[1], planner.goal[2], planner.goal[3])
+    w = np.array(planner.velocity(y))
+    ratios = np.abs(w) / np.array(planner.bounds)
+    assert ratios.max() == pytest.approx(1.0)
+
+
+@settings(max_examples=200)
+@given(states, st.floats(0.3, 1.4), st.floats(0.3, 1.2))
+def test_xi_in_the_window_is_exactly_the_horizontal_fov(y, half_fov_h, half_fov_v):
+    poi = (0.7, -0.4, 1.1)
+    if math.hypot(y[0] - poi[0], y[1] - poi[1]) < 1e-3:
+        return
+    f_lo, f_hi, _, _ = horizontal.yaw_window(y[0], y[1], y[3], [poi[:2]], half_fov_h)
+    xi = (y[3] - f_lo) / (f_hi - f_lo)
+    fh, _, front = fov_margins(np.array(poi), np.array(y), half_fov_h, half_fov_v)
+    if abs(xi - 0.5) * 2 < 1 - 1e-9:
+        assert fh <= 1e-12 and front < 0
+    elif abs(xi - 0.5) * 2 > 1 + 1e-9:
+        assert fh > 0
+
+
+@settings(max_examples=200)
+@given(states, st.floats(0.3, 1.2))
+def test_the_height_band_is_exactly_the_vertical_fov(y, half_fov_v):
+    poi = (0.7, -0.4, 1.1)
+    tan_v = math.tan(half_fov_v)
+    z_lo, z_hi, _, _ = vertical.height_band(y[0], y[1], y[3], [poi], tan_v, -math.inf, math.inf)
+    _, fv, _ = fov_margins(np.array(poi), np.array(y), 0.7, half_fov_v)
+    if z_lo + 1e-9 < y[2] < z_hi - 1e-9:
+        assert fv <= 1e-12
+    elif y[2] > z_hi + 1e-9 or y[2] < z_lo - 1e-9:
+        assert fv > 0
+
+
+def test_band_gradients_match_finite_differences():
+    poi = [(0.7, -0.4, 1.1), (-1.0, 2.0, 0.6)]
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        x, y, psi = rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-math.pi, math.pi)
+        z_lo, z_hi, g_lo, g_hi = vertical.height_band(x, y, psi, poi, 0.6, -9.0, 9.0)
+        h = 1e-6
+        for axis in range(3):
+            dp = [x, y, psi]
+            dp[axis] += h
+            lo2, hi2, _, _ = vertical.height_band(*dp, poi, 0.6, -9.0, 9.0)
+            assert (hi2 - z_hi) / h == pytest.approx(g_hi[axis], abs=1e-4)
+            assert (lo2 - z_lo) / h == pytest.approx(g_lo[axis], abs=1e-4)
+
+
+def test_barrier_of_eq_10():
+    mu, chi = 0.05, 0.025
+    assert horizontal.barrier(0.5, 0.0, mu, chi) == 0.0
+    assert horizontal.barrier(mu, 0.0, mu, chi) == 0.0
+    assert horizontal.barrier(chi + 1e-6, 0.0, mu, chi) > 1e6
+    assert horizontal.barrier(chi / 2, 0.0, mu, chi) == 0.0  # the printed formula's second zero
+    xs = np.linspace(chi + 1e-4, mu - 1e-4, 50)
+    values = [horizontal.barrier(x, 0.0, mu, chi) for x in xs]
+    assert all(a > b for a, b in zip(values, values[1:]))
+    for x in xs:
+        h = 1e-8
+        numeric = (horizontal.barrier(x + h, 0.0, mu, chi) - horizontal.barrier(x - h, 0.0, mu, chi)) / (2 * h)
+        assert horizontal.barrier_slope(x, 0.0, mu, chi) == pytest.approx(numeric, rel=1e-4)
+    assert horizontal.repulsion_slope(0.03, mu, chi) < 0 < horizontal.repulsion_slope(0.97, mu, chi)
+
+
+def test_xi_relaxes_monotonically_toward_its_goal_value():
+    """With the direction-preserving bound the barrier is not needed along a run: xi moves
+    toward xi_goal without overshoot."""
+    scn = visplan.load_scenario(SCENARIO_DIR / "fig6_fov45.json")
+    traj = visplan.simulate(scn)
+    planner = visplan.Planner(scn)
+    xi = np.array([planner.xi(y) for y in traj.state])
+    error = xi - planner.xi_goal
+    assert np.all(np.abs(error[1:]) <= np.abs(error[:-1]) + 1e-3)
+
+
+@pytest.mark.parametrize("name, broken", [("fig6_fov45.json", "fov_h"), ("fig11_one_obstacle.json", "occlusion")])
+def test_the_naive_field_breaks_what_the_cvf_keeps(name, broken):
+    scn = visplan.load_scenario(SCENARIO_DIR / name)
+    naive = visplan.simulate(scn, planner="naive")
+    cvf = visplan.simulate(scn, planner="cvf")
+    naive_check = check_trajectory(scn, naive.t, naive.state, naive.input, naive.active_pois, naive.dt)
+    cvf_check = check_trajectory(scn, cvf.t, cvf.state, cvf.input, cvf.active_pois, cvf.dt)
+    assert broken in naive_check.violations()
+    assert cvf_check.ok and cvf.reached

@@ -1,0 +1,200 @@
+"""The exact occlusion-free region against an independent construction.
+
+The independent construction is an angular sweep: the critical directions are those of every
+obstacle and workspace vertex seen from the PoI; between two consecutive ones the first edge a
+ray meets does not change, so the region there is exactly the triangle between the PoI and that
+edge's line. Summing the triangles gives the area; chaining their corners gives the polygon.
+It uses no shapely boolean operation, unlike ``visplan.geometry``, which unions shadows.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.affinity import rotate, translate
+from shapely.geometry import Polygon, box
+
+from visplan import geometry
+from visplan.scenario import Workspace
+
+WS = Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5))
+
+
+def _edges(polygons, ws):
+    lo, hi = ws.min[:2], ws.max[:2]
+    rings = [np.asarray(p.exterior.coords) for p in polygons]
+    rings.append(np.array([lo, (hi[0], lo[1]), hi, (lo[0], hi[1]), lo], dtype=float))
+    return np.concatenate([np.stack([r[:-1], r[1:]], axis=1) for r in rings])
+
+
+def _first_hit(q, theta, edges):
+    """Index of the edge a ray from q at theta meets first, and the distance to it."""
+    u = np.array([math.cos(theta), math.sin(theta)])
+    a = edges[:, 0] - q
+    e = edges[:, 1] - edges[:, 0]
+    denom = u[0] * e[:, 1] - u[1] * e[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        s = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]) / denom
+        t = (a[:, 0] * u[1] - a[:, 1] * u[0]) / denom
+    ok = (np.abs(denom) > 1e-15) & (s > 0) & (t >= 0) & (t <= 1)
+    s = np.where(ok, s, np.inf)
+    i = int(np.argmin(s))
+    return i, s[i]
+
+
+def _line_hit(q, theta, edge):
+    u = np.array([math.cos(theta), math.sin(theta)])
+    a = edge[0] - q
+    e = edge[1] - edge[0]
+    return (a[0] * e[1] - a[1] * e[0]) / (u[0] * e[1] - u[1] * e[0]) * u + q
+
+
+def sweep_region(q, polygons, ws):
+    """``(area, polygon)`` of the region visible from q, by the angular sweep."""
+    q = np.asarray(q, dtype=float)
+    edges = _edges(polygons, ws)
+    vertices = edges[:, 0]
+    angles = np.unique(np.arctan2(vertices[:, 1] - q[1], vertices[:, 0] - q[0]))
+    angles = np.concatenate([angles, [angles[0] + 2 * math.pi]])
+    area = 0.0
+    corners = []
+    for t0, t1 in zip(angles[:-1], angles[1:]):
+        if t1 - t0 < 1e-13:
+            continue
+        i, _ = _first_hit(q, 0.5 * (t0 + t1), edges)
+        p0 = _line_hit(q, t0, edges[i])
+        p1 = _line_hit(q, t1, edges[i])
+        area += 0.5 * abs((p0[0] - q[0]) * (p1[1] - q[1]) - (p0[1] - q[1]) * (p1[0] - q[0]))
+        corners.extend([p0, p1])
+    return area, Polygon(corners).buffer(0)
+
+
+def _random_polygons(rng, n):
+    polygons = []
+    for _ in range(n):
+        for _ in range(50):
+            if rng.random() < 0.35:
+                a, b, t = rng.uniform(0.5, 1.5), rng.uniform(0.5, 1.5), rng.uniform(0.15, 0.4)
+                shape = Polygon([(0, 0), (a, 0), (a, t), (t, t), (t, b), (0, b)])
+            else:
+                shape = box(0, 0, rng.uniform(0.2, 1.5), rng.uniform(0.2, 1.5))
+            shape = translate(rotate(shape, rng.uniform(0, 180)), *rng.uniform(-3.3, 3.3, 2))
+            if box(-3.9, -3.9, 3.9, 3.9).contains(shape) and all(shape.distance(p) > 0.05 for p in polygons):
+                polygons.append(shapely.geometry.polygon.orient(shape))
+                break
+    return polygons
+
+
+def _random_poi(rng, polygons):
+    for _ in range(1000):
+        q = rng.uniform(-3.9, 3.9, 2)
+        if all(p.distance(shapely.Point(q)) > 0.05 for p in polygons):
+            return q
+    raise RuntimeError("no free PoI position")
+
+
+@pytest.mark.parametrize("seed", range(40))
+def test_region_matches_the_sweep_in_area_and_membership(seed):
+    rng = np.random.default_rng(seed)
+    polygons = _random_polygons(rng, int(rng.integers(1, 8)))
+    q = _random_poi(rng, polygons)
+    region = geometry.occlusion_free_region(q, polygons, WS)
+    area, swept = sweep_region(q, polygons, WS)
+    assert region.area == pytest.approx(area, rel=1e-9)
+    points = rng.uniform(-4, 4, (3000, 2))
+    boundary_dist = shapely.distance(shapely.points(points), region.boundary)
+    far = boundary_dist > 1e-6
+    ours = shapely.covers(region, shapely.points(points[far]))
+    theirs = shapely.covers(swept, shapely.points(points[far]))
+    assert np.array_equal(ours, theirs)
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_region_membership_is_the_line_of_sight(seed):
+    """A point is in the region exactly when its segment to the PoI misses every obstacle."""
+    rng = np.random.default_rng(100 + seed)
+    polygons = _random_polygons(rng, int(rng.integers(1, 6)))
+    q = _random_poi(rng, polygons)
+    region = geometry.occlusion_free_region(q, polygons, WS)
+    radial = geometry.RadialFunction(q, region)
+    union = shapely.union_all(polygons)
+    points = rng.uniform(-4, 4, (2000, 2))
+    lines = shapely.linestrings(np.stack([points, np.broadcast_to(q, points.shape)], axis=1))
+    clear = ~shapely.intersects(lines, union)
+    near = shapely.distance(shapely.points(points), region.boundary) < 1e-6
+    in_region = shapely.covers(region, shapely.points(points))
+    assert np.array_equal(in_region[~near], clear[~near])
+    by_radius = np.array([radial.contains(p) for p in points])
+    assert np.array_equal(by_radius[~near], clear[~near])
+
+
+def test_region_of_a_poi_on_an_obstacle_face_is_the_half_plane_in_front():
+    face = shapely.geometry.polygon.orient(box(-1.0, -1.0, 1.0, 0.0))
+    q = (0.0, 0.0)
+    region = geometry.occlusion_free_region(q, [face], WS)
+    assert region.area == pytest.approx(8.0 * 4.0, rel=1e-9)
+    radial = geometry.RadialFunction(q, region)
+    assert radial.radius(math.pi / 2) == pytest.approx(4.0)
+    assert radial.radius(-math.pi / 2) == 0.0
+
+
+@settings(max_examples=60)
+@given(st.integers(0, 10_000), st.floats(-math.pi, math.pi))
+def test_radial_function_agrees_with_a_ray_cast(seed, theta):
+    rng = np.random.default_rng(seed)
+    polygons = _random_polygons(rng, 4)
+    q = _random_poi(rng, polygons)
+    region = geometry.occlusion_free_region(q, polygons, WS)
+    radial = geometry.RadialFunction(q, region)
+    _, expected = _first_hit(np.asarray(q), theta, _edges(polygons, WS))
+    assert radial.radius(theta) == pytest.approx(expected, rel=1e-9, abs=1e-9)
+    assert radial.radius_batch(np.array([theta]))[0] == pytest.approx(radial.radius(theta), abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(15))
+def test_modulation_region_is_star_shaped_inside_the_exact_one(seed):
+    """The PoI sees every point of the modulation set through it, and the set keeps clear of
+    the obstacles by the growth and of the occluded region."""
+    rng = np.random.default_rng(200 + seed)
+    polygons = _random_polygons(rng, int(rng.integers(1, 6)))
+    q = _random_poi(rng, polygons)
+    grow = 0.08
+    region = geometry.modulation_region(q, polygons, (-4, -4), (4, 4), grow, math.radians(1.0))
+    exact = geometry.occlusion_free_region(q, polygons, WS)
+    ws_box = box(-4, -4, 4, 4)
+    inner = region.intersection(ws_box)
+    assert inner.difference(exact).area < 1e-9
+    union = shapely.union_all(polygons)
+    # The grown corners are polygons inscribed in the arcs (3 segments a quarter turn).
+    clearance = min(grow, 0.5 * union.distance(shapely.Point(q))) * math.cos(math.pi / 12)
+    assert shapely.distance(inner, union) >= clearance - 1e-9
+    points = rng.uniform(-4, 4, (1500, 2))
+    inside = points[shapely.covers(region, shapely.points(points))]
+    lines = shapely.linestrings(np.stack([inside, np.broadcast_to(q, inside.shape)], axis=1))
+    assert np.all(shapely.covers(region.buffer(1e-9), lines))
+
+
+def test_boundary_features_distance_is_exact():
+    rng = np.random.default_rng(7)
+    polygons = _random_polygons(rng, 5)
+    union = shapely.union_all(polygons)
+    features = geometry.BoundaryFeatures(union, (-4, -4), (4, 4), range_m=0.5)
+    points = rng.uniform(-4, 4, (3000, 2))
+    exact = shapely.distance(shapely.points(points), union.boundary)
+    inside = shapely.contains(union, shapely.points(points))
+    signed = np.where(inside, -exact, exact)
+    dist, normal = features.nearest_batch(points)
+    near = signed < 0.5
+    assert np.allclose(dist[near], signed[near], atol=1e-12)
+    assert np.all(dist[~near] == 0.5)
+    for p, d in zip(points[:300], dist[:300]):
+        hit = features.nearest(*p)
+        assert (hit is None and d == 0.5) or hit.distance_m == pytest.approx(d, abs=1e-12)
+    moved = points[near & (dist > 1e-3)] + 1e-4 * normal[near & (dist > 1e-3)]
+    closer = shapely.distance(shapely.points(moved), union.boundary)
+    assert np.all(closer < exact[near & (dist > 1e-3)])

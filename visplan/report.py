@@ -1,0 +1,311 @@
+"""The evaluation report: ``docs/evaluation.md`` regenerated from the bundled figure analogs.
+
+``visplan report [--out docs/]`` lands here. For each of the paper's Figs. 6, 11, 12 and 13 it
+runs :func:`visplan.compare.run_comparison` on the bundled analogs (``fig6*``, ``fig11*``,
+``fig12*``, ``fig13*``), copies the figures and tables to ``OUT/figures/<scenario>/`` and
+sets each claim of the paper next to what the run shows, held or not: a baseline that does
+not fail the way the paper says is reported as such. A last section measures the OccMPC's
+solve time per control step against one CVF update, in this one process, and how the
+OccMPC's behaviour depends on its slack weights.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from visplan import metrics
+from visplan.compare import FIGURES, TOL, VISIBILITY, Row, run_comparison
+from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
+from visplan.simulate import Trajectory
+
+Rows = dict[str, Row]
+Runs = dict[str, Trajectory]
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One statement of the paper and how to test it on a comparison's rows and runs."""
+
+    statement: str
+    test: Callable[[Rows, Runs], tuple[bool, str]]
+    """``(held, evidence)``: whether the run bears the statement out, and the numbers."""
+
+
+@dataclass(frozen=True)
+class Section:
+    """One figure of the paper and its bundled analogs."""
+
+    figure: str
+    prefix: str
+    """Bundled scenarios whose names start with this are the figure's analogs."""
+    planners: tuple[str, ...]
+    setting: str
+    """What the paper's figure shows, in our words."""
+    claims: tuple[Claim, ...]
+
+
+def _margin(row: Row, kind: str) -> float:
+    value = row.max_violation.get(kind)
+    return -math.inf if value is None else value
+
+
+def _violated(row: Row, kinds: Sequence[str]) -> dict[str, float]:
+    return {k: _margin(row, k) for k in kinds if _margin(row, k) > TOL}
+
+
+def _final_gap_m(traj: Trajectory) -> float:
+    return float(np.linalg.norm(traj.state[-1, :3] - np.asarray(traj.scenario.segments()[-1].goal[:3])))
+
+
+def _outcome(row: Row, runs: Runs) -> str:
+    """Reached or not, and for a run that did not, how far it stopped from the goal."""
+    if row.error is not None:
+        return f"refused the scenario ({row.error})"
+    if row.reached:
+        return f"reached the goal in {row.time_to_goal_s:.1f} s"
+    traj = runs[row.planner]
+    return (f"did not reach the goal within {traj.t[-1]:.0f} s (stopped "
+            f"{_final_gap_m(traj):.2f} m from it)")
+
+
+def _list(violations: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:+.3f}" for k, v in violations.items()) or "none"
+
+
+ALL = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace", "input")
+
+
+def admissible_and_converging(planner: str, kinds: Sequence[str] = ALL) -> Callable:
+    """The planner reaches the goal and breaks none of ``kinds``."""
+
+    def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
+        row = rows[planner]
+        broken = _violated(row, kinds)
+        held = row.error is None and row.reached and not broken
+        return held, f"{planner} {_outcome(row, runs)}; violated: {_list(broken)}"
+
+    return test
+
+
+def loses_sight(planner: str) -> Callable:
+    """Some watched PoI leaves the FoV or is occluded along the planner's run."""
+
+    def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
+        row = rows[planner]
+        broken = _violated(row, VISIBILITY)
+        evidence = (f"{planner} {_outcome(row, runs)}; visibility margins violated: "
+                    f"{_list(broken)}; PoI lost in {100 * row.poi_lost_share:.1f} % of the steps")
+        return bool(broken), evidence
+
+    return test
+
+
+def exceeds_yaw_rate(planner: str) -> Callable:
+    def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
+        ratio = rows[planner].input_ratio["wyaw"]
+        return ratio > 1.0 + TOL, f"{planner}: largest |yaw rate| / bound = {ratio:.2f}"
+
+    return test
+
+
+def enters_occluded_region(planner: str) -> Callable:
+    def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
+        row = rows[planner]
+        occ = _margin(row, "occlusion")
+        evidence = (f"{planner}: largest occlusion margin {occ:+.3f} m; {planner} "
+                    f"{_outcome(row, runs)}")
+        if occ <= TOL and not row.reached:
+            evidence += ("; it did not enter the occluded region but stalled at its border, "
+                         "which is a failure of a different kind")
+        return occ > TOL, evidence
+
+    return test
+
+
+SECTIONS = (
+    Section(
+        "Fig. 6", "fig6", ("cvf", "naive", "gvg", "occmpc"),
+        "One PoI, no obstacle, a horizontal half FoV of 45 degrees: the CVF against the bare "
+        "attraction field `g = y_g - y`.",
+        (Claim("The CVF converges while the PoI stays in the FoV.",
+               admissible_and_converging("cvf")),
+         Claim("The attraction field alone lets the PoI leave the FoV.", loses_sight("naive"))),
+    ),
+    Section(
+        "Fig. 11", "fig11", ("cvf", "gvg", "occmpc", "naive"),
+        "One obstacle between the straight path and the PoI, bounds 0.5 / 0.5 / 0.2 / 0.3: "
+        "the CVF against the GVG planner with its fixed-yaw policy and against OccMPC.",
+        (Claim("The CVF converges with every constraint and input bound kept.",
+               admissible_and_converging("cvf")),
+         Claim("The GVG planner converges with the PoI in sight (FoV and occlusion).",
+               admissible_and_converging("gvg", VISIBILITY + ("collision",))),
+         Claim("The GVG planner's yaw rate exceeds its bound.", exceeds_yaw_rate("gvg")),
+         Claim("OccMPC, with the straight line to the goal as reference, enters the occluded "
+               "region.", enters_occluded_region("occmpc"))),
+    ),
+    Section(
+        "Fig. 12", "fig12", ("cvf", "naive", "gvg", "occmpc"),
+        "Height changes with a vertical bound of 0.2 m/s: the full 4-D planner, with the "
+        "horizontal and vertical FoV and the obstacle distance over time.",
+        (Claim("The CVF's horizontal FoV, vertical FoV and obstacle margins stay non-positive "
+               "throughout, and it converges.", admissible_and_converging("cvf")),),
+    ),
+    Section(
+        "Fig. 13", "fig13", ("cvf", "naive", "gvg", "occmpc"),
+        "Two PoIs, one goal, several starts: the CVF avoids the occluded region and the "
+        "virtual obstacle where the two PoIs cannot be seen together.",
+        (Claim("For every tested start, the CVF converges with FoV and occlusion kept for both "
+               "PoIs.", admissible_and_converging("cvf")),),
+    ),
+)
+"""The figures of the paper's evaluation, in order."""
+
+
+@dataclass(frozen=True)
+class Case:
+    """One analog run: its scenario, rows, runs and claim verdicts."""
+
+    scenario: Scenario
+    rows: Rows
+    runs: Runs
+    verdicts: tuple[tuple[bool, str], ...]
+
+
+def run_section(section: Section, names: Sequence[str], figure_dir: Path) -> list[Case]:
+    """Compare on every analog of ``section``; figures and tables go to ``figure_dir/<name>``."""
+    cases = []
+    for name in names:
+        scn = load_bundled_scenario(name)
+        with tempfile.TemporaryDirectory() as tmp:
+            rows, runs = run_comparison(scn, Path(tmp), section.planners)
+            target = figure_dir / name
+            target.mkdir(parents=True, exist_ok=True)
+            for file_name in FIGURES + ("table.md", "table.json"):
+                if (Path(tmp) / file_name).is_file():
+                    shutil.copyfile(Path(tmp) / file_name, target / file_name)
+        by_name = {row.planner: row for row in rows}
+        verdicts = tuple(claim.test(by_name, runs) for claim in section.claims)
+        cases.append(Case(scn, by_name, runs, verdicts))
+    return cases
+
+
+def _section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
+                      out: Path) -> str:
+    lines = [f"## {section.figure}", "", section.setting, ""]
+    if not cases:
+        lines += [f"No `{section.prefix}*` analog is bundled yet, so this figure is not "
+                  "reproduced here.", ""]
+        return "\n".join(lines)
+    lines += ["| the paper says | held here? | what the run shows |", "|---|---|---|"]
+    for i, claim in enumerate(section.claims):
+        held = [case.verdicts[i][0] for case in cases]
+        verdict = ("yes" if all(held) else "no" if not any(held)
+                   else f"in {sum(held)} of {len(held)} cases")
+        evidence = "<br>".join(f"`{case.scenario.name}`: {case.verdicts[i][1]}"
+                               for case in cases)
+        lines.append(f"| {claim.statement} | **{verdict}** | {evidence} |")
+    lines.append("")
+    for case in cases:
+        rel = os.path.relpath(figure_dir / case.scenario.name, out).replace(os.sep, "/")
+        table = (figure_dir / case.scenario.name / "table.md").read_text(encoding="utf-8")
+        lines += [f"### `{case.scenario.name}`", "", table, ""]
+        lines += [f"![{case.scenario.name}: {figure}]({rel}/{figure})"
+                  for figure in FIGURES if (figure_dir / case.scenario.name / figure).is_file()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _cost_markdown(cases: Sequence[Case]) -> str:
+    """OccMPC per control step against the CVF per update, on each Fig. 11 analog."""
+    from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
+
+    lines = ["## Computational cost", "",
+             "The paper claims the CVF costs a fraction of an MPC. Measured here in one "
+             "process: the OccMPC's IPOPT solve per control step (warm-started, horizon "
+             "20 x 0.1 s, one solve per 10 Hz step, 30 s of closed loop) against one CVF "
+             "update (the median controller call of its run).", "",
+             "| scenario | OccMPC solve median [ms] | p95 [ms] | converged | "
+             "CVF update median [us] | ratio |", "|---|---|---|---|---|---|"]
+    for case in cases:
+        stats = bench_solve_times(case.scenario)
+        cvf = case.rows.get("cvf")
+        cvf_us = cvf.update_time_us.get("median") if cvf is not None else None
+        ratio = f"{stats['median_ms'] * 1e3 / cvf_us:.0f}x" if cvf_us else "-"
+        cvf_text = f"{cvf_us:.1f}" if cvf_us else "-"
+        lines.append(f"| `{case.scenario.name}` | {stats['median_ms']:.2f} | "
+                     f"{stats['p95_ms']:.2f} | {100 * stats['converged_share']:.0f} % | "
+                     f"{cvf_text} | {ratio} |")
+    lines += ["", "### OccMPC and its slack weights", "",
+              "The OccMPC's soft constraints carry an L1 weight of 1000 per metre, above the "
+              "multipliers of the hard-constrained problem (exact penalty), fixed before any "
+              "run. The same runs with both slack weights a hundred times lighter:", "",
+              "| scenario | weights (L1, L2) | reached | max occlusion [m] | max fov_h [m] |",
+              "|---|---|---|---|---|"]
+    for case in cases:
+        for l1, l2 in ((1000.0, 1000.0), (10.0, 10.0)):
+            params = OccMpcParams(w_slack_l1=l1, w_slack_l2=l2)
+            states, _, _ = closed_loop(case.scenario, params)
+            margins = metrics.trajectory_margins(case.scenario, states,
+                                                 [case.scenario.segments()[0].pois] * len(states))
+            goal = np.asarray(case.scenario.segments()[0].goal)
+            reached = np.linalg.norm(states[-1, :3] - goal[:3]) <= case.scenario.planner.goal_tolerance[0]
+            lines.append(f"| `{case.scenario.name}` | {l1:g}, {l2:g} | "
+                         f"{'yes' if reached else 'no'} | {np.max(margins['occlusion']):+.3f} | "
+                         f"{np.max(margins['fov_h']):+.3f} |")
+    lines.append("")
+    return "\n".join(lines)
+
+
+HEADER = """# Evaluation: the CVF against the paper's baselines
+
+This file is written by `visplan report` (`visplan/report.py`); do not edit it by hand. Every
+number comes from runs made when it was written, on the bundled analogs of the paper's
+figures (`assets/scenarios/fig*.json`). Each figure's section sets the paper's claims next
+to what the runs show; a claim that does not hold here is marked **no**.
+
+Planners: `cvf` the control vector field (with its guard); `naive` the attraction field
+`g = y_g - y`; `gvg` a path along the generalised Voronoi graph of the region where the PoIs
+are seen, followed at the position bounds, with the paper's fixed-yaw policy and its yaw rate
+unclipped; `occmpc` a CasADi/IPOPT MPC with FoV and occlusion as soft constraints and the
+straight line to the goal as reference (horizon 20 x 0.1 s, re-solved at 10 Hz,
+warm-started; weights in `visplan/baselines/occmpc.py`). The baselines run without the CVF's
+guard, so their violations show.
+
+Margins are signed, in metres (`input` in m/s or rad/s), positive = violated, as FORMATS.md
+defines them; "PoI lost" is the share of states with a watched PoI outside the FoV or
+occluded. Update times are per controller call, so OccMPC's median is that of a held input;
+its solve time per control step is in the last section.
+"""
+
+
+def report(out_dir: str | os.PathLike = "docs") -> int:
+    """Regenerate ``out_dir/evaluation.md`` and ``out_dir/figures/``; returns 0."""
+    import casadi
+
+    out = Path(out_dir)
+    figure_dir = out / "figures"
+    figure_dir.mkdir(parents=True, exist_ok=True)
+    names = bundled_scenarios()
+    parts = [HEADER]
+    fig11_cases: list[Case] = []
+    for section in SECTIONS:
+        analogs = [n for n in names if n.startswith(section.prefix)
+                   and not n[len(section.prefix):][:1].isdigit()]
+        cases = run_section(section, analogs, figure_dir)
+        if section.prefix == "fig11":
+            fig11_cases = cases
+        parts.append(_section_markdown(section, cases, figure_dir, out))
+    parts.append(_cost_markdown(fig11_cases))
+    parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
+                 f"{platform.python_version()}, CasADi {casadi.__version__}.\n")
+    (out / "evaluation.md").write_text("\n".join(parts), encoding="utf-8")
+    return 0
