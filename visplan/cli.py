@@ -128,6 +128,12 @@ def _fmt_margin(name: str, value: float) -> str:
     return f"{name} {shown.lstrip('+-') if float(shown) == 0.0 else shown} {unit}"
 
 
+def _listing(margins: dict[str, float]) -> str:
+    """Margins, worst first: ``"occlusion +0.120 m, fov_h +0.010 m"``."""
+    worst = sorted(margins.items(), key=lambda kv: -kv[1])
+    return ", ".join(_fmt_margin(k, v) for k, v in worst)
+
+
 def _checkpoints(scn: Scenario) -> Iterator[tuple[str, tuple[float, ...], tuple[str, ...]]]:
     """Each state a run must be able to start or end in, its name and its watched PoIs."""
     segments = scn.segments()
@@ -141,21 +147,18 @@ def _checkpoints(scn: Scenario) -> Iterator[tuple[str, tuple[float, ...], tuple[
         yield "goal", scn.goal, segments[-1].pois
 
 
-def _violations(scn: Scenario, y: Sequence[float], pois: Sequence[str]) -> dict[str, float]:
+def _margins(scn: Scenario, y: Sequence[float], pois: Sequence[str]) -> dict[str, float]:
+    """The state's finite constraint margins (a PoI-free or obstacle-free one reads -inf)."""
     from visplan.metrics import state_margins
 
-    margins = state_margins(scn, y, pois)
-    return {k: v for k, v in margins.items() if v > TOL}
+    return {k: v for k, v in state_margins(scn, y, pois).items() if math.isfinite(v)}
 
 
-def _smallest_clearance(scn: Scenario, y: Sequence[float], pois: Sequence[str]) -> str:
-    from visplan.metrics import state_margins
-
-    finite = {k: v for k, v in state_margins(scn, y, pois).items() if math.isfinite(v)}
-    if not finite:
+def _closest(margins: dict[str, float]) -> str:
+    if not margins:
         return "nothing to keep"
-    name = max(finite, key=finite.__getitem__)
-    return f"closest: {_fmt_margin(name, finite[name])}"
+    name = max(margins, key=margins.__getitem__)
+    return f"closest: {_fmt_margin(name, margins[name])}"
 
 
 def _watching(pois: Sequence[str]) -> str:
@@ -166,14 +169,13 @@ def cmd_check(args: argparse.Namespace) -> int:
     scn = _load(args.scenario)
     all_ok = True
     for name, y, pois in _checkpoints(scn):
-        bad = _violations(scn, y, pois)
+        margins = _margins(scn, y, pois)
+        bad = {k: v for k, v in margins.items() if v > TOL}
         if bad:
             all_ok = False
-            worst = sorted(bad.items(), key=lambda kv: -kv[1])
-            print(f"{name} ({_watching(pois)}): NOT admissible: "
-                  + ", ".join(_fmt_margin(k, v) for k, v in worst))
+            print(f"{name} ({_watching(pois)}): NOT admissible: {_listing(bad)}")
         else:
-            print(f"{name} ({_watching(pois)}): admissible ({_smallest_clearance(scn, y, pois)})")
+            print(f"{name} ({_watching(pois)}): admissible ({_closest(margins)})")
     return 0 if all_ok else 1
 
 
@@ -193,13 +195,7 @@ def _summary(traj: Any, out: Path | None) -> tuple[str, bool]:
         head = f"{traj.planner}: reached the goal in {traj.time_to_goal:.2f} s ({steps} steps)"
     else:
         head = f"{traj.planner}: did not reach the goal in {steps * traj.dt:.2f} s ({steps} steps)"
-    if violated:
-        body = "VIOLATED " + ", ".join(_fmt_margin(k, v) for k, v in violated.items())
-    elif maxima:
-        name = max(maxima, key=maxima.__getitem__)
-        body = f"no violation (closest: {_fmt_margin(name, maxima[name])})"
-    else:
-        body = "no constraint to keep"
+    body = f"VIOLATED {_listing(violated)}" if violated else f"no violation ({_closest(maxima)})"
     tail = f"; wrote {out}" if out is not None else ""
     return f"{head}; {body}{tail}", traj.reached and not violated
 
@@ -212,11 +208,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.out is not None:
         _writable_target(args.out, "--out")
     for name, y, pois in _checkpoints(scn):
-        bad = _violations(scn, y, pois)
+        bad = {k: v for k, v in _margins(scn, y, pois).items() if v > TOL}
         if bad:
             raise BadInput(
-                f"{args.scenario}: {name}: not admissible ({_watching(pois)}): "
-                + ", ".join(_fmt_margin(k, v) for k, v in sorted(bad.items(), key=lambda kv: -kv[1]))
+                f"{args.scenario}: {name}: not admissible ({_watching(pois)}): {_listing(bad)}"
             )
     try:
         traj = simulate(scn, planner=args.planner)
@@ -248,31 +243,34 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
         raise BadInput(err.located()) from None
 
 
+def _folder_target(path: Path, option: str) -> Path:
+    out = path.expanduser()
+    if out.exists() and not out.is_dir():
+        raise BadInput(f"{option} {path}: exists and is not a folder")
+    return out
+
+
 def cmd_compare(args: argparse.Namespace) -> int | None:
     scn = _load(args.scenario)
+    out = _folder_target(args.out, "--out")
     from visplan.compare import compare
 
-    out = args.out.expanduser()
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"--out {args.out}: exists and is not a folder")
     return compare(scn, out_dir=out, planners=args.planners)
 
 
 def cmd_report(args: argparse.Namespace) -> int | None:
+    out = _folder_target(args.out, "--out")
     from visplan.report import report
 
-    out = args.out.expanduser()
-    if out.exists() and not out.is_dir():
-        raise BadInput(f"--out {args.out}: exists and is not a folder")
     return report(out_dir=out)
 
 
 def cmd_film(args: argparse.Namespace) -> int | None:
-    from visplan.film import film
-
     if args.out.suffix.lower() not in FILM_SUFFIXES:
         raise BadInput(f"--out {args.out}: expected a file name ending in .mp4 or .gif")
     _writable_target(args.out, "--out")
+    from visplan.film import film
+
     return film(args.trajectory, args.out.expanduser())
 
 

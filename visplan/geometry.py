@@ -269,11 +269,12 @@ class BoundaryFeatures:
     """Exact nearest-boundary queries on a union of polygons (the region the robot keeps out of).
 
     Every boundary segment is kept with the direction of the excluded side; a uniform grid of
-    buckets lists, per cell, the segments that can be within ``range_m`` of it, so a scalar
-    query looks at a handful of segments. Beyond ``range_m`` a query reports ``range_m``.
+    buckets lists, per cell, the few segments that can be the nearest one within ``range_m``
+    for some point of the cell, so a query looks at a handful of segments. Beyond ``range_m`` a
+    query reports nothing (``None``; ``range_m`` in the batch form).
     """
 
-    def __init__(self, excluded, ws_min_xy, ws_max_xy, range_m: float, cell_m: float = 0.25):
+    def __init__(self, excluded, ws_min_xy, ws_max_xy, range_m: float, cell_m: float = 0.1):
         segments = []
         for polygon in _polygons_of(excluded):
             rings = [(polygon.exterior, True)] + [(hole, False) for hole in polygon.interiors]
@@ -293,28 +294,53 @@ class BoundaryFeatures:
         self._origin = lo
         self._cell_m = cell_m
         self._shape = tuple(np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
-        centres = np.stack(
-            np.meshgrid(
-                lo[0] + (np.arange(self._shape[0]) + 0.5) * cell_m,
-                lo[1] + (np.arange(self._shape[1]) + 0.5) * cell_m,
-                indexing="ij",
-            ),
-            axis=-1,
-        ).reshape(-1, 2)
-        reach = self.range_m + cell_m * math.sqrt(0.5) + 1e-9
-        buckets: list[list[int]] = [[] for _ in range(len(centres))]
-        if len(self.segments):
-            dist = _point_segment_distance(centres[:, None, :], self.segments[None, :, :4])
-            cells, segs = np.nonzero(dist <= reach)
-            for c, s in zip(cells.tolist(), segs.tolist()):
-                buckets[c].append(s)
-        self._buckets = buckets
+        padded = self._candidates(lo, cell_m)
+        # Drop the padding columns that no cell uses.
+        width = max(1, int(np.max(np.sum(padded >= 0, axis=1), initial=0)))
+        self._padded = padded[:, :width]
+        self._buckets = [row[row >= 0].tolist() for row in self._padded]
         self._segment_tuples = [tuple(s) for s in self.segments.tolist()]
-        width = max((len(b) for b in buckets), default=0)
-        padded = np.full((len(buckets), max(width, 1)), -1, dtype=int)
-        for c, bucket in enumerate(buckets):
-            padded[c, : len(bucket)] = bucket
-        self._padded = padded
+        seg = self.segments
+        e = seg[:, 2:4] - seg[:, 0:2]
+        self._columns = (seg[:, 0], seg[:, 1], e[:, 0], e[:, 1], 1.0 / np.maximum(np.sum(e * e, axis=1), 1e-300))
+
+    def _candidates(self, lo: np.ndarray, cell_m: float) -> np.ndarray:
+        """Per cell, the segments that can be the nearest one within range for some point of the
+        cell: those whose distance from the centre is within a cell diagonal of the least one
+        (triangle inequality). A coarse grid of four-by-four cells prefilters the segments, so
+        that the work stays linear in the number of segments."""
+        n_cells = self._shape[0] * self._shape[1]
+        if not len(self.segments):
+            return np.full((n_cells, 1), -1, dtype=int)
+        half_diag = cell_m * math.sqrt(0.5)
+        ii, jj = np.meshgrid(np.arange(self._shape[0]), np.arange(self._shape[1]), indexing="ij")
+        centres = np.stack([lo[0] + (ii.ravel() + 0.5) * cell_m, lo[1] + (jj.ravel() + 0.5) * cell_m], axis=-1)
+        coarse = 4
+        coarse_shape = (-(-self._shape[0] // coarse), -(-self._shape[1] // coarse))
+        ci, cj = np.meshgrid(np.arange(coarse_shape[0]), np.arange(coarse_shape[1]), indexing="ij")
+        coarse_centres = np.stack(
+            [lo[0] + (ci.ravel() + 0.5) * coarse * cell_m, lo[1] + (cj.ravel() + 0.5) * coarse * cell_m], axis=-1
+        )
+        coarse_dist = _point_segment_distance(coarse_centres[:, None, :], self.segments[None, :, :4])
+        coarse_reach = self.range_m + coarse * half_diag
+        # A coarse cell keeps every segment that may be nearest somewhere inside it.
+        coarse_keep = (coarse_dist <= coarse_reach) & (
+            coarse_dist <= coarse_dist.min(axis=1, keepdims=True) + 2.0 * coarse * half_diag
+        )
+        width = max(1, int(coarse_keep.sum(axis=1).max()))
+        coarse_lists = np.full((len(coarse_centres), width), -1, dtype=int)
+        for c, row in enumerate(coarse_keep):
+            idx = np.flatnonzero(row)
+            coarse_lists[c, : len(idx)] = idx
+        parent = (ii.ravel() // coarse) * coarse_shape[1] + (jj.ravel() // coarse)
+        cand = coarse_lists[parent]
+        valid = cand >= 0
+        dist = _point_segment_distance(centres[:, None, :], self.segments[np.where(valid, cand, 0)][..., :4])
+        dist = np.where(valid, dist, np.inf)
+        keep = valid & (dist <= self.range_m + half_diag) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * half_diag)
+        order = np.argsort(~keep, axis=1, kind="stable")
+        cand = np.take_along_axis(np.where(keep, cand, -1), order, axis=1)
+        return cand
 
     def _cell(self, x: float, y: float) -> int:
         i = int((x - self._origin[0]) / self._cell_m)
@@ -367,47 +393,54 @@ class BoundaryFeatures:
         """Vectorised :meth:`nearest`: signed distances ``(N,)`` (``range_m`` where none is
         near) and outward normals ``(N, 2)``."""
         p = np.asarray(p_world_xy, dtype=float).reshape(-1, 2)
-        n_pts = len(p)
-        dist = np.full(n_pts, self.range_m)
-        normal = np.zeros((n_pts, 2))
+        dist = np.full(len(p), self.range_m)
+        normal = np.zeros((len(p), 2))
         if not len(self.segments):
             return dist, normal
         i = np.clip(((p[:, 0] - self._origin[0]) / self._cell_m).astype(int), 0, self._shape[0] - 1)
         j = np.clip(((p[:, 1] - self._origin[1]) / self._cell_m).astype(int), 0, self._shape[1] - 1)
         cand = self._padded[i * self._shape[1] + j]
-        valid = cand >= 0
-        seg = self.segments[np.where(valid, cand, 0)]
-        a = seg[..., 0:2]
-        e = seg[..., 2:4] - a
-        rel = p[:, None, :] - a
-        t = np.clip(np.sum(rel * e, axis=-1) / np.sum(e * e, axis=-1), 0.0, 1.0)
-        c = a + t[..., None] * e
-        d2 = np.sum((p[:, None, :] - c) ** 2, axis=-1)
-        d2 = np.where(valid, d2, np.inf)
-        k = np.argmin(d2, axis=1)
-        rows = np.arange(n_pts)
-        has = np.isfinite(d2[rows, k])
-        d = np.sqrt(d2[rows, k])
-        ck = c[rows, k]
-        ek = e[rows, k]
-        tk = t[rows, k]
-        sign = seg[rows, k, 4]
-        left = np.stack([-ek[:, 1] * sign, ek[:, 0] * sign], axis=-1)
-        left_len = np.linalg.norm(left, axis=-1)
-        left_unit = left / left_len[:, None]
-        side = np.sum((p - ck) * left_unit, axis=-1)
+        rows = np.flatnonzero(cand[:, 0] >= 0)
+        if not len(rows):
+            return dist, normal
+        # Ragged pairs (point, candidate segment): cells hold few candidates on average but a
+        # few hold many, so padding every row to the widest would waste most of the work.
+        pair_row, pair_col = np.nonzero(cand[rows] >= 0)
+        seg_all = cand[rows[pair_row], pair_col]
+        ax, ay, ex, ey, inv_len2 = (column[seg_all] for column in self._columns)
+        rx = p[rows[pair_row], 0] - ax
+        ry = p[rows[pair_row], 1] - ay
+        t = np.clip((rx * ex + ry * ey) * inv_len2, 0.0, 1.0)
+        dx = rx - t * ex
+        dy = ry - t * ey
+        d2 = dx * dx + dy * dy
+        starts = np.flatnonzero(np.r_[True, pair_row[1:] != pair_row[:-1]])
+        row_min = np.minimum.reduceat(d2, starts)
+        counts = np.diff(np.r_[starts, len(pair_row)])
+        is_min = d2 == np.repeat(row_min, counts)
+        first = np.flatnonzero(is_min)
+        first = first[np.r_[True, pair_row[first[1:]] != pair_row[first[:-1]]]]
+        seg = seg_all[first]
+        tk = t[first]
+        d = np.sqrt(d2[first])
+        to_p = np.stack([dx[first], dy[first]], axis=-1)
+        sign = self.segments[seg, 4]
+        e = self.segments[seg, 2:4] - self.segments[seg, 0:2]
+        left = np.stack([-e[:, 1] * sign, e[:, 0] * sign], axis=-1)
+        left /= np.linalg.norm(left, axis=-1)[:, None]
+        side = np.sum(to_p * left, axis=-1)
         interior = (tk > 0.0) & (tk < 1.0)
         safe_d = np.where(d > 1e-12, d, 1.0)
-        to_c = (ck - p) / safe_d[:, None]
+        to_c = -to_p / safe_d[:, None]
         signed = np.where(interior, -side, np.where(side <= 0.0, d, -d))
         n_out = np.where(
             (interior | (d <= 1e-12))[:, None],
-            left_unit,
+            left,
             np.where((side <= 0.0)[:, None], to_c, -to_c),
         )
-        near = has & (signed < self.range_m)
-        dist[near] = signed[near]
-        normal[near] = n_out[near]
+        near = signed < self.range_m
+        dist[rows[near]] = signed[near]
+        normal[rows[near]] = n_out[near]
         return dist, normal
 
 

@@ -168,7 +168,7 @@ def _solid_regions(scn) -> list[tuple[shapely.Polygon, float, int]]:
                 for part in _polygons(shapely.difference(shape, rest, grid_size=_GRID_M))
             ]
             split += [(part, *higher) for part in _polygons(common)]
-            rest = shapely.difference(rest, shape, grid_size=_GRID_M)
+            rest = shapely.MultiPolygon(_polygons(shapely.difference(rest, shape, grid_size=_GRID_M)))
         regions = split + [(part, top, index) for part in _polygons(rest)]
     return regions
 

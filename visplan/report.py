@@ -20,9 +20,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
+import casadi
 import numpy as np
 
 from visplan import metrics
+from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
 from visplan.compare import FIGURES, TOL, VISIBILITY, Row, run_comparison
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
 from visplan.simulate import Trajectory
@@ -63,7 +65,8 @@ def _violated(row: Row, kinds: Sequence[str]) -> dict[str, float]:
 
 
 def _final_gap_m(traj: Trajectory) -> float:
-    return float(np.linalg.norm(traj.state[-1, :3] - np.asarray(traj.scenario.segments()[-1].goal[:3])))
+    goal = np.asarray(traj.scenario.segments()[-1].goal[:3])
+    return float(np.linalg.norm(traj.state[-1, :3] - goal))
 
 
 def _outcome(row: Row, runs: Runs) -> str:
@@ -112,7 +115,7 @@ def loses_sight(planner: str) -> Callable:
 def exceeds_yaw_rate(planner: str) -> Callable:
     def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
         ratio = rows[planner].input_ratio["wyaw"]
-        return ratio > 1.0 + TOL, f"{planner}: largest |yaw rate| / bound = {ratio:.2f}"
+        return ratio > 1.0 + TOL, f"{planner}: largest yaw rate = {ratio:.2f} x its bound"
 
     return test
 
@@ -226,8 +229,6 @@ def _section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
 
 def _cost_markdown(cases: Sequence[Case]) -> str:
     """OccMPC per control step against the CVF per update, on each Fig. 11 analog."""
-    from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-
     lines = ["## Computational cost", "",
              "The paper claims the CVF costs a fraction of an MPC. Measured here in one "
              "process: the OccMPC's IPOPT solve per control step (warm-started, horizon "
@@ -245,24 +246,46 @@ def _cost_markdown(cases: Sequence[Case]) -> str:
                      f"{stats['p95_ms']:.2f} | {100 * stats['converged_share']:.0f} % | "
                      f"{cvf_text} | {ratio} |")
     lines += ["", "### OccMPC and its slack weights", "",
-              "The OccMPC's soft constraints carry an L1 weight of 1000 per metre, above the "
-              "multipliers of the hard-constrained problem (exact penalty), fixed before any "
-              "run. The same runs with both slack weights a hundred times lighter:", "",
-              "| scenario | weights (L1, L2) | reached | max occlusion [m] | max fov_h [m] |",
-              "|---|---|---|---|---|"]
+              "The OccMPC's soft constraints carry an L1 weight of 1000 per metre of "
+              "violation, above the multipliers of the hard-constrained problem (an exact "
+              "penalty), fixed before any run. The same scenarios with both slack weights "
+              "100 and 10,000 times lighter, to see whether the failure the paper reports "
+              "appears with softer penalties:", "",
+              "| scenario | slack weights (L1, L2) | reached | max occlusion [m] | "
+              "max fov_h [m] | PoI lost [% steps] |", "|---|---|---|---|---|---|"]
     for case in cases:
-        for l1, l2 in ((1000.0, 1000.0), (10.0, 10.0)):
-            params = OccMpcParams(w_slack_l1=l1, w_slack_l2=l2)
-            states, _, _ = closed_loop(case.scenario, params)
-            margins = metrics.trajectory_margins(case.scenario, states,
-                                                 [case.scenario.segments()[0].pois] * len(states))
-            goal = np.asarray(case.scenario.segments()[0].goal)
-            reached = np.linalg.norm(states[-1, :3] - goal[:3]) <= case.scenario.planner.goal_tolerance[0]
-            lines.append(f"| `{case.scenario.name}` | {l1:g}, {l2:g} | "
-                         f"{'yes' if reached else 'no'} | {np.max(margins['occlusion']):+.3f} | "
-                         f"{np.max(margins['fov_h']):+.3f} |")
+        default = OccMpcParams()
+        row = case.rows["occmpc"]
+        lines.append(_weights_line(case.scenario.name, default, row.reached,
+                                   _margin(row, "occlusion"), _margin(row, "fov_h"),
+                                   row.poi_lost_share))
+        for scale in (1e-2, 1e-4):
+            params = OccMpcParams(w_slack_l1=default.w_slack_l1 * scale,
+                                  w_slack_l2=default.w_slack_l2 * scale)
+            lines.append(_weights_line(case.scenario.name, params, *_closed_loop_summary(
+                case.scenario, params)))
     lines.append("")
     return "\n".join(lines)
+
+
+def _weights_line(name: str, params: OccMpcParams, reached: bool, occlusion_m: float,
+                  fov_h_m: float, lost_share: float) -> str:
+    return (f"| `{name}` | {params.w_slack_l1:g}, {params.w_slack_l2:g} | "
+            f"{'yes' if reached else 'no'} | {occlusion_m:+.3f} | {fov_h_m:+.3f} | "
+            f"{100 * lost_share:.1f} |")
+
+
+def _closed_loop_summary(scn: Scenario, params: OccMpcParams) -> tuple[bool, float, float, float]:
+    """OccMPC with ``params`` on the first segment: reached, max occlusion, max fov_h, lost."""
+    states, _, _ = closed_loop(scn, params)
+    segment = scn.segments()[0]
+    margins = metrics.trajectory_margins(scn, states, [segment.pois] * len(states))
+    lost = np.zeros(len(states), dtype=bool)
+    for kind in VISIBILITY:
+        lost |= margins[kind] > TOL
+    gap = np.linalg.norm(states[-1, :3] - np.asarray(segment.goal[:3]))
+    return (bool(gap <= scn.planner.goal_tolerance[0]), float(np.max(margins["occlusion"])),
+            float(np.max(margins["fov_h"])), float(lost.mean()))
 
 
 HEADER = """# Evaluation: the CVF against the paper's baselines
@@ -289,8 +312,6 @@ its solve time per control step is in the last section.
 
 def report(out_dir: str | os.PathLike = "docs") -> int:
     """Regenerate ``out_dir/evaluation.md`` and ``out_dir/figures/``; returns 0."""
-    import casadi
-
     out = Path(out_dir)
     figure_dir = out / "figures"
     figure_dir.mkdir(parents=True, exist_ok=True)

@@ -721,7 +721,9 @@ def validate_scenario(scn: Scenario) -> None:
     _finite(ws.max, "workspace.max")
     for i, (lo, hi) in enumerate(zip(ws.min, ws.max, strict=True)):
         if not lo < hi:
-            raise ScenarioError(f"workspace.max[{i}]", f"must exceed workspace.min[{i}] ({lo} >= {hi})")
+            raise ScenarioError(
+                f"workspace.max[{i}]", f"must exceed workspace.min[{i}] ({lo} >= {hi})"
+            )
     _validate_camera(scn.camera)
     _finite(scn.input_bounds, "input_bounds")
     _positive(scn.input_bounds, "input_bounds")

@@ -1,4 +1,4 @@
-"""Generalised-Voronoi-graph baseline with a fixed-yaw policy (the paper's Fig. 11, after Hayet et al.).
+"""GVG baseline: a generalised Voronoi graph path with a fixed-yaw policy (Fig. 11, Hayet et al.).
 
 Hayet et al. plan a path inside the landmark's visibility region and then choose the yaw.
 Here the path runs along the generalised Voronoi graph (GVG) of that region's boundary: the
@@ -35,6 +35,8 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiPoint, Point, Polygon, box
 
+from visplan import geometry
+
 if TYPE_CHECKING:
     from visplan.scenario import MissionSegment, Scenario
 
@@ -59,8 +61,6 @@ def gvg_objects(scn: Scenario, poi_ids: Sequence[str]) -> list[Polygon]:
     landmark's visibility region, so the graph is that of its boundary; without PoIs it is
     the graph of the obstacles alone.
     """
-    from visplan import geometry
-
     room = box(*scn.workspace.min[:2], *scn.workspace.max[:2])
     parts = geometry.obstacle_polygons(scn.obstacles)
     for poi_id in poi_ids:
@@ -221,8 +221,8 @@ def gvg_path(start_xy: Sequence[float], goal_xy: Sequence[float], objects: Seque
     return _drop_repeats(raw)
 
 
-def _clearance(path_xy: np.ndarray, obstacles: shapely.Geometry) -> float:
-    return float(LineString(path_xy).distance(obstacles)) if len(path_xy) > 1 else np.inf
+def _clearance(path_xy: np.ndarray, blocked: shapely.Geometry) -> float:
+    return float(LineString(path_xy).distance(blocked)) if len(path_xy) > 1 else np.inf
 
 
 def _drop_repeats(path_xy: np.ndarray) -> np.ndarray:
@@ -342,7 +342,8 @@ class GvgController:
 
     def reference(self, t_s: np.ndarray) -> np.ndarray:
         """The reference state ``(N, 4)`` (yaw unwrapped) at segment times ``t_s`` ``(N,)``."""
-        assert self._path is not None and self._yaw_knot is not None
+        if self._path is None or self._yaw_knot is None:
+            raise RuntimeError("no path yet: the first velocity() call plans it")
         p, _ = self._path.at(t_s)
         t = np.clip(np.asarray(t_s, dtype=float), 0.0, self._path.duration_s)
         yaw = np.interp(t, self._path.t_knot_s, self._yaw_knot)

@@ -6,10 +6,10 @@ velocity jumps wherever the field switches. The fit follows the plan's path on a
 densely and checked against every constraint the plan kept: the visibility and safety margins
 (through the caller's ``margins_fn``, the one camera and geometry model of ``visplan.metrics``),
 the input bounds (the polynomial's velocity against ``input_bounds``), and its distance from
-the plan. A fit that breaks something is refined, where it breaks it: the pieces that carry a
-geometric failure are halved, and input-bound failures slow the clock down. The fit is refused
-only when the budget of pieces (the Crazyflie's trajectory memory, per upload) and the slowest
-allowed clock are exhausted.
+the plan. A fit that breaks something is refined where it breaks it (those pieces are halved)
+up to one upload's worth of pieces; a fit whose only fault is speed then tries the next slower
+clock; a geometric fault that one upload cannot fix opens the multi-upload budget. The fit is
+refused only when the budget of pieces and the slowest allowed clock are exhausted.
 
 Budget: one upload holds 31 pieces (4 KiB, 132 bytes a piece). A flight that needs more is
 split into parts of at most 15 pieces, so that two consecutive parts fit in the memory at once
@@ -206,11 +206,14 @@ def fit_flight(
     plan_velocity = np.diff(plan.states, axis=0) / np.diff(plan.t_s)[:, None]
     plan_max_margins["input"] = float(np.max(np.abs(plan_velocity) - np.asarray(input_bounds, dtype=float)))
     plan_failures = tuple(name for name, value in plan_max_margins.items() if value > options.margin_tolerance)
+    # On a clock slowed by s the fit flies the plan's speeds over s: a plan faster than its
+    # bounds needs at least that much slowdown, so the clocks below it are not worth a fit.
+    speed_ratio = float(np.max(np.abs(plan_velocity) / np.asarray(input_bounds, dtype=float)))
+    slowdowns = [s for s in options.slowdowns if s >= speed_ratio - 1e-9] or [options.slowdowns[-1]]
     max_pieces = options.max_pieces
     turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s, max_turns=max_pieces - 1)
     stops = np.concatenate([[0.0], turns, [plan.duration_s]])
-    slowdown_index = 0
-    retiming = Retiming.make(stops, options.slowdowns[0], options.ramp_s)
+    retiming = Retiming.make(stops, slowdowns[0], options.ramp_s)
     # Breaks live on the plan's clock, so that a slower clock keeps each piece on the same stretch.
     flight_stops = retiming.flight_stops_s
     leg_s = np.diff(flight_stops)
@@ -221,55 +224,77 @@ def fit_flight(
         [np.linspace(a, b, n, endpoint=False) for a, b, n in zip(flight_stops, flight_stops[1:], per_leg)]
         + [flight_stops[-1:]]
     )
-    sigma_breaks = retiming.plan_time(flight_breaks)
-    sigma_breaks[np.searchsorted(flight_breaks, flight_stops)] = stops
+    initial_breaks = retiming.plan_time(flight_breaks)
+    initial_breaks[np.searchsorted(flight_breaks, flight_stops)] = stops
+    # Memory is free up to one full upload, time is not: each clock gets the pieces of one
+    # upload before a slower clock is tried; only a geometric failure that one upload cannot
+    # fix (a slower clock flies the same path) opens the multi-upload budget.
+    single = options.max_pieces_per_upload
+    fits_one_upload = len(initial_breaks) - 1 <= single < max_pieces
+    caps = (single, max_pieces) if fits_one_upload else (max_pieces,)
     attempts = 0
-    while True:
-        t_breaks = retiming.flight_time(sigma_breaks)
-        rest_breaks = np.searchsorted(sigma_breaks, stops)
-        t_breaks[rest_breaks] = retiming.flight_stops_s
+    for cap in caps:
+        for slowdown in slowdowns:
+            retiming = Retiming.make(stops, slowdown, options.ramp_s)
+            sigma_breaks = initial_breaks
+            while True:
+                poly, check = _fit_and_check(plan, sigma_breaks, stops, retiming, active_pois, input_bounds,
+                                             margins_fn, options)
+                attempts += 1
+                if check.ok:
+                    return FlightFit(poly, retiming, check, attempts, "", options.uploads(poly), plan_max_margins)
+                room = cap - poly.n_pieces
+                if room <= 0:
+                    break
+                split = np.sort(_pieces_to_split(check, poly, check.failures)[:room])
+                midpoints = 0.5 * (sigma_breaks[split] + sigma_breaks[split + 1])
+                sigma_breaks = np.sort(np.concatenate([sigma_breaks, midpoints]))
+            if any(name != "input" for name in check.failures):
+                break
+    reason = _refusal(check, poly, retiming, options, plan_failures)
+    return FlightFit(poly, retiming, check, attempts, reason, options.uploads(poly), plan_max_margins)
 
-        def target(t_s: np.ndarray, retiming: Retiming = retiming) -> np.ndarray:
-            return plan.at(retiming.plan_time(t_s))
 
-        poly = fit_piecewise(target, t_breaks, continuity=options.continuity, rest_breaks=rest_breaks[1:-1])
-        check = check_fit(poly, retiming, plan, active_pois, input_bounds, margins_fn, options)
-        attempts += 1
-        if check.ok:
-            return FlightFit(poly, retiming, check, attempts, "", options.uploads(poly), plan_max_margins)
+def _fit_and_check(
+    plan: PlanSamples,
+    sigma_breaks: np.ndarray,
+    stops: np.ndarray,
+    retiming: Retiming,
+    active_pois: Sequence[Sequence[str]],
+    input_bounds: np.ndarray,
+    margins_fn: MarginsFn,
+    options: FitOptions,
+) -> tuple[PiecewisePoly, FlightCheck]:
+    """The fit with breaks at plan times ``sigma_breaks`` (the stops among them), and its check."""
+    t_breaks = retiming.flight_time(sigma_breaks)
+    rest_breaks = np.searchsorted(sigma_breaks, stops)
+    t_breaks[rest_breaks] = retiming.flight_stops_s
 
-        geometric = [name for name in check.failures if name != "input"]
-        split = _pieces_to_split(check, poly, geometric)
-        if not geometric and slowdown_index + 1 < len(options.slowdowns):
-            slowdown_index += 1
-            retiming = Retiming.make(stops, options.slowdowns[slowdown_index], options.ramp_s)
-            continue
-        if not geometric:
-            split = _pieces_to_split(check, poly, ["input"])
-        room = max_pieces - poly.n_pieces
-        if room <= 0:
-            reason = _refusal(check, poly, retiming, max_pieces, plan_failures)
-            return FlightFit(poly, retiming, check, attempts, reason, options.uploads(poly), plan_max_margins)
-        split = np.sort(split[:room])
-        midpoints = 0.5 * (sigma_breaks[split] + sigma_breaks[split + 1])
-        sigma_breaks = np.sort(np.concatenate([sigma_breaks, midpoints]))
+    def target(t_s: np.ndarray) -> np.ndarray:
+        return plan.at(retiming.plan_time(t_s))
+
+    poly = fit_piecewise(target, t_breaks, continuity=options.continuity, rest_breaks=rest_breaks[1:-1])
+    return poly, check_fit(poly, retiming, plan, active_pois, input_bounds, margins_fn, options)
 
 
 def _refusal(
     check: FlightCheck,
     poly: PiecewisePoly,
     retiming: Retiming,
-    max_pieces: int,
+    options: FitOptions,
     plan_failures: tuple[str, ...],
 ) -> str:
-    """One sentence: which constraints the best fit within the budget still breaks, and where."""
+    """One sentence: the budget, and what the last fit tried still breaks, by how much and when."""
     worst = check.max_margins
+    units = {"input": " m/s or rad/s", "yaw_error": " rad"}
     broken = ", ".join(
-        f"{name} by {worst[name]:.4g} at t = {check.worst_time_s(name):.2f} s" for name in check.failures
+        f"{name} by {worst[name]:.4g}{units.get(name, ' m')} at t = {check.worst_time_s(name):.2f} s"
+        for name in check.failures
     )
     text = (
-        f"no fit within {max_pieces} pieces and slowdown {retiming.slowdown:g} keeps every constraint: "
-        f"with {poly.n_pieces} pieces it breaks {broken}"
+        f"no fit within the budget ({options.max_pieces} pieces in up to {options.max_uploads} uploads, "
+        f"slowdown up to {options.slowdowns[-1]:g}) keeps every constraint; the last one tried "
+        f"({poly.n_pieces} pieces, slowdown {retiming.slowdown:g}) breaks {broken}"
     )
     if plan_failures:
         text += f" (the plan itself breaks {', '.join(plan_failures)})"

@@ -68,17 +68,25 @@ def modulate_batch(
     tie_break: float = 0.0,
 ) -> np.ndarray:
     """Vectorised :func:`modulate` over ``(N, 2)`` velocities, normals and reference directions."""
-    active = (distance_m < range_m) & (np.sum(f * n_out, axis=-1) > 0.0)
-    w = np.where(distance_m <= 0.0, 1.0, (1.0 - np.clip(distance_m, 0.0, range_m) / range_m) ** 2)
-    t = np.stack([-n_out[:, 1], n_out[:, 0]], axis=-1)
-    det = e_ref[:, 0] * t[:, 1] - e_ref[:, 1] * t[:, 0]
+    active = np.flatnonzero((distance_m < range_m) & (np.einsum("ij,ij->i", f, n_out) > 0.0))
+    if not len(active):
+        return f
+    fa = f[active]
+    n = n_out[active]
+    e = e_ref[active]
+    d = distance_m[active]
+    w = np.where(d <= 0.0, 1.0, (1.0 - np.clip(d, 0.0, range_m) / range_m) ** 2)
+    tx, ty = -n[:, 1], n[:, 0]
+    det = e[:, 0] * ty - e[:, 1] * tx
     det = np.where(np.abs(det) < _MIN_SINE, np.where(det >= 0.0, _MIN_SINE, -_MIN_SINE), det)
-    a = (f[:, 0] * t[:, 1] - f[:, 1] * t[:, 0]) / det
-    b = (e_ref[:, 0] * f[:, 1] - e_ref[:, 1] * f[:, 0]) / det
+    a = (fa[:, 0] * ty - fa[:, 1] * tx) / det
+    b = (e[:, 0] * fa[:, 1] - e[:, 1] * fa[:, 0]) / det
     if tie_break > 0.0:
-        floor = tie_break * np.linalg.norm(f, axis=-1)
+        floor = tie_break * np.hypot(fa[:, 0], fa[:, 1])
         b = np.where(np.abs(b) < floor, floor, b)
-    lam_r = 1.0 - w
-    lam_t = 1.0 + w if tangent_boost else np.ones_like(w)
-    out = (lam_r * a)[:, None] * e_ref + (lam_t * b)[:, None] * t
-    return np.where(active[:, None], out, f)
+    lam_r_a = (1.0 - w) * a
+    lam_t_b = (1.0 + w) * b if tangent_boost else b
+    out = f.copy()
+    out[active, 0] = lam_r_a * e[:, 0] + lam_t_b * tx
+    out[active, 1] = lam_r_a * e[:, 1] + lam_t_b * ty
+    return out

@@ -1,0 +1,219 @@
+"""``visplan bench``: the benchmark report, printed numbers measured in this process.
+
+Each figure is printed with the run that it is compared against, measured in the same process
+on the same machine, so that a slower or faster machine moves both. Timings are wall-clock
+(``time.perf_counter_ns``) and include the timer's own overhead (printed too).
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+
+import numpy as np
+from shapely.affinity import rotate, translate
+from shapely.geometry import box
+
+from visplan import geometry
+from visplan.baselines.naive import NaiveController
+from visplan.fields.cvf import Planner
+from visplan.random_scenarios import random_scenario
+from visplan.scenario import Workspace
+from visplan.simulate import simulate
+
+
+def _per_call_us(fn, args_list) -> np.ndarray:
+    out = np.empty(len(args_list))
+    clock = time.perf_counter_ns
+    for i, args in enumerate(args_list):
+        t0 = clock()
+        fn(args)
+        out[i] = clock() - t0
+    return out / 1e3
+
+
+def _timer_overhead_us(n: int = 20000) -> float:
+    clock = time.perf_counter_ns
+    samples = []
+    for _ in range(n):
+        t0 = clock()
+        samples.append(clock() - t0)
+    return statistics.median(samples) / 1e3
+
+
+def scalar_update(n_obstacles: int = 5, repeats: int = 3) -> dict:
+    """One ``Planner.velocity`` call, 1 PoI and ``n_obstacles`` obstacles, on the states of a
+    CVF run of that scenario; the naive field's update on the same states as the baseline."""
+    scn = next(
+        s for s in (random_scenario(seed, "crossing", n_obstacles=(n_obstacles, n_obstacles)) for seed in range(50))
+        if len(s.obstacles) == n_obstacles
+    )
+    traj = simulate(scn)
+    planner = Planner(scn)
+    naive = NaiveController(scn, scn.segments()[0])
+    states = [tuple(y) for y in traj.state] * repeats
+    cvf_us = _per_call_us(planner.velocity, states)
+    naive_us = _per_call_us(lambda y: naive.velocity(0.0, y), states)
+    return {
+        "obstacles": len(scn.obstacles),
+        "calls": len(states),
+        "median_us": float(np.median(cvf_us)),
+        "p95_us": float(np.percentile(cvf_us, 95)),
+        "naive_median_us": float(np.median(naive_us)),
+        "timer_overhead_us": _timer_overhead_us(),
+    }
+
+
+def batch_update(n_states: int = 100_000, repeats: int = 5) -> dict:
+    """``Planner.velocity_batch`` over ``n_states`` random states; the scalar path on a sample
+    of them as the baseline."""
+    scn = random_scenario(1, "crossing", n_obstacles=(5, 5))
+    planner = Planner(scn)
+    rng = np.random.default_rng(0)
+    Y = np.column_stack(
+        [rng.uniform(-4, 4, (n_states, 2)), rng.uniform(0, 2.5, n_states), rng.uniform(-math.pi, math.pi, n_states)]
+    )
+    planner.velocity_batch(Y[:1000])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        planner.velocity_batch(Y)
+        times.append(time.perf_counter() - t0)
+    sample = [tuple(y) for y in Y[:5000]]
+    t0 = time.perf_counter()
+    for y in sample:
+        planner.velocity(y)
+    scalar_rate = len(sample) / (time.perf_counter() - t0)
+    best = min(times)
+    return {
+        "states": n_states,
+        "states_per_s": n_states / best,
+        "median_s": statistics.median(times),
+        "scalar_states_per_s": scalar_rate,
+    }
+
+
+def _obstacle_field(n: int, seed: int = 0) -> list:
+    """``n`` rotated rectangles on a jittered grid in an 8 m square, none touching."""
+    rng = np.random.default_rng(seed)
+    side = math.ceil(math.sqrt(n + 1))
+    pitch = 7.6 / side
+    cells = [(i, j) for i in range(side) for j in range(side) if (i, j) != (side // 2, side // 2)]
+    polygons = []
+    for i, j in cells[:n]:
+        size = rng.uniform(0.25, 0.6) * pitch
+        shape = box(-size / 2, -size / 4, size / 2, size / 4)
+        shape = rotate(shape, rng.uniform(0, 180), origin=(0, 0))
+        cx = -3.8 + (i + 0.5) * pitch
+        cy = -3.8 + (j + 0.5) * pitch
+        polygons.append(geometry.obstacle_polygon(translate(shape, cx, cy).exterior.coords))
+    q = (-3.8 + (side // 2 + 0.5) * pitch, -3.8 + (side // 2 + 0.5) * pitch)
+    return polygons, q
+
+
+def region_build(counts=(5, 20, 100), repeats: int = 30) -> list[dict]:
+    """Exact occlusion-free region and the modulation set for ``counts`` obstacles (ms)."""
+    ws = Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5))
+    rows = []
+    for n in counts:
+        polygons, q = _obstacle_field(n)
+        exact, modulation = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            geometry.occlusion_free_region(q, polygons, ws)
+            t1 = time.perf_counter()
+            geometry.modulation_region(q, polygons, (-4, -4), (4, 4), 0.08, math.radians(1.0))
+            t2 = time.perf_counter()
+            exact.append(t1 - t0)
+            modulation.append(t2 - t1)
+        rows.append(
+            {
+                "obstacles": n,
+                "exact_median_ms": 1e3 * statistics.median(exact),
+                "exact_p95_ms": 1e3 * float(np.percentile(exact, 95)),
+                "modulation_median_ms": 1e3 * statistics.median(modulation),
+            }
+        )
+    return rows
+
+
+def planner_build(repeats: int = 20) -> dict:
+    """A whole ``Planner`` (regions, modulation set, buckets) for the default scenario (ms)."""
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("default")
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        Planner(scn)
+        times.append(time.perf_counter() - t0)
+    return {"median_ms": 1e3 * statistics.median(times), "p95_ms": 1e3 * float(np.percentile(times, 95))}
+
+
+def _optional_sections(cvf_median_us: float) -> list[str]:
+    """Figures of the parts that live in optional modules: printed when those are installed."""
+    lines = []
+    try:
+        from visplan.baselines.occmpc import bench_solve_times
+        from visplan.scenario import load_bundled_scenario
+    except ImportError as err:
+        lines.append(f"OccMPC solve time: not measured ({err})")
+    else:
+        mpc = bench_solve_times(load_bundled_scenario("fig11_one_obstacle"))
+        ratio = 1e3 * mpc["median_ms"] / cvf_median_us
+        lines.append(
+            f"OccMPC solve per control step: median {mpc['median_ms']:.2f} ms, p95 {mpc['p95_ms']:.2f} ms; "
+            f"CVF update is {ratio:,.0f}x faster (goal: 1000x)"
+        )
+    try:
+        from visplan.render import bench_fps
+    except ImportError as err:
+        lines.append(f"Camera rendering: not measured ({err})")
+    else:
+        fps = bench_fps()
+        lines.append("Camera rendering: " + ", ".join(f"{k} {v:.4g}" for k, v in fps.items()))
+    try:
+        from visplan_app.bench import drag_replan_ms
+    except ImportError as err:
+        lines.append(f"Playground drag to re-planned layers: not measured ({err})")
+    else:
+        drag = drag_replan_ms()
+        lines.append("Playground drag to re-planned layers: " + ", ".join(f"{k} {v:.4g}" for k, v in drag.items()))
+    return lines
+
+
+def report(include_optional: bool = True) -> list[str]:
+    """The benchmark report as lines of text."""
+    lines = []
+    s = scalar_update()
+    lines.append(
+        f"Scalar update, 1 PoI, {s['obstacles']} obstacles ({s['calls']} calls): median {s['median_us']:.2f} us, "
+        f"p95 {s['p95_us']:.2f} us (goal: median <= 10 us); naive field on the same states: "
+        f"median {s['naive_median_us']:.2f} us ({s['median_us'] / s['naive_median_us']:.1f}x); timer overhead "
+        f"{s['timer_overhead_us']:.3f} us per call"
+    )
+    b = batch_update()
+    lines.append(
+        f"velocity_batch over {b['states']:,} states: {b['states_per_s'] / 1e6:.2f} million states/s "
+        f"(goal: >= 2 million); scalar path: {b['scalar_states_per_s'] / 1e3:.0f} thousand states/s "
+        f"({b['states_per_s'] / b['scalar_states_per_s']:.0f}x)"
+    )
+    for row in region_build():
+        lines.append(
+            f"Occlusion-free region, {row['obstacles']:>3} obstacles: exact median {row['exact_median_ms']:.2f} ms "
+            f"(p95 {row['exact_p95_ms']:.2f} ms; goal for 20: <= 1 ms); modulation set median "
+            f"{row['modulation_median_ms']:.2f} ms"
+        )
+    p = planner_build()
+    lines.append(f"Planner build, default scenario: median {p['median_ms']:.2f} ms, p95 {p['p95_ms']:.2f} ms")
+    if include_optional:
+        lines.extend(_optional_sections(s["median_us"]))
+    return lines
+
+
+def main(args=None) -> int:
+    """Print the report; exit code 0."""
+    for line in report():
+        print(line, flush=True)
+    return 0
