@@ -1,10 +1,9 @@
 """The exact occlusion-free region against an independent construction.
 
-The independent construction is an angular sweep: the critical directions are those of every
-obstacle and workspace vertex seen from the PoI; between two consecutive ones the first edge a
-ray meets does not change, so the region there is exactly the triangle between the PoI and that
-edge's line. Summing the triangles gives the area; chaining their corners gives the polygon.
-It uses no shapely boolean operation, unlike ``visplan.geometry``, which unions shadows.
+``visplan.geometry`` builds the region by an angular sweep over the vertex directions. The
+independent construction here is the shadow union: each obstacle edge that faces the PoI casts
+the quadrilateral between the edge and its ends pushed far away from the PoI; the workspace
+minus the obstacles and all those quadrilaterals is the region (exact for any simple polygon).
 """
 
 from __future__ import annotations
@@ -23,6 +22,24 @@ from visplan import geometry
 from visplan.scenario import Workspace
 
 WS = Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5))
+
+
+def union_region(q, polygons, ws):
+    """The shadow-union construction of the region visible from q (q outside every obstacle)."""
+    q = np.asarray(q, dtype=float)
+    far = 100.0
+    pieces = list(polygons)
+    for polygon in polygons:
+        ring = np.asarray(shapely.geometry.polygon.orient(polygon).exterior.coords)
+        for a, b in zip(ring[:-1], ring[1:]):
+            outward = np.array([b[1] - a[1], a[0] - b[0]])
+            if (q - a) @ outward > 0:
+                pieces.append(Polygon([a, b, b + far * (b - q), a + far * (a - q)]))
+    rect = box(*ws.min[:2], *ws.max[:2])
+    region = rect.difference(shapely.union_all(pieces))
+    if isinstance(region, Polygon):
+        return region
+    return min(region.geoms, key=lambda g: g.distance(shapely.Point(q)))
 
 
 def _edges(polygons, ws):
@@ -45,33 +62,6 @@ def _first_hit(q, theta, edges):
     s = np.where(ok, s, np.inf)
     i = int(np.argmin(s))
     return i, s[i]
-
-
-def _line_hit(q, theta, edge):
-    u = np.array([math.cos(theta), math.sin(theta)])
-    a = edge[0] - q
-    e = edge[1] - edge[0]
-    return (a[0] * e[1] - a[1] * e[0]) / (u[0] * e[1] - u[1] * e[0]) * u + q
-
-
-def sweep_region(q, polygons, ws):
-    """``(area, polygon)`` of the region visible from q, by the angular sweep."""
-    q = np.asarray(q, dtype=float)
-    edges = _edges(polygons, ws)
-    vertices = edges[:, 0]
-    angles = np.unique(np.arctan2(vertices[:, 1] - q[1], vertices[:, 0] - q[0]))
-    angles = np.concatenate([angles, [angles[0] + 2 * math.pi]])
-    area = 0.0
-    corners = []
-    for t0, t1 in zip(angles[:-1], angles[1:]):
-        if t1 - t0 < 1e-13:
-            continue
-        i, _ = _first_hit(q, 0.5 * (t0 + t1), edges)
-        p0 = _line_hit(q, t0, edges[i])
-        p1 = _line_hit(q, t1, edges[i])
-        area += 0.5 * abs((p0[0] - q[0]) * (p1[1] - q[1]) - (p0[1] - q[1]) * (p1[0] - q[0]))
-        corners.extend([p0, p1])
-    return area, Polygon(corners).buffer(0)
 
 
 def _random_polygons(rng, n):
@@ -99,18 +89,20 @@ def _random_poi(rng, polygons):
 
 
 @pytest.mark.parametrize("seed", range(40))
-def test_region_matches_the_sweep_in_area_and_membership(seed):
+def test_region_matches_the_shadow_union_in_area_and_membership(seed):
     rng = np.random.default_rng(seed)
     polygons = _random_polygons(rng, int(rng.integers(1, 8)))
     q = _random_poi(rng, polygons)
     region = geometry.occlusion_free_region(q, polygons, WS)
-    area, swept = sweep_region(q, polygons, WS)
-    assert region.area == pytest.approx(area, rel=1e-9)
+    reference = union_region(q, polygons, WS)
+    assert region.is_valid
+    assert region.area == pytest.approx(reference.area, rel=1e-9)
+    assert region.symmetric_difference(reference).area <= 1e-9 * reference.area
     points = rng.uniform(-4, 4, (3000, 2))
     boundary_dist = shapely.distance(shapely.points(points), region.boundary)
     far = boundary_dist > 1e-6
     ours = shapely.covers(region, shapely.points(points[far]))
-    theirs = shapely.covers(swept, shapely.points(points[far]))
+    theirs = shapely.covers(reference, shapely.points(points[far]))
     assert np.array_equal(ours, theirs)
 
 
@@ -198,3 +190,12 @@ def test_boundary_features_distance_is_exact():
     moved = points[near & (dist > 1e-3)] + 1e-4 * normal[near & (dist > 1e-3)]
     closer = shapely.distance(shapely.points(moved), union.boundary)
     assert np.all(closer < exact[near & (dist > 1e-3)])
+
+
+def test_overlapping_obstacles_are_merged_before_the_sweep():
+    a = shapely.geometry.polygon.orient(box(-1.0, -1.0, 0.5, 0.5))
+    b = shapely.geometry.polygon.orient(rotate(box(0.0, 0.0, 1.5, 0.6), 30))
+    q = (2.5, -2.0)
+    region = geometry.occlusion_free_region(q, [a, b], WS)
+    reference = union_region(q, [shapely.union_all([a, b])], WS)
+    assert region.area == pytest.approx(reference.area, rel=1e-9)

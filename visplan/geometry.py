@@ -114,28 +114,80 @@ def _inward_wedge(q: np.ndarray, ring: np.ndarray, far_m: float) -> Polygon:
     return Polygon([q, *fan])
 
 
-def occluded_union(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, turn_rad: float = 0.0):
-    """Union of all obstacles and their shadows from one PoI (unclipped)."""
-    far_m = _far_distance(ws_min_xy, ws_max_xy)
-    pieces = []
-    for polygon in polygons:
-        pieces.extend(shadow_pieces(p_world_poi_xy, polygon, far_m, turn_rad))
-    return shapely.union_all(pieces)
-
-
 def occlusion_free_region(p_world_poi_xy, obstacles, workspace) -> Polygon:
     """Exact occlusion-free region ``S`` (eq. 21) of a PoI: star-shaped, PoI in its kernel.
 
     ``obstacles``: scenario obstacles or shapely polygons; ``workspace``: a scenario
-    ``Workspace`` (its x/y extent is used).
+    ``Workspace`` (its x/y extent is used). Computed by an angular sweep: between two
+    consecutive directions of obstacle or workspace vertices seen from the PoI, the first edge a
+    ray meets does not change, so the region there is the triangle between the PoI and that
+    edge's line; the corners are exact line intersections. Overlapping obstacles are merged
+    first, so that no two edges cross.
     """
     polygons = [o if isinstance(o, Polygon) else obstacle_polygon(o.polygon) for o in obstacles]
-    ws_min_xy, ws_max_xy = workspace.min[:2], workspace.max[:2]
-    rect = box(ws_min_xy[0], ws_min_xy[1], ws_max_xy[0], ws_max_xy[1])
-    if not polygons:
-        return rect
-    region = rect.difference(occluded_union(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy))
-    return _piece_with_point(region, p_world_poi_xy)
+    lo, hi = workspace.min[:2], workspace.max[:2]
+    q = np.asarray(p_world_poi_xy, dtype=float)
+    if len(polygons) > 1:
+        tree = shapely.STRtree(polygons)
+        pairs = tree.query(polygons, predicate="intersects")
+        if np.any(pairs[0] != pairs[1]):
+            polygons = _polygons_of(shapely.union_all(polygons))
+    rings = [np.asarray(ring.coords) for p in polygons for ring in [p.exterior, *p.interiors]]
+    rings.append(np.array([lo, (hi[0], lo[1]), hi, (lo[0], hi[1]), lo], dtype=float))
+    edges = np.concatenate([np.stack([r[:-1], r[1:]], axis=1) for r in rings])
+    rel = edges - q
+    angles = np.unique(np.arctan2(rel[:, 0, 1], rel[:, 0, 0]))
+    angles = np.concatenate([angles, [angles[0] + 2.0 * math.pi]])
+    keep = np.diff(angles) > 1e-14
+    t0, t1 = angles[:-1][keep], angles[1:][keep]
+    mid = 0.5 * (t0 + t1)
+    first = _first_edges(mid, rel)
+    blocked = _rays_into_obstacles(q, mid, polygons)
+    a = rel[first, 0]
+    e = rel[first, 1] - a
+    starts = _line_hits(t0, a, e)
+    ends = _line_hits(t1, a, e)
+    starts[blocked] = 0.0
+    ends[blocked] = 0.0
+    corners = np.empty((2 * len(mid), 2))
+    corners[0::2] = starts
+    corners[1::2] = ends
+    step = np.linalg.norm(np.diff(corners, axis=0, append=corners[:1]), axis=1)
+    corners = corners[step > 1e-12] + q
+    return Polygon(corners)
+
+
+def _first_edges(theta: np.ndarray, rel_edges: np.ndarray) -> np.ndarray:
+    """For rays from the origin at ``theta``, the index of the edge each meets first."""
+    ux = np.cos(theta)[:, None]
+    uy = np.sin(theta)[:, None]
+    a = rel_edges[None, :, 0]
+    e = rel_edges[None, :, 1] - a
+    denom = ux * e[..., 1] - uy * e[..., 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (a[..., 0] * e[..., 1] - a[..., 1] * e[..., 0]) / denom
+        t = (a[..., 0] * uy - a[..., 1] * ux) / denom
+    hit = (denom != 0.0) & (s > 0.0) & (t >= 0.0) & (t <= 1.0)
+    return np.argmin(np.where(hit, s, np.inf), axis=1)
+
+
+def _line_hits(theta: np.ndarray, a: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Points where rays from the origin at ``theta`` meet the lines through ``a`` along ``e``."""
+    u = np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    denom = u[:, 0] * e[:, 1] - u[:, 1] * e[:, 0]
+    s = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]) / np.where(denom == 0.0, 1.0, denom)
+    return s[:, None] * u
+
+
+def _rays_into_obstacles(q: np.ndarray, theta: np.ndarray, polygons) -> np.ndarray:
+    """Rays that enter an obstacle at once: only a PoI on an obstacle's boundary has them."""
+    blocked = np.zeros(len(theta), dtype=bool)
+    point = shapely.Point(q)
+    for polygon in polygons:
+        if polygon.exterior.distance(point) <= 1e-12:
+            probe = q + 1e-7 * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+            blocked |= shapely.contains(polygon, shapely.points(probe))
+    return blocked
 
 
 def occluded_region(p_world_poi_xy, obstacles, workspace):

@@ -49,8 +49,11 @@ QUIET_CELLS = 1
 
 _SHIFT = 4
 """Fractional bits of the vertex coordinates given to OpenCV's polygon fills."""
-_GRID_M = 1e-9
+_GRID_M = 1e-6
 """Precision grid of the obstacle overlay [m]."""
+_SLIVER_M = 1e-5
+"""Regions and pieces thinner than this (area over half the perimeter) are dropped [m]: they
+cover no pixel, but a fill rounds even a zero-width wall to a one-pixel line."""
 _LIGHT = np.array([-0.45, -0.3, 0.84]) / np.linalg.norm([-0.45, -0.3, 0.84])
 """Direction towards the light in the world frame, for Lambert shading."""
 
@@ -136,8 +139,12 @@ def _grey(normal_world: np.ndarray, base: float) -> np.ndarray:
 
 
 def _polygons(geometry) -> list[shapely.Polygon]:
-    """The polygons of positive area in a shapely result (dropping slivers, lines, points)."""
-    return [g for g in shapely.get_parts(geometry) if g.geom_type == "Polygon" and g.area > 1e-12]
+    """The polygons in a shapely result, without slivers, lines and points."""
+    return [
+        g
+        for g in shapely.get_parts(geometry)
+        if g.geom_type == "Polygon" and g.area > 0.5 * _SLIVER_M * g.length
+    ]
 
 
 def _solid_regions(scn) -> list[tuple[shapely.Polygon, float, int]]:
@@ -153,7 +160,7 @@ def _solid_regions(scn) -> list[tuple[shapely.Polygon, float, int]]:
     for index, obstacle in enumerate(scn.obstacles):
         # What lies beyond the walls or above the ceiling is never seen from inside.
         top = min(obstacle.top(ws), ws.ceiling)
-        # On a nanometre grid, so that cut lines meet in shared vertices, not in
+        # On a micrometre grid, so that cut lines meet in shared vertices, not in
         # near-duplicates 1e-16 m apart that triangulate into slivers.
         rest = shapely.intersection(shapely.Polygon(obstacle.polygon), room, grid_size=_GRID_M)
         split = []
@@ -174,7 +181,7 @@ def _solid_regions(scn) -> list[tuple[shapely.Polygon, float, int]]:
 
 
 def _edge_key(a, b) -> frozenset:
-    return frozenset((tuple(np.round(a, 9)), tuple(np.round(b, 9))))
+    return frozenset((tuple(np.round(a, 8)), tuple(np.round(b, 8))))
 
 
 def _build_pieces(scn) -> _Pieces:

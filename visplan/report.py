@@ -201,7 +201,7 @@ def run_section(section: Section, names: Sequence[str], figure_dir: Path) -> lis
     return cases
 
 
-def _section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
+def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
                       out: Path) -> str:
     lines = [f"## {section.figure}", "", section.setting, ""]
     if not cases:
@@ -324,7 +324,7 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
         cases = run_section(section, analogs, figure_dir)
         if section.prefix == "fig11":
             fig11_cases = cases
-        parts.append(_section_markdown(section, cases, figure_dir, out))
+        parts.append(section_markdown(section, cases, figure_dir, out))
     parts.append(_cost_markdown(fig11_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
                  f"{platform.python_version()}, CasADi {casadi.__version__}.\n")

@@ -110,7 +110,7 @@ def fit_piecewise(
     to, exactly: derivatives of orders 0..``continuity`` equal across every joint; at the first
     and last break and at the interior breaks ``rest_breaks`` (indices into ``t_breaks_s``), the
     value of ``target`` and derivatives 1..``continuity`` zero. Each piece is solved in
-    normalised time ``u = tau / duration`` and converted back, which keeps the KKT matrix well
+    normalised time ``u = tau / duration`` and converted back, which keeps the system well
     conditioned whatever the durations.
     """
     t_breaks_s = np.asarray(t_breaks_s, dtype=float)
@@ -122,16 +122,15 @@ def fit_piecewise(
     if n_cons > n_vars:
         raise ValueError(f"C{continuity} with {len(rest)} rests leaves no freedom to {n_pieces} pieces")
 
-    gram = np.zeros((n_vars, n_vars))
-    rhs = np.zeros((n_vars, N_AXES))
+    gram = np.zeros((n_pieces, N_COEFFS, N_COEFFS))
+    rhs = np.zeros((n_pieces, N_COEFFS, N_AXES))
     for p in range(n_pieces):
         n_samples = max(16, math.ceil(durations[p] * samples_per_s))
         u = (np.arange(n_samples) + 0.5) / n_samples
         rows = _basis(u, 0)
         weight = durations[p] / n_samples
-        block = slice(N_COEFFS * p, N_COEFFS * (p + 1))
-        gram[block, block] = 2.0 * weight * rows.T @ rows
-        rhs[block] = 2.0 * weight * rows.T @ target(t_breaks_s[p] + u * durations[p])
+        gram[p] = weight * rows.T @ rows
+        rhs[p] = weight * rows.T @ target(t_breaks_s[p] + u * durations[p])
 
     cons = np.zeros((n_cons, n_vars))
     cons_rhs = np.zeros((n_cons, N_AXES))
@@ -153,9 +152,19 @@ def fit_piecewise(
             cons_rhs[row] = value if order == 0 else 0.0
             row += 1
 
-    kkt = np.block([[gram, cons.T], [cons, np.zeros((n_cons, n_cons))]])
-    solution = np.linalg.solve(kkt, np.vstack([rhs, cons_rhs]))[:n_vars]
-    coeffs_u = solution.reshape(n_pieces, N_COEFFS, N_AXES).transpose(0, 2, 1)
+    # KKT system [[G, C^T], [C, 0]] [a; lambda] = [r; d] by its Schur complement: G is block
+    # diagonal (one 8 x 8 Gram matrix per piece), so G^-1 costs P small solves and only the
+    # constraints' system is dense, several times smaller than the whole KKT matrix.
+    g_inv_r = np.linalg.solve(gram, rhs)
+    g_inv_ct = np.linalg.solve(gram, cons.T.reshape(n_pieces, N_COEFFS, n_cons))
+    schur = cons @ g_inv_ct.reshape(n_vars, n_cons)
+    multipliers = np.linalg.solve(schur, cons @ g_inv_r.reshape(n_vars, N_AXES) - cons_rhs)
+    solution = g_inv_r - np.einsum("pkm,ma->pka", g_inv_ct, multipliers)
+    # The Schur complement squares the conditioning: one projection step back onto the
+    # constraints makes continuity and rest hold to round-off again.
+    residual = cons @ solution.reshape(n_vars, N_AXES) - cons_rhs
+    solution = solution - np.einsum("pkm,ma->pka", g_inv_ct, np.linalg.solve(schur, residual))
+    coeffs_u = solution.transpose(0, 2, 1)
     k = np.arange(N_COEFFS)
     coeffs_t = coeffs_u / durations[:, None, None] ** k
     return PiecewisePoly(durations, coeffs_t)
