@@ -130,9 +130,11 @@ def _number(value: float | None, digits: int = 3) -> str:
 
 
 def _violation(value: float | None) -> str:
-    """A margin, in bold when violated."""
-    text = _number(value)
-    return f"**{text}**" if value is not None and value > TOL else text
+    """A margin, in bold when violated; a violation too small for three decimals is shown in
+    scientific notation, so that it does not read as zero."""
+    if value is None or value <= TOL:
+        return _number(value)
+    return f"**{value:.3f}**" if value >= 5e-4 else f"**{value:.1e}**"
 
 
 def table_markdown(scenario_name: str, rows: Sequence[Row]) -> str:

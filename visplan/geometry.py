@@ -50,37 +50,35 @@ def _rotate(u: np.ndarray, angle_rad: float) -> np.ndarray:
 def shadow_pieces(
     p_world_poi_xy, polygon: Polygon, far_m: float, turn_rad: float = 0.0
 ) -> list[Polygon]:
-    """The polygon and one quadrilateral per PoI-facing edge; their union is the occluded set.
+    """The polygon and one quadrilateral per edge that faces the viewpoint; their union is
+    the set the polygon hides from it.
 
+    Every ring counts (holes too), so the polygon may be a blocked region with free pockets.
     ``turn_rad`` > 0 turns each pushed-away side outward by that angle (away from the edge's
-    angular interior as seen from the PoI): the modulation set's widened shadows.
+    angular interior as seen from the viewpoint): the modulation set's widened shadows.
     """
     q = np.asarray(p_world_poi_xy, dtype=float)
-    ring = np.asarray(polygon.exterior.coords)[:-1]
+    polygon = shapely.geometry.polygon.orient(polygon, sign=1.0)
     pieces = [polygon]
     if polygon.exterior.distance(shapely.Point(q)) <= 1e-12:
-        pieces.append(_inward_wedge(q, ring, far_m))
-    for i in range(len(ring)):
-        a = ring[i]
-        b = ring[(i + 1) % len(ring)]
-        edge = b - a
-        if min(np.linalg.norm(a - q), np.linalg.norm(b - q)) <= 1e-12:
-            continue
-        # Counter-clockwise ring: the outward normal is the edge turned clockwise.
-        facing = (q - a) @ np.array([edge[1], -edge[0]])
-        if facing <= 1e-12 * (np.linalg.norm(edge) + 1.0):
-            continue
-        ua = (a - q) / np.linalg.norm(a - q)
-        ub = (b - q) / np.linalg.norm(b - q)
-        # Seen from the PoI, a counter-clockwise ring's facing edge runs clockwise (a is the
-        # angularly larger end), so turning outward means +turn at a and -turn at b.
-        a_far = a + far_m * _rotate(ua, turn_rad)
-        b_far = b + far_m * _rotate(ub, -turn_rad)
-        quad = Polygon([a, b, b_far, a_far])
-        if quad.is_valid and quad.area > 0.0:
-            pieces.append(quad)
-        else:
-            pieces.append(quad.buffer(0))
+        pieces.append(_inward_wedge(q, np.asarray(polygon.exterior.coords)[:-1], far_m))
+    # Oriented rings (exterior counter-clockwise, holes clockwise) keep the blocked side on the
+    # left of every edge; an edge faces the viewpoint when the viewpoint is on its right.
+    for ring in [polygon.exterior, *polygon.interiors]:
+        coords = np.asarray(ring.coords)
+        for a, b in zip(coords[:-1], coords[1:]):
+            edge = b - a
+            if min(np.linalg.norm(a - q), np.linalg.norm(b - q)) <= 1e-12:
+                continue
+            facing = (q - a) @ np.array([edge[1], -edge[0]])
+            if facing <= 1e-12 * (np.linalg.norm(edge) + 1.0):
+                continue
+            ua = (a - q) / np.linalg.norm(a - q)
+            ub = (b - q) / np.linalg.norm(b - q)
+            # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
+            # end), so turning outward means +turn at a and -turn at b.
+            quad = Polygon([a, b, b + far_m * _rotate(ub, -turn_rad), a + far_m * _rotate(ua, turn_rad)])
+            pieces.append(quad if quad.is_valid and quad.area > 0.0 else quad.buffer(0))
     return pieces
 
 
@@ -514,6 +512,27 @@ def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p - c, axis=-1)
 
 
+def _clip_box(ws_min_xy, ws_max_xy, margin_m: float) -> Polygon:
+    return box(ws_min_xy[0] - margin_m, ws_min_xy[1] - margin_m, ws_max_xy[0] + margin_m, ws_max_xy[1] + margin_m)
+
+
+def grown_shadows(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, grow_m: float, turn_rad: float, quad_segs: int = 3):
+    """Union of the obstacles grown by ``grow_m`` (round corners) and their outward-turned
+    shadows from a PoI: what the modulation keeps out of for that PoI.
+
+    Growth is capped at half the PoI's distance from each obstacle so that the PoI stays outside
+    every grown obstacle (it must lie strictly inside the kernel of the complement).
+    """
+    q = shapely.Point(p_world_poi_xy)
+    far_m = _far_distance(ws_min_xy, ws_max_xy)
+    pieces = []
+    for polygon in polygons:
+        grow = min(grow_m, 0.5 * polygon.distance(q))
+        grown = obstacle_polygon(polygon.buffer(grow, quad_segs=quad_segs).exterior.coords)
+        pieces.extend(shadow_pieces(p_world_poi_xy, grown, far_m, turn_rad))
+    return shapely.union_all(pieces).intersection(_clip_box(ws_min_xy, ws_max_xy, 3.0)) if pieces else Polygon()
+
+
 def modulation_region(
     p_world_poi_xy,
     polygons,
@@ -523,22 +542,25 @@ def modulation_region(
     turn_rad: float,
     quad_segs: int = 3,
 ) -> Polygon:
-    """The star-shaped set the modulation keeps the robot in: a box around the workspace minus
-    the grown obstacles and their outward-turned shadows.
+    """The star-shaped set the modulation keeps the robot in for one PoI: a box around the
+    workspace minus :func:`grown_shadows`. The box reaches 2 m past the workspace, so that its
+    own sides never count as a boundary nearby."""
+    blocked = grown_shadows(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, grow_m, turn_rad, quad_segs)
+    return free_piece(p_world_poi_xy, blocked, ws_min_xy, ws_max_xy)
 
-    Growth is capped at half the PoI's distance from each obstacle so that the PoI stays outside
-    every grown obstacle (it must lie strictly inside the kernel). The box reaches 2 m past the
-    workspace, so that its own sides never count as a boundary nearby.
-    """
-    q = shapely.Point(p_world_poi_xy)
+
+def free_piece(reference_xy, blocked, ws_min_xy, ws_max_xy) -> Polygon:
+    """The connected part of a box 2 m around the workspace minus ``blocked`` that holds (or
+    is nearest to) the reference point."""
+    return _piece_with_point(_clip_box(ws_min_xy, ws_max_xy, 2.0).difference(blocked), reference_xy)
+
+
+def star_cell(reference_xy, blocked, ws_min_xy, ws_max_xy, turn_rad: float) -> Polygon:
+    """The part of the free set (a box around the workspace minus ``blocked``) that a reference
+    point sees, with the shadow edges turned outward by ``turn_rad``: star-shaped with the
+    reference point strictly inside its kernel, for the modulation."""
     far_m = _far_distance(ws_min_xy, ws_max_xy)
     pieces = []
-    for polygon in polygons:
-        grow = min(grow_m, 0.5 * polygon.distance(q))
-        grown = obstacle_polygon(polygon.buffer(grow, quad_segs=quad_segs).exterior.coords)
-        pieces.extend(shadow_pieces(p_world_poi_xy, grown, far_m, turn_rad))
-    margin = grow_m + 2.0
-    clip = box(ws_min_xy[0] - margin, ws_min_xy[1] - margin, ws_max_xy[0] + margin, ws_max_xy[1] + margin)
-    if not pieces:
-        return clip
-    return _piece_with_point(clip.difference(shapely.union_all(pieces)), p_world_poi_xy)
+    for polygon in _polygons_of(blocked):
+        pieces.extend(shadow_pieces(reference_xy, polygon, far_m, turn_rad))
+    return free_piece(reference_xy, shapely.union_all(pieces) if pieces else Polygon(), ws_min_xy, ws_max_xy)

@@ -760,3 +760,79 @@ def camera_view(scn, y, *, distortion=None, blur: float = 0.0, noise: float = 0.
     One-off convenience over :class:`Renderer`; build a ``Renderer`` to render many frames.
     """
     return Renderer(scn, distortion=distortion).render(y, blur=blur, noise=noise, rng=rng)
+
+
+def bench_scene(seed: int = 0, n_obstacles: int = 20, n_tags: int = 3):
+    """A 8 x 8 m room with ``n_obstacles`` disjoint boxes and ``n_tags`` tags, AI-deck camera,
+    and the states of a circuit through it (the benchmark's workload)."""
+    from visplan.scenario import Obstacle, Poi, Scenario, Workspace
+
+    rng = np.random.default_rng(seed)
+    taken = shapely.Point(0.0, 0.0).buffer(1.0)
+    obstacles = []
+    while len(obstacles) < n_obstacles:
+        centre = rng.uniform(-3.5, 3.5, 2)
+        size = rng.uniform(0.2, 0.8, 2)
+        footprint = shapely.affinity.rotate(
+            shapely.box(*(centre - size / 2), *(centre + size / 2)), rng.uniform(0, 180)
+        )
+        if footprint.buffer(0.1).intersects(taken) or not shapely.box(-4, -4, 4, 4).contains(footprint):
+            continue
+        taken = taken.union(footprint)
+        height = float(rng.uniform(0.5, 2.5))
+        obstacles.append(Obstacle(f"box{len(obstacles)}", tuple(footprint.exterior.coords[:-1]), height))
+    angles = np.linspace(0.0, 2 * math.pi, n_tags, endpoint=False)
+    pois = tuple(
+        Poi(f"tag{k}", (0.8 * math.cos(a), 0.8 * math.sin(a), 1.0), k, 0.16) for k, a in enumerate(angles)
+    )
+    scn = Scenario(
+        workspace=Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5)),
+        input_bounds=(0.5, 0.5, 0.2, 0.3),
+        standoff=0.3,
+        obstacles=tuple(obstacles),
+        pois=pois,
+        start=(-3.0, 0.0, 1.0, 0.0),
+        goal=(3.0, 0.0, 1.0, 0.0),
+    )
+    phase = np.linspace(0.0, 2 * math.pi, 240, endpoint=False)
+    states = np.stack(
+        [1.6 * np.cos(phase), 1.6 * np.sin(phase), 1.0 + 0.3 * np.sin(3 * phase), phase + math.pi], axis=1
+    )
+    return scn, states
+
+
+def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
+    """Rendering and detection speed on :func:`bench_scene` (20 boxes, 3 tags, 324 x 324).
+
+    Returns ``fps`` and ``ms_per_frame`` of :meth:`Renderer.render`, the same with the
+    AI-deck distortion, and ``detect_ms`` (median and p95) of ``ArucoDetector`` per frame.
+    """
+    scn, states = bench_scene(seed)
+    result = {"width": scn.camera.width, "height": scn.camera.height,
+              "obstacles": len(scn.obstacles), "tags": len(scn.pois), "frames": n_frames}
+    for key, distortion in (("", None), ("distorted_", AI_DECK_DISTORTION)):
+        renderer = Renderer(scn, distortion=distortion)
+        renderer.render(states[0])
+        start = time.perf_counter()
+        for k in range(n_frames):
+            renderer.render(states[k % len(states)])
+        elapsed = time.perf_counter() - start
+        result[f"{key}fps"] = n_frames / elapsed
+        result[f"{key}ms_per_frame"] = 1e3 * elapsed / n_frames
+    renderer = Renderer(scn)
+    detector = _detector()
+    times = []
+    for y in states:
+        image = renderer.render(y)
+        start = time.perf_counter()
+        detector.detectMarkers(image)
+        times.append(time.perf_counter() - start)
+    result["detect_ms_median"] = 1e3 * float(np.median(times))
+    result["detect_ms_p95"] = 1e3 * float(np.percentile(times, 95))
+    return result
+
+
+def _detector() -> cv2.aruco.ArucoDetector:
+    """OpenCV's AprilTag 36h11 detector with its default parameters (no corner refinement)."""
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    return cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())

@@ -4,9 +4,9 @@
 runs :func:`visplan.compare.run_comparison` on the bundled analogs (``fig6*``, ``fig11*``,
 ``fig12*``, ``fig13*``), copies the figures and tables to ``OUT/figures/<scenario>/`` and
 sets each claim of the paper next to what the run shows, held or not: a baseline that does
-not fail the way the paper says is reported as such. A last section measures the OccMPC's
-solve time per control step against one CVF update, in this one process, and how the
-OccMPC's behaviour depends on its slack weights.
+not fail the way the paper says is reported as such. Then every planner runs on seeded random
+scenarios, and a last section measures the OccMPC's solve time per control step against one
+CVF update, in this one process, and how the OccMPC's behaviour depends on its slack weights.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import os
 import platform
 import shutil
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -25,7 +25,8 @@ import numpy as np
 
 from visplan import metrics
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-from visplan.compare import FIGURES, TOL, VISIBILITY, Row, run_comparison
+from visplan.compare import FIGURES, TOL, VISIBILITY, Row, row_of, run_comparison, run_planners
+from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
 from visplan.simulate import Trajectory
 
@@ -202,7 +203,8 @@ def run_section(section: Section, names: Sequence[str], figure_dir: Path) -> lis
 
 
 def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
-                      out: Path) -> str:
+                     out: Path) -> str:
+    """The section of one figure: claims against runs, then each analog's table and figures."""
     lines = [f"## {section.figure}", "", section.setting, ""]
     if not cases:
         lines += [f"No `{section.prefix}*` analog is bundled yet, so this figure is not "
@@ -228,12 +230,14 @@ def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
 
 
 def _cost_markdown(cases: Sequence[Case]) -> str:
-    """OccMPC per control step against the CVF per update, on each Fig. 11 analog."""
+    """OccMPC per control step against the CVF per update on every analog; on the Fig. 11
+    analogs, OccMPC with lighter slack weights too."""
     lines = ["## Computational cost", "",
              "The paper claims the CVF costs a fraction of an MPC. Measured here in one "
              "process: the OccMPC's IPOPT solve per control step (warm-started, horizon "
              "20 x 0.1 s, one solve per 10 Hz step, 30 s of closed loop) against one CVF "
-             "update (the median controller call of its run).", "",
+             "update (the median controller call of its run). Both move with the machine's "
+             "load.", "",
              "| scenario | OccMPC solve median [ms] | p95 [ms] | converged | "
              "CVF update median [us] | ratio |", "|---|---|---|---|---|---|"]
     for case in cases:
@@ -253,7 +257,7 @@ def _cost_markdown(cases: Sequence[Case]) -> str:
               "appears with softer penalties:", "",
               "| scenario | slack weights (L1, L2) | reached | max occlusion [m] | "
               "max fov_h [m] | PoI lost [% steps] |", "|---|---|---|---|---|---|"]
-    for case in cases:
+    for case in (c for c in cases if c.scenario.name.startswith("fig11")):
         default = OccMpcParams()
         row = case.rows["occmpc"]
         lines.append(_weights_line(case.scenario.name, default, row.reached,
@@ -264,6 +268,50 @@ def _cost_markdown(cases: Sequence[Case]) -> str:
                                   w_slack_l2=default.w_slack_l2 * scale)
             lines.append(_weights_line(case.scenario.name, params, *_closed_loop_summary(
                 case.scenario, params)))
+    lines.append("")
+    return "\n".join(lines)
+
+
+def random_markdown(seeds: Sequence[int], planners: Sequence[str], t_max_s: float) -> str:
+    """Every planner on seeded random single-PoI scenarios: how often each one fails, how."""
+    counts = {name: {"runs": 0, "refused": 0, "reached": 0, "clean": 0, "fov": 0,
+                     "occlusion": 0, "collision": 0, "input": 0} for name in planners}
+    lost = {name: [] for name in planners}
+    for seed in seeds:
+        scn = random_scenario(seed, KINDS[seed % len(KINDS)])
+        scn = replace(scn, planner=replace(scn.planner, t_max=t_max_s))
+        runs, refused = run_planners(scn, planners)
+        for name in planners:
+            c = counts[name]
+            c["runs"] += 1
+            if name in refused:
+                c["refused"] += 1
+                continue
+            row = row_of(runs[name], "")
+            c["reached"] += row.reached
+            c["clean"] += not _violated(row, ALL)
+            c["fov"] += bool(_violated(row, ("fov_h", "fov_v", "front")))
+            c["occlusion"] += bool(_violated(row, ("occlusion",)))
+            c["collision"] += bool(_violated(row, ("collision",)))
+            c["input"] += bool(_violated(row, ("input",)))
+            lost[name].append(row.poi_lost_share)
+    lines = ["## Beyond the figures: random scenarios", "",
+             f"{len(seeds)} seeded random single-PoI scenarios (`visplan.random_scenarios`, "
+             f"seeds {seeds[0]}-{seeds[-1]}, kinds {' / '.join(KINDS)} in turn: one to five "
+             "random obstacles, start and goal admissible with the CVF's stated margins, the "
+             "`crossing` ones with the straight path through the occluded region, the "
+             "`opposite` ones on either side of the PoI), every planner with `t_max` = "
+             f"{t_max_s:g} s. Shares of the runs:", "",
+             "| planner | reached | no violation | FoV violated | occluded | collision | "
+             "input bound exceeded | refused | median PoI lost [% steps] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name in planners:
+        c = counts[name]
+        share = {k: f"{100 * v / c['runs']:.0f} %" for k, v in c.items() if k != "runs"}
+        median_lost = f"{100 * np.median(lost[name]):.1f}" if lost[name] else "-"
+        lines.append(f"| {name} | {share['reached']} | {share['clean']} | {share['fov']} | "
+                     f"{share['occlusion']} | {share['collision']} | {share['input']} | "
+                     f"{share['refused']} | {median_lost} |")
     lines.append("")
     return "\n".join(lines)
 
@@ -317,15 +365,15 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
     figure_dir.mkdir(parents=True, exist_ok=True)
     names = bundled_scenarios()
     parts = [HEADER]
-    fig11_cases: list[Case] = []
+    all_cases: list[Case] = []
     for section in SECTIONS:
         analogs = [n for n in names if n.startswith(section.prefix)
                    and not n[len(section.prefix):][:1].isdigit()]
         cases = run_section(section, analogs, figure_dir)
-        if section.prefix == "fig11":
-            fig11_cases = cases
+        all_cases.extend(cases)
         parts.append(section_markdown(section, cases, figure_dir, out))
-    parts.append(_cost_markdown(fig11_cases))
+    parts.append(random_markdown(range(20), ("cvf", "naive", "gvg", "occmpc"), 60.0))
+    parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
                  f"{platform.python_version()}, CasADi {casadi.__version__}.\n")
     (out / "evaluation.md").write_text("\n".join(parts), encoding="utf-8")

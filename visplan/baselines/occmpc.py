@@ -3,8 +3,8 @@
 A receding-horizon optimal control problem over the single integrator ``y' = w``, solved
 with CasADi and IPOPT, re-solved at ``1 / step_s`` Hz (10 Hz by default) from the measured
 state, the first input held until the next solve, each solve warm-started from the previous
-one shifted by a step. Stage ``k = 1..N`` of the prediction is ``y_k = y_0 + step_s *
-sum_{j<k} w_j``, exact for the held input.
+one shifted by a step. The prediction ``y_{k+1} = y_k + step_s w_k`` is exact for the held
+input.
 
 Cost (weights in :class:`OccMpcParams`)::
 
@@ -138,7 +138,8 @@ def _outward_normals(piece_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def los_separation(p_xy: ca.SX, q_xy: np.ndarray, piece_xy: np.ndarray, tau: float) -> ca.SX:
     """Smooth signed separation [m] of the segment ``p``-``q`` from a convex piece.
 
-    Positive: the best separating axis leaves that gap (a lower bound on the distance);
+    Positive: the best separating axis leaves that gap (a lower bound on the distance, up to
+    the smoothing's ``tau log(2 V + 2)``);
     negative: the segment cuts in, by the least overlap over the axes.
     """
     n, hi = _outward_normals(piece_xy)

@@ -23,7 +23,7 @@ import numpy as np
 
 from visplan.export.crazyswarm import write_csv_parts
 from visplan.export.flight import FitOptions, FlightFit, fit_flight
-from visplan.export.mjcf import scene_mjcf, tag_facing
+from visplan.export.mjcf import tag_facing, write_scene
 from visplan.export.poly import PlanSamples
 from visplan.export.setpoints import format_setpoints_csv, sample_setpoints
 from visplan.metrics import trajectory_margins
@@ -115,8 +115,7 @@ def export(
             written = [out_path]
         else:
             facing = tag_facing(traj.scenario, np.asarray(traj.state), traj.active_pois)
-            out_path.write_text(scene_mjcf(traj.scenario, facing))
-            written = [out_path]
+            written = write_scene(traj.scenario, facing, out_path)
     except OSError as exc:
         print(f"{out_path}: {exc}", file=stderr)
         return 2

@@ -72,6 +72,8 @@ class FitOptions:
             raise ValueError("the budget needs at least 2 pieces per upload and 1 upload")
         if not self.slowdowns or min(self.slowdowns) < 1.0 or list(self.slowdowns) != sorted(self.slowdowns):
             raise ValueError(f"slowdowns must be increasing and >= 1, got {self.slowdowns}")
+        if self.continuity not in (2, 3):
+            raise ValueError(f"continuity must be 2 (acceleration) or 3 (jerk), got {self.continuity}")
 
     def uploads(self, poly: PiecewisePoly) -> tuple[PiecewisePoly, ...]:
         """The parts of ``poly`` to upload in turn (one when it fits in an upload)."""
@@ -142,7 +144,6 @@ class FlightFit:
     @property
     def ok(self) -> bool:
         return not self.reason
-
 
 
 def check_fit(

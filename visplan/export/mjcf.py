@@ -6,20 +6,30 @@ hull, so each obstacle's floor plan is cut into convex pieces (a constrained tri
 whose triangles are merged while they stay convex) and each piece becomes one prism mesh.
 
 Names, for a simulator or a test to find things by: body ``obstacle:<id>`` with geoms
-``obstacle:<id>:<k>``; body ``tag:<id>`` with geom ``tag:<id>`` (a thin box, ``tag_size``
-square, its front facing the mean position the plan watches it from); sites ``workspace``
-(the flight box, visual only), ``start`` and ``goal``. Quaternions in MJCF are w-first.
+``obstacle:<id>:<k>``; body ``tag:<id>`` with geom ``tag:<id>`` (a thin plate whose front
+carries the AprilTag 36h11 marker drawn by :func:`visplan.render.tag_image`, ``tag_size`` its
+black square, with the one-cell white quiet zone around it; it faces the mean position the plan
+watches it from, where the synthetic camera view turns each tag to its viewer); sites
+``workspace`` (the flight box, visual only), ``start`` and ``goal``; camera ``start_view``, the
+onboard camera at the start state. Quaternions in MJCF are w-first.
+
+:func:`write_scene` writes the XML and, beside it in ``<name>_tags/``, the marker images it
+references (MuJoCo reads textures from files, relative to the model's folder).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
+import cv2
 import numpy as np
 import shapely
 
+from visplan.render import QUIET_CELLS, TAG_CELLS, tag_image
 from visplan.scenario import Scenario
 
 TAG_THICKNESS_M = 0.004
@@ -83,8 +93,14 @@ def tag_facing(scn: Scenario, states: np.ndarray | None, active_pois: Sequence[S
     return facing
 
 
-def scene_mjcf(scn: Scenario, facing_xy: Mapping[str, np.ndarray]) -> str:
-    """MJCF text of the scene; ``facing_xy[poi id]`` is the tag's horizontal front (``tag_facing``)."""
+def scene_mjcf(
+    scn: Scenario, facing_xy: Mapping[str, np.ndarray], texture_files: Mapping[str, str] | None = None
+) -> str:
+    """MJCF text of the scene.
+
+    ``facing_xy[poi id]``: the tag's horizontal front (:func:`tag_facing`); ``texture_files[poi
+    id]``: its marker image, relative to the model's folder (plain white plates without).
+    """
     ws = scn.workspace
     lo, hi = np.asarray(ws.min), np.asarray(ws.max)
     centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
@@ -98,6 +114,9 @@ def scene_mjcf(scn: Scenario, facing_xy: Mapping[str, np.ndarray]) -> str:
     ET.SubElement(asset, "material", name="floor", texture="grid", texrepeat="8 8", texuniform="true")
     ET.SubElement(asset, "material", name="obstacle", rgba="0.55 0.45 0.35 1")
     ET.SubElement(asset, "material", name="tag", rgba="0.95 0.95 0.95 1")
+    for poi_id, file in (texture_files or {}).items():
+        ET.SubElement(asset, "texture", name=f"tag:{poi_id}", type="2d", file=file)
+        ET.SubElement(asset, "material", name=f"tag:{poi_id}", texture=f"tag:{poi_id}")
 
     world = ET.SubElement(root, "worldbody")
     ET.SubElement(world, "light", name="sun", pos=_fmt([centre[0], centre[1], hi[2] + 3.0]), dir="0 0 -1",
@@ -119,6 +138,7 @@ def scene_mjcf(scn: Scenario, facing_xy: Mapping[str, np.ndarray]) -> str:
             ET.SubElement(asset, "mesh", name=mesh_name, vertex=_fmt(np.vstack([bottom, upper])))
             ET.SubElement(body, "geom", name=mesh_name, type="mesh", mesh=mesh_name, material="obstacle")
 
+    plate_side = (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS
     for poi in scn.pois:
         n_xy = np.asarray(facing_xy[poi.id], dtype=float)
         right = np.array([-n_xy[1], n_xy[0], 0.0])  # up x normal: the tag's image x axis
@@ -126,15 +146,37 @@ def scene_mjcf(scn: Scenario, facing_xy: Mapping[str, np.ndarray]) -> str:
         centre_tag = np.asarray(poi.position) - 0.5 * TAG_THICKNESS_M * np.array([n_xy[0], n_xy[1], 0.0])
         body = ET.SubElement(world, "body", name=f"tag:{poi.id}", pos=_fmt(centre_tag),
                              xyaxes=_fmt(np.concatenate([right, [0.0, 0.0, 1.0]])))
-        ET.SubElement(body, "geom", name=f"tag:{poi.id}", type="box", material="tag",
-                      size=_fmt([0.5 * poi.tag_size, 0.5 * poi.tag_size, 0.5 * TAG_THICKNESS_M]))
-        ET.SubElement(body, "site", name=f"tag:{poi.id}:id{poi.tag_id}", type="sphere", size="0.01",
-                      rgba="0.1 0.1 0.1 1")
+        half_side = 0.5 * plate_side * poi.tag_size
+        material = f"tag:{poi.id}" if texture_files and poi.id in texture_files else "tag"
+        ET.SubElement(body, "geom", name=f"tag:{poi.id}", type="box", material=material,
+                      size=_fmt([half_side, half_side, 0.5 * TAG_THICKNESS_M]))
 
     for name, state, rgba in (("start", scn.start, "0.1 0.7 0.2 0.6"), ("goal", scn.goal, "0.8 0.2 0.1 0.6")):
         yaw = state[3]
         ET.SubElement(world, "site", name=name, type="sphere", size="0.05", pos=_fmt(state[:3]),
                       quat=_fmt([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]), rgba=rgba)
 
+    x, y, z, yaw = scn.start
+    # MuJoCo cameras look along their -z with +y up: x right = (sin, -cos, 0) gives -z forward.
+    ET.SubElement(world, "camera", name="start_view", pos=_fmt([x, y, z]),
+                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]),
+                  fovy=f"{math.degrees(2.0 * scn.camera.half_fov_v):.6g}")
+
     ET.indent(root)
     return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def write_scene(scn: Scenario, facing_xy: Mapping[str, np.ndarray], out_path: str | os.PathLike[str]) -> list[Path]:
+    """Write the MJCF to ``out_path`` and its marker images to ``<stem>_tags/``; the paths written."""
+    out_path = Path(out_path)
+    tag_dir = out_path.with_name(f"{out_path.stem}_tags")
+    tag_dir.mkdir(exist_ok=True)
+    written, texture_files = [], {}
+    for poi in scn.pois:
+        image_path = tag_dir / f"tag36h11_{poi.tag_id}.png"
+        if not cv2.imwrite(str(image_path), tag_image(poi.tag_id, cell_px=32)):
+            raise OSError(f"could not write {image_path}")
+        written.append(image_path)
+        texture_files[poi.id] = f"{tag_dir.name}/{image_path.name}"
+    out_path.write_text(scene_mjcf(scn, facing_xy, texture_files))
+    return [out_path, *dict.fromkeys(written)]

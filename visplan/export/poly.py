@@ -3,15 +3,16 @@
 The Crazyflie's high-level commander flies a trajectory as consecutive pieces; each piece is
 four polynomials (x, y, z in m, yaw in rad) of degree 7 in the piece's local time
 ``tau in [0, duration]`` (s), coefficients in ascending powers. This module holds that
-representation, a fit of it to a target signal with continuity and rest enforced exactly
+representation, a fit of it to a target signal with continuity and rests enforced exactly
 (least squares with equality constraints, solved through the KKT system), and the smooth
-retiming that lets a single-integrator plan, which starts at full speed, begin and end at rest.
+retiming that lets a single-integrator plan, which starts at full speed and whose velocity
+jumps at a mission's waypoints, begin, end and turn sharply at rest.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -194,7 +195,7 @@ class Retiming:
     ramp_s: float
 
     @classmethod
-    def make(cls, stops_s, slowdown: float, ramp_s: float) -> Retiming:
+    def make(cls, stops_s: Sequence[float] | np.ndarray, slowdown: float, ramp_s: float) -> Retiming:
         """The retiming through the plan times ``stops_s`` (first 0, last the plan's duration)."""
         stops = tuple(float(v) for v in stops_s)
         if len(stops) < 2 or stops[0] != 0.0 or not all(b > a for a, b in zip(stops, stops[1:])):

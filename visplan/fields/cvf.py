@@ -99,16 +99,94 @@ class ModulationGeometry:
         return d, n, e, found
 
 
+class SceneGeometry:
+    """The geometry of one scenario that every segment's planner shares, built on demand.
+
+    Per PoI: the exact occlusion-free region and its radial function, and the grown,
+    outward-turned shadows the modulation keeps out of; per set of PoIs: the virtual obstacles
+    (``visplan.multi``) grown by the modulation margin.
+    """
+
+    def __init__(self, scn):
+        self.scn = scn
+        self.ws_min_xy = tuple(float(v) for v in scn.workspace.min[:2])
+        self.ws_max_xy = tuple(float(v) for v in scn.workspace.max[:2])
+        self.obstacle_polygons = geometry.obstacle_polygons(scn.obstacles)
+        union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
+        self.obstacle_features = geometry.BoundaryFeatures(
+            union, self.ws_min_xy, self.ws_max_xy, float(scn.vehicle_radius) + 0.05
+        )
+        self.grow_m = float(scn.vehicle_radius) + float(scn.planner.modulation_margin)
+        self._regions: dict[str, object] = {}
+        self._radial: dict[str, geometry.RadialFunction] = {}
+        self._shadows: dict[str, object] = {}
+        self._virtual: dict[frozenset, object] = {}
+
+    def _xy(self, poi_id: str) -> tuple[float, float]:
+        p = self.scn.poi(poi_id).position
+        return float(p[0]), float(p[1])
+
+    def region(self, poi_id: str):
+        """Exact occlusion-free region of a PoI (shapely polygon)."""
+        if poi_id not in self._regions:
+            self._regions[poi_id] = geometry.occlusion_free_region(self._xy(poi_id), self.obstacle_polygons, self.scn.workspace)
+        return self._regions[poi_id]
+
+    def radial(self, poi_id: str) -> geometry.RadialFunction:
+        """Radial function of :meth:`region`, for exact line-of-sight tests."""
+        if poi_id not in self._radial:
+            self._radial[poi_id] = geometry.RadialFunction(self._xy(poi_id), self.region(poi_id))
+        return self._radial[poi_id]
+
+    def grown_shadows(self, poi_id: str):
+        """Grown obstacles and outward-turned shadows from a PoI (modulation geometry)."""
+        if poi_id not in self._shadows:
+            self._shadows[poi_id] = geometry.grown_shadows(
+                self._xy(poi_id),
+                self.obstacle_polygons,
+                self.ws_min_xy,
+                self.ws_max_xy,
+                self.grow_m,
+                float(self.scn.planner.shadow_turn),
+            )
+        return self._shadows[poi_id]
+
+    def virtual_obstacles(self, poi_ids):
+        """Where no yaw and height sees all the PoIs together, grown by the modulation margin
+        (empty for one PoI)."""
+        key = frozenset(poi_ids)
+        if key not in self._virtual:
+            if len(key) < 2:
+                self._virtual[key] = shapely.Polygon()
+            else:
+                from visplan import multi
+
+                scn = self.scn
+                pois = [scn.poi(pid).position for pid in sorted(key)]
+                vo = multi.virtual_obstacles(pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace)
+                self._virtual[key] = vo.union.buffer(float(scn.planner.modulation_margin), quad_segs=3)
+        return self._virtual[key]
+
+    def blocked(self, poi_ids):
+        """Everything the modulation keeps out of while watching ``poi_ids``."""
+        parts = [self.grown_shadows(pid) for pid in poi_ids]
+        parts.append(self.virtual_obstacles(poi_ids))
+        return shapely.union_all([p for p in parts if not p.is_empty])
+
+
 class Planner:
     """The CVF for one mission segment: goal, watched PoIs, the scenario's obstacles and bounds.
 
     ``segment``: a ``MissionSegment`` (goal and PoI ids); default: the scenario's first segment.
-    ``reference_poi``: the PoI whose star-shaped modulation set steers around occluders (default:
-    the first watched PoI).
+    ``reference_xy``: the point whose star-shaped cell of the free set the modulation keeps the
+    robot in (default: the PoI, for one PoI; the goal, for several, whose joint free set need not
+    be star-shaped — :mod:`visplan.mission` chains cells where one does not reach).
+    ``scene``: shared :class:`SceneGeometry` of the scenario (built when not given).
     """
 
-    def __init__(self, scn, segment=None, reference_poi: str | None = None):
+    def __init__(self, scn, segment=None, reference_xy=None, scene: SceneGeometry | None = None):
         self.scn = scn
+        self.scene = scene if scene is not None else SceneGeometry(scn)
         segment = segment if segment is not None else scn.segments()[0]
         self.segment = segment
         self.goal = tuple(float(v) for v in segment.goal)
@@ -136,27 +214,22 @@ class Planner:
         self.wall_margin_m = self.margin_m
         self.disc_radius_m = self.standoff_m + self.margin_m
 
-        self.obstacle_polygons = geometry.obstacle_polygons(scn.obstacles)
-        self.regions = {
-            pid: geometry.occlusion_free_region(xy, self.obstacle_polygons, scn.workspace)
-            for pid, xy in zip(self.poi_ids, self.pois_xy)
-        }
-        self.radial = {pid: geometry.RadialFunction(self.pois_xy[i], self.regions[pid]) for i, pid in enumerate(self.poi_ids)}
-        ref = reference_poi if reference_poi is not None else self.poi_ids[0]
-        ref_xy = self.pois_xy[self.poi_ids.index(ref)]
-        region = geometry.modulation_region(
-            ref_xy,
-            self.obstacle_polygons,
-            self.ws_min[:2],
-            self.ws_max[:2],
-            grow_m=self.vehicle_radius_m + self.margin_m,
-            turn_rad=float(params.shadow_turn),
-        )
-        self.modulation_geometry = ModulationGeometry.build(ref_xy, region, self.ws_min[:2], self.ws_max[:2], self.range_m)
-        union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
-        self.obstacle_features = geometry.BoundaryFeatures(
-            union, self.ws_min[:2], self.ws_max[:2], self.vehicle_radius_m + 0.05
-        )
+        scene = self.scene
+        self.obstacle_polygons = scene.obstacle_polygons
+        self.obstacle_features = scene.obstacle_features
+        self.regions = {pid: scene.region(pid) for pid in self.poi_ids}
+        self.radial = {pid: scene.radial(pid) for pid in self.poi_ids}
+        if reference_xy is None:
+            reference_xy = self.pois_xy[0] if len(self.poi_ids) == 1 else self.goal[:2]
+        reference_xy = (float(reference_xy[0]), float(reference_xy[1]))
+        if len(self.poi_ids) == 1 and reference_xy == self.pois_xy[0]:
+            # A PoI's own grown shadows are radially closed from it: the free set is the cell.
+            cell = geometry.free_piece(reference_xy, scene.grown_shadows(self.poi_ids[0]), self.ws_min[:2], self.ws_max[:2])
+        else:
+            cell = geometry.star_cell(
+                reference_xy, scene.blocked(self.poi_ids), self.ws_min[:2], self.ws_max[:2], float(params.shadow_turn)
+            )
+        self.modulation_geometry = ModulationGeometry.build(reference_xy, cell, self.ws_min[:2], self.ws_max[:2], self.range_m)
         self.xi_goal = self._xi_at(self.goal)
 
     # ----------------------------------------------------------------- regions
