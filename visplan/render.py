@@ -467,15 +467,15 @@ class Renderer:
         ``blur``: Gaussian sigma [px]; ``noise``: sigma of additive Gaussian noise [grey
         levels], drawn from ``rng`` (a ``numpy.random.Generator``, a fresh one if ``None``).
         """
-        grey, _, _ = self._draw(np.asarray(y, dtype=float))
+        grey, _, _ = self._draw(np.asarray(y, dtype=float), every_id=False)
         return self._finish(grey, blur, noise, rng)
 
     def render_frame(self, y, *, blur: float = 0.0, noise: float = 0.0, rng=None) -> Frame:
         """The image and what each of its pixels shows (see :class:`Frame`)."""
-        grey, ids, faces = self._draw(np.asarray(y, dtype=float))
+        grey, ids, faces = self._draw(np.asarray(y, dtype=float), every_id=True)
         image = self._finish(grey, blur, noise, rng)
-        surface = faces.labels()[ids]
-        coef = faces.coefficient_table()[ids]
+        surface = faces.labels[ids]
+        coef = faces.coef[ids]
         with np.errstate(divide="ignore"):
             depth = 1.0 / (coef[..., 0] * self._pixel_u + coef[..., 1] * self._pixel_v + coef[..., 2])
         if self._remap is not None:
@@ -494,264 +494,330 @@ class Renderer:
             grey = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         return grey
 
-    def _draw(self, y: np.ndarray):
-        """Canvas grey image, face-id buffer and the faces behind the ids."""
-        width, height = self._canvas_size
-        grey = np.zeros((height, width), dtype=np.uint8)
-        ids = np.zeros((height, width), dtype=np.uint16)
-        faces = _Faces(self, y, grey, ids)
-        self._draw_box(faces)
-        inside = self._draw_obstacles(faces)
-        if inside is not None:
-            grey[:] = 30
-            ids[:] = faces.add_plane(np.zeros(3), inside)
-            return grey, ids, faces
-        self._draw_tags(faces)
-        return grey, ids, faces
+    def _draw(self, y: np.ndarray, every_id: bool):
+        """Canvas grey image, face-id buffer and the faces behind the ids.
 
-    def _draw_box(self, faces: _Faces) -> None:
-        """Floor, ceiling and the four walls of the workspace, seen from inside."""
-        xc, zc = faces.to_cam2d(self._floor_xy)
+        Ids are written only where a tag may need them (faces whose bounding box meets a
+        tag's), unless ``every_id``: the fills into the id buffer are half the cost.
+        """
+        view = _View.of(y)
+        width, height = self._canvas_size
+        grey = np.empty((height, width), dtype=np.uint8)
+        ids = np.zeros((height, width), dtype=np.uint16)
+        tags = self._tag_quads(view)
+        rois = np.array([t[2] for t in tags], dtype=float).reshape(-1, 4)
+        box = self._box_faces(view)
+        solid = self._obstacle_faces(view)
+        if isinstance(solid, int):
+            grey[:] = 30
+            return grey, ids, _FaceTable(np.zeros((1, 3)), np.array([solid], dtype=np.int32))
+        faces = _FaceBatch.concat([box, solid])
+        need_id = every_id | _boxes_meet(faces.bbox, rois)
+        n_box = len(box.grey)
+        for f in range(n_box):
+            cv2.fillConvexPoly(grey, faces.points[f], faces.grey[f], cv2.LINE_8, _SHIFT)
+            if need_id[f]:
+                cv2.fillConvexPoly(ids, faces.points[f], f + 1, cv2.LINE_8, _SHIFT)
+        self._draw_grid(view, grey)
+        for f in range(n_box, len(faces.grey)):
+            cv2.fillConvexPoly(grey, faces.points[f], faces.grey[f], cv2.LINE_8, _SHIFT)
+            if need_id[f]:
+                cv2.fillConvexPoly(ids, faces.points[f], f + 1, cv2.LINE_8, _SHIFT)
+        table = _FaceTable(
+            np.concatenate([np.zeros((1, 3)), faces.coef]),
+            np.concatenate([[-1], faces.label]).astype(np.int32),
+        )
+        for k, quad, roi, coef, p_cam in tags:
+            table = self._draw_tag(grey, ids, table, k, quad, roi, coef, p_cam)
+        return grey, ids, table
+
+    def _box_faces(self, view: _View) -> _FaceBatch:
+        """Floor, ceiling and the walls of the workspace that face the camera from inside."""
+        xc, zc = view.to_cam2d(self._floor_xy)
         x_f, z_f, _ = _clip_front(xc, zc, np.ones(4, dtype=bool), self.near_m)
+        batches = []
         if len(x_f) >= 3:
             for height, grey_level in ((self._ws_min[2], 120), (self._ws_max[2], 175)):
-                faces.fill_horizontal(x_f, z_f, height, grey_level, -1)
-        self._draw_grid(faces)
+                y_c = view.p_world_cam[2] - height
+                if abs(y_c) > 1e-9:
+                    u = self._fx * x_f / z_f + self._cx
+                    v = self._fy * y_c / z_f + self._cy
+                    batches.append(_FaceBatch.horizontal(
+                        self, u[None], v[None], np.array([y_c]), np.array([grey_level]), np.array([-1])
+                    ))
         ends = np.array([[0, 1], [1, 2], [2, 3], [3, 0]])
+        inward = xc[ends[:, 0]] * zc[ends[:, 1]] - zc[ends[:, 0]] * xc[ends[:, 1]] > 0.0
         x_w, z_w, keep = _clip_segments(xc[ends], zc[ends], self.near_m)
-        for k in np.flatnonzero(keep):
-            faces.fill_wall(x_w[k], z_w[k], self._ws_min[2], self._ws_max[2], float(self._box_wall_grey[k]), -1)
+        keep &= inward
+        if keep.any():
+            batches.append(_FaceBatch.walls(
+                self, view, x_w[keep], z_w[keep], self._ws_max[2], self._ws_min[2],
+                self._box_wall_grey[keep], np.full(keep.sum(), -1),
+            ))
+        return _FaceBatch.concat(batches)
 
-    def _draw_grid(self, faces: _Faces) -> None:
-        """Darker floor lines, drawn into the grey image only (the id stays the floor's)."""
+    def _draw_grid(self, view: _View, grey: np.ndarray) -> None:
+        """Darker floor lines, into the grey image only (the floor's id stays under them)."""
         if len(self._grid) == 0:
             return
-        xc, zc = faces.to_cam2d(self._grid.reshape(-1, 2))
+        xc, zc = view.to_cam2d(self._grid.reshape(-1, 2))
         xc, zc, keep = _clip_segments(xc.reshape(-1, 2), zc.reshape(-1, 2), self.near_m)
-        u, v = faces.project(xc[keep], faces.p_world_cam[2] - self._ws_min[2], zc[keep])
-        pts = np.rint(np.stack([u, v], axis=-1) * (1 << _SHIFT)).astype(np.int64)
+        u = self._fx * xc[keep] / zc[keep] + self._cx
+        v = self._fy * (view.p_world_cam[2] - self._ws_min[2]) / zc[keep] + self._cy
         # Ends a hair in front of the near plane land far outside the image; OpenCV clips
-        # lines itself but wants coordinates within int32 after the shift.
-        pts = np.clip(pts, -(1 << 28), 1 << 28)
-        for a, b in pts.tolist():
-            cv2.line(faces.grey, a, b, 95, 1, cv2.LINE_8, _SHIFT)
+        # lines itself but wants fixed-point coordinates within int32.
+        pts = np.clip(np.rint(np.stack([u, v], axis=-1) * (1 << _SHIFT)), -(1 << 28), 1 << 28)
+        cv2.polylines(grey, list(pts.astype(np.int32)), False, 95, 1, cv2.LINE_8, _SHIFT)
 
-    def _draw_obstacles(self, faces: _Faces):
-        """Walls and tops of the prisms, back to front. Returns the index of the obstacle
-        the camera is inside (the view is then that obstacle's inside), else ``None``."""
+    def _obstacle_faces(self, view: _View) -> _FaceBatch | int:
+        """Front walls and visible tops of the prisms, back to front; or the index of the
+        obstacle the camera is inside (the view is then that obstacle's inside)."""
         pc = self._pieces
         if len(pc.count) == 0:
-            return None
-        cam = faces.p_world_cam
-        xc, zc = faces.to_cam2d(pc.xy.reshape(-1, 2))
+            return _FaceBatch.concat([])
+        cam = view.p_world_cam
+        xc, zc = view.to_cam2d(pc.xy.reshape(-1, 2))
         xc = xc.reshape(pc.xy.shape[:2])
         zc = zc.reshape(pc.xy.shape[:2])
         # The camera sits at the origin of (xc, zc): inside a piece iff left of every CCW
         # edge (the padding's zero-length edges pass the test).
-        edge_x = np.roll(xc, -1, axis=1) - xc
-        edge_z = np.roll(zc, -1, axis=1) - zc
-        inside = np.all(edge_z * xc - edge_x * zc >= 0.0, axis=1) & (cam[2] <= pc.top)
+        x_next = np.roll(xc, -1, axis=1)
+        z_next = np.roll(zc, -1, axis=1)
+        turn = xc * z_next - zc * x_next
+        inside = np.all(turn >= 0.0, axis=1) & (cam[2] <= pc.top)
         if inside.any():
             return int(pc.obstacle[np.flatnonzero(inside)[0]])
         near = self.near_m
         front = zc >= near
         any_front = front.any(axis=1)
-        boundary = pc.boundary.copy()
-        for p in np.flatnonzero(any_front & ~front.all(axis=1)):
-            n = pc.count[p]
-            x_c, z_c, b_c = _clip_front(xc[p, :n], zc[p, :n], pc.boundary[p, :n], near)
-            m = len(x_c)
-            xc[p, :m], zc[p, :m], boundary[p, :m] = x_c, z_c, b_c
-            xc[p, m:], zc[p, m:], boundary[p, m:] = x_c[0], z_c[0], False
+        boundary = pc.boundary
+        straddle = np.flatnonzero(any_front & ~front.all(axis=1))
+        if len(straddle):
+            boundary = boundary.copy()
+            for p in straddle:
+                n = pc.count[p]
+                x_c, z_c, b_c = _clip_front(xc[p, :n], zc[p, :n], pc.boundary[p, :n], near)
+                m = len(x_c)
+                xc[p, :m], zc[p, :m], boundary[p, :m] = x_c, z_c, b_c
+                xc[p, m:], zc[p, m:], boundary[p, m:] = x_c[0], z_c[0], False
+            x_next = np.roll(xc, -1, axis=1)
+            z_next = np.roll(zc, -1, axis=1)
+            turn = xc * z_next - zc * x_next
         keep = np.flatnonzero(any_front)
         s = xc[keep] / zc[keep]
         in_view = (s.max(axis=1) >= self._s_view[0]) & (s.min(axis=1) <= self._s_view[1])
         keep, s = keep[in_view], s[in_view]
         if len(keep) == 0:
-            return None
-        order = _back_to_front(s, -1.0 / zc[keep], self._s_view)
-        u_all, v_top, v_bot = faces.project_prism(xc[keep], zc[keep], pc.top[keep], self._ws_min[2])
-        x_next = np.roll(xc, -1, axis=1)
-        z_next = np.roll(zc, -1, axis=1)
+            return _FaceBatch.concat([])
+        keep = keep[_back_to_front(s, -1.0 / zc[keep], self._s_view)]
         # A wall faces the camera when the origin lies outside its CCW edge's line.
-        facing = boundary & (xc * z_next - zc * x_next < 0.0)
-        width = xc.shape[1]
-        for q in order:
-            p = keep[q]
-            label = int(pc.obstacle[p])
-            for k in np.flatnonzero(facing[p]).tolist():
-                ends = [k, (k + 1) % width]
-                faces.fill_wall_projected(
-                    u_all[q, ends], v_top[q, ends], v_bot[q, ends], xc[p, ends], zc[p, ends],
-                    float(pc.wall_grey[p, k]), label,
-                )
-            if cam[2] > pc.top[p]:
-                faces.fill_horizontal_projected(
-                    u_all[q], v_top[q], cam[2] - pc.top[p], float(pc.top_grey[p]), label
-                )
-        return None
+        facing = boundary[keep] & (turn[keep] < 0.0)
+        piece, edge = np.nonzero(facing)
+        walls = _FaceBatch.walls(
+            self, view,
+            np.stack([xc[keep][piece, edge], x_next[keep][piece, edge]], axis=1),
+            np.stack([zc[keep][piece, edge], z_next[keep][piece, edge]], axis=1),
+            pc.top[keep][piece], self._ws_min[2],
+            pc.wall_grey[keep][piece, edge], pc.obstacle[keep][piece],
+        )
+        below = np.flatnonzero(cam[2] > pc.top[keep])
+        y_c = cam[2] - pc.top[keep][below]
+        tops = _FaceBatch.horizontal(
+            self, self._fx * xc[keep][below] / zc[keep][below] + self._cx,
+            self._fy * y_c[:, None] / zc[keep][below] + self._cy,
+            y_c, pc.top_grey[keep][below], pc.obstacle[keep][below],
+        )
+        # Draw piece by piece, walls before the top: both come from the same convex piece,
+        # so within it nothing overlaps but the order keeps the seams consistent.
+        rank = np.concatenate([piece, below])
+        return _FaceBatch.concat([walls, tops]).take(np.argsort(rank, kind="stable"))
 
-    def _draw_tags(self, faces: _Faces) -> None:
-        """Each PoI's marker, far to near, hidden per pixel behind nearer faces."""
-        if len(self._p_world_poi) == 0:
-            return
-        cam = faces.p_world_cam
-        R = faces.R_world_cam
+    def _tag_quads(self, view: _View) -> list:
+        """Per PoI, far to near, the projected quiet-zone square cut at the near plane, its
+        pixel box, its inverse-depth plane and its camera-frame corners."""
+        cam = view.p_world_cam
         distance = np.linalg.norm(self._p_world_poi[:, :2] - cam[:2], axis=1)
+        width, height = self._canvas_size
+        out = []
         for k in np.argsort(-distance):
             if distance[k] < 1e-9:
                 continue
             corners = tag_corners(self._p_world_poi[k], cam, self._tag_full_m[k])
-            p_cam = (corners - cam) @ R
-            self._draw_tag(faces, k, p_cam)
+            p_cam = (corners - cam) @ view.R_world_cam
+            top_left, top_right, _, bottom_left = p_cam
+            # The square is vertical, so the near plane cuts it along a vertical line: cut
+            # its top edge in (xc, zc) and extrude.
+            x_c, z_c, keep = _clip_segments(
+                np.array([[top_left[0], top_right[0]]]), np.array([[top_left[2], top_right[2]]]), self.near_m
+            )
+            if not keep[0]:
+                continue
+            u = self._fx * x_c[0] / z_c[0] + self._cx
+            v_top = self._fy * top_left[1] / z_c[0] + self._cy
+            v_bot = self._fy * bottom_left[1] / z_c[0] + self._cy
+            quad = np.array([[u[0], v_top[0]], [u[1], v_top[1]], [u[1], v_bot[1]], [u[0], v_bot[0]]])
+            x0 = max(math.floor(quad[:, 0].min()), 0)
+            y0 = max(math.floor(quad[:, 1].min()), 0)
+            x1 = min(math.ceil(quad[:, 0].max()), width - 1)
+            y1 = min(math.ceil(quad[:, 1].max()), height - 1)
+            if x1 < x0 or y1 < y0:
+                continue
+            normal = np.cross(p_cam[1] - p_cam[0], p_cam[3] - p_cam[0])
+            out.append((int(k), quad, (x0, y0, x1, y1), _plane(self, normal, p_cam[0]), p_cam))
+        return out
 
-    def _draw_tag(self, faces: _Faces, k: int, p_cam: np.ndarray) -> None:
-        near = self.near_m
-        top_left, top_right, _, bottom_left = p_cam
-        # The square is vertical, so the near plane cuts it along a vertical line: cut its
-        # top edge in (xc, zc) and extrude.
-        x_c, z_c, keep = _clip_segments(
-            np.array([[top_left[0], top_right[0]]]), np.array([[top_left[2], top_right[2]]]), near
-        )
-        if not keep[0]:
-            return
-        x_c, z_c = x_c[0], z_c[0]
-        y_top, y_bot = top_left[1], bottom_left[1]
-        u = self._fx * x_c / z_c + self._cx
-        quad = np.array(
-            [[u[0], self._fy * y_top / z_c[0] + self._cy], [u[1], self._fy * y_top / z_c[1] + self._cy],
-             [u[1], self._fy * y_bot / z_c[1] + self._cy], [u[0], self._fy * y_bot / z_c[0] + self._cy]]
-        )
-        width, height = self._canvas_size
-        x0 = max(int(math.floor(quad[:, 0].min())), 0)
-        y0 = max(int(math.floor(quad[:, 1].min())), 0)
-        x1 = min(int(math.ceil(quad[:, 0].max())), width - 1)
-        y1 = min(int(math.ceil(quad[:, 1].max())), height - 1)
-        if x1 < x0 or y1 < y0:
-            return
+    def _draw_tag(self, grey, ids, table: _FaceTable, k, quad, roi, coef, p_cam) -> _FaceTable:
+        """One marker, hidden per pixel behind nearer faces; returns the table with its id."""
+        x0, y0, x1, y1 = roi
         roi_w, roi_h = x1 - x0 + 1, y1 - y0 + 1
         mask = np.zeros((roi_h, roi_w), dtype=np.uint8)
-        cv2.fillConvexPoly(mask, faces.fixed(quad - [x0, y0]), 1, cv2.LINE_8, _SHIFT)
-        # Tag plane as an inverse-depth function of the pixel, then the per-pixel test.
-        normal = np.cross(p_cam[1] - p_cam[0], p_cam[3] - p_cam[0])
-        coef = faces.plane_coefficients(normal, p_cam[0])
+        cv2.fillConvexPoly(mask, _fixed(quad - [x0, y0]), 1, cv2.LINE_8, _SHIFT)
         u_roi = self._pixel_u[y0 : y1 + 1, x0 : x1 + 1]
         v_roi = self._pixel_v[y0 : y1 + 1, x0 : x1 + 1]
+        ids_roi = ids[y0 : y1 + 1, x0 : x1 + 1]
+        surface = table.coef[ids_roi]
+        inv_depth_surface = surface[..., 0] * u_roi + surface[..., 1] * v_roi + surface[..., 2]
         inv_depth_tag = coef[0] * u_roi + coef[1] * v_roi + coef[2]
-        ids_roi = faces.ids[y0 : y1 + 1, x0 : x1 + 1]
-        table = faces.coefficient_table()[ids_roi]
-        inv_depth_surface = table[..., 0] * u_roi + table[..., 1] * v_roi + table[..., 2]
         visible = (mask > 0) & (inv_depth_tag > inv_depth_surface * (1.0 + 1e-9))
         if not visible.any():
-            return
+            return table
         # Sample the pyramid level whose resolution just exceeds the on-screen size.
-        on_screen_px = self._fx * self._tag_full_m[k] / max(min(z_c), near)
+        on_screen_px = self._fx * self._tag_full_m[k] / max(min(p_cam[0, 2], p_cam[1, 2]), self.near_m)
         levels = self._tag_levels[k]
         level = next((img for img in levels if img.shape[0] >= on_screen_px), levels[-1])
-        src_px = level.shape[0]
-        step = self._tag_full_m[k] / src_px
+        step = self._tag_full_m[k] / level.shape[0]
         right = (p_cam[1] - p_cam[0]) / np.linalg.norm(p_cam[1] - p_cam[0])
         down = (p_cam[3] - p_cam[0]) / np.linalg.norm(p_cam[3] - p_cam[0])
         origin = p_cam[0] + 0.5 * step * (right + down)
-        K = np.array([[self._fx, 0.0, self._cx - x0], [0.0, self._fy, self._cy - y0], [0.0, 0.0, 1.0]])
-        H_roi_tag = K @ np.column_stack([step * right, step * down, origin])
+        K_roi = np.array([[self._fx, 0.0, self._cx - x0], [0.0, self._fy, self._cy - y0], [0.0, 0.0, 1.0]])
+        H_roi_tag = K_roi @ np.column_stack([step * right, step * down, origin])
         warped = cv2.warpPerspective(
             level, H_roi_tag, (roi_w, roi_h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
-        faces.grey[y0 : y1 + 1, x0 : x1 + 1][visible] = warped[visible]
-        ids_roi[visible] = faces.add_plane(coef, -2 - int(k))
+        grey[y0 : y1 + 1, x0 : x1 + 1][visible] = warped[visible]
+        ids_roi[visible] = len(table.labels)
+        return _FaceTable(
+            np.concatenate([table.coef, coef[None]]),
+            np.concatenate([table.labels, [-2 - k]]).astype(np.int32),
+        )
 
 
-class _Faces:
-    """Per-frame drawing state: the buffers and the plane and label of every face id."""
+@dataclass(frozen=True)
+class _View:
+    """The camera pose of one frame."""
 
-    def __init__(self, renderer: Renderer, y: np.ndarray, grey: np.ndarray, ids: np.ndarray):
-        self.r = renderer
-        self.p_world_cam = y[:3]
-        self.R_world_cam = R_world_cam(float(y[3]))
-        self._cos = math.cos(float(y[3]))
-        self._sin = math.sin(float(y[3]))
-        self.grey = grey
-        self.ids = ids
-        self._coef = [np.zeros(3)]
-        self._labels = [-1]
+    p_world_cam: np.ndarray
+    R_world_cam: np.ndarray
+    cos: float
+    sin: float
+
+    @classmethod
+    def of(cls, y: np.ndarray) -> _View:
+        yaw = float(y[3])
+        return cls(y[:3], R_world_cam(yaw), math.cos(yaw), math.sin(yaw))
 
     def to_cam2d(self, xy_world: np.ndarray):
         """Camera ``(xc, zc)`` [m] of floor-plan points ``(N, 2)``."""
         dx = xy_world[:, 0] - self.p_world_cam[0]
         dy = xy_world[:, 1] - self.p_world_cam[1]
-        return self._sin * dx - self._cos * dy, self._cos * dx + self._sin * dy
+        return self.sin * dx - self.cos * dy, self.cos * dx + self.sin * dy
 
-    def project(self, xc, yc, zc):
-        """Canvas pixel ``(u, v)`` of camera points (``zc >= near``)."""
-        return self.r._fx * xc / zc + self.r._cx, self.r._fy * yc / zc + self.r._cy
 
-    def project_prism(self, xc, zc, top, floor):
-        """Columns and the rows of top and bottom of prism vertices ``(k, M)``."""
-        inv = 1.0 / zc
-        u = self.r._fx * xc * inv + self.r._cx
-        v_top = self.r._fy * (self.p_world_cam[2] - top)[:, None] * inv + self.r._cy
-        v_bot = self.r._fy * (self.p_world_cam[2] - floor) * inv + self.r._cy
-        return u, v_top, v_bot
+@dataclass(frozen=True)
+class _FaceTable:
+    """Inverse-depth plane ``(A, B, C)`` and label of each face id (id 0: nothing)."""
 
-    @staticmethod
-    def fixed(uv: np.ndarray) -> np.ndarray:
-        return np.rint(np.asarray(uv) * (1 << _SHIFT)).astype(np.int32)
+    coef: np.ndarray
+    labels: np.ndarray
 
-    def plane_coefficients(self, normal_cam: np.ndarray, point_cam: np.ndarray) -> np.ndarray:
-        """``(A, B, C)`` with ``1 / zc = A u + B v + C`` on the plane through ``point_cam``."""
-        d = float(normal_cam @ point_cam)
-        fx, fy, cx, cy = self.r._fx, self.r._fy, self.r._cx, self.r._cy
-        nx, ny, nz = normal_cam
-        return np.array([nx / (fx * d), ny / (fy * d), (nz - nx * cx / fx - ny * cy / fy) / d])
 
-    def add_plane(self, coef: np.ndarray, label: int) -> int:
-        self._coef.append(coef)
-        self._labels.append(label)
-        return len(self._coef) - 1
+@dataclass(frozen=True)
+class _FaceBatch:
+    """Faces ready to fill, in drawing order: fixed-point polygons, grey, plane, label, box."""
 
-    def coefficient_table(self) -> np.ndarray:
-        return np.array(self._coef)
+    points: list
+    grey: list
+    coef: np.ndarray
+    label: np.ndarray
+    bbox: np.ndarray
 
-    def labels(self) -> np.ndarray:
-        return np.array(self._labels, dtype=np.int32)
+    @classmethod
+    def make(cls, u, v, coef, grey_level, label) -> _FaceBatch:
+        """Faces from vertex columns and rows ``(F, V)``."""
+        uv = np.stack([u, v], axis=-1)
+        bbox = np.concatenate([uv.min(axis=1), uv.max(axis=1)], axis=1) if len(uv) else np.zeros((0, 4))
+        return cls(list(_fixed(uv)), np.rint(grey_level).astype(int).tolist(), coef, np.asarray(label), bbox)
 
-    def _fill(self, uv: np.ndarray, coef: np.ndarray, grey_level: float, label: int) -> None:
-        pts = self.fixed(uv)
-        face = self.add_plane(coef, label)
-        cv2.fillConvexPoly(self.grey, pts, int(grey_level), cv2.LINE_8, _SHIFT)
-        cv2.fillConvexPoly(self.ids, pts, face, cv2.LINE_8, _SHIFT)
+    @classmethod
+    def walls(cls, renderer, view, xc, zc, z_top, z_bottom, grey_level, label) -> _FaceBatch:
+        """Vertical walls over floor-plan segments ``(F, 2)`` in ``(xc, zc)``, from
+        ``z_bottom`` to ``z_top`` [m] (scalars or ``(F,)``)."""
+        r = renderer
+        cam_z = view.p_world_cam[2]
+        u = r._fx * xc / zc + r._cx
+        v_top = r._fy * (cam_z - np.broadcast_to(z_top, len(xc)))[:, None] / zc + r._cy
+        v_bot = r._fy * (cam_z - z_bottom) / zc + r._cy
+        nx = zc[:, 1] - zc[:, 0]
+        nz = xc[:, 0] - xc[:, 1]
+        d = nx * xc[:, 0] + nz * zc[:, 0]
+        coef = np.stack([nx / (r._fx * d), np.zeros_like(d), (nz - nx * r._cx / r._fx) / d], axis=1)
+        return cls.make(
+            np.stack([u[:, 0], u[:, 1], u[:, 1], u[:, 0]], axis=1),
+            np.stack([v_top[:, 0], v_top[:, 1], v_bot[:, 1], v_bot[:, 0]], axis=1),
+            coef, grey_level, label,
+        )
 
-    def fill_horizontal(self, xc, zc, height_world, grey_level, label) -> None:
-        """A horizontal polygon at ``height_world`` [m] given by its clipped ``(xc, zc)``."""
-        yc = self.p_world_cam[2] - height_world
-        if abs(yc) < 1e-9:
-            return
-        u, v = self.project(xc, yc, zc)
-        coef = self.plane_coefficients(np.array([0.0, 1.0, 0.0]), np.array([0.0, yc, 1.0]))
-        self._fill(np.stack([u, v], axis=1), coef, grey_level, label)
+    @classmethod
+    def horizontal(cls, renderer, u, v, y_c, grey_level, label) -> _FaceBatch:
+        """Horizontal polygons ``y_c`` [m] below the camera (``(F,)``), vertices ``(F, V)``."""
+        r = renderer
+        b = 1.0 / (r._fy * y_c)
+        coef = np.stack([np.zeros_like(b), b, -r._cy * b], axis=1)
+        return cls.make(u, v, coef, grey_level, label)
 
-    def fill_horizontal_projected(self, u, v, yc, grey_level, label) -> None:
-        """A horizontal polygon ``yc`` [m] below the camera, its vertices already projected."""
-        coef = self.plane_coefficients(np.array([0.0, 1.0, 0.0]), np.array([0.0, yc, 1.0]))
-        self._fill(np.stack([u, v], axis=1), coef, grey_level, label)
+    @classmethod
+    def concat(cls, batches) -> _FaceBatch:
+        batches = [b for b in batches if len(b.grey)]
+        if not batches:
+            return cls([], [], np.zeros((0, 3)), np.zeros(0, dtype=int), np.zeros((0, 4)))
+        return cls(
+            [p for b in batches for p in b.points],
+            [g for b in batches for g in b.grey],
+            np.concatenate([b.coef for b in batches]),
+            np.concatenate([b.label for b in batches]),
+            np.concatenate([b.bbox for b in batches]),
+        )
 
-    def fill_wall(self, xc, zc, z_bottom, z_top, grey_level, label) -> None:
-        """A vertical wall from ``z_bottom`` to ``z_top`` [m] over a segment cut at the near plane."""
-        cam_z = self.p_world_cam[2]
-        u, v_top = self.project(xc, cam_z - z_top, zc)
-        _, v_bot = self.project(xc, cam_z - z_bottom, zc)
-        self.fill_wall_projected(u, v_top, v_bot, xc, zc, grey_level, label)
+    def take(self, order: np.ndarray) -> _FaceBatch:
+        return _FaceBatch(
+            [self.points[i] for i in order], [self.grey[i] for i in order],
+            self.coef[order], self.label[order], self.bbox[order],
+        )
 
-    def fill_wall_projected(self, u, v_top, v_bot, xc, zc, grey_level, label) -> None:
-        """A vertical wall over the floor-plan segment ``(xc, zc)``, its corners projected."""
-        edge = np.array([xc[1] - xc[0], 0.0, zc[1] - zc[0]])
-        normal = np.array([edge[2], 0.0, -edge[0]])
-        if not normal.any():
-            return
-        coef = self.plane_coefficients(normal, np.array([xc[0], 0.0, zc[0]]))
-        uv = np.array([[u[0], v_top[0]], [u[1], v_top[1]], [u[1], v_bot[1]], [u[0], v_bot[0]]])
-        self._fill(uv, coef, grey_level, label)
+
+def _fixed(uv: np.ndarray) -> np.ndarray:
+    """Pixel coordinates as the fixed-point integers the fills take."""
+    return np.rint(np.asarray(uv) * (1 << _SHIFT)).astype(np.int32)
+
+
+def _plane(renderer: Renderer, normal_cam: np.ndarray, point_cam: np.ndarray) -> np.ndarray:
+    """``(A, B, C)`` with ``1 / zc = A u + B v + C`` on the plane through ``point_cam``."""
+    d = float(normal_cam @ point_cam)
+    r = renderer
+    nx, ny, nz = normal_cam
+    return np.array([nx / (r._fx * d), ny / (r._fy * d), (nz - nx * r._cx / r._fx - ny * r._cy / r._fy) / d])
+
+
+def _boxes_meet(bbox: np.ndarray, rois: np.ndarray) -> np.ndarray:
+    """Whether each face box ``(F, 4)`` meets any pixel box ``(R, 4)`` (``x0, y0, x1, y1``)."""
+    if len(rois) == 0:
+        return np.zeros(len(bbox), dtype=bool)
+    return (
+        (bbox[:, None, 0] <= rois[None, :, 2] + 1)
+        & (bbox[:, None, 2] >= rois[None, :, 0] - 1)
+        & (bbox[:, None, 1] <= rois[None, :, 3] + 1)
+        & (bbox[:, None, 3] >= rois[None, :, 1] - 1)
+    ).any(axis=1)
 
 
 def camera_view(scn, y, *, distortion=None, blur: float = 0.0, noise: float = 0.0, rng=None) -> np.ndarray:

@@ -125,67 +125,56 @@ def goal_reached(y, goal, tolerance) -> bool:
     return dist <= tolerance[0] and abs(wrap_angle(y[3] - goal[3])) <= tolerance[1]
 
 
+def mission_controller(scn: Scenario, planner: str = "cvf"):
+    """The controller that runs a whole mission with the named planner."""
+    from visplan.mission import MissionController, SegmentSequence
+
+    if planner not in CONTROLLERS:
+        raise ScenarioError("planner", f"unknown planner {planner!r}; choose from {', '.join(CONTROLLERS)}")
+    if planner == "cvf":
+        return MissionController(scn)
+    return SegmentSequence(scn, CONTROLLERS[planner])
+
+
 def simulate(scn: Scenario, planner: str = "cvf") -> Trajectory:
-    """Run every mission segment with the named controller (``visplan.baselines.CONTROLLERS``).
+    """Run the whole mission with the named controller (``visplan.baselines.CONTROLLERS``).
 
     Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal.
     """
-    if planner not in CONTROLLERS:
-        raise ScenarioError("planner", f"unknown planner {planner!r}; choose from {', '.join(CONTROLLERS)}")
     dt = float(scn.planner.dt)
-    t_max = float(scn.planner.t_max)
-    n_max = int(math.ceil(t_max / dt - 1e-9))
-    tolerance = scn.planner.goal_tolerance
+    n_max = int(math.ceil(float(scn.planner.t_max) / dt - 1e-9))
+    controller = mission_controller(scn, planner)
     y = tuple(float(v) for v in scn.start)
+    controller.start(y)
     states = [y]
     inputs = []
     active = []
     times = []
-    reached = False
-    time_to_goal = None
-    k = 0
-    segments = scn.segments()
-    for index, segment in enumerate(segments):
-        controller = CONTROLLERS[planner](scn, segment)
-        cvf = getattr(controller, "planner", None)
-        if cvf is not None:
-            if index == 0:
-                cvf.check_start(y)
-            cvf.check_goal("goal" if len(segments) == 1 else f"mission[{index}].goal")
-        ids = list(segment.pois)
-        goal = tuple(float(v) for v in segment.goal)
-        segment_reached = goal_reached(y, goal, tolerance)
-        while not segment_reached and k < n_max:
-            tic = time.perf_counter()
-            w = controller.velocity(k * dt, np.asarray(y))
-            times.append(time.perf_counter() - tic)
-            w = tuple(float(v) for v in w)
-            active.append(ids)
-            inputs.append(w)
-            y = (y[0] + w[0] * dt, y[1] + w[1] * dt, y[2] + w[2] * dt, wrap_angle(y[3] + w[3] * dt))
-            states.append(y)
-            k += 1
-            segment_reached = goal_reached(y, goal, tolerance)
-        if not segment_reached:
-            break
-        if index == len(segments) - 1:
-            reached = True
-            time_to_goal = k * dt
-    active.append(active[-1] if active else list(segments[0].pois))
+    clock = time.perf_counter
+    while not controller.finished(y) and len(inputs) < n_max:
+        tic = clock()
+        w = controller.velocity(len(inputs) * dt, np.asarray(y))
+        times.append(clock() - tic)
+        w = tuple(float(v) for v in w)
+        active.append(list(controller.active_pois))
+        inputs.append(w)
+        y = (y[0] + w[0] * dt, y[1] + w[1] * dt, y[2] + w[2] * dt, wrap_angle(y[3] + w[3] * dt))
+        states.append(y)
+    reached = controller.finished(y)
+    active.append(list(controller.active_pois))
     state_arr = np.array(states, dtype=float)
     input_arr = np.array(inputs, dtype=float).reshape(-1, 4)
-    t = np.arange(len(states)) * dt
     times_arr = np.array(times)
     return Trajectory(
         scenario=scn,
         planner=planner,
         dt=dt,
-        t=t,
+        t=np.arange(len(states)) * dt,
         state=state_arr,
         input=input_arr,
         active_pois=active,
         reached=reached,
-        time_to_goal=time_to_goal,
+        time_to_goal=len(inputs) * dt if reached else None,
         metrics=metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr),
         update_times_s=times_arr,
     )

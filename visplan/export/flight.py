@@ -60,6 +60,9 @@ class FitOptions:
     """Plan time (s) kept between stops; a sharp turn closer to the previous one is rounded."""
     initial_piece_s: float = 2.0
     """Piece duration of the first, coarsest fit (s)."""
+    min_piece_s: float = 0.1
+    """Shortest piece a split may make (s): the coefficients of a shorter one grow as
+    ``duration^-7`` and lose the Crazyflie's float32 precision."""
     continuity: int = 3
     """Highest derivative kept continuous across joints (3: jerk, so body rates do not step)."""
     check_rate_hz: float = 200.0
@@ -244,10 +247,11 @@ def fit_flight(
                 attempts += 1
                 if check.ok:
                     return FlightFit(poly, retiming, check, attempts, "", options.uploads(poly), plan_max_margins)
-                room = cap - poly.n_pieces
-                if room <= 0:
+                splittable = _pieces_to_split(check, poly, check.failures)
+                splittable = splittable[poly.durations_s[splittable] >= 2.0 * options.min_piece_s]
+                split = np.sort(splittable[: max(0, cap - poly.n_pieces)])
+                if split.size == 0:
                     break
-                split = np.sort(_pieces_to_split(check, poly, check.failures)[:room])
                 midpoints = 0.5 * (sigma_breaks[split] + sigma_breaks[split + 1])
                 sigma_breaks = np.sort(np.concatenate([sigma_breaks, midpoints]))
             if any(name != "input" for name in check.failures):

@@ -108,6 +108,12 @@ def scene_mjcf(
     root = ET.Element("mujoco", model=f"visplan {scn.name}")
     ET.SubElement(root, "compiler", angle="radian")
     ET.SubElement(root, "option", timestep="0.002", gravity="0 0 -9.81")
+    # Offscreen room for the onboard view at 4x the camera's resolution: a distant tag only
+    # spans a few of the AI-deck's pixels.
+    width, height = scn.camera.resolution
+    visual = ET.SubElement(root, "visual")
+    ET.SubElement(visual, "global", offwidth=str(4 * width), offheight=str(4 * height))
+    ET.SubElement(visual, "headlight", ambient="0.35 0.35 0.35", diffuse="0.5 0.5 0.5")
     asset = ET.SubElement(root, "asset")
     ET.SubElement(asset, "texture", name="grid", type="2d", builtin="checker", width="512", height="512",
                   rgb1="0.75 0.75 0.75", rgb2="0.65 0.65 0.65")

@@ -1,0 +1,321 @@
+"""Missions: segments with their own PoI sets, safe PoI switches, chained star-shaped cells.
+
+A mission segment goes to its goal keeping its PoIs visible. The CVF needs the robot and its
+goal inside one star-shaped cell of the free set; with several PoIs the free set (the
+intersection of their occlusion-free regions minus the virtual obstacles) need not be
+star-shaped, so a segment becomes a chain of *legs*: a shortest path through the free set
+(a visibility graph of its corners, kept a little inside it) whose edges each lie in the star cell
+of their midpoint. The robot moves on to the next leg as soon as it is inside that leg's cell,
+which joins any start and goal in one connected component of the free set.
+
+Between segments the watched set changes only at a pose where both sets are visible and
+unoccluded (Remark 1): the segment's goal itself when it is such a pose, else a switch waypoint
+chosen in the joint free set, reached while watching the current set.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from shapely.geometry import Point, box
+
+from visplan.fields import horizontal, vertical
+from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
+from visplan.scenario import MissionSegment
+
+
+@dataclass(frozen=True)
+class Leg:
+    """One CVF run: a goal pose, the PoIs watched on the way, the reference point of its cell."""
+
+    goal: tuple[float, float, float, float]
+    pois: tuple[str, ...]
+    reference_xy: tuple[float, float] | None
+
+
+class MissionPlanner:
+    """Free sets, paths, waypoint poses and switch points of one scenario (shared geometry)."""
+
+    def __init__(self, scn, scene: SceneGeometry | None = None):
+        self.scn = scn
+        self.scene = scene if scene is not None else SceneGeometry(scn)
+        params = scn.planner
+        self.margin_m = float(params.modulation_margin)
+        self.inset_m = 0.05
+        self._free: dict[frozenset, object] = {}
+
+    def free_set(self, poi_ids):
+        """Positions the planner may use while watching ``poi_ids``: inside the walls (by the
+        modulation margin), outside every grown shadow, virtual obstacle and stand-off disc."""
+        key = frozenset(poi_ids)
+        if key not in self._free:
+            scn = self.scn
+            lo, hi = scn.workspace.min, scn.workspace.max
+            m = self.margin_m
+            inner = box(lo[0] + m, lo[1] + m, hi[0] - m, hi[1] - m)
+            discs = [Point(p.position[:2]).buffer(scn.standoff + m, quad_segs=16) for p in scn.pois]
+            blocked = shapely.union_all([self.scene.blocked(sorted(key)), *discs])
+            self._free[key] = inner.difference(blocked)
+        return self._free[key]
+
+    def pose_at(self, xy, poi_ids) -> tuple[float, float, float, float] | None:
+        """An admissible pose at a position: the yaw in the middle of the joint window and the
+        height in the middle of the joint band (``None`` where either is empty)."""
+        scn = self.scn
+        pois = [scn.poi(pid).position for pid in poi_ids]
+        x, y = float(xy[0]), float(xy[1])
+        bearing = math.atan2(pois[0][1] - y, pois[0][0] - x)
+        f_lo, f_hi, _, _ = horizontal.yaw_window(x, y, bearing, [p[:2] for p in pois], scn.camera.half_fov_h)
+        if f_hi - f_lo <= 0.0:
+            return None
+        yaw = horizontal.wrap_angle(0.5 * (f_lo + f_hi))
+        z_lo, z_hi, _, _ = vertical.height_band(
+            x, y, yaw, pois, math.tan(scn.camera.half_fov_v), scn.workspace.min[2] + 0.1, scn.workspace.max[2] - 0.1
+        )
+        if z_hi - z_lo <= 4.0 * scn.planner.eps_z:
+            return None
+        return (x, y, 0.5 * (z_lo + z_hi), yaw)
+
+    def path(self, start_xy, goal_xy, poi_ids) -> list[tuple[float, float]]:
+        """Shortest path (list of points, start and goal included) through the free set of
+        ``poi_ids``, by a visibility graph of its corners pulled ``inset_m`` inside it."""
+        free = self.free_set(poi_ids)
+        inner = free.buffer(-self.inset_m, quad_segs=2).simplify(0.01)
+        nodes = [tuple(start_xy), tuple(goal_xy)]
+        for polygon in _polygons(inner):
+            for ring in [polygon.exterior, *polygon.interiors]:
+                nodes.extend(tuple(c) for c in np.asarray(ring.coords)[:-1])
+        pts = np.asarray(nodes, dtype=float)
+        n = len(pts)
+        i, j = np.triu_indices(n, k=1)
+        lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
+        ok = shapely.covers(free, lines)
+        length = np.linalg.norm(pts[i] - pts[j], axis=1)
+        graph: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+        for a, b, d in zip(i[ok].tolist(), j[ok].tolist(), length[ok].tolist()):
+            graph[a].append((b, d))
+            graph[b].append((a, d))
+        best = [math.inf] * n
+        prev = [-1] * n
+        best[0] = 0.0
+        heap = [(0.0, 0)]
+        while heap:
+            d, u = heapq.heappop(heap)
+            if d > best[u]:
+                continue
+            if u == 1:
+                break
+            for v, w in graph[u]:
+                if d + w < best[v]:
+                    best[v] = d + w
+                    prev[v] = u
+                    heapq.heappush(heap, (d + w, v))
+        if not math.isfinite(best[1]):
+            raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
+        order = [1]
+        while order[-1] != 0:
+            order.append(prev[order[-1]])
+        return [tuple(pts[k]) for k in reversed(order)]
+
+    def legs(self, y_start, goal, poi_ids) -> list[Leg]:
+        """Legs from a state to a goal pose watching ``poi_ids``: one when the goal's cell holds
+        the start, else a chain along the shortest path."""
+        poi_ids = tuple(poi_ids)
+        direct = Planner(self.scn, MissionSegment(goal, poi_ids), scene=self.scene)
+        if min(direct.planner_margins(y_start).values()) > 0.0:
+            return [Leg(tuple(goal), poi_ids, None)]
+        path = self.path(y_start[:2], goal[:2], poi_ids)
+        legs = []
+        for a, b in zip(path[:-1], path[1:]):
+            mid = (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]))
+            pose = tuple(goal) if b == path[-1] else self.pose_at(b, poi_ids)
+            if pose is None:
+                raise PlanningError("goal", f"no admissible pose at the waypoint ({b[0]:.2f}, {b[1]:.2f})")
+            legs.append(Leg(pose, poi_ids, mid))
+        return legs
+
+    def switch_pose(self, from_pose, to_goal, current, following) -> tuple[float, float, float, float]:
+        """A pose where both PoI sets are visible, reachable while watching ``current``: the one
+        that makes the detour from ``from_pose`` to ``to_goal`` shortest."""
+        both = tuple(sorted(set(current) | set(following)))
+        joint = self.free_set(both).buffer(-self.inset_m)
+        reachable = _polygon_holding(self.free_set(current), from_pose[:2])
+        joint = joint.intersection(reachable)
+        if joint.is_empty:
+            raise PlanningError("mission", f"no position sees {', '.join(both)} together")
+        step = 0.1
+        minx, miny, maxx, maxy = joint.bounds
+        xs, ys = np.meshgrid(np.arange(minx, maxx + step, step), np.arange(miny, maxy + step, step))
+        cand = np.column_stack([xs.ravel(), ys.ravel()])
+        cand = cand[shapely.covers(joint, shapely.points(cand))]
+        if not len(cand):
+            cand = np.array([joint.representative_point().coords[0]])
+        cost = np.linalg.norm(cand - np.asarray(from_pose[:2]), axis=1) + np.linalg.norm(
+            cand - np.asarray(to_goal[:2]), axis=1
+        )
+        for k in np.argsort(cost):
+            pose = self.pose_at(cand[k], both)
+            if pose is not None:
+                return pose
+        raise PlanningError("mission", f"no pose sees {', '.join(both)} together")
+
+
+def _polygons(geometry) -> list:
+    if geometry.is_empty:
+        return []
+    return list(geometry.geoms) if hasattr(geometry, "geoms") else [geometry]
+
+
+def _polygon_holding(geometry, xy):
+    point = Point(xy)
+    parts = _polygons(geometry)
+    return min(parts, key=lambda p: p.distance(point)) if parts else geometry
+
+
+class MissionController:
+    """The CVF over a whole mission: legs, cells and PoI switches, each step guarded.
+
+    ``active_pois`` is the set the robot keeps visible at the current step; ``switches`` records
+    ``(step, from_set, to_set)`` for every change of it.
+    """
+
+    def __init__(self, scn, scene: SceneGeometry | None = None):
+        self.scn = scn
+        self.mission = MissionPlanner(scn, scene)
+        self.scene = self.mission.scene
+        self.dt_s = float(scn.planner.dt)
+        self.segments = scn.segments()
+        self.segment_index = 0
+        self.active_pois = tuple(self.segments[0].pois)
+        self.switches: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []
+        self._legs: list[Leg] = []
+        self._leg_index = 0
+        self._pending_switch: tuple[str, ...] | None = None
+        self._controller: CvfController | None = None
+        self._planners: list[Planner] = []
+        self._step = 0
+        self.guard_interventions = 0
+
+    @property
+    def planner(self) -> Planner | None:
+        """The planner of the current leg."""
+        return self._controller.planner if self._controller is not None else None
+
+    def start(self, y) -> None:
+        """Plan from the start state; raises :class:`PlanningError` for a refused start or goal."""
+        y = tuple(float(v) for v in y)
+        for index, segment in enumerate(self.segments):
+            field = "goal" if len(self.segments) == 1 else f"mission[{index}].goal"
+            Planner(self.scn, segment, scene=self.scene).check_goal(field)
+        first = Planner(self.scn, self.segments[0], scene=self.scene)
+        bad = first.violations(y)
+        if bad:
+            detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
+            raise PlanningError("start", f"not admissible ({detail})")
+        self._plan_segment(y)
+
+    def _plan_segment(self, y) -> None:
+        segment = self.segments[self.segment_index]
+        self._set_legs(self.mission.legs(y, segment.goal, segment.pois))
+        self._pending_switch = None
+
+    def _set_legs(self, legs: list[Leg]) -> None:
+        self._legs = legs
+        self._planners = [Planner(self.scn, MissionSegment(leg.goal, leg.pois), leg.reference_xy, self.scene) for leg in legs]
+        self._leg_index = 0
+        self._use_leg(0)
+
+    def _use_leg(self, index: int) -> None:
+        self._leg_index = index
+        if self._controller is not None:
+            self.guard_interventions += self._controller.guard_interventions
+        self._controller = CvfController(self._planners[index], self.dt_s)
+
+    def _at(self, y, goal) -> bool:
+        tol = self.scn.planner.goal_tolerance
+        return math.dist(y[:3], goal[:3]) <= tol[0] and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol[1]
+
+    def finished(self, y) -> bool:
+        """Whether the last segment's goal is reached."""
+        last = self.segment_index == len(self.segments) - 1
+        return last and self._pending_switch is None and self._at(y, self.segments[-1].goal)
+
+    def _advance(self, y) -> None:
+        nxt = self._leg_index + 1
+        if nxt < len(self._planners) and min(self._planners[nxt].planner_margins(y).values()) > 0.02:
+            self._use_leg(nxt)
+        if self._pending_switch is not None:
+            target = Planner(self.scn, self.segments[self.segment_index], scene=self.scene)
+            if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:
+                self._switch(self._pending_switch, y)
+            return
+        segment = self.segments[self.segment_index]
+        if self.segment_index + 1 < len(self.segments) and self._at(y, segment.goal):
+            following = tuple(self.segments[self.segment_index + 1].pois)
+            self.segment_index += 1
+            if set(following) == set(self.active_pois):
+                self._plan_segment(y)
+                return
+            target = Planner(self.scn, self.segments[self.segment_index], scene=self.scene)
+            if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:
+                self._switch(following, y)
+                return
+            pose = self.mission.switch_pose(y, self.segments[self.segment_index].goal, self.active_pois, following)
+            self._set_legs(self.mission.legs(y, pose, self.active_pois))
+            self._pending_switch = following
+
+    def _switch(self, following, y) -> None:
+        self.switches.append((self._step, tuple(self.active_pois), tuple(following)))
+        self.active_pois = tuple(following)
+        self._plan_segment(y)
+
+    def velocity(self, t_s: float, y) -> np.ndarray:
+        """The guarded CVF input for the current leg."""
+        y = tuple(float(v) for v in y)
+        self._advance(y)
+        self._step += 1
+        return self._controller.velocity(t_s, y)
+
+
+class SegmentSequence:
+    """A per-segment controller (a baseline) run over a mission: the next segment starts when
+    the current goal is within tolerance; the watched set is the segment's, with no switch logic
+    (a baseline that loses sight of the new set shows it)."""
+
+    def __init__(self, scn, factory):
+        self.scn = scn
+        self.factory = factory
+        self.segments = scn.segments()
+        self.segment_index = 0
+        self.active_pois = tuple(self.segments[0].pois)
+        self.switches: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []
+        self._controller = None
+        self._step = 0
+
+    def start(self, y) -> None:
+        """Build the first segment's controller."""
+        self._controller = self.factory(self.scn, self.segments[0])
+
+    def _at(self, y, goal) -> bool:
+        tol = self.scn.planner.goal_tolerance
+        return math.dist(y[:3], goal[:3]) <= tol[0] and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol[1]
+
+    def finished(self, y) -> bool:
+        """Whether the last segment's goal is reached."""
+        return self.segment_index == len(self.segments) - 1 and self._at(y, self.segments[-1].goal)
+
+    def velocity(self, t_s: float, y) -> np.ndarray:
+        """The segment controller's input, moving to the next segment at each goal."""
+        if self.segment_index + 1 < len(self.segments) and self._at(y, self.segments[self.segment_index].goal):
+            self.segment_index += 1
+            following = tuple(self.segments[self.segment_index].pois)
+            if following != self.active_pois:
+                self.switches.append((self._step, self.active_pois, following))
+            self.active_pois = following
+            self._controller = self.factory(self.scn, self.segments[self.segment_index])
+        self._step += 1
+        return np.asarray(self._controller.velocity(t_s, np.asarray(y)), dtype=float)
