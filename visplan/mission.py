@@ -164,6 +164,12 @@ class MissionPlanner:
         raise PlanningError("mission", f"no pose sees {', '.join(both)} together")
 
 
+def goal_reached(scn, y, goal) -> bool:
+    """Within the scenario's goal tolerance ``(position m, yaw rad)`` of ``goal``."""
+    tol_pos, tol_yaw = scn.planner.goal_tolerance
+    return math.dist(y[:3], goal[:3]) <= tol_pos and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol_yaw
+
+
 def _polygons(geometry) -> list:
     if geometry.is_empty:
         return []
@@ -235,14 +241,10 @@ class MissionController:
             self.guard_interventions += self._controller.guard_interventions
         self._controller = CvfController(self._planners[index], self.dt_s)
 
-    def _at(self, y, goal) -> bool:
-        tol = self.scn.planner.goal_tolerance
-        return math.dist(y[:3], goal[:3]) <= tol[0] and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol[1]
-
     def finished(self, y) -> bool:
         """Whether the last segment's goal is reached."""
         last = self.segment_index == len(self.segments) - 1
-        return last and self._pending_switch is None and self._at(y, self.segments[-1].goal)
+        return last and self._pending_switch is None and goal_reached(self.scn, y, self.segments[-1].goal)
 
     def _advance(self, y) -> None:
         nxt = self._leg_index + 1
@@ -254,7 +256,7 @@ class MissionController:
                 self._switch(self._pending_switch, y)
             return
         segment = self.segments[self.segment_index]
-        if self.segment_index + 1 < len(self.segments) and self._at(y, segment.goal):
+        if self.segment_index + 1 < len(self.segments) and goal_reached(self.scn, y, segment.goal):
             following = tuple(self.segments[self.segment_index + 1].pois)
             self.segment_index += 1
             if set(following) == set(self.active_pois):
@@ -300,17 +302,13 @@ class SegmentSequence:
         """Build the first segment's controller."""
         self._controller = self.factory(self.scn, self.segments[0])
 
-    def _at(self, y, goal) -> bool:
-        tol = self.scn.planner.goal_tolerance
-        return math.dist(y[:3], goal[:3]) <= tol[0] and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol[1]
-
     def finished(self, y) -> bool:
         """Whether the last segment's goal is reached."""
-        return self.segment_index == len(self.segments) - 1 and self._at(y, self.segments[-1].goal)
+        return self.segment_index == len(self.segments) - 1 and goal_reached(self.scn, y, self.segments[-1].goal)
 
     def velocity(self, t_s: float, y) -> np.ndarray:
         """The segment controller's input, moving to the next segment at each goal."""
-        if self.segment_index + 1 < len(self.segments) and self._at(y, self.segments[self.segment_index].goal):
+        if self.segment_index + 1 < len(self.segments) and goal_reached(self.scn, y, self.segments[self.segment_index].goal):
             self.segment_index += 1
             following = tuple(self.segments[self.segment_index].pois)
             if following != self.active_pois:

@@ -253,9 +253,11 @@ def _clip_segments(xc: np.ndarray, zc: np.ndarray, near_m: float):
 
     Returns the cut ends and a ``(N,)`` mask of the segments with anything in front.
     """
+    keep = (zc >= near_m).any(axis=1)
+    if (zc >= near_m).all():
+        return xc, zc, keep
     xc = np.array(xc, dtype=float)
     zc = np.array(zc, dtype=float)
-    keep = (zc >= near_m).any(axis=1)
     for a, b in ((0, 1), (1, 0)):
         behind = keep & (zc[:, a] < near_m)
         t = (near_m - zc[behind, a]) / (zc[behind, b] - zc[behind, a])
@@ -527,8 +529,8 @@ class Renderer:
             np.concatenate([np.zeros((1, 3)), faces.coef]),
             np.concatenate([[-1], faces.label]).astype(np.int32),
         )
-        for k, quad, roi, coef, p_cam in tags:
-            table = self._draw_tag(grey, ids, table, k, quad, roi, coef, p_cam)
+        for k, quad, roi, coef, frame in tags:
+            table = self._draw_tag(grey, ids, table, k, quad, roi, coef, frame)
         return grey, ids, table
 
     def _box_faces(self, view: _View) -> _FaceBatch:
@@ -633,40 +635,51 @@ class Renderer:
         return _FaceBatch.concat([walls, tops]).take(np.argsort(rank, kind="stable"))
 
     def _tag_quads(self, view: _View) -> list:
-        """Per PoI, far to near, the projected quiet-zone square cut at the near plane, its
-        pixel box, its inverse-depth plane and its camera-frame corners."""
+        """Per PoI in view, far to near: the projected quiet-zone square cut at the near
+        plane, its pixel box, its inverse-depth plane and its camera-frame frame
+        ``(top-left corner, unit right, on-screen size estimate)``."""
+        if len(self._p_world_poi) == 0:
+            return []
         cam = view.p_world_cam
-        distance = np.linalg.norm(self._p_world_poi[:, :2] - cam[:2], axis=1)
+        sight = self._p_world_poi[:, :2] - cam[:2]
+        distance = np.linalg.norm(sight, axis=1)
+        seen = distance > 1e-9
+        sight = sight[seen] / distance[seen, None]
+        index = np.flatnonzero(seen)
+        # Camera frame: the tag's normal is the horizontal line of sight, its down is the
+        # camera's y, its right is horizontal and perpendicular to the sight.
+        normal = np.stack([view.sin * sight[:, 0] - view.cos * sight[:, 1], np.zeros(len(sight)),
+                           view.cos * sight[:, 0] + view.sin * sight[:, 1]], axis=1)
+        right = np.stack([normal[:, 2], np.zeros(len(sight)), -normal[:, 0]], axis=1)
+        centre = (self._p_world_poi[index] - cam) @ view.R_world_cam
+        half = 0.5 * self._tag_full_m[index]
+        top_left = centre - half[:, None] * (right + [0.0, 1.0, 0.0])
+        top_right = top_left + 2.0 * half[:, None] * right
+        x_c, z_c, keep = _clip_segments(
+            np.stack([top_left[:, 0], top_right[:, 0]], axis=1),
+            np.stack([top_left[:, 2], top_right[:, 2]], axis=1), self.near_m,
+        )
+        u = self._fx * x_c / z_c + self._cx
+        v_top = self._fy * top_left[:, 1:2] / z_c + self._cy
+        v_bot = self._fy * (top_left[:, 1:2] + 2.0 * half[:, None]) / z_c + self._cy
+        quads = np.stack([np.stack([u[:, 0], u[:, 1], u[:, 1], u[:, 0]], axis=1),
+                          np.stack([v_top[:, 0], v_top[:, 1], v_bot[:, 1], v_bot[:, 0]], axis=1)], axis=2)
+        lo = np.maximum(np.floor(quads.min(axis=1)), 0).astype(int)
         width, height = self._canvas_size
+        hi = np.minimum(np.ceil(quads.max(axis=1)), [width - 1, height - 1]).astype(int)
+        keep &= (hi >= lo).all(axis=1)
+        d = np.einsum("ij,ij->i", normal, centre)
+        coef = np.stack([normal[:, 0] / (self._fx * d), np.zeros_like(d),
+                         (normal[:, 2] - normal[:, 0] * self._cx / self._fx) / d], axis=1)
+        size_px = self._fx * 2.0 * half / np.maximum(np.minimum(top_left[:, 2], top_right[:, 2]), self.near_m)
         out = []
-        for k in np.argsort(-distance):
-            if distance[k] < 1e-9:
-                continue
-            corners = tag_corners(self._p_world_poi[k], cam, self._tag_full_m[k])
-            p_cam = (corners - cam) @ view.R_world_cam
-            top_left, top_right, _, bottom_left = p_cam
-            # The square is vertical, so the near plane cuts it along a vertical line: cut
-            # its top edge in (xc, zc) and extrude.
-            x_c, z_c, keep = _clip_segments(
-                np.array([[top_left[0], top_right[0]]]), np.array([[top_left[2], top_right[2]]]), self.near_m
-            )
-            if not keep[0]:
-                continue
-            u = self._fx * x_c[0] / z_c[0] + self._cx
-            v_top = self._fy * top_left[1] / z_c[0] + self._cy
-            v_bot = self._fy * bottom_left[1] / z_c[0] + self._cy
-            quad = np.array([[u[0], v_top[0]], [u[1], v_top[1]], [u[1], v_bot[1]], [u[0], v_bot[0]]])
-            x0 = max(math.floor(quad[:, 0].min()), 0)
-            y0 = max(math.floor(quad[:, 1].min()), 0)
-            x1 = min(math.ceil(quad[:, 0].max()), width - 1)
-            y1 = min(math.ceil(quad[:, 1].max()), height - 1)
-            if x1 < x0 or y1 < y0:
-                continue
-            normal = np.cross(p_cam[1] - p_cam[0], p_cam[3] - p_cam[0])
-            out.append((int(k), quad, (x0, y0, x1, y1), _plane(self, normal, p_cam[0]), p_cam))
+        for j in np.argsort(-distance[index]):
+            if keep[j]:
+                out.append((int(index[j]), quads[j], (*lo[j], *hi[j]), coef[j],
+                            (top_left[j], right[j], float(size_px[j]))))
         return out
 
-    def _draw_tag(self, grey, ids, table: _FaceTable, k, quad, roi, coef, p_cam) -> _FaceTable:
+    def _draw_tag(self, grey, ids, table: _FaceTable, k, quad, roi, coef, frame) -> _FaceTable:
         """One marker, hidden per pixel behind nearer faces; returns the table with its id."""
         x0, y0, x1, y1 = roi
         roi_w, roi_h = x1 - x0 + 1, y1 - y0 + 1
@@ -677,18 +690,17 @@ class Renderer:
         ids_roi = ids[y0 : y1 + 1, x0 : x1 + 1]
         surface = table.coef[ids_roi]
         inv_depth_surface = surface[..., 0] * u_roi + surface[..., 1] * v_roi + surface[..., 2]
-        inv_depth_tag = coef[0] * u_roi + coef[1] * v_roi + coef[2]
+        inv_depth_tag = coef[0] * u_roi + coef[2]
         visible = (mask > 0) & (inv_depth_tag > inv_depth_surface * (1.0 + 1e-9))
         if not visible.any():
             return table
+        top_left, right, size_px = frame
         # Sample the pyramid level whose resolution just exceeds the on-screen size.
-        on_screen_px = self._fx * self._tag_full_m[k] / max(min(p_cam[0, 2], p_cam[1, 2]), self.near_m)
         levels = self._tag_levels[k]
-        level = next((img for img in levels if img.shape[0] >= on_screen_px), levels[-1])
+        level = next((img for img in levels if img.shape[0] >= size_px), levels[-1])
         step = self._tag_full_m[k] / level.shape[0]
-        right = (p_cam[1] - p_cam[0]) / np.linalg.norm(p_cam[1] - p_cam[0])
-        down = (p_cam[3] - p_cam[0]) / np.linalg.norm(p_cam[3] - p_cam[0])
-        origin = p_cam[0] + 0.5 * step * (right + down)
+        down = np.array([0.0, 1.0, 0.0])
+        origin = top_left + 0.5 * step * (right + down)
         K_roi = np.array([[self._fx, 0.0, self._cx - x0], [0.0, self._fy, self._cy - y0], [0.0, 0.0, 1.0]])
         H_roi_tag = K_roi @ np.column_stack([step * right, step * down, origin])
         warped = cv2.warpPerspective(

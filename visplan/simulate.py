@@ -119,12 +119,6 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
     return Trajectory.from_json(d)
 
 
-def goal_reached(y, goal, tolerance) -> bool:
-    """Within ``tolerance = (position m, yaw rad)`` of ``goal``."""
-    dist = math.dist(y[:3], goal[:3])
-    return dist <= tolerance[0] and abs(wrap_angle(y[3] - goal[3])) <= tolerance[1]
-
-
 def mission_controller(scn: Scenario, planner: str = "cvf"):
     """The controller that runs a whole mission with the named planner."""
     from visplan.mission import MissionController, SegmentSequence

@@ -1,0 +1,98 @@
+"""The simulator and the trajectory file of FORMATS.md."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+import visplan
+from visplan.fields.cvf import PlanningError
+from visplan.scenario import ScenarioError, scenario_to_dict
+from visplan.simulate import Trajectory, load_trajectory, save_trajectory
+
+from tests.checker import check_trajectory_json
+from tests.conftest import SCENARIO_DIR
+
+
+@pytest.fixture(scope="module")
+def default_run():
+    scn = visplan.load_scenario(SCENARIO_DIR / "default.json")
+    return visplan.simulate(scn)
+
+
+def test_trajectory_file_round_trip(tmp_path, default_run):
+    path = save_trajectory(default_run, tmp_path / "traj.json")
+    d = json.loads(path.read_text())
+    assert d["format"] == "visplan-trajectory" and d["version"] == 1
+    assert d["planner"] == "cvf" and d["reached"] is True
+    assert len(d["t"]) == len(d["state"]) == len(d["input"]) + 1 == len(d["active_pois"])
+    assert set(d["metrics"]["max_violation"]) == {"fov_h", "fov_v", "front", "occlusion", "collision", "workspace", "standoff", "input"}
+    assert d["metrics"]["update_time_us"]["median"] > 0
+    again = load_trajectory(path)
+    assert np.array_equal(again.state, default_run.state)
+    assert np.array_equal(again.input, default_run.input)
+    assert again.scenario == default_run.scenario
+    assert check_trajectory_json(d).ok
+
+
+def test_metrics_match_the_independent_checker(default_run):
+    result = check_trajectory_json(default_run.to_json())
+    for name, value in default_run.metrics["max_violation"].items():
+        assert value == pytest.approx(result.maxima[name], abs=1e-9)
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d.update(format="something"), "format"),
+        (lambda d: d.update(version=7), "version"),
+        (lambda d: d.pop("state"), "state"),
+        (lambda d: d["state"].__setitem__(0, [0.0, 0.0]), "state"),
+        (lambda d: d["input"].append([0.0, 0.0, 0.0, 0.0]), "input"),
+        (lambda d: d["scenario"].update(standoff=-1.0), "scenario.standoff"),
+        (lambda d: d["t"].__setitem__(3, float("nan")), "t"),
+    ],
+)
+def test_bad_trajectory_files_name_the_field(default_run, mutate, field):
+    d = json.loads(json.dumps(default_run.to_json()))
+    mutate(d)
+    with pytest.raises(ScenarioError) as err:
+        Trajectory.from_json(d)
+    assert err.value.field == field
+
+
+def test_inadmissible_start_is_refused_with_the_reason():
+    scn = visplan.load_scenario(SCENARIO_DIR / "default.json")
+    poi = scn.pois[0].position
+    behind = (poi[0] + 0.1, poi[1], poi[2], math.atan2(-poi[1], -poi[0]))
+    from dataclasses import replace
+
+    with pytest.raises(PlanningError) as err:
+        visplan.simulate(replace(scn, start=behind))
+    assert err.value.field == "start"
+    assert "standoff" in str(err.value)
+
+
+def test_velocity_api_matches_the_contract():
+    scn = visplan.load_scenario(SCENARIO_DIR / "default.json")
+    planner = visplan.Planner(scn)
+    y = np.asarray(scn.start)
+    w = np.asarray(planner.velocity(y))
+    W = planner.velocity_batch(np.stack([y, y]))
+    assert w.shape == (4,) and W.shape == (2, 4)
+    assert np.allclose(W[0], w, atol=1e-9)
+    assert np.all(np.abs(w) <= np.asarray(scn.input_bounds) + 1e-12)
+
+
+def test_run_stops_at_t_max_when_the_goal_is_far():
+    scn = visplan.load_scenario(SCENARIO_DIR / "default.json")
+    from dataclasses import replace
+
+    short = replace(scn, planner=replace(scn.planner, t_max=1.0))
+    traj = visplan.simulate(short)
+    assert not traj.reached and traj.time_to_goal is None
+    assert len(traj.input) == 50
+    assert scenario_to_dict(traj.scenario)["planner"]["t_max"] == 1.0
