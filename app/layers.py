@@ -32,6 +32,7 @@ _OBSTACLE_RGB = (150, 155, 170)
 _REGION_RGBS = ((40, 160, 90), (40, 120, 200), (200, 140, 30), (160, 60, 190), (200, 70, 120), (60, 170, 170))
 _WATCHED_FILL_RGB = (90, 200, 120)
 _TRAJECTORY_RGB = (20, 90, 220)
+_VIRTUAL_RGB = (150, 60, 200)
 _BASELINE_OK_RGB = (120, 120, 120)
 _BASELINE_BAD_RGB = (230, 30, 30)
 _BLOCKED_RGB = (150, 150, 150)
@@ -76,6 +77,7 @@ class SharedScene:
     on_move: MoveCallback
     gizmos: dict[ObjectRef, viser.TransformControlsHandle] = field(default_factory=dict)
     error_label: viser.LabelHandle | None = None
+    region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
 
     def draw_frames(self) -> None:
         for name in LAYER_NAMES:
@@ -187,18 +189,41 @@ class SharedScene:
     def draw_plan(self, plan: Plan) -> None:
         """Every shared layer of a plan; call inside ``server.atomic()``."""
         scene = self.server.scene
-        for index, (poi_id, region) in enumerate(plan.regions):
+        outlines = [
             scene.add_line_segments(
-                f"/layers/regions/{_slug(poi_id)}",
+                f"/layers/regions/poi_{index}",
                 meshes.polygon_outline(region, 0.01 + 0.004 * index),
                 _REGION_RGBS[index % len(_REGION_RGBS)],
                 thickness=0.025,
             )
+            for index, (_, region) in enumerate(plan.regions)
+        ]
+        for stale in self.region_outlines[len(outlines):]:
+            stale.remove()
+        self.region_outlines = outlines
         vertices, faces = meshes.polygon_fill(plan.region_watched, 0.004)
-        if len(faces):
-            scene.add_mesh_simple(
-                "/layers/regions/watched", vertices, faces, color=_WATCHED_FILL_RGB, opacity=0.3, side="double"
-            )
+        scene.add_mesh_simple(
+            "/layers/regions/watched",
+            vertices if len(faces) else np.zeros((3, 3)),
+            faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
+            color=_WATCHED_FILL_RGB,
+            opacity=0.3,
+            side="double",
+            visible=bool(len(faces)),
+        )
+        vertices, faces = meshes.polygon_fill(plan.virtual, 0.006)
+        scene.add_mesh_simple(
+            "/layers/virtual/fill",
+            vertices if len(faces) else np.zeros((3, 3)),
+            faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
+            color=_VIRTUAL_RGB,
+            opacity=0.35,
+            side="double",
+            visible=bool(len(faces)),
+        )
+        scene.add_line_segments(
+            "/layers/virtual/outline", meshes.polygon_outline(plan.virtual, 0.012), _VIRTUAL_RGB, thickness=0.02
+        )
         p_world = plan.state[:, :3]
         if len(p_world) >= 2:
             scene.add_line_segments(
@@ -210,14 +235,13 @@ class SharedScene:
         scene = self.server.scene
         run = plan.baseline
         if run is None or len(run.p_world) < 2:
-            scene.add_frame("/layers/baseline/none", show_axes=False)
             scene.add_line_segments("/layers/baseline/path", np.zeros((0, 2, 3)), _BASELINE_OK_RGB)
             return
         segments = np.stack([run.p_world[:-1], run.p_world[1:]], axis=1)
         bad = run.violated[:-1] | run.violated[1:]
         colors = np.where(bad[:, None, None], np.array(_BASELINE_BAD_RGB), np.array(_BASELINE_OK_RGB))
         scene.add_line_segments(
-            "/layers/baseline/path", segments, np.broadcast_to(colors, segments.shape).astype(np.uint8), thickness=0.025
+            "/layers/baseline/path", segments, np.broadcast_to(colors, segments.shape).astype(np.uint8), thickness=0.04
         )
 
 
@@ -279,9 +303,9 @@ class ClientScene:
                 "/layers/field/arrows",
                 vector_field.arrows,
                 vector_field.colors,
-                shaft_radius=0.012,
-                head_radius=0.03,
-                head_length=0.06,
+                shaft_radius=0.018,
+                head_radius=0.045,
+                head_length=0.08,
             )
         else:
             scene.add_arrows("/layers/field/arrows", np.zeros((0, 2, 3)), (0, 0, 0))
@@ -289,6 +313,6 @@ class ClientScene:
             "/layers/field/blocked",
             vector_field.blocked if len(vector_field.blocked) else np.zeros((0, 3)),
             _BLOCKED_RGB,
-            point_size=0.08,
+            point_size=0.05,
             point_shape="circle",
         )

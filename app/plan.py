@@ -19,11 +19,11 @@ import numpy as np
 import shapely
 
 import visplan
-from visplan.fields.cvf import PlanningError
+from visplan.fields.cvf import PlanningError, SceneGeometry
 from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
 from visplan.fields.vertical import height_band_batch
 from visplan.geometry import occlusion_free_region
-from visplan.metrics import state_margins, trajectory_margins
+from visplan.metrics import trajectory_margins
 from visplan.scenario import Scenario, ScenarioError, scenario_from_dict
 
 #: Margins above this count as violated (FORMATS.md: "zero violations" means <= 1e-9).
@@ -69,8 +69,9 @@ class Plan:
     ``t_s`` (N,), ``state`` (N, 4) ``[x, y, z, yaw]``, ``input`` (N, 4), ``margins`` name ->
     (N,) signed metres (positive = violated), ``active`` the watched PoI ids per step,
     ``regions`` the exact occlusion-free polygon of each PoI, ``region_watched`` their
-    intersection over the first segment's PoIs, ``planners`` the CVF of each segment (for the
-    field layer).
+    intersection over the first segment's PoIs, ``virtual`` the virtual obstacles of those PoIs
+    as the planner keeps out of them (grown by its modulation margin; empty for one PoI),
+    ``planners`` the CVF of each segment (for the field layer).
     """
 
     scenario: Scenario
@@ -84,6 +85,7 @@ class Plan:
     time_to_goal_s: float | None
     regions: tuple[tuple[str, shapely.Polygon], ...]
     region_watched: shapely.Polygon
+    virtual: shapely.Polygon | shapely.MultiPolygon
     baseline: BaselineRun | None
     planners: tuple[visplan.Planner, ...]
     plan_ms: float
@@ -126,26 +128,6 @@ def target_of_field(doc: dict, field: str) -> ObjectRef | None:
     return None
 
 
-def _violations(margins: dict[str, float]) -> str:
-    bad = [(name, value) for name, value in margins.items() if value > VIOLATION_TOL_M]
-    return ", ".join(f"{name} +{value:.3f} m" for name, value in sorted(bad, key=lambda item: -item[1]))
-
-
-def check_admissible(scn: Scenario) -> None:
-    """Raise :class:`InvalidEdit` if the start or a segment goal breaks a constraint."""
-    segments = scn.segments()
-    problems = _violations(state_margins(scn, np.asarray(scn.start, dtype=float), segments[0].pois))
-    if problems:
-        raise InvalidEdit(ObjectRef("start"), f"start not admissible: {problems}")
-    for index, segment in enumerate(segments):
-        problems = _violations(state_margins(scn, np.asarray(segment.goal, dtype=float), segment.pois))
-        if problems:
-            last = index == len(segments) - 1
-            target = ObjectRef("goal") if last or not scn.mission else ObjectRef("mission", str(index))
-            name = "goal" if target.kind == "goal" else f"mission[{index}].goal"
-            raise InvalidEdit(target, f"{name} not admissible: {problems}")
-
-
 def parse_document(doc: dict) -> Scenario:
     """The scenario of a document, or :class:`InvalidEdit` naming the field's object."""
     try:
@@ -171,19 +153,38 @@ def compute_plan(doc: dict, version: int) -> Plan:
     """Plan the whole mission of ``doc``; raises :class:`InvalidEdit` for an unplannable edit."""
     t0 = time.perf_counter()
     scn = parse_document(doc)
-    check_admissible(scn)
+    segments = scn.segments()
+    scene = SceneGeometry(scn)
+    planners = []
+    for index, segment in enumerate(segments):
+        # Only the last segment's goal is the scenario's ``goal``; the others are waypoints.
+        last = index == len(segments) - 1
+        target = ObjectRef("goal") if last or not scn.mission else ObjectRef("mission", str(index))
+        name = "goal" if target.kind == "goal" else f"mission[{index}].goal"
+        try:
+            planner = visplan.Planner(scn, segment=segment, scene=scene)
+            planner.check_goal(name)
+        except PlanningError as error:
+            raise InvalidEdit(target, str(error)) from error
+        planners.append(planner)
     try:
-        planners = tuple(visplan.Planner(scn, segment=segment) for segment in scn.segments())
         traj = visplan.simulate(scn, planner="cvf")
     except PlanningError as error:
-        raise InvalidEdit(target_of_field(doc, error.field), f"planner refused: {error}") from error
+        raise InvalidEdit(target_of_field(doc, error.field), str(error)) from error
     states = np.asarray(traj.state, dtype=float)
     margins = {name: np.asarray(value, dtype=float) for name, value in trajectory_margins(scn, states, traj.active_pois).items()}
+    known = {poi_id: region for planner in planners for poi_id, region in planner.regions.items()}
     regions = tuple(
-        (poi.id, occlusion_free_region(np.asarray(poi.position[:2]), scn.obstacles, scn.workspace)) for poi in scn.pois
+        (
+            poi.id,
+            known[poi.id]
+            if poi.id in known
+            else occlusion_free_region(np.asarray(poi.position[:2]), scn.obstacles, scn.workspace),
+        )
+        for poi in scn.pois
     )
-    watched = set(scn.segments()[0].pois)
-    region_watched = shapely.intersection_all([region for poi_id, region in regions if poi_id in watched])
+    region_watched = planners[0].region
+    virtual = scene.virtual_obstacles(segments[0].pois)
     return Plan(
         scenario=scn,
         version=version,
@@ -196,8 +197,9 @@ def compute_plan(doc: dict, version: int) -> Plan:
         time_to_goal_s=None if traj.time_to_goal is None else float(traj.time_to_goal),
         regions=regions,
         region_watched=region_watched,
+        virtual=virtual,
         baseline=None,
-        planners=planners,
+        planners=tuple(planners),
         plan_ms=1e3 * (time.perf_counter() - t0),
     )
 

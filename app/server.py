@@ -7,6 +7,7 @@ benchmark start one with ``start_playground`` and stop it when done).
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -16,9 +17,8 @@ from pathlib import Path
 import numpy as np
 import viser
 
-import visplan
 from visplan.render import Renderer
-from visplan.scenario import ScenarioError, bundled_scenarios, load_bundled_scenario, load_scenario, scenario_to_dict
+from visplan.scenario import Scenario, ScenarioError, bundled_scenarios, load_bundled_scenario, load_scenario, scenario_to_dict
 from visplan_app import meshes
 from visplan_app.layers import ClientScene, SharedScene
 from visplan_app.panels import (
@@ -53,14 +53,17 @@ from visplan_app.worker import Update, Worker
 DEFAULT_PRESET = "default"
 
 
-def initial_document(scenario_path: str | None, workdir: Path) -> tuple[dict, str]:
+def initial_document(scenario: str | os.PathLike | Scenario | None, workdir: Path) -> tuple[dict, str]:
     """The document to start with and where it came from.
 
-    A given path must load (``ScenarioError`` otherwise, for the command line to report);
-    without one, the autosave of ``workdir`` if it still loads, else the bundled default.
+    ``scenario``: a loaded scenario, or a path that must load (``ScenarioError`` otherwise, for
+    the command line to report); without one, the autosave of ``workdir`` if it still loads,
+    else the bundled default.
     """
-    if scenario_path is not None:
-        return scenario_to_dict(load_scenario(scenario_path)), scenario_path
+    if isinstance(scenario, Scenario):
+        return scenario_to_dict(scenario), f"scenario {scenario.name}"
+    if scenario is not None:
+        return scenario_to_dict(load_scenario(scenario)), str(scenario)
     autosave = workdir / "autosave.json"
     if autosave.is_file():
         try:
@@ -233,7 +236,13 @@ class Playground:
                 self._shown_error = None
             if update.new_plan and update.plan is not None:
                 self.scene.draw_plan(update.plan)
-            shown = (update.error, update.error_target, update.plan.version if update.plan else None)
+            plan = update.plan
+            shown = (
+                update.error,
+                update.error_target,
+                plan.version if plan else None,
+                plan.baseline.planner if plan and plan.baseline else None,
+            )
             if shown != self._shown_error:
                 self.scene.show_error(update.error_target, update.error)
                 self.shared_gui.status.content = status_text(update.plan, update.error)
@@ -277,20 +286,20 @@ class Playground:
 
 
 def start_playground(
-    scenario_path: str | None, host: str, port: int, workdir: Path, compute=compute_plan
+    scenario: str | os.PathLike | Scenario | None, host: str, port: int, workdir: Path, compute=compute_plan
 ) -> Playground:
     """Start the playground without blocking (tests, the benchmark); ``stop()`` it when done."""
-    doc, _ = initial_document(scenario_path, workdir)
+    doc, _ = initial_document(scenario, workdir)
     return Playground(doc, workdir, host=host, port=port, compute=compute)
 
 
-def serve(scenario_path: str | None, host: str, port: int, workdir: Path) -> None:
-    """``visplan serve``: run the playground until interrupted.
+def serve(scenario: str | os.PathLike | Scenario | None, host: str, port: int, workdir: Path) -> None:
+    """``visplan serve``: run the playground until interrupted (see :func:`initial_document`).
 
-    Raises ``ScenarioError`` when ``scenario_path`` does not load.
+    Raises ``ScenarioError`` when a ``scenario`` path does not load.
     """
     workdir = Path(workdir).expanduser()
-    doc, source = initial_document(scenario_path, workdir)
+    doc, source = initial_document(scenario, workdir)
     app = Playground(doc, workdir, host=host, port=port)
     print(f"visplan playground on http://{host}:{app.port} ({source}; workdir {workdir})", flush=True)
     stopped = threading.Event()

@@ -292,12 +292,16 @@ class ClientView:
 
 @dataclass
 class Published:
-    """What the worker last produced; read by the GUI and by tests."""
+    """What the worker last produced; read by the GUI, the tests and the benchmark.
+
+    ``drawn_version``: the document version of the plan whose layers were last published.
+    """
 
     plan: Plan | None = None
     error: str | None = None
     error_target: ObjectRef | None = None
     plans_done: int = 0
+    drawn_version: int = -1
     faults: int = 0
     replan_ms: list[float] = field(default_factory=list)
 

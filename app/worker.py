@@ -21,7 +21,6 @@ from typing import Protocol
 from visplan_app.plan import InvalidEdit, ObjectRef, Plan, compute_plan, parse_document, run_baseline
 from visplan_app.state import (
     ClientView,
-    Edit,
     MoveObject,
     ObstacleFrame,
     PlaygroundState,
@@ -237,3 +236,6 @@ class Worker:
             if new_plan:
                 views = {client_id: copy.deepcopy(view) for client_id, view in self.state.clients.items()}
         self.view.publish(Update(doc, frames, rebuild, plan, new_plan, error, target, views))
+        if plan is not None:
+            with self.state.lock:
+                published.drawn_version = max(published.drawn_version, plan.version)

@@ -78,6 +78,7 @@ def start_state(pieces: np.ndarray) -> tuple[float, float, float, float]:
 
 def fly(uri: str, parts: Sequence[np.ndarray], takeoff_s: float = 3.0, approach_s: float = 4.0) -> None:
     """Take off, fly to the start, run the parts back to back, land."""
+    # The radio drivers are loaded only to fly, so that the packing above imports anywhere.
     import cflib.crtp
     from cflib.crazyflie import Crazyflie
     from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
@@ -131,9 +132,9 @@ def main() -> None:
     args = parser.parse_args()
     parts = [read_pieces(path) for path in part_files(args.csv)]
     total_s = sum(float(np.sum(p[:, 0])) for p in parts)
+    x, y, z, yaw = start_state(parts[0])
     print(f"{len(parts)} part(s), {sum(len(p) for p in parts)} pieces, {total_s:.1f} s; "
-          f"start at {tuple(round(v, 3) for v in start_state(parts[0][:, :]))[:3]}, "
-          f"yaw {math.degrees(start_state(parts[0])[3]):.1f} deg")
+          f"starts at ({x:.3f}, {y:.3f}, {z:.3f}) m, yaw {math.degrees(yaw):.1f} deg")
     fly(args.uri, parts)
 
 

@@ -10,19 +10,24 @@ from __future__ import annotations
 
 import importlib.util
 import io
+import json
 import math
+import os
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from numpy.polynomial import polynomial as P
 
 from tests.checker import check_states
+from visplan.camera import poi_in_camera
 from visplan.export import export
 from visplan.export.crazyswarm import csv_header, part_paths
 from visplan.export.flight import FitOptions, fit_flight
@@ -82,13 +87,15 @@ def _read_like_loadcsv(path):
 
 def _eval_pieces(durations, coeffs, t_s, order=0):
     """Evaluate with numpy's polyval/polyder, piece by piece, ``(N, 4)``."""
+    t_s = np.asarray(t_s, dtype=float)
     breaks = np.concatenate([[0.0], np.cumsum(durations)])
+    piece_of = np.clip(np.searchsorted(breaks, t_s, side="right") - 1, 0, len(durations) - 1)
     out = np.zeros((len(t_s), 4))
-    for i, t in enumerate(t_s):
-        k = min(max(np.searchsorted(breaks, t, side="right") - 1, 0), len(durations) - 1)
+    for k in np.unique(piece_of):
+        rows = piece_of == k
         for axis in range(4):
             c = P.polyder(coeffs[k, axis], order) if order else coeffs[k, axis]
-            out[i, axis] = P.polyval(t - breaks[k], c)
+            out[rows, axis] = P.polyval(t_s[rows] - breaks[k], c)
     return out
 
 
@@ -96,9 +103,13 @@ def _distance_to_path(points, path):
     """Distance (m) from each point ``(N, 3)`` to the polyline ``path`` ``(M, 3)``."""
     a, b = path[:-1], path[1:]
     ab = b - a
-    t = np.einsum("nmk,mk->nm", points[:, None, :] - a[None], ab) / np.maximum(np.sum(ab * ab, axis=1), 1e-18)
-    closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.min(np.linalg.norm(points[:, None, :] - closest, axis=2), axis=1)
+    ab2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
+    out = []
+    for chunk in np.array_split(points, max(1, len(points) // 100)):
+        t = np.einsum("nmk,mk->nm", chunk[:, None, :] - a[None], ab) / ab2
+        closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+        out.append(np.min(np.linalg.norm(chunk[:, None, :] - closest, axis=2), axis=1))
+    return np.concatenate(out)
 
 
 def _joint_jumps(durations, coeffs, order):
@@ -123,13 +134,19 @@ def cvf_run(tmp_path_factory):
     return traj, path
 
 
-def test_crazyswarm_csv_flies_the_cvf_plan(cvf_run, tmp_path):
-    traj, traj_path = cvf_run
-    out = tmp_path / "flight.csv"
+@pytest.fixture(scope="module")
+def cvf_csv(cvf_run, tmp_path_factory):
+    """``visplan export`` of the CVF run as Crazyswarm2 CSV: (path, what it printed)."""
+    out = tmp_path_factory.mktemp("export") / "flight.csv"
     stdout = io.StringIO()
-    assert export(traj_path, "crazyswarm-csv", out, stdout=stdout) == 0
-    report = stdout.getvalue()
-    assert "occlusion" in report and "input" in report
+    assert export(cvf_run[1], "crazyswarm-csv", out, stdout=stdout) == 0
+    return out, stdout.getvalue()
+
+
+def test_crazyswarm_csv_flies_the_cvf_plan(cvf_run, cvf_csv):
+    traj, _ = cvf_run
+    out, report = cvf_csv
+    assert "occlusion" in report and "input" in report and f"wrote {out}" in report
 
     assert out.read_text().splitlines()[0] == csv_header()
     durations, coeffs = _read_like_loadcsv(out)
@@ -142,6 +159,10 @@ def test_crazyswarm_csv_flies_the_cvf_plan(cvf_run, tmp_path):
     assert _distance_to_path(flown[:, :3], plan_xyz).max() <= 0.02
     # ...and covers it, from the start to the end of the plan.
     assert _distance_to_path(plan_xyz[::5], flown[:, :3]).max() <= 0.02
+    # Its yaw is the plan's at the nearest plan state (2 deg, plus the turn over those 2 cm).
+    nearest = np.argmin(np.linalg.norm(flown[:, None, :3] - plan_xyz[None, ::2], axis=2), axis=1) * 2
+    plan_yaw = np.unwrap(np.asarray(traj.state)[:, 3])
+    assert np.degrees(np.abs(flown[:, 3] - plan_yaw[nearest])).max() <= 3.0
     np.testing.assert_allclose(flown[0], traj.state[0], atol=1e-9)
     np.testing.assert_allclose(flown[-1, :3], traj.state[-1][:3], atol=1e-9)
 
@@ -170,6 +191,7 @@ def test_fit_stays_within_tolerance_of_the_plan_on_its_clock(cvf_run):
     flown = fit.poly.evaluate(t)
     assert np.linalg.norm(flown[:, :3] - reference[:, :3], axis=1).max() <= 0.02
     assert np.abs(flown[:, 3] - reference[:, 3]).max() <= math.radians(2.0)
+    assert fit.retiming.stops_s == (0.0, plan.duration_s), "the CVF's velocity has no jump to stop at"
     assert fit.poly.duration_s == pytest.approx(fit.retiming.slowdown * plan.duration_s + fit.retiming.ramp_s)
 
 
@@ -178,16 +200,21 @@ def _corner_scenario():
 
 
 def _corner_run():
-    """Around the occluded region's corner at the box's (1.5, 0.5), 6 cm outside it."""
+    """Around the occluded region's corner at the box's (1.5, 0.5), 8 cm outside it.
+
+    One arm runs along the box's shadow edge, the other down the box's face towards the PoI.
+    The region's corner is the box's: smoothing the turn cuts it, into the box and the sliver
+    of shadow beside it, where the line of sight runs through the box.
+    """
     scn = _corner_scenario()
     corner = np.array([1.5, 0.5])
-    away = np.array([1.5 - POI_XYZ[0], 0.5 - POI_XYZ[1]])
+    away = corner - np.asarray(POI_XYZ[:2])
     away /= np.linalg.norm(away)
-    outward = np.array([-away[1], away[0]])  # normal of the shadow edge, out of the shadow
-    offset = 0.06
-    start = corner + offset * outward + 1.6 * away
-    vertex = corner + offset * (outward + np.array([1.0, 0.0])) / np.linalg.norm(outward + [1.0, 0.0]) * 1.3
-    end = np.array([corner[0] + offset + 0.12, -0.55])
+    n_shadow = np.array([away[1], -away[0]])  # the shadow edge's normal, out of the shadow
+    n_face = np.array([1.0, 0.0])
+    vertex = np.linalg.solve(np.stack([n_shadow, n_face]), [corner @ n_shadow + 0.08, corner @ n_face + 0.08])
+    start = vertex + 2.5 * away
+    end = np.array([vertex[0], -1.2])
     waypoints = [[*start, 1.0], [*vertex, 1.0], [*end, 1.0]]
     return scn, _polyline_trajectory(scn, waypoints, 0.3)
 
@@ -198,7 +225,9 @@ def test_coarse_fit_cutting_into_the_occluded_region_is_refused(tmp_path):
     traj_path = tmp_path / "corner.json"
     save_trajectory(traj, traj_path)
 
-    coarse = FitOptions(max_pieces_per_upload=2, max_uploads=1, max_position_error_m=1.0, max_yaw_error_rad=1.0)
+    # Deliberately coarse: two pieces, no stop at the turn, and the distance to the plan not held.
+    coarse = FitOptions(max_pieces_per_upload=2, max_uploads=1, stop_jump=math.inf, max_position_error_m=1.0,
+                        max_yaw_error_rad=1.0)
     out = tmp_path / "coarse.csv"
     stderr = io.StringIO()
     assert export(traj_path, "crazyswarm-csv", out, options=coarse, stdout=io.StringIO(), stderr=stderr) == 1
@@ -222,7 +251,7 @@ def test_coarse_fit_cutting_into_the_occluded_region_is_refused(tmp_path):
     assert check_states(scn, _eval_pieces(durations, coeffs, dense), [["tag0"]] * dense.size).ok
 
 
-def _zigzag_run(n_legs=24):
+def _zigzag_run(n_legs=14):
     """A long flight with sharp turns, far from every constraint: it needs several uploads."""
     scn = _scenario(obstacles=[], start=[-3.0, -3.0, 1.0, 0.0], goal=[-3.0, 3.0, 1.0, 0.0],
                     pois=[{"id": "tag0", "position": [3.9, 0.0, 1.0], "tag_id": 0}])
@@ -231,16 +260,22 @@ def _zigzag_run(n_legs=24):
     return scn, _polyline_trajectory(scn, np.column_stack([xs, ys, np.full_like(xs, 1.0)]), 0.45)
 
 
-def test_long_flight_is_split_into_double_buffered_uploads_continuous_across_files(tmp_path):
-    scn, traj = _zigzag_run()
-    traj_path = tmp_path / "zigzag.json"
-    save_trajectory(traj, traj_path)
-    out = tmp_path / "long.csv"
+@pytest.fixture(scope="module")
+def zigzag_csv(tmp_path_factory):
+    """The zigzag run and ``visplan export`` of it: (trajectory, first file, what it printed)."""
+    _, traj = _zigzag_run()
+    folder = tmp_path_factory.mktemp("zigzag")
+    save_trajectory(traj, folder / "zigzag.json")
     stdout = io.StringIO()
-    assert export(traj_path, "crazyswarm-csv", out, stdout=stdout) == 0
+    assert export(folder / "zigzag.json", "crazyswarm-csv", folder / "long.csv", stdout=stdout) == 0
+    return traj, folder / "long.csv", stdout.getvalue()
+
+
+def test_long_flight_is_split_into_double_buffered_uploads_continuous_across_files(zigzag_csv):
+    traj, out, report = zigzag_csv
     paths = [p for p in part_paths(out, 10) if p.exists()]
     assert len(paths) >= 2
-    assert f"wrote {paths[-1]}" in stdout.getvalue()
+    assert f"wrote {paths[-1]}" in report
     parts = [_read_like_loadcsv(p) for p in paths]
     assert all(len(d) <= 15 for d, _ in parts), "two parts share the 4 KiB memory"
     durations = np.concatenate([d for d, _ in parts])
@@ -251,10 +286,9 @@ def test_long_flight_is_split_into_double_buffered_uploads_continuous_across_fil
     assert _distance_to_path(flown[:, :3], np.asarray(traj.state)[:, :3]).max() <= 0.02
 
 
-def test_setpoints_csv_samples_the_flight_at_the_rate(cvf_run, tmp_path):
-    traj, traj_path = cvf_run
-    csv_out, sp_out = tmp_path / "f.csv", tmp_path / "sp.csv"
-    assert export(traj_path, "crazyswarm-csv", csv_out, stdout=io.StringIO()) == 0
+def test_setpoints_csv_samples_the_flight_at_the_rate(cvf_run, cvf_csv, tmp_path):
+    _, traj_path = cvf_run
+    csv_out, sp_out = cvf_csv[0], tmp_path / "sp.csv"
     assert export(traj_path, "setpoints-csv", sp_out, rate_hz=25.0, stdout=io.StringIO()) == 0
     header = sp_out.read_text().splitlines()[0].split(",")
     assert tuple(header) == SETPOINT_COLUMNS
@@ -267,6 +301,9 @@ def test_setpoints_csv_samples_the_flight_at_the_rate(cvf_run, tmp_path):
     expected_v = _eval_pieces(durations, coeffs, col["t_s"], order=1)
     np.testing.assert_allclose(np.column_stack([col["x_m"], col["y_m"], col["z_m"]]), expected[:, :3], atol=1e-6)
     np.testing.assert_allclose(np.column_stack([col["vx_m_s"], col["vy_m_s"], col["vz_m_s"]]), expected_v[:, :3],
+                               atol=1e-6)
+    expected_a = _eval_pieces(durations, coeffs, col["t_s"], order=2)
+    np.testing.assert_allclose(np.column_stack([col["ax_m_s2"], col["ay_m_s2"], col["az_m_s2"]]), expected_a[:, :3],
                                atol=1e-6)
     np.testing.assert_allclose(np.cos(col["yaw_rad"] - expected[:, 3]), 1.0, atol=1e-9)
     assert np.all((col["yaw_rad"] > -math.pi) & (col["yaw_rad"] <= math.pi))
@@ -297,24 +334,25 @@ class _RadioStandIn:
         memory.write_done(memory, addr)
 
 
-def test_cflib_packing_fits_the_trajectory_memory(cvf_run, tmp_path):
+def test_cflib_packing_fits_the_trajectory_memory(cvf_csv):
     pytest.importorskip("cflib")
     from cflib.crazyflie.mem import MemoryElement, TrajectoryMemory
 
     fly = _load_example()
-    _, traj_path = cvf_run
-    out = tmp_path / "f.csv"
-    assert export(traj_path, "crazyswarm-csv", out, stdout=io.StringIO()) == 0
-    pieces = fly.read_pieces(out)
+    pieces = fly.read_pieces(cvf_csv[0])
     radio = _RadioStandIn()
     mem = TrajectoryMemory(id=1, type=MemoryElement.TYPE_TRAJ, size=4096, mem_handler=radio)
     n_bytes = fly.upload(mem, pieces)
     assert n_bytes == 132 * len(pieces) == len(radio.memory) <= 4096
-    for k, row in enumerate(pieces):
-        values = struct.unpack("<33f", bytes(radio.memory[132 * k : 132 * (k + 1)]))
-        # cflib's layout: x, y, z, yaw coefficients (8 float32 each), then the duration.
-        np.testing.assert_allclose(values[:32], row[1:], rtol=1e-6, atol=1e-6)
-        assert values[32] == pytest.approx(row[0], rel=1e-6)
+    packed = np.array([struct.unpack("<33f", bytes(radio.memory[132 * k : 132 * (k + 1)])) for k in range(len(pieces))])
+    # cflib's layout: x, y, z, yaw coefficients (8 float32 each), then the duration.
+    np.testing.assert_allclose(packed[:, :32], pieces[:, 1:], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(packed[:, 32], pieces[:, 0], rtol=1e-6)
+    # What the Crazyflie flies, in float32, stays within a millimetre of the file's doubles.
+    t = np.linspace(0.0, pieces[:, 0].sum(), 2000)
+    as_flown = _eval_pieces(packed[:, 32], packed[:, :32].reshape(-1, 4, 8), t)
+    as_written = _eval_pieces(pieces[:, 0], pieces[:, 1:].reshape(-1, 4, 8), t)
+    assert np.abs(as_flown - as_written).max() <= 1e-3
 
     full = np.repeat(pieces[:1], 32, axis=0)
     with pytest.raises(ValueError, match="4096"):
@@ -322,16 +360,12 @@ def test_cflib_packing_fits_the_trajectory_memory(cvf_run, tmp_path):
     assert fly.upload(mem, full[:31]) == 4092
 
 
-def test_cflib_double_buffer_holds_two_parts(tmp_path):
+def test_cflib_double_buffer_holds_two_parts(zigzag_csv):
     pytest.importorskip("cflib")
     from cflib.crazyflie.mem import MemoryElement, TrajectoryMemory
 
     fly = _load_example()
-    _, traj = _zigzag_run()
-    traj_path = tmp_path / "z.json"
-    save_trajectory(traj, traj_path)
-    out = tmp_path / "z.csv"
-    assert export(traj_path, "crazyswarm-csv", out, stdout=io.StringIO()) == 0
+    traj, out, _ = zigzag_csv
     parts = [fly.read_pieces(p) for p in fly.part_files(out)]
     assert len(parts) >= 2
     half = 132 * max(len(p) for p in parts)
@@ -363,7 +397,8 @@ def test_mjcf_loads_in_mujoco_with_every_obstacle_and_tag(cvf_run, tmp_path):
         assert model.body(f"obstacle:{obstacle.id}").id >= 0
     for poi in scn.pois:
         geom = model.geom(f"tag:{poi.id}")
-        np.testing.assert_allclose(model.geom_size[geom.id][:2], 0.5 * poi.tag_size)
+        # The plate carries the one-cell quiet zone: 10 cells across for the marker's 8.
+        np.testing.assert_allclose(model.geom_size[geom.id][:2], 0.5 * poi.tag_size * 10 / 8)
         assert np.linalg.norm(data.geom_xpos[geom.id] - poi.position) < 0.01
 
     def hit(x, y):
@@ -376,8 +411,45 @@ def test_mjcf_loads_in_mujoco_with_every_obstacle_and_tag(cvf_run, tmp_path):
     name, distance = hit(0.25, 1.5)
     assert name.startswith("obstacle:L:") and distance == pytest.approx(1.5)
     assert hit(1.2, 1.2)[0] == "floor"
-    name, distance = hit(-1.5, -1.5)
+    name, distance = hit(1.0, -0.25)
     assert name.startswith("obstacle:box:") and distance == pytest.approx(3.0 - 2.5)
+
+
+_RENDER_START_VIEW = """
+import json, sys
+import cv2, mujoco
+model = mujoco.MjModel.from_xml_path(sys.argv[1])
+data = mujoco.MjData(model)
+mujoco.mj_forward(model, data)
+renderer = mujoco.Renderer(model, 1296, 1296)
+renderer.update_scene(data, camera="start_view")
+grey = cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2GRAY)
+dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+corners, ids, _ = cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters()).detectMarkers(grey)
+found = {} if ids is None else {int(i): c.reshape(4, 2).mean(axis=0).tolist() for i, c in zip(ids.ravel(), corners)}
+print(json.dumps(found))
+"""
+
+
+def test_mjcf_start_view_sees_each_tag_where_the_camera_model_puts_it(cvf_run, tmp_path):
+    """MuJoCo renders the onboard view at the start; OpenCV finds the marker at the pixel the
+    project's pinhole model predicts, so texture, facing, camera pose and FoV all agree."""
+    traj, traj_path = cvf_run
+    out = tmp_path / "scene.xml"
+    assert export(traj_path, "mjcf", out, stdout=io.StringIO()) == 0
+    run = subprocess.run([sys.executable, "-c", _RENDER_START_VIEW, str(out)], capture_output=True, text=True,
+                         env={**os.environ, "MUJOCO_GL": "egl"}, timeout=120)
+    if run.returncode != 0:
+        pytest.skip(f"no headless OpenGL for MuJoCo here: {run.stderr.strip().splitlines()[-1:]}")
+    found = {int(k): v for k, v in json.loads(run.stdout).items()}
+    scn = traj.scenario
+    assert set(found) == {poi.tag_id for poi in scn.pois}
+    assert scn.camera.resolution == (324, 324)
+    focal_px = 648.0 / math.tan(scn.camera.half_fov_v)
+    for poi in scn.pois:
+        xc, yc, zc = poi_in_camera(np.asarray(poi.position), np.asarray(scn.start))
+        predicted = np.array([648.0 + focal_px * xc / zc, 648.0 + focal_px * yc / zc])
+        assert np.linalg.norm(np.asarray(found[poi.tag_id]) - predicted) <= 3.0
 
 
 @st.composite
@@ -392,7 +464,6 @@ def _star_polygons(draw):
     return polygon
 
 
-@settings(max_examples=60, deadline=None)
 @given(_star_polygons())
 def test_convex_pieces_tile_the_polygon(polygon):
     pieces = convex_pieces(list(polygon.exterior.coords)[:-1])
@@ -402,55 +473,80 @@ def test_convex_pieces_tile_the_polygon(polygon):
     assert len(pieces) <= max(1, len(polygon.exterior.coords) - 3)
 
 
-@settings(max_examples=25, deadline=None)
 @given(
     n_pieces=st.integers(2, 12),
     seed=st.integers(0, 2**31 - 1),
     continuity=st.sampled_from([2, 3]),
+    rest_every=st.integers(0, 4),
 )
-def test_fit_keeps_continuity_and_rest_exactly(n_pieces, seed, continuity):
+def test_fit_keeps_continuity_and_rests_exactly(n_pieces, seed, continuity, rest_every):
     rng = np.random.default_rng(seed)
     breaks = np.concatenate([[0.0], np.cumsum(rng.uniform(0.2, 3.0, n_pieces))])
     freq = rng.uniform(0.1, 2.0, (1, 4))
     phase = rng.uniform(0.0, 2 * np.pi, (1, 4))
-    poly = fit_piecewise(lambda t: np.sin(freq * t[:, None] + phase), breaks, continuity)
+
+    def target(t):
+        return np.sin(freq * t[:, None] + phase)
+
+    rests = tuple(range(rest_every, n_pieces, rest_every)) if rest_every else ()
+    poly = fit_piecewise(target, breaks, continuity, rest_breaks=rests)
     np.testing.assert_allclose(poly.t_breaks_s, breaks)
     scale = 1.0 + np.max(np.abs(poly.coeffs))
     for order in range(continuity + 1):
-        left = np.array([poly.evaluate(breaks[k + 1] - 0.0, order) for k in range(n_pieces - 1)])
-        for k in range(n_pieces - 1):
-            tau = poly.durations_s[k]
-            end_of_k = np.einsum("k,ak->a", _powers_row(tau, order), poly.coeffs[k])
-            start_of_next = np.einsum("k,ak->a", _powers_row(0.0, order), poly.coeffs[k + 1])
-            np.testing.assert_allclose(end_of_k, start_of_next, atol=1e-9 * scale)
-        assert left.shape == (n_pieces - 1, 1, 4)
+        assert _joint_jumps(poly.durations_s, poly.coeffs, order) <= 1e-9 * scale
+    at_rest = breaks[[0, *rests, n_pieces]]
+    np.testing.assert_allclose(_eval_pieces(poly.durations_s, poly.coeffs, at_rest), target(at_rest), atol=1e-9)
     for order in range(1, continuity + 1):
-        np.testing.assert_allclose(poly.evaluate(np.array([0.0, breaks[-1]]), order), 0.0, atol=1e-9 * scale)
-    np.testing.assert_allclose(poly.evaluate(np.array([0.0, breaks[-1]])), np.sin(freq * breaks[[0, -1], None] + phase),
-                               atol=1e-9)
+        np.testing.assert_allclose(_eval_pieces(poly.durations_s, poly.coeffs, at_rest, order), 0.0, atol=1e-9 * scale)
 
 
-def _powers_row(tau, order):
-    k = np.arange(8)
-    factor = np.array([math.perm(int(i), order) for i in k], dtype=float)
-    return factor * tau ** np.clip(k - order, 0, None) * (k >= order)
-
-
-@settings(max_examples=40, deadline=None)
 @given(
-    plan_s=st.floats(0.1, 60.0),
+    legs_s=st.lists(st.floats(0.05, 20.0), min_size=1, max_size=5),
     slowdown=st.floats(1.0, 3.0),
     ramp_s=st.floats(0.05, 3.0),
 )
-def test_retiming_is_monotone_and_rests_at_both_ends(plan_s, slowdown, ramp_s):
-    clock = Retiming.make(plan_s, slowdown, ramp_s)
-    t = np.linspace(0.0, clock.duration_s, 2001)
+def test_retiming_is_monotone_and_rests_at_every_stop(legs_s, slowdown, ramp_s):
+    stops = np.concatenate([[0.0], np.cumsum(legs_s)])
+    clock = Retiming.make(stops, slowdown, ramp_s)
+    t = np.unique(np.concatenate([np.linspace(0.0, clock.duration_s, 4001), clock.flight_stops_s]))
     sigma = clock.plan_time(t)
-    assert sigma[0] == pytest.approx(0.0, abs=1e-12) and sigma[-1] == pytest.approx(plan_s, rel=1e-12)
+    np.testing.assert_allclose(clock.plan_time(clock.flight_stops_s), stops, rtol=1e-12, atol=1e-12)
     rate = np.diff(sigma) / np.diff(t)
-    assert np.all(rate >= -1e-12) and np.all(rate <= 1.0 / slowdown + 1e-9)
-    assert rate[0] < 0.05 / slowdown and rate[-1] < 0.05 / slowdown
-    np.testing.assert_allclose(clock.flight_time(sigma[::50]), t[::50], atol=2e-3)
+    assert np.all(rate >= -1e-9) and np.all(rate <= 1.0 / slowdown + 1e-9)
+    h = 1e-6
+    for t_stop in clock.flight_stops_s:
+        around = np.clip([t_stop - h, t_stop + h], 0.0, clock.duration_s)
+        assert np.all(np.abs(clock.plan_time(around) - clock.plan_time(np.array([t_stop]))) <= 1e-9)
+    np.testing.assert_allclose(clock.plan_time(clock.flight_time(sigma[::40])), sigma[::40], atol=1e-9)
+    lengths = np.diff(stops)
+    assert clock.duration_s == pytest.approx(np.sum(slowdown * lengths + np.minimum(ramp_s, slowdown * lengths)))
+
+
+def test_a_mission_waypoint_becomes_a_stop(tmp_path):
+    waypoint = [0.0, 2.8, 1.1, -0.5]
+    scn = _scenario(mission=[{"goal": waypoint, "pois": ["tag0"]}, {"goal": [2.0, 2.5, 1.2, -0.6], "pois": ["tag0"]}])
+    traj = simulate(scn, planner="cvf")
+    assert traj.reached
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+    fit = fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), lambda s, a: check_states(scn, s, a).margins)
+    assert fit.ok, fit.reason
+    assert len(fit.retiming.stops_s) == 3, "start, the waypoint, the end"
+    at_stop = fit.poly.evaluate(fit.retiming.flight_stops_s[1:2])[0]
+    assert np.linalg.norm(at_stop[:3] - waypoint[:3]) <= scn.planner.goal_tolerance[0] + 1e-9
+    np.testing.assert_allclose(fit.poly.evaluate(fit.retiming.flight_stops_s[1:2], 1), 0.0, atol=1e-8)
+
+
+def test_a_sharp_turn_becomes_a_stop_and_its_corner_is_kept():
+    scn, traj = _corner_run()
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+    fit = fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), lambda s, a: check_states(scn, s, a).margins)
+    assert fit.ok, fit.reason
+    assert len(fit.retiming.stops_s) == 3, "start, the turn, the end"
+    t_turn = fit.retiming.flight_stops_s[1]
+    corner = plan.at(np.array([fit.retiming.stops_s[1]]))[0]
+    np.testing.assert_allclose(fit.poly.evaluate(np.array([t_turn]))[0], corner, atol=1e-9)
+    for order in (1, 2, 3):
+        np.testing.assert_allclose(fit.poly.evaluate(np.array([t_turn]), order), 0.0, atol=1e-8)
 
 
 def test_bad_input_exits_2_naming_the_file(tmp_path):

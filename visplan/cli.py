@@ -27,6 +27,8 @@ EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 TOL = 1e-9
 """Margins at or below this count as satisfied ("zero violations", FORMATS.md)."""
+OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report"}
+"""Packages only some commands need -> the extra that installs them."""
 
 
 class BadInput(Exception):
@@ -313,6 +315,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return COMMANDS[args.command](args) or 0
     except BadInput as err:
         print(f"visplan {argv[0]}: {err}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as err:
+        package = (err.name or "").partition(".")[0]
+        if package not in OPTIONAL_PACKAGES:
+            raise
+        print(f"visplan {argv[0]}: needs {package}, which is not installed: "
+              f"pip install 'visplan[{OPTIONAL_PACKAGES[package]}]'", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

@@ -37,7 +37,7 @@ import cv2
 import numpy as np
 import shapely
 
-from visplan.camera import Pinhole, R_world_cam
+from visplan.camera import Pinhole, R_world_cam, poi_in_camera
 
 AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
 """Plumb-bob coefficients ``(k1, k2, p1, p2, k3)`` measured for the AI-deck camera."""
@@ -914,3 +914,150 @@ def _detector() -> cv2.aruco.ArucoDetector:
     """OpenCV's AprilTag 36h11 detector with its default parameters (no corner refinement)."""
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
     return cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())
+
+
+TAG_MARGIN_PX = 5.0
+"""How far inside the image every corner of a tag must be for the detector to be expected
+to find it [px] (OpenCV rejects corners within 3 px of the border by default)."""
+TAG_MIN_WIDTH_PX = 20.0
+"""Smallest tag width the detector is expected to find [px] (TOOLCHAIN.md)."""
+
+
+def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> np.ndarray:
+    """Whether the segment from the camera to each target ``(N, 3)`` meets a prism at its
+    height, or the target lies outside the workspace box: ``(N,)`` bool.
+
+    Exact for prisms: the segment's height is linear along its floor-plan projection, so it
+    passes a prism iff it is above the top at both ends of each piece of that projection
+    inside the footprint.
+    """
+    targets = np.atleast_2d(np.asarray(p_world_targets, dtype=float))
+    cam = np.asarray(p_world_cam, dtype=float)
+    lo = np.asarray(scn.workspace.min)
+    hi = np.asarray(scn.workspace.max)
+    blocked = ~np.all((targets >= lo) & (targets <= hi), axis=1)
+    if not scn.obstacles:
+        return blocked
+    polygons = np.array([shapely.Polygon(o.polygon) for o in scn.obstacles])
+    tops = np.array([o.top(scn.workspace) for o in scn.obstacles])
+    lines = shapely.linestrings(
+        np.stack([np.broadcast_to(cam[:2], targets[:, :2].shape), targets[:, :2]], axis=1)
+    )
+    pieces = shapely.intersection(lines[:, None], polygons[None, :])
+    coords, flat = shapely.get_coordinates(pieces.ravel(), return_index=True)
+    if len(coords) == 0:
+        return blocked
+    target, obstacle = np.divmod(flat, len(polygons))
+    length = np.linalg.norm(targets[target, :2] - cam[:2], axis=1)
+    fraction = np.linalg.norm(coords - cam[:2], axis=1) / np.maximum(length, 1e-12)
+    z = cam[2] + fraction * (targets[target, 2] - cam[2])
+    under = z <= tops[obstacle] + 1e-9
+    blocked[np.unique(target[under])] = True
+    return blocked
+
+
+def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
+    """What geometry says the detector must see of each watched tag from state ``y``.
+
+    Per PoI: ``expect`` is ``"visible"`` (unoccluded: the lines of sight to a 5 x 5 grid
+    over the black square, its corners included, are clear; fully in view with
+    :data:`TAG_MARGIN_PX`; at least :data:`TAG_MIN_WIDTH_PX` wide), ``"hidden"`` (a corner
+    occluded, behind the camera or outside the image) or ``"marginal"`` (neither: near the
+    border, too small, or occluded inside but not at a corner); ``corners_px`` the
+    projected corners ``(4, 2)`` in ArUco's order (``None`` when behind).
+    """
+    y = np.asarray(y, dtype=float)
+    out = []
+    for poi_id in poi_ids:
+        poi = scn.poi(poi_id)
+        corners = tag_corners(poi.position, y[:3], poi.tag_size)
+        grid = np.linspace(0.0, 1.0, 5)
+        a, b = np.meshgrid(grid, grid)
+        samples = (
+            corners[0]
+            + a.ravel()[:, None] * (corners[1] - corners[0])
+            + b.ravel()[:, None] * (corners[3] - corners[0])
+        )
+        blocked = sight_blocked(scn, y[:3], np.concatenate([corners, samples]))
+        p_cam = poi_in_camera(corners, y)
+        entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
+        if (p_cam[:, 2] <= 1e-6).any():
+            entry["expect"] = "hidden"
+            out.append(entry)
+            continue
+        px = pinhole.project(p_cam)
+        entry["corners_px"] = px
+        width = min(np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[3]))
+        entry["width_px"] = float(width)
+        size = np.array([pinhole.width - 1, pinhole.height - 1])
+        outside = ((px < -0.5) | (px > size + 0.5)).any()
+        inside_margin = ((px >= TAG_MARGIN_PX) & (px <= size - TAG_MARGIN_PX)).all()
+        if outside or blocked[:4].any():
+            entry["expect"] = "hidden"
+        elif inside_margin and width >= TAG_MIN_WIDTH_PX and not blocked.any():
+            entry["expect"] = "visible"
+        else:
+            entry["expect"] = "marginal"
+        out.append(entry)
+    return out
+
+
+def crosscheck_states(
+    scn, states, watched, *, distortion=None, blur: float = 0.0, noise: float = 0.0, rng=None,
+    detector: cv2.aruco.ArucoDetector | None = None,
+) -> dict:
+    """Detect the tags in the rendered view of each state and compare with geometry.
+
+    ``states``: ``(N, 4)``; ``watched``: per state, the PoI ids to check. Returns counts
+    per expectation (``visible``, ``hidden``, ``marginal``) and how often the detector
+    found the tag there, the agreement rates ``visible_rate`` (found when visible) and
+    ``hidden_rate`` (not found when hidden), the largest corner error of a found tag [px],
+    and the disagreements ``(index, poi, expected, found)``.
+    """
+    renderer = Renderer(scn, distortion=distortion)
+    pinhole = renderer.pinhole
+    detector = _detector() if detector is None else detector
+    counts = {kind: 0 for kind in ("visible", "hidden", "marginal")}
+    found = dict(counts)
+    corner_error = 0.0
+    disagreements = []
+    for index, (y, poi_ids) in enumerate(zip(np.asarray(states, dtype=float), watched)):
+        if not poi_ids:
+            continue
+        image = renderer.render(y, blur=blur, noise=noise, rng=rng)
+        corners, ids, _ = detector.detectMarkers(image)
+        detected = {} if ids is None else {int(i): c.reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
+        for entry in expected_tag_views(scn, y, poi_ids, pinhole):
+            tag_id = scn.poi(entry["poi"]).tag_id
+            kind = entry["expect"]
+            hit = tag_id in detected
+            counts[kind] += 1
+            found[kind] += hit
+            if hit and entry["corners_px"] is not None:
+                corner_error = max(corner_error, float(np.abs(detected[tag_id] - entry["corners_px"]).max()))
+            if (kind == "visible" and not hit) or (kind == "hidden" and hit):
+                disagreements.append((index, entry["poi"], kind, hit))
+    return {
+        "frames": len(states),
+        **{f"{kind}": counts[kind] for kind in counts},
+        **{f"found_when_{kind}": found[kind] for kind in found},
+        "visible_rate": found["visible"] / counts["visible"] if counts["visible"] else 1.0,
+        "hidden_rate": 1.0 - found["hidden"] / counts["hidden"] if counts["hidden"] else 1.0,
+        "max_corner_error_px": corner_error,
+        "disagreements": disagreements,
+    }
+
+
+def sample_times(t: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Indices of the states nearest the frame times ``0, 1/rate_hz, ...`` of a run."""
+    t = np.asarray(t, dtype=float)
+    frames = np.arange(t[0], t[-1] + 1e-9, 1.0 / rate_hz)
+    index = np.clip(np.searchsorted(t, frames), 0, len(t) - 1)
+    before = np.clip(index - 1, 0, len(t) - 1)
+    return np.where(np.abs(t[before] - frames) < np.abs(t[index] - frames), before, index)
+
+
+def crosscheck(scn, traj, rate_hz: float = 8.0, **options) -> dict:
+    """:func:`crosscheck_states` along a trajectory, sampled at the camera's frame rate."""
+    index = sample_times(traj.t, rate_hz)
+    return crosscheck_states(scn, traj.state[index], [traj.active_pois[i] for i in index], **options)

@@ -6,6 +6,10 @@
   (:mod:`visplan.export.setpoints`).
 - ``mjcf``: a MuJoCo scene of the scenario (:mod:`visplan.export.mjcf`).
 
+Files written for ``--out F.ext``: ``F.ext``; for a flight too long for one upload also
+``F_part2.ext``, ``F_part3.ext`` ... (double-buffered parts, flown in order); for ``mjcf`` also
+the marker images in ``F_tags/``.
+
 The two flight formats refuse (exit 1, the reason on stderr, no file written) when no fit
 within the trajectory memory's budget keeps every constraint the plan is held to; ``force``
 writes the best fit found anyway, with a warning, and exits 0.
@@ -28,6 +32,8 @@ from visplan.export.poly import PlanSamples
 from visplan.export.setpoints import format_setpoints_csv, sample_setpoints
 from visplan.metrics import trajectory_margins
 from visplan.simulate import Trajectory, load_trajectory
+
+__all__ = ["FORMATS", "FitOptions", "FlightFit", "export", "fit_trajectory", "format_report"]
 
 FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 

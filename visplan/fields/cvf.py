@@ -230,6 +230,7 @@ class Planner:
                 reference_xy, scene.blocked(self.poi_ids), self.ws_min[:2], self.ws_max[:2], float(params.shadow_turn)
             )
         self.modulation_geometry = ModulationGeometry.build(reference_xy, cell, self.ws_min[:2], self.ws_max[:2], self.range_m)
+        self.vertical_pairs = horizontal.vertical_pairs(self.pois_xyz, self.half_fov_v)
         self.xi_goal = self._xi_at(self.goal)
 
     # ----------------------------------------------------------------- regions
@@ -242,8 +243,17 @@ class Planner:
             out = out.intersection(r)
         return out
 
+    def window(self, x: float, y: float, psi: float):
+        """The yaw window at (x, y) unwrapped around ``psi``: the horizontal FoV window of every
+        watched PoI, narrowed to the yaws at which their height bands meet;
+        ``(f_lo, f_hi, grad_lo, grad_hi)``."""
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, psi, self.pois_xy, self.half_fov_h)
+        if self.vertical_pairs:
+            return horizontal.joint_window(x, y, psi, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
+        return f_lo, f_hi, g_lo, g_hi
+
     def _xi_at(self, y) -> float:
-        f_lo, f_hi, _, _ = horizontal.yaw_window(y[0], y[1], y[3], self.pois_xy, self.half_fov_h)
+        f_lo, f_hi, _, _ = self.window(y[0], y[1], y[3])
         return (y[3] - f_lo) / (f_hi - f_lo) if f_hi > f_lo else math.nan
 
     # ------------------------------------------------------------ admissibility
@@ -338,7 +348,7 @@ class Planner:
         mu, chi = float(self.params.mu), float(self.params.chi)
         xg, yg, zg, _ = self.goal
 
-        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, yy, psi, self.pois_xy, self.half_fov_h)
+        f_lo, f_hi, g_lo, g_hi = self.window(x, yy, psi)
         width = f_hi - f_lo
         if width <= 0.0:
             return 0.0, 0.0, 0.0, 0.0
@@ -402,6 +412,8 @@ class Planner:
         mu, chi = float(self.params.mu), float(self.params.chi)
         xg, yg, zg, _ = self.goal
         f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
+        if self.vertical_pairs:
+            f_lo, f_hi, g_lo, g_hi = horizontal.joint_window_batch(Y, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
         width = f_hi - f_lo
         ok = width > 0.0
         safe_width = np.where(ok, width, 1.0)

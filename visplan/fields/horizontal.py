@@ -127,3 +127,78 @@ def yaw_window_batch(Y: np.ndarray, pois_xy: np.ndarray, half_fov_h: float):
         grad[rows, i_lo],
         grad[rows, i_hi],
     )
+
+
+def vertical_pairs(pois_xyz, half_fov_v: float) -> list[tuple[float, float, float]]:
+    """``(m_x, m_y, D)`` for every pair of PoIs at different heights: the midpoint of their
+    floor positions and ``D = |z_i - z_j| / tan(av)`` (METHOD.md, "Several PoIs")."""
+    tan_v = math.tan(half_fov_v)
+    pairs = []
+    for i in range(len(pois_xyz)):
+        for j in range(i + 1, len(pois_xyz)):
+            d = abs(pois_xyz[i][2] - pois_xyz[j][2]) / tan_v
+            if d > 0.0:
+                pairs.append((0.5 * (pois_xyz[i][0] + pois_xyz[j][0]), 0.5 * (pois_xyz[i][1] + pois_xyz[j][1]), d))
+    return pairs
+
+
+def joint_window(x: float, y: float, psi: float, f_lo, f_hi, grad_lo, grad_hi, pairs):
+    """The yaw window narrowed to the yaws at which every pair of PoIs shares a height band.
+
+    A pair is compatible at yaw ``psi`` iff ``2 |m - p| cos(psi - gamma) >= D`` (``gamma`` the
+    bearing to the midpoint ``m``): an interval ``gamma -+ acos(D / (2 |m - p|))``. Keeping the
+    yaw inside it keeps the intersected height band non-empty, which the vertical law needs.
+    Returns the narrowed ``(f_lo, f_hi, grad_lo, grad_hi)``; empty (``f_hi <= f_lo``) inside a
+    pair's conflict disc.
+    """
+    for m_x, m_y, d in pairs:
+        dx = m_x - x
+        dy = m_y - y
+        r2 = dx * dx + dy * dy
+        r = math.sqrt(r2)
+        u = d / (2.0 * r) if r > 0.0 else math.inf
+        if u >= 1.0:
+            return f_lo, f_lo, grad_lo, grad_lo
+        gamma = psi + wrap_angle(math.atan2(dy, dx) - psi)
+        half = math.acos(u)
+        g_gamma = (dy / r2, -dx / r2)
+        # d acos(u) / dp = -du/dp / sqrt(1 - u^2), du/dp = u (m - p) / r^2.
+        k = -u / (r2 * math.sqrt(1.0 - u * u))
+        g_half = (k * dx, k * dy)
+        if gamma - half > f_lo:
+            f_lo = gamma - half
+            grad_lo = (g_gamma[0] - g_half[0], g_gamma[1] - g_half[1])
+        if gamma + half < f_hi:
+            f_hi = gamma + half
+            grad_hi = (g_gamma[0] + g_half[0], g_gamma[1] + g_half[1])
+    return f_lo, f_hi, grad_lo, grad_hi
+
+
+def joint_window_batch(Y: np.ndarray, f_lo, f_hi, grad_lo, grad_hi, pairs):
+    """Vectorised :func:`joint_window`."""
+    f_lo, f_hi = f_lo.copy(), f_hi.copy()
+    grad_lo, grad_hi = grad_lo.copy(), grad_hi.copy()
+    for m_x, m_y, d in pairs:
+        dx = m_x - Y[:, 0]
+        dy = m_y - Y[:, 1]
+        r2 = dx * dx + dy * dy
+        r = np.sqrt(r2)
+        u = np.where(r > 0.0, d / (2.0 * np.where(r > 0.0, r, 1.0)), np.inf)
+        conflict = u >= 1.0
+        us = np.where(conflict, 0.0, u)
+        gamma = Y[:, 3] + wrap_angle_batch(np.arctan2(dy, dx) - Y[:, 3])
+        half = np.arccos(us)
+        safe_r2 = np.where(r2 > 0.0, r2, 1.0)
+        g_gamma = np.stack([dy / safe_r2, -dx / safe_r2], axis=-1)
+        k = -us / (safe_r2 * np.sqrt(1.0 - us * us))
+        g_half = np.stack([k * dx, k * dy], axis=-1)
+        lower = gamma - half
+        upper = gamma + half
+        take_lo = lower > f_lo
+        take_hi = upper < f_hi
+        f_lo = np.where(take_lo, lower, f_lo)
+        grad_lo = np.where(take_lo[:, None], g_gamma - g_half, grad_lo)
+        f_hi = np.where(take_hi, upper, f_hi)
+        grad_hi = np.where(take_hi[:, None], g_gamma + g_half, grad_hi)
+        f_hi = np.where(conflict, f_lo, f_hi)
+    return f_lo, f_hi, grad_lo, grad_hi

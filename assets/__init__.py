@@ -1,0 +1,1 @@
+"""Data shipped with visplan: the bundled scenarios (``scenarios/*.json``)."""

@@ -1,0 +1,179 @@
+"""Update to changed pixels in headless chromium, and the playground's screenshots.
+
+    python benchmarks/browser_bench.py [--updates 12] [--screenshots docs/screenshots]
+
+Starts the playground on the default scenario, opens it in Debian's chromium (Playwright with
+``executable_path``; never a downloaded browser) and, for each sample, moves an obstacle on
+the server (as a drag event would) and polls the 3-D canvas until its pixels change. Prints
+the median and p95 in ms and, for reference, how long one canvas screenshot takes (the
+polling step, so the resolution of the figure). With ``--screenshots`` it also writes PNGs of
+the playground.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from tests.browser.support import (  # noqa: E402 - the repository root must be on the path first
+    canvas_pixels,
+    changed_fraction,
+    client_of,
+    free_port,
+    launch,
+    open_page,
+    view_drawn,
+    wait_until,
+)
+from visplan.scenario import load_bundled_scenario, scenario_to_dict  # noqa: E402
+from visplan_app.plan import ObjectRef  # noqa: E402
+from visplan_app.server import Playground, wait_for  # noqa: E402
+from visplan_app.state import MoveObject, SetBaseline, obstacle_frames  # noqa: E402
+
+
+def _settled(app) -> bool:
+    with app.state.lock:
+        return not app.state.pending and app.state.published.drawn_version == app.state.doc_version
+
+
+def measure_updates(app, page, updates: int) -> dict[str, float]:
+    doc = app.state.document()
+    obstacle = doc["obstacles"][0]
+    key = str(obstacle["id"])
+    ox, oy = obstacle_frames(doc)[key].origin_xy
+    samples, shot_s = [], []
+    for i in range(updates):
+        assert wait_until(page, lambda: _settled(app), 60.0)
+        page.wait_for_timeout(700)
+        before = canvas_pixels(page)
+        offset = -0.15 if i % 2 == 0 else 0.0
+        t0 = time.perf_counter()
+        app.state.record(MoveObject(ObjectRef("obstacle", key), (ox, oy + offset, 0.0), 0.0, final=False))
+        while True:
+            t_shot = time.perf_counter()
+            now = canvas_pixels(page)
+            shot_s.append(time.perf_counter() - t_shot)
+            if changed_fraction(before, now) > 0.001:
+                samples.append(time.perf_counter() - t0)
+                break
+            if time.perf_counter() - t0 > 30.0:
+                raise RuntimeError("the canvas did not change within 30 s")
+    return {
+        "median_ms": 1e3 * statistics.median(samples),
+        "p95_ms": 1e3 * float(np.percentile(samples, 95)),
+        "screenshot_ms": 1e3 * statistics.median(shot_s),
+    }
+
+
+def _expand(page, folder: str) -> None:
+    page.get_by_text(folder, exact=True).first.click()
+    page.wait_for_timeout(500)
+
+
+def take_screenshots(app, browser, out: Path) -> list[Path]:
+    """The playground as a user sees it: overview, mid-flight with charts, baseline overlay."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    errors: list[str] = []
+    known = set(app.server.get_clients())
+    page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
+    page.set_viewport_size({"width": 1600, "height": 1000})
+    assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
+    client = client_of(app, known)
+    assert wait_until(page, lambda: view_drawn(app, client), 60.0)
+    page.wait_for_timeout(3000)
+    # The "software WebGL" notice of a headless browser covers a corner of the view.
+    close = page.locator(".mantine-Notification-closeButton")
+    if close.count():
+        close.first.click()
+        page.wait_for_timeout(500)
+    path = out / "playground_overview.png"
+    page.screenshot(path=str(path))
+    written.append(path)
+
+    duration = app.state.published.plan.duration_s
+    app.state.update_view(client.client_id, t_s=0.55 * duration)
+    _expand(page, "Charts")
+    page.get_by_text("Camera view", exact=True).first.click()
+    assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
+    page.wait_for_timeout(2500)
+    path = out / "playground_timeline_charts.png"
+    page.screenshot(path=str(path))
+    written.append(path)
+    page.get_by_text("Camera view", exact=True).first.click()
+    _expand(page, "Charts")
+
+    app.state.record(SetBaseline("naive"))
+    assert wait_until(page, lambda: app.state.published.plan.baseline is not None, 120.0)
+    page.wait_for_timeout(2500)
+    path = out / "playground_baseline_overlay.png"
+    page.screenshot(path=str(path))
+    written.append(path)
+    app.state.record(SetBaseline(None))
+
+    # An invalid edit: the crate pushed over so that it hides the PoI from the goal.
+    doc = app.state.document()
+    key = str(doc["obstacles"][0]["id"])
+    ox, oy = obstacle_frames(doc)[key].origin_xy
+    app.state.record(MoveObject(ObjectRef("obstacle", key), (ox + 0.9, oy, 0.0), 0.3, final=True))
+    assert wait_until(page, lambda: app.state.published.error is not None, 60.0)
+    page.wait_for_timeout(2500)
+    path = out / "playground_invalid_edit.png"
+    page.screenshot(path=str(path))
+    written.append(path)
+    app.state.record(MoveObject(ObjectRef("obstacle", key), (ox, oy, 0.0), 0.0, final=True))
+    assert wait_until(page, lambda: app.state.published.error is None, 60.0)
+    page.close()
+    if errors:
+        print("console errors while taking screenshots:", *errors, sep="\n  ", file=sys.stderr)
+    return written
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--updates", type=int, default=12, help="samples (default %(default)s)")
+    parser.add_argument("--screenshots", type=Path, default=None, help="also write PNGs into this folder")
+    parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
+    args = parser.parse_args(argv)
+    from playwright.sync_api import sync_playwright
+
+    doc = scenario_to_dict(load_bundled_scenario(args.scenario))
+    with tempfile.TemporaryDirectory() as workdir, sync_playwright() as playwright:
+        app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
+        browser = launch(playwright)
+        try:
+            assert wait_for(lambda: app.state.published.plans_done >= 1, 120.0)
+            errors: list[str] = []
+            known = set(app.server.get_clients())
+            page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
+            assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
+            client = client_of(app, known)
+            assert wait_until(page, lambda: view_drawn(app, client), 60.0)
+            page.wait_for_timeout(2000)
+            result = measure_updates(app, page, args.updates)
+            page.close()
+            print(
+                f"Update to changed pixels in headless chromium ({args.updates} updates, {args.scenario}): "
+                f"median {result['median_ms']:.0f} ms, p95 {result['p95_ms']:.0f} ms "
+                f"(includes the re-plan; one canvas screenshot, the polling step, takes {result['screenshot_ms']:.0f} ms)"
+            )
+            if args.screenshots is not None:
+                for path in take_screenshots(app, browser, args.screenshots):
+                    print(f"wrote {path}")
+        finally:
+            browser.close()
+            app.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,134 @@
+"""What the playground draws: the plan, the field layer, chart data, and the error targets."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from visplan.camera import fov_margins
+from visplan.scenario import load_bundled_scenario, scenario_to_dict
+from visplan_app.panels import input_chart_data, margin_chart_data, status_text
+from visplan_app.plan import InvalidEdit, ObjectRef, compute_plan, target_of_field, vector_field, yaw_rate_colors
+
+
+@pytest.fixture(scope="module")
+def doc() -> dict:
+    return scenario_to_dict(load_bundled_scenario("default"))
+
+
+@pytest.fixture(scope="module")
+def plan(doc):
+    return compute_plan(doc, 1)
+
+
+def test_plan_carries_the_run_and_one_region_per_poi(plan, doc):
+    assert plan.state.shape == (len(plan.t_s), 4)
+    assert plan.input.shape == (len(plan.t_s) - 1, 4)
+    assert [poi_id for poi_id, _ in plan.regions] == [p["id"] for p in doc["pois"]]
+    start = plan.state[0]
+    assert plan.region_watched.contains(__import__("shapely").Point(start[:2]))
+    assert set(plan.margins) >= {"fov_h", "fov_v", "front", "occlusion", "collision"}
+    assert plan.step_at(-1.0) == 0 and plan.step_at(1e9) == len(plan.t_s) - 1
+
+
+@pytest.mark.parametrize(
+    "field, expected",
+    [
+        ("obstacles[1].polygon", ObjectRef("obstacle", "shelf")),
+        ("pois[0].position", ObjectRef("poi", "tag0")),
+        ("start", ObjectRef("start")),
+        ("goal[3]", ObjectRef("goal")),
+        ("mission[2].goal", ObjectRef("mission", "2")),
+        ("planner.dt", None),
+        ("obstacles[99].polygon", None),
+    ],
+)
+def test_error_fields_point_at_their_objects(doc, field, expected):
+    assert target_of_field(doc, field) == expected
+
+
+def test_poi_inside_an_obstacle_is_an_invalid_edit_on_that_poi(doc):
+    bad = scenario_to_dict(load_bundled_scenario("default"))
+    bad["pois"][0]["position"] = [0.0, 0.6, 1.0]
+    with pytest.raises(InvalidEdit) as caught:
+        compute_plan(bad, 2)
+    assert caught.value.target == ObjectRef("poi", "tag0")
+    assert "pois[0]" in caught.value.message
+
+
+def test_field_arrows_respect_the_bounds_and_keep_their_poi_in_view(plan):
+    y = plan.state[0]
+    field = vector_field(plan, y, 0, spacing_m=0.5)
+    assert len(field.arrows) > 20 and field.colors.shape == (len(field.arrows), 3)
+    scn = plan.scenario
+    length = 0.8 * 0.5 / max(scn.input_bounds[:2])
+    planar = (field.arrows[:, 1, :2] - field.arrows[:, 0, :2]) / length
+    assert np.all(np.abs(planar[:, 0]) <= scn.input_bounds[0] + 1e-9)
+    assert np.all(np.abs(planar[:, 1]) <= scn.input_bounds[1] + 1e-9)
+    assert np.allclose(field.arrows[:, :, 2], y[2])
+
+
+def test_field_yaws_sit_where_the_drone_sits_in_its_window(plan):
+    """Rebuild each arrow's state and check its PoI is in view at the drone's relative yaw."""
+    scn = plan.scenario
+    y = plan.state[0]
+    planner = plan.planners[0]
+    xi = planner.xi(y)
+    field = vector_field(plan, y, 0, spacing_m=0.5)
+    p_poi = np.asarray(scn.pois[0].position)
+    xy = field.arrows[:, 0, :2]
+    bearing = np.arctan2(p_poi[1] - xy[:, 1], p_poi[0] - xy[:, 0])
+    yaw = bearing - scn.camera.half_fov_h + xi * 2.0 * scn.camera.half_fov_h
+    states = np.column_stack([xy, np.full(len(xy), y[2]), yaw])
+    xis = np.array([planner.xi(s) for s in states])
+    assert np.allclose(xis, xi, atol=1e-9)
+    fov_h, _, front = fov_margins(p_poi, states, scn.camera.half_fov_h, scn.camera.half_fov_v)
+    assert np.all(fov_h <= 1e-9) and np.all(front < 0.0)
+
+
+def test_blocked_marks_where_two_pois_cannot_share_a_view():
+    doc = scenario_to_dict(load_bundled_scenario("default"))
+    # A second PoI opposite the first: between them no yaw sees both (bearings 180 deg apart).
+    doc["obstacles"] = []
+    doc["pois"].append({"id": "tag1", "position": [0.0, -3.0, 1.2], "tag_id": 1, "tag_size": 0.16})
+    doc["start"] = [-3.6, 0.3, 1.2, -0.05]
+    doc["goal"] = [-3.6, -0.3, 1.2, 0.05]
+    try:
+        plan = compute_plan(doc, 3)
+    except InvalidEdit as error:
+        pytest.skip(f"the planner refuses this two-PoI scenario: {error.message}")
+    field = vector_field(plan, plan.state[0], 0, spacing_m=0.5)
+    blocked_xy = field.blocked[:, :2]
+    between = blocked_xy[(np.abs(blocked_xy[:, 0]) < 1.0) & (np.abs(blocked_xy[:, 1]) < 2.0)]
+    assert len(between) > 0
+    assert not np.any((np.abs(field.arrows[:, 0, 0]) < 0.5) & (np.abs(field.arrows[:, 0, 1]) < 1.5))
+
+
+def test_yaw_rate_colours_are_diverging():
+    colors = yaw_rate_colors(np.array([-1.0, 0.0, 1.0, 5.0]), 1.0)
+    assert colors[0, 2] > colors[0, 0]  # clockwise: blue
+    assert colors[2, 0] > colors[2, 2]  # counter-clockwise: red
+    assert np.all(colors[1] > 200)  # still: near white
+    assert np.array_equal(colors[3], colors[2])  # clipped at the bound
+
+
+def test_chart_data_has_the_cursor_at_the_time(plan):
+    t_now = 0.4 * plan.duration_s
+    data = input_chart_data(plan, t_now)
+    assert len(data) == 8 and len({len(d) for d in data}) == 1
+    t = data[0]
+    assert np.all(np.diff(t) >= 0.0)
+    cursor = data[-1]
+    top = np.argmax(cursor)
+    assert t[top] == pytest.approx(t_now) and cursor[top] == 1.2 and np.sum(cursor == 1.2) == 1
+    assert np.all(np.abs(data[1:5]) <= 1.0 + 1e-9), "inputs stay within their bounds"
+    margins = margin_chart_data(plan, t_now)
+    assert len(margins) == 8 and margins[0][np.argmax(margins[-1])] == pytest.approx(t_now)
+
+
+def test_status_names_the_error_and_keeps_the_plan(plan):
+    text = status_text(plan, "goal not admissible: occlusion +0.100 m")
+    assert "goal not admissible" in text and "last valid plan" in text
+    assert math.isfinite(plan.plan_ms)

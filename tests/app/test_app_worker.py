@@ -1,0 +1,203 @@
+"""The re-planning worker without a browser: coalescing, order, faults, invalid edits, autosave."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import numpy as np
+import pytest
+import shapely
+
+from visplan.scenario import load_bundled_scenario, scenario_to_dict
+from visplan_app.plan import ObjectRef, compute_plan
+from visplan_app.server import initial_document, wait_for
+from visplan_app.state import MoveObject, PlaygroundState, SetBaseline, SetValue, obstacle_frames
+from visplan_app.worker import Update, Worker
+
+
+class RecordingView:
+    """Collects what the worker publishes."""
+
+    def __init__(self):
+        self.updates: list[Update] = []
+        self.lock = threading.Lock()
+
+    def publish(self, update: Update) -> None:
+        with self.lock:
+            self.updates.append(update)
+
+
+class GatedCompute:
+    """Wraps the real planner: counts calls, can hold them at a gate, can be made to fail."""
+
+    def __init__(self):
+        self.calls: list[dict] = []
+        self.gate = threading.Event()
+        self.gate.set()
+        self.entered = threading.Event()
+        self.fail = False
+
+    def __call__(self, doc: dict, version: int):
+        self.calls.append(doc)
+        self.entered.set()
+        self.gate.wait(30.0)
+        if self.fail:
+            raise RuntimeError("forced fault")
+        return compute_plan(doc, version)
+
+
+@pytest.fixture
+def doc() -> dict:
+    return scenario_to_dict(load_bundled_scenario("default"))
+
+
+@pytest.fixture
+def running(doc, tmp_path):
+    state = PlaygroundState(doc, tmp_path)
+    view = RecordingView()
+    compute = GatedCompute()
+    worker = Worker(state, view, compute)
+    worker.start()
+    assert wait_for(lambda: state.published.plans_done == 1, 120.0)
+    yield state, view, compute, worker
+    compute.gate.set()
+    worker.stop()
+
+
+def settled(state: PlaygroundState) -> bool:
+    """Nothing queued and the plan of the current document published."""
+    with state.lock:
+        return not state.pending and state.published.drawn_version == state.doc_version
+
+
+def _crate_moves(doc: dict, n: int, final_last: bool = True) -> list[MoveObject]:
+    frames = obstacle_frames(doc)
+    key = doc["obstacles"][0]["id"]
+    ox, oy = frames[key].origin_xy
+    return [
+        MoveObject(ObjectRef("obstacle", key), (ox + 0.004 * i, oy, 0.0), 0.0, final_last and i == n - 1)
+        for i in range(1, n + 1)
+    ]
+
+
+def test_a_burst_of_drag_events_is_planned_once_with_the_last_pose(running, doc):
+    state, view, compute, worker = running
+    compute.gate.clear()
+    compute.entered.clear()
+    moves = _crate_moves(doc, 40)
+    state.record(moves[0])
+    assert compute.entered.wait(30.0)
+    for move in moves[1:]:
+        state.record(move)
+    calls_before = len(compute.calls)
+    compute.gate.set()
+    assert wait_for(lambda: settled(state), 120.0)
+    # One plan for the first event (already running), one for the 39 that queued behind it.
+    assert len(compute.calls) == calls_before + 1
+    centroid = shapely.Polygon(state.doc["obstacles"][0]["polygon"]).centroid
+    assert (centroid.x, centroid.y) == pytest.approx(moves[-1].position[:2], abs=1e-9)
+    assert state.published.plan.scenario.obstacles[0].polygon == tuple(
+        tuple(p) for p in state.doc["obstacles"][0]["polygon"]
+    )
+
+
+def test_edits_apply_in_arrival_order(running):
+    state, view, compute, worker = running
+    compute.gate.clear()
+    compute.entered.clear()
+    state.record(SetValue(("planner", "gain"), 1.5))
+    assert compute.entered.wait(30.0)
+    for gain in (0.7, 1.2, 0.9):
+        state.record(SetValue(("planner", "gain"), gain))
+    compute.gate.set()
+    assert wait_for(lambda: settled(state), 120.0)
+    assert state.doc["planner"]["gain"] == 0.9
+    assert state.published.plan.scenario.planner.gain == 0.9
+
+
+def test_a_failing_replan_is_reported_and_the_worker_goes_on(running):
+    state, view, compute, worker = running
+    good = state.published.plan
+    compute.fail = True
+    state.record(SetValue(("planner", "gain"), 1.1))
+    assert wait_for(lambda: state.published.faults == 1, 60.0)
+    assert "forced fault" in state.published.error
+    assert state.published.plan is good, "the last valid plan stays"
+    assert view.updates[-1].error == state.published.error
+    assert worker.is_alive()
+    compute.fail = False
+    state.record(SetValue(("planner", "gain"), 1.2))
+    assert wait_for(lambda: state.published.error is None and state.published.plan.scenario.planner.gain == 1.2, 120.0)
+
+
+def test_an_invalid_edit_names_its_object_and_keeps_the_last_plan(running, doc):
+    state, view, compute, worker = running
+    good = state.published.plan
+    obstacle = doc["obstacles"][0]
+    inside = np.mean(np.asarray(obstacle["polygon"]), axis=0)
+    poi = doc["pois"][0]
+    state.record(MoveObject(ObjectRef("poi", poi["id"]), (inside[0], inside[1], 1.0), 0.0, True))
+    assert wait_for(lambda: state.published.error is not None, 60.0)
+    assert state.published.error_target == ObjectRef("poi", poi["id"])
+    assert "pois[0]" in state.published.error
+    assert state.published.plan is good
+    assert view.updates[-1].error_target == ObjectRef("poi", poi["id"])
+
+
+def test_an_inadmissible_goal_is_shown_on_the_goal(running):
+    state, view, compute, worker = running
+    # The goal straight behind the drone's view of the PoI: facing away from it.
+    goal = list(state.doc["goal"])
+    goal[3] = goal[3] + np.pi
+    state.record(SetValue(("goal",), goal))
+    assert wait_for(lambda: state.published.error is not None, 60.0)
+    assert state.published.error_target == ObjectRef("goal")
+    assert "goal" in state.published.error
+
+
+def test_every_loadable_edit_is_autosaved_and_resumed(running, tmp_path):
+    state, view, compute, worker = running
+    state.record(SetValue(("planner", "gain"), 0.8))
+    assert wait_for(lambda: settled(state), 120.0)
+    saved = json.loads((tmp_path / "autosave.json").read_text())
+    assert saved["planner"]["gain"] == 0.8
+    resumed, source = initial_document(None, tmp_path)
+    assert resumed == saved and source.endswith("autosave.json")
+
+
+def test_a_broken_autosave_falls_back_to_the_default(tmp_path):
+    (tmp_path / "autosave.json").write_text("{not json")
+    doc, source = initial_document(None, tmp_path)
+    assert doc == scenario_to_dict(load_bundled_scenario("default"))
+    assert "default" in source
+
+
+def test_baseline_is_added_after_the_plan_and_marks_violations(running):
+    state, view, compute, worker = running
+    state.record(SetBaseline("naive"))
+    assert wait_for(lambda: state.published.plan.baseline is not None, 120.0)
+    run = state.published.plan.baseline
+    assert run.planner == "naive"
+    assert run.violated.shape == (len(run.p_world),)
+    state.record(SetBaseline(None))
+    assert wait_for(lambda: state.published.plan.baseline is None, 120.0)
+
+
+def test_client_views_are_made_and_dropped(running):
+    state, view, compute, worker = running
+    state.connect(7)
+    assert wait_for(lambda: any(7 in u.views for u in list(view.updates)), 30.0)
+    state.update_view(7, t_s=3.0)
+    assert wait_for(lambda: any(u.views.get(7) is not None and u.views[7].t_s == 3.0 for u in list(view.updates)), 30.0)
+    state.disconnect(7)
+    assert 7 not in state.clients
+
+
+def test_playback_advances_and_stops_at_the_end(running):
+    state, view, compute, worker = running
+    state.connect(3)
+    duration = state.published.plan.duration_s
+    state.update_view(3, t_s=max(duration - 0.3, 0.0), playing=True)
+    assert wait_for(lambda: not state.clients[3].playing, 30.0)
+    assert state.clients[3].t_s == pytest.approx(duration)

@@ -1,0 +1,136 @@
+"""Driving the playground in Debian's chromium: launch flags, projection, pixels, GUI lookups.
+
+Used by the browser tests and by ``benchmarks/browser_bench.py``. Never downloads a browser:
+Playwright is pointed at ``/usr/bin/chromium`` (``apt-get install chromium``).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import socket
+import time
+
+import numpy as np
+from PIL import Image
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+VIEWPORT = {"width": 1280, "height": 860}
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def launch(playwright):
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+
+
+def open_page(browser, url: str, errors: list[str]):
+    """A page on ``url`` that appends every console error and page error to ``errors``."""
+    page = browser.new_page(viewport=VIEWPORT)
+    page.on("console", lambda message: errors.append(message.text) if message.type == "error" else None)
+    page.on("pageerror", lambda error: errors.append(str(error)))
+    page.goto(url)
+    return page
+
+
+def wait_until(page, predicate, timeout_s: float = 30.0, poll_ms: int = 50) -> bool:
+    """Poll ``predicate`` while Playwright pumps the page's events (no ``time.sleep``)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        page.wait_for_timeout(poll_ms)
+    return bool(predicate())
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """The 3-D canvas as an RGB array (H, W, 3)."""
+    png = page.locator("canvas").first.screenshot()
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def element_pixels(locator) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(locator.screenshot())).convert("RGB"))
+
+
+def changed_fraction(a: np.ndarray, b: np.ndarray, threshold: int = 24) -> float:
+    """Share of pixels whose colour moved by more than ``threshold`` in some channel."""
+    if a.shape != b.shape:
+        return 1.0
+    return float(np.mean(np.max(np.abs(a.astype(int) - b.astype(int)), axis=-1) > threshold))
+
+
+def _matrix(wxyz) -> np.ndarray:
+    w, x, y, z = (float(v) for v in wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def project(client, p_world, width_px: float, height_px: float) -> tuple[float, float]:
+    """Pixel of a world point in a browser's view (viser cameras: OpenCV axes, vertical fov)."""
+    camera = client.camera
+    p_cam = _matrix(camera.wxyz).T @ (np.asarray(p_world, dtype=float) - np.asarray(camera.position))
+    focal = 0.5 * height_px / math.tan(0.5 * camera.fov)
+    return 0.5 * width_px + focal * p_cam[0] / p_cam[2], 0.5 * height_px + focal * p_cam[1] / p_cam[2]
+
+
+def drag(page, start_px, end_px, steps: int = 12, step_ms: int = 60) -> None:
+    """Press at ``start_px``, move in steps to ``end_px``, release (page coordinates)."""
+    page.mouse.move(*start_px)
+    page.mouse.down()
+    for i in range(1, steps + 1):
+        s = i / steps
+        page.mouse.move(start_px[0] + s * (end_px[0] - start_px[0]), start_px[1] + s * (end_px[1] - start_px[1]))
+        page.wait_for_timeout(step_ms)
+    page.mouse.up()
+
+
+def number_input(page, label: str):
+    """The number box beside a labelled slider or number control."""
+    row = page.get_by_text(label, exact=True).locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+    return row.locator("input.mantine-NumberInput-input").first
+
+
+def checkbox(page, label: str):
+    """The checkbox beside a label."""
+    row = page.get_by_text(label, exact=True).locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+    return row.locator("input[type=checkbox]").first
+
+
+def set_number(page, label: str, value: float) -> None:
+    box = number_input(page, label)
+    box.click()
+    box.fill(f"{value:g}")
+    box.press("Enter")
+
+
+def client_of(app, known: set[int]):
+    """The browser that connected last (not among ``known`` ids)."""
+    clients = app.server.get_clients()
+    new = [cid for cid in clients if cid not in known]
+    return clients[new[-1]] if new else None
+
+
+def view_drawn(app, client) -> bool:
+    """The browser's own view (drone, camera, field, charts) has been drawn once."""
+    panel = app.panels.get(client.client_id)
+    return panel is not None and panel.drawn_plan is not None

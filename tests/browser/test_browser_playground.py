@@ -1,0 +1,248 @@
+"""The playground in headless chromium: one server and one browser for the whole module.
+
+Each test drives the page the way a user does (mouse on a gizmo, typing into a control) and
+checks both the server's state and the pixels. Tests run in file order and leave the scenario
+as they found it, except that the fault test comes last.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from tests.browser.support import (
+    canvas_pixels,
+    checkbox,
+    changed_fraction,
+    client_of,
+    drag,
+    element_pixels,
+    free_port,
+    launch,
+    open_page,
+    project,
+    set_number,
+    view_drawn,
+    wait_until,
+)
+from visplan_app.layers import node_of
+from visplan_app.plan import ObjectRef, compute_plan
+from visplan_app.server import start_playground, wait_for
+from visplan_app.state import DeleteObject
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"), reason="needs Debian's chromium (apt-get install chromium)"),
+]
+
+playwright_api = pytest.importorskip("playwright.sync_api")
+
+
+class SwitchableFault:
+    """The real planner, or a forced fault while ``armed`` is set."""
+
+    def __init__(self):
+        self.armed = threading.Event()
+
+    def __call__(self, doc: dict, version: int):
+        if self.armed.is_set():
+            raise RuntimeError("forced fault for the test")
+        return compute_plan(doc, version)
+
+
+@pytest.fixture(scope="module")
+def fault() -> SwitchableFault:
+    return SwitchableFault()
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory, fault):
+    playground = start_playground(None, "127.0.0.1", free_port(), tmp_path_factory.mktemp("workdir"), compute=fault)
+    assert wait_for(lambda: playground.state.published.plans_done >= 1, 120.0), playground.state.published.error
+    yield playground
+    playground.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with playwright_api.sync_playwright() as playwright:
+        chromium = launch(playwright)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture(scope="module")
+def session(app, browser):
+    """The first browser: its page, its console errors, its viser client."""
+    errors: list[str] = []
+    known = set(app.server.get_clients())
+    page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
+    assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
+    client = client_of(app, known)
+    assert wait_until(page, lambda: view_drawn(app, client), 60.0)
+    page.wait_for_timeout(2500)
+    yield page, errors, client
+    page.close()
+
+
+def _settled(app) -> bool:
+    state = app.state
+    with state.lock:
+        return not state.pending and state.published.drawn_version == state.doc_version
+
+
+def _expand(page, folder: str) -> None:
+    """Open a collapsed GUI folder by clicking its title (once)."""
+    if not page.get_by_text(folder, exact=True).first.is_visible():
+        return
+    first_control = {"Camera and bounds": "Half FoV h [deg]", "Planner": "Gain k"}[folder]
+    if not page.get_by_text(first_control, exact=True).first.is_visible():
+        page.get_by_text(folder, exact=True).first.click()
+        page.wait_for_timeout(400)
+
+
+def test_page_loads_without_errors_and_draws_the_scene(session):
+    page, errors, client = session
+    pixels = canvas_pixels(page)
+    assert errors == []
+    non_white = np.mean(np.min(pixels, axis=-1) < 235)
+    assert pixels.std() > 10.0 and non_white > 0.05, "the 3-D canvas is blank"
+    for label in (
+        "Time [s]",
+        "Play",
+        "Pause",
+        "Onboard camera",
+        "Vector field",
+        "Occlusion-free regions",
+        "Virtual obstacles",
+        "Planned trajectory",
+        "Baseline overlay",
+        "Half FoV h [deg]",
+        "Max yaw rate [deg/s]",
+        "Gain k",
+        "Baseline",
+        "Load preset",
+        "Save",
+        "Download JSON",
+        "Add obstacle",
+        "Delete object",
+    ):
+        assert page.get_by_text(label, exact=True).count() >= 1, label
+
+
+def test_dragging_an_obstacle_gizmo_replans(app, session):
+    page, errors, client = session
+    target = ObjectRef("obstacle", "crate")
+    gizmo = app.scene.gizmos[target]
+    origin = np.asarray(gizmo.position, dtype=float)
+    before_plan = app.state.published.plan
+    before_pixels = canvas_pixels(page)
+    box = page.locator("canvas").first.bounding_box()
+    # Grab the y arrow near its tip and pull it back 0.3 m, away from the tag: the crate's
+    # shadow shrinks, so start and goal stay admissible.
+    grab = project(client, origin + np.array([0.0, 0.45, 0.0]), box["width"], box["height"])
+    drop = project(client, origin + np.array([0.0, 0.15, 0.0]), box["width"], box["height"])
+    drag(page, (box["x"] + grab[0], box["y"] + grab[1]), (box["x"] + drop[0], box["y"] + drop[1]))
+    assert wait_until(page, lambda: _settled(app) and app.state.published.plan is not before_plan, 60.0)
+    moved = np.asarray(gizmo.position, dtype=float)
+    assert moved[1] < origin[1] - 0.15 and abs(moved[0] - origin[0]) < 1e-6, "the gizmo moved along y"
+    plan = app.state.published.plan
+    assert app.state.published.error is None
+    assert plan.scenario.obstacle("crate").polygon != before_plan.scenario.obstacle("crate").polygon
+    n = min(len(plan.state), len(before_plan.state))
+    assert len(plan.state) != len(before_plan.state) or not np.allclose(plan.state[:n], before_plan.state[:n])
+    assert wait_until(page, lambda: changed_fraction(before_pixels, canvas_pixels(page)) > 0.002, 20.0)
+    assert errors == []
+
+
+def _camera_image(page):
+    return page.get_by_text("Onboard camera", exact=True).locator("xpath=following::img[1]")
+
+
+def test_moving_the_timeline_changes_the_camera_image(app, session):
+    page, errors, client = session
+    image = _camera_image(page)
+    before = element_pixels(image)
+    duration = app.state.published.plan.duration_s
+    set_number(page, "Time [s]", round(0.6 * duration, 2))
+    assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
+    assert app.state.clients[client.client_id].t_s == pytest.approx(round(0.6 * duration, 2), abs=0.05)
+    assert wait_until(page, lambda: changed_fraction(before, element_pixels(image)) > 0.01, 20.0)
+
+
+def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
+    page, errors, client = session
+    _expand(page, "Camera and bounds")
+    good = app.state.published.plan
+    original = round(float(np.degrees(good.scenario.camera.half_fov_h)), 1)
+    set_number(page, "Half FoV h [deg]", 6)
+    assert wait_until(page, lambda: app.state.published.error is not None, 30.0)
+    assert "not admissible" in app.state.published.error
+    assert app.state.published.plan is good
+    assert wait_until(page, lambda: page.get_by_text("not admissible").count() >= 1, 20.0), "the panel shows it"
+    # Next to the object: a scene label under the gizmo of the object the message names.
+    label = app.scene.error_label
+    target = app.state.published.error_target
+    assert label is not None and target is not None
+    assert label.name.startswith(node_of(target) + "/") and "not admissible" in label.text
+    set_number(page, "Half FoV h [deg]", original)
+    assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
+    assert wait_until(page, lambda: page.get_by_text("not admissible").count() == 0, 20.0)
+
+
+def test_two_browsers_see_the_same_scene(app, browser, session):
+    page, errors, client = session
+    errors_2: list[str] = []
+    known = set(app.server.get_clients())
+    page_2 = open_page(browser, f"http://127.0.0.1:{app.port}", errors_2)
+    try:
+        assert wait_until(page_2, lambda: client_of(app, known) is not None, 30.0)
+        client_2 = client_of(app, known)
+        assert wait_until(page_2, lambda: view_drawn(app, client_2), 60.0)
+        page_2.wait_for_timeout(1500)
+        before_2 = canvas_pixels(page_2)
+        page.get_by_text("Objects", exact=True).first.click()
+        page.get_by_role("button", name="Add obstacle", exact=True).click()
+        assert wait_until(page, lambda: "obstacle1" in {o["id"] for o in app.state.document()["obstacles"]}, 20.0)
+        assert wait_until(page_2, lambda: ObjectRef("obstacle", "obstacle1") in app.scene.gizmos, 20.0)
+        assert wait_until(page_2, lambda: changed_fraction(before_2, canvas_pixels(page_2)) > 0.002, 20.0)
+        # Layer toggles are each browser's own.
+        page_2.wait_for_timeout(1000)
+        before_2 = canvas_pixels(page_2)
+        checkbox(page_2, "Vector field").click()
+        assert wait_until(page_2, lambda: not app.state.clients[client_2.client_id].layers["field"], 20.0)
+        assert app.state.clients[client.client_id].layers["field"]
+        assert wait_until(page_2, lambda: changed_fraction(before_2, canvas_pixels(page_2)) > 0.002, 20.0)
+        assert errors_2 == []
+    finally:
+        app.state.record(DeleteObject(ObjectRef("obstacle", "obstacle1")))
+        page_2.close()
+    assert wait_until(page, lambda: _settled(app) and app.state.published.error is None, 60.0)
+    assert wait_for(lambda: len(app.state.clients) == 1, 20.0), "the second browser's view is dropped"
+
+
+def test_a_forced_fault_in_a_replan_leaves_the_server_serving(app, browser, session, fault):
+    page, errors, client = session
+    _expand(page, "Planner")
+    faults_before = app.state.published.faults
+    fault.armed.set()
+    try:
+        set_number(page, "Gain k", 1.3)
+        assert wait_until(page, lambda: app.state.published.faults > faults_before, 30.0)
+        assert wait_until(page, lambda: page.get_by_text("re-plan failed", exact=False).count() >= 1, 20.0)
+    finally:
+        fault.armed.clear()
+    assert app.worker.is_alive()
+    set_number(page, "Gain k", 1.1)
+    assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
+    assert app.state.published.plan.scenario.planner.gain == pytest.approx(1.1)
+    errors_2: list[str] = []
+    page_2 = open_page(browser, f"http://127.0.0.1:{app.port}", errors_2)
+    try:
+        assert wait_until(page_2, lambda: page_2.get_by_text("Time [s]", exact=True).count() >= 1, 30.0)
+    finally:
+        page_2.close()
+    assert errors == [] and errors_2 == []
