@@ -169,8 +169,8 @@ def occluded_geometry(scn: Scenario, poi_ids: Sequence[str]):
     return shapely.union_all(regions) if regions else shapely.Polygon()
 
 
-def _fill(ax, geom, **style) -> None:
-    """Draw the polygons of a shapely geometry, holes included."""
+def _fill(ax, geom, label: str | None = None, **style) -> None:
+    """Draw the polygons of a shapely geometry, holes included; one legend entry at most."""
     from matplotlib.patches import PathPatch
     from matplotlib.path import Path as MplPath
 
@@ -182,7 +182,8 @@ def _fill(ax, geom, **style) -> None:
         vertices = np.concatenate(rings)
         codes = np.concatenate([[MplPath.MOVETO] + [MplPath.LINETO] * (len(r) - 2)
                                 + [MplPath.CLOSEPOLY] for r in rings])
-        ax.add_patch(PathPatch(MplPath(vertices, codes), **style))
+        ax.add_patch(PathPatch(MplPath(vertices, codes), label=label, **style))
+        label = None
 
 
 def plot_top_view(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Path:

@@ -45,7 +45,9 @@ class MissionPlanner:
         self.scene = scene if scene is not None else SceneGeometry(scn)
         params = scn.planner
         self.margin_m = float(params.modulation_margin)
-        self.inset_m = 0.05
+        # Waypoints keep this far inside the free set (the first that leaves a path wins), so
+        # that the yaw window and the height band are still wide there.
+        self.insets_m = (0.25, 0.12, 0.05)
         self._free: dict[frozenset, object] = {}
 
     def free_set(self, poi_ids):
@@ -82,44 +84,14 @@ class MissionPlanner:
 
     def path(self, start_xy, goal_xy, poi_ids) -> list[tuple[float, float]]:
         """Shortest path (list of points, start and goal included) through the free set of
-        ``poi_ids``, by a visibility graph of its corners pulled ``inset_m`` inside it."""
+        ``poi_ids``, by a visibility graph of its corners pulled inside it (by the largest of
+        ``insets_m`` that still joins start and goal)."""
         free = self.free_set(poi_ids)
-        inner = free.buffer(-self.inset_m, quad_segs=2).simplify(0.01)
-        nodes = [tuple(start_xy), tuple(goal_xy)]
-        for polygon in _polygons(inner):
-            for ring in [polygon.exterior, *polygon.interiors]:
-                nodes.extend(tuple(c) for c in np.asarray(ring.coords)[:-1])
-        pts = np.asarray(nodes, dtype=float)
-        n = len(pts)
-        i, j = np.triu_indices(n, k=1)
-        lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
-        ok = shapely.covers(free, lines)
-        length = np.linalg.norm(pts[i] - pts[j], axis=1)
-        graph: list[list[tuple[int, float]]] = [[] for _ in range(n)]
-        for a, b, d in zip(i[ok].tolist(), j[ok].tolist(), length[ok].tolist()):
-            graph[a].append((b, d))
-            graph[b].append((a, d))
-        best = [math.inf] * n
-        prev = [-1] * n
-        best[0] = 0.0
-        heap = [(0.0, 0)]
-        while heap:
-            d, u = heapq.heappop(heap)
-            if d > best[u]:
-                continue
-            if u == 1:
-                break
-            for v, w in graph[u]:
-                if d + w < best[v]:
-                    best[v] = d + w
-                    prev[v] = u
-                    heapq.heappush(heap, (d + w, v))
-        if not math.isfinite(best[1]):
-            raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
-        order = [1]
-        while order[-1] != 0:
-            order.append(prev[order[-1]])
-        return [tuple(pts[k]) for k in reversed(order)]
+        for inset in self.insets_m:
+            path = _visibility_path(free, free.buffer(-inset, quad_segs=2).simplify(0.01), start_xy, goal_xy)
+            if path is not None:
+                return path
+        raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
 
     def legs(self, y_start, goal, poi_ids) -> list[Leg]:
         """Legs from a state to a goal pose watching ``poi_ids``: one when the goal's cell holds
@@ -142,7 +114,7 @@ class MissionPlanner:
         """A pose where both PoI sets are visible, reachable while watching ``current``: the one
         that makes the detour from ``from_pose`` to ``to_goal`` shortest."""
         both = tuple(sorted(set(current) | set(following)))
-        joint = self.free_set(both).buffer(-self.inset_m)
+        joint = self.free_set(both).buffer(-self.insets_m[1])
         reachable = _polygon_holding(self.free_set(current), from_pose[:2])
         joint = joint.intersection(reachable)
         if joint.is_empty:
@@ -168,6 +140,46 @@ def goal_reached(scn, y, goal) -> bool:
     """Within the scenario's goal tolerance ``(position m, yaw rad)`` of ``goal``."""
     tol_pos, tol_yaw = scn.planner.goal_tolerance
     return math.dist(y[:3], goal[:3]) <= tol_pos and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol_yaw
+
+
+def _visibility_path(free, inner, start_xy, goal_xy):
+    """Dijkstra over the visibility graph of ``inner``'s corners plus start and goal, edges
+    being segments that ``free`` covers; ``None`` when start and goal are not joined."""
+    nodes = [tuple(start_xy), tuple(goal_xy)]
+    for polygon in _polygons(inner):
+        for ring in [polygon.exterior, *polygon.interiors]:
+            nodes.extend(tuple(c) for c in np.asarray(ring.coords)[:-1])
+    pts = np.asarray(nodes, dtype=float)
+    n = len(pts)
+    i, j = np.triu_indices(n, k=1)
+    lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
+    ok = shapely.covers(free, lines)
+    length = np.linalg.norm(pts[i] - pts[j], axis=1)
+    graph: list[list[tuple[int, float]]] = [[] for _ in range(n)]
+    for a, b, d in zip(i[ok].tolist(), j[ok].tolist(), length[ok].tolist()):
+        graph[a].append((b, d))
+        graph[b].append((a, d))
+    best = [math.inf] * n
+    prev = [-1] * n
+    best[0] = 0.0
+    heap = [(0.0, 0)]
+    while heap:
+        d, u = heapq.heappop(heap)
+        if d > best[u]:
+            continue
+        if u == 1:
+            break
+        for v, w in graph[u]:
+            if d + w < best[v]:
+                best[v] = d + w
+                prev[v] = u
+                heapq.heappush(heap, (d + w, v))
+    if not math.isfinite(best[1]):
+        return None
+    order = [1]
+    while order[-1] != 0:
+        order.append(prev[order[-1]])
+    return [tuple(pts[k]) for k in reversed(order)]
 
 
 def _polygons(geometry) -> list:
@@ -248,7 +260,7 @@ class MissionController:
 
     def _advance(self, y) -> None:
         nxt = self._leg_index + 1
-        if nxt < len(self._planners) and min(self._planners[nxt].planner_margins(y).values()) > 0.02:
+        if nxt < len(self._planners) and min(self._planners[nxt].planner_margins(y).values()) > 1e-3:
             self._use_leg(nxt)
         if self._pending_switch is not None:
             target = Planner(self.scn, self.segments[self.segment_index], scene=self.scene)

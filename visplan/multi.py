@@ -45,6 +45,9 @@ _CHUNK_POINTS = 1 << 16
 """Grid points evaluated per batch, so that the (points, pairs) arrays stay a few megabytes."""
 _BISECTIONS = 14
 """Halvings of a grid edge when locating a crossing: 1 cm / 2^14 is below a micrometre."""
+_SLIVER_M = 1e-3
+"""Where the analytic parts' boundary turns inward, the contour's chords cut across the corner and
+leave slivers outside them; ``joint`` drops parts narrower than this [m] (``union`` keeps them)."""
 _NEAR_POI_M = 1e-12
 """Closer to a PoI than this the bearing is undefined; such a point counts as infeasible."""
 
@@ -320,6 +323,12 @@ def contour_region(is_inside, lo_xy, hi_xy, grid_m: float):
     return shapely.union_all(kept) if len(kept) else Polygon()
 
 
+def _without_slivers(region, width_m: float):
+    """``region`` without the parts narrower than ``width_m`` everywhere."""
+    parts = [p for p in shapely.get_parts(region) if not p.buffer(-0.5 * width_m).is_empty]
+    return shapely.union_all(parts) if parts else Polygon()
+
+
 @dataclass(frozen=True)
 class VirtualObstacles:
     """Where no yaw and height sees every PoI of a set: floor-plan shapely geometry [m], clipped
@@ -369,7 +378,7 @@ def virtual_obstacles(
     reach = contour_region(in_joint, lo_xy, hi_xy, grid_m) if needs_contour else Polygon()
     analytic = shapely.union_all([horizontal, vertical])
     union = shapely.union_all([analytic, reach])
-    joint = shapely.difference(reach, analytic)
+    joint = _without_slivers(shapely.difference(reach, analytic), _SLIVER_M)
     return VirtualObstacles(
         horizontal=horizontal,
         vertical=vertical,

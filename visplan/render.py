@@ -898,7 +898,7 @@ def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
         result[f"{key}fps"] = n_frames / elapsed
         result[f"{key}ms_per_frame"] = 1e3 * elapsed / n_frames
     renderer = Renderer(scn)
-    detector = _detector()
+    detector = tag_detector()
     times = []
     for y in states:
         image = renderer.render(y)
@@ -910,10 +910,19 @@ def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
     return result
 
 
-def _detector() -> cv2.aruco.ArucoDetector:
-    """OpenCV's AprilTag 36h11 detector with its default parameters (no corner refinement)."""
+def tag_detector() -> cv2.aruco.ArucoDetector:
+    """OpenCV's AprilTag 36h11 detector: default parameters (no corner refinement) but
+    ``minDistanceToBorder = 0``.
+
+    Adaptive thresholding draws a dark halo around a tag's white quiet zone, and OpenCV
+    groups that halo's contour with the marker's; when the halo reaches the image border
+    the whole group is dropped, though the marker itself is well inside. Which tags are in
+    view is decided by the corners' margin instead (:func:`expected_tag_views`).
+    """
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    return cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())
+    params = cv2.aruco.DetectorParameters()
+    params.minDistanceToBorder = 0
+    return cv2.aruco.ArucoDetector(dictionary, params)
 
 
 TAG_MARGIN_PX = 5.0
@@ -959,46 +968,55 @@ def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> 
 def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
     """What geometry says the detector must see of each watched tag from state ``y``.
 
-    Per PoI: ``expect`` is ``"visible"`` (unoccluded: the lines of sight to a 5 x 5 grid
-    over the black square, its corners included, are clear; fully in view with
-    :data:`TAG_MARGIN_PX`; at least :data:`TAG_MIN_WIDTH_PX` wide), ``"hidden"`` (a corner
-    occluded, behind the camera or outside the image) or ``"marginal"`` (neither: near the
-    border, too small, or occluded inside but not at a corner); ``corners_px`` the
-    projected corners ``(4, 2)`` in ArUco's order (``None`` when behind).
+    Per PoI a dict with ``expect`` and its ``reason``:
+
+    * ``"visible"``: the lines of sight to a 5 x 5 grid over the black square, its corners
+      included, are clear; every corner is :data:`TAG_MARGIN_PX` inside the image; the tag
+      is at least :data:`TAG_MIN_WIDTH_PX` wide;
+    * ``"hidden"``: a corner is occluded (``"occluded"``), behind the camera (``"behind"``),
+      or the tag's centre is outside the image (``"outside"``): its black border is broken
+      or more than half of it is out of view;
+    * ``"marginal"`` otherwise: partly outside the image (``"cut"``; OpenCV may still
+      decode it, with the image border for an edge), within the margin (``"border"``),
+      too small (``"small"``) or occluded inside but not at a corner (``"partly occluded"``).
+
+    Also ``corners_px``, the projected corners ``(4, 2)`` in ArUco's order (``None`` when
+    behind), and ``width_px``.
     """
     y = np.asarray(y, dtype=float)
     out = []
+    grid = np.linspace(0.0, 1.0, 5)
+    a, b = (g.ravel()[:, None] for g in np.meshgrid(grid, grid))
+    size = np.array([pinhole.width - 1, pinhole.height - 1])
     for poi_id in poi_ids:
         poi = scn.poi(poi_id)
         corners = tag_corners(poi.position, y[:3], poi.tag_size)
-        grid = np.linspace(0.0, 1.0, 5)
-        a, b = np.meshgrid(grid, grid)
-        samples = (
-            corners[0]
-            + a.ravel()[:, None] * (corners[1] - corners[0])
-            + b.ravel()[:, None] * (corners[3] - corners[0])
-        )
+        samples = corners[0] + a * (corners[1] - corners[0]) + b * (corners[3] - corners[0])
         blocked = sight_blocked(scn, y[:3], np.concatenate([corners, samples]))
         p_cam = poi_in_camera(corners, y)
         entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
+        out.append(entry)
         if (p_cam[:, 2] <= 1e-6).any():
-            entry["expect"] = "hidden"
-            out.append(entry)
+            entry.update(expect="hidden", reason="behind")
             continue
         px = pinhole.project(p_cam)
-        entry["corners_px"] = px
         width = min(np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[3]))
-        entry["width_px"] = float(width)
-        size = np.array([pinhole.width - 1, pinhole.height - 1])
-        outside = ((px < -0.5) | (px > size + 0.5)).any()
-        inside_margin = ((px >= TAG_MARGIN_PX) & (px <= size - TAG_MARGIN_PX)).all()
-        if outside or blocked[:4].any():
-            entry["expect"] = "hidden"
-        elif inside_margin and width >= TAG_MIN_WIDTH_PX and not blocked.any():
-            entry["expect"] = "visible"
+        entry.update(corners_px=px, width_px=float(width))
+        centre = px.mean(axis=0)
+        if blocked[:4].any():
+            entry.update(expect="hidden", reason="occluded")
+        elif ((centre < -0.5) | (centre > size + 0.5)).any():
+            entry.update(expect="hidden", reason="outside")
+        elif ((px < -0.5) | (px > size + 0.5)).any():
+            entry.update(expect="marginal", reason="cut")
+        elif not ((px >= TAG_MARGIN_PX) & (px <= size - TAG_MARGIN_PX)).all():
+            entry.update(expect="marginal", reason="border")
+        elif width < TAG_MIN_WIDTH_PX:
+            entry.update(expect="marginal", reason="small")
+        elif blocked.any():
+            entry.update(expect="marginal", reason="partly occluded")
         else:
-            entry["expect"] = "marginal"
-        out.append(entry)
+            entry.update(expect="visible", reason="visible")
     return out
 
 
@@ -1011,14 +1029,16 @@ def crosscheck_states(
     ``states``: ``(N, 4)``; ``watched``: per state, the PoI ids to check. Returns counts
     per expectation (``visible``, ``hidden``, ``marginal``) and how often the detector
     found the tag there, the agreement rates ``visible_rate`` (found when visible) and
-    ``hidden_rate`` (not found when hidden), the largest corner error of a found tag [px],
+    ``hidden_rate`` (not found when hidden), the largest corner error of a found visible
+    tag [px],
     and the disagreements ``(index, poi, expected, found)``.
     """
     renderer = Renderer(scn, distortion=distortion)
     pinhole = renderer.pinhole
-    detector = _detector() if detector is None else detector
+    detector = tag_detector() if detector is None else detector
     counts = {kind: 0 for kind in ("visible", "hidden", "marginal")}
     found = dict(counts)
+    reasons: dict[str, list[int]] = {}
     corner_error = 0.0
     disagreements = []
     for index, (y, poi_ids) in enumerate(zip(np.asarray(states, dtype=float), watched)):
@@ -1033,7 +1053,10 @@ def crosscheck_states(
             hit = tag_id in detected
             counts[kind] += 1
             found[kind] += hit
-            if hit and entry["corners_px"] is not None:
+            tally = reasons.setdefault(entry["reason"], [0, 0])
+            tally[0] += 1
+            tally[1] += hit
+            if hit and kind == "visible":
                 corner_error = max(corner_error, float(np.abs(detected[tag_id] - entry["corners_px"]).max()))
             if (kind == "visible" and not hit) or (kind == "hidden" and hit):
                 disagreements.append((index, entry["poi"], kind, hit))
@@ -1044,6 +1067,7 @@ def crosscheck_states(
         "visible_rate": found["visible"] / counts["visible"] if counts["visible"] else 1.0,
         "hidden_rate": 1.0 - found["hidden"] / counts["hidden"] if counts["hidden"] else 1.0,
         "max_corner_error_px": corner_error,
+        "by_reason": {reason: {"frames": n, "found": k} for reason, (n, k) in sorted(reasons.items())},
         "disagreements": disagreements,
     }
 

@@ -68,7 +68,9 @@ def gvg_objects(scn: Scenario, poi_ids: Sequence[str]) -> list[Polygon]:
         parts.append(geometry.occluded_region(q[:2], scn.obstacles, scn.workspace))
         parts.append(Point(q[:2]).buffer(scn.standoff, quad_segs=16))
     blocked = shapely.union_all(parts).intersection(room)
-    return [g for g in shapely.get_parts(blocked) if isinstance(g, Polygon) and g.area > 0.0]
+    # Clipping shadows to the room leaves slivers of no width along the walls; as objects of
+    # their own they would sprout graph pieces that lead nowhere.
+    return [g for g in shapely.get_parts(blocked) if isinstance(g, Polygon) and g.area > 1e-6]
 
 
 def boundary_samples(objects: Sequence[Polygon], room: Polygon,
@@ -177,20 +179,39 @@ def shortest_route(graph: VoronoiGraph, source: int, target: int) -> list[int] |
     return route[::-1]
 
 
-def _entry_node(graph: VoronoiGraph, p_xy: np.ndarray, blocked: shapely.Geometry,
-                clearance_m: float) -> int:
-    """The nearest graph vertex that ``p_xy`` reaches on a straight segment with clearance.
+def _components(graph: VoronoiGraph) -> np.ndarray:
+    """(M,) a label per vertex, equal for vertices joined by the graph."""
+    parent = np.arange(len(graph.p_world_node_xy))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for a, b in graph.edges.tolist():
+        parent[root(a)] = root(b)
+    return np.array([root(i) for i in range(len(parent))])
+
+
+def _entries(graph: VoronoiGraph, label: np.ndarray, p_xy: np.ndarray,
+             blocked: shapely.Geometry, clearance_m: float) -> dict[int, tuple[int, float]]:
+    """Per graph component: the nearest vertex that ``p_xy`` reaches on a clear segment, and
+    its distance.
 
     The segment may come no nearer to the objects than ``p_xy`` itself is (capped at the
     clearance), so a point close to an object still joins the graph without cutting into it.
-    Without any such vertex the nearest one is taken, and the margins will show it.
+    Only the 400 nearest vertices are tried.
     """
-    order = np.argsort(np.linalg.norm(graph.p_world_node_xy - p_xy, axis=1))
+    dist = np.linalg.norm(graph.p_world_node_xy - p_xy, axis=1)
     needed = min(clearance_m, Point(p_xy).distance(blocked)) - 1e-9
-    for i in order[:400]:
+    found: dict[int, tuple[int, float]] = {}
+    for i in np.argsort(dist)[:400]:
+        if label[i] in found:
+            continue
         if LineString([p_xy, graph.p_world_node_xy[i]]).distance(blocked) >= needed:
-            return int(i)
-    return int(order[0])
+            found[int(label[i])] = (int(i), float(dist[i]))
+    return found
 
 
 def gvg_path(start_xy: Sequence[float], goal_xy: Sequence[float], objects: Sequence[Polygon],
@@ -198,7 +219,7 @@ def gvg_path(start_xy: Sequence[float], goal_xy: Sequence[float], objects: Seque
     """The planar path start -> GVG -> goal as an ``(K, 2)`` polyline [m].
 
     The straight segment is returned when there are no objects (the graph is empty) or when
-    the graph does not join the start and the goal.
+    no piece of the graph is reached from both the start and the goal.
     """
     p_start = np.asarray(start_xy, dtype=float)
     p_goal = np.asarray(goal_xy, dtype=float)
@@ -206,11 +227,16 @@ def gvg_path(start_xy: Sequence[float], goal_xy: Sequence[float], objects: Seque
     if len(graph.edges) == 0:
         return np.stack([p_start, p_goal])
     blocked = shapely.union_all(objects)
-    source = _entry_node(graph, p_start, blocked, clearance_m)
-    target = _entry_node(graph, p_goal, blocked, clearance_m)
-    route = shortest_route(graph, source, target)
-    if route is None:
+    label = _components(graph)
+    from_start = _entries(graph, label, p_start, blocked, clearance_m)
+    from_goal = _entries(graph, label, p_goal, blocked, clearance_m)
+    shared = set(from_start) & set(from_goal)
+    if not shared:
         return np.stack([p_start, p_goal])
+    # The graph may fall apart into pieces (spurs cut off by the clearance); join the start
+    # and the goal through the piece both reach most directly.
+    piece = min(shared, key=lambda c: from_start[c][1] + from_goal[c][1])
+    route = shortest_route(graph, from_start[piece][0], from_goal[piece][0])
     raw = np.concatenate([p_start[None], graph.p_world_node_xy[route], p_goal[None]])
     # Voronoi edges of sampled boundaries zigzag at the sample scale; dropping that zigzag
     # keeps the speed along the path (set by the per-axis bounds) from jittering. It is kept

@@ -163,7 +163,11 @@ class SceneGeometry:
 
                 scn = self.scn
                 pois = [scn.poi(pid).position for pid in sorted(key)]
-                vo = multi.virtual_obstacles(pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace)
+                # A 4 cm contour grid (refined by bisection) is ample for steering: the guard
+                # checks the exact FoV of every watched PoI at every step anyway.
+                vo = multi.virtual_obstacles(
+                    pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace, grid_m=0.04
+                )
                 self._virtual[key] = vo.union.buffer(float(scn.planner.modulation_margin), quad_segs=3)
         return self._virtual[key]
 
