@@ -123,7 +123,8 @@ def _refused_row(planner: str, error: Exception) -> Row:
                {axis: 0.0 for axis in AXES}, {"median": None, "p95": None}, "", str(error))
 
 
-def _number(value: float | None, digits: int = 3) -> str:
+def format_number(value: float | None, digits: int = 3) -> str:
+    """A number for the tables, ``-`` for none or a non-finite one."""
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
         return "-"
     return f"{value:.{digits}f}"
@@ -133,7 +134,7 @@ def _violation(value: float | None) -> str:
     """A margin, in bold when violated; a violation too small for three decimals is shown in
     scientific notation, so that it does not read as zero."""
     if value is None or value <= TOL:
-        return _number(value)
+        return format_number(value)
     return f"**{value:.3f}**" if value >= 5e-4 else f"**{value:.1e}**"
 
 
@@ -151,13 +152,13 @@ def table_markdown(scenario_name: str, rows: Sequence[Row]) -> str:
         if r.error is not None:
             lines.append(f"| {r.planner} | refused: {r.error} |" + " |" * (len(head) - 2))
             continue
-        cells = ([r.planner, "yes" if r.reached else "no", _number(r.time_to_goal_s, 2),
-                  _number(r.path_length_m, 2)]
+        cells = ([r.planner, "yes" if r.reached else "no", format_number(r.time_to_goal_s, 2),
+                  format_number(r.path_length_m, 2)]
                  + [_violation(r.max_violation[name]) for name in VIOLATIONS]
-                 + [_number(100.0 * r.poi_lost_share, 1)]
-                 + [_number(r.input_ratio[axis], 2) for axis in AXES]
-                 + [_number(r.update_time_us.get("median"), 1),
-                    _number(r.update_time_us.get("p95"), 1)])
+                 + [format_number(100.0 * r.poi_lost_share, 1)]
+                 + [format_number(r.input_ratio[axis], 2) for axis in AXES]
+                 + [format_number(r.update_time_us.get("median"), 1),
+                    format_number(r.update_time_us.get("p95"), 1)])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

@@ -512,7 +512,8 @@ def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p - c, axis=-1)
 
 
-def _clip_box(ws_min_xy, ws_max_xy, margin_m: float) -> Polygon:
+def clip_box(ws_min_xy, ws_max_xy, margin_m: float) -> Polygon:
+    """The workspace's floor rectangle grown by ``margin_m`` on every side."""
     return box(ws_min_xy[0] - margin_m, ws_min_xy[1] - margin_m, ws_max_xy[0] + margin_m, ws_max_xy[1] + margin_m)
 
 
@@ -530,7 +531,7 @@ def grown_shadows(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, grow_m: float,
         grow = min(grow_m, 0.5 * polygon.distance(q))
         grown = obstacle_polygon(polygon.buffer(grow, quad_segs=quad_segs).exterior.coords)
         pieces.extend(shadow_pieces(p_world_poi_xy, grown, far_m, turn_rad))
-    return shapely.union_all(pieces).intersection(_clip_box(ws_min_xy, ws_max_xy, 3.0)) if pieces else Polygon()
+    return shapely.union_all(pieces).intersection(clip_box(ws_min_xy, ws_max_xy, 3.0)) if pieces else Polygon()
 
 
 def modulation_region(
@@ -552,7 +553,7 @@ def modulation_region(
 def free_piece(reference_xy, blocked, ws_min_xy, ws_max_xy) -> Polygon:
     """The connected part of a box 2 m around the workspace minus ``blocked`` that holds (or
     is nearest to) the reference point."""
-    return _piece_with_point(_clip_box(ws_min_xy, ws_max_xy, 2.0).difference(blocked), reference_xy)
+    return _piece_with_point(clip_box(ws_min_xy, ws_max_xy, 2.0).difference(blocked), reference_xy)
 
 
 def star_cell(reference_xy, blocked, ws_min_xy, ws_max_xy, turn_rad: float) -> Polygon:

@@ -47,6 +47,12 @@ TAG_CELLS = 8
 QUIET_CELLS = 1
 """White cells drawn around the black square, so the border has contrast on any background."""
 
+TAG_MARGIN_PX = 5.0
+"""How far inside the image every corner of a tag must be for the detector to be expected
+to find it [px]."""
+TAG_MIN_WIDTH_PX = 20.0
+"""Smallest tag width the detector is expected to find [px] (TOOLCHAIN.md)."""
+
 _SHIFT = 4
 """Fractional bits of the vertex coordinates given to OpenCV's polygon fills."""
 _GRID_M = 1e-6
@@ -911,25 +917,23 @@ def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
 
 
 def tag_detector() -> cv2.aruco.ArucoDetector:
-    """OpenCV's AprilTag 36h11 detector: default parameters (no corner refinement) but
-    ``minDistanceToBorder = 0``.
+    """OpenCV's AprilTag 36h11 detector, no corner refinement, two parameters changed.
 
-    Adaptive thresholding draws a dark halo around a tag's white quiet zone, and OpenCV
-    groups that halo's contour with the marker's; when the halo reaches the image border
-    the whole group is dropped, though the marker itself is well inside. Which tags are in
-    view is decided by the corners' margin instead (:func:`expected_tag_views`).
+    * ``minDistanceToBorder = 0``: adaptive thresholding draws a dark halo around a tag's
+      white quiet zone and OpenCV groups that halo's contour with the marker's; when the
+      halo reaches the image border the whole group is dropped, though the marker itself
+      is well inside. Which tags are in view is decided by the corners' margin instead
+      (:func:`expected_tag_views`).
+    * ``perspectiveRemoveIgnoredMarginPerCell = 0.3``: the default 0.13 of a 4-pixel cell
+      rounds down to no margin, so each bit is read over its whole cell, and the unrefined
+      corners (on the centres of the outermost black pixels, half a pixel inside the true
+      edge) shift cell boundaries enough at 3 pixels a cell to flip bits of a 20-25 px tag.
     """
     dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
     params = cv2.aruco.DetectorParameters()
     params.minDistanceToBorder = 0
+    params.perspectiveRemoveIgnoredMarginPerCell = 0.3
     return cv2.aruco.ArucoDetector(dictionary, params)
-
-
-TAG_MARGIN_PX = 5.0
-"""How far inside the image every corner of a tag must be for the detector to be expected
-to find it [px] (OpenCV rejects corners within 3 px of the border by default)."""
-TAG_MIN_WIDTH_PX = 20.0
-"""Smallest tag width the detector is expected to find [px] (TOOLCHAIN.md)."""
 
 
 def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> np.ndarray:
@@ -965,6 +969,18 @@ def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> 
     return blocked
 
 
+def lens_fold_radius(distortion) -> float:
+    """Normalised radius ``r = |(xc, yc)| / zc`` where the radial distortion stops growing.
+
+    The smallest positive root of ``d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)]``; ``inf`` when
+    it keeps growing. Beyond it the plumb-bob model maps points back towards the centre.
+    """
+    k1, k2, _, _, k3 = distortion
+    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if any((k1, k2, k3)) else []
+    r2 = [z.real for z in np.atleast_1d(roots) if abs(z.imag) < 1e-12 and z.real > 0.0]
+    return math.sqrt(min(r2)) if r2 else math.inf
+
+
 def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
     """What geometry says the detector must see of each watched tag from state ``y``.
 
@@ -973,12 +989,14 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
     * ``"visible"``: the lines of sight to a 5 x 5 grid over the black square, its corners
       included, are clear; every corner is :data:`TAG_MARGIN_PX` inside the image; the tag
       is at least :data:`TAG_MIN_WIDTH_PX` wide;
-    * ``"hidden"``: a corner is occluded (``"occluded"``), behind the camera (``"behind"``),
+    * ``"hidden"``: the centre of a corner cell is occluded (``"occluded"``), a corner is
+      behind the camera (``"behind"``),
       or the tag's centre is outside the image (``"outside"``): its black border is broken
       or more than half of it is out of view;
     * ``"marginal"`` otherwise: partly outside the image (``"cut"``; OpenCV may still
       decode it, with the image border for an edge), within the margin (``"border"``),
-      too small (``"small"``) or occluded inside but not at a corner (``"partly occluded"``).
+      too small (``"small"``) or occluded elsewhere, at an exact corner say
+      (``"partly occluded"``).
 
     Also ``corners_px``, the projected corners ``(4, 2)`` in ArUco's order (``None`` when
     behind), and ``width_px``.
@@ -992,7 +1010,13 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
         poi = scn.poi(poi_id)
         corners = tag_corners(poi.position, y[:3], poi.tag_size)
         samples = corners[0] + a * (corners[1] - corners[0]) + b * (corners[3] - corners[0])
-        blocked = sight_blocked(scn, y[:3], np.concatenate([corners, samples]))
+        # Centres of the four corner cells (black border cells): covering one breaks the
+        # border, while a graze of the very corner can leave the tag detectable.
+        inset = 0.5 / TAG_CELLS
+        corner_cells = corners + inset * (
+            (np.roll(corners, -1, axis=0) - corners) + (np.roll(corners, 1, axis=0) - corners)
+        )
+        blocked = sight_blocked(scn, y[:3], np.concatenate([corner_cells, samples]))
         p_cam = poi_in_camera(corners, y)
         entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
         out.append(entry)
@@ -1000,7 +1024,12 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
             entry.update(expect="hidden", reason="behind")
             continue
         px = pinhole.project(p_cam)
-        width = min(np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[3]))
+        # Past the radius where the lens polynomial turns back, project() folds points
+        # from far outside the view into the image; such a corner is simply out of view.
+        radius = np.hypot(p_cam[:, 0], p_cam[:, 1]) / p_cam[:, 2]
+        px[radius > lens_fold_radius(pinhole.distortion)] = np.inf
+        with np.errstate(invalid="ignore"):
+            width = min(np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[3]))
         entry.update(corners_px=px, width_px=float(width))
         centre = px.mean(axis=0)
         if blocked[:4].any():

@@ -16,6 +16,7 @@ import os
 import platform
 import shutil
 import tempfile
+import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable, Sequence
@@ -25,7 +26,9 @@ import numpy as np
 
 from visplan import metrics
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-from visplan.compare import FIGURES, TOL, VISIBILITY, Row, row_of, run_comparison, run_planners
+from visplan.compare import (FIGURES, TOL, VISIBILITY, Row, format_number, row_of, run_comparison,
+                             run_planners)
+from visplan.fields.cvf import Planner
 from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
 from visplan.simulate import Trajectory
@@ -236,19 +239,23 @@ def _cost_markdown(cases: Sequence[Case]) -> str:
              "The paper claims the CVF costs a fraction of an MPC. Measured here in one "
              "process: the OccMPC's IPOPT solve per control step (warm-started, horizon "
              "20 x 0.1 s, one solve per 10 Hz step, 30 s of closed loop) against one CVF "
-             "update (the median controller call of its run). Both move with the machine's "
-             "load.", "",
+             "update, both as the simulator's controller call (with the guard) and as a bare "
+             "`Planner.velocity` on the states of the CVF's run. All numbers move with the "
+             "machine's load.", "",
              "| scenario | OccMPC solve median [ms] | p95 [ms] | converged | "
-             "CVF update median [us] | ratio |", "|---|---|---|---|---|---|"]
+             "CVF controller call median [us] | `Planner.velocity` median [us] | "
+             "solve / call | solve / `velocity` |", "|---|---|---|---|---|---|---|---|"]
     for case in cases:
         stats = bench_solve_times(case.scenario)
         cvf = case.rows.get("cvf")
-        cvf_us = cvf.update_time_us.get("median") if cvf is not None else None
-        ratio = f"{stats['median_ms'] * 1e3 / cvf_us:.0f}x" if cvf_us else "-"
-        cvf_text = f"{cvf_us:.1f}" if cvf_us else "-"
+        call_us = cvf.update_time_us.get("median") if cvf is not None else None
+        run = case.runs.get("cvf")
+        bare_us = _planner_update_us(case.scenario, run.state) if run is not None else None
+        solve_us = stats["median_ms"] * 1e3
         lines.append(f"| `{case.scenario.name}` | {stats['median_ms']:.2f} | "
                      f"{stats['p95_ms']:.2f} | {100 * stats['converged_share']:.0f} % | "
-                     f"{cvf_text} | {ratio} |")
+                     f"{format_number(call_us, 1)} | {format_number(bare_us, 1)} | "
+                     f"{_ratio(solve_us, call_us)} | {_ratio(solve_us, bare_us)} |")
     lines += ["", "### OccMPC and its slack weights", "",
               "The OccMPC's soft constraints carry an L1 weight of 1000 per metre of "
               "violation, above the multipliers of the hard-constrained problem (an exact "
@@ -314,6 +321,22 @@ def random_markdown(seeds: Sequence[int], planners: Sequence[str], t_max_s: floa
                      f"{share['refused']} | {median_lost} |")
     lines.append("")
     return "\n".join(lines)
+
+
+def _planner_update_us(scn: Scenario, states: np.ndarray) -> float:
+    """Median wall time of one ``Planner.velocity`` call over ``states`` [us]."""
+    planner = Planner(scn)
+    times = []
+    for y in states:
+        y = tuple(float(v) for v in y)
+        tic = time.perf_counter()
+        planner.velocity(y)
+        times.append(time.perf_counter() - tic)
+    return float(np.median(times) * 1e6)
+
+
+def _ratio(numerator: float, denominator: float | None) -> str:
+    return f"{numerator / denominator:,.0f}x" if denominator else "-"
 
 
 def _weights_line(name: str, params: OccMpcParams, reached: bool, occlusion_m: float,

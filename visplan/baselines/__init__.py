@@ -32,5 +32,11 @@ def _occmpc(scn, segment):
     return OccMpcController(scn, segment)
 
 
-CONTROLLERS = {"cvf": _cvf, "naive": _naive, "gvg": _gvg, "occmpc": _occmpc}
+def _straight(scn, segment):
+    from visplan.baselines.straight import StraightController
+
+    return StraightController(scn, segment)
+
+
+CONTROLLERS = {"cvf": _cvf, "naive": _naive, "gvg": _gvg, "occmpc": _occmpc, "straight": _straight}
 """Planner name -> ``factory(scenario, segment) -> controller``."""

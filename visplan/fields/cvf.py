@@ -62,7 +62,9 @@ class ModulationGeometry:
 
     @classmethod
     def build(cls, p_world_poi_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> "ModulationGeometry":
-        excluded = shapely.box(*region.bounds).buffer(1.0, join_style="mitre").difference(region)
+        # Everything outside the cell, out to past the workspace, so that no point the robot can
+        # reach lies outside both the cell and its complement.
+        excluded = geometry.clip_box(ws_min_xy, ws_max_xy, 4.0).difference(region)
         return cls(tuple(p_world_poi_xy), region, geometry.BoundaryFeatures(excluded, ws_min_xy, ws_max_xy, range_m))
 
     def boundary(self, x: float, y: float):
