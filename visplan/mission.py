@@ -4,8 +4,8 @@ A mission segment goes to its goal keeping its PoIs visible. The CVF needs the r
 goal inside one star-shaped cell of the free set; with several PoIs the free set (the
 intersection of their occlusion-free regions minus the virtual obstacles) need not be
 star-shaped, so a segment becomes a chain of *legs*: a shortest path through the free set
-(a visibility graph of its corners, kept a little inside it) whose edges each lie in the star cell
-of their midpoint. The robot moves on to the next leg as soon as it is inside that leg's cell,
+(a visibility graph of its corners, kept a little inside it) whose edges each end at a corner
+that sees the edge's start, so that every leg runs inside the star cell of its own goal. The robot moves on to the next leg as soon as it is inside that leg's cell,
 which joins any start and goal in one connected component of the free set.
 
 Between segments the watched set changes only at a pose where both sets are visible and
@@ -30,7 +30,8 @@ from visplan.scenario import MissionSegment
 
 @dataclass(frozen=True)
 class Leg:
-    """One CVF run: a goal pose, the PoIs watched on the way, the reference point of its cell."""
+    """One CVF run: a goal pose, the PoIs watched on the way, the reference point of its cell
+    (``None``: the planner's default, the PoI for one PoI and the goal for several)."""
 
     goal: tuple[float, float, float, float]
     pois: tuple[str, ...]
@@ -102,12 +103,14 @@ class MissionPlanner:
             return [Leg(tuple(goal), poi_ids, None)]
         path = self.path(y_start[:2], goal[:2], poi_ids)
         legs = []
-        for a, b in zip(path[:-1], path[1:]):
-            mid = (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]))
+        for b in path[1:]:
             pose = tuple(goal) if b == path[-1] else self.pose_at(b, poi_ids)
             if pose is None:
                 raise PlanningError("goal", f"no admissible pose at the waypoint ({b[0]:.2f}, {b[1]:.2f})")
-            legs.append(Leg(pose, poi_ids, mid))
+            # The cell is the one its own goal sees: the path's previous corner is in it, and the
+            # reference point is where the attraction vanishes, so the reference direction is
+            # never needed where it is undefined.
+            legs.append(Leg(pose, poi_ids, None))
         return legs
 
     def switch_pose(self, from_pose, to_goal, current, following) -> tuple[float, float, float, float]:

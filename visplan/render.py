@@ -953,6 +953,10 @@ def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> 
         return blocked
     polygons = np.array([shapely.Polygon(o.polygon) for o in scn.obstacles])
     tops = np.array([o.top(scn.workspace) for o in scn.obstacles])
+    # The ends themselves, for segments too short for shapely to intersect.
+    for end in (cam[None], targets):
+        inside = shapely.contains_xy(polygons[None, :], end[:, 0:1], end[:, 1:2]) & (end[:, 2:3] <= tops)
+        blocked |= inside.any(axis=1)
     lines = shapely.linestrings(
         np.stack([np.broadcast_to(cam[:2], targets[:, :2].shape), targets[:, :2]], axis=1)
     )
@@ -989,14 +993,15 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
     * ``"visible"``: the lines of sight to a 5 x 5 grid over the black square, its corners
       included, are clear; every corner is :data:`TAG_MARGIN_PX` inside the image; the tag
       is at least :data:`TAG_MIN_WIDTH_PX` wide;
-    * ``"hidden"``: the centre of a corner cell is occluded (``"occluded"``), a corner is
-      behind the camera (``"behind"``),
-      or the tag's centre is outside the image (``"outside"``): its black border is broken
-      or more than half of it is out of view;
+    * ``"hidden"``: the PoI itself, the tag's centre, is occluded (``"occluded"``), a
+      corner is behind the camera (``"behind"``), or the centre is outside the image
+      (``"outside"``);
     * ``"marginal"`` otherwise: partly outside the image (``"cut"``; OpenCV may still
       decode it, with the image border for an edge), within the margin (``"border"``),
-      too small (``"small"``) or occluded elsewhere, at an exact corner say
-      (``"partly occluded"``).
+      too small (``"small"``) or occluded in part (``"partly occluded"``): OpenCV
+      still finds a tag with a sliver of one column missing, and not one with a corner
+      cell covered, so between the two the answer is the detector's tolerance, not a fact
+      of geometry.
 
     Also ``corners_px``, the projected corners ``(4, 2)`` in ArUco's order (``None`` when
     behind), and ``width_px``.
@@ -1010,13 +1015,7 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
         poi = scn.poi(poi_id)
         corners = tag_corners(poi.position, y[:3], poi.tag_size)
         samples = corners[0] + a * (corners[1] - corners[0]) + b * (corners[3] - corners[0])
-        # Centres of the four corner cells (black border cells): covering one breaks the
-        # border, while a graze of the very corner can leave the tag detectable.
-        inset = 0.5 / TAG_CELLS
-        corner_cells = corners + inset * (
-            (np.roll(corners, -1, axis=0) - corners) + (np.roll(corners, 1, axis=0) - corners)
-        )
-        blocked = sight_blocked(scn, y[:3], np.concatenate([corner_cells, samples]))
+        blocked = sight_blocked(scn, y[:3], np.concatenate([[poi.position], samples]))
         p_cam = poi_in_camera(corners, y)
         entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
         out.append(entry)
@@ -1032,7 +1031,7 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
             width = min(np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[3]))
         entry.update(corners_px=px, width_px=float(width))
         centre = px.mean(axis=0)
-        if blocked[:4].any():
+        if blocked[0]:
             entry.update(expect="hidden", reason="occluded")
         elif ((centre < -0.5) | (centre > size + 0.5)).any():
             entry.update(expect="hidden", reason="outside")

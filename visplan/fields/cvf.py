@@ -173,10 +173,15 @@ class SceneGeometry:
                 self._virtual[key] = vo.union.buffer(float(scn.planner.modulation_margin), quad_segs=3)
         return self._virtual[key]
 
-    def blocked(self, poi_ids):
-        """Everything the modulation keeps out of while watching ``poi_ids``."""
+    def blocked(self, poi_ids, with_discs: bool = False):
+        """Everything the modulation keeps out of while watching ``poi_ids``; ``with_discs``
+        adds every PoI's stand-off disc grown by the margin (the star cells of a reference point
+        other than a PoI treat them as obstacles and shadow them too)."""
         parts = [self.grown_shadows(pid) for pid in poi_ids]
         parts.append(self.virtual_obstacles(poi_ids))
+        if with_discs:
+            radius = float(self.scn.standoff) + float(self.scn.planner.modulation_margin)
+            parts.extend(shapely.Point(p.position[:2]).buffer(radius, quad_segs=8) for p in self.scn.pois)
         return shapely.union_all([p for p in parts if not p.is_empty])
 
 
@@ -233,7 +238,7 @@ class Planner:
             cell = geometry.free_piece(reference_xy, scene.grown_shadows(self.poi_ids[0]), self.ws_min[:2], self.ws_max[:2])
         else:
             cell = geometry.star_cell(
-                reference_xy, scene.blocked(self.poi_ids), self.ws_min[:2], self.ws_max[:2], float(params.shadow_turn)
+                reference_xy, scene.blocked(self.poi_ids, with_discs=True), self.ws_min[:2], self.ws_max[:2], float(params.shadow_turn)
             )
         self.modulation_geometry = ModulationGeometry.build(reference_xy, cell, self.ws_min[:2], self.ws_max[:2], self.range_m)
         self.vertical_pairs = horizontal.vertical_pairs(self.pois_xyz, self.half_fov_v)
