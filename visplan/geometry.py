@@ -338,7 +338,11 @@ class BoundaryFeatures:
                         continue
                     segments.append((*a, *b, sign))
         self.range_m = float(range_m)
-        self.segments = np.array(segments, dtype=float).reshape(-1, 5)
+        segments = np.array(segments, dtype=float).reshape(-1, 5)
+        # Only segments that can be within range of the workspace matter.
+        reach = box(ws_min_xy[0], ws_min_xy[1], ws_max_xy[0], ws_max_xy[1]).buffer(self.range_m + cell_m, join_style="mitre")
+        lines = shapely.linestrings(segments[:, :4].reshape(-1, 2, 2))
+        self.segments = segments[shapely.intersects(reach, lines)] if len(segments) else segments
         lo = np.asarray(ws_min_xy, dtype=float) - cell_m
         hi = np.asarray(ws_max_xy, dtype=float) + cell_m
         self._origin = lo

@@ -37,9 +37,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import MultiLineString, Point, Polygon, box
+from shapely.geometry import MultiLineString, Polygon, box
 
 from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
+from visplan.scenario import Camera, Workspace
 
 _CHUNK_POINTS = 1 << 16
 """Grid points evaluated per batch, so that the (points, pairs) arrays stay a few megabytes."""
@@ -334,18 +335,26 @@ class VirtualObstacles:
     """Where no yaw and height sees every PoI of a set: floor-plan shapely geometry [m], clipped
     to the workspace. ``union`` is what a planner keeps out of and what the playground draws."""
 
-    horizontal: object
+    horizontal: shapely.Geometry
     """The horizontal window alone is empty (pair regions and convex hull, analytic)."""
-    vertical: object
+    vertical: shapely.Geometry
     """A pair's height bands alone never meet (the conflict discs, analytic)."""
-    joint: object
+    joint: shapely.Geometry
     """The rest of the infeasible set: each test alone passes, not all together (contoured)."""
-    union: object
+    union: shapely.Geometry
     """All of them: the whole infeasible set."""
     build_time_s: float
     """Wall time taken to build all of this [s]."""
     grid_m: float
     """Grid spacing of the contour of ``joint`` [m]."""
+
+
+def _analytic_parts(q: np.ndarray, half_fov_h: float, half_fov_v: float, room, tol_m: float):
+    """``(horizontal, vertical)`` of the PoIs ``q`` (n, 3), clipped to the ``room`` polygon."""
+    horizontal = shapely.intersection(horizontal_virtual_obstacle(q[:, :2], half_fov_h, tol_m), room)
+    discs = [_circle(c, r, tol_m) for c, r in vertical_conflict_discs(q, half_fov_v)]
+    vertical = shapely.intersection(shapely.union_all(discs), room) if discs else Polygon()
+    return horizontal, vertical
 
 
 def virtual_obstacles(
@@ -363,10 +372,9 @@ def virtual_obstacles(
     q = np.asarray(pois_xyz, dtype=float).reshape(-1, 3)
     lo_xy, hi_xy = workspace.min[:2], workspace.max[:2]
     floor_m, ceiling_m = workspace.min[2], workspace.max[2]
-    room = box(*lo_xy, *hi_xy)
-    horizontal = shapely.intersection(horizontal_virtual_obstacle(q[:, :2], half_fov_h, tol_m), room)
-    discs = [_circle(c, r, tol_m) for c, r in vertical_conflict_discs(q, half_fov_v)]
-    vertical = shapely.intersection(shapely.union_all(discs), room) if discs else Polygon()
+    horizontal, vertical = _analytic_parts(q, half_fov_h, half_fov_v, box(*lo_xy, *hi_xy), tol_m)
+    # Reaching three cells into the analytic parts keeps the contour's corners, where its zero
+    # curve meets their boundaries, inside them: only its exact crossings stay visible.
     overlap_m = 3.0 * grid_m
 
     def in_joint(p: np.ndarray) -> np.ndarray:
@@ -397,10 +405,9 @@ def bench_table(ns=(1, 2, 4, 8), seed: int = 0, repeats: int = 3) -> list[dict]:
     part), ``total_ms`` (with the contoured joint part, whose grid evaluation is O(n^2) per point
     too), both the best of ``repeats``, and ``union_area_m2``.
     """
-    from visplan.scenario import Camera, Workspace
-
     camera = Camera.ai_deck()
     workspace = Workspace((-2.0, -2.0, 0.0), (2.0, 2.0, 2.0))
+    room = box(*workspace.min[:2], *workspace.max[:2])
     rng = np.random.default_rng(seed)
     rows = []
     for n in ns:
@@ -409,8 +416,7 @@ def bench_table(ns=(1, 2, 4, 8), seed: int = 0, repeats: int = 3) -> list[dict]:
         total_s = math.inf
         for _ in range(repeats):
             tic = time.perf_counter()
-            horizontal_virtual_obstacle(q[:, :2], camera.half_fov_h)
-            [_circle(c, r, 1e-4) for c, r in vertical_conflict_discs(q, camera.half_fov_v)]
+            _analytic_parts(q, camera.half_fov_h, camera.half_fov_v, room, 1e-4)
             analytic_s = min(analytic_s, time.perf_counter() - tic)
             vo = virtual_obstacles(q, camera.half_fov_h, camera.half_fov_v, workspace)
             total_s = min(total_s, vo.build_time_s)

@@ -239,23 +239,26 @@ def _cost_markdown(cases: Sequence[Case]) -> str:
              "The paper claims the CVF costs a fraction of an MPC. Measured here in one "
              "process: the OccMPC's IPOPT solve per control step (warm-started, horizon "
              "20 x 0.1 s, one solve per 10 Hz step, 30 s of closed loop) against one CVF "
-             "update, both as the simulator's controller call (with the guard) and as a bare "
-             "`Planner.velocity` on the states of the CVF's run. All numbers move with the "
-             "machine's load.", "",
-             "| scenario | OccMPC solve median [ms] | p95 [ms] | converged | "
-             "CVF controller call median [us] | `Planner.velocity` median [us] | "
-             "solve / call | solve / `velocity` |", "|---|---|---|---|---|---|---|---|"]
+             "update, as the simulator's controller call (with the guard, wall time) and as a "
+             "bare `Planner.velocity` on the states of the CVF's run. Wall times move with the "
+             "machine's load; process CPU times much less, so the ratios are taken on those "
+             "where both exist.", "",
+             "| scenario | OccMPC solve median / p95, wall [ms] | CPU median [ms] | converged | "
+             "CVF controller call median, wall [us] | `Planner.velocity` CPU median [us] | "
+             "solve / `velocity` (CPU) | solve / call (wall) |",
+             "|---|---|---|---|---|---|---|---|"]
     for case in cases:
         stats = bench_solve_times(case.scenario)
         cvf = case.rows.get("cvf")
         call_us = cvf.update_time_us.get("median") if cvf is not None else None
         run = case.runs.get("cvf")
-        bare_us = _planner_update_us(case.scenario, run.state) if run is not None else None
-        solve_us = stats["median_ms"] * 1e3
-        lines.append(f"| `{case.scenario.name}` | {stats['median_ms']:.2f} | "
-                     f"{stats['p95_ms']:.2f} | {100 * stats['converged_share']:.0f} % | "
-                     f"{format_number(call_us, 1)} | {format_number(bare_us, 1)} | "
-                     f"{_ratio(solve_us, call_us)} | {_ratio(solve_us, bare_us)} |")
+        bare_us = _planner_update_cpu_us(case.scenario, run.state) if run is not None else None
+        lines.append(f"| `{case.scenario.name}` | {stats['median_ms']:.2f} / "
+                     f"{stats['p95_ms']:.2f} | {stats['cpu_median_ms']:.2f} | "
+                     f"{100 * stats['converged_share']:.0f} % | {format_number(call_us, 1)} | "
+                     f"{format_number(bare_us, 1)} | "
+                     f"{_ratio(stats['cpu_median_ms'] * 1e3, bare_us)} | "
+                     f"{_ratio(stats['median_ms'] * 1e3, call_us)} |")
     lines += ["", "### OccMPC and its slack weights", "",
               "The OccMPC's soft constraints carry an L1 weight of 1000 per metre of "
               "violation, above the multipliers of the hard-constrained problem (an exact "
@@ -323,15 +326,20 @@ def random_markdown(seeds: Sequence[int], planners: Sequence[str], t_max_s: floa
     return "\n".join(lines)
 
 
-def _planner_update_us(scn: Scenario, states: np.ndarray) -> float:
-    """Median wall time of one ``Planner.velocity`` call over ``states`` [us]."""
+def _planner_update_cpu_us(scn: Scenario, states: np.ndarray, repeats: int = 5) -> float:
+    """Median process CPU time of one ``Planner.velocity`` call over ``states`` [us].
+
+    Each state is timed over ``repeats`` calls at once, since one call is short next to the
+    CPU clock's own cost.
+    """
     planner = Planner(scn)
     times = []
     for y in states:
         y = tuple(float(v) for v in y)
-        tic = time.perf_counter()
-        planner.velocity(y)
-        times.append(time.perf_counter() - tic)
+        tic = time.process_time()
+        for _ in range(repeats):
+            planner.velocity(y)
+        times.append((time.process_time() - tic) / repeats)
     return float(np.median(times) * 1e6)
 
 

@@ -337,7 +337,8 @@ def _shift(v: np.ndarray, block: int) -> np.ndarray:
 class OccMpcController:
     """OccMPC for one mission segment: re-solves every ``step_s``, holds the input between.
 
-    ``solve_times_s`` keeps the wall time of every solve; ``statuses`` IPOPT's verdicts.
+    ``solve_times_s`` keeps the wall time of every solve, ``solve_cpu_times_s`` the process's
+    CPU time (which a busy machine does not inflate), ``statuses`` IPOPT's verdicts.
     """
 
     def __init__(self, scn: Scenario, segment: MissionSegment,
@@ -347,6 +348,7 @@ class OccMpcController:
         self._t0_s: float | None = None
         self._w = np.zeros(4)
         self.solve_times_s: list[float] = []
+        self.solve_cpu_times_s: list[float] = []
         self.statuses: list[str] = []
 
     def velocity(self, t_s: float, y: np.ndarray) -> np.ndarray:
@@ -357,9 +359,10 @@ class OccMpcController:
         # never skips or repeats a solve.
         due = self._t0_s + len(self.solve_times_s) * self.problem.params.step_s
         if t_s >= due - 1e-9:
-            tic = time.perf_counter()
+            tic, cpu_tic = time.perf_counter(), time.process_time()
             self._w = self.problem.solve(np.asarray(y, dtype=float), self._goal)
             self.solve_times_s.append(time.perf_counter() - tic)
+            self.solve_cpu_times_s.append(time.process_time() - cpu_tic)
             self.statuses.append(self.problem.last_status)
         return self._w.copy()
 
@@ -401,16 +404,20 @@ def bench_solve_times(scn: Scenario, params: OccMpcParams = OccMpcParams(),
                       t_max_s: float = 30.0) -> dict:
     """OccMPC time per control step (one solve) over a closed-loop run of ``scn``.
 
-    Returns ``{"median_ms", "p95_ms", "n_solves", "horizon", "converged_share"}``; the
-    controller's construction (building the NLP) is not counted.
+    Returns ``{"median_ms", "p95_ms", "cpu_median_ms", "cpu_p95_ms", "n_solves", "horizon",
+    "converged_share"}``: wall and process CPU time; the controller's construction (building
+    the NLP) is not counted.
     """
     _, _, controller = closed_loop(scn, params, t_max_s)
     times_ms = np.asarray(controller.solve_times_s) * 1e3
+    cpu_ms = np.asarray(controller.solve_cpu_times_s) * 1e3
     converged = [s in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
                  for s in controller.statuses]
     return {
         "median_ms": float(np.median(times_ms)),
         "p95_ms": float(np.percentile(times_ms, 95)),
+        "cpu_median_ms": float(np.median(cpu_ms)),
+        "cpu_p95_ms": float(np.percentile(cpu_ms, 95)),
         "n_solves": int(times_ms.size),
         "horizon": params.horizon,
         "converged_share": float(np.mean(converged)),
