@@ -30,12 +30,11 @@ from visplan.scenario import MissionSegment
 
 @dataclass(frozen=True)
 class Leg:
-    """One CVF run: a goal pose, the PoIs watched on the way, the reference point of its cell
-    (``None``: the planner's default, the PoI for one PoI and the goal for several)."""
+    """One CVF run: a goal pose and the PoIs watched on the way; it modulates in the star cell
+    of its goal (of the PoI, for one PoI)."""
 
     goal: tuple[float, float, float, float]
     pois: tuple[str, ...]
-    reference_xy: tuple[float, float] | None
 
 
 class MissionPlanner:
@@ -50,6 +49,7 @@ class MissionPlanner:
         # that the yaw window and the height band are still wide there.
         self.insets_m = (0.25, 0.12, 0.05)
         self._free: dict[frozenset, object] = {}
+        self._planners: dict[tuple, Planner] = {}
 
     def free_set(self, poi_ids):
         """Positions the planner may use while watching ``poi_ids``: inside the walls (by the
@@ -94,24 +94,49 @@ class MissionPlanner:
                 return path
         raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
 
+    def planner(self, goal, poi_ids) -> Planner:
+        """The CVF of a leg, built once per goal and PoI set."""
+        key = (tuple(goal), tuple(poi_ids))
+        if key not in self._planners:
+            self._planners[key] = Planner(self.scn, MissionSegment(tuple(goal), tuple(poi_ids)), scene=self.scene)
+        return self._planners[key]
+
     def legs(self, y_start, goal, poi_ids) -> list[Leg]:
         """Legs from a state to a goal pose watching ``poi_ids``: one when the goal's cell holds
-        the start, else a chain along the shortest path."""
+        the start, else a chain along the shortest path.
+
+        Each leg's cell is the star cell of its own goal: the path's previous corner lies in it
+        (the edge between them is in the free set), and the reference point is where the
+        attraction vanishes, so the reference direction is never needed where it is undefined.
+        The cells' outward-turned shadow edges shave a little more than the free set does, more
+        the longer the edge, so an edge whose start falls outside its goal's cell is split in
+        half until it does not.
+        """
         poi_ids = tuple(poi_ids)
-        direct = Planner(self.scn, MissionSegment(goal, poi_ids), scene=self.scene)
-        if min(direct.planner_margins(y_start).values()) > 0.0:
-            return [Leg(tuple(goal), poi_ids, None)]
+        goal = tuple(goal)
+        if self._inside(self.planner(goal, poi_ids), y_start):
+            return [Leg(goal, poi_ids)]
         path = self.path(y_start[:2], goal[:2], poi_ids)
-        legs = []
+        poses = [tuple(y_start)]
         for b in path[1:]:
-            pose = tuple(goal) if b == path[-1] else self.pose_at(b, poi_ids)
+            pose = goal if b == path[-1] else self.pose_at(b, poi_ids)
             if pose is None:
                 raise PlanningError("goal", f"no admissible pose at the waypoint ({b[0]:.2f}, {b[1]:.2f})")
-            # The cell is the one its own goal sees: the path's previous corner is in it, and the
-            # reference point is where the attraction vanishes, so the reference direction is
-            # never needed where it is undefined.
-            legs.append(Leg(pose, poi_ids, None))
-        return legs
+            poses.append(pose)
+        k = 1
+        while k < len(poses):
+            a, b = poses[k - 1], poses[k]
+            if not self._inside(self.planner(b, poi_ids), a) and math.dist(a[:2], b[:2]) > 0.1:
+                mid = self.pose_at(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2), poi_ids)
+                if mid is not None:
+                    poses.insert(k, mid)
+                    continue
+            k += 1
+        return [Leg(pose, poi_ids) for pose in poses[1:]]
+
+    @staticmethod
+    def _inside(planner: Planner, y, margin_m: float = 0.02) -> bool:
+        return min(planner.planner_margins(y).values()) > margin_m
 
     def switch_pose(self, from_pose, to_goal, current, following) -> tuple[float, float, float, float]:
         """A pose where both PoI sets are visible, reachable while watching ``current``: the one
@@ -246,7 +271,7 @@ class MissionController:
 
     def _set_legs(self, legs: list[Leg]) -> None:
         self._legs = legs
-        self._planners = [Planner(self.scn, MissionSegment(leg.goal, leg.pois), leg.reference_xy, self.scene) for leg in legs]
+        self._planners = [self.mission.planner(leg.goal, leg.pois) for leg in legs]
         self._leg_index = 0
         self._use_leg(0)
 

@@ -23,7 +23,8 @@ Where it is empty lie the *virtual obstacles*, built as shapely geometry (floor-
 * ``vertical``: a pair's heights alone conflict for every yaw: the discs ``|p - m_ij| < D_ij / 2``.
 * ``joint``: every test alone passes but not all together. It has no closed form; it is the zero
   level set of the interval's width, contoured by marching squares on a grid whose edge crossings
-  are found by bisection on the exact test, so that the boundary is exact on grid lines.
+  are found by bisection on the exact test, so that the boundary is exact on grid lines. Only a
+  box around the ellipses where a pair's test can cut into the window needs the grid.
 
 Circles become polygons circumscribed about them, with a radial excess below ``tol_m``: the
 polygons contain the exact sets, so a keep-out built from them is conservative.
@@ -349,6 +350,28 @@ class VirtualObstacles:
     """Grid spacing of the contour of ``joint`` [m]."""
 
 
+def _joint_domain(q, half_fov_h, half_fov_v, floor_m, ceiling_m, lo_xy, hi_xy, margin_m):
+    """``(lo_xy, hi_xy)`` of a box that holds the joint part of the PoIs ``q`` (n, 3), or ``None``.
+
+    Inside the horizontal window every ``zc_i >= r_i cos(ah)``, so a pair's test cuts into it only
+    where ``r_i + r_j < D_ij / cos(ah)``: inside an ellipse with foci at the two PoIs (none when
+    that is shorter than their distance). Elsewhere the window is the whole test and its empty
+    part is the analytic horizontal one. A PoI outside the height range has a test of its own
+    everywhere: then the whole workspace.
+    """
+    if np.any((q[:, 2] < floor_m) | (q[:, 2] > ceiling_m)):
+        return lo_xy, hi_xy
+    i, j, mid, conflict = _pairs(q, math.tan(half_fov_v))
+    major_m = conflict / math.cos(half_fov_h)
+    binding = major_m > np.linalg.norm(q[i, :2] - q[j, :2], axis=1)
+    if not np.any(binding):
+        return None
+    semi_m = 0.5 * major_m[binding, None] + margin_m
+    lo = np.maximum(np.min(mid[binding] - semi_m, axis=0), lo_xy)
+    hi = np.minimum(np.max(mid[binding] + semi_m, axis=0), hi_xy)
+    return (tuple(lo), tuple(hi)) if np.all(lo < hi) else None
+
+
 def _analytic_parts(q: np.ndarray, half_fov_h: float, half_fov_v: float, room, tol_m: float):
     """``(horizontal, vertical)`` of the PoIs ``q`` (n, 3), clipped to the ``room`` polygon."""
     horizontal = shapely.intersection(horizontal_virtual_obstacle(q[:, :2], half_fov_h, tol_m), room)
@@ -381,9 +404,8 @@ def virtual_obstacles(
         yaw = _yaw_set(p, q, half_fov_h, half_fov_v, floor_m, ceiling_m)
         return (yaw.psi_hi < yaw.psi_lo) & (yaw.window_m > -overlap_m) & (yaw.disc_m > -overlap_m)
 
-    # One PoI inside the height range is seen from everywhere but its own position.
-    needs_contour = len(q) >= 2 or np.any((q[:, 2] < floor_m) | (q[:, 2] > ceiling_m))
-    reach = contour_region(in_joint, lo_xy, hi_xy, grid_m) if needs_contour else Polygon()
+    domain = _joint_domain(q, half_fov_h, half_fov_v, floor_m, ceiling_m, lo_xy, hi_xy, overlap_m + grid_m)
+    reach = contour_region(in_joint, *domain, grid_m) if domain is not None else Polygon()
     analytic = shapely.union_all([horizontal, vertical])
     union = shapely.union_all([analytic, reach])
     joint = _without_slivers(shapely.difference(reach, analytic), _SLIVER_M)
@@ -403,7 +425,8 @@ def bench_table(ns=(1, 2, 4, 8), seed: int = 0, repeats: int = 3) -> list[dict]:
     The PoIs are seeded random points in a 4 x 4 x 2 m room with the AI-deck's half-angles.
     Per row: ``n_pois``, ``pairs``, ``analytic_ms`` (pair regions, hull and discs: the O(n^2)
     part), ``total_ms`` (with the contoured joint part, whose grid evaluation is O(n^2) per point
-    too), both the best of ``repeats``, and ``union_area_m2``.
+    too and whose grid grows with the pairs' ellipses), both the best of ``repeats``, and
+    ``union_area_m2``.
     """
     camera = Camera.ai_deck()
     workspace = Workspace((-2.0, -2.0, 0.0), (2.0, 2.0, 2.0))

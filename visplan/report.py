@@ -26,8 +26,8 @@ import numpy as np
 
 from visplan import metrics
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-from visplan.compare import (FIGURES, TOL, VISIBILITY, Row, format_number, row_of, run_comparison,
-                             run_planners)
+from visplan.compare import (FIGURES, TOL, VISIBILITY, Row, format_number, plot_top_view,
+                             row_of, run_comparison, run_planners)
 from visplan.fields.cvf import Planner
 from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
@@ -57,6 +57,8 @@ class Section:
     setting: str
     """What the paper's figure shows, in our words."""
     claims: tuple[Claim, ...]
+    varied_starts: int = 0
+    """How many further admissible starts the CVF is flown from, towards the same goal."""
 
 
 def _margin(row: Row, kind: str) -> float:
@@ -172,6 +174,7 @@ SECTIONS = (
         "virtual obstacle where the two PoIs cannot be seen together.",
         (Claim("For every tested start, the CVF converges with FoV and occlusion kept for both "
                "PoIs.", admissible_and_converging("cvf")),),
+        varied_starts=8,
     ),
 )
 """The figures of the paper's evaluation, in order."""
@@ -203,6 +206,73 @@ def run_section(section: Section, names: Sequence[str], figure_dir: Path) -> lis
         verdicts = tuple(claim.test(by_name, runs) for claim in section.claims)
         cases.append(Case(scn, by_name, runs, verdicts))
     return cases
+
+
+def varied_starts(scn: Scenario, count: int, margin_m: float = 0.05,
+                  spacing_m: float = 0.4) -> list[tuple[float, float, float, float]]:
+    """Up to ``count`` starts, spread over the plan, admissible with ``margin_m`` to spare.
+
+    Candidates lie on a grid, at the watched PoIs' mean height, yawed at their centroid; of
+    those whose every margin is at most ``-margin_m``, the ones farthest from the scenario's
+    start and from each other are kept (farthest-point order, so the choice is repeatable).
+    """
+    segment = scn.segments()[0]
+    p_poi = np.array([scn.poi(i).position for i in segment.pois], dtype=float)
+    (x0, y0, _), (x1, y1, _) = scn.workspace.min, scn.workspace.max
+    xs = np.arange(x0 + spacing_m / 2, x1, spacing_m)
+    ys = np.arange(y0 + spacing_m / 2, y1, spacing_m)
+    grid = np.array([(x, y) for x in xs for y in ys])
+    centre = p_poi.mean(axis=0)
+    yaw = np.arctan2(centre[1] - grid[:, 1], centre[0] - grid[:, 0])
+    states = np.column_stack([grid, np.full(len(grid), centre[2]), yaw])
+    margins = metrics.trajectory_margins(scn, states, [segment.pois] * len(states))
+    worst = np.max(np.column_stack([m for m in margins.values()]), axis=1)
+    admissible = states[worst <= -margin_m]
+    chosen: list[np.ndarray] = []
+    nearest = np.linalg.norm(admissible[:, :2] - np.asarray(scn.start[:2]), axis=1)
+    while len(chosen) < count and len(admissible) and nearest.max() > 0.0:
+        i = int(np.argmax(nearest))
+        chosen.append(admissible[i])
+        nearest = np.minimum(nearest, np.linalg.norm(admissible[:, :2] - admissible[i, :2], axis=1))
+    return [tuple(float(v) for v in y) for y in chosen]
+
+
+def run_starts(scn: Scenario, starts: Sequence[tuple[float, ...]], figure: Path
+               ) -> list[tuple[tuple[float, ...], Row | None, str | None]]:
+    """The CVF from each start: ``(start, row, refusal)``; every path drawn into ``figure``."""
+    results, runs = [], {}
+    for i, start in enumerate(starts):
+        trajs, refused = run_planners(replace(scn, start=start), ["cvf"])
+        if "cvf" in refused:
+            results.append((start, None, str(refused["cvf"])))
+            continue
+        runs[f"start {i + 1}"] = trajs["cvf"]
+        results.append((start, row_of(trajs["cvf"], ""), None))
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    plot_top_view(scn, runs, figure)
+    return results
+
+
+def starts_markdown(scn: Scenario, results, figure: Path, out: Path) -> str:
+    """A table of the CVF's runs from the varied starts, and their figure."""
+    rel = os.path.relpath(figure, out).replace(os.sep, "/")
+    flown = [row for _, row, _ in results if row is not None]
+    clean = [row for row in flown if row.reached and not _violated(row, ALL)]
+    lines = [f"#### `{scn.name}` from {len(results)} further starts", "",
+             f"Starts spread over the admissible set (every margin at most -5 cm), towards the "
+             f"same goal: the CVF flew {len(flown)} of them (refusing the others as outside "
+             f"its stated margins) and reached the goal with no violation from {len(clean)}.",
+             "", "| start [x, y, z, yaw] | outcome | violated |", "|---|---|---|"]
+    for start, row, refusal in results:
+        where = "[" + ", ".join(f"{v:.2f}" for v in start) + "]"
+        if row is None:
+            lines.append(f"| {where} | refused: {refusal} | - |")
+            continue
+        outcome = (f"reached in {row.time_to_goal_s:.1f} s" if row.reached
+                   else "did not reach the goal")
+        lines.append(f"| {where} | {outcome} | {_list(_violated(row, ALL))} |")
+    lines += ["", f"![{scn.name}: the CVF from every start]({rel})", ""]
+    return "\n".join(lines)
 
 
 def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
@@ -403,6 +473,11 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
         cases = run_section(section, analogs, figure_dir)
         all_cases.extend(cases)
         parts.append(section_markdown(section, cases, figure_dir, out))
+        for case in cases if section.varied_starts else ():
+            figure = figure_dir / case.scenario.name / "starts.png"
+            starts = varied_starts(case.scenario, section.varied_starts)
+            results = run_starts(case.scenario, starts, figure)
+            parts.append(starts_markdown(case.scenario, results, figure, out))
     parts.append(random_markdown(range(20), ("cvf", "naive", "gvg", "occmpc"), 60.0))
     parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "

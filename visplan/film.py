@@ -1,0 +1,291 @@
+"""The onboard camera along a run: films, and the frames where a baseline loses its tag.
+
+``film`` renders the synthetic AI-deck view (:mod:`visplan.render`) at each frame of a
+trajectory, beside a top view with the path flown so far, and writes an MP4 (OpenCV's
+``mp4v``) or a GIF. ``baseline_views`` finds, on the bundled Fig. 6 / Fig. 11 and hardware
+scenario analogs, the moments where a baseline planner loses a watched tag while the CVF
+keeps it in sight, and writes each as a PNG: the two onboard views and both paths.
+
+Tags are outlined where ``cv2.aruco`` finds them (green), so a lost tag is a lost
+detection, not only a geometric claim.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from visplan.render import Renderer, expected_tag_views, sample_times, tag_detector
+
+VIEW_PX = 324
+"""Side of each panel of a film frame [px] (the AI-deck's image size)."""
+
+BASELINE_CASES = (
+    ("fig6_fov45", "naive"),
+    ("fig11_one_obstacle", "naive"),
+    ("fig11_one_obstacle", "straight"),
+    ("hw1_waypoints", "straight"),
+    ("hw1_waypoints", "naive"),
+    ("hw2_heights", "straight"),
+)
+"""Scenario analogs (``assets/scenarios``) and the baselines filmed against the CVF on them."""
+
+_GREEN = (60, 200, 60)
+_RED = (40, 40, 220)
+_ORANGE = (0, 150, 255)
+_BLUE = (200, 110, 30)
+_GREY = (150, 150, 150)
+
+
+@dataclass(frozen=True)
+class TopView:
+    """Pixel frame of a floor-plan drawing: world ``(x, y)`` [m] to image ``(col, row)``."""
+
+    lo_xy: np.ndarray
+    scale_px_per_m: float
+    size_px: int
+
+    @classmethod
+    def of(cls, scn, size_px: int = VIEW_PX, border_px: int = 12) -> TopView:
+        lo = np.asarray(scn.workspace.min_xy, dtype=float)
+        hi = np.asarray(scn.workspace.max_xy, dtype=float)
+        scale = (size_px - 2 * border_px) / float(max(hi - lo))
+        centre_offset = 0.5 * (size_px - scale * (hi - lo))
+        return cls(lo - centre_offset / scale, scale, size_px)
+
+    def px(self, xy) -> np.ndarray:
+        """Image coordinates ``(..., 2)`` of floor-plan points, y up."""
+        xy = np.asarray(xy, dtype=float)
+        col = (xy[..., 0] - self.lo_xy[0]) * self.scale_px_per_m
+        row = self.size_px - (xy[..., 1] - self.lo_xy[1]) * self.scale_px_per_m
+        return np.stack([col, row], axis=-1)
+
+    def background(self, scn) -> np.ndarray:
+        """Workspace, obstacles (darker when taller) and PoIs, BGR ``(size, size, 3)``."""
+        img = np.full((self.size_px, self.size_px, 3), 255, dtype=np.uint8)
+        corners = self.px(np.array([scn.workspace.min_xy, [scn.workspace.max_xy[0], scn.workspace.min_xy[1]],
+                                    scn.workspace.max_xy, [scn.workspace.min_xy[0], scn.workspace.max_xy[1]]]))
+        cv2.fillPoly(img, [np.rint(corners).astype(np.int32)], (235, 235, 235))
+        cv2.polylines(img, [np.rint(corners).astype(np.int32)], True, (120, 120, 120), 1, cv2.LINE_AA)
+        ceiling = scn.workspace.ceiling
+        for obstacle in scn.obstacles:
+            shade = int(200 - 110 * obstacle.top(scn.workspace) / ceiling)
+            pts = np.rint(self.px(np.array(obstacle.polygon))).astype(np.int32)
+            cv2.fillPoly(img, [pts], (shade, shade, shade), cv2.LINE_AA)
+        for poi in scn.pois:
+            cv2.circle(img, tuple(np.rint(self.px(poi.position[:2])).astype(int)), 4, (0, 0, 0), -1, cv2.LINE_AA)
+        return img
+
+    def path(self, img: np.ndarray, states: np.ndarray, colour, thickness: int = 2) -> None:
+        if len(states) >= 2:
+            pts = np.rint(self.px(states[:, :2]) * 16).astype(np.int32)
+            cv2.polylines(img, [pts], False, colour, thickness, cv2.LINE_AA, 4)
+
+    def pose(self, img: np.ndarray, scn, y: np.ndarray, watched, colour) -> None:
+        """The vehicle, its horizontal field of view and lines of sight to watched PoIs."""
+        centre = self.px(y[:2])
+        reach = 0.6 * self.size_px / self.scale_px_per_m / 4.0
+        ah = scn.camera.half_fov_h
+        for side in (-ah, ah):
+            tip = self.px(y[:2] + reach * np.array([math.cos(y[3] + side), math.sin(y[3] + side)]))
+            cv2.line(img, _ipt(centre), _ipt(tip), colour, 1, cv2.LINE_AA)
+        for poi_id in watched:
+            cv2.line(img, _ipt(centre), _ipt(self.px(scn.poi(poi_id).position[:2])), _ORANGE, 1, cv2.LINE_AA)
+        cv2.circle(img, _ipt(centre), 5, colour, -1, cv2.LINE_AA)
+
+
+def _ipt(p) -> tuple[int, int]:
+    return int(round(float(p[0]))), int(round(float(p[1])))
+
+
+def annotated_view(renderer: Renderer, detector, scn, y, watched, label: str) -> tuple[np.ndarray, dict]:
+    """The onboard view as BGR with found tags outlined and a caption; also, per watched
+    PoI, whether it was found."""
+    grey = renderer.render(y)
+    corners, ids, _ = detector.detectMarkers(grey)
+    found_ids = set() if ids is None else {int(i) for i in ids.ravel()}
+    img = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
+    if ids is not None:
+        for quad, tag_id in zip(corners, ids.ravel()):
+            pts = np.rint(quad.reshape(4, 2)).astype(np.int32)
+            cv2.polylines(img, [pts], True, _GREEN, 2, cv2.LINE_AA)
+            cv2.putText(img, str(int(tag_id)), _ipt(pts[0] + [0, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _GREEN, 1, cv2.LINE_AA)
+    found = {poi_id: scn.poi(poi_id).tag_id in found_ids for poi_id in watched}
+    _caption(img, label)
+    return img, found
+
+
+def _caption(img: np.ndarray, text: str, row: int = 16) -> None:
+    cv2.putText(img, text, (6, row), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, (6, row), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def _progress(done: int, total: int, stream) -> None:
+    """A one-line progress bar, redrawn in place at each whole percent (a log that is not
+    a terminal gets a hundred lines at most)."""
+    if done != total and 100 * done // max(total, 1) == 100 * (done - 1) // max(total, 1):
+        return
+    width = 30
+    filled = int(round(width * done / max(total, 1)))
+    stream.write(f"\rfilm [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames")
+    if done == total:
+        stream.write("\n")
+    stream.flush()
+
+
+def film_frames(traj, fps: float):
+    """Yield ``(index, count, frame)``: BGR ``(324, 648, 3)``, onboard view left, top view right,
+    at ``fps`` frames per second of simulated time."""
+    scn = traj.scenario
+    renderer = Renderer(scn)
+    detector = tag_detector()
+    top = TopView.of(scn, VIEW_PX)
+    background = top.background(scn)
+    top.path(background, traj.state, (215, 215, 215), 1)
+    index = sample_times(traj.t, fps)
+    for n, k in enumerate(index):
+        y = traj.state[k]
+        watched = traj.active_pois[min(k, len(traj.active_pois) - 1)]
+        view, found = annotated_view(renderer, detector, scn, y, watched, f"{traj.planner}  t = {traj.t[k]:5.1f} s")
+        lost = [poi_id for poi_id, ok in found.items() if not ok]
+        if lost:
+            _caption(view, "not found: " + ", ".join(lost), row=VIEW_PX - 10)
+        plan = background.copy()
+        top.path(plan, traj.state[: k + 1], _BLUE)
+        top.pose(plan, scn, y, watched, _RED if lost else _GREEN)
+        yield n, len(index), np.hstack([view, plan])
+
+
+def film(traj_path, out_path, *, fps: float | None = None, progress=sys.stderr) -> None:
+    """Write the film of the trajectory file ``traj_path`` to ``out_path`` (``.mp4``/``.gif``).
+
+    ``fps``: frames per second of simulated time (and of the film: it plays in real time);
+    default 15 for MP4 and 8 for GIF (the AI-deck's own rate), which keeps GIFs small.
+    A progress bar goes to ``progress`` (``None`` for none).
+    """
+    from visplan.simulate import load_trajectory
+
+    traj = load_trajectory(traj_path)
+    out_path = Path(out_path)
+    gif = out_path.suffix.lower() == ".gif"
+    fps = float(fps if fps is not None else (8.0 if gif else 15.0))
+    if gif:
+        _write_gif(traj, out_path, fps, progress)
+    else:
+        _write_mp4(traj, out_path, fps, progress)
+
+
+def _write_mp4(traj, out_path: Path, fps: float, progress) -> None:
+    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * VIEW_PX, VIEW_PX))
+    if not writer.isOpened():
+        raise OSError(f"{out_path}: OpenCV cannot write an mp4v video here")
+    try:
+        for n, total, frame in film_frames(traj, fps):
+            writer.write(frame)
+            if progress is not None:
+                _progress(n + 1, total, progress)
+    finally:
+        writer.release()
+
+
+def _write_gif(traj, out_path: Path, fps: float, progress) -> None:
+    from PIL import Image
+
+    images = []
+    for n, total, frame in film_frames(traj, fps):
+        # A 64-colour palette per frame: the views are grey with a few coloured marks,
+        # and a palette image is an eighth of the RGB one to hold until the file is written.
+        images.append(Image.fromarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).quantize(64))
+        if progress is not None:
+            _progress(n + 1, total, progress)
+    images[0].save(
+        out_path, save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0
+    )
+
+
+def _loss_frame(scn, cvf, other, rate_hz: float):
+    """A frame where ``other`` has lost a watched tag that the CVF, at the same moment,
+    keeps in view and detected: the middle of the longest run of such frames, preferring
+    runs where geometry calls the tag hidden (occluded or outside the view) over mere
+    missed detections. Returns ``(cvf index, other index, poi id, reason)`` or ``None``."""
+    renderer = Renderer(scn)
+    detector = tag_detector()
+    losses = []
+    for k_other in sample_times(other.t, rate_hz):
+        k_cvf = int(np.argmin(np.abs(cvf.t - other.t[k_other])))
+        watched = other.active_pois[min(k_other, len(other.active_pois) - 1)]
+        cvf_watched = cvf.active_pois[min(k_cvf, len(cvf.active_pois) - 1)]
+        loss = None
+        for entry in expected_tag_views(scn, other.state[k_other], watched, renderer.pinhole):
+            if entry["expect"] == "visible" or entry["poi"] not in cvf_watched:
+                continue
+            _, found = annotated_view(renderer, detector, scn, other.state[k_other], [entry["poi"]], "")
+            _, cvf_found = annotated_view(renderer, detector, scn, cvf.state[k_cvf], [entry["poi"]], "")
+            if not found[entry["poi"]] and cvf_found[entry["poi"]]:
+                score = 2 if entry["expect"] == "hidden" else 1
+                if loss is None or score > loss[0]:
+                    loss = (score, k_cvf, int(k_other), entry["poi"], entry["reason"])
+        losses.append(loss)
+    best = None
+    start = 0
+    for end in range(1, len(losses) + 1):
+        run_ends = end == len(losses) or losses[end] is None or losses[start] is None or (
+            losses[end][0] != losses[start][0]
+        )
+        if not run_ends:
+            continue
+        if losses[start] is not None:
+            key = (losses[start][0], end - start)
+            if best is None or key > best[0]:
+                best = (key, losses[(start + end - 1) // 2])
+        start = end
+    return None if best is None else best[1][1:]
+
+
+def baseline_views(out_dir, *, cases=BASELINE_CASES, rate_hz: float = 8.0) -> list[Path]:
+    """Write a PNG per case where the baseline loses a tag the CVF keeps; return their paths.
+
+    Each image: the CVF's onboard view, the baseline's at the same moment, and a top view
+    with both paths and poses (CVF blue, baseline red).
+    """
+    from visplan.scenario import load_bundled_scenario
+    from visplan.simulate import simulate
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    runs = {}
+    for name, baseline in cases:
+        scn = load_bundled_scenario(name)
+        if name not in runs:
+            runs[name] = simulate(scn, planner="cvf")
+        cvf = runs[name]
+        other = simulate(scn, planner=baseline)
+        loss = _loss_frame(scn, cvf, other, rate_hz)
+        if loss is None:
+            continue
+        k_cvf, k_other, poi_id, reason = loss
+        renderer = Renderer(scn)
+        detector = tag_detector()
+        t = other.t[k_other]
+        left, _ = annotated_view(renderer, detector, scn, cvf.state[k_cvf], [poi_id], f"cvf  t = {t:.1f} s")
+        middle, _ = annotated_view(
+            renderer, detector, scn, other.state[k_other], [poi_id], f"{baseline}  t = {t:.1f} s"
+        )
+        _caption(middle, f"{poi_id} lost ({reason})", row=VIEW_PX - 10)
+        top = TopView.of(scn, VIEW_PX)
+        plan = top.background(scn)
+        top.path(plan, cvf.state, _BLUE)
+        top.path(plan, other.state, _RED)
+        top.pose(plan, scn, cvf.state[k_cvf], [poi_id], _BLUE)
+        top.pose(plan, scn, other.state[k_other], [poi_id], _RED)
+        _caption(plan, f"{name}: cvf (blue), {baseline} (red)")
+        path = out_dir / f"{name}_{baseline}.png"
+        cv2.imwrite(str(path), np.hstack([left, middle, plan]))
+        written.append(path)
+    return written
