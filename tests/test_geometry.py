@@ -199,3 +199,19 @@ def test_overlapping_obstacles_are_merged_before_the_sweep():
     region = geometry.occlusion_free_region(q, [a, b], WS)
     reference = union_region(q, [shapely.union_all([a, b])], WS)
     assert region.area == pytest.approx(reference.area, rel=1e-9)
+
+
+def test_boundary_side_is_right_next_to_a_sharp_spike():
+    """A point whose nearest boundary point is the tip of a thin spike is classified by the
+    tip's pseudo-normal, not by whichever edge of the spike comes first."""
+    spike = Polygon([(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (1.02, 1.0), (1.0, 3.0), (0.98, 1.0), (0.0, 1.0)])
+    features = geometry.BoundaryFeatures(spike, (-4, -4), (4, 4), range_m=1.0)
+    rng = np.random.default_rng(1)
+    points = np.column_stack([rng.uniform(0.5, 1.5, 4000), rng.uniform(2.5, 3.8, 4000)])
+    exact = shapely.distance(shapely.points(points), spike.boundary)
+    signed = np.where(shapely.contains(spike, shapely.points(points)), -exact, exact)
+    dist, _ = features.nearest_batch(points)
+    near = np.abs(signed) < 1.0
+    assert np.allclose(dist[near], signed[near], atol=1e-12)
+    for p, s in zip(points[near][:500], signed[near][:500]):
+        assert features.nearest(*p).distance_m == pytest.approx(s, abs=1e-12)

@@ -325,20 +325,30 @@ class BoundaryFeatures:
     """
 
     def __init__(self, excluded, ws_min_xy, ws_max_xy, range_m: float, cell_m: float = 0.1):
-        segments = []
+        rows = []
         for polygon in _polygons_of(excluded):
             rings = [(polygon.exterior, True)] + [(hole, False) for hole in polygon.interiors]
             for ring, is_exterior in rings:
-                coords = np.asarray(ring.coords)
+                coords = np.asarray(ring.coords)[:-1]
+                keep = np.linalg.norm(coords - np.roll(coords, -1, axis=0), axis=1) > 1e-12
+                coords = coords[keep]
+                if len(coords) < 3:
+                    continue
                 # The excluded side lies left of a counter-clockwise exterior and of a clockwise
                 # hole; ``sign`` flips the left normal for the other two cases.
                 sign = 1.0 if ring.is_ccw == is_exterior else -1.0
-                for a, b in zip(coords[:-1], coords[1:]):
-                    if np.allclose(a, b):
-                        continue
-                    segments.append((*a, *b, sign))
+                a = coords
+                b = np.roll(coords, -1, axis=0)
+                e = b - a
+                n = sign * np.stack([-e[:, 1], e[:, 0]], axis=1) / np.linalg.norm(e, axis=1)[:, None]
+                # Pseudo-normals at the vertices (sum of the two edges' normals) decide the side
+                # of a point whose nearest boundary point is a vertex, even at a sharp spike.
+                at_a = n + np.roll(n, 1, axis=0)
+                at_a /= np.maximum(np.linalg.norm(at_a, axis=1), 1e-300)[:, None]
+                at_b = np.roll(at_a, -1, axis=0)
+                rows.append(np.column_stack([a, b, n, at_a, at_b]))
         self.range_m = float(range_m)
-        segments = np.array(segments, dtype=float).reshape(-1, 5)
+        segments = np.concatenate(rows) if rows else np.zeros((0, 10))
         # Only segments that can be within range of the workspace matter.
         reach = box(ws_min_xy[0], ws_min_xy[1], ws_max_xy[0], ws_max_xy[1]).buffer(self.range_m + cell_m, join_style="mitre")
         lines = shapely.linestrings(segments[:, :4].reshape(-1, 2, 2))
@@ -354,6 +364,8 @@ class BoundaryFeatures:
         self._padded = padded[:, :width]
         self._buckets = [row[row >= 0].tolist() for row in self._padded]
         self._segment_tuples = [tuple(s) for s in self.segments.tolist()]
+        """Per segment ``(ax, ay, bx, by, nx, ny, pseudo-normal at a (2), at b (2))``, the
+        normals pointing into the excluded side."""
         seg = self.segments
         e = seg[:, 2:4] - seg[:, 0:2]
         self._columns = (seg[:, 0], seg[:, 1], e[:, 0], e[:, 1], 1.0 / np.maximum(np.sum(e * e, axis=1), 1e-300))
@@ -408,7 +420,7 @@ class BoundaryFeatures:
         best_d2 = math.inf
         best = None
         for s in self._buckets[self._cell(x, y)]:
-            ax, ay, bx, by, sign = self._segment_tuples[s]
+            ax, ay, bx, by = self._segment_tuples[s][:4]
             ex, ey = bx - ax, by - ay
             t = ((x - ax) * ex + (y - ay) * ey) / (ex * ex + ey * ey)
             t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
@@ -416,29 +428,22 @@ class BoundaryFeatures:
             d2 = (x - cx) ** 2 + (y - cy) ** 2
             if d2 < best_d2:
                 best_d2 = d2
-                best = (cx, cy, ex, ey, sign, t)
+                best = (cx, cy, s, t)
         if best is None:
             return None
-        cx, cy, ex, ey, sign, t = best
+        cx, cy, s, t = best
+        row = self._segment_tuples[s]
         d = math.sqrt(best_d2)
-        # The excluded side is to the left of the directed segment (times sign).
-        left_x, left_y = -ey * sign, ex * sign
-        side = (x - cx) * left_x + (y - cy) * left_y
-        if d > 1e-12 and 0.0 < t < 1.0:
-            n_len = math.hypot(left_x, left_y)
-            n_out = (left_x / n_len, left_y / n_len)
-            signed = -side / n_len
-        elif d > 1e-12:
-            # Nearest to a vertex: the normal is the direction to it; the side still comes
-            # from the segment, which is exact away from the vertex's own bisector.
-            n_out = ((cx - x) / d, (cy - y) / d)
-            signed = d if side <= 0.0 else -d
-            if signed < 0.0:
-                n_out = (-n_out[0], -n_out[1])
+        if 0.0 < t < 1.0 or d <= 1e-12:
+            nx, ny = row[4], row[5]
+            side = (x - cx) * nx + (y - cy) * ny
+            n_out = (nx, ny)
+            signed = -side
         else:
-            n_len = math.hypot(left_x, left_y)
-            n_out = (left_x / n_len, left_y / n_len)
-            signed = 0.0
+            px, py = (row[6], row[7]) if t == 0.0 else (row[8], row[9])
+            inside = (x - cx) * px + (y - cy) * py > 0.0
+            n_out = ((x - cx) / d, (y - cy) / d) if inside else ((cx - x) / d, (cy - y) / d)
+            signed = -d if inside else d
         if signed >= self.range_m:
             return None
         return NearestBoundary(signed, n_out)
@@ -478,20 +483,14 @@ class BoundaryFeatures:
         tk = t[first]
         d = np.sqrt(d2[first])
         to_p = np.stack([dx[first], dy[first]], axis=-1)
-        sign = self.segments[seg, 4]
-        e = self.segments[seg, 2:4] - self.segments[seg, 0:2]
-        left = np.stack([-e[:, 1] * sign, e[:, 0] * sign], axis=-1)
-        left /= np.linalg.norm(left, axis=-1)[:, None]
-        side = np.sum(to_p * left, axis=-1)
-        interior = (tk > 0.0) & (tk < 1.0)
+        rows_seg = self.segments[seg]
+        interior = ((tk > 0.0) & (tk < 1.0)) | (d <= 1e-12)
+        pseudo = np.where((tk == 0.0)[:, None], rows_seg[:, 6:8], rows_seg[:, 8:10])
+        inside = np.sum(to_p * pseudo, axis=-1) > 0.0
         safe_d = np.where(d > 1e-12, d, 1.0)
         to_c = -to_p / safe_d[:, None]
-        signed = np.where(interior, -side, np.where(side <= 0.0, d, -d))
-        n_out = np.where(
-            (interior | (d <= 1e-12))[:, None],
-            left,
-            np.where((side <= 0.0)[:, None], to_c, -to_c),
-        )
+        signed = np.where(interior, -np.sum(to_p * rows_seg[:, 4:6], axis=-1), np.where(inside, -d, d))
+        n_out = np.where(interior[:, None], rows_seg[:, 4:6], np.where(inside[:, None], -to_c, to_c))
         near = signed < self.range_m
         dist[rows[near]] = signed[near]
         normal[rows[near]] = n_out[near]

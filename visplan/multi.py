@@ -28,6 +28,9 @@ Where it is empty lie the *virtual obstacles*, built as shapely geometry (floor-
 
 Circles become polygons circumscribed about them, with a radial excess below ``tol_m``: the
 polygons contain the exact sets, so a keep-out built from them is conservative.
+
+Occlusion and the stand-off discs are not part of these sets: the occlusion-free set of several
+PoIs is the intersection of their :func:`visplan.geometry.occlusion_free_region`.
 """
 
 from __future__ import annotations
@@ -180,6 +183,7 @@ class _YawSet:
 
 
 def _yaw_set(p_xy, pois_xyz, half_fov_h, half_fov_v, z_floor, z_ceiling) -> _YawSet:
+    """The admissible yaws at the positions ``p_xy`` (N, 2) [m] for the PoIs ``pois_xyz`` (n, 3)."""
     p = np.asarray(p_xy, dtype=float).reshape(-1, 2)
     q = np.asarray(pois_xyz, dtype=float).reshape(-1, 3)
     n_points = len(p)

@@ -36,8 +36,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import shapely
+from shapely import affinity
 
 from visplan.camera import Pinhole, R_world_cam, poi_in_camera
+from visplan.scenario import Obstacle, Poi, Scenario, Workspace
 
 AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
 """Plumb-bob coefficients ``(k1, k2, p1, p2, k3)`` measured for the AI-deck camera."""
@@ -60,8 +62,8 @@ _GRID_M = 1e-6
 _SLIVER_M = 1e-5
 """Regions and pieces thinner than this (area over half the perimeter) are dropped [m]: they
 cover no pixel, but a fill rounds even a zero-width wall to a one-pixel line."""
-_LIGHT = np.array([-0.45, -0.3, 0.84]) / np.linalg.norm([-0.45, -0.3, 0.84])
-"""Direction towards the light in the world frame, for Lambert shading."""
+_LIGHT = (-0.4504, -0.3003, 0.8408)
+"""Unit direction towards the light in the world frame, for Lambert shading."""
 
 
 @dataclass(frozen=True)
@@ -140,7 +142,7 @@ def _convex_pieces(polygon: shapely.Polygon) -> list[shapely.Polygon]:
 
 def _grey(normal_world: np.ndarray, base: float) -> np.ndarray:
     """Lambert grey of faces with unit normals ``(..., 3)``: ambient plus diffuse."""
-    diffuse = np.clip(normal_world @ _LIGHT, 0.0, 1.0)
+    diffuse = np.clip(normal_world @ np.asarray(_LIGHT), 0.0, 1.0)
     return np.clip(base * (0.45 + 0.55 * diffuse), 0, 255)
 
 
@@ -446,7 +448,7 @@ class Renderer:
     @staticmethod
     def _tag_pyramid(tag_id: int, max_cell_px: int) -> list[np.ndarray]:
         """Marker images at 1, 2, 4, ... px a cell: each frame samples the level just above
-        its on-screen size, so small tags are area-averaged rather than aliased."""
+        its on-screen size, so a small tag is not point-sampled from a large image."""
         levels = []
         cell = 1
         while cell <= max_cell_px:
@@ -510,7 +512,7 @@ class Renderer:
         """
         view = _View.of(y)
         width, height = self._canvas_size
-        grey = np.empty((height, width), dtype=np.uint8)
+        grey = np.zeros((height, width), dtype=np.uint8)
         ids = np.zeros((height, width), dtype=np.uint16)
         tags = self._tag_quads(view)
         rois = np.array([t[2] for t in tags], dtype=float).reshape(-1, 4)
@@ -849,15 +851,13 @@ def camera_view(scn, y, *, distortion=None, blur: float = 0.0, noise: float = 0.
 def bench_scene(seed: int = 0, n_obstacles: int = 20, n_tags: int = 3):
     """A 8 x 8 m room with ``n_obstacles`` disjoint boxes and ``n_tags`` tags, AI-deck camera,
     and the states of a circuit through it (the benchmark's workload)."""
-    from visplan.scenario import Obstacle, Poi, Scenario, Workspace
-
     rng = np.random.default_rng(seed)
     taken = shapely.Point(0.0, 0.0).buffer(1.0)
     obstacles = []
     while len(obstacles) < n_obstacles:
         centre = rng.uniform(-3.5, 3.5, 2)
         size = rng.uniform(0.2, 0.8, 2)
-        footprint = shapely.affinity.rotate(
+        footprint = affinity.rotate(
             shapely.box(*(centre - size / 2), *(centre + size / 2)), rng.uniform(0, 180)
         )
         if footprint.buffer(0.1).intersects(taken) or not shapely.box(-4, -4, 4, 4).contains(footprint):
@@ -888,8 +888,10 @@ def bench_scene(seed: int = 0, n_obstacles: int = 20, n_tags: int = 3):
 def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
     """Rendering and detection speed on :func:`bench_scene` (20 boxes, 3 tags, 324 x 324).
 
-    Returns ``fps`` and ``ms_per_frame`` of :meth:`Renderer.render`, the same with the
-    AI-deck distortion, and ``detect_ms`` (median and p95) of ``ArucoDetector`` per frame.
+    Returns ``fps`` and ``ms_per_frame`` of :meth:`Renderer.render` (wall clock) and
+    ``cpu_fps`` (per second of this process's CPU time), the same with the AI-deck
+    distortion (``distorted_*``), and the detection time per frame of
+    :func:`tag_detector` (``detect_ms_median``, ``detect_ms_p95``).
     """
     scn, states = bench_scene(seed)
     result = {"width": scn.camera.width, "height": scn.camera.height,
@@ -897,16 +899,19 @@ def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
     for key, distortion in (("", None), ("distorted_", AI_DECK_DISTORTION)):
         renderer = Renderer(scn, distortion=distortion)
         renderer.render(states[0])
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         for k in range(n_frames):
             renderer.render(states[k % len(states)])
         elapsed = time.perf_counter() - start
+        cpu = time.process_time() - start_cpu
         result[f"{key}fps"] = n_frames / elapsed
         result[f"{key}ms_per_frame"] = 1e3 * elapsed / n_frames
+        # Frames per CPU second: on a shared machine wall time also counts the others' work.
+        result[f"{key}cpu_fps"] = n_frames / max(cpu, 1e-9)
     renderer = Renderer(scn)
     detector = tag_detector()
     times = []
-    for y in states:
+    for y in states[: max(n_frames, 1)]:
         image = renderer.render(y)
         start = time.perf_counter()
         detector.detectMarkers(image)

@@ -26,8 +26,8 @@ import numpy as np
 
 from visplan import metrics
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-from visplan.compare import (FIGURES, TOL, VISIBILITY, Row, format_number, plot_top_view,
-                             row_of, run_comparison, run_planners)
+from visplan.compare import (FIGURES, TOL, VIOLATIONS, VISIBILITY, Row, format_number,
+                             plot_top_view, row_of, run_comparison, run_planners)
 from visplan.fields.cvf import Planner
 from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
@@ -35,6 +35,7 @@ from visplan.simulate import Trajectory
 
 Rows = dict[str, Row]
 Runs = dict[str, Trajectory]
+
 
 
 @dataclass(frozen=True)
@@ -90,10 +91,7 @@ def _list(violations: dict[str, float]) -> str:
     return ", ".join(f"{k} {v:+.3f}" for k, v in violations.items()) or "none"
 
 
-ALL = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace", "input")
-
-
-def admissible_and_converging(planner: str, kinds: Sequence[str] = ALL) -> Callable:
+def admissible_and_converging(planner: str, kinds: Sequence[str] = VIOLATIONS) -> Callable:
     """The planner reaches the goal and breaks none of ``kinds``."""
 
     def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
@@ -237,41 +235,66 @@ def varied_starts(scn: Scenario, count: int, margin_m: float = 0.05,
     return [tuple(float(v) for v in y) for y in chosen]
 
 
-def run_starts(scn: Scenario, starts: Sequence[tuple[float, ...]], figure: Path
-               ) -> list[tuple[tuple[float, ...], Row | None, str | None]]:
-    """The CVF from each start: ``(start, row, refusal)``; every path drawn into ``figure``."""
+def run_starts(scn: Scenario, starts: Sequence[tuple[float, ...]], figure: Path) -> list[tuple]:
+    """The CVF from each start, drawn together into ``figure``: ``(start, row, refusal,
+    gvg_row)`` per start.
+
+    Where the CVF refuses a start, the GVG baseline flies from it too (``gvg_row``): a GVG run
+    that keeps every PoI in view shows that an admissible path did exist.
+    """
     results, runs = [], {}
     for i, start in enumerate(starts):
-        trajs, refused = run_planners(replace(scn, start=start), ["cvf"])
-        if "cvf" in refused:
-            results.append((start, None, str(refused["cvf"])))
+        moved = replace(scn, start=start)
+        trajs, refused = run_planners(moved, ["cvf"])
+        if "cvf" not in refused:
+            runs[f"start {i + 1}"] = trajs["cvf"]
+            results.append((start, row_of(trajs["cvf"], ""), None, None))
             continue
-        runs[f"start {i + 1}"] = trajs["cvf"]
-        results.append((start, row_of(trajs["cvf"], ""), None))
+        gvg_runs, _ = run_planners(moved, ["gvg"])
+        gvg_row = row_of(gvg_runs["gvg"], "") if "gvg" in gvg_runs else None
+        results.append((start, None, str(refused["cvf"]), gvg_row))
     figure.parent.mkdir(parents=True, exist_ok=True)
     plot_top_view(scn, runs, figure)
     return results
 
 
-def starts_markdown(scn: Scenario, results, figure: Path, out: Path) -> str:
+def starts_markdown(scn: Scenario, results: Sequence[tuple], figure: Path, out: Path) -> str:
     """A table of the CVF's runs from the varied starts, and their figure."""
     rel = os.path.relpath(figure, out).replace(os.sep, "/")
-    flown = [row for _, row, _ in results if row is not None]
-    clean = [row for row in flown if row.reached and not _violated(row, ALL)]
+    flown = [row for _, row, _, _ in results if row is not None]
+    clean = [row for row in flown if row.reached and not _violated(row, VIOLATIONS)]
+    seen = [g for _, row, _, g in results if row is None and g is not None and g.reached
+            and not _violated(g, VISIBILITY + ("collision",))]
+    refused = len(results) - len(flown)
+    if not refused:
+        verdict = "The paper's claim holds for every start tested."
+    elif seen:
+        verdict = (f"From {len(seen)} of the refused starts the GVG baseline reaches the goal "
+                   "with both PoIs in view throughout (only its yaw rate is off), so an "
+                   "admissible path does exist there: the claim holds for the starts the CVF "
+                   "accepts, not for every admissible one.")
+    else:
+        verdict = ("Whether an admissible path exists from the refused starts is not shown "
+                   "here (the GVG baseline loses a PoI from each of them too).")
     lines = [f"#### `{scn.name}` from {len(results)} further starts", "",
-             f"Starts spread over the admissible set (every margin at most -5 cm), towards the "
-             f"same goal: the CVF flew {len(flown)} of them (refusing the others as outside "
-             f"its stated margins) and reached the goal with no violation from {len(clean)}.",
-             "", "| start [x, y, z, yaw] | outcome | violated |", "|---|---|---|"]
-    for start, row, refusal in results:
+             "Starts spread over the admissible set (every margin at most -5 cm, at the PoIs' "
+             "mean height, yawed at their centroid), towards the same goal. The CVF flew "
+             f"{len(flown)} of them and reached the goal with no violation from {len(clean)}; "
+             f"it refused {refused}. {verdict}", "",
+             "| start [x, y, z, yaw] | CVF | violated | GVG from a refused start |",
+             "|---|---|---|---|"]
+    for start, row, refusal, gvg_row in results:
         where = "[" + ", ".join(f"{v:.2f}" for v in start) + "]"
         if row is None:
-            lines.append(f"| {where} | refused: {refusal} | - |")
+            gvg_text = "-" if gvg_row is None else (
+                f"{'reached' if gvg_row.reached else 'not reached'}; violated: "
+                f"{_list(_violated(gvg_row, VIOLATIONS))}")
+            lines.append(f"| {where} | refused: {refusal} | - | {gvg_text} |")
             continue
         outcome = (f"reached in {row.time_to_goal_s:.1f} s" if row.reached
                    else "did not reach the goal")
-        lines.append(f"| {where} | {outcome} | {_list(_violated(row, ALL))} |")
-    lines += ["", f"![{scn.name}: the CVF from every start]({rel})", ""]
+        lines.append(f"| {where} | {outcome} | {_list(_violated(row, VIOLATIONS))} | |")
+    lines += ["", f"![{scn.name}: the CVF from every start it accepted]({rel})", ""]
     return "\n".join(lines)
 
 
@@ -369,7 +392,7 @@ def random_markdown(seeds: Sequence[int], planners: Sequence[str], t_max_s: floa
                 continue
             row = row_of(runs[name], "")
             c["reached"] += row.reached
-            c["clean"] += not _violated(row, ALL)
+            c["clean"] += not _violated(row, VIOLATIONS)
             c["fov"] += bool(_violated(row, ("fov_h", "fov_v", "front")))
             c["occlusion"] += bool(_violated(row, ("occlusion",)))
             c["collision"] += bool(_violated(row, ("collision",)))

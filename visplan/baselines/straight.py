@@ -56,7 +56,8 @@ def _shortest_to_goal(weights: np.ndarray, goal: int) -> np.ndarray:
 class StraightController:
     """Shortest-path follower for one mission segment; ``velocity(t_s, y) -> (4,)``.
 
-    ``margin_m``: how much farther than the vehicle radius the path keeps from the obstacles.
+    ``margin_m``: how much farther than the vehicle radius the path keeps from the obstacles
+    (less when the goal itself is nearer, so that it stays reachable).
     """
 
     def __init__(self, scn, segment, margin_m: float = 0.03):
@@ -71,11 +72,16 @@ class StraightController:
             if self.poi_xy is not None
             else 0.0
         )
-        clearance_m = float(scn.vehicle_radius) + margin_m
+        footprints = obstacle_polygons(scn.obstacles)
+        radius_m = float(scn.vehicle_radius)
+        # A goal nearer the obstacles than the full clearance stays reachable: the margin shrinks
+        # to half of what the goal has beyond the vehicle radius.
+        goal_gap_m = min((f.distance(shapely.Point(self.goal[:2])) for f in footprints), default=math.inf)
+        clearance_m = radius_m + min(margin_m, 0.5 * max(0.0, goal_gap_m - radius_m))
         # Mitred corners keep the few vertices of the footprints and contain the round grown set,
         # so a path along them keeps the clearance.
         grown = shapely.union_all(
-            [p.buffer(clearance_m, join_style="mitre", mitre_limit=2.0) for p in obstacle_polygons(scn.obstacles)]
+            [f.buffer(clearance_m, join_style="mitre", mitre_limit=2.0) for f in footprints]
         )
         self.grown = grown
         self.blocker = grown.buffer(-_INSIDE_M, join_style="mitre") if not grown.is_empty else grown
