@@ -151,6 +151,50 @@ def planner_build(repeats: int = 20) -> dict:
     return {"median_ms": 1e3 * statistics.median(times), "p95_ms": 1e3 * float(np.percentile(times, 95))}
 
 
+def multi_poi_update(ns=(1, 2, 4, 8), n_states: int = 2000) -> list[dict]:
+    """Scalar update time with ``n`` watched PoIs (Remark 2), on states facing them.
+
+    The PoIs stand along one wall at different heights so that a camera in front sees them all;
+    the states are drawn in front of them. Also the build time of the virtual obstacles at the
+    planner's contour grid.
+    """
+    from visplan import multi
+    from visplan.scenario import MissionSegment, Poi
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for n in ns:
+        pois = tuple(
+            Poi(f"tag{i}", (3.5, -1.5 + 3.0 * i / max(n - 1, 1), 0.6 + 1.2 * ((i * 7) % n) / max(n, 1)), tag_id=i)
+            for i in range(n)
+        )
+        scn = random_scenario(0, "any", n_obstacles=(3, 3))
+        from dataclasses import replace
+
+        scn = replace(scn, pois=pois, mission=())
+        goal = (-2.0, 0.0, 1.2, 0.0)
+        planner = Planner(scn, MissionSegment(goal, tuple(p.id for p in pois)))
+        states = [
+            (float(x), float(y), float(z), float(yaw))
+            for x, y, z, yaw in zip(
+                rng.uniform(-3.5, -1.0, n_states), rng.uniform(-1.0, 1.0, n_states), rng.uniform(0.8, 1.6, n_states), rng.uniform(-0.2, 0.2, n_states)
+            )
+        ]
+        us = _per_call_us(planner.velocity, states)
+        t0 = time.perf_counter()
+        if n > 1:
+            multi.virtual_obstacles([p.position for p in pois], scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace, grid_m=0.04)
+        rows.append(
+            {
+                "n_pois": n,
+                "median_us": float(np.median(us)),
+                "p95_us": float(np.percentile(us, 95)),
+                "virtual_obstacles_ms": 1e3 * (time.perf_counter() - t0) if n > 1 else 0.0,
+            }
+        )
+    return rows
+
+
 def _optional_sections(cvf_median_us: float) -> list[str]:
     """Figures of the parts that live in optional modules: printed when those are installed."""
     lines = []
@@ -207,6 +251,20 @@ def report(include_optional: bool = True) -> list[str]:
         )
     p = planner_build()
     lines.append(f"Planner build, default scenario: median {p['median_ms']:.2f} ms, p95 {p['p95_ms']:.2f} ms")
+    base = None
+    for row in multi_poi_update():
+        base = base or row["median_us"]
+        lines.append(
+            f"Scalar update with {row['n_pois']} PoIs: median {row['median_us']:.2f} us ({row['median_us'] / base:.2f}x one PoI), "
+            f"p95 {row['p95_us']:.2f} us; virtual obstacles built in {row['virtual_obstacles_ms']:.1f} ms (4 cm contour grid)"
+        )
+    from visplan import multi
+
+    for row in multi.bench_table():
+        lines.append(
+            f"Virtual obstacles for {row['n_pois']} PoIs ({row['pairs']} pairs): analytic part {row['analytic_ms']:.2f} ms, "
+            f"with the contoured joint part at 5 mm {row['total_ms']:.1f} ms"
+        )
     if include_optional:
         lines.extend(_optional_sections(s["median_us"]))
     return lines

@@ -47,7 +47,7 @@ class MissionPlanner:
         self.margin_m = float(params.modulation_margin)
         # Waypoints keep this far inside the free set (the first that leaves a path wins), so
         # that the yaw window and the height band are still wide there.
-        self.insets_m = (0.25, 0.12, 0.05)
+        self.insets_m = (0.25, 0.12, 0.05, 0.02)
         self._free: dict[frozenset, object] = {}
         self._planners: dict[tuple, Planner] = {}
 
@@ -66,13 +66,16 @@ class MissionPlanner:
         return self._free[key]
 
     def pose_at(self, xy, poi_ids) -> tuple[float, float, float, float] | None:
-        """An admissible pose at a position: the yaw in the middle of the joint window and the
-        height in the middle of the joint band (``None`` where either is empty)."""
+        """An admissible pose at a position: the yaw in the middle of the joint window (the
+        horizontal FoV window narrowed to where the height bands meet) and the height in the
+        middle of the joint band (``None`` where either is empty)."""
         scn = self.scn
         pois = [scn.poi(pid).position for pid in poi_ids]
         x, y = float(xy[0]), float(xy[1])
         bearing = math.atan2(pois[0][1] - y, pois[0][0] - x)
-        f_lo, f_hi, _, _ = horizontal.yaw_window(x, y, bearing, [p[:2] for p in pois], scn.camera.half_fov_h)
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, bearing, [p[:2] for p in pois], scn.camera.half_fov_h)
+        pairs = horizontal.vertical_pairs(pois, scn.camera.half_fov_v)
+        f_lo, f_hi, _, _ = horizontal.joint_window(x, y, bearing, f_lo, f_hi, g_lo, g_hi, pairs)
         if f_hi - f_lo <= 0.0:
             return None
         yaw = horizontal.wrap_angle(0.5 * (f_lo + f_hi))
@@ -288,8 +291,12 @@ class MissionController:
 
     def _advance(self, y) -> None:
         nxt = self._leg_index + 1
-        if nxt < len(self._planners) and min(self._planners[nxt].planner_margins(y).values()) > 1e-3:
-            self._use_leg(nxt)
+        if nxt < len(self._planners):
+            # Move on once inside the next leg's cell, or on reaching this leg's goal: from just
+            # outside a star cell the attraction to its goal already points into it.
+            inside = min(self._planners[nxt].planner_margins(y).values()) > 1e-3
+            if inside or goal_reached(self.scn, y, self._legs[self._leg_index].goal):
+                self._use_leg(nxt)
         if self._pending_switch is not None:
             target = Planner(self.scn, self.segments[self.segment_index], scene=self.scene)
             if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:

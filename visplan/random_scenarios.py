@@ -167,7 +167,10 @@ def random_multi_scenario(seed: int, n_pois: int = 2, n_obstacles: tuple[int, in
         parts = [p for p in (free.geoms if hasattr(free, "geoms") else [free]) if p.area > 1.0]
         if not parts:
             continue
-        part = max(parts, key=lambda p: p.area).buffer(-0.05)
+        inner = max(parts, key=lambda p: p.area).buffer(-0.05)
+        part = max(inner.geoms, key=lambda p: p.area) if hasattr(inner, "geoms") else inner
+        if part.is_empty:
+            continue
         planner = Planner(base)
         poses = []
         for _ in range(400):
