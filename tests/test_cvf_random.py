@@ -9,6 +9,8 @@ which shares no code with the planner beyond the scenario loader.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import pytest
@@ -23,14 +25,17 @@ from tests.checker import check_trajectory, occluded_region
 N_CASES = 300
 
 
+def _run(seed):
+    kind = KINDS[seed % len(KINDS)]
+    scn = random_scenario(seed, kind)
+    return seed, kind, scn, visplan.simulate(scn, planner="cvf")
+
+
 @pytest.fixture(scope="module")
 def runs():
-    out = []
-    for seed in range(N_CASES):
-        kind = KINDS[seed % len(KINDS)]
-        scn = random_scenario(seed, kind)
-        out.append((seed, kind, scn, visplan.simulate(scn, planner="cvf")))
-    return out
+    # The cases are independent: one process per core.
+    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(_run, range(N_CASES), chunksize=10))
 
 
 def test_the_cases_cover_occlusion_crossings_and_opposite_sides(runs):

@@ -3,6 +3,9 @@ happen only where both sets are visible and unoccluded (Remark 1)."""
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ProcessPoolExecutor
+
 import numpy as np
 import pytest
 
@@ -63,14 +66,18 @@ def test_the_straight_follower_loses_sight_in_the_hardware_scenario_1():
     assert set(result.violations()) & {"fov_h", "fov_v", "occlusion"}
 
 
+def _run(case):
+    n_pois, seed = case
+    scn = random_multi_scenario(seed, n_pois)
+    return n_pois, seed, scn, visplan.simulate(scn)
+
+
 @pytest.fixture(scope="module")
 def random_runs():
-    out = []
-    for n_pois in (2, 3):
-        for seed in range(N_RANDOM):
-            scn = random_multi_scenario(seed, n_pois)
-            out.append((n_pois, seed, scn, visplan.simulate(scn)))
-    return out
+    cases = [(n_pois, seed) for n_pois in (2, 3) for seed in range(N_RANDOM)]
+    # The cases are independent: one process per core.
+    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(_run, cases, chunksize=5))
 
 
 def test_random_multi_poi_runs_never_lose_a_watched_poi(random_runs):
