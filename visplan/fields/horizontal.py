@@ -111,22 +111,27 @@ def yaw_window(x: float, y: float, psi: float, pois_xy, half_fov_h: float):
 
 
 def yaw_window_batch(Y: np.ndarray, pois_xy: np.ndarray, half_fov_h: float):
-    """Vectorised :func:`yaw_window` over states ``(N, >=4)``; gradients are ``(N, 2)``."""
-    dx = pois_xy[None, :, 0] - Y[:, 0:1]
-    dy = pois_xy[None, :, 1] - Y[:, 1:2]
-    r2 = dx * dx + dy * dy
-    psi = Y[:, 3:4]
-    beta = psi + wrap_angle_batch(np.arctan2(dy, dx) - psi)
-    i_lo = np.argmax(beta, axis=1)
-    i_hi = np.argmin(beta, axis=1)
-    rows = np.arange(len(Y))
-    grad = np.stack([dy / r2, -dx / r2], axis=-1)
-    return (
-        beta[rows, i_lo] - half_fov_h,
-        beta[rows, i_hi] + half_fov_h,
-        grad[rows, i_lo],
-        grad[rows, i_hi],
-    )
+    """Vectorised :func:`yaw_window` over states ``(N, >=4)``; gradients are ``(N, 2)``.
+    Loops over the (few) PoIs so that every array stays one-dimensional."""
+    n = len(Y)
+    psi = Y[:, 3]
+    f_lo = np.full(n, -np.inf)
+    f_hi = np.full(n, np.inf)
+    grad_lo = np.zeros((n, 2))
+    grad_hi = np.zeros((n, 2))
+    for x_l, y_l in np.asarray(pois_xy, dtype=float).reshape(-1, 2):
+        dx = x_l - Y[:, 0]
+        dy = y_l - Y[:, 1]
+        r2 = dx * dx + dy * dy
+        beta = psi + wrap_angle_batch(np.arctan2(dy, dx) - psi)
+        take_lo = beta - half_fov_h > f_lo
+        take_hi = beta + half_fov_h < f_hi
+        f_lo = np.where(take_lo, beta - half_fov_h, f_lo)
+        f_hi = np.where(take_hi, beta + half_fov_h, f_hi)
+        g = np.stack([dy / r2, -dx / r2], axis=-1)
+        grad_lo[take_lo] = g[take_lo]
+        grad_hi[take_hi] = g[take_hi]
+    return f_lo, f_hi, grad_lo, grad_hi
 
 
 def vertical_pairs(pois_xyz, half_fov_v: float) -> list[tuple[float, float, float]]:

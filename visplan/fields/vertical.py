@@ -48,29 +48,32 @@ def height_band(x: float, y: float, psi: float, pois_xyz, tan_v: float, z_floor:
 
 
 def height_band_batch(Y: np.ndarray, pois_xyz: np.ndarray, tan_v: float, z_floor: float, z_ceiling: float):
-    """Vectorised :func:`height_band`; gradients are ``(N, 3)``."""
-    c = np.cos(Y[:, 3:4])
-    s = np.sin(Y[:, 3:4])
-    dx = pois_xyz[None, :, 0] - Y[:, 0:1]
-    dy = pois_xyz[None, :, 1] - Y[:, 1:2]
-    zc = c * dx + s * dy
-    upper = pois_xyz[None, :, 2] + tan_v * zc
-    lower = pois_xyz[None, :, 2] - tan_v * zc
-    grad = np.stack(
-        [np.broadcast_to(-c * tan_v, dx.shape), np.broadcast_to(-s * tan_v, dx.shape), (c * dy - s * dx) * tan_v],
-        axis=-1,
-    )
-    rows = np.arange(len(Y))
-    i_hi = np.argmin(upper, axis=1)
-    i_lo = np.argmax(lower, axis=1)
-    up = upper[rows, i_hi]
-    lo = lower[rows, i_lo]
-    ceiling_active = up >= z_ceiling
-    floor_active = lo <= z_floor
-    z_hi = np.where(ceiling_active, z_ceiling, up)
-    z_lo = np.where(floor_active, z_floor, lo)
-    grad_hi = np.where(ceiling_active[:, None], 0.0, grad[rows, i_hi])
-    grad_lo = np.where(floor_active[:, None], 0.0, -grad[rows, i_lo])
+    """Vectorised :func:`height_band`; gradients are ``(N, 3)``. Loops over the (few) PoIs so
+    that every array stays one-dimensional."""
+    c = np.cos(Y[:, 3])
+    s = np.sin(Y[:, 3])
+    n = len(Y)
+    z_hi = np.full(n, float(z_ceiling))
+    z_lo = np.full(n, float(z_floor))
+    grad_hi = np.zeros((n, 3))
+    grad_lo = np.zeros((n, 3))
+    for x_l, y_l, z_l in np.asarray(pois_xyz, dtype=float).reshape(-1, 3):
+        dx = x_l - Y[:, 0]
+        dy = y_l - Y[:, 1]
+        zc = c * dx + s * dy
+        g_psi = (c * dy - s * dx) * tan_v
+        upper = z_l + tan_v * zc
+        lower = z_l - tan_v * zc
+        take_hi = upper < z_hi
+        take_lo = lower > z_lo
+        z_hi = np.where(take_hi, upper, z_hi)
+        z_lo = np.where(take_lo, lower, z_lo)
+        grad_hi[take_hi, 0] = -c[take_hi] * tan_v
+        grad_hi[take_hi, 1] = -s[take_hi] * tan_v
+        grad_hi[take_hi, 2] = g_psi[take_hi]
+        grad_lo[take_lo, 0] = c[take_lo] * tan_v
+        grad_lo[take_lo, 1] = s[take_lo] * tan_v
+        grad_lo[take_lo, 2] = -g_psi[take_lo]
     return z_lo, z_hi, grad_lo, grad_hi
 
 
