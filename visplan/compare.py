@@ -7,11 +7,13 @@ from them come
 * ``DIR/table.md`` and ``DIR/table.json``: reached, time to goal, path length, the largest
   margin of every constraint (positive = violated, FORMATS.md), the share of states with a
   watched PoI out of sight, the largest ``|input| / bound`` per axis, the update time;
-* ``DIR/top_view.png``: obstacles, occluded region and every planner's path (Fig. 11a);
+* ``DIR/top_view.png``: obstacles, occluded region (of any PoI), virtual obstacles (of the
+  segments that watch several PoIs) and every planner's path (Fig. 11a, Fig. 13);
 * ``DIR/velocity.png``: the input of every axis over time against its bound (Fig. 11b);
-* ``DIR/margins.png``: the constraint margins over time (Fig. 12, right).
+* ``DIR/margins.png``: the constraint margins over time (Fig. 12, right);
+* ``DIR/height.png``: each path seen from above, coloured by height (Fig. 12, left).
 
-A planner that refuses the scenario (the CVF on an inadmissible start) gets a row saying
+The figures need matplotlib (drawn with its Agg canvas, no window). A planner that refuses the scenario (the CVF on an inadmissible start) gets a row saying
 why; a baseline that violates a constraint is a result, not an error.
 """
 
@@ -27,7 +29,7 @@ from typing import Sequence
 import numpy as np
 import shapely
 
-from visplan import geometry, metrics
+from visplan import geometry, metrics, multi
 from visplan.baselines import CONTROLLERS
 from visplan.scenario import Scenario, load_scenario
 from visplan.simulate import Trajectory, save_trajectory, simulate
@@ -42,6 +44,9 @@ VISIBILITY = ("fov_h", "fov_v", "front", "occlusion")
 """The margins whose violation means a watched PoI is out of sight."""
 
 AXES = ("vx", "vy", "vz", "wyaw")
+
+FIGURES = ("top_view.png", "velocity.png", "margins.png", "height.png")
+"""The figure files that :func:`compare` writes."""
 
 COLOURS = {"cvf": "tab:blue", "gvg": "tab:red", "occmpc": "tab:purple", "naive": "tab:green",
            "straight": "tab:orange"}
@@ -170,13 +175,25 @@ def occluded_geometry(scn: Scenario, poi_ids: Sequence[str]):
     return shapely.union_all(regions) if regions else shapely.Polygon()
 
 
+def virtual_geometry(scn: Scenario):
+    """Union of the virtual obstacles of every segment that watches several PoIs (shapely)."""
+    parts = []
+    for segment in scn.segments():
+        if len(segment.pois) > 1:
+            p_world_poi = np.array([scn.poi(i).position for i in segment.pois], dtype=float)
+            parts.append(multi.virtual_obstacles(p_world_poi, scn.camera.half_fov_h,
+                                                 scn.camera.half_fov_v, scn.workspace).union)
+    return shapely.union_all(parts) if parts else shapely.Polygon()
+
+
 def _fill(ax, geom, label: str | None = None, **style) -> None:
     """Draw the polygons of a shapely geometry, holes included; one legend entry at most."""
     from matplotlib.patches import PathPatch
     from matplotlib.path import Path as MplPath
 
     for poly in shapely.get_parts(geom):
-        if poly.is_empty or poly.geom_type != "Polygon":
+        # Set operations on the workspace leave slivers of no area; they are not drawn.
+        if poly.geom_type != "Polygon" or poly.area < 1e-9:
             continue
         rings = [np.asarray(poly.exterior.coords)[:, :2]]
         rings += [np.asarray(r.coords)[:, :2] for r in poly.interiors]
@@ -198,17 +215,22 @@ def plot_top_view(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pa
     hidden = occluded_geometry(scn, scn.poi_ids)
     _fill(ax, hidden, facecolor="tab:brown", alpha=0.25, edgecolor="none",
           label="occluded region")
+    _fill(ax, virtual_geometry(scn), facecolor="tab:cyan", alpha=0.35, edgecolor="none",
+          label="virtual obstacle")
     _fill(ax, shapely.union_all(geometry.obstacle_polygons(scn.obstacles)),
           facecolor="0.55", edgecolor="0.2", label="obstacles")
     for poi in scn.pois:
         ax.plot(*poi.position[:2], marker="*", ms=14, color="gold", mec="black", ls="none")
         ax.add_patch(_circle(poi.position[:2], scn.standoff))
     for name, traj in trajs.items():
-        ax.plot(traj.state[:, 0], traj.state[:, 1], color=COLOURS.get(name), lw=1.8, label=name)
+        (line,) = ax.plot(traj.state[:, 0], traj.state[:, 1], color=COLOURS.get(name), lw=1.8,
+                          label=name)
+        colour = line.get_color()
+        ax.plot(*traj.state[0, :2], marker="o", ms=4, color=colour, ls="none")
         step = max(1, len(traj.state) // 12)
         heading = traj.state[::step]
         ax.quiver(heading[:, 0], heading[:, 1], np.cos(heading[:, 3]), np.sin(heading[:, 3]),
-                  color=COLOURS.get(name), scale=25, width=0.004, alpha=0.8)
+                  color=colour, scale=25, width=0.004, alpha=0.8)
     ax.plot(*scn.start[:2], marker="o", ms=8, color="black", ls="none", label="start")
     goals = np.array([s.goal for s in scn.segments()])
     ax.plot(goals[:, 0], goals[:, 1], marker="X", ms=9, color="tab:red", mec="black", ls="none",
@@ -352,10 +374,6 @@ def write_tables(scenario_name: str, rows: Sequence[Row], out: Path) -> tuple[Pa
                               "rows": [r.to_json() for r in rows]}, indent=2) + "\n",
                   encoding="utf-8")
     return md, js
-
-
-FIGURES = ("top_view.png", "velocity.png", "margins.png", "height.png")
-"""The figure files that :func:`compare` writes."""
 
 
 def write_figures(scn: Scenario, trajs: dict[str, Trajectory], out: Path) -> list[Path]:

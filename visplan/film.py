@@ -114,7 +114,9 @@ def annotated_view(renderer: Renderer, detector, scn, y, watched, label: str) ->
         for quad, tag_id in zip(corners, ids.ravel()):
             pts = np.rint(quad.reshape(4, 2)).astype(np.int32)
             cv2.polylines(img, [pts], True, _GREEN, 2, cv2.LINE_AA)
-            cv2.putText(img, str(int(tag_id)), _ipt(pts[0] + [0, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _GREEN, 1, cv2.LINE_AA)
+            cv2.putText(
+                img, str(int(tag_id)), _ipt(pts[0] + [0, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _GREEN, 1, cv2.LINE_AA
+            )
     found = {poi_id: scn.poi(poi_id).tag_id in found_ids for poi_id in watched}
     _caption(img, label)
     return img, found

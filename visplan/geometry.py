@@ -358,11 +358,10 @@ class BoundaryFeatures:
         self._origin = lo
         self._cell_m = cell_m
         self._shape = tuple(np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
-        padded = self._candidates(lo, cell_m)
-        # Drop the padding columns that no cell uses.
-        width = max(1, int(np.max(np.sum(padded >= 0, axis=1), initial=0)))
-        self._padded = padded[:, :width]
-        self._buckets = [row[row >= 0].tolist() for row in self._padded]
+        # Candidate lists are built per cell on first use: a run visits a few hundred cells,
+        # so building all of them up front would cost most of a re-plan.
+        self._buckets: dict[int, list[int]] = {}
+        self._half_diag = cell_m * math.sqrt(0.5)
         self._segment_tuples = [tuple(s) for s in self.segments.tolist()]
         """Per segment ``(ax, ay, bx, by, nx, ny, pseudo-normal at a (2), at b (2))``, the
         normals pointing into the excluded side."""
@@ -370,43 +369,30 @@ class BoundaryFeatures:
         e = seg[:, 2:4] - seg[:, 0:2]
         self._columns = (seg[:, 0], seg[:, 1], e[:, 0], e[:, 1], 1.0 / np.maximum(np.sum(e * e, axis=1), 1e-300))
 
-    def _candidates(self, lo: np.ndarray, cell_m: float) -> np.ndarray:
-        """Per cell, the segments that can be the nearest one within range for some point of the
-        cell: those whose distance from the centre is within a cell diagonal of the least one
-        (triangle inequality). A coarse grid of four-by-four cells prefilters the segments, so
-        that the work stays linear in the number of segments."""
-        n_cells = self._shape[0] * self._shape[1]
+    def _fill(self, cells: np.ndarray) -> None:
+        """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be
+        the nearest one within range for some point of the cell, i.e. those whose distance from
+        the centre is within a cell diagonal of the least one (triangle inequality)."""
+        missing = np.array([c for c in np.unique(cells).tolist() if c not in self._buckets], dtype=int)
+        if not len(missing):
+            return
         if not len(self.segments):
-            return np.full((n_cells, 1), -1, dtype=int)
-        half_diag = cell_m * math.sqrt(0.5)
-        ii, jj = np.meshgrid(np.arange(self._shape[0]), np.arange(self._shape[1]), indexing="ij")
-        centres = np.stack([lo[0] + (ii.ravel() + 0.5) * cell_m, lo[1] + (jj.ravel() + 0.5) * cell_m], axis=-1)
-        coarse = 4
-        coarse_shape = (-(-self._shape[0] // coarse), -(-self._shape[1] // coarse))
-        ci, cj = np.meshgrid(np.arange(coarse_shape[0]), np.arange(coarse_shape[1]), indexing="ij")
-        coarse_centres = np.stack(
-            [lo[0] + (ci.ravel() + 0.5) * coarse * cell_m, lo[1] + (cj.ravel() + 0.5) * coarse * cell_m], axis=-1
-        )
-        coarse_dist = _point_segment_distance(coarse_centres[:, None, :], self.segments[None, :, :4])
-        coarse_reach = self.range_m + coarse * half_diag
-        # A coarse cell keeps every segment that may be nearest somewhere inside it.
-        coarse_keep = (coarse_dist <= coarse_reach) & (
-            coarse_dist <= coarse_dist.min(axis=1, keepdims=True) + 2.0 * coarse * half_diag
-        )
-        width = max(1, int(coarse_keep.sum(axis=1).max()))
-        coarse_lists = np.full((len(coarse_centres), width), -1, dtype=int)
-        for c, row in enumerate(coarse_keep):
-            idx = np.flatnonzero(row)
-            coarse_lists[c, : len(idx)] = idx
-        parent = (ii.ravel() // coarse) * coarse_shape[1] + (jj.ravel() // coarse)
-        cand = coarse_lists[parent]
-        valid = cand >= 0
-        dist = _point_segment_distance(centres[:, None, :], self.segments[np.where(valid, cand, 0)][..., :4])
-        dist = np.where(valid, dist, np.inf)
-        keep = valid & (dist <= self.range_m + half_diag) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * half_diag)
-        order = np.argsort(~keep, axis=1, kind="stable")
-        cand = np.take_along_axis(np.where(keep, cand, -1), order, axis=1)
-        return cand
+            self._buckets.update((c, []) for c in missing.tolist())
+            return
+        i, j = np.divmod(missing, self._shape[1])
+        centres = np.stack([self._origin[0] + (i + 0.5) * self._cell_m, self._origin[1] + (j + 0.5) * self._cell_m], axis=-1)
+        h = self._half_diag
+        for start in range(0, len(missing), 1024):
+            block = slice(start, start + 1024)
+            dist = _point_segment_distance(centres[block, None, :], self.segments[None, :, :4])
+            keep = (dist <= self.range_m + h) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
+            for c, row in zip(missing[block].tolist(), keep):
+                self._buckets[c] = np.flatnonzero(row).tolist()
+
+    def _bucket(self, cell: int) -> list[int]:
+        if cell not in self._buckets:
+            self._fill(np.array([cell]))
+        return self._buckets[cell]
 
     def _cell(self, x: float, y: float) -> int:
         i = int((x - self._origin[0]) / self._cell_m)
@@ -419,7 +405,7 @@ class BoundaryFeatures:
         """Nearest boundary within range of the point (x, y), or ``None`` beyond it."""
         best_d2 = math.inf
         best = None
-        for s in self._buckets[self._cell(x, y)]:
+        for s in self._bucket(self._cell(x, y)):
             ax, ay, bx, by = self._segment_tuples[s][:4]
             ex, ey = bx - ax, by - ay
             t = ((x - ax) * ex + (y - ay) * ey) / (ex * ex + ey * ey)
@@ -458,7 +444,13 @@ class BoundaryFeatures:
             return dist, normal
         i = np.clip(((p[:, 0] - self._origin[0]) / self._cell_m).astype(int), 0, self._shape[0] - 1)
         j = np.clip(((p[:, 1] - self._origin[1]) / self._cell_m).astype(int), 0, self._shape[1] - 1)
-        cand = self._padded[i * self._shape[1] + j]
+        unique_cells, inverse = np.unique(i * self._shape[1] + j, return_inverse=True)
+        self._fill(unique_cells)
+        lists = [self._buckets[c] for c in unique_cells.tolist()]
+        padded = np.full((len(lists), max(1, max(map(len, lists)))), -1, dtype=int)
+        for row, bucket in enumerate(lists):
+            padded[row, : len(bucket)] = bucket
+        cand = padded[inverse.ravel()]
         rows = np.flatnonzero(cand[:, 0] >= 0)
         if not len(rows):
             return dist, normal

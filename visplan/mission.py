@@ -259,8 +259,8 @@ class MissionController:
         y = tuple(float(v) for v in y)
         for index, segment in enumerate(self.segments):
             field = "goal" if len(self.segments) == 1 else f"mission[{index}].goal"
-            Planner(self.scn, segment, scene=self.scene).check_goal(field)
-        first = Planner(self.scn, self.segments[0], scene=self.scene)
+            self.mission.planner(segment.goal, segment.pois).check_goal(field)
+        first = self.mission.planner(self.segments[0].goal, self.segments[0].pois)
         bad = first.violations(y)
         if bad:
             detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
@@ -298,7 +298,7 @@ class MissionController:
             if inside or goal_reached(self.scn, y, self._legs[self._leg_index].goal):
                 self._use_leg(nxt)
         if self._pending_switch is not None:
-            target = Planner(self.scn, self.segments[self.segment_index], scene=self.scene)
+            target = self.mission.planner(self.segments[self.segment_index].goal, self.segments[self.segment_index].pois)
             if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:
                 self._switch(self._pending_switch, y)
             return
@@ -309,7 +309,7 @@ class MissionController:
             if set(following) == set(self.active_pois):
                 self._plan_segment(y)
                 return
-            target = Planner(self.scn, self.segments[self.segment_index], scene=self.scene)
+            target = self.mission.planner(self.segments[self.segment_index].goal, self.segments[self.segment_index].pois)
             if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:
                 self._switch(following, y)
                 return

@@ -19,8 +19,9 @@ Hidden surfaces are resolved exactly, without a per-pixel depth search:
   gives the tags their per-pixel occlusion test (a tag may poke into a prism or a wall).
 
 Each PoI is an AprilTag 36h11 marker (``cv2.aruco``) with a one-cell white quiet zone,
-``tag_size`` the side of its black square, standing in the vertical plane perpendicular to
-the horizontal line of sight and centred on the PoI. Lens distortion (plumb bob) is added
+``tag_size`` the side of its black square, centred on the PoI in a vertical plane: the one
+perpendicular to the horizontal line of sight, or, for a PoI on a wall, the wall's
+(:func:`tag_mounts`). Lens distortion (plumb bob) is added
 by rendering a wider undistorted canvas and remapping it, so straight edges bend as a real
 lens bends them. :func:`crosscheck` compares what ``cv2.aruco.ArucoDetector`` finds in these
 images with what the geometry predicts.
@@ -361,16 +362,58 @@ def tag_image(tag_id: int, cell_px: int) -> np.ndarray:
     return cv2.copyMakeBorder(marker, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255)
 
 
-def tag_corners(p_world_poi: np.ndarray, p_world_cam: np.ndarray, side_m: float) -> np.ndarray:
-    """World corners ``(..., 4, 3)`` of a square of side ``side_m`` facing the camera.
+def tag_mounts(scn) -> np.ndarray:
+    """Per PoI, the unit floor-plan normal ``(n, 2)`` of the wall its tag is fixed to, or
+    ``nan`` for a tag that stands free and turns to face the camera.
 
-    The square stands in the vertical plane perpendicular to the horizontal line of sight
-    from ``p_world_cam`` to ``p_world_poi`` (both ``(..., 3)``), centred on the PoI. Corners
-    in ArUco's order as the camera sees them: top-left, top-right, bottom-right, bottom-left.
+    A PoI closer to an obstacle's outline or to a workspace wall than half its printed
+    square (quiet zone included) is on that wall: a turning square would cut into it, so
+    its tag lies flat on the wall, facing away from it, as a printed tag does.
+    """
+    ws = scn.workspace
+    walls = [shapely.box(*ws.min_xy, *ws.max_xy).exterior]
+    walls += [shapely.Polygon(o.polygon).exterior for o in scn.obstacles]
+    mounts = np.full((len(scn.pois), 2), np.nan)
+    for k, poi in enumerate(scn.pois):
+        point = shapely.Point(poi.position[:2])
+        reach = 0.5 * poi.tag_size * (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS
+        distance = [w.distance(point) for w in walls]
+        nearest = int(np.argmin(distance))
+        if distance[nearest] >= reach:
+            continue
+        wall = walls[nearest]
+        s = wall.project(point)
+        foot = np.asarray(wall.interpolate(s).coords[0])
+        # Which side is out: the one away from the obstacle's inside (into the room for
+        # the workspace walls), judged a little off the foot along the wall's normal.
+        ahead = np.asarray(wall.interpolate(min(s + 1e-6, wall.length)).coords[0])
+        behind = np.asarray(wall.interpolate(max(s - 1e-6, 0.0)).coords[0])
+        tangent = ahead - behind
+        normal = np.array([tangent[1], -tangent[0]]) / np.linalg.norm(tangent)
+        probe = shapely.Point(*(foot + 1e-4 * normal))
+        inside = shapely.Polygon(wall).contains(probe)
+        outward = -normal if inside != (nearest == 0) else normal
+        mounts[k] = outward
+    return mounts
+
+
+def tag_corners(
+    p_world_poi: np.ndarray, p_world_cam: np.ndarray, side_m: float, mount_xy=None
+) -> np.ndarray:
+    """World corners ``(..., 4, 3)`` of a PoI's square of side ``side_m``, centred on it.
+
+    A free tag (``mount_xy`` ``None`` or ``nan``) stands in the vertical plane perpendicular
+    to the horizontal line of sight from ``p_world_cam`` to ``p_world_poi`` (both
+    ``(..., 3)``); a wall tag in the vertical plane with floor-plan normal ``mount_xy``.
+    Corners in ArUco's order as seen from the front: top-left, top-right, bottom-right,
+    bottom-left.
     """
     p_world_poi = np.asarray(p_world_poi, dtype=float)
     p_world_cam = np.asarray(p_world_cam, dtype=float)
-    sight = p_world_poi[..., :2] - p_world_cam[..., :2]
+    if mount_xy is not None and np.all(np.isfinite(mount_xy)):
+        sight = np.broadcast_to(-np.asarray(mount_xy, dtype=float), p_world_poi[..., :2].shape)
+    else:
+        sight = p_world_poi[..., :2] - p_world_cam[..., :2]
     sight = sight / np.maximum(np.linalg.norm(sight, axis=-1, keepdims=True), 1e-12)
     zeros = np.zeros(sight.shape[:-1] + (1,))
     right = np.concatenate([sight[..., 1:2], -sight[..., 0:1], zeros], axis=-1)
@@ -390,10 +433,11 @@ class Renderer:
     ``distortion``: plumb-bob ``(k1, k2, p1, p2, k3)`` or ``None`` for an ideal pinhole
     (:data:`AI_DECK_DISTORTION` looks like the real camera). ``near_m``: the near plane [m],
     below the vehicle radius so that no admissible state ever cuts an obstacle with it.
+    ``max_cell_px``: resolution of the largest marker image [px a cell]; closer tags are
+    magnified from it.
     """
 
     def __init__(self, scn, *, distortion=None, near_m: float = 0.02, max_cell_px: int = 32):
-        self.scn = scn
         self.pinhole = Pinhole.from_camera(scn.camera, distortion or (0.0,) * 5)
         self.near_m = float(near_m)
         self._pieces = _build_pieces(scn)
@@ -403,7 +447,11 @@ class Renderer:
         self._tag_levels = [
             self._tag_pyramid(poi.tag_id, max_cell_px) for poi in scn.pois
         ]
-        self._p_world_poi = np.array([poi.position for poi in scn.pois], dtype=float).reshape(-1, 3)
+        self._mount_xy = tag_mounts(scn)
+        # A wall tag is drawn a millimetre proud of its wall (the card's thickness), so that
+        # the per-pixel depth test does not fight over a PoI placed exactly on the face.
+        proud = np.nan_to_num(np.concatenate([self._mount_xy, np.zeros((len(scn.pois), 1))], axis=1))
+        self._p_world_poi = np.array([poi.position for poi in scn.pois], dtype=float).reshape(-1, 3) + 1e-3 * proud
         self._tag_full_m = np.array(
             [poi.tag_size * (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS for poi in scn.pois]
         )
@@ -651,9 +699,14 @@ class Renderer:
         cam = view.p_world_cam
         sight = self._p_world_poi[:, :2] - cam[:2]
         distance = np.linalg.norm(sight, axis=1)
-        seen = distance > 1e-9
-        sight = sight[seen] / distance[seen, None]
+        mounted = np.isfinite(self._mount_xy[:, 0])
+        # A wall tag is seen from the front only; a free one turns to the camera.
+        seen = np.where(mounted, np.einsum("ij,ij->i", sight, np.nan_to_num(self._mount_xy)) < 0.0,
+                        distance > 1e-9)
+        free_sight = sight / np.maximum(distance, 1e-12)[:, None]
+        sight = np.where(mounted[:, None], -np.nan_to_num(self._mount_xy), free_sight)
         index = np.flatnonzero(seen)
+        sight = sight[index]
         # Camera frame: the tag's normal is the horizontal line of sight, its down is the
         # camera's y, its right is horizontal and perpendicular to the sight.
         normal = np.stack([view.sin * sight[:, 0] - view.cos * sight[:, 1], np.zeros(len(sight)),
@@ -942,8 +995,8 @@ def tag_detector() -> cv2.aruco.ArucoDetector:
 
 
 def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> np.ndarray:
-    """Whether the segment from the camera to each target ``(N, 3)`` meets a prism at its
-    height, or the target lies outside the workspace box: ``(N,)`` bool.
+    """Whether the segment from the camera to each target ``(N, 3)`` passes through a prism
+    below its top, or the target lies outside the workspace box: ``(N,)`` bool.
 
     Exact for prisms: the segment's height is linear along its floor-plan projection, so it
     passes a prism iff it is above the top at both ends of each piece of that projection
@@ -965,8 +1018,11 @@ def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> 
     lines = shapely.linestrings(
         np.stack([np.broadcast_to(cam[:2], targets[:, :2].shape), targets[:, :2]], axis=1)
     )
-    pieces = shapely.intersection(lines[:, None], polygons[None, :])
-    coords, flat = shapely.get_coordinates(pieces.ravel(), return_index=True)
+    pieces = shapely.intersection(lines[:, None], polygons[None, :]).ravel()
+    # A point of contact is a graze, or a target on the prism's wall (a tag on it): only
+    # a stretch of positive length inside a footprint can hide anything.
+    pieces[shapely.length(pieces) <= 1e-12] = None
+    coords, flat = shapely.get_coordinates(pieces, return_index=True)
     if len(coords) == 0:
         return blocked
     target, obstacle = np.divmod(flat, len(polygons))
@@ -990,7 +1046,7 @@ def lens_fold_radius(distortion) -> float:
     return math.sqrt(min(r2)) if r2 else math.inf
 
 
-def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
+def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole, mounts=None) -> list[dict]:
     """What geometry says the detector must see of each watched tag from state ``y``.
 
     Per PoI a dict with ``expect`` and its ``reason``:
@@ -1009,21 +1065,26 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole) -> list[dict]:
       of geometry.
 
     Also ``corners_px``, the projected corners ``(4, 2)`` in ArUco's order (``None`` when
-    behind), and ``width_px``.
+    behind), and ``width_px``. ``mounts``: :func:`tag_mounts` of ``scn``, if already known.
     """
     y = np.asarray(y, dtype=float)
     out = []
     grid = np.linspace(0.0, 1.0, 5)
     a, b = (g.ravel()[:, None] for g in np.meshgrid(grid, grid))
     size = np.array([pinhole.width - 1, pinhole.height - 1])
+    mounts = dict(zip(scn.poi_ids, tag_mounts(scn) if mounts is None else mounts))
     for poi_id in poi_ids:
         poi = scn.poi(poi_id)
-        corners = tag_corners(poi.position, y[:3], poi.tag_size)
+        mount = mounts[poi_id]
+        corners = tag_corners(poi.position, y[:3], poi.tag_size, mount)
         samples = corners[0] + a * (corners[1] - corners[0]) + b * (corners[3] - corners[0])
         blocked = sight_blocked(scn, y[:3], np.concatenate([[poi.position], samples]))
         p_cam = poi_in_camera(corners, y)
         entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
         out.append(entry)
+        if np.all(np.isfinite(mount)) and (y[:2] - poi.position[:2]) @ mount <= 0.0:
+            entry.update(expect="hidden", reason="back of a wall tag")
+            continue
         if (p_cam[:, 2] <= 1e-6).any():
             entry.update(expect="hidden", reason="behind")
             continue
@@ -1069,6 +1130,7 @@ def crosscheck_states(
     renderer = Renderer(scn, distortion=distortion)
     pinhole = renderer.pinhole
     detector = tag_detector() if detector is None else detector
+    mounts = tag_mounts(scn)
     counts = {kind: 0 for kind in ("visible", "hidden", "marginal")}
     found = dict(counts)
     reasons: dict[str, list[int]] = {}
@@ -1080,7 +1142,7 @@ def crosscheck_states(
         image = renderer.render(y, blur=blur, noise=noise, rng=rng)
         corners, ids, _ = detector.detectMarkers(image)
         detected = {} if ids is None else {int(i): c.reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
-        for entry in expected_tag_views(scn, y, poi_ids, pinhole):
+        for entry in expected_tag_views(scn, y, poi_ids, pinhole, mounts):
             tag_id = scn.poi(entry["poi"]).tag_id
             kind = entry["expect"]
             hit = tag_id in detected

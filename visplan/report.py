@@ -37,7 +37,6 @@ Rows = dict[str, Row]
 Runs = dict[str, Trajectory]
 
 
-
 @dataclass(frozen=True)
 class Claim:
     """One statement of the paper and how to test it on a comparison's rows and runs."""
@@ -117,6 +116,8 @@ def loses_sight(planner: str) -> Callable:
 
 
 def exceeds_yaw_rate(planner: str) -> Callable:
+    """The planner's yaw rate passes its bound somewhere along the run."""
+
     def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
         ratio = rows[planner].input_ratio["wyaw"]
         return ratio > 1.0 + TOL, f"{planner}: largest yaw rate = {ratio:.2f} x its bound"
@@ -125,14 +126,17 @@ def exceeds_yaw_rate(planner: str) -> Callable:
 
 
 def enters_occluded_region(planner: str) -> Callable:
+    """Some watched PoI is occluded along the planner's run."""
+
     def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
         row = rows[planner]
         occ = _margin(row, "occlusion")
         evidence = (f"{planner}: largest occlusion margin {occ:+.3f} m; {planner} "
                     f"{_outcome(row, runs)}")
-        if occ <= TOL and not row.reached:
-            evidence += ("; it did not enter the occluded region but stalled at its border, "
-                         "which is a failure of a different kind")
+        if occ <= TOL and row.error is None and not row.reached:
+            evidence += (f"; so it never entered the occluded region (its line of sight kept "
+                         f"{-occ:.3f} m from the obstacles) but did not converge either, a "
+                         "failure of a different kind")
         return occ > TOL, evidence
 
     return test
@@ -270,7 +274,7 @@ def starts_markdown(scn: Scenario, results: Sequence[tuple], figure: Path, out: 
         verdict = "The paper's claim holds for every start tested."
     elif seen:
         verdict = (f"From {len(seen)} of the refused starts the GVG baseline reaches the goal "
-                   "with both PoIs in view throughout (only its yaw rate is off), so an "
+                   "with both PoIs in view throughout (its input bounds aside), so an "
                    "admissible path does exist there: the claim holds for the starts the CVF "
                    "accepts, not for every admissible one.")
     else:
@@ -281,10 +285,10 @@ def starts_markdown(scn: Scenario, results: Sequence[tuple], figure: Path, out: 
              "mean height, yawed at their centroid), towards the same goal. The CVF flew "
              f"{len(flown)} of them and reached the goal with no violation from {len(clean)}; "
              f"it refused {refused}. {verdict}", "",
-             "| start [x, y, z, yaw] | CVF | violated | GVG from a refused start |",
-             "|---|---|---|---|"]
-    for start, row, refusal, gvg_row in results:
-        where = "[" + ", ".join(f"{v:.2f}" for v in start) + "]"
+             "| | start [x, y, z, yaw] | CVF | violated | GVG from a refused start |",
+             "|---|---|---|---|---|"]
+    for i, (start, row, refusal, gvg_row) in enumerate(results):
+        where = f"start {i + 1} | [" + ", ".join(f"{v:.2f}" for v in start) + "]"
         if row is None:
             gvg_text = "-" if gvg_row is None else (
                 f"{'reached' if gvg_row.reached else 'not reached'}; violated: "
@@ -298,9 +302,21 @@ def starts_markdown(scn: Scenario, results: Sequence[tuple], figure: Path, out: 
     return "\n".join(lines)
 
 
-def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
-                     out: Path) -> str:
-    """The section of one figure: claims against runs, then each analog's table and figures."""
+def starts_claim_row(scn: Scenario, results: Sequence[tuple]) -> str:
+    """A line of the claims table for the CVF's runs from further starts."""
+    clean = sum(1 for _, row, _, _ in results
+                if row is not None and row.reached and not _violated(row, VIOLATIONS))
+    refused = sum(1 for _, row, _, _ in results if row is None)
+    verdict = "yes" if clean == len(results) else f"in {clean} of {len(results)} starts"
+    return (f"| The same from further admissible starts (listed below). | **{verdict}** | "
+            f"`{scn.name}`: reached with no violation from {clean} of {len(results)} starts; "
+            f"refused {refused} |")
+
+
+def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path, out: Path,
+                     extra_claims: Sequence[str] = ()) -> str:
+    """The section of one figure: claims against runs (``extra_claims``: further lines of
+    that table), then each analog's table and figures."""
     lines = [f"## {section.figure}", "", section.setting, ""]
     if not cases:
         lines += [f"No `{section.prefix}*` analog is bundled yet, so this figure is not "
@@ -314,7 +330,7 @@ def section_markdown(section: Section, cases: Sequence[Case], figure_dir: Path,
         evidence = "<br>".join(f"`{case.scenario.name}`: {case.verdicts[i][1]}"
                                for case in cases)
         lines.append(f"| {claim.statement} | **{verdict}** | {evidence} |")
-    lines.append("")
+    lines += [*extra_claims, ""]
     for case in cases:
         rel = os.path.relpath(figure_dir / case.scenario.name, out).replace(os.sep, "/")
         table = (figure_dir / case.scenario.name / "table.md").read_text(encoding="utf-8")
@@ -495,12 +511,15 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
                    and not n[len(section.prefix):][:1].isdigit()]
         cases = run_section(section, analogs, figure_dir)
         all_cases.extend(cases)
-        parts.append(section_markdown(section, cases, figure_dir, out))
+        claims, starts_parts = [], []
         for case in cases if section.varied_starts else ():
             figure = figure_dir / case.scenario.name / "starts.png"
             starts = varied_starts(case.scenario, section.varied_starts)
             results = run_starts(case.scenario, starts, figure)
-            parts.append(starts_markdown(case.scenario, results, figure, out))
+            claims.append(starts_claim_row(case.scenario, results))
+            starts_parts.append(starts_markdown(case.scenario, results, figure, out))
+        parts.append(section_markdown(section, cases, figure_dir, out, claims))
+        parts.extend(starts_parts)
     parts.append(random_markdown(range(20), ("cvf", "naive", "gvg", "occmpc"), 60.0))
     parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "

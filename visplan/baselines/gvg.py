@@ -35,7 +35,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiPoint, Point, Polygon, box
 
-from visplan import geometry
+from visplan import geometry, multi
 
 if TYPE_CHECKING:
     from visplan.scenario import MissionSegment, Scenario
@@ -57,9 +57,10 @@ def gvg_objects(scn: Scenario, poi_ids: Sequence[str]) -> list[Polygon]:
     """The regions the GVG keeps away from: where the watched PoIs cannot be seen.
 
     The union, inside the workspace, of the obstacles, the occluded region of every watched
-    PoI and the stand-off discs, split into its connected parts. Hayet et al. plan inside the
-    landmark's visibility region, so the graph is that of its boundary; without PoIs it is
-    the graph of the obstacles alone.
+    PoI, the stand-off discs and, for several PoIs, their virtual obstacles (no yaw and height
+    sees them all), split into its connected parts. Hayet et al. plan inside the landmark's
+    visibility region, so the graph is that of its boundary; without PoIs it is the graph of
+    the obstacles alone.
     """
     room = box(*scn.workspace.min[:2], *scn.workspace.max[:2])
     parts = geometry.obstacle_polygons(scn.obstacles)
@@ -67,6 +68,10 @@ def gvg_objects(scn: Scenario, poi_ids: Sequence[str]) -> list[Polygon]:
         q = scn.poi(poi_id).position
         parts.append(geometry.occluded_region(q[:2], scn.obstacles, scn.workspace))
         parts.append(Point(q[:2]).buffer(scn.standoff, quad_segs=16))
+    if len(poi_ids) > 1:
+        p_world_poi = np.array([scn.poi(i).position for i in poi_ids], dtype=float)
+        parts.append(multi.virtual_obstacles(p_world_poi, scn.camera.half_fov_h,
+                                             scn.camera.half_fov_v, scn.workspace).union)
     blocked = shapely.union_all(parts).intersection(room)
     # Clipping shadows to the room leaves slivers of no width along the walls; as objects of
     # their own they would sprout graph pieces that lead nowhere.
