@@ -96,3 +96,12 @@ def test_run_stops_at_t_max_when_the_goal_is_far():
     assert not traj.reached and traj.time_to_goal is None
     assert len(traj.input) == 50
     assert scenario_to_dict(traj.scenario)["planner"]["t_max"] == 1.0
+
+
+def test_unreadable_trajectory_files_name_the_file(tmp_path):
+    for path, text in ((tmp_path / "missing.json", None), (tmp_path / "junk.json", "{not json")):
+        if text is not None:
+            path.write_text(text)
+        with pytest.raises(ScenarioError) as err:
+            load_trajectory(path)
+        assert err.value.field == str(path)

@@ -116,6 +116,10 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
         d = json.loads(Path(path).read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
         raise ScenarioError(str(path), f"not JSON ({err.msg} at line {err.lineno})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(str(path), "not JSON: not UTF-8 text") from None
+    except OSError as err:
+        raise ScenarioError(str(path), f"cannot read: {err.strerror or err}") from None
     return Trajectory.from_json(d)
 
 
