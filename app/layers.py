@@ -20,10 +20,10 @@ import viser
 
 from visplan_app import meshes
 from visplan_app.plan import Field, ObjectRef, Plan
-from visplan_app.state import ObstacleFrame
+from visplan_app.state import LAYER_DEFAULTS, ObstacleFrame
 
-#: Shared layer frames, in drawing order; the field is drawn per browser under its own frame.
-LAYER_NAMES = ("field", "regions", "virtual", "trajectory", "baseline")
+#: Layer frames; the field is drawn per browser under its frame, the others are shared.
+LAYER_NAMES = tuple(LAYER_DEFAULTS)
 
 #: The drone is drawn this many times life size: a 92 mm quadrotor is a speck in a room.
 DRONE_SCALE = 3.0
@@ -32,7 +32,10 @@ _OBSTACLE_RGB = (150, 155, 170)
 _REGION_RGBS = ((40, 160, 90), (40, 120, 200), (200, 140, 30), (160, 60, 190), (200, 70, 120), (60, 170, 170))
 _WATCHED_FILL_RGB = (90, 200, 120)
 _TRAJECTORY_RGB = (20, 90, 220)
-_VIRTUAL_RGB = (150, 60, 200)
+_TRACK_RGB = (120, 150, 210)
+_VIRTUAL_H_RGB = (150, 60, 200)
+_VIRTUAL_V_RGB = (230, 130, 20)
+_VIRTUAL_J_RGB = (210, 70, 150)
 _BASELINE_OK_RGB = (120, 120, 120)
 _BASELINE_BAD_RGB = (230, 30, 30)
 _BLOCKED_RGB = (150, 150, 150)
@@ -78,6 +81,8 @@ class SharedScene:
     gizmos: dict[ObjectRef, viser.TransformControlsHandle] = field(default_factory=dict)
     error_label: viser.LabelHandle | None = None
     region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
+    baseline_path: viser.LineSegmentsHandle | None = None
+    segments_drawn: int = 0
 
     def draw_frames(self) -> None:
         for name in LAYER_NAMES:
@@ -128,7 +133,8 @@ class SharedScene:
                 opacity=0.85,
                 position=(0.0, 0.0, -top),
             )
-            scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, 0.05))
+            # Below the top, so that the name does not sit on the gizmo's handles.
+            scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, -0.25))
         p_start = _float3(doc.get("start", [0, 0, 0, 0])[:3])
         for poi in doc.get("pois", []):
             key = str(poi.get("id"))
@@ -201,46 +207,70 @@ class SharedScene:
         for stale in self.region_outlines[len(outlines):]:
             stale.remove()
         self.region_outlines = outlines
-        vertices, faces = meshes.polygon_fill(plan.region_watched, 0.004)
-        scene.add_mesh_simple(
-            "/layers/regions/watched",
-            vertices if len(faces) else np.zeros((3, 3)),
-            faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
-            color=_WATCHED_FILL_RGB,
-            opacity=0.3,
-            side="double",
-            visible=bool(len(faces)),
-        )
-        vertices, faces = meshes.polygon_fill(plan.virtual, 0.006)
-        scene.add_mesh_simple(
-            "/layers/virtual/fill",
-            vertices if len(faces) else np.zeros((3, 3)),
-            faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
-            color=_VIRTUAL_RGB,
-            opacity=0.35,
-            side="double",
-            visible=bool(len(faces)),
-        )
-        scene.add_line_segments(
-            "/layers/virtual/outline", meshes.polygon_outline(plan.virtual, 0.012), _VIRTUAL_RGB, thickness=0.02
-        )
+        for k, (region, virtual) in enumerate(zip(plan.region_watched, plan.virtual)):
+            self._draw_segment_areas(k, region, virtual)
+        for k in range(len(plan.region_watched), self.segments_drawn):
+            scene.remove_by_name(f"/layers/regions/seg{k}")
+            scene.remove_by_name(f"/layers/virtual/seg{k}")
+        self.segments_drawn = len(plan.region_watched)
         p_world = plan.state[:, :3]
         if len(p_world) >= 2:
             scene.add_line_segments(
                 "/layers/trajectory/path", np.stack([p_world[:-1], p_world[1:]], axis=1), _TRAJECTORY_RGB, thickness=0.02
             )
+            # Its shadow on the floor, where the regions and virtual obstacles are drawn: in
+            # perspective the path in the air seems to cross areas it only passes over.
+            track = p_world.copy()
+            track[:, 2] = plan.scenario.workspace.min[2] + 0.015
+            scene.add_line_segments(
+                "/layers/trajectory/ground_track", np.stack([track[:-1], track[1:]], axis=1), _TRACK_RGB, thickness=0.012
+            )
         self.draw_baseline(plan)
 
-    def draw_baseline(self, plan: Plan) -> None:
+    def _fill(self, name: str, geometry, z_m: float, rgb, opacity: float) -> None:
+        vertices, faces = meshes.polygon_fill(geometry, z_m)
+        self.server.scene.add_mesh_simple(
+            name,
+            vertices if len(faces) else np.zeros((3, 3)),
+            faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
+            color=rgb,
+            opacity=opacity,
+            side="double",
+            visible=bool(len(faces)),
+        )
+
+    def _draw_segment_areas(self, k: int, region, virtual) -> None:
+        """Segment ``k``'s watched region and virtual obstacles, each under a per-segment frame
+        that every browser shows only while its timeline is in that segment."""
         scene = self.server.scene
+        for layer in ("regions", "virtual"):
+            scene.add_frame(f"/layers/{layer}/seg{k}", show_axes=False)
+        self._fill(f"/layers/regions/seg{k}/watched", region, 0.004, _WATCHED_FILL_RGB, 0.3)
+        for index, (name, geometry, rgb) in enumerate(
+            (
+                ("horizontal", virtual.horizontal, _VIRTUAL_H_RGB),
+                ("vertical", virtual.vertical, _VIRTUAL_V_RGB),
+                ("joint", virtual.joint, _VIRTUAL_J_RGB),
+            )
+        ):
+            z_m = 0.006 + 0.002 * index
+            self._fill(f"/layers/virtual/seg{k}/{name}", geometry, z_m, rgb, 0.35)
+            scene.add_line_segments(
+                f"/layers/virtual/seg{k}/{name}_outline", meshes.polygon_outline(geometry, z_m + 0.006), rgb, thickness=0.02
+            )
+
+    def draw_baseline(self, plan: Plan) -> None:
+        # Drawn afresh each time (never recoloured in place), removed when there is none.
+        if self.baseline_path is not None:
+            self.baseline_path.remove()
+            self.baseline_path = None
         run = plan.baseline
         if run is None or len(run.p_world) < 2:
-            scene.add_line_segments("/layers/baseline/path", np.zeros((0, 2, 3)), _BASELINE_OK_RGB)
             return
         segments = np.stack([run.p_world[:-1], run.p_world[1:]], axis=1)
         bad = run.violated[:-1] | run.violated[1:]
         colors = np.where(bad[:, None, None], np.array(_BASELINE_BAD_RGB), np.array(_BASELINE_OK_RGB))
-        scene.add_line_segments(
+        self.baseline_path = self.server.scene.add_line_segments(
             "/layers/baseline/path", segments, np.broadcast_to(colors, segments.shape).astype(np.uint8), thickness=0.04
         )
 
@@ -259,6 +289,7 @@ class ClientScene:
     drone: viser.FrameHandle | None = None
     frustum: viser.CameraFrustumHandle | None = None
     frustum_key: tuple | None = None
+    segment_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
 
     def set_layers(self, layers: dict[str, bool]) -> None:
         for name in LAYER_NAMES:
@@ -268,6 +299,23 @@ class ClientScene:
                 self.toggles[name] = self.client.scene.add_frame(f"/layers/{name}", show_axes=False, visible=visible)
             elif handle.visible != visible:
                 handle.visible = visible
+
+    def show_segment(self, segment: int, count: int) -> None:
+        """Show the watched region and virtual obstacles of the segment the timeline is in."""
+        for k in range(max(count, len(self.segment_frames))):
+            for layer in ("regions", "virtual"):
+                name = f"/layers/{layer}/seg{k}"
+                handle = self.segment_frames.get(name)
+                if k >= count:
+                    if handle is not None:
+                        handle.remove()
+                        del self.segment_frames[name]
+                    continue
+                visible = k == segment
+                if handle is None:
+                    self.segment_frames[name] = self.client.scene.add_frame(name, show_axes=False, visible=visible)
+                elif handle.visible != visible:
+                    handle.visible = visible
 
     def draw_drone(self, plan: Plan, y: np.ndarray, image: np.ndarray | None) -> None:
         scene = self.client.scene

@@ -16,7 +16,7 @@ import numpy as np
 import viser
 import viser.uplot
 
-from visplan_app.plan import BASELINES, MARGIN_KEYS, ObjectRef, Plan
+from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
 from visplan_app.state import half_fovs
 
 #: What each layer means, shown beside its toggle.
@@ -35,10 +35,16 @@ LAYER_HELP = {
     ),
     "virtual": (
         "Virtual obstacles",
-        "With several PoIs: where no single yaw or height keeps them all in view, although no "
-        "real obstacle is there. The planner avoids these like walls.",
+        "With several PoIs: where no yaw and height keeps them all in view, although no real "
+        "obstacle is there; the planner avoids these like walls. Purple: their bearings span more "
+        "than the FoV (no yaw); orange: two PoIs' height bands never meet (no height); pink: "
+        "each test passes alone but not together.",
     ),
-    "trajectory": ("Planned trajectory", "Blue: the CVF run from start to goal, re-planned on every edit."),
+    "trajectory": (
+        "Planned trajectory",
+        "Blue: the CVF run from start to goal, re-planned on every edit; pale blue: its shadow on "
+        "the floor, to read it against the regions drawn there.",
+    ),
     "baseline": (
         "Baseline overlay",
         "The baseline chosen under Compare, grey where it keeps every constraint, red where it "
@@ -215,7 +221,7 @@ def make_shared_gui(server: viser.ViserServer, handlers: Handlers, presets: list
         planner_callback(name, slider)
 
     with gui.add_folder("Compare", order=90, expand_by_default=False):
-        baseline = gui.add_dropdown("Baseline", (NO_BASELINE, *BASELINES), initial_value=NO_BASELINE)
+        baseline = gui.add_dropdown("Baseline", (NO_BASELINE, *baseline_names()), initial_value=NO_BASELINE)
 
     @baseline.on_update
     def _(event) -> None:

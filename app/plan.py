@@ -1,10 +1,10 @@
 """What the playground shows, computed from the edited scenario by the core (no viser here).
 
 ``compute_plan`` turns a scenario document (the JSON shape of FORMATS.md) into a frozen
-:class:`Plan`: the CVF trajectory, its constraint margins and the occlusion-free regions;
-``run_baseline`` adds a baseline's run with the steps where it breaks a constraint. An edit that cannot be
-planned raises :class:`InvalidEdit` naming the object it is about, so the app can put the
-message next to that object while the last valid plan stays on screen.
+:class:`Plan`: the CVF trajectory, its constraint margins, the occlusion-free regions and the
+virtual obstacles; ``run_baseline`` adds a baseline's run with the steps where it breaks a
+constraint. An edit that cannot be planned raises :class:`InvalidEdit` naming the object it is
+about, so the app can put the message next to that object while the last valid plan stays.
 ``vector_field`` samples the planner on a grid for the field layer.
 """
 
@@ -19,6 +19,8 @@ import numpy as np
 import shapely
 
 import visplan
+from visplan import multi
+from visplan.baselines import CONTROLLERS
 from visplan.fields.cvf import PlanningError, SceneGeometry
 from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
 from visplan.fields.vertical import height_band_batch
@@ -32,7 +34,11 @@ VIOLATION_TOL_M = 1e-9
 #: The margins a trajectory is judged by, in the order the charts list them.
 MARGIN_KEYS = ("fov_h", "fov_v", "front", "occlusion", "collision")
 
-BASELINES = ("naive", "gvg", "occmpc", "straight")
+
+
+def baseline_names() -> tuple[str, ...]:
+    """The core's planners other than the CVF, for the side-by-side overlay."""
+    return tuple(name for name in CONTROLLERS if name != "cvf")
 
 
 @dataclass(frozen=True)
@@ -68,9 +74,9 @@ class Plan:
 
     ``t_s`` (N,), ``state`` (N, 4) ``[x, y, z, yaw]``, ``input`` (N, 4), ``margins`` name ->
     (N,) signed metres (positive = violated), ``active`` the watched PoI ids per step,
-    ``regions`` the exact occlusion-free polygon of each PoI, ``region_watched`` their
-    intersection over the first segment's PoIs, ``virtual`` the virtual obstacles of those PoIs
-    as the planner keeps out of them (grown by its modulation margin; empty for one PoI),
+    ``regions`` the exact occlusion-free polygon of each PoI; per mission segment,
+    ``region_watched`` the intersection of its watched PoIs' regions and ``virtual`` their
+    virtual obstacles (empty for one PoI),
     ``planners`` the CVF of each segment (for the field layer).
     """
 
@@ -84,8 +90,8 @@ class Plan:
     reached: bool
     time_to_goal_s: float | None
     regions: tuple[tuple[str, shapely.Polygon], ...]
-    region_watched: shapely.Polygon
-    virtual: shapely.Polygon | shapely.MultiPolygon
+    region_watched: tuple[shapely.Polygon, ...]
+    virtual: tuple[VirtualLayer, ...]
     baseline: BaselineRun | None
     planners: tuple[visplan.Planner, ...]
     plan_ms: float
@@ -118,8 +124,8 @@ def target_of_field(doc: dict, field: str) -> ObjectRef | None:
         group, index = match.group(1), int(match.group(2))
         if group == "mission":
             return ObjectRef("mission", str(index))
-        items = doc.get(group) or []
-        if index < len(items) and isinstance(items[index], dict) and "id" in items[index]:
+        items = (doc.get(group) if isinstance(doc, dict) else None) or []
+        if isinstance(items, list) and index < len(items) and isinstance(items[index], dict) and "id" in items[index]:
             return ObjectRef("obstacle" if group == "obstacles" else "poi", str(items[index]["id"]))
         return None
     head = field.split(".", 1)[0].split("[", 1)[0]
@@ -149,8 +155,42 @@ def run_baseline(scn: Scenario, planner: str) -> BaselineRun:
     return BaselineRun(planner, states[:, :3].copy(), _violated_steps(margins), bool(traj.reached))
 
 
-def compute_plan(doc: dict, version: int) -> Plan:
-    """Plan the whole mission of ``doc``; raises :class:`InvalidEdit` for an unplannable edit."""
+#: Grid (m) the joint virtual obstacles are contoured on for drawing: 5 cm builds in about
+#: 50 ms for three PoIs where the core's 1 cm default takes a second.
+VIRTUAL_GRID_M = 0.05
+
+
+@dataclass(frozen=True)
+class VirtualLayer:
+    """The virtual obstacles of one set of PoIs, split as ``visplan.multi`` builds them; ``key``
+    is what they depend on (PoIs, FoV, workspace), so a drag of an obstacle reuses them."""
+
+    key: tuple
+    horizontal: object
+    vertical: object
+    joint: object
+
+    @classmethod
+    def of(cls, scn: Scenario, poi_ids, previous: tuple[VirtualLayer, ...]) -> VirtualLayer:
+        pois = tuple(tuple(scn.poi(poi_id).position) for poi_id in poi_ids)
+        key = (pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace.min, scn.workspace.max)
+        for layer in previous:
+            if layer.key == key:
+                return layer
+        if len(pois) < 2:
+            empty = shapely.Polygon()
+            return cls(key, empty, empty, empty)
+        vo = multi.virtual_obstacles(
+            pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace, grid_m=VIRTUAL_GRID_M
+        )
+        return cls(key, vo.horizontal, vo.vertical, vo.joint)
+
+
+def compute_plan(doc: dict, version: int, previous: Plan | None = None) -> Plan:
+    """Plan the whole mission of ``doc``; raises :class:`InvalidEdit` for an unplannable edit.
+
+    ``previous``: the last plan, whose parts that the edit cannot have changed are reused.
+    """
     t0 = time.perf_counter()
     scn = parse_document(doc)
     segments = scn.segments()
@@ -168,7 +208,7 @@ def compute_plan(doc: dict, version: int) -> Plan:
             raise InvalidEdit(target, str(error)) from error
         planners.append(planner)
     try:
-        traj = visplan.simulate(scn, planner="cvf")
+        traj = visplan.simulate(scn, planner="cvf", scene=scene)
     except PlanningError as error:
         raise InvalidEdit(target_of_field(doc, error.field), str(error)) from error
     states = np.asarray(traj.state, dtype=float)
@@ -183,8 +223,9 @@ def compute_plan(doc: dict, version: int) -> Plan:
         )
         for poi in scn.pois
     )
-    region_watched = planners[0].region
-    virtual = scene.virtual_obstacles(segments[0].pois)
+    region_watched = tuple(planner.region for planner in planners)
+    reusable = previous.virtual if previous is not None else ()
+    virtual = tuple(VirtualLayer.of(scn, segment.pois, reusable) for segment in segments)
     return Plan(
         scenario=scn,
         version=version,
@@ -260,6 +301,8 @@ def vector_field(plan: Plan, y_drone: np.ndarray, segment: int, spacing_m: float
         planar, p_pois, math.tan(scn.camera.half_fov_v), scn.workspace.min[2], scn.workspace.max[2]
     )
     ok = seen & (f_hi > f_lo) & (z_hi > z_lo)
+    # Where the drone's height lies outside a point's band, sample at the nearest admissible
+    # height: the field is defined only inside the band, and the arrow is still drawn level.
     planar[:, 2] = np.clip(float(y_drone[2]), z_lo, np.maximum(z_lo, z_hi))
     Y = planar[ok]
     W = np.asarray(planner.velocity_batch(Y), dtype=float) if len(Y) else np.zeros((0, 4))

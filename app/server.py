@@ -11,6 +11,7 @@ import os
 import sys
 import threading
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -96,6 +97,7 @@ class Playground:
         self.state = PlaygroundState(doc, workdir)
         self.server = viser.ViserServer(host=host, port=port, label="visplan playground", verbose=False)
         self.server.gui.configure_theme(control_width="large", show_share_button=False)
+        self._framed_workspace: dict | None = None
         self._frame_camera(doc)
         self.presets = list(bundled_scenarios())
         self.scene = SharedScene(self.server, self._moved)
@@ -117,14 +119,24 @@ class Playground:
         self.worker.stop()
         self.server.stop()
 
-    def _frame_camera(self, doc: dict) -> None:
-        ws = doc.get("workspace", {"min": [-4, -4, 0], "max": [4, 4, 2.5]})
-        lo, hi = np.asarray(ws["min"], dtype=float), np.asarray(ws["max"], dtype=float)
+    def _frame_camera(self, doc: dict, clients=()) -> None:
+        """Look at the whole workspace from above one corner: new browsers, and ``clients``."""
+        ws = doc.get("workspace", {})
+        try:
+            lo, hi = np.asarray(ws["min"], dtype=float), np.asarray(ws["max"], dtype=float)
+        except (KeyError, TypeError, ValueError):
+            return
         centre = 0.5 * (lo + hi)
         span = float(np.max(hi - lo))
-        self.server.initial_camera.position = tuple(centre + np.array([-0.35, -0.95, 0.9]) * span)
-        self.server.initial_camera.look_at = (float(centre[0]), float(centre[1]), float(lo[2]))
+        position = tuple(float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
+        look_at = (float(centre[0]), float(centre[1]), float(lo[2]))
+        self.server.initial_camera.position = position
+        self.server.initial_camera.look_at = look_at
         self.server.initial_camera.up = (0.0, 0.0, 1.0)
+        for client in clients:
+            client.camera.position = position
+            client.camera.look_at = look_at
+        self._framed_workspace = ws
 
     # ---------------------------------------------------------------- browsers
     def _connect(self, client: viser.ClientHandle) -> None:
@@ -176,7 +188,7 @@ class Playground:
         except InvalidEdit as error:
             self._notify(client, "Save failed", f"the scenario is not valid: {error.message}")
             return
-        sync_shared_gui(self.shared_gui, doc, saved_scenarios(self.workdir))
+        self.shared_gui.saved.options = saved_scenarios(self.workdir)
         self._notify(client, "Saved", f"scenarios/{path.name}", color="green")
 
     def download(self, client: viser.ClientHandle) -> None:
@@ -231,6 +243,8 @@ class Playground:
         """Draw one update: shared layers together in ``server.atomic()``, then each browser."""
         with self.server.atomic():
             if update.rebuild:
+                if update.doc.get("workspace") != self._framed_workspace:
+                    self._frame_camera(update.doc, self.server.get_clients().values())
                 self.scene.rebuild_objects(update.doc, update.frames)
                 sync_shared_gui(self.shared_gui, update.doc, saved_scenarios(self.workdir))
                 self._shown_error = None
@@ -252,8 +266,12 @@ class Playground:
                     panels = {cid: self.panels.get(cid) for cid in update.views}
                 for client_id, view in update.views.items():
                     panel = panels.get(client_id)
-                    if panel is not None:
+                    if panel is None:
+                        continue
+                    try:
                         self._refresh_client(panel, update.plan, view, update.new_plan)
+                    except Exception:  # noqa: BLE001 - one browser (e.g. one leaving) must not stall the rest
+                        traceback.print_exc(file=sys.stderr)
 
     def _camera_image(self, plan: Plan, y: np.ndarray) -> np.ndarray:
         if self._renderer is None or self._renderer[0] != plan.version:
@@ -269,6 +287,7 @@ class Playground:
         moved = panel.drawn_t_s != t_s
         with panel.client.atomic():
             panel.scene.set_layers(view.layers)
+            panel.scene.show_segment(plan.segment_at(k), len(plan.planners))
             gui = panel.gui
             if replanned:
                 gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)

@@ -303,7 +303,6 @@ class Published:
     plans_done: int = 0
     drawn_version: int = -1
     faults: int = 0
-    replan_ms: list[float] = field(default_factory=list)
 
 
 class PlaygroundState:

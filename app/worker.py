@@ -34,6 +34,22 @@ PLAYBACK_TICK_S = 0.1
 
 
 @dataclass(frozen=True)
+class Batch:
+    """The worker's share of one wake-up, taken under the lock: the document after the queued
+    edits, whether they changed it or the objects, whether any was final (not mid-drag)."""
+
+    doc: dict
+    frames: dict[str, ObstacleFrame]
+    version: int
+    rebuild: bool
+    doc_changed: bool
+    final: bool
+    baseline_changed: bool
+    baseline: str | None
+    views: dict[int, ClientView]
+
+
+@dataclass(frozen=True)
 class Update:
     """One publication: the document and plan to draw, and the browsers whose view changed.
 
@@ -61,14 +77,15 @@ class View(Protocol):
 class Worker:
     """Re-plans off the callbacks' threads; see the module docstring.
 
-    ``compute`` plans a document (the core's CVF by default); ``tick_s`` is the playback step.
+    ``compute(doc, version, previous_plan)`` plans a document (the core's CVF by default);
+    ``tick_s`` is the playback step.
     """
 
     def __init__(
         self,
         state: PlaygroundState,
         view: View,
-        compute: Callable[[dict, int], Plan] = compute_plan,
+        compute: Callable[[dict, int, Plan | None], Plan] = compute_plan,
         tick_s: float = PLAYBACK_TICK_S,
     ):
         self.state = state
@@ -95,11 +112,11 @@ class Worker:
             if batch is None:
                 return
             try:
-                self._handle(*batch)
+                self._handle(batch)
             except Exception:  # noqa: BLE001 - the server must outlive any failure of a publish
                 traceback.print_exc(file=sys.stderr)
 
-    def _take_batch(self):
+    def _take_batch(self) -> Batch | None:
         """Wait for work, then (under the lock) apply the queued edits and snapshot the views."""
         state = self.state
         with state.changed:
@@ -134,17 +151,16 @@ class Worker:
                 if view.dirty or doc_changed or baseline_changed:
                     views[client_id] = copy.deepcopy(view)
                     view.dirty = False
-            return (
-                copy.deepcopy(state.doc),
-                dict(state.frames),
-                state.doc_version,
-                rebuild,
-                doc_changed,
-                final,
-                baseline_changed,
-                state.baseline,
-                views,
-                bool(state.pending),
+            return Batch(
+                doc=copy.deepcopy(state.doc),
+                frames=dict(state.frames),
+                version=state.doc_version,
+                rebuild=rebuild,
+                doc_changed=doc_changed,
+                final=final,
+                baseline_changed=baseline_changed,
+                baseline=state.baseline,
+                views=views,
             )
 
     def _advance_playback(self) -> None:
@@ -167,14 +183,13 @@ class Worker:
             view.dirty = True
         self._was_playing = playing_now
 
-    def _handle(self, doc, frames, version, rebuild, doc_changed, final, baseline_changed, baseline, views, more_waiting):
+    def _handle(self, batch: Batch) -> None:
         published = self.state.published
         new_plan = False
-        if doc_changed:
-            self._autosave(doc)
-            t0 = time.perf_counter()
+        if batch.doc_changed:
+            self._autosave(batch.doc)
             try:
-                plan = self.compute(doc, version)
+                plan = self.compute(batch.doc, batch.version, published.plan)
             except InvalidEdit as error:
                 self._set_result(error=error.message, target=error.target)
             except Exception as error:  # noqa: BLE001 - a broken re-plan is shown, never fatal
@@ -186,18 +201,20 @@ class Worker:
                 with self.state.lock:
                     published.plan = plan
                     published.plans_done += 1
-                    published.replan_ms.append(1e3 * (time.perf_counter() - t0))
-                    del published.replan_ms[:-1000]
                 self._set_result(error=None, target=None)
                 new_plan = True
-        self._publish(doc, frames, rebuild, new_plan, views)
+        self._publish(batch.doc, batch.frames, batch.rebuild, new_plan, batch.views)
         plan = published.plan
-        wants_baseline = final and (doc_changed or baseline_changed) and not more_waiting
-        if plan is not None and wants_baseline and (new_plan or baseline_changed):
-            self._add_baseline(doc, frames, plan, baseline)
+        if plan is not None and batch.final and (new_plan or batch.baseline_changed):
+            self._add_baseline(batch.doc, batch.frames, plan, batch.baseline)
 
     def _add_baseline(self, doc, frames, plan: Plan, baseline: str | None) -> None:
         """Second phase of a final edit: the baseline overlay, unless newer edits wait."""
+        if baseline is None and plan.baseline is None:
+            return
+        with self.state.lock:
+            if self.state.pending:
+                return
         run = None
         if baseline is not None:
             try:

@@ -31,7 +31,8 @@ from visplan.camera import poi_in_camera
 from visplan.export import export
 from visplan.export.crazyswarm import csv_header, part_paths
 from visplan.export.flight import FitOptions, fit_flight
-from visplan.export.mjcf import convex_pieces, scene_mjcf, tag_facing
+from visplan.export.mjcf import scene_mjcf, tag_facing
+from visplan.geometry import convex_partition
 from visplan.export.poly import PlanSamples, Retiming, fit_piecewise
 from visplan.export.setpoints import SETPOINT_COLUMNS
 from visplan.scenario import scenario_from_dict
@@ -466,7 +467,7 @@ def _star_polygons(draw):
 
 @given(_star_polygons())
 def test_convex_pieces_tile_the_polygon(polygon):
-    pieces = convex_pieces(list(polygon.exterior.coords)[:-1])
+    pieces = convex_partition(list(polygon.exterior.coords)[:-1])
     assert all(piece.convex_hull.area - piece.area <= 1e-9 for piece in pieces)
     assert sum(piece.area for piece in pieces) == pytest.approx(polygon.area, rel=1e-9)
     assert shapely.union_all(pieces).symmetric_difference(polygon).area <= 1e-9

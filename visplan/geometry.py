@@ -507,6 +507,41 @@ def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
     return np.linalg.norm(p - c, axis=-1)
 
 
+def convex_partition(polygon) -> list[Polygon]:
+    """Convex polygons, without overlaps, whose union is a simple polygon (a shapely polygon or
+    its vertices), using only its own vertices.
+
+    Constrained Delaunay triangles, then neighbours across a shared edge merged while the union
+    stays convex, largest first (Hertel-Mehlhorn style): a convex polygon comes back as itself
+    and an L shape as two pieces.
+    """
+    polygon = (polygon if isinstance(polygon, Polygon) else Polygon(polygon)).normalize()
+    if _is_convex(polygon):
+        return [polygon]
+    pieces = [tri.normalize() for tri in shapely.constrained_delaunay_triangles(polygon).geoms]
+    merged = True
+    while merged:
+        merged = False
+        pieces.sort(key=lambda piece: -piece.area)
+        for i in range(len(pieces)):
+            for j in range(i + 1, len(pieces)):
+                if pieces[i].intersection(pieces[j]).length <= 1e-12:
+                    continue
+                union = shapely.union(pieces[i], pieces[j]).normalize()
+                if isinstance(union, Polygon) and _is_convex(union):
+                    pieces[i] = shapely.simplify(union, 1e-12)
+                    del pieces[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return pieces
+
+
+def _is_convex(polygon: Polygon) -> bool:
+    return polygon.convex_hull.area - polygon.area <= 1e-9 * max(polygon.area, 1.0)
+
+
 def clip_box(ws_min_xy, ws_max_xy, margin_m: float) -> Polygon:
     """The workspace's floor rectangle grown by ``margin_m`` on every side."""
     return box(ws_min_xy[0] - margin_m, ws_min_xy[1] - margin_m, ws_max_xy[0] + margin_m, ws_max_xy[1] + margin_m)

@@ -40,6 +40,7 @@ import shapely
 from shapely import affinity
 
 from visplan.camera import Pinhole, R_world_cam, poi_in_camera
+from visplan.geometry import convex_partition
 from visplan.scenario import Obstacle, Poi, Scenario, Workspace
 
 AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
@@ -113,34 +114,6 @@ def _ccw_ring(polygon: shapely.Polygon) -> np.ndarray:
     return ring[keep]
 
 
-def _convex_pieces(polygon: shapely.Polygon) -> list[shapely.Polygon]:
-    """A convex partition of a simple polygon using only its own vertices.
-
-    Constrained Delaunay triangles, then neighbours merged while the union stays convex
-    (Hertel-Mehlhorn style), so convex obstacles stay one piece and L shapes become two.
-    """
-    if polygon.convex_hull.area - polygon.area <= 1e-9 * max(polygon.area, 1.0):
-        return [polygon]
-    pieces = _polygons(shapely.constrained_delaunay_triangles(polygon))
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(pieces)):
-            for j in range(i + 1, len(pieces)):
-                shared = pieces[i].intersection(pieces[j])
-                if shared.length <= 1e-9:
-                    continue
-                union = shapely.union(pieces[i], pieces[j]).normalize()
-                if union.geom_type == "Polygon" and union.convex_hull.area - union.area <= 1e-9:
-                    pieces[i] = union
-                    del pieces[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return pieces
-
-
 def _grey(normal_world: np.ndarray, base: float) -> np.ndarray:
     """Lambert grey of faces with unit normals ``(..., 3)``: ambient plus diffuse."""
     diffuse = np.clip(normal_world @ np.asarray(_LIGHT), 0.0, 1.0)
@@ -200,7 +173,7 @@ def _build_pieces(scn) -> _Pieces:
         for ring in (region.exterior, *region.interiors):
             coords = np.asarray(ring.coords)
             outline_edges.update(_edge_key(a, b) for a, b in zip(coords[:-1], coords[1:]))
-        for piece in _convex_pieces(region):
+        for piece in convex_partition(region):
             ring = _ccw_ring(piece)
             rings.append(ring)
             boundaries.append(

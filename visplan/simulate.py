@@ -123,25 +123,29 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
     return Trajectory.from_json(d)
 
 
-def mission_controller(scn: Scenario, planner: str = "cvf"):
-    """The controller that runs a whole mission with the named planner."""
+def mission_controller(scn: Scenario, planner: str = "cvf", scene=None):
+    """The controller that runs a whole mission with the named planner (``scene``: a shared
+    :class:`visplan.fields.cvf.SceneGeometry` of ``scn`` for the CVF)."""
     from visplan.mission import MissionController, SegmentSequence
 
     if planner not in CONTROLLERS:
         raise ScenarioError("planner", f"unknown planner {planner!r}; choose from {', '.join(CONTROLLERS)}")
     if planner == "cvf":
-        return MissionController(scn)
+        return MissionController(scn, scene)
     return SegmentSequence(scn, CONTROLLERS[planner])
 
 
-def simulate(scn: Scenario, planner: str = "cvf") -> Trajectory:
+def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
     """Run the whole mission with the named controller (``visplan.baselines.CONTROLLERS``).
+
+    ``scene``: the scenario's :class:`visplan.fields.cvf.SceneGeometry` when the caller has one
+    already (the playground shares it with its field layer), so the geometry is built once.
 
     Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal.
     """
     dt = float(scn.planner.dt)
     n_max = int(math.ceil(float(scn.planner.t_max) / dt - 1e-9))
-    controller = mission_controller(scn, planner)
+    controller = mission_controller(scn, planner, scene)
     y = tuple(float(v) for v in scn.start)
     controller.start(y)
     states = [y]

@@ -29,44 +29,12 @@ import cv2
 import numpy as np
 import shapely
 
+from visplan.geometry import convex_partition
 from visplan.render import QUIET_CELLS, TAG_CELLS, tag_image
 from visplan.scenario import Scenario
 
 TAG_THICKNESS_M = 0.004
 """Thickness of a tag's plate (m): printed on card, standing just off its support."""
-
-
-def convex_pieces(polygon_xy: Sequence[Sequence[float]]) -> list[shapely.Polygon]:
-    """Convex polygons whose union is the simple polygon ``polygon_xy``, without overlaps.
-
-    Triangulates (constrained Delaunay) and merges neighbours across a shared edge while the
-    union stays convex, largest area first, so a convex polygon comes back as itself.
-    """
-    polygon = shapely.Polygon(polygon_xy).normalize()
-    if _is_convex(polygon):
-        return [polygon]
-    pieces = [tri.normalize() for tri in shapely.constrained_delaunay_triangles(polygon).geoms]
-    merged = True
-    while merged:
-        merged = False
-        pieces.sort(key=lambda piece: -piece.area)
-        for i in range(len(pieces)):
-            for j in range(i + 1, len(pieces)):
-                if pieces[i].intersection(pieces[j]).length <= 1e-12:
-                    continue
-                union = shapely.union(pieces[i], pieces[j]).normalize()
-                if isinstance(union, shapely.Polygon) and _is_convex(union):
-                    pieces[i] = shapely.simplify(union, 1e-12)
-                    del pieces[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return pieces
-
-
-def _is_convex(polygon: shapely.Polygon) -> bool:
-    return polygon.convex_hull.area - polygon.area <= 1e-9 * max(polygon.area, 1.0)
 
 
 def _fmt(values: Sequence[float] | np.ndarray) -> str:
@@ -136,7 +104,7 @@ def scene_mjcf(
     for obstacle in scn.obstacles:
         body = ET.SubElement(world, "body", name=f"obstacle:{obstacle.id}")
         top = obstacle.top(ws)
-        for k, piece in enumerate(convex_pieces(obstacle.polygon)):
+        for k, piece in enumerate(convex_partition(obstacle.polygon)):
             ring = np.asarray(piece.exterior.coords)[:-1]
             bottom = np.column_stack([ring, np.full(len(ring), lo[2])])
             upper = np.column_stack([ring, np.full(len(ring), top)])
