@@ -15,7 +15,6 @@ chosen in the joint free set, reached while watching the current set.
 
 from __future__ import annotations
 
-import heapq
 import math
 from dataclasses import dataclass
 
@@ -25,6 +24,7 @@ from shapely.geometry import Point, box
 
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
+from visplan.graphs import shortest_path
 from visplan.scenario import MissionSegment
 
 
@@ -185,32 +185,8 @@ def _visibility_path(free, inner, start_xy, goal_xy):
     i, j = np.triu_indices(n, k=1)
     lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
     ok = shapely.covers(free, lines)
-    length = np.linalg.norm(pts[i] - pts[j], axis=1)
-    graph: list[list[tuple[int, float]]] = [[] for _ in range(n)]
-    for a, b, d in zip(i[ok].tolist(), j[ok].tolist(), length[ok].tolist()):
-        graph[a].append((b, d))
-        graph[b].append((a, d))
-    best = [math.inf] * n
-    prev = [-1] * n
-    best[0] = 0.0
-    heap = [(0.0, 0)]
-    while heap:
-        d, u = heapq.heappop(heap)
-        if d > best[u]:
-            continue
-        if u == 1:
-            break
-        for v, w in graph[u]:
-            if d + w < best[v]:
-                best[v] = d + w
-                prev[v] = u
-                heapq.heappush(heap, (d + w, v))
-    if not math.isfinite(best[1]):
-        return None
-    order = [1]
-    while order[-1] != 0:
-        order.append(prev[order[-1]])
-    return [tuple(pts[k]) for k in reversed(order)]
+    route = shortest_path(n, np.stack([i[ok], j[ok]], axis=1), np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1), 0, 1)
+    return None if route is None else [tuple(pts[k]) for k in route]
 
 
 def _polygons(geometry) -> list:

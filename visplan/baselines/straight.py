@@ -21,7 +21,6 @@ Choices where the paper is silent:
 
 from __future__ import annotations
 
-import heapq
 import math
 
 import numpy as np
@@ -29,6 +28,7 @@ import shapely
 from shapely.ops import nearest_points
 
 from visplan.geometry import obstacle_polygons
+from visplan.graphs import distances
 
 _INSIDE_M = 1e-6
 """The clearance test runs against the grown obstacles shrunk by this [m], so that a path along
@@ -36,21 +36,10 @@ their edges (and through their vertices) counts as clear."""
 
 
 def _shortest_to_goal(weights: np.ndarray, goal: int) -> np.ndarray:
-    """Dijkstra on a dense ``(V, V)`` weight matrix (``inf``: no edge): ``(V,)`` distances to ``goal``."""
-    dist = np.full(len(weights), np.inf)
-    dist[goal] = 0.0
-    heap = [(0.0, goal)]
-    done = np.zeros(len(weights), dtype=bool)
-    while heap:
-        d, k = heapq.heappop(heap)
-        if done[k]:
-            continue
-        done[k] = True
-        better = np.flatnonzero(~done & (d + weights[k] < dist))
-        for j in better:
-            dist[j] = d + weights[k, j]
-            heapq.heappush(heap, (dist[j], j))
-    return dist
+    """Distances ``(V,)`` to ``goal`` over a dense symmetric ``(V, V)`` weight matrix (``inf``:
+    no edge)."""
+    a, b = np.nonzero(np.triu(np.isfinite(weights), k=1))
+    return distances(len(weights), np.stack([a, b], axis=1), weights[a, b], goal)
 
 
 class StraightController:
