@@ -4,9 +4,10 @@
 
 Starts the playground on the default scenario, opens it in Debian's chromium (Playwright with
 ``executable_path``; never a downloaded browser) and, for each sample, moves an obstacle on
-the server (as a drag event would) and polls the 3-D canvas until its pixels change. Prints
-the median and p95 in ms and, for reference, how long one canvas screenshot takes (the
-polling step, so the resolution of the figure). With ``--screenshots`` it also writes PNGs of
+the server (as a drag event would) and polls the 3-D canvas until its pixels change; then the
+same for a change that needs no re-plan (layers toggled for that browser), which isolates the
+way from the server to the pixels. Prints medians and p95 in ms and, for reference, how long
+one canvas screenshot takes (the polling step, so the resolution of the figures). With ``--screenshots`` it also writes PNGs of
 the playground.
 """
 
@@ -34,15 +35,40 @@ from tests.browser.support import (  # noqa: E402 - the repository root must be 
     view_drawn,
     wait_until,
 )
-from visplan.scenario import load_bundled_scenario, scenario_to_dict  # noqa: E402
+from visplan.scenario import bundled_scenarios, load_bundled_scenario, scenario_to_dict  # noqa: E402
+from visplan_app.meshes import quat_z  # noqa: E402
 from visplan_app.plan import ObjectRef  # noqa: E402
-from visplan_app.server import Playground, wait_for  # noqa: E402
+from visplan_app.server import DEFAULT_PRESET, Playground, wait_for  # noqa: E402
 from visplan_app.state import MoveObject, SetBaseline, obstacle_frames  # noqa: E402
 
 
 def _settled(app) -> bool:
     with app.state.lock:
         return not app.state.pending and app.state.published.drawn_version == app.state.doc_version
+
+
+def _until_changed(page, before: np.ndarray, t0: float, shot_s: list[float]) -> float:
+    while True:
+        t_shot = time.perf_counter()
+        now = canvas_pixels(page)
+        shot_s.append(time.perf_counter() - t_shot)
+        if changed_fraction(before, now) > 0.001:
+            return time.perf_counter() - t0
+        if time.perf_counter() - t0 > 30.0:
+            raise RuntimeError("the canvas did not change within 30 s")
+
+
+def measure_view_updates(app, page, client, updates: int) -> dict[str, float]:
+    """A change that needs no re-plan (a layer toggled for this browser) to changed pixels."""
+    samples, shot_s = [], []
+    for i in range(updates):
+        page.wait_for_timeout(700)
+        before = canvas_pixels(page)
+        t0 = time.perf_counter()
+        app.state.update_view(client.client_id, layers={"trajectory": i % 2 == 1, "field": i % 2 == 1})
+        samples.append(_until_changed(page, before, t0, shot_s))
+    app.state.update_view(client.client_id, layers={"trajectory": True, "field": True})
+    return {"median_ms": 1e3 * statistics.median(samples), "p95_ms": 1e3 * float(np.percentile(samples, 95))}
 
 
 def measure_updates(app, page, updates: int) -> dict[str, float]:
@@ -58,15 +84,7 @@ def measure_updates(app, page, updates: int) -> dict[str, float]:
         offset = -0.15 if i % 2 == 0 else 0.0
         t0 = time.perf_counter()
         app.state.record(MoveObject(ObjectRef("obstacle", key), (ox, oy + offset, 0.0), 0.0, final=False))
-        while True:
-            t_shot = time.perf_counter()
-            now = canvas_pixels(page)
-            shot_s.append(time.perf_counter() - t_shot)
-            if changed_fraction(before, now) > 0.001:
-                samples.append(time.perf_counter() - t0)
-                break
-            if time.perf_counter() - t0 > 30.0:
-                raise RuntimeError("the canvas did not change within 30 s")
+        samples.append(_until_changed(page, before, t0, shot_s))
     return {
         "median_ms": 1e3 * statistics.median(samples),
         "p95_ms": 1e3 * float(np.percentile(samples, 95)),
@@ -77,6 +95,22 @@ def measure_updates(app, page, updates: int) -> dict[str, float]:
 def _expand(page, folder: str) -> None:
     page.get_by_text(folder, exact=True).first.click()
     page.wait_for_timeout(500)
+
+
+def _move_obstacle(app, key: str, x_m: float, y_m: float, yaw_rad: float) -> None:
+    """Move an obstacle as its gizmo would: the gizmo in every browser, and the edit."""
+    gizmo = app.scene.gizmos[ObjectRef("obstacle", key)]
+    gizmo.position = (x_m, y_m, float(gizmo.position[2]))
+    gizmo.wxyz = quat_z(yaw_rad)
+    app.state.record(MoveObject(ObjectRef("obstacle", key), (x_m, y_m, 0.0), yaw_rad, final=True))
+
+
+def _shoot(page, path: Path) -> Path:
+    """Screenshot with the panel scrolled back to its top (status and timeline in view)."""
+    page.get_by_text("Timeline", exact=True).first.scroll_into_view_if_needed()
+    page.wait_for_timeout(300)
+    page.screenshot(path=str(path))
+    return path
 
 
 def take_screenshots(app, browser, out: Path) -> list[Path]:
@@ -96,9 +130,7 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     if close.count():
         close.first.click()
         page.wait_for_timeout(500)
-    path = out / "playground_overview.png"
-    page.screenshot(path=str(path))
-    written.append(path)
+    written.append(_shoot(page, out / "playground_overview.png"))
 
     duration = app.state.published.plan.duration_s
     app.state.update_view(client.client_id, t_s=0.55 * duration)
@@ -106,32 +138,39 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     page.get_by_text("Camera view", exact=True).first.click()
     assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
     page.wait_for_timeout(2500)
-    path = out / "playground_timeline_charts.png"
-    page.screenshot(path=str(path))
-    written.append(path)
+    written.append(_shoot(page, out / "playground_timeline_charts.png"))
     page.get_by_text("Camera view", exact=True).first.click()
     _expand(page, "Charts")
 
     app.state.record(SetBaseline("naive"))
     assert wait_until(page, lambda: app.state.published.plan.baseline is not None, 120.0)
     page.wait_for_timeout(2500)
-    path = out / "playground_baseline_overlay.png"
-    page.screenshot(path=str(path))
-    written.append(path)
+    written.append(_shoot(page, out / "playground_baseline_overlay.png"))
     app.state.record(SetBaseline(None))
 
     # An invalid edit: the crate pushed over so that it hides the PoI from the goal.
     doc = app.state.document()
     key = str(doc["obstacles"][0]["id"])
     ox, oy = obstacle_frames(doc)[key].origin_xy
-    app.state.record(MoveObject(ObjectRef("obstacle", key), (ox + 0.9, oy, 0.0), 0.3, final=True))
+    _move_obstacle(app, key, ox + 0.9, oy, 0.3)
     assert wait_until(page, lambda: app.state.published.error is not None, 60.0)
     page.wait_for_timeout(2500)
-    path = out / "playground_invalid_edit.png"
-    page.screenshot(path=str(path))
-    written.append(path)
-    app.state.record(MoveObject(ObjectRef("obstacle", key), (ox, oy, 0.0), 0.0, final=True))
+    written.append(_shoot(page, out / "playground_invalid_edit.png"))
+    _move_obstacle(app, key, ox, oy, 0.0)
     assert wait_until(page, lambda: app.state.published.error is None, 60.0)
+
+    several = [
+        name
+        for name in bundled_scenarios()
+        if any(len(segment.pois) >= 2 for segment in load_bundled_scenario(name).segments())
+    ]
+    several.sort(key=lambda name: "virtual" not in name)
+    if several:
+        app.preset(several[0])
+        assert wait_until(page, lambda: app.state.document()["name"] == several[0] and _settled(app), 120.0)
+        page.wait_for_timeout(3000)
+        written.append(_shoot(page, out / "playground_virtual_obstacles.png"))
+        app.preset(DEFAULT_PRESET)
     page.close()
     if errors:
         print("console errors while taking screenshots:", *errors, sep="\n  ", file=sys.stderr)
@@ -160,11 +199,14 @@ def main(argv=None) -> int:
             assert wait_until(page, lambda: view_drawn(app, client), 60.0)
             page.wait_for_timeout(2000)
             result = measure_updates(app, page, args.updates)
+            view = measure_view_updates(app, page, client, args.updates)
             page.close()
             print(
                 f"Update to changed pixels in headless chromium ({args.updates} updates, {args.scenario}): "
-                f"median {result['median_ms']:.0f} ms, p95 {result['p95_ms']:.0f} ms "
-                f"(includes the re-plan; one canvas screenshot, the polling step, takes {result['screenshot_ms']:.0f} ms)"
+                f"obstacle moved on the server: median {result['median_ms']:.0f} ms, p95 {result['p95_ms']:.0f} ms "
+                f"(includes the re-plan); layer toggled (no re-plan): median {view['median_ms']:.0f} ms, "
+                f"p95 {view['p95_ms']:.0f} ms; one canvas screenshot, the polling step, takes "
+                f"{result['screenshot_ms']:.0f} ms"
             )
             if args.screenshots is not None:
                 for path in take_screenshots(app, browser, args.screenshots):

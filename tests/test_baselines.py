@@ -208,7 +208,7 @@ def test_occmpc_solves_at_10_hz_holds_its_input_and_keeps_the_bounds():
     scn = load_scenario(FIG11)
     states, inputs, controller = occmpc.closed_loop(scn, t_max_s=2.0)
     assert len(inputs) == 100
-    assert len(controller.solve_times_s) == 20
+    assert len(controller.solve_times_s) == len(controller.solve_cpu_times_s) == 20
     held = inputs.reshape(20, 5, 4)
     np.testing.assert_array_equal(held, np.repeat(held[:, :1], 5, axis=1))
     assert np.all(np.abs(inputs) <= np.asarray(scn.input_bounds))
@@ -233,6 +233,7 @@ def test_bench_solve_times_reports_per_step_statistics():
     stats = occmpc.bench_solve_times(load_scenario(FIG11), t_max_s=1.0)
     assert stats["n_solves"] == 10
     assert 0.0 < stats["median_ms"] <= stats["p95_ms"]
+    assert 0.0 < stats["cpu_median_ms"] <= stats["cpu_p95_ms"]
     assert stats["horizon"] == 20
 
 

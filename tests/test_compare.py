@@ -10,7 +10,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from tests.checker import TOL, check_trajectory_json
+from tests.checker import TOL, check_states, check_trajectory_json
 from tests.conftest import SCENARIO_DIR
 from visplan import compare as cmp
 from visplan import report
@@ -120,3 +120,28 @@ def test_report_says_when_a_figure_has_no_bundled_analog(tmp_path):
     section = report.SECTIONS[-1]
     text = report.section_markdown(section, [], tmp_path / "figures", tmp_path)
     assert f"No `{section.prefix}*` analog is bundled yet" in text
+
+
+def test_report_section_runs_an_analog_and_links_its_figures(tmp_path):
+    fig6 = report.SECTIONS[0]
+    section = dataclasses.replace(fig6, planners=("cvf", "naive"))
+    figure_dir = tmp_path / "figures"
+    cases = report.run_section(section, ["fig6_fov45"], figure_dir)
+    assert [held for held, _ in cases[0].verdicts] == [True, True]
+    text = report.section_markdown(section, cases, figure_dir, tmp_path)
+    links = [line.split("](")[1].rstrip(")") for line in text.splitlines() if line.startswith("![")]
+    assert len(links) == len(cmp.FIGURES)
+    assert all((tmp_path / link).is_file() for link in links)
+    assert "| naive |" in text and "**yes**" in text
+
+
+def test_varied_starts_are_admissible_spread_and_repeatable():
+    scn = load_scenario(SCENARIO_DIR / "fig13_two_pois.json")
+    starts = report.varied_starts(scn, 6)
+    assert len(starts) == 6 and starts == report.varied_starts(scn, 6)
+    check = check_states(scn, np.array(starts), [scn.segments()[0].pois] * len(starts))
+    for kind in ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace"):
+        assert check.maxima[kind] <= -0.05 + 1e-9, kind
+    xy = np.array(starts)[:, :2]
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy)) * 1e9
+    assert gaps.min() >= 0.4 - 1e-9

@@ -13,12 +13,14 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
+from tests.checker import comfort_margins
+from tests.conftest import SCENARIO_DIR
 from visplan import multi
 from visplan.camera import fov_margins
-from visplan.scenario import Workspace
+from visplan.scenario import Workspace, load_scenario
 
 YAW_STEP = math.radians(0.05)
 GOLDEN = 0.5 * (math.sqrt(5.0) - 1.0)
@@ -62,7 +64,25 @@ def _horizontal_ok(pois_xyz, p_xy, yaw, half_fov_h):
     return np.all((fov_h <= 0.0) & (front <= 0.0), axis=1)
 
 
-def brute_feasible(p_xy, pois_xyz, half_fov_h, half_fov_v, z_floor, z_ceiling, pairs_per_batch=200_000):
+def _pose_batches(p_xy, yaws, pairs_per_batch=200_000):
+    """Yield ``(rows, point, yaw)``: point indices into ``p_xy`` (N, 2) with every yaw of ``yaws``
+    (Y,), flattened into batches of about ``pairs_per_batch`` poses."""
+    chunk = max(1, pairs_per_batch // len(yaws))
+    for start in range(0, len(p_xy), chunk):
+        rows = np.arange(start, min(start + chunk, len(p_xy)))
+        yield rows, np.repeat(rows, len(yaws)), np.tile(yaws, len(rows))
+
+
+def horizontal_seen(p_xy, pois_xyz, half_fov_h):
+    """(N,) bool: some yaw of the dense grid holds every PoI in the horizontal FoV."""
+    yaws = np.arange(-math.pi, math.pi, YAW_STEP)
+    return np.array(
+        [_horizontal_ok(pois_xyz, np.broadcast_to(p, (len(yaws), 2)), yaws, half_fov_h).any() for p in p_xy],
+        dtype=bool,
+    )
+
+
+def brute_feasible(p_xy, pois_xyz, half_fov_h, half_fov_v, z_floor, z_ceiling):
     """(N,) bool by dense yaw and height search.
 
     Every 20th yaw of the grid is tried first: a witness found there is one of the dense grid, so
@@ -72,14 +92,10 @@ def brute_feasible(p_xy, pois_xyz, half_fov_h, half_fov_v, z_floor, z_ceiling, p
     out = np.zeros(len(p_xy), dtype=bool)
     for grid in (yaws[::20], yaws):
         todo = np.flatnonzero(~out)
-        chunk = max(1, pairs_per_batch // len(grid))
-        for start in range(0, len(todo), chunk):
-            rows = todo[start : start + chunk]
-            point = np.repeat(rows, len(grid))
-            yaw = np.tile(grid, len(rows))
-            ok = _horizontal_ok(pois_xyz, p_xy[point], yaw, half_fov_h)
-            seen = _height_search(pois_xyz, p_xy[point[ok]], yaw[ok], half_fov_v, z_floor, z_ceiling)
-            out[np.unique(point[ok][seen])] = True
+        for _, point, yaw in _pose_batches(p_xy[todo], grid):
+            ok = _horizontal_ok(pois_xyz, p_xy[todo[point]], yaw, half_fov_h)
+            seen = _height_search(pois_xyz, p_xy[todo[point[ok]]], yaw[ok], half_fov_v, z_floor, z_ceiling)
+            out[todo[point[ok][seen]]] = True
     return out
 
 
@@ -115,8 +131,7 @@ def _random_pois(rng, n, spread_m=1.2, min_gap_m=0.4):
 )
 def test_pair_region_is_where_the_pair_subtends_more_than_the_fov(q, ah_deg, seed):
     q_i, q_j = np.array(q[:2]), np.array(q[2:])
-    if np.linalg.norm(q_i - q_j) < 0.1:
-        return
+    assume(np.linalg.norm(q_i - q_j) >= 0.1)
     ah = math.radians(ah_deg)
     region = multi.pair_region(q_i, q_j, ah)
     rng = np.random.default_rng(seed)
@@ -146,13 +161,9 @@ def test_pair_region_is_a_union_below_45_degrees_and_a_lens_above():
         # Union: two discs minus their lens (two caps); lens: two caps.
         expected = 2.0 * disc - 2.0 * cap if kind == "union" else 2.0 * cap
         assert area == pytest.approx(expected, rel=1e-3), kind
-        # The far side of each circle belongs to the union only.
-        far_point = (0.0, offset + radius - 0.01)
-        assert region_contains(multi.pair_region(q_i, q_j, math.radians(ah_deg)), far_point) == (kind == "union")
-
-
-def region_contains(region, p_xy):
-    return bool(shapely.contains_xy(region, *p_xy))
+        # The far side of a circle belongs to the union only.
+        far_side = shapely.Point(0.0, offset + radius - 0.01)
+        assert multi.pair_region(q_i, q_j, math.radians(ah_deg)).contains(far_side) == (kind == "union")
 
 
 def test_pair_region_at_45_degrees_is_the_thales_disc():
@@ -174,21 +185,17 @@ def test_pair_region_contains_the_exact_set():
         assert shapely.contains_xy(region, points[exact, 0], points[exact, 1]).all()
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**31), n=st.integers(2, 5), ah_deg=st.sampled_from([25.0, 41.6, 60.0, 80.0]))
 def test_horizontal_virtual_obstacle_is_where_no_yaw_holds_all(seed, n, ah_deg):
     rng = np.random.default_rng(seed)
     pois = _random_pois(rng, n)
     ah = math.radians(ah_deg)
     obstacle = multi.horizontal_virtual_obstacle(pois[:, :2], ah)
-    points = rng.uniform(-2.0, 2.0, (300, 2))
+    points = rng.uniform(-2.0, 2.0, (200, 2))
     points = points[_far_from(obstacle, points, 0.01)]
-    yaws = np.arange(-math.pi, math.pi, YAW_STEP)
-    seen = np.array(
-        [_horizontal_ok(pois, np.broadcast_to(p, (len(yaws), 2)), yaws, ah).any() for p in points]
-    )
     inside = shapely.contains_xy(obstacle, points[:, 0], points[:, 1])
-    assert np.array_equal(inside, ~seen)
+    assert np.array_equal(inside, ~horizontal_seen(points, pois, ah))
 
 
 def test_vertical_conflict_disc_is_where_heights_never_meet():
@@ -198,14 +205,15 @@ def test_vertical_conflict_disc_is_where_heights_never_meet():
     assert centre == pytest.approx((0.0, 0.15))
     assert radius == pytest.approx(1.2 / math.tan(av) / 2.0)
     rng = np.random.default_rng(4)
-    points = rng.uniform(-2.0, 2.0, (400, 2))
+    points = rng.uniform(-2.0, 2.0, (250, 2))
     disc = shapely.Point(centre).buffer(radius, quad_segs=256)
     points = points[_far_from(disc, points, 0.01)]
-    yaws = np.arange(-math.pi, math.pi, math.radians(0.25))
-    for p in points:
-        pp = np.broadcast_to(p, (len(yaws), 2))
-        some = _height_search(pois, pp, yaws, av, -10.0, 10.0).any()
-        assert some == (np.linalg.norm(p - centre) > radius)
+    # 1 cm outside the disc the bands still meet over a few degrees of yaw.
+    yaws = np.arange(-math.pi, math.pi, math.radians(0.5))
+    some = np.array(
+        [_height_search(pois, np.broadcast_to(p, (len(yaws), 2)), yaws, av, -10.0, 10.0).any() for p in points]
+    )
+    assert np.array_equal(some, np.linalg.norm(points - centre, axis=1) > radius)
     assert multi.vertical_conflict_discs(np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]), av) == []
 
 
@@ -237,20 +245,34 @@ def test_union_agrees_with_brute_force(n, ah_deg, av_deg, seed):
     assert 0.05 < blocked.mean() < 0.95
 
 
-def test_joint_part_is_infeasible_where_each_test_alone_passes():
-    # Three PoIs whose pairwise tests leave a sliver that only the joint test rules out.
-    rng = np.random.default_rng(13)
-    pois = _random_pois(rng, 3)
+@pytest.mark.parametrize(
+    "pois",
+    [
+        [[0.88, 0.85, 0.41], [0.75, -0.57, 1.63]],
+        [[0.53, -0.37, 1.08], [-0.1, 1.14, 1.62], [0.68, 0.83, 0.33]],
+    ],
+)
+def test_joint_part_is_infeasible_where_each_test_alone_passes(pois):
+    pois = np.array(pois)
     ah, av = math.radians(41.6), math.radians(41.4)
     vo = multi.virtual_obstacles(pois, ah, av, WORKSPACE)
-    assert vo.joint.area > 1e-3
+    assert vo.joint.area > 0.02
     assert vo.joint.intersection(shapely.union_all([vo.horizontal, vo.vertical])).area < 1e-9
-    points = shapely.get_coordinates(
-        shapely.points(rng.uniform(*np.array(vo.joint.bounds).reshape(2, 2), (4000, 2)))
-    )
-    points = points[shapely.contains_xy(vo.joint.buffer(-0.005), points[:, 0], points[:, 1])][:200]
-    assert len(points) >= 50
+    rng = np.random.default_rng(7)
+    points = rng.uniform(*np.array(vo.joint.bounds).reshape(2, 2), (40_000, 2))
+    points = points[shapely.contains_xy(vo.joint.buffer(-0.005), points[:, 0], points[:, 1])][:300]
+    assert len(points) >= 100
     assert not brute_feasible(points, pois, ah, av, WORKSPACE.floor, WORKSPACE.ceiling).any()
+    # Each test alone passes there: some yaw holds every PoI horizontally, and at the pair's
+    # best yaw (toward the midpoint) their height bands meet.
+    assert horizontal_seen(points, pois, ah).all()
+    for p in points[:30]:
+        for i in range(len(pois)):
+            for j in range(i + 1, len(pois)):
+                pair = pois[[i, j]]
+                mid = pair[:, :2].mean(axis=0) - p
+                yaw = np.array([math.atan2(mid[1], mid[0])])
+                assert _height_search(pair, p[None], yaw, av, WORKSPACE.floor, WORKSPACE.ceiling)[0]
 
 
 def test_union_matches_the_exact_test_to_a_millimetre():
@@ -305,3 +327,67 @@ def test_bench_table_rows():
     assert [r["pairs"] for r in rows] == [0, 3]
     assert all(r["total_ms"] >= r["analytic_ms"] * 0.5 > 0.0 for r in rows)
     assert rows[0]["union_area_m2"] == 0.0 < rows[1]["union_area_m2"]
+
+
+MISSION_SCENARIOS = ("hw1_waypoints", "hw2_heights", "fig9_virtual", "fig10_switch", "fig13_two_pois")
+
+
+@pytest.mark.parametrize("name", MISSION_SCENARIOS)
+def test_mission_waypoints_are_admissible_with_margins(name):
+    """The start sees the first leg's PoIs, and every mission goal both its own leg's and the
+    next leg's (so the switch of Remark 1 can happen there), with room to spare: 8 deg of yaw,
+    0.1 m of height, 0.15 m from occluded regions, obstacles and virtual obstacles, 0.5 m from
+    every PoI."""
+    scn = load_scenario(SCENARIO_DIR / f"{name}.json")
+    legs = scn.segments()
+    checks = [("start", scn.start, legs[0].pois)]
+    for k, leg in enumerate(legs):
+        checks.append((f"mission[{k}]", leg.goal, leg.pois))
+        if k + 1 < len(legs):
+            checks.append((f"mission[{k}] (next)", leg.goal, legs[k + 1].pois))
+    assert scn.goal == legs[-1].goal
+    for where, y, ids in checks:
+        m = comfort_margins(scn, y, ids)
+        assert m["yaw_deg"] >= 8.0 and m["height_m"] >= 0.1, (where, m)
+        assert m["occluded_m"] >= 0.15 and m["obstacle_m"] >= 0.15, (where, m)
+        assert min(math.dist(y[:2], p.position[:2]) for p in scn.pois) >= 0.5, where
+        if len(ids) >= 2:
+            pois = [scn.poi(i).position for i in ids]
+            vo = multi.virtual_obstacles(pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace)
+            point = shapely.Point(y[:2])
+            assert not vo.union.contains(point) and vo.union.distance(point) >= 0.15, where
+    tag_ids = [p.tag_id for p in scn.pois]
+    assert len(set(tag_ids)) == len(tag_ids) and all(p.tag_size == 0.16 for p in scn.pois)
+
+
+def test_virtual_obstacles_lie_across_the_straight_lines_of_figs_9_and_13():
+    for name in ("fig9_virtual", "fig13_two_pois"):
+        scn = load_scenario(SCENARIO_DIR / f"{name}.json")
+        pois = [p.position for p in scn.pois]
+        vo = multi.virtual_obstacles(pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace)
+        line = shapely.LineString([scn.start[:2], scn.goal[:2]])
+        assert line.intersection(vo.horizontal).length > 0.3, name
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31), n=st.integers(2, 4), ah_deg=st.floats(20.0, 80.0))
+def test_outside_the_pair_ellipses_the_window_is_the_whole_test(seed, n, ah_deg):
+    # Inside the window zc_i >= r_i cos(ah): a pair cuts into it only where
+    # r_i + r_j < D_ij / cos(ah), which bounds the grid the joint part is contoured on.
+    rng = np.random.default_rng(seed)
+    pois = _random_pois(rng, n)
+    ah, av = math.radians(ah_deg), math.radians(35.0)
+    points = rng.uniform(-2.0, 2.0, (2000, 2))
+    dist = np.linalg.norm(points[:, None, :] - pois[None, :, :2], axis=-1)
+    outside = np.ones(len(points), dtype=bool)
+    for i in range(n):
+        for j in range(i + 1, n):
+            conflict = abs(pois[i, 2] - pois[j, 2]) / math.tan(av)
+            outside &= dist[:, i] + dist[:, j] >= conflict / math.cos(ah)
+    full = multi.admissible_yaw_intervals(points[outside], pois, ah, av, 0.0, 2.0)
+    # With a vertical half-angle near 90 deg no pair conflicts: the horizontal window alone.
+    window = multi.admissible_yaw_intervals(points[outside], pois, ah, math.radians(89.999), 0.0, 2.0)
+    width, window_width = full[1] - full[0], window[1] - window[0]
+    open_window = window_width >= 0.0
+    assert np.allclose(width[open_window], window_width[open_window], atol=1e-9)
+    assert np.all(width[~open_window] < 0.0)

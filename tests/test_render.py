@@ -8,7 +8,9 @@ left out, since there the fill's rasterisation rule and the pixel centre may dif
 
 from __future__ import annotations
 
+import io
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -16,17 +18,27 @@ import pytest
 import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from PIL import Image
 
+import visplan
 from visplan.camera import Pinhole, R_world_cam, poi_in_camera
+from visplan.film import baseline_views, film
 from visplan.render import (
     AI_DECK_DISTORTION,
     QUIET_CELLS,
     TAG_CELLS,
     Renderer,
+    bench_fps,
+    bench_scene,
     camera_view,
+    sample_times,
     tag_corners,
+    tag_mounts,
 )
 from visplan.scenario import Camera, Obstacle, Poi, Scenario, Workspace
+from visplan.simulate import save_trajectory
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "assets" / "scenarios"
 
 SMALL_CAMERA = Camera.from_intrinsics((70.0, 70.0, 80.3, 60.6), (160, 120))
 """A coarse camera (about 97 x 81 degrees) so that the reference stays quick."""
@@ -105,10 +117,11 @@ def reference_view(scn, y):
         inside = shapely.contains_xy(shapely.Polygon(ring), np.nan_to_num(x), np.nan_to_num(yy))
         offer(t, inside, index, key)
         key += 1
-    for k, poi in enumerate(scn.pois):
-        p = np.asarray(poi.position)
-        sight = (p - cam)[:2]
-        if np.linalg.norm(sight) < 1e-9:
+    for k, (poi, mount) in enumerate(zip(scn.pois, tag_mounts(scn))):
+        # Wall tags stand a millimetre proud of their wall, as documented.
+        p = np.asarray(poi.position) + (1e-3 * np.array([*mount, 0.0]) if np.isfinite(mount).all() else 0.0)
+        sight = -mount if np.isfinite(mount).all() else (p - cam)[:2]
+        if np.linalg.norm(sight) < 1e-9 or (np.isfinite(mount).all() and (p - cam)[:2] @ sight <= 0):
             continue
         n = np.array([*sight / np.linalg.norm(sight), 0.0])
         right = np.array([n[1], -n[0], 0.0])
@@ -174,7 +187,10 @@ def layouts(draw):
     if draw(st.booleans()):
         # Two boxes sharing a whole side, with different heights.
         x, yy = draw(coord), draw(coord)
-        shapes += [rectangle(x, yy, 1.0, 0.6, 0.3), rectangle(x + 0.8 * math.cos(0.3), yy + 0.8 * math.sin(0.3), 0.6, 0.6, 0.3)]
+        shapes += [
+            rectangle(x, yy, 1.0, 0.6, 0.3),
+            rectangle(x + 0.8 * math.cos(0.3), yy + 0.8 * math.sin(0.3), 0.6, 0.6, 0.3),
+        ]
     obstacles = [
         Obstacle(f"o{i}", tuple(p), draw(heights)) for i, p in enumerate(shapes)
     ]
@@ -188,7 +204,7 @@ def layouts(draw):
     return make_scenario(obstacles, pois), cam
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(layouts())
 def test_matches_ray_casting_for_any_layout(case):
     scn, y = case
@@ -244,6 +260,27 @@ def test_tag_corners_face_the_camera():
     np.testing.assert_allclose(c[0, 2] - c[3, 2], 0.3)
 
 
+def test_a_tag_on_a_wall_lies_flat_on_it_and_is_seen_from_the_front_only():
+    column = Obstacle("column", tuple(rectangle(0.0, 0.0, 0.5, 0.5, 0.0)))
+    scn = make_scenario([column], [Poi("south", (0.0, -0.25, 1.0), 4, 0.16), Poi("free", (2.0, 2.0, 1.0), 5, 0.16)],
+                        camera=Camera.ai_deck())
+    mounts = tag_mounts(scn)
+    np.testing.assert_allclose(mounts[0], [0.0, -1.0], atol=1e-9)
+    assert np.isnan(mounts[1]).all()
+    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+    detector = cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())
+    # From the south-west, 38 degrees off the wall's normal: foreshortened, not buried.
+    y = np.array([-0.5, -0.9, 1.0, math.atan2(0.65, 0.5)])
+    frame = Renderer(scn).render_frame(y)
+    _, ids, _ = detector.detectMarkers(frame.image)
+    assert ids is not None and 4 in ids.ravel()
+    assert_matches_reference(scn, y, min_comparable=0.5)
+    # From behind the column the wall tag is gone, and nothing of it shows elsewhere.
+    behind = np.array([0.0, 1.5, 1.0, -math.pi / 2])
+    assert not (Renderer(scn).render_frame(behind).surface == -2).any()
+    assert_matches_reference(scn, behind, min_comparable=0.5)
+
+
 def test_distorted_view_puts_points_where_the_lens_model_says():
     """A tag seen off-centre through the AI-deck lens lands where ``Pinhole.project``
     with the same coefficients puts its corners."""
@@ -282,3 +319,46 @@ def test_camera_inside_an_obstacle_sees_only_it():
 @pytest.mark.parametrize("yaw", [0.0, 1.0, 2.5, -2.0])
 def test_workspace_box_alone_matches_reference(yaw):
     assert_matches_reference(make_scenario([]), (0.5, -1.0, 1.3, yaw), min_comparable=0.8)
+
+
+def test_bench_reports_rates_without_judging_them():
+    result = bench_fps(n_frames=5)
+    assert (result["width"], result["height"], result["obstacles"], result["tags"]) == (324, 324, 20, 3)
+    for key in ("fps", "distorted_fps", "detect_ms_median", "detect_ms_p95"):
+        assert result[key] > 0.0
+
+
+def test_bench_scene_shows_its_tags():
+    scn, states = bench_scene()
+    frame = Renderer(scn).render_frame(states[0])
+    assert {-2, -3, -4} & set(np.unique(frame.surface).tolist())
+
+
+def test_film_writes_an_mp4_and_a_gif_with_a_progress_bar(tmp_path):
+    scn = visplan.load_scenario(SCENARIOS / "fig6_fov45.json")
+    traj = visplan.simulate(scn, planner="cvf")
+    traj_path = save_trajectory(traj, tmp_path / "run.json")
+    log = io.StringIO()
+    film(traj_path, tmp_path / "run.mp4", progress=log)
+    n_frames = len(sample_times(traj.t, 15.0))
+    assert log.getvalue().rstrip().endswith(f"{n_frames}/{n_frames} frames")
+    video = cv2.VideoCapture(str(tmp_path / "run.mp4"))
+    frames = []
+    while True:
+        ok, frame = video.read()
+        if not ok:
+            break
+        frames.append(frame)
+    assert len(frames) == n_frames and frames[0].shape == (324, 648, 3)
+    film(traj_path, tmp_path / "run.gif", progress=None)
+    with Image.open(tmp_path / "run.gif") as gif:
+        assert gif.n_frames == len(sample_times(traj.t, 8.0)) and gif.size == (648, 324)
+
+
+def test_baseline_view_shows_a_tag_the_baseline_loses(tmp_path):
+    (path,) = baseline_views(tmp_path, cases=(("fig11_one_obstacle", "naive"),))
+    image = cv2.imread(str(path))
+    assert image.shape == (324, 3 * 324, 3)
+    # Found tags are outlined in green: in the CVF's panel, not in the baseline's.
+    green = (image[..., 1] > 150) & (image[..., 0] < 100) & (image[..., 2] < 100)
+    assert green[:, :324].sum() > 20 and green[:, 324:648].sum() == 0

@@ -6,11 +6,14 @@ import math
 
 import numpy as np
 import pytest
+import shapely
 
 from visplan.camera import fov_margins
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.panels import input_chart_data, margin_chart_data, status_text
+from visplan_app.layers import LAYER_NAMES
+from visplan_app.panels import LAYER_HELP, input_chart_data, margin_chart_data, status_text
 from visplan_app.plan import InvalidEdit, ObjectRef, compute_plan, target_of_field, vector_field, yaw_rate_colors
+from visplan_app.state import LAYER_DEFAULTS
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +31,9 @@ def test_plan_carries_the_run_and_one_region_per_poi(plan, doc):
     assert plan.input.shape == (len(plan.t_s) - 1, 4)
     assert [poi_id for poi_id, _ in plan.regions] == [p["id"] for p in doc["pois"]]
     start = plan.state[0]
-    assert plan.region_watched.contains(__import__("shapely").Point(start[:2]))
+    assert len(plan.region_watched) == len(plan.virtual) == len(plan.planners) == 1
+    assert plan.region_watched[0].contains(shapely.Point(start[:2]))
+    assert plan.virtual[0].horizontal.is_empty, "one PoI has no virtual obstacle"
     assert set(plan.margins) >= {"fov_h", "fov_v", "front", "occlusion", "collision"}
     assert plan.step_at(-1.0) == 0 and plan.step_at(1e9) == len(plan.t_s) - 1
 
@@ -104,6 +109,12 @@ def test_blocked_marks_where_two_pois_cannot_share_a_view():
     between = blocked_xy[(np.abs(blocked_xy[:, 0]) < 1.0) & (np.abs(blocked_xy[:, 1]) < 2.0)]
     assert len(between) > 0
     assert not np.any((np.abs(field.arrows[:, 0, 0]) < 0.5) & (np.abs(field.arrows[:, 0, 1]) < 1.5))
+    # The virtual obstacle layer: the band between the PoIs where no yaw sees both.
+    virtual = plan.virtual[0].horizontal
+    assert virtual.contains(shapely.Point(0.0, 0.0)) and not virtual.contains(shapely.Point(-3.6, 0.3))
+    # Moving an obstacle cannot change it: the next plan reuses it.
+    doc["obstacles"] = [{"id": "post", "polygon": [[2.0, 2.0], [2.3, 2.0], [2.3, 2.3], [2.0, 2.3]]}]
+    assert compute_plan(doc, 4, plan).virtual[0] is plan.virtual[0]
 
 
 def test_yaw_rate_colours_are_diverging():
@@ -126,6 +137,11 @@ def test_chart_data_has_the_cursor_at_the_time(plan):
     assert np.all(np.abs(data[1:5]) <= 1.0 + 1e-9), "inputs stay within their bounds"
     margins = margin_chart_data(plan, t_now)
     assert len(margins) == 8 and margins[0][np.argmax(margins[-1])] == pytest.approx(t_now)
+
+
+def test_every_layer_has_its_explanation():
+    assert set(LAYER_HELP) == set(LAYER_NAMES) == set(LAYER_DEFAULTS)
+    assert all(len(text) > 40 for _, text in LAYER_HELP.values())
 
 
 def test_status_names_the_error_and_keeps_the_plan(plan):

@@ -108,6 +108,14 @@ def test_goal_move_keeps_the_last_mission_goal_with_it(doc):
     assert new["mission"][-1]["goal"] == new["goal"] == [1.0, 2.0, 1.3, -0.5]
 
 
+def test_waypoint_move_changes_only_its_segment(doc):
+    poi = doc["pois"][0]["id"]
+    doc["mission"] = [{"goal": [-1.0, -2.0, 1.0, 1.0], "pois": [poi]}, {"goal": list(doc["goal"]), "pois": [poi]}]
+    new, _ = apply_edit(doc, {}, MoveObject(ObjectRef("mission", "0"), (-1.5, -2.5, 1.1), 1.2, True))
+    assert new["mission"][0]["goal"] == [-1.5, -2.5, 1.1, 1.2]
+    assert new["mission"][1] == doc["mission"][1] and new["goal"] == doc["goal"]
+
+
 def test_add_and_delete_objects_keep_the_document_loadable(doc):
     frames = obstacle_frames(doc)
     new, rebuilt = apply_edit(doc, frames, AddObstacle())

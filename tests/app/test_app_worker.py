@@ -8,6 +8,8 @@ import threading
 import numpy as np
 import pytest
 import shapely
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.plan import ObjectRef, compute_plan
@@ -38,13 +40,13 @@ class GatedCompute:
         self.entered = threading.Event()
         self.fail = False
 
-    def __call__(self, doc: dict, version: int):
+    def __call__(self, doc: dict, version: int, previous=None):
         self.calls.append(doc)
         self.entered.set()
         self.gate.wait(30.0)
         if self.fail:
             raise RuntimeError("forced fault")
-        return compute_plan(doc, version)
+        return compute_plan(doc, version, previous)
 
 
 @pytest.fixture
@@ -201,3 +203,58 @@ def test_playback_advances_and_stops_at_the_end(running):
     state.update_view(3, t_s=max(duration - 0.3, 0.0), playing=True)
     assert wait_for(lambda: not state.clients[3].playing, 30.0)
     assert state.clients[3].t_s == pytest.approx(duration)
+
+
+def test_an_unplannable_start_is_shown_and_can_be_fixed(doc, tmp_path):
+    """A scenario that loads but cannot be planned (an autosave, say) still opens for editing."""
+    bad = json.loads(json.dumps(doc))
+    bad["goal"][3] += np.pi
+    state = PlaygroundState(bad, tmp_path)
+    view = RecordingView()
+    worker = Worker(state, view)
+    worker.start()
+    try:
+        assert wait_for(lambda: state.published.error is not None, 120.0)
+        assert state.published.plan is None and state.published.error_target == ObjectRef("goal")
+        assert view.updates[0].rebuild, "the objects are drawn so that they can be fixed"
+        state.record(SetValue(("goal",), doc["goal"]))
+        assert wait_for(lambda: state.published.plan is not None and state.published.error is None, 120.0)
+    finally:
+        worker.stop()
+
+
+class StubPlan:
+    """Just what the worker reads of a plan; the planner itself is not under test here."""
+
+    def __init__(self, doc: dict, version: int):
+        self.doc = doc
+        self.version = version
+        self.baseline = None
+        self.duration_s = 1.0
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(gains=st.lists(st.floats(0.1, 3.0), min_size=1, max_size=30), pauses=st.lists(st.booleans(), max_size=30))
+def test_any_burst_ends_in_its_last_edit_planned_in_order(tmp_path, doc, gains, pauses):
+    calls: list[tuple[int, float]] = []
+
+    def stub(d: dict, version: int, previous=None) -> StubPlan:
+        calls.append((version, d["planner"]["gain"]))
+        return StubPlan(d, version)
+
+    state = PlaygroundState(doc, tmp_path)
+    worker = Worker(state, RecordingView(), stub)
+    worker.start()
+    try:
+        for gain, pause in zip(gains, pauses + [False] * len(gains)):
+            state.record(SetValue(("planner", "gain"), gain))
+            if pause:
+                wait_for(lambda: settled(state), 10.0, 0.001)
+        assert wait_for(lambda: settled(state), 30.0, 0.001)
+    finally:
+        worker.stop()
+    assert state.doc["planner"]["gain"] == gains[-1]
+    assert state.published.plan.doc["planner"]["gain"] == gains[-1]
+    versions = [version for version, _ in calls]
+    assert versions == sorted(set(versions)), "each document version is planned once, in order"
+    assert len(calls) <= len(gains) + 1

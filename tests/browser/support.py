@@ -57,14 +57,27 @@ def wait_until(page, predicate, timeout_s: float = 30.0, poll_ms: int = 50) -> b
     return bool(predicate())
 
 
+def _page_pixels(page, box) -> np.ndarray:
+    # A clipped page screenshot: an element screenshot would first wait for the element to
+    # hold still, which a canvas redrawing at a few frames per second may never do in time.
+    clip = {key: box[key] for key in ("x", "y", "width", "height")}
+    return np.asarray(Image.open(io.BytesIO(page.screenshot(clip=clip))).convert("RGB"))
+
+
+#: Share of the canvas width left of the GUI panel (which floats over the canvas's right side).
+SCENE_WIDTH_SHARE = 0.6
+
+
 def canvas_pixels(page) -> np.ndarray:
-    """The 3-D canvas as an RGB array (H, W, 3)."""
-    png = page.locator("canvas").first.screenshot()
-    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    """The part of the 3-D canvas that the GUI panel does not cover, as RGB (H, W, 3)."""
+    box = dict(page.locator("canvas").first.bounding_box())
+    box["width"] = SCENE_WIDTH_SHARE * box["width"]
+    return _page_pixels(page, box)
 
 
-def element_pixels(locator) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(locator.screenshot())).convert("RGB"))
+def element_pixels(page, locator) -> np.ndarray:
+    """An element's pixels (H, W, 3), as shown on the page."""
+    return _page_pixels(page, locator.bounding_box())
 
 
 def changed_fraction(a: np.ndarray, b: np.ndarray, threshold: int = 24) -> float:

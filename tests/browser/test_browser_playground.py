@@ -47,10 +47,10 @@ class SwitchableFault:
     def __init__(self):
         self.armed = threading.Event()
 
-    def __call__(self, doc: dict, version: int):
+    def __call__(self, doc: dict, version: int, previous=None):
         if self.armed.is_set():
             raise RuntimeError("forced fault for the test")
-        return compute_plan(doc, version)
+        return compute_plan(doc, version, previous)
 
 
 @pytest.fixture(scope="module")
@@ -131,27 +131,33 @@ def test_page_loads_without_errors_and_draws_the_scene(session):
         "Delete object",
     ):
         assert page.get_by_text(label, exact=True).count() >= 1, label
+    assert page.get_by_role("button", name="Play", exact=True).is_visible()
 
 
 def test_dragging_an_obstacle_gizmo_replans(app, session):
     page, errors, client = session
-    target = ObjectRef("obstacle", "crate")
-    gizmo = app.scene.gizmos[target]
+    scn = app.state.published.plan.scenario
+    obstacle = scn.obstacles[0]
+    gizmo = app.scene.gizmos[ObjectRef("obstacle", obstacle.id)]
     origin = np.asarray(gizmo.position, dtype=float)
+    # Pull the obstacle 0.3 m along the gizmo axis that points most directly away from the PoI:
+    # its shadow shrinks, so the start and the goal stay admissible.
+    away = origin[:2] - np.asarray(scn.pois[0].position[:2])
+    axis = int(np.argmax(np.abs(away)))
+    e_axis = np.eye(3)[axis]
     before_plan = app.state.published.plan
     before_pixels = canvas_pixels(page)
     box = page.locator("canvas").first.bounding_box()
-    # Grab the y arrow near its tip and pull it back 0.3 m, away from the tag: the crate's
-    # shadow shrinks, so start and goal stay admissible.
-    grab = project(client, origin + np.array([0.0, 0.45, 0.0]), box["width"], box["height"])
-    drop = project(client, origin + np.array([0.0, 0.15, 0.0]), box["width"], box["height"])
+    grab = project(client, origin + 0.45 * e_axis, box["width"], box["height"])
+    drop = project(client, origin + (0.45 + 0.3 * np.sign(away[axis])) * e_axis, box["width"], box["height"])
     drag(page, (box["x"] + grab[0], box["y"] + grab[1]), (box["x"] + drop[0], box["y"] + drop[1]))
     assert wait_until(page, lambda: _settled(app) and app.state.published.plan is not before_plan, 60.0)
     moved = np.asarray(gizmo.position, dtype=float)
-    assert moved[1] < origin[1] - 0.15 and abs(moved[0] - origin[0]) < 1e-6, "the gizmo moved along y"
+    assert (moved[axis] - origin[axis]) * np.sign(away[axis]) > 0.15, "the gizmo moved along its axis"
+    assert abs(moved[1 - axis] - origin[1 - axis]) < 1e-6
     plan = app.state.published.plan
     assert app.state.published.error is None
-    assert plan.scenario.obstacle("crate").polygon != before_plan.scenario.obstacle("crate").polygon
+    assert plan.scenario.obstacle(obstacle.id).polygon != obstacle.polygon
     n = min(len(plan.state), len(before_plan.state))
     assert len(plan.state) != len(before_plan.state) or not np.allclose(plan.state[:n], before_plan.state[:n])
     assert wait_until(page, lambda: changed_fraction(before_pixels, canvas_pixels(page)) > 0.002, 20.0)
@@ -165,12 +171,12 @@ def _camera_image(page):
 def test_moving_the_timeline_changes_the_camera_image(app, session):
     page, errors, client = session
     image = _camera_image(page)
-    before = element_pixels(image)
+    before = element_pixels(page, image)
     duration = app.state.published.plan.duration_s
     set_number(page, "Time [s]", round(0.6 * duration, 2))
     assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
     assert app.state.clients[client.client_id].t_s == pytest.approx(round(0.6 * duration, 2), abs=0.05)
-    assert wait_until(page, lambda: changed_fraction(before, element_pixels(image)) > 0.01, 20.0)
+    assert wait_until(page, lambda: changed_fraction(before, element_pixels(page, image)) > 0.01, 20.0)
 
 
 def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
@@ -178,19 +184,21 @@ def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
     _expand(page, "Camera and bounds")
     good = app.state.published.plan
     original = round(float(np.degrees(good.scenario.camera.half_fov_h)), 1)
+    # A 6 degree half FoV: no yaw keeps the PoI in view from the start and the goal.
     set_number(page, "Half FoV h [deg]", 6)
     assert wait_until(page, lambda: app.state.published.error is not None, 30.0)
-    assert "not admissible" in app.state.published.error
+    message = app.state.published.error
+    target = app.state.published.error_target
+    assert "fov_h" in message and target in (ObjectRef("start"), ObjectRef("goal"))
     assert app.state.published.plan is good
-    assert wait_until(page, lambda: page.get_by_text("not admissible").count() >= 1, 20.0), "the panel shows it"
+    shown = message.split(" (")[0]
+    assert wait_until(page, lambda: page.get_by_text(shown).count() >= 1, 20.0), "the panel shows it"
     # Next to the object: a scene label under the gizmo of the object the message names.
     label = app.scene.error_label
-    target = app.state.published.error_target
-    assert label is not None and target is not None
-    assert label.name.startswith(node_of(target) + "/") and "not admissible" in label.text
+    assert label is not None and label.name.startswith(node_of(target) + "/") and message in label.text
     set_number(page, "Half FoV h [deg]", original)
     assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
-    assert wait_until(page, lambda: page.get_by_text("not admissible").count() == 0, 20.0)
+    assert wait_until(page, lambda: page.get_by_text(shown).count() == 0, 20.0)
 
 
 def test_two_browsers_see_the_same_scene(app, browser, session):
