@@ -373,7 +373,9 @@ class BoundaryFeatures:
         """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be
         the nearest one within range for some point of the cell, i.e. those whose distance from
         the centre is within a cell diagonal of the least one (triangle inequality)."""
-        missing = np.array([c for c in np.unique(cells).tolist() if c not in self._buckets], dtype=int)
+        cells = np.unique(cells)
+        known = self._buckets
+        missing = cells[[c not in known for c in cells.tolist()]]
         if not len(missing):
             return
         if not len(self.segments):
@@ -386,12 +388,19 @@ class BoundaryFeatures:
             block = slice(start, start + 1024)
             dist = _point_segment_distance(centres[block, None, :], self.segments[None, :, :4])
             keep = (dist <= self.range_m + h) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
-            for c, row in zip(missing[block].tolist(), keep):
-                self._buckets[c] = np.flatnonzero(row).tolist()
+            rows, segs = np.nonzero(keep)
+            per_row = np.split(segs, np.cumsum(np.bincount(rows, minlength=len(keep)))[:-1])
+            known.update(zip(missing[block].tolist(), (s.tolist() for s in per_row)))
 
     def _bucket(self, cell: int) -> list[int]:
         if cell not in self._buckets:
-            self._fill(np.array([cell]))
+            # A run moves on to neighbouring cells: fill the aligned 8 x 8 block at once.
+            i, j = divmod(cell, self._shape[1])
+            i0, j0 = 8 * (i // 8), 8 * (j // 8)
+            ii, jj = np.meshgrid(
+                np.arange(i0, min(i0 + 8, self._shape[0])), np.arange(j0, min(j0 + 8, self._shape[1])), indexing="ij"
+            )
+            self._fill((ii * self._shape[1] + jj).ravel())
         return self._buckets[cell]
 
     def _cell(self, x: float, y: float) -> int:
