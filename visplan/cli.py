@@ -257,7 +257,9 @@ def cmd_compare(args: argparse.Namespace) -> int | None:
     out = _folder_target(args.out, "--out")
     from visplan.compare import compare
 
-    return compare(scn, out_dir=out, planners=args.planners)
+    code = compare(scn, out_dir=out, planners=args.planners)
+    print(f"compare: wrote {out / 'table.md'}, {out / 'table.json'} and the figures in {out}")
+    return code
 
 
 def cmd_report(args: argparse.Namespace) -> int | None:

@@ -27,7 +27,6 @@ Units: metres, seconds, radians; ``xy`` arrays are ``(N, 2)``, world frame.
 
 from __future__ import annotations
 
-import heapq
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Sequence
 
@@ -36,6 +35,7 @@ import shapely
 from shapely.geometry import LineString, MultiPoint, Point, Polygon, box
 
 from visplan import geometry, multi
+from visplan.graphs import shortest_path
 
 if TYPE_CHECKING:
     from visplan.scenario import MissionSegment, Scenario
@@ -155,33 +155,8 @@ def _graph_from_lines(lines: shapely.Geometry) -> VoronoiGraph:
 
 
 def shortest_route(graph: VoronoiGraph, source: int, target: int) -> list[int] | None:
-    """Dijkstra's shortest vertex sequence from ``source`` to ``target``, or None if apart."""
-    n = len(graph.p_world_node_xy)
-    neighbours: list[list[tuple[int, float]]] = [[] for _ in range(n)]
-    for (a, b), w in zip(graph.edges.tolist(), graph.length_m.tolist()):
-        neighbours[a].append((b, w))
-        neighbours[b].append((a, w))
-    dist = np.full(n, np.inf)
-    parent = np.full(n, -1)
-    dist[source] = 0.0
-    queue = [(0.0, source)]
-    while queue:
-        d, u = heapq.heappop(queue)
-        if u == target:
-            break
-        if d > dist[u]:
-            continue
-        for v, w in neighbours[u]:
-            if d + w < dist[v]:
-                dist[v] = d + w
-                parent[v] = u
-                heapq.heappush(queue, (d + w, v))
-    if not np.isfinite(dist[target]):
-        return None
-    route = [target]
-    while route[-1] != source:
-        route.append(int(parent[route[-1]]))
-    return route[::-1]
+    """Shortest vertex sequence from ``source`` to ``target``, or None if apart."""
+    return shortest_path(len(graph.p_world_node_xy), graph.edges, graph.length_m, source, target)
 
 
 def _components(graph: VoronoiGraph) -> np.ndarray:

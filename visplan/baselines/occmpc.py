@@ -44,6 +44,8 @@ import numpy as np
 import shapely
 from shapely.geometry import Point, Polygon
 
+from visplan.geometry import convex_partition
+
 if TYPE_CHECKING:
     from visplan.scenario import MissionSegment, Scenario
 
@@ -106,14 +108,11 @@ class MpcModel:
 
 
 def convex_pieces(polygon_xy: Sequence[Sequence[float]]) -> list[np.ndarray]:
-    """The polygon itself if convex, else its constrained Delaunay triangles; all CCW."""
-    poly = shapely.geometry.polygon.orient(Polygon(polygon_xy), 1.0)
-    if poly.area >= poly.convex_hull.area * (1.0 - 1e-12):
-        shells = [poly]
-    else:
-        shells = [shapely.geometry.polygon.orient(t, 1.0)
-                  for t in shapely.get_parts(shapely.constrained_delaunay_triangles(poly))]
-    return [np.asarray(s.exterior.coords)[:-1, :2] for s in shells]
+    """Vertices ``(k, 2)``, counter-clockwise, of a convex partition of the polygon."""
+    return [
+        np.asarray(shapely.geometry.polygon.orient(piece, 1.0).exterior.coords)[:-1, :2]
+        for piece in convex_partition(polygon_xy)
+    ]
 
 
 def _smax(terms: Sequence[ca.SX], tau: float) -> ca.SX:
