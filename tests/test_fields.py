@@ -134,3 +134,30 @@ def test_the_naive_field_breaks_what_the_cvf_keeps(name, broken):
     cvf_check = check_trajectory(scn, cvf.t, cvf.state, cvf.input, cvf.active_pois, cvf.dt)
     assert broken in naive_check.violations()
     assert cvf_check.ok and cvf.reached
+
+
+def test_the_guard_shrinks_an_input_that_would_break_a_constraint():
+    """Fed a field that drives straight at the goal (through the occluded region), the guard
+    keeps every step admissible by halving the input, never the step."""
+    scn = visplan.load_scenario(SCENARIO_DIR / "fig11_one_obstacle.json")
+    planner = visplan.Planner(scn)
+    guard = visplan.CvfController(planner, scn.planner.dt)
+    y = np.asarray(scn.start, dtype=float)
+    goal = np.asarray(scn.goal, dtype=float)
+    states = [y]
+    inputs = []
+    for _ in range(800):
+        push = goal - y
+        push[3] = math.remainder(push[3], 2 * math.pi)
+        push *= 1.0 / max(1.0, float(np.max(np.abs(push) / np.asarray(scn.input_bounds))))
+        w = np.asarray(guard.guard(tuple(y), tuple(push)))
+        assert np.all(np.abs(w) <= np.abs(push) + 1e-15)
+        inputs.append(w)
+        y = y + w * scn.planner.dt
+        y[3] = math.remainder(y[3], 2 * math.pi)
+        states.append(y)
+    watched = [[p.id for p in scn.pois]] * len(states)
+    t_s = np.arange(len(states)) * scn.planner.dt
+    result = check_trajectory(scn, t_s, np.array(states), np.array(inputs), watched, scn.planner.dt)
+    assert result.ok, result.violations()
+    assert guard.guard_interventions > 0

@@ -145,7 +145,6 @@ def test_radial_function_agrees_with_a_ray_cast(seed, theta):
     radial = geometry.RadialFunction(q, region)
     _, expected = _first_hit(np.asarray(q), theta, _edges(polygons, WS))
     assert radial.radius(theta) == pytest.approx(expected, rel=1e-9, abs=1e-9)
-    assert radial.radius_batch(np.array([theta]))[0] == pytest.approx(radial.radius(theta), abs=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(15))

@@ -267,35 +267,6 @@ class RadialFunction:
             return True
         return r <= self.radius(math.atan2(dy, dx)) - margin_m
 
-    def edge_batch(self, theta_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised :meth:`edge`: ``(edges (N, 4), found (N,))``."""
-        theta = np.arctan2(np.sin(theta_rad), np.cos(theta_rad)).ravel()
-        table = self._table
-        if not len(table):
-            return np.zeros((len(theta), 4)), np.zeros(len(theta), dtype=bool)
-        i = np.searchsorted(table[:, 0], theta, side="right") - 1
-        found = np.zeros(len(theta), dtype=bool)
-        pick = np.zeros(len(theta), dtype=int)
-        for j in (i - 1, i):
-            jj = np.clip(j, 0, len(table) - 1)
-            ok = (j >= 0) & (table[jj, 0] - 1e-12 <= theta) & (theta <= table[jj, 1] + 1e-12)
-            pick = np.where(ok, jj, pick)
-            found |= ok
-        return table[pick, 2:6], found
-
-    def radius_batch(self, theta_rad: np.ndarray) -> np.ndarray:
-        """Vectorised :meth:`radius`."""
-        theta = np.asarray(theta_rad, dtype=float)
-        edges, found = self.edge_batch(theta)
-        t = theta.ravel()
-        ux, uy = np.cos(t), np.sin(t)
-        ex = edges[:, 2] - edges[:, 0]
-        ey = edges[:, 3] - edges[:, 1]
-        denom = ux * ey - uy * ex
-        safe = np.where(denom == 0.0, 1.0, denom)
-        r = np.where(denom == 0.0, np.hypot(edges[:, 0], edges[:, 1]), (edges[:, 0] * ey - edges[:, 1] * ex) / safe)
-        return np.where(found, r, 0.0).reshape(theta.shape)
-
 
 def _ray_hit(theta: float, ax: float, ay: float, bx: float, by: float) -> float:
     """Distance along the unit ray at ``theta`` from the origin to the line through a and b."""

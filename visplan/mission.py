@@ -223,7 +223,13 @@ class MissionController:
         self._controller: CvfController | None = None
         self._planners: list[Planner] = []
         self._step = 0
-        self.guard_interventions = 0
+        self._past_interventions = 0
+
+    @property
+    def guard_interventions(self) -> int:
+        """Steps at which the guard had to shrink the input, over the whole run so far."""
+        current = self._controller.guard_interventions if self._controller is not None else 0
+        return self._past_interventions + current
 
     @property
     def planner(self) -> Planner | None:
@@ -257,7 +263,7 @@ class MissionController:
     def _use_leg(self, index: int) -> None:
         self._leg_index = index
         if self._controller is not None:
-            self.guard_interventions += self._controller.guard_interventions
+            self._past_interventions += self._controller.guard_interventions
         self._controller = CvfController(self._planners[index], self.dt_s)
 
     def finished(self, y) -> bool:

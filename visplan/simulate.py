@@ -167,6 +167,10 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
     state_arr = np.array(states, dtype=float)
     input_arr = np.array(inputs, dtype=float).reshape(-1, 4)
     times_arr = np.array(times)
+    run_metrics = metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr)
+    interventions = getattr(controller, "guard_interventions", None)
+    if interventions is not None:
+        run_metrics["guard_interventions"] = int(interventions)
     return Trajectory(
         scenario=scn,
         planner=planner,
@@ -177,6 +181,6 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
         active_pois=active,
         reached=reached,
         time_to_goal=len(inputs) * dt if reached else None,
-        metrics=metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr),
+        metrics=run_metrics,
         update_times_s=times_arr,
     )
