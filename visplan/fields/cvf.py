@@ -271,33 +271,40 @@ class Planner:
         return (y[3] - f_lo) / (f_hi - f_lo) if f_hi > f_lo else math.nan
 
     # ------------------------------------------------------------ admissibility
+    def _margins(self, y):
+        """``(name, margin)`` of every exact constraint at a state (FORMATS.md; positive =
+        violated), each watched PoI in turn; cheap tests first, so a caller can stop early."""
+        x, yy, z = y[0], y[1], y[2]
+        yield "workspace", max(
+            self.ws_min[0] - x, x - self.ws_max[0], self.ws_min[1] - yy, yy - self.ws_max[1], self.ws_min[2] - z, z - self.ws_max[2]
+        )
+        for pid, poi in zip(self.poi_ids, self.pois_xyz):
+            fh, fv, front = fov_margins_scalar(poi, y, self.tan_h, self.tan_v)
+            yield "fov_h", fh
+            yield "fov_v", fv
+            yield "front", front
+            dx, dy = x - poi[0], yy - poi[1]
+            r = math.hypot(dx, dy)
+            if r > 0.0:
+                yield "occlusion", r - self.radial[pid].radius(math.atan2(dy, dx))
+        for cx, cy in self.disc_centres_xy:
+            yield "standoff", self.standoff_m - math.hypot(x - cx, yy - cy)
+        near = self.obstacle_features.nearest(x, yy)
+        if near is not None:
+            yield "collision", self.vehicle_radius_m - near.distance_m
+
     def violations(self, y, margin_m: float = 0.0) -> dict[str, float]:
         """Exact constraints at a state (FORMATS.md): ``{name: margin}`` of those violated
         (positive margins), checking each watched PoI; ``margin_m`` tightens every test."""
         out: dict[str, float] = {}
-
-        def record(name: str, value: float) -> None:
+        for name, value in self._margins(y):
             if value > -margin_m and value > out.get(name, -math.inf):
                 out[name] = value
-
-        x, yy, z = y[0], y[1], y[2]
-        record("workspace", max(self.ws_min[0] - x, x - self.ws_max[0], self.ws_min[1] - yy, yy - self.ws_max[1], self.ws_min[2] - z, z - self.ws_max[2]))
-        for pid, poi in zip(self.poi_ids, self.pois_xyz):
-            fh, fv, front = fov_margins_scalar(poi, y, self.tan_h, self.tan_v)
-            record("fov_h", fh)
-            record("fov_v", fv)
-            record("front", front)
-            rf = self.radial[pid]
-            dx, dy = x - poi[0], yy - poi[1]
-            r = math.hypot(dx, dy)
-            if r > 0.0:
-                record("occlusion", r - rf.radius(math.atan2(dy, dx)))
-        for cx, cy in self.disc_centres_xy:
-            record("standoff", self.standoff_m - math.hypot(x - cx, yy - cy))
-        near = self.obstacle_features.nearest(x, yy)
-        if near is not None:
-            record("collision", self.vehicle_radius_m - near.distance_m)
         return out
+
+    def admissible(self, y, margin_m: float = 0.0) -> bool:
+        """Whether every exact constraint holds at a state with ``margin_m`` to spare."""
+        return all(value <= -margin_m for _, value in self._margins(y))
 
     def planner_margins(self, y) -> dict[str, float]:
         """How far inside the planner's working set a state is (m; negative = outside)."""
@@ -507,7 +514,7 @@ class CvfController:
         """The largest ``w / 2^j`` whose step keeps the state admissible."""
         planner = self.planner
         chi = float(planner.params.chi)
-        xi_now = planner.xi(y)
+        xi_now = None
         for j in range(self.max_halvings + 1):
             s = self.dt_s / (2**j)
             y_next = (
@@ -516,9 +523,13 @@ class CvfController:
                 y[2] + w[2] * s,
                 horizontal.wrap_angle(y[3] + w[3] * s),
             )
-            if not planner.violations(y_next, margin_m=1e-7):
+            if planner.admissible(y_next, margin_m=1e-7):
                 xi_next = planner.xi(y_next)
-                crosses = (xi_now > chi >= xi_next) or (xi_now < 1.0 - chi <= xi_next)
+                crosses = False
+                if not chi < xi_next < 1.0 - chi:
+                    # Only a step that ends beyond a pole can have jumped across it.
+                    xi_now = planner.xi(y) if xi_now is None else xi_now
+                    crosses = (xi_now > chi >= xi_next) or (xi_now < 1.0 - chi <= xi_next)
                 if not crosses:
                     if j:
                         self.guard_interventions += 1
