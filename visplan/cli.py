@@ -20,9 +20,10 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from visplan.baselines import CONTROLLERS
 from visplan.scenario import Scenario, ScenarioError, load_scenario
 
-PLANNERS = ("cvf", "naive", "gvg", "occmpc", "straight")
+PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 TOL = 1e-9
