@@ -47,28 +47,29 @@ _MIN_REFERENCE_SINE = 0.05
 
 @dataclass(frozen=True)
 class ModulationGeometry:
-    """The star-shaped modulation set around one reference PoI, built once per plan.
+    """The star-shaped modulation cell around a reference point (the PoI, or a leg's goal),
+    built once per plan.
 
     Queries use the nearest boundary point, in metres. The reference direction points away from
-    the PoI; where it points along or away from that boundary (beside a shadow edge, past the
+    the reference point; where it points along or away from that boundary (beside a shadow edge, past the
     edge's asymptote) it is tilted toward the boundary by ``_MIN_REFERENCE_SINE``, which keeps
     ``E`` invertible and makes the slide along a shadow edge run toward the PoI, the way around
     the occluder, rather than out to a dead end at the wall.
     """
 
-    p_world_poi_xy: tuple[float, float]
+    reference_xy: tuple[float, float]
     region: object
     features: geometry.BoundaryFeatures
 
     @classmethod
-    def build(cls, p_world_poi_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> "ModulationGeometry":
+    def build(cls, reference_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> "ModulationGeometry":
         # Everything outside the cell, out to past the workspace, so that no point the robot can
         # reach lies outside both the cell and its complement.
         excluded = geometry.clip_box(ws_min_xy, ws_max_xy, 4.0).difference(region)
         # Half a centimetre of simplification, well inside the margins, removes the many tiny
         # edges of contoured virtual obstacles and arcs that would crowd the buckets.
         excluded = shapely.simplify(excluded, 0.005, preserve_topology=True)
-        return cls(tuple(p_world_poi_xy), region, geometry.BoundaryFeatures(excluded, ws_min_xy, ws_max_xy, range_m))
+        return cls(tuple(reference_xy), region, geometry.BoundaryFeatures(excluded, ws_min_xy, ws_max_xy, range_m))
 
     def boundary(self, x: float, y: float):
         """``(d, n_out, e_ref)``: signed distance (m, positive inside) to the nearest boundary
@@ -76,8 +77,8 @@ class ModulationGeometry:
         near = self.features.nearest(x, y)
         if near is None:
             return None
-        dx = x - self.p_world_poi_xy[0]
-        dy = y - self.p_world_poi_xy[1]
+        dx = x - self.reference_xy[0]
+        dy = y - self.reference_xy[1]
         r = math.hypot(dx, dy)
         if r == 0.0:
             return None
@@ -94,7 +95,7 @@ class ModulationGeometry:
     def boundary_batch(self, P: np.ndarray):
         """Vectorised :meth:`boundary`: ``(d (N,), n_out (N, 2), e_ref (N, 2), found (N,))``."""
         d, n = self.features.nearest_batch(P)
-        rel = P - np.asarray(self.p_world_poi_xy)
+        rel = P - np.asarray(self.reference_xy)
         r = np.linalg.norm(rel, axis=-1)
         found = (d < self.features.range_m) & (r > 0.0)
         e = rel / np.where(r > 0.0, r, 1.0)[:, None]
