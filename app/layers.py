@@ -19,7 +19,8 @@ import numpy as np
 import viser
 
 from visplan_app import meshes
-from visplan_app.plan import Field, ObjectRef, Plan
+from visplan.render import tag_mounts
+from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document
 from visplan_app.state import LAYER_DEFAULTS, ObstacleFrame
 
 #: Layer frames; the field is drawn per browser under its frame, the others are shared.
@@ -63,6 +64,18 @@ def _pose4(values) -> tuple[tuple[float, float, float], float] | None:
     except (TypeError, ValueError):
         return None
     return (x, y, z), yaw
+
+
+def _wall_normals(doc: dict) -> dict[str, tuple[float, float]]:
+    """PoI id -> floor-plan normal of the wall its tag is fixed to (``visplan.render.tag_mounts``);
+    empty while the document does not load, so that the editor can still draw it."""
+    try:
+        scn = parse_document(doc)
+    except InvalidEdit:
+        return {}
+    return {
+        poi.id: (float(n[0]), float(n[1])) for poi, n in zip(scn.pois, tag_mounts(scn)) if np.all(np.isfinite(n))
+    }
 
 
 def node_of(target: ObjectRef) -> str:
@@ -136,6 +149,7 @@ class SharedScene:
             # Below the top, so that the name does not sit on the gizmo's handles.
             scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, -0.25))
         p_start = _float3(doc.get("start", [0, 0, 0, 0])[:3])
+        wall_normals = _wall_normals(doc)
         for poi in doc.get("pois", []):
             key = str(poi.get("id"))
             p_world = _float3(poi.get("position"))
@@ -143,7 +157,9 @@ class SharedScene:
             gizmo = self._gizmo(target, p_world, 0.0, scale=0.4, disable_rotations=True)
             size = float(poi.get("tag_size", 0.16)) if isinstance(poi.get("tag_size", 0.16), (int, float)) else 0.16
             side = meshes.tag_render_size(size)
-            facing = (p_start[0] - p_world[0], p_start[1] - p_world[1])
+            # A tag on a wall lies flat on it, as the camera view draws it; a free one faces the
+            # start pose.
+            facing = wall_normals.get(key) or (p_start[0] - p_world[0], p_start[1] - p_world[1])
             scene.add_image(
                 f"{gizmo.name}/tag",
                 meshes.apriltag_image(int(poi.get("tag_id", 0)) if isinstance(poi.get("tag_id"), int) else 0),
