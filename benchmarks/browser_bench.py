@@ -31,6 +31,7 @@ from tests.browser.support import (  # noqa: E402 - the repository root must be 
     client_of,
     free_port,
     launch,
+    open_session,
     open_page,
     view_drawn,
     wait_until,
@@ -192,12 +193,7 @@ def main(argv=None) -> int:
         try:
             assert wait_for(lambda: app.state.published.plans_done >= 1, 120.0)
             errors: list[str] = []
-            known = set(app.server.get_clients())
-            page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
-            assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
-            client = client_of(app, known)
-            assert wait_until(page, lambda: view_drawn(app, client), 60.0)
-            page.wait_for_timeout(2000)
+            page, client = open_session(app, browser, errors, settle_ms=2000)
             result = measure_updates(app, page, args.updates)
             view = measure_view_updates(app, page, client, args.updates)
             page.close()

@@ -17,15 +17,14 @@ from tests.browser.support import (
     canvas_pixels,
     checkbox,
     changed_fraction,
-    client_of,
     drag,
     element_pixels,
     free_port,
     launch,
+    open_session,
     open_page,
     project,
     set_number,
-    view_drawn,
     wait_until,
 )
 from visplan_app.layers import node_of
@@ -78,12 +77,7 @@ def browser():
 def session(app, browser):
     """The first browser: its page, its console errors, its viser client."""
     errors: list[str] = []
-    known = set(app.server.get_clients())
-    page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
-    assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
-    client = client_of(app, known)
-    assert wait_until(page, lambda: view_drawn(app, client), 60.0)
-    page.wait_for_timeout(2500)
+    page, client = open_session(app, browser, errors)
     yield page, errors, client
     page.close()
 
@@ -204,13 +198,8 @@ def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
 def test_two_browsers_see_the_same_scene(app, browser, session):
     page, errors, client = session
     errors_2: list[str] = []
-    known = set(app.server.get_clients())
-    page_2 = open_page(browser, f"http://127.0.0.1:{app.port}", errors_2)
+    page_2, client_2 = open_session(app, browser, errors_2, settle_ms=1500)
     try:
-        assert wait_until(page_2, lambda: client_of(app, known) is not None, 30.0)
-        client_2 = client_of(app, known)
-        assert wait_until(page_2, lambda: view_drawn(app, client_2), 60.0)
-        page_2.wait_for_timeout(1500)
         before_2 = canvas_pixels(page_2)
         page.get_by_text("Objects", exact=True).first.click()
         page.get_by_role("button", name="Add obstacle", exact=True).click()
