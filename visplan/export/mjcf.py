@@ -27,7 +27,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import shapely
 
 from visplan.geometry import convex_partition
 from visplan.render import QUIET_CELLS, TAG_CELLS, tag_image
