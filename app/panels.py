@@ -17,7 +17,7 @@ import viser
 import viser.uplot
 
 from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
-from visplan_app.state import half_fovs
+from visplan_app.state import LAYER_DEFAULTS, half_fovs
 
 #: What each layer means, shown beside its toggle.
 LAYER_HELP = {
@@ -387,7 +387,7 @@ def make_client_gui(client: viser.ClientHandle, handlers: Handlers, camera_shape
     layers = {}
     with gui.add_folder("Layers", order=40):
         for name, (label, text) in LAYER_HELP.items():
-            layers[name] = gui.add_checkbox(label, True, hint=text)
+            layers[name] = gui.add_checkbox(label, LAYER_DEFAULTS[name], hint=text)
             gui.add_markdown(f"<small>{text}</small>")
 
     @time_slider.on_update

@@ -190,7 +190,11 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
                 _set_pose4(doc["mission"][-1], "goal", edit.position, edit.yaw_rad)
             _set_pose4(doc, "goal", edit.position, edit.yaw_rad)
         elif kind == "mission":
-            _set_pose4(doc["mission"][int(key)], "goal", edit.position, edit.yaw_rad)
+            mission = doc.get("mission") or []
+            index = int(key)
+            # A waypoint that another browser has just removed is no longer there to move.
+            if 0 <= index < len(mission):
+                _set_pose4(mission[index], "goal", edit.position, edit.yaw_rad)
         return doc, False
     if isinstance(edit, SetValue):
         node = doc

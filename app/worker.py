@@ -137,7 +137,13 @@ class Worker:
             final = False
             baseline_changed = False
             for edit in edits:
-                state.doc, changed_objects = apply_edit(state.doc, state.frames, edit)
+                try:
+                    state.doc, changed_objects = apply_edit(state.doc, state.frames, edit)
+                except Exception:  # noqa: BLE001 - one edit that does not fit the document (a
+                    # browser acting on an object another one has just removed) is dropped,
+                    # so that it can neither stop the worker nor take the other edits with it
+                    traceback.print_exc(file=sys.stderr)
+                    continue
                 rebuild |= changed_objects
                 final |= not (isinstance(edit, MoveObject) and not edit.final)
                 if isinstance(edit, SetBaseline) and edit.planner != state.baseline:

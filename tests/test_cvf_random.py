@@ -67,7 +67,7 @@ def test_at_least_99_percent_reach_the_goal(runs):
 
 
 def test_states_follow_the_inputs_exactly(runs):
-    for _, _, scn, traj in runs[:50]:
+    for _, _, _, traj in runs[:50]:
         predicted = traj.state[:-1] + traj.input * traj.dt
         assert np.array_equal(traj.state[1:, :3], predicted[:, :3])
         yaw_error = np.remainder(traj.state[1:, 3] - predicted[:, 3] + math.pi, 2 * math.pi) - math.pi

@@ -240,7 +240,6 @@ class RadialFunction:
         table = np.array(rows, dtype=float).reshape(-1, 6)
         self._starts = table[:, 0].tolist()
         self._rows = [tuple(row) for row in table.tolist()]
-        self._table = table
 
     def edge(self, theta_rad: float) -> tuple[float, float, float, float] | None:
         """The boundary edge ``(ax, ay, bx, by)`` (relative to the PoI) that the ray crosses."""

@@ -846,14 +846,6 @@ def _fixed(uv: np.ndarray) -> np.ndarray:
     return np.rint(np.asarray(uv) * (1 << _SHIFT)).astype(np.int32)
 
 
-def _plane(renderer: Renderer, normal_cam: np.ndarray, point_cam: np.ndarray) -> np.ndarray:
-    """``(A, B, C)`` with ``1 / zc = A u + B v + C`` on the plane through ``point_cam``."""
-    d = float(normal_cam @ point_cam)
-    r = renderer
-    nx, ny, nz = normal_cam
-    return np.array([nx / (r._fx * d), ny / (r._fy * d), (nz - nx * r._cx / r._fx - ny * r._cy / r._fy) / d])
-
-
 def _boxes_meet(bbox: np.ndarray, rois: np.ndarray) -> np.ndarray:
     """Whether each face box ``(F, 4)`` meets any pixel box ``(R, 4)`` (``x0, y0, x1, y1``)."""
     if len(rois) == 0:

@@ -258,3 +258,12 @@ def test_any_burst_ends_in_its_last_edit_planned_in_order(tmp_path, doc, gains, 
     versions = [version for version, _ in calls]
     assert versions == sorted(set(versions)), "each document version is planned once, in order"
     assert len(calls) <= len(gains) + 1
+
+
+def test_an_edit_of_a_vanished_object_is_dropped_and_the_worker_goes_on(running):
+    state, view, compute, worker = running
+    state.record(MoveObject(ObjectRef("mission", "3"), (0.0, 0.0, 1.0), 0.0, True))
+    state.record(MoveObject(ObjectRef("obstacle", "no-such-obstacle"), (0.0, 0.0, 0.0), 0.0, True))
+    state.record(SetValue(("planner", "gain"), 1.3))
+    assert wait_for(lambda: settled(state) and state.published.plan.scenario.planner.gain == 1.3, 120.0)
+    assert worker.is_alive()

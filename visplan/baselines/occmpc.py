@@ -264,7 +264,6 @@ class OccMpcProblem:
         self._lam_x = np.zeros(block * n)
         self._lam_g = np.zeros(self._lbg.size)
         self.last_status = ""
-        self.last_iterations = 0
 
     def _occlusion_targets(self) -> list[list[float]]:
         """Per PoI and piece: the clearance asked of the line of sight [m].
@@ -320,7 +319,6 @@ class OccMpcProblem:
                            lbx=lbx, ubx=ubx, lbg=self._lbg, ubg=self._ubg)
         stats = self._solver.stats()
         self.last_status = stats["return_status"]
-        self.last_iterations = int(stats["iter_count"])
         x = np.asarray(sol["x"]).ravel()
         self._x = _shift(x, block)
         self._lam_x = _shift(np.asarray(sol["lam_x"]).ravel(), block)
