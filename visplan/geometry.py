@@ -331,6 +331,10 @@ class BoundaryFeatures:
         # Candidate lists are built per cell on first use: a run visits a few hundred cells,
         # so building all of them up front would cost most of a re-plan.
         self._buckets: dict[int, list[int]] = {}
+        # The batch path's view of the same lists: a padded matrix and each cell's row in it.
+        self._row_of_cell = np.full(self._shape[0] * self._shape[1], -1, dtype=int)
+        self._padded_rows: list[list[int]] = []
+        self._padded = np.full((0, 1), -1, dtype=int)
         self._half_diag = cell_m * math.sqrt(0.5)
         self._segment_tuples = [tuple(s) for s in self.segments.tolist()]
         """Per segment ``(ax, ay, bx, by, nx, ny, pseudo-normal at a (2), at b (2))``, the
@@ -423,13 +427,18 @@ class BoundaryFeatures:
             return dist, normal
         i = np.clip(((p[:, 0] - self._origin[0]) / self._cell_m).astype(int), 0, self._shape[0] - 1)
         j = np.clip(((p[:, 1] - self._origin[1]) / self._cell_m).astype(int), 0, self._shape[1] - 1)
-        unique_cells, inverse = np.unique(i * self._shape[1] + j, return_inverse=True)
-        self._fill(unique_cells)
-        lists = [self._buckets[c] for c in unique_cells.tolist()]
-        padded = np.full((len(lists), max(1, max(map(len, lists)))), -1, dtype=int)
-        for row, bucket in enumerate(lists):
-            padded[row, : len(bucket)] = bucket
-        cand = padded[inverse.ravel()]
+        cells = i * self._shape[1] + j
+        new_cells = np.unique(cells[self._row_of_cell[cells] < 0])
+        if len(new_cells):
+            self._fill(new_cells)
+            for c in new_cells.tolist():
+                self._row_of_cell[c] = len(self._padded_rows)
+                self._padded_rows.append(self._buckets[c])
+            width = max(1, max(map(len, self._padded_rows)))
+            self._padded = np.full((len(self._padded_rows), width), -1, dtype=int)
+            for row, bucket in enumerate(self._padded_rows):
+                self._padded[row, : len(bucket)] = bucket
+        cand = self._padded[self._row_of_cell[cells]]
         rows = np.flatnonzero(cand[:, 0] >= 0)
         if not len(rows):
             return dist, normal

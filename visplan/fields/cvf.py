@@ -443,15 +443,16 @@ class Planner:
 
         f = self._modulated_planar_batch(Y[:, :2], k * (np.array([xg, yg]) - Y[:, :2]))
         xi_rate = k * (self.xi_goal - xi) - horizontal.repulsion_slope_batch(xi, mu, chi)
-        g = (1.0 - xi)[:, None] * g_lo + xi[:, None] * g_hi
-        yaw_rate = safe_width * xi_rate + np.sum(g * f, axis=-1)
+        fx, fy = f[:, 0], f[:, 1]
+        gx = (1.0 - xi) * g_lo[:, 0] + xi * g_hi[:, 0]
+        gy = (1.0 - xi) * g_lo[:, 1] + xi * g_hi[:, 1]
+        yaw_rate = safe_width * xi_rate + (gx * fx + gy * fy)
 
         z_lo, z_hi, gz_lo, gz_hi = vertical.height_band_batch(
             Y, self._pois_xyz_np, self.tan_v, self.ws_min[2], self.ws_max[2]
         )
-        motion = np.concatenate([f, yaw_rate[:, None]], axis=-1)
-        rate_lo = np.sum(gz_lo * motion, axis=-1)
-        rate_hi = np.sum(gz_hi * motion, axis=-1)
+        rate_lo = gz_lo[:, 0] * fx + gz_lo[:, 1] * fy + gz_lo[:, 2] * yaw_rate
+        rate_hi = gz_hi[:, 0] * fx + gz_hi[:, 1] * fy + gz_hi[:, 2] * yaw_rate
         z_rate = vertical.height_rate_batch(
             Y[:, 2],
             k * (zg - Y[:, 2]),
@@ -463,9 +464,10 @@ class Planner:
             float(self.params.eps_z),
             float(self.params.restore_rate),
         )
-        W = np.stack([f[:, 0], f[:, 1], z_rate, yaw_rate], axis=-1)
-        scale = np.maximum(1.0, np.max(np.abs(W) / np.array(self.bounds), axis=-1))
-        return np.where(ok[:, None], W / scale[:, None], 0.0)
+        b = self.bounds
+        scale = np.maximum.reduce([np.ones_like(fx), np.abs(fx) / b[0], np.abs(fy) / b[1], np.abs(z_rate) / b[2], np.abs(yaw_rate) / b[3]])
+        scale = np.where(ok, scale, np.inf)
+        return np.stack([fx / scale, fy / scale, z_rate / scale, yaw_rate / scale], axis=-1)
 
     def _modulated_planar_batch(self, P: np.ndarray, f: np.ndarray) -> np.ndarray:
         dist, n_out, e, found = self.modulation_geometry.boundary_batch(P)

@@ -117,8 +117,7 @@ def yaw_window_batch(Y: np.ndarray, pois_xy: np.ndarray, half_fov_h: float):
     psi = Y[:, 3]
     f_lo = np.full(n, -np.inf)
     f_hi = np.full(n, np.inf)
-    grad_lo = np.zeros((n, 2))
-    grad_hi = np.zeros((n, 2))
+    lo_x = lo_y = hi_x = hi_y = np.zeros(n)
     for x_l, y_l in np.asarray(pois_xy, dtype=float).reshape(-1, 2):
         dx = x_l - Y[:, 0]
         dy = y_l - Y[:, 1]
@@ -128,10 +127,13 @@ def yaw_window_batch(Y: np.ndarray, pois_xy: np.ndarray, half_fov_h: float):
         take_hi = beta + half_fov_h < f_hi
         f_lo = np.where(take_lo, beta - half_fov_h, f_lo)
         f_hi = np.where(take_hi, beta + half_fov_h, f_hi)
-        g = np.stack([dy / r2, -dx / r2], axis=-1)
-        grad_lo[take_lo] = g[take_lo]
-        grad_hi[take_hi] = g[take_hi]
-    return f_lo, f_hi, grad_lo, grad_hi
+        gx = dy / r2
+        gy = -dx / r2
+        lo_x = np.where(take_lo, gx, lo_x)
+        lo_y = np.where(take_lo, gy, lo_y)
+        hi_x = np.where(take_hi, gx, hi_x)
+        hi_y = np.where(take_hi, gy, hi_y)
+    return f_lo, f_hi, np.stack([lo_x, lo_y], axis=-1), np.stack([hi_x, hi_y], axis=-1)
 
 
 def vertical_pairs(pois_xyz, half_fov_v: float) -> list[tuple[float, float, float]]:

@@ -55,8 +55,8 @@ def height_band_batch(Y: np.ndarray, pois_xyz: np.ndarray, tan_v: float, z_floor
     n = len(Y)
     z_hi = np.full(n, float(z_ceiling))
     z_lo = np.full(n, float(z_floor))
-    grad_hi = np.zeros((n, 3))
-    grad_lo = np.zeros((n, 3))
+    zero = np.zeros(n)
+    hi_x = hi_y = hi_p = lo_x = lo_y = lo_p = zero
     for x_l, y_l, z_l in np.asarray(pois_xyz, dtype=float).reshape(-1, 3):
         dx = x_l - Y[:, 0]
         dy = y_l - Y[:, 1]
@@ -68,13 +68,13 @@ def height_band_batch(Y: np.ndarray, pois_xyz: np.ndarray, tan_v: float, z_floor
         take_lo = lower > z_lo
         z_hi = np.where(take_hi, upper, z_hi)
         z_lo = np.where(take_lo, lower, z_lo)
-        grad_hi[take_hi, 0] = -c[take_hi] * tan_v
-        grad_hi[take_hi, 1] = -s[take_hi] * tan_v
-        grad_hi[take_hi, 2] = g_psi[take_hi]
-        grad_lo[take_lo, 0] = c[take_lo] * tan_v
-        grad_lo[take_lo, 1] = s[take_lo] * tan_v
-        grad_lo[take_lo, 2] = -g_psi[take_lo]
-    return z_lo, z_hi, grad_lo, grad_hi
+        hi_x = np.where(take_hi, -c * tan_v, hi_x)
+        hi_y = np.where(take_hi, -s * tan_v, hi_y)
+        hi_p = np.where(take_hi, g_psi, hi_p)
+        lo_x = np.where(take_lo, c * tan_v, lo_x)
+        lo_y = np.where(take_lo, s * tan_v, lo_y)
+        lo_p = np.where(take_lo, -g_psi, lo_p)
+    return z_lo, z_hi, np.stack([lo_x, lo_y, lo_p], axis=-1), np.stack([hi_x, hi_y, hi_p], axis=-1)
 
 
 def height_rate(
