@@ -202,7 +202,7 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None) -> Plan:
         target = ObjectRef("goal") if last or not scn.mission else ObjectRef("mission", str(index))
         name = "goal" if target.kind == "goal" else f"mission[{index}].goal"
         try:
-            planner = visplan.Planner(scn, segment=segment, scene=scene)
+            planner = scene.planner(segment.goal, segment.pois)
             planner.check_goal(name)
         except PlanningError as error:
             raise InvalidEdit(target, str(error)) from error
@@ -212,7 +212,7 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None) -> Plan:
     except PlanningError as error:
         raise InvalidEdit(target_of_field(doc, error.field), str(error)) from error
     states = np.asarray(traj.state, dtype=float)
-    margins = {name: np.asarray(value, dtype=float) for name, value in trajectory_margins(scn, states, traj.active_pois).items()}
+    margins = traj.margins
     known = {poi_id: region for planner in planners for poi_id, region in planner.regions.items()}
     regions = tuple(
         (

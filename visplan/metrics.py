@@ -75,9 +75,11 @@ def input_margins(scn, inputs: np.ndarray) -> np.ndarray:
     return np.max(np.abs(inputs) - np.asarray(scn.input_bounds, dtype=float), axis=1)
 
 
-def trajectory_metrics(scn, states, inputs, active_pois, update_times_s=()) -> dict:
-    """The ``metrics`` block of a trajectory file: maxima of every margin and update timings."""
-    per_step = trajectory_margins(scn, states, active_pois)
+def trajectory_metrics(scn, states, inputs, active_pois, update_times_s=(), per_step=None) -> dict:
+    """The ``metrics`` block of a trajectory file: maxima of every margin and update timings
+    (``per_step``: the run's :func:`trajectory_margins` when the caller has them already)."""
+    if per_step is None:
+        per_step = trajectory_margins(scn, states, active_pois)
     maxima = {name: _finite_max(values) for name, values in per_step.items()}
     maxima["input"] = _finite_max(input_margins(scn, inputs)) if len(inputs) else None
     times_us = np.asarray(update_times_s, dtype=float) * 1e6

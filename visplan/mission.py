@@ -25,7 +25,6 @@ from shapely.geometry import Point, box
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
 from visplan.graphs import shortest_path
-from visplan.scenario import MissionSegment
 
 
 @dataclass(frozen=True)
@@ -49,7 +48,6 @@ class MissionPlanner:
         # that the yaw window and the height band are still wide there.
         self.insets_m = (0.25, 0.12, 0.05, 0.02)
         self._free: dict[frozenset, object] = {}
-        self._planners: dict[tuple, Planner] = {}
 
     def free_set(self, poi_ids):
         """Positions the planner may use while watching ``poi_ids``: inside the walls (by the
@@ -98,11 +96,8 @@ class MissionPlanner:
         raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
 
     def planner(self, goal, poi_ids) -> Planner:
-        """The CVF of a leg, built once per goal and PoI set."""
-        key = (tuple(goal), tuple(poi_ids))
-        if key not in self._planners:
-            self._planners[key] = Planner(self.scn, MissionSegment(tuple(goal), tuple(poi_ids)), scene=self.scene)
-        return self._planners[key]
+        """The CVF of a leg, built once per goal and PoI set (shared through the scene)."""
+        return self.scene.planner(goal, poi_ids)
 
     def legs(self, y_start, goal, poi_ids) -> list[Leg]:
         """Legs from a state to a goal pose watching ``poi_ids``: one when the goal's cell holds

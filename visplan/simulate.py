@@ -41,6 +41,9 @@ class Trajectory:
     time_to_goal: float | None
     metrics: dict = field(default_factory=dict)
     update_times_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    margins: dict[str, np.ndarray] = field(default_factory=dict)
+    """Per-step constraint margins (``visplan.metrics.trajectory_margins``) of a simulated run;
+    not stored in the file, which keeps only their maxima."""
 
     def to_json(self) -> dict:
         """The trajectory file's content as a JSON-ready dict."""
@@ -167,7 +170,8 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
     state_arr = np.array(states, dtype=float)
     input_arr = np.array(inputs, dtype=float).reshape(-1, 4)
     times_arr = np.array(times)
-    run_metrics = metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr)
+    per_step = metrics.trajectory_margins(scn, state_arr, active)
+    run_metrics = metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr, per_step)
     interventions = getattr(controller, "guard_interventions", None)
     if interventions is not None:
         run_metrics["guard_interventions"] = int(interventions)
@@ -183,4 +187,5 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
         time_to_goal=len(inputs) * dt if reached else None,
         metrics=run_metrics,
         update_times_s=times_arr,
+        margins=per_step,
     )

@@ -30,6 +30,7 @@ import shapely
 from visplan import geometry
 from visplan.camera import fov_margins_scalar
 from visplan.fields import horizontal, modulation, vertical
+from visplan.scenario import MissionSegment
 
 
 class PlanningError(ValueError):
@@ -127,6 +128,7 @@ class SceneGeometry:
         self._radial: dict[str, geometry.RadialFunction] = {}
         self._shadows: dict[str, object] = {}
         self._virtual: dict[frozenset, object] = {}
+        self._planners: dict[tuple, Planner] = {}
 
     def _xy(self, poi_id: str) -> tuple[float, float]:
         p = self.scn.poi(poi_id).position
@@ -176,6 +178,14 @@ class SceneGeometry:
                 )
                 self._virtual[key] = vo.union.buffer(float(scn.planner.modulation_margin), quad_segs=3)
         return self._virtual[key]
+
+    def planner(self, goal, poi_ids) -> "Planner":
+        """The CVF of a goal and PoI set in this scene, built once and shared (the mission
+        planner's legs, the playground's field layer)."""
+        key = (tuple(float(v) for v in goal), tuple(poi_ids))
+        if key not in self._planners:
+            self._planners[key] = Planner(self.scn, MissionSegment(key[0], key[1]), scene=self)
+        return self._planners[key]
 
     def blocked(self, poi_ids, with_discs: bool = False):
         """Everything the modulation keeps out of while watching ``poi_ids``; ``with_discs``
