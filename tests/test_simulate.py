@@ -105,3 +105,15 @@ def test_unreadable_trajectory_files_name_the_file(tmp_path):
         with pytest.raises(ScenarioError) as err:
             load_trajectory(path)
         assert err.value.field == str(path)
+
+
+def test_an_mpc_run_reports_its_solve_times_apart_from_the_held_updates():
+    from dataclasses import replace
+
+    scn = visplan.load_scenario(SCENARIO_DIR / "fig11_one_obstacle.json")
+    short = replace(scn, planner=replace(scn.planner, t_max=1.0))
+    traj = visplan.simulate(short, planner="occmpc")
+    solve = traj.metrics["solve_time_us"]
+    assert solve["median"] > traj.metrics["update_time_us"]["median"]
+    assert 0 < solve["median"] <= solve["p95"]
+    assert "solve_time_us" not in visplan.simulate(short, planner="naive").metrics

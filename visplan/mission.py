@@ -320,7 +320,17 @@ class SegmentSequence:
         self.active_pois = tuple(self.segments[0].pois)
         self.switches: list[tuple[int, tuple[str, ...], tuple[str, ...]]] = []
         self._controller = None
+        self._earlier_solves_s: list[float] = []
         self._step = 0
+
+    @property
+    def solve_times_s(self) -> list[float] | None:
+        """Wall times of every optimisation the segment controllers ran (``None`` for a
+        controller that solves nothing)."""
+        current = getattr(self._controller, "solve_times_s", None)
+        if current is None:
+            return None
+        return self._earlier_solves_s + list(current)
 
     def start(self, y) -> None:
         """Build the first segment's controller."""
@@ -338,6 +348,7 @@ class SegmentSequence:
             if following != self.active_pois:
                 self.switches.append((self._step, self.active_pois, following))
             self.active_pois = following
+            self._earlier_solves_s.extend(getattr(self._controller, "solve_times_s", None) or [])
             self._controller = self.factory(self.scn, self.segments[self.segment_index])
         self._step += 1
         return np.asarray(self._controller.velocity(t_s, np.asarray(y)), dtype=float)

@@ -175,6 +175,12 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
     interventions = getattr(controller, "guard_interventions", None)
     if interventions is not None:
         run_metrics["guard_interventions"] = int(interventions)
+    solves = getattr(controller, "solve_times_s", None)
+    if solves:
+        # An MPC holds its input between solves: its update time above is mostly the held
+        # calls, so the solves are reported on their own.
+        solves_us = np.asarray(solves) * 1e6
+        run_metrics["solve_time_us"] = {"median": float(np.median(solves_us)), "p95": float(np.percentile(solves_us, 95))}
     return Trajectory(
         scenario=scn,
         planner=planner,
