@@ -275,8 +275,7 @@ class MissionController:
             if inside or goal_reached(self.scn, y, self._legs[self._leg_index].goal):
                 self._use_leg(nxt)
         if self._pending_switch is not None:
-            target = self.mission.planner(self.segments[self.segment_index].goal, self.segments[self.segment_index].pois)
-            if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:
+            if self._can_start_segment(y):
                 self._switch(self._pending_switch, y)
             return
         segment = self.segments[self.segment_index]
@@ -286,13 +285,19 @@ class MissionController:
             if set(following) == set(self.active_pois):
                 self._plan_segment(y)
                 return
-            target = self.mission.planner(self.segments[self.segment_index].goal, self.segments[self.segment_index].pois)
-            if not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02:
+            if self._can_start_segment(y):
                 self._switch(following, y)
                 return
             pose = self.mission.switch_pose(y, self.segments[self.segment_index].goal, self.active_pois, following)
             self._set_legs(self.mission.legs(y, pose, self.active_pois))
             self._pending_switch = following
+
+    def _can_start_segment(self, y) -> bool:
+        """Whether the current segment's PoIs are all visible, with a small margin, and the state
+        is inside its planner's working set: where the watched set may switch to them."""
+        segment = self.segments[self.segment_index]
+        target = self.mission.planner(segment.goal, segment.pois)
+        return not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02
 
     def _switch(self, following, y) -> None:
         self.switches.append((self._step, tuple(self.active_pois), tuple(following)))
