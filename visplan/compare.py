@@ -69,6 +69,9 @@ class Row:
     """Largest ``|w_i| / wbar_i`` per axis."""
     update_time_us: dict[str, float | None]
     """Median and 95th percentile of one controller call [us] (the trajectory's metric)."""
+    solve_time_us: dict[str, float | None] | None
+    """Median and 95th percentile of one optimisation [us], for a planner that solves one
+    (an MPC holds its input between solves, so its calls above are mostly the held ones)."""
     trajectory: str
     """File name of the trajectory, next to the table."""
     error: str | None = None
@@ -80,6 +83,7 @@ class Row:
             "time_to_goal_s": self.time_to_goal_s, "path_length_m": self.path_length_m,
             "max_violation": self.max_violation, "poi_lost_share": self.poi_lost_share,
             "input_ratio": self.input_ratio, "update_time_us": self.update_time_us,
+            "solve_time_us": self.solve_time_us,
             "trajectory": self.trajectory, "error": self.error,
         }
 
@@ -119,13 +123,14 @@ def row_of(traj: Trajectory, trajectory_file: str) -> Row:
         poi_lost_share=float(lost.mean()) if len(lost) else 0.0,
         input_ratio={axis: float(v) for axis, v in zip(AXES, peak)},
         update_time_us=dict(traj.metrics.get("update_time_us", {"median": None, "p95": None})),
+        solve_time_us=traj.metrics.get("solve_time_us"),
         trajectory=trajectory_file,
     )
 
 
 def _refused_row(planner: str, error: Exception) -> Row:
     return Row(planner, False, None, 0.0, {name: None for name in VIOLATIONS}, 0.0,
-               {axis: 0.0 for axis in AXES}, {"median": None, "p95": None}, "", str(error))
+               {axis: 0.0 for axis in AXES}, {"median": None, "p95": None}, None, "", str(error))
 
 
 def format_number(value: float | None, digits: int = 3) -> str:
@@ -148,7 +153,7 @@ def table_markdown(scenario_name: str, rows: Sequence[Row]) -> str:
     head = (["planner", "reached", "time to goal [s]", "path [m]"]
             + [f"max {name}" for name in VIOLATIONS] + ["PoI lost [% steps]"]
             + [f"max \\|{axis}\\|/bound" for axis in AXES]
-            + ["update median [us]", "update p95 [us]"])
+            + ["update median [us]", "update p95 [us]", "solve median [us]"])
     lines = [f"Scenario `{scenario_name}`. Margins in m (input: m/s, rad/s), positive = "
              "violated (bold); PoI lost = share of states with a watched PoI outside the FoV "
              "or occluded.", "",
@@ -163,7 +168,8 @@ def table_markdown(scenario_name: str, rows: Sequence[Row]) -> str:
                  + [format_number(100.0 * r.poi_lost_share, 1)]
                  + [format_number(r.input_ratio[axis], 2) for axis in AXES]
                  + [format_number(r.update_time_us.get("median"), 1),
-                    format_number(r.update_time_us.get("p95"), 1)])
+                    format_number(r.update_time_us.get("p95"), 1),
+                    format_number(r.solve_time_us.get("median") if r.solve_time_us else None, 1)])
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
