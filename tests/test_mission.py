@@ -92,3 +92,15 @@ def test_random_multi_poi_runs_never_lose_a_watched_poi(random_runs):
 def test_random_multi_poi_runs_reach_the_goal(random_runs):
     missed = [(n_pois, seed) for n_pois, seed, _, traj in random_runs if not traj.reached]
     assert len(missed) <= len(random_runs) // 100, missed
+
+
+def test_a_start_just_outside_the_working_set_is_refused_with_the_margin():
+    from dataclasses import replace
+
+    from visplan.fields.cvf import PlanningError
+
+    scn = visplan.load_scenario(SCENARIO_DIR / "fig13_two_pois.json")
+    with pytest.raises(PlanningError) as err:
+        visplan.simulate(replace(scn, start=(1.80, -1.00, 1.05, 2.18)))
+    assert err.value.field == "start"
+    assert "m outside the positions the planner uses" in err.value.message

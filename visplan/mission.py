@@ -114,6 +114,15 @@ class MissionPlanner:
         goal = tuple(goal)
         if self._inside(self.planner(goal, poi_ids), y_start):
             return [Leg(goal, poi_ids)]
+        free = self.free_set(poi_ids)
+        outside_m = free.distance(Point(y_start[:2]))
+        if outside_m > 0.0:
+            raise PlanningError(
+                "start",
+                f"admissible but {outside_m:.3f} m outside the positions the planner uses while watching "
+                f"{', '.join(poi_ids)} (it keeps {self.margin_m:g} m beyond the vehicle radius, the "
+                "stand-off and the virtual obstacles, and turns shadow edges outward)",
+            )
         path = self.path(y_start[:2], goal[:2], poi_ids)
         poses = [tuple(y_start)]
         for b in path[1:]:
