@@ -7,9 +7,11 @@ on the same machine, so that a slower or faster machine moves both. Timings are 
 
 from __future__ import annotations
 
+import importlib
 import math
 import statistics
 import time
+from dataclasses import replace
 
 import numpy as np
 from shapely.affinity import rotate, translate
@@ -168,10 +170,7 @@ def multi_poi_update(ns=(1, 2, 4, 8), n_states: int = 2000) -> list[dict]:
             Poi(f"tag{i}", (3.5, -1.5 + 3.0 * i / max(n - 1, 1), 0.6 + 1.2 * ((i * 7) % n) / max(n, 1)), tag_id=i)
             for i in range(n)
         )
-        scn = random_scenario(0, "any", n_obstacles=(3, 3))
-        from dataclasses import replace
-
-        scn = replace(scn, pois=pois, mission=())
+        scn = replace(random_scenario(0, "any", n_obstacles=(3, 3)), pois=pois, mission=())
         goal = (-2.0, 0.0, 1.2, 0.0)
         planner = Planner(scn, MissionSegment(goal, tuple(p.id for p in pois)))
         states = [
@@ -210,20 +209,16 @@ def _optional_sections(cvf_median_us: float) -> list[str]:
             f"OccMPC solve per control step: median {mpc['median_ms']:.2f} ms, p95 {mpc['p95_ms']:.2f} ms; "
             f"CVF update is {ratio:,.0f}x faster (goal: 1000x)"
         )
-    try:
-        from visplan.render import bench_fps
-    except ImportError as err:
-        lines.append(f"Camera rendering: not measured ({err})")
-    else:
-        fps = bench_fps()
-        lines.append("Camera rendering: " + ", ".join(f"{k} {v:.4g}" for k, v in fps.items()))
-    try:
-        from visplan_app.bench import drag_replan_ms
-    except ImportError as err:
-        lines.append(f"Playground drag to re-planned layers: not measured ({err})")
-    else:
-        drag = drag_replan_ms()
-        lines.append("Playground drag to re-planned layers: " + ", ".join(f"{k} {v:.4g}" for k, v in drag.items()))
+    for title, module, name in (
+        ("Camera rendering", "visplan.render", "bench_fps"),
+        ("Playground drag to re-planned layers", "visplan_app.bench", "drag_replan_ms"),
+    ):
+        try:
+            measure = getattr(importlib.import_module(module), name)
+        except ImportError as err:
+            lines.append(f"{title}: not measured ({err})")
+        else:
+            lines.append(f"{title}: " + ", ".join(f"{k} {v:.4g}" for k, v in measure().items()))
     return lines
 
 
