@@ -94,13 +94,28 @@ def test_random_multi_poi_runs_reach_the_goal(random_runs):
     assert len(missed) <= len(random_runs) // 100, missed
 
 
-def test_a_start_just_outside_the_working_set_is_refused_with_the_margin():
+def test_a_fig13_start_the_old_margins_refused_is_flown():
+    from dataclasses import replace
+
+    scn = replace(visplan.load_scenario(SCENARIO_DIR / "fig13_two_pois.json"), start=(1.80, -1.00, 1.05, 2.18))
+    traj = visplan.simulate(scn)
+    assert traj.reached
+    assert traj.metrics["guard_interventions"] == 0
+    result = check_trajectory(scn, traj.t, traj.state, traj.input, traj.active_pois, traj.dt)
+    assert not result.violations()
+
+
+def test_a_start_inside_the_collision_margin_is_refused_with_its_true_distance():
     from dataclasses import replace
 
     from visplan.fields.cvf import PlanningError
 
     scn = visplan.load_scenario(SCENARIO_DIR / "fig13_two_pois.json")
+    # 2 mm beyond the vehicle radius from the box's top face (y = 0.5), facing both tags:
+    # admissible, but inside the working margin, so 3 mm (0.005 - 0.002) from the working set.
+    start = (0.0, 0.5 + scn.vehicle_radius + 0.002, 1.05, float(np.pi / 2))
+    assert not check_states(scn, np.array([start]), [list(scn.poi_ids)]).violations()
     with pytest.raises(PlanningError) as err:
-        visplan.simulate(replace(scn, start=(1.80, -1.00, 1.05, 2.18)))
+        visplan.simulate(replace(scn, start=start))
     assert err.value.field == "start"
-    assert "m outside the positions the planner uses" in err.value.message
+    assert "0.003 m outside the planner's working set (collision" in err.value.message

@@ -552,6 +552,16 @@ def grown_shadows(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, grow_m: float,
     return shapely.union_all(pieces).intersection(clip_box(ws_min_xy, ws_max_xy, 3.0)) if pieces else Polygon()
 
 
+def turned_shadows(p_world_poi_xy, polygons, ws_min_xy, ws_max_xy, turn_rad: float):
+    """Union of the obstacles as they are and their shadows from a PoI, the shadow sides turned
+    outward by ``turn_rad``: the positions the working set gives up for line of sight. Line of
+    sight needs no clearance, so nothing is grown; the turn shaves less than ``turn_rad`` of
+    bearing seen from the PoI, nothing at the casting vertex."""
+    far_m = _far_distance(ws_min_xy, ws_max_xy)
+    pieces = [piece for polygon in polygons for piece in shadow_pieces(p_world_poi_xy, polygon, far_m, turn_rad)]
+    return shapely.union_all(pieces).intersection(clip_box(ws_min_xy, ws_max_xy, 3.0)) if pieces else Polygon()
+
+
 def modulation_region(
     p_world_poi_xy,
     polygons,

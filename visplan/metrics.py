@@ -18,6 +18,9 @@ from visplan.camera import fov_margins
 
 STATE_MARGINS = ("fov_h", "fov_v", "front", "occlusion", "collision", "workspace", "standoff")
 
+VIOLATION_TOL = 1e-9
+"""A margin above this is a violation ("zero violations" means every margin <= 1e-9)."""
+
 
 def _obstacle_union(scn):
     polygons = geometry.obstacle_polygons(scn.obstacles)
@@ -44,12 +47,13 @@ def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.nda
     else:
         out["collision"] = np.full(n, -np.inf)
     for poi in scn.pois:
+        p_poi = np.asarray(poi.position, dtype=float)
+        # Every PoI's stand-off disc is kept clear, watched or not.
+        out["standoff"] = np.maximum(out["standoff"], scn.standoff - np.linalg.norm(p_xy - p_poi[:2], axis=1))
         watched = np.array([poi.id in ids for ids in active_pois], dtype=bool)
         if not watched.any():
             continue
-        p_poi = np.asarray(poi.position, dtype=float)
         fh, fv, front = fov_margins(p_poi, states, scn.camera.half_fov_h, scn.camera.half_fov_v)
-        standoff = scn.standoff - np.linalg.norm(p_xy - p_poi[:2], axis=1)
         if union is not None:
             coords = np.stack([p_xy, np.broadcast_to(p_poi[:2], p_xy.shape)], axis=1)
             lines = shapely.linestrings(coords)
@@ -58,7 +62,7 @@ def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.nda
             occlusion = np.where(inside_len > 0.0, inside_len, -clearance)
         else:
             occlusion = np.full(n, -np.inf)
-        for name, value in (("fov_h", fh), ("fov_v", fv), ("front", front), ("standoff", standoff), ("occlusion", occlusion)):
+        for name, value in (("fov_h", fh), ("fov_v", fv), ("front", front), ("occlusion", occlusion)):
             out[name] = np.where(watched, np.maximum(out[name], value), out[name])
     return out
 
@@ -67,6 +71,13 @@ def state_margins(scn, y, poi_ids) -> dict[str, float]:
     """Margins of one state ``[x, y, z, yaw]`` for the PoIs ``poi_ids``."""
     per_step = trajectory_margins(scn, np.asarray(y, dtype=float).reshape(1, 4), [list(poi_ids)])
     return {name: float(values[0]) for name, values in per_step.items()}
+
+
+def violated(scn, y, poi_ids) -> dict[str, float]:
+    """The constraints a state ``[x, y, z, yaw]`` breaks while watching ``poi_ids``:
+    ``{name: margin}`` of the margins above :data:`VIOLATION_TOL`. The one test of
+    admissibility that ``check``, ``run``, the planner's refusals and the playground share."""
+    return {name: value for name, value in state_margins(scn, y, poi_ids).items() if value > VIOLATION_TOL}
 
 
 def input_margins(scn, inputs: np.ndarray) -> np.ndarray:

@@ -29,11 +29,12 @@ from visplan.graphs import shortest_path
 
 @dataclass(frozen=True)
 class Leg:
-    """One CVF run: a goal pose and the PoIs watched on the way; it modulates in the star cell
-    of its goal (of the PoI, for one PoI)."""
+    """One CVF run: a goal pose and the PoIs watched on the way; it modulates in the PoI's own
+    cell (``on_poi``, one PoI) or in the star cell of its goal."""
 
     goal: tuple[float, float, float, float]
     pois: tuple[str, ...]
+    on_poi: bool = False
 
 
 class MissionPlanner:
@@ -46,22 +47,12 @@ class MissionPlanner:
         self.margin_m = float(params.modulation_margin)
         # Waypoints keep this far inside the free set (the first that leaves a path wins), so
         # that the yaw window and the height band are still wide there.
-        self.insets_m = (0.25, 0.12, 0.05, 0.02)
+        self.insets_m = (0.25, 0.12, 0.05, 0.02, 0.008, 0.003)
         self._free: dict[frozenset, object] = {}
 
     def free_set(self, poi_ids):
-        """Positions the planner may use while watching ``poi_ids``: inside the walls (by the
-        modulation margin), outside every grown shadow, virtual obstacle and stand-off disc."""
-        key = frozenset(poi_ids)
-        if key not in self._free:
-            scn = self.scn
-            lo, hi = scn.workspace.min, scn.workspace.max
-            m = self.margin_m
-            inner = box(lo[0] + m, lo[1] + m, hi[0] - m, hi[1] - m)
-            discs = [Point(p.position[:2]).buffer(scn.standoff + m, quad_segs=16) for p in scn.pois]
-            blocked = shapely.union_all([self.scene.blocked(sorted(key)), *discs])
-            self._free[key] = inner.difference(blocked)
-        return self._free[key]
+        """Positions the planner may use while watching ``poi_ids``: the scene's working set."""
+        return self.scene.working_set(poi_ids)
 
     def pose_at(self, xy, poi_ids) -> tuple[float, float, float, float] | None:
         """An admissible pose at a position: the yaw in the middle of the joint window (the
@@ -90,39 +81,48 @@ class MissionPlanner:
         ``insets_m`` that still joins start and goal)."""
         free = self.free_set(poi_ids)
         for inset in self.insets_m:
-            path = _visibility_path(free, free.buffer(-inset, quad_segs=2).simplify(0.01), start_xy, goal_xy)
+            path = _visibility_path(free, free.buffer(-inset, quad_segs=2).simplify(min(0.01, 0.5 * inset)), start_xy, goal_xy)
             if path is not None:
                 return path
         raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
 
-    def planner(self, goal, poi_ids) -> Planner:
-        """The CVF of a leg, built once per goal and PoI set (shared through the scene)."""
-        return self.scene.planner(goal, poi_ids)
+    def planner(self, goal, poi_ids, on_poi: bool = False) -> Planner:
+        """The CVF of a leg, built once per goal, PoI set and cell (shared through the scene)."""
+        return self.scene.planner(goal, poi_ids, on_poi)
+
+    def check_reachable(self, y_from, goal, poi_ids, field: str = "goal", origin: str = "the start") -> None:
+        """Raise :class:`PlanningError` unless ``goal`` lies in the component of the working set
+        that holds ``y_from`` (the planner flies only inside it)."""
+        component = self.scene.working_component(poi_ids, y_from[:2])
+        if component.is_empty or not component.covers(Point(goal[:2])):
+            raise PlanningError(
+                field,
+                f"not reachable from {origin}: no way joins them through the positions that keep "
+                f"{', '.join(poi_ids)} in view (the working set is split there)",
+            )
 
     def legs(self, y_start, goal, poi_ids) -> list[Leg]:
-        """Legs from a state to a goal pose watching ``poi_ids``: one when the goal's cell holds
-        the start, else a chain along the shortest path.
+        """Legs from a state to a goal pose watching ``poi_ids``.
 
-        Each leg's cell is the star cell of its own goal: the path's previous corner lies in it
-        (the edge between them is in the free set), and the reference point is where the
+        One leg in the PoI's own cell (the paper's field: modulation around the occluded region)
+        when it holds start and goal and the straight way between them keeps clear of every
+        stand-off disc and of the crowd near it; else one leg in the goal's star cell when that
+        holds the start; else a chain along the shortest path through the working set.
+
+        Each chained leg's cell is the star cell of its own goal: the path's previous corner lies in it
+        (the edge between them is in the working set), and the reference point is where the
         attraction vanishes, so the reference direction is never needed where it is undefined.
-        The cells' outward-turned shadow edges shave a little more than the free set does, more
+        The cells' outward-turned shadow edges shave a little more than the working set does, more
         the longer the edge, so an edge whose start falls outside its goal's cell is split in
         half until it does not.
         """
         poi_ids = tuple(poi_ids)
         goal = tuple(goal)
+        if len(poi_ids) == 1 and self._poi_cell_fits(y_start, goal, poi_ids):
+            return [Leg(goal, poi_ids, on_poi=True)]
         if self._inside(self.planner(goal, poi_ids), y_start):
             return [Leg(goal, poi_ids)]
-        free = self.free_set(poi_ids)
-        outside_m = free.distance(Point(y_start[:2]))
-        if outside_m > 0.0:
-            raise PlanningError(
-                "start",
-                f"admissible but {outside_m:.3f} m outside the positions the planner uses while watching "
-                f"{', '.join(poi_ids)} (it keeps {self.margin_m:g} m beyond the vehicle radius, the "
-                "stand-off and the virtual obstacles, and turns shadow edges outward)",
-            )
+        self.check_reachable(y_start, goal, poi_ids)
         path = self.path(y_start[:2], goal[:2], poi_ids)
         poses = [tuple(y_start)]
         for b in path[1:]:
@@ -140,6 +140,21 @@ class MissionPlanner:
                     continue
             k += 1
         return [Leg(pose, poi_ids) for pose in poses[1:]]
+
+    def _poi_cell_fits(self, y_start, goal, poi_ids) -> bool:
+        """Whether one leg in the PoI's own cell joins start and goal: both inside it, the
+        straight way between them farther than the modulation range from every stand-off disc,
+        and no grown shadow within that range of the PoI's disc (where disc and shadow meet, the
+        slide around the disc can run into a dead end that only a path avoids)."""
+        planner = self.planner(goal, poi_ids, on_poi=True)
+        if not (self._inside(planner, y_start) and self._inside(planner, goal)):
+            return False
+        reach = planner.disc_radius_m + planner.range_m
+        segment = shapely.LineString([y_start[:2], goal[:2]])
+        if any(segment.distance(Point(c)) < reach for c in planner.disc_centres_xy):
+            return False
+        crowd = self.scene.grown_shadows(poi_ids[0])
+        return crowd.is_empty or crowd.distance(Point(planner.pois_xy[0])) >= reach
 
     @staticmethod
     def _inside(planner: Planner, y, margin_m: float = 0.02) -> bool:
@@ -243,14 +258,18 @@ class MissionController:
     def start(self, y) -> None:
         """Plan from the start state; raises :class:`PlanningError` for a refused start or goal."""
         y = tuple(float(v) for v in y)
-        for index, segment in enumerate(self.segments):
-            field = "goal" if len(self.segments) == 1 else f"mission[{index}].goal"
+        fields = ["goal"] if len(self.segments) == 1 else [f"mission[{k}].goal" for k in range(len(self.segments))]
+        for field, segment in zip(fields, self.segments):
             self.mission.planner(segment.goal, segment.pois).check_goal(field)
-        first = self.mission.planner(self.segments[0].goal, self.segments[0].pois)
-        bad = first.violations(y)
-        if bad:
-            detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
-            raise PlanningError("start", f"not admissible ({detail})")
+        first = self.segments[0]
+        self.mission.planner(first.goal, first.pois).check_start(y)
+        self.mission.check_reachable(y, first.goal, first.pois, fields[0])
+        # A later segment starts where the previous one ends when that pose serves both sets;
+        # otherwise at a switch pose chosen in flight, whose reachability is checked there.
+        for k in range(1, len(self.segments)):
+            before, segment = self.segments[k - 1], self.segments[k]
+            if self.scene.outside_working_set(before.goal[:2], segment.pois) is None:
+                self.mission.check_reachable(before.goal, segment.goal, segment.pois, fields[k], fields[k - 1])
         self._plan_segment(y)
 
     def _plan_segment(self, y) -> None:
@@ -260,7 +279,7 @@ class MissionController:
 
     def _set_legs(self, legs: list[Leg]) -> None:
         self._legs = legs
-        self._planners = [self.mission.planner(leg.goal, leg.pois) for leg in legs]
+        self._planners = [self.mission.planner(leg.goal, leg.pois, leg.on_poi) for leg in legs]
         self._leg_index = 0
         self._use_leg(0)
 
@@ -306,7 +325,7 @@ class MissionController:
         is inside its planner's working set: where the watched set may switch to them."""
         segment = self.segments[self.segment_index]
         target = self.mission.planner(segment.goal, segment.pois)
-        return not target.violations(y, margin_m=0.01) and min(target.planner_margins(y).values()) > 0.02
+        return not target.violations(y, margin_m=0.01) and self.scene.depth_in_working_set(y[:2], segment.pois) > 0.02
 
     def _switch(self, following, y) -> None:
         self.switches.append((self._step, tuple(self.active_pois), tuple(following)))

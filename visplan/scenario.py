@@ -299,10 +299,14 @@ class PlannerParams:
     modulation_range: float = _param(0.5)
     """Distance from a boundary at which the occlusion/stand-off/wall modulation starts [m]."""
     modulation_margin: float = _param(0.02)
-    """How far the modulation set keeps inside the exact one, beyond the vehicle radius and the
-    stand-off [m]."""
+    """How far the PoI's own modulation cell keeps beyond the vehicle radius, the stand-off discs
+    and the walls, and how far the virtual obstacles are grown [m]."""
+    working_margin: float = _param(0.005)
+    """How far the working set (the positions the planner starts from, ends at and flies
+    through) keeps beyond the vehicle radius, the stand-off discs and the walls [m]."""
     shadow_turn: float = _param(0.0175)
-    """Angle by which the modulation set's shadow edges turn outward [rad] (about 1 degree)."""
+    """Angle by which shadow edges turn outward, for the working set and the cells [rad]
+    (about 1 degree: it shaves less than that of bearing seen from the PoI)."""
     restore_rate: float = _param(1.0)
     """``kappa``: rate at which the vertical slide restores the margin to ``eps_z`` [1/s]."""
     tie_break: float = _param(0.05)

@@ -44,6 +44,12 @@ class PlanningError(ValueError):
 
 # Least sine between the reference direction and the boundary it is modulated against.
 _MIN_REFERENCE_SINE = 0.05
+# A goal's yaw keeps at least this far inside its window [rad]: the barrier's band narrows to fit
+# the goal (Planner.mu, Planner.chi) and must stay a few integration steps wide.
+_MIN_GOAL_YAW_EDGE_RAD = math.radians(0.5)
+# A goal's height keeps this many eps_z inside its band: the height law's slide settles the
+# margin at eps_z, so a goal beyond that is reached.
+_GOAL_HEIGHT_EPS_SHARE = 1.25
 
 
 @dataclass(frozen=True)
@@ -93,6 +99,16 @@ class ModulationGeometry:
             ex, ey = ex / norm, ey / norm
         return near.distance_m, (nx, ny), (ex, ey)
 
+    def depth(self, x: float, y: float) -> float:
+        """Signed distance (m, positive inside) from (x, y) to the cell's boundary, also beyond
+        the modulation range."""
+        near = self.features.nearest(x, y)
+        if near is not None:
+            return near.distance_m
+        point = shapely.Point(x, y)
+        far = float(self.region.exterior.distance(point)) if not self.region.is_empty else math.inf
+        return far if self.region.covers(point) else -far
+
     def boundary_batch(self, P: np.ndarray):
         """Vectorised :meth:`boundary`: ``(d (N,), n_out (N, 2), e_ref (N, 2), found (N,))``."""
         d, n = self.features.nearest_batch(P)
@@ -109,9 +125,19 @@ class ModulationGeometry:
 class SceneGeometry:
     """The geometry of one scenario that every segment's planner shares, built on demand.
 
-    Per PoI: the exact occlusion-free region and its radial function, and the grown,
-    outward-turned shadows the modulation keeps out of; per set of PoIs: the virtual obstacles
-    (``visplan.multi``) grown by the modulation margin.
+    Per PoI: the exact occlusion-free region and its radial function, the shadows of the
+    obstacles as they are (sides turned outward by ``shadow_turn``) and the grown shadows of the
+    PoI's own modulation cell; per set of PoIs: the virtual obstacles (``visplan.multi``) grown by
+    the modulation margin, and the **working set**: the positions the planner starts from, ends
+    at and flies through. It is the exact admissible floor plan less small stated margins:
+
+    * ``collision``: the obstacles grown by the vehicle radius plus ``working_margin``;
+    * ``occlusion``: the shadows of the original obstacles, sides turned by ``shadow_turn``
+      (line of sight needs no clearance, so nothing is grown there);
+    * ``standoff``: every PoI's stand-off disc grown by ``working_margin``;
+    * ``virtual obstacle``: where no yaw and height see the watched PoIs together, grown by
+      ``modulation_margin`` (the yaw window closes there, so the field keeps well away);
+    * ``workspace``: the walls, moved in by ``working_margin``.
     """
 
     def __init__(self, scn):
@@ -120,15 +146,37 @@ class SceneGeometry:
         self.ws_max_xy = tuple(float(v) for v in scn.workspace.max[:2])
         self.obstacle_polygons = geometry.obstacle_polygons(scn.obstacles)
         union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
+        self.obstacle_union = union
         self.obstacle_features = geometry.BoundaryFeatures(
             union, self.ws_min_xy, self.ws_max_xy, float(scn.vehicle_radius) + 0.05
         )
-        self.grow_m = float(scn.vehicle_radius) + float(scn.planner.modulation_margin)
+        self.margin_m = float(scn.planner.modulation_margin)
+        self.grow_m = float(scn.vehicle_radius) + self.margin_m
+        self.turn_rad = float(scn.planner.shadow_turn)
+        self.working_margin_m = float(scn.planner.working_margin)
+        self.inner_box = self._inner_box(self.working_margin_m)
+        self.walls = self._walls(self.working_margin_m)
+        self.cell_walls = self._walls(self.margin_m)
+        """The walls of the PoI's own modulation cell, moved in by the modulation margin."""
+        # Polygonal buffers run inside the round ones by their chords' sagitta (under 1 mm here).
+        grow = float(scn.vehicle_radius) + self.working_margin_m
+        self.collision_zone = union.buffer(grow, quad_segs=8) if not union.is_empty else shapely.Polygon()
+        disc_m = float(scn.standoff) + self.working_margin_m
+        self.discs = shapely.union_all([shapely.Point(p.position[:2]).buffer(disc_m, quad_segs=16) for p in scn.pois])
         self._regions: dict[str, object] = {}
         self._radial: dict[str, geometry.RadialFunction] = {}
+        self._grown: dict[str, object] = {}
         self._shadows: dict[str, object] = {}
         self._virtual: dict[frozenset, object] = {}
+        self._working: dict[frozenset, object] = {}
         self._planners: dict[tuple, Planner] = {}
+
+    def _inner_box(self, margin_m: float):
+        lo, hi = self.ws_min_xy, self.ws_max_xy
+        return shapely.box(lo[0] + margin_m, lo[1] + margin_m, hi[0] - margin_m, hi[1] - margin_m)
+
+    def _walls(self, margin_m: float):
+        return geometry.clip_box(self.ws_min_xy, self.ws_max_xy, 4.0).difference(self._inner_box(margin_m))
 
     def _xy(self, poi_id: str) -> tuple[float, float]:
         p = self.scn.poi(poi_id).position
@@ -147,15 +195,20 @@ class SceneGeometry:
         return self._radial[poi_id]
 
     def grown_shadows(self, poi_id: str):
-        """Grown obstacles and outward-turned shadows from a PoI (modulation geometry)."""
+        """Grown obstacles and their outward-turned shadows from a PoI: what the PoI's own
+        modulation cell keeps out of (radially closed from the PoI, so the cell is star-shaped
+        about it)."""
+        if poi_id not in self._grown:
+            self._grown[poi_id] = geometry.grown_shadows(
+                self._xy(poi_id), self.obstacle_polygons, self.ws_min_xy, self.ws_max_xy, self.grow_m, self.turn_rad
+            )
+        return self._grown[poi_id]
+
+    def shadows(self, poi_id: str):
+        """The obstacles as they are and their shadows from a PoI, sides turned outward."""
         if poi_id not in self._shadows:
-            self._shadows[poi_id] = geometry.grown_shadows(
-                self._xy(poi_id),
-                self.obstacle_polygons,
-                self.ws_min_xy,
-                self.ws_max_xy,
-                self.grow_m,
-                float(self.scn.planner.shadow_turn),
+            self._shadows[poi_id] = geometry.turned_shadows(
+                self._xy(poi_id), self.obstacle_polygons, self.ws_min_xy, self.ws_max_xy, self.turn_rad
             )
         return self._shadows[poi_id]
 
@@ -171,42 +224,93 @@ class SceneGeometry:
 
                 scn = self.scn
                 pois = [scn.poi(pid).position for pid in sorted(key)]
-                # A 4 cm contour grid (refined by bisection) is ample for steering: the guard
-                # checks the exact FoV of every watched PoI at every step anyway.
+                # A 4 cm contour grid (refined by bisection) is ample: the grown margin covers
+                # the contour's error, and the field keeps the exact FoV through the yaw window.
                 vo = multi.virtual_obstacles(
                     pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace, grid_m=0.04
                 )
-                self._virtual[key] = vo.union.buffer(float(scn.planner.modulation_margin), quad_segs=3)
+                self._virtual[key] = vo.union.buffer(self.margin_m, quad_segs=3)
         return self._virtual[key]
 
-    def planner(self, goal, poi_ids) -> "Planner":
-        """The CVF of a goal and PoI set in this scene, built once and shared (the mission
-        planner's legs, the playground's field layer)."""
-        key = (tuple(float(v) for v in goal), tuple(poi_ids))
-        if key not in self._planners:
-            self._planners[key] = Planner(self.scn, MissionSegment(key[0], key[1]), scene=self)
-        return self._planners[key]
+    def working_parts(self, poi_ids) -> dict[str, object]:
+        """What the working set gives up while watching ``poi_ids``, by the constraint it
+        serves (see the class docstring)."""
+        shadows = [self.shadows(pid) for pid in poi_ids]
+        return {
+            "collision": self.collision_zone,
+            "occlusion": shapely.union_all(shadows) if shadows else shapely.Polygon(),
+            "standoff": self.discs,
+            "virtual obstacle": self.virtual_obstacles(poi_ids),
+            "workspace": self.walls,
+        }
 
-    def blocked(self, poi_ids, with_discs: bool = False):
-        """Everything the modulation keeps out of while watching ``poi_ids``; ``with_discs``
-        adds every PoI's stand-off disc grown by the margin (the star cells of a reference point
-        other than a PoI treat them as obstacles and shadow them too)."""
-        parts = [self.grown_shadows(pid) for pid in poi_ids]
-        parts.append(self.virtual_obstacles(poi_ids))
-        if with_discs:
-            radius = float(self.scn.standoff) + float(self.scn.planner.modulation_margin)
-            parts.extend(shapely.Point(p.position[:2]).buffer(radius, quad_segs=8) for p in self.scn.pois)
-        return shapely.union_all([p for p in parts if not p.is_empty])
+    def blocked(self, poi_ids):
+        """The union of :meth:`working_parts`: everything outside the working set."""
+        return shapely.union_all([part for part in self.working_parts(poi_ids).values() if not part.is_empty])
+
+    def working_set(self, poi_ids):
+        """Positions the planner may use while watching ``poi_ids`` (a (multi)polygon)."""
+        key = frozenset(poi_ids)
+        if key not in self._working:
+            self._working[key] = self.inner_box.difference(self.blocked(sorted(key)))
+        return self._working[key]
+
+    def working_component(self, poi_ids, xy):
+        """The connected part of the working set that holds ``xy`` (empty when none does)."""
+        point = shapely.Point(xy[0], xy[1])
+        for part in geometry._polygons_of(self.working_set(poi_ids)):
+            if part.covers(point):
+                return part
+        return shapely.Polygon()
+
+    def outside_working_set(self, xy, poi_ids) -> tuple[float, list[str]] | None:
+        """``None`` inside the working set; else the distance to it (m) and the constraints
+        whose margins the position lies in."""
+        point = shapely.Point(xy[0], xy[1])
+        working = self.working_set(poi_ids)
+        if working.covers(point):
+            return None
+        names = [name for name, part in self.working_parts(poi_ids).items() if not part.is_empty and part.covers(point)]
+        return float(working.distance(point)) if not working.is_empty else math.inf, names
+
+    def depth_in_working_set(self, xy, poi_ids) -> float:
+        """How far inside the working set a position is (m; negative: outside)."""
+        point = shapely.Point(xy[0], xy[1])
+        working = self.working_set(poi_ids)
+        if working.is_empty:
+            return -math.inf
+        if working.covers(point):
+            return float(working.boundary.distance(point))
+        return -float(working.distance(point))
+
+    def planner(self, goal, poi_ids, on_poi: bool | None = None) -> "Planner":
+        """The CVF of a goal and PoI set in this scene, built once and shared (the mission
+        planner's legs, the playground's field layer). ``on_poi``: modulate in the PoI's own
+        cell (one PoI only) rather than the goal's star cell; default: the PoI's for one PoI."""
+        goal = tuple(float(v) for v in goal)
+        poi_ids = tuple(poi_ids)
+        on_poi = len(poi_ids) == 1 if on_poi is None else bool(on_poi and len(poi_ids) == 1)
+        key = (goal, poi_ids, on_poi)
+        if key not in self._planners:
+            reference = self._xy(poi_ids[0]) if on_poi else goal[:2]
+            self._planners[key] = Planner(self.scn, MissionSegment(goal, poi_ids), reference_xy=reference, scene=self)
+        return self._planners[key]
 
 
 class Planner:
     """The CVF for one mission segment: goal, watched PoIs, the scenario's obstacles and bounds.
 
     ``segment``: a ``MissionSegment`` (goal and PoI ids); default: the scenario's first segment.
-    ``reference_xy``: the point whose star-shaped cell of the free set the modulation keeps the
-    robot in (default: the PoI, for one PoI; the goal, for several, whose joint free set need not
-    be star-shaped — :mod:`visplan.mission` chains cells where one does not reach).
+    ``reference_xy``: the point whose star-shaped cell the modulation keeps the robot in
+    (default: the PoI, for one PoI; the goal, for several). The PoI's cell is the paper's: the
+    workspace less the grown obstacles and their shadows, turned outward, with the stand-off discs
+    modulated on their own; a goal's cell is the part of the working set that the goal sees, the
+    discs and walls included in it, so the straight way to the goal is free inside it —
+    :mod:`visplan.mission` chains such cells where the PoI's cell does not hold start and goal.
     ``scene``: shared :class:`SceneGeometry` of the scenario (built when not given).
+
+    The yaw barrier's ``mu`` and ``chi`` are the scenario's, narrowed for a goal whose yaw sits
+    closer to the window's edge than ``mu``: the barrier must not hold the yaw away from its goal.
     """
 
     def __init__(self, scn, segment=None, reference_xy=None, scene: SceneGeometry | None = None):
@@ -219,7 +323,6 @@ class Planner:
         pois = [scn.poi(pid) for pid in self.poi_ids]
         self.pois_xyz = [tuple(float(v) for v in p.position) for p in pois]
         self.pois_xy = [(p[0], p[1]) for p in self.pois_xyz]
-        # Every PoI's stand-off disc is kept clear, watched or not.
         self.disc_centres_xy = [(float(p.position[0]), float(p.position[1])) for p in scn.pois]
         self._pois_xyz_np = np.array(self.pois_xyz, dtype=float).reshape(-1, 3)
         self._pois_xy_np = self._pois_xyz_np[:, :2]
@@ -236,7 +339,6 @@ class Planner:
         self.vehicle_radius_m = float(scn.vehicle_radius)
         self.range_m = float(params.modulation_range)
         self.margin_m = float(params.modulation_margin)
-        self.wall_margin_m = self.margin_m
         self.disc_radius_m = self.standoff_m + self.margin_m
 
         scene = self.scene
@@ -247,16 +349,23 @@ class Planner:
         if reference_xy is None:
             reference_xy = self.pois_xy[0] if len(self.poi_ids) == 1 else self.goal[:2]
         reference_xy = (float(reference_xy[0]), float(reference_xy[1]))
-        if len(self.poi_ids) == 1 and reference_xy == self.pois_xy[0]:
+        self.on_poi = len(self.poi_ids) == 1 and reference_xy == self.pois_xy[0]
+        """Whether the modulation cell is the PoI's own (else the goal's star cell)."""
+        lo, hi = self.ws_min[:2], self.ws_max[:2]
+        if self.on_poi:
             # A PoI's own grown shadows are radially closed from it: the free set is the cell.
-            cell = geometry.free_piece(reference_xy, scene.grown_shadows(self.poi_ids[0]), self.ws_min[:2], self.ws_max[:2])
+            blocked = shapely.union_all([scene.grown_shadows(self.poi_ids[0]), scene.cell_walls])
+            cell = geometry.free_piece(reference_xy, blocked, lo, hi)
         else:
-            cell = geometry.star_cell(
-                reference_xy, scene.blocked(self.poi_ids, with_discs=True), self.ws_min[:2], self.ws_max[:2], float(params.shadow_turn)
-            )
-        self.modulation_geometry = ModulationGeometry.build(reference_xy, cell, self.ws_min[:2], self.ws_max[:2], self.range_m)
+            cell = geometry.star_cell(reference_xy, scene.blocked(self.poi_ids), lo, hi, float(params.shadow_turn))
+        self.modulation_geometry = ModulationGeometry.build(reference_xy, cell, lo, hi, self.range_m)
         self.vertical_pairs = horizontal.vertical_pairs(self.pois_xyz, self.half_fov_v)
         self.xi_goal = self._xi_at(self.goal)
+        edge = min(self.xi_goal, 1.0 - self.xi_goal) if math.isfinite(self.xi_goal) else 0.0
+        self.mu = min(float(params.mu), 0.8 * edge)
+        """The barrier's outer threshold for this goal (the scenario's ``mu`` or less)."""
+        self.chi = min(float(params.chi), 0.5 * self.mu)
+        """The barrier's pole for this goal (the scenario's ``chi`` or less)."""
 
     # ----------------------------------------------------------------- regions
     @property
@@ -283,8 +392,9 @@ class Planner:
 
     # ------------------------------------------------------------ admissibility
     def _margins(self, y):
-        """``(name, margin)`` of every exact constraint at a state (FORMATS.md; positive =
-        violated), each watched PoI in turn; cheap tests first, so a caller can stop early."""
+        """``(name, margin)`` of every exact constraint at a state (positive = violated), each
+        watched PoI in turn, cheap tests first so that a caller can stop early: the scalar
+        fast path of :func:`visplan.metrics.state_margins`, the one definition."""
         x, yy, z = y[0], y[1], y[2]
         yield "workspace", max(
             self.ws_min[0] - x, x - self.ws_max[0], self.ws_min[1] - yy, yy - self.ws_max[1], self.ws_min[2] - z, z - self.ws_max[2]
@@ -305,8 +415,8 @@ class Planner:
             yield "collision", self.vehicle_radius_m - near.distance_m
 
     def violations(self, y, margin_m: float = 0.0) -> dict[str, float]:
-        """Exact constraints at a state (FORMATS.md): ``{name: margin}`` of those violated
-        (positive margins), checking each watched PoI; ``margin_m`` tightens every test."""
+        """Exact constraints at a state: ``{name: margin}`` of those violated (positive
+        margins), checking each watched PoI; ``margin_m`` tightens every test."""
         out: dict[str, float] = {}
         for name, value in self._margins(y):
             if value > -margin_m and value > out.get(name, -math.inf):
@@ -318,19 +428,13 @@ class Planner:
         return all(value <= -margin_m for _, value in self._margins(y))
 
     def planner_margins(self, y) -> dict[str, float]:
-        """How far inside the planner's working set a state is (m; negative = outside)."""
+        """How far inside the modulation cell a state is (m; negative = outside), and, in the
+        PoI's own cell, outside the stand-off discs (which that cell modulates on their own)."""
         x, yy = y[0], y[1]
-        hit = self.modulation_geometry.boundary(x, yy)
-        if hit is None:
-            inside = self.modulation_geometry.region.covers(shapely.Point(x, yy))
-            occ = self.range_m if inside else -self.range_m
-        else:
-            occ = hit[0]
-        disc = min(math.hypot(x - p[0], yy - p[1]) for p in self.disc_centres_xy) - self.disc_radius_m
-        wall = min(
-            x - self.ws_min[0], self.ws_max[0] - x, yy - self.ws_min[1], self.ws_max[1] - yy
-        ) - self.wall_margin_m
-        return {"occlusion_set": occ, "standoff_disc": disc, "walls": wall}
+        out = {"cell": self.modulation_geometry.depth(x, yy)}
+        if self.on_poi:
+            out["standoff_disc"] = min(math.hypot(x - p[0], yy - p[1]) for p in self.disc_centres_xy) - self.disc_radius_m
+        return out
 
     def check_start(self, y, field: str = "start") -> None:
         """Raise :class:`PlanningError` unless the planner can start from ``y``."""
@@ -341,35 +445,40 @@ class Planner:
         self._check_state(field, self.goal, goal=True)
 
     def _check_state(self, field: str, y, goal: bool) -> None:
-        bad = self.violations(y)
+        from visplan.metrics import violated
+
+        bad = violated(self.scn, y, self.poi_ids)
         if bad:
             detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
             raise PlanningError(field, f"not admissible ({detail})")
-        for name, value in self.planner_margins(y).items():
-            if value <= 0.0:
-                raise PlanningError(
-                    field,
-                    f"admissible but {-value:.3g} m outside the planner's working set ({name}: the "
-                    f"planner keeps {self.margin_m:g} m beyond the vehicle radius and stand-off, "
-                    f"and turns shadow edges {math.degrees(self.params.shadow_turn):g} deg outward)",
-                )
+        outside = self.scene.outside_working_set(y[:2], self.poi_ids)
+        if outside is not None:
+            distance_m, names = outside
+            raise PlanningError(
+                field,
+                f"admissible but {distance_m:.3g} m outside the planner's working set ({', '.join(names)}: the "
+                f"planner keeps {self.params.working_margin:g} m beyond the vehicle radius, the stand-off and the "
+                f"walls, {self.margin_m:g} m beyond the virtual obstacles, and turns shadow edges "
+                f"{math.degrees(self.params.shadow_turn):g} deg outward)",
+            )
         if goal:
-            mu = float(self.params.mu)
-            if not (mu <= self.xi_goal <= 1.0 - mu):
+            f_lo, f_hi, _, _ = self.window(y[0], y[1], y[3])
+            edge_rad = min(y[3] - f_lo, f_hi - y[3])
+            if not edge_rad >= _MIN_GOAL_YAW_EDGE_RAD:
                 raise PlanningError(
                     field,
-                    f"yaw sits at {self.xi_goal:.3f} of the FoV window; the planner needs it in "
-                    f"[{mu:g}, {1 - mu:g}] (barrier parameter mu)",
+                    f"yaw within {math.degrees(max(edge_rad, 0.0)):.2f} deg of the FoV window's edge; the planner "
+                    f"needs {math.degrees(_MIN_GOAL_YAW_EDGE_RAD):g} deg",
                 )
             z_lo, z_hi, _, _ = vertical.height_band(
                 y[0], y[1], y[3], self.pois_xyz, self.tan_v, self.ws_min[2], self.ws_max[2]
             )
-            need = 2.0 * float(self.params.eps_z)
+            need = _GOAL_HEIGHT_EPS_SHARE * float(self.params.eps_z)
             if min(y[2] - z_lo, z_hi - y[2]) < need:
                 raise PlanningError(
                     field,
                     f"height within {need:g} m of the vertical FoV band [{z_lo:.3f}, {z_hi:.3f}] m; "
-                    f"the planner needs 2 eps_z",
+                    f"the planner needs {_GOAL_HEIGHT_EPS_SHARE:g} eps_z, beyond which its height law settles",
                 )
 
     # -------------------------------------------------------------- the field
@@ -377,7 +486,7 @@ class Planner:
         """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y`` (scalar path)."""
         x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
         k = float(self.params.gain)
-        mu, chi = float(self.params.mu), float(self.params.chi)
+        mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
 
         f_lo, f_hi, g_lo, g_hi = self.window(x, yy, psi)
@@ -416,32 +525,32 @@ class Planner:
         return fx / scale, fy / scale, z_rate / scale, yaw_rate / scale
 
     def _modulated_planar(self, x: float, yy: float, fx: float, fy: float) -> tuple[float, float]:
+        """The attraction modulated against the nearest boundary only: the cell's (walls
+        included) or, in the PoI's own cell, a stand-off disc. Modulating against each in turn
+        lets one undo another where they meet (a period-2 chatter between a disc and a shadow)."""
         hit = self.modulation_geometry.boundary(x, yy)
+        best = hit[0] if hit is not None else self.range_m
+        disc = None
+        if self.on_poi:
+            for px, py in self.disc_centres_xy:
+                dx, dy = x - px, yy - py
+                r = math.hypot(dx, dy)
+                if 0.0 < r and r - self.disc_radius_m < best:
+                    best = r - self.disc_radius_m
+                    disc = (dx / r, dy / r)
+        if disc is not None:
+            return modulation.modulate(
+                fx, fy, best, (-disc[0], -disc[1]), disc, self.range_m, True, float(self.params.tie_break)
+            )
         if hit is not None:
-            fx, fy = modulation.modulate(fx, fy, hit[0], hit[1], hit[2], self.range_m, True)
-        for px, py in self.disc_centres_xy:
-            dx, dy = x - px, yy - py
-            r = math.hypot(dx, dy)
-            if 0.0 < r < self.disc_radius_m + self.range_m:
-                e = (dx / r, dy / r)
-                fx, fy = modulation.modulate(
-                    fx, fy, r - self.disc_radius_m, (-e[0], -e[1]), e, self.range_m, True,
-                    float(self.params.tie_break),
-                )
-        lo_x = self.ws_min[0] + self.wall_margin_m
-        hi_x = self.ws_max[0] - self.wall_margin_m
-        lo_y = self.ws_min[1] + self.wall_margin_m
-        hi_y = self.ws_max[1] - self.wall_margin_m
-        for d, n in ((x - lo_x, (-1.0, 0.0)), (hi_x - x, (1.0, 0.0)), (yy - lo_y, (0.0, -1.0)), (hi_y - yy, (0.0, 1.0))):
-            if d < self.range_m:
-                fx, fy = modulation.modulate(fx, fy, d, n, (-n[0], -n[1]), self.range_m, False)
+            return modulation.modulate(fx, fy, hit[0], hit[1], hit[2], self.range_m, True)
         return fx, fy
 
     def velocity_batch(self, Y: np.ndarray) -> np.ndarray:
         """:meth:`velocity` over states ``(N, 4)``, vectorised; returns ``(N, 4)``."""
         Y = np.asarray(Y, dtype=float).reshape(-1, 4)
         k = float(self.params.gain)
-        mu, chi = float(self.params.mu), float(self.params.chi)
+        mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
         f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
         if self.vertical_pairs:
@@ -481,24 +590,20 @@ class Planner:
 
     def _modulated_planar_batch(self, P: np.ndarray, f: np.ndarray) -> np.ndarray:
         dist, n_out, e, found = self.modulation_geometry.boundary_batch(P)
-        f = modulation.modulate_batch(f, np.where(found, dist, self.range_m), n_out, e, self.range_m, True)
-        for px, py in self.disc_centres_xy:
-            rel = P - np.array([px, py])
-            r = np.linalg.norm(rel, axis=-1)
-            e = rel / np.where(r > 0.0, r, 1.0)[:, None]
-            d = np.where((r > 0.0) & (r < self.disc_radius_m + self.range_m), r - self.disc_radius_m, self.range_m)
-            f = modulation.modulate_batch(f, d, -e, e, self.range_m, True, float(self.params.tie_break))
-        m = self.wall_margin_m
-        walls = (
-            (P[:, 0] - (self.ws_min[0] + m), (-1.0, 0.0)),
-            ((self.ws_max[0] - m) - P[:, 0], (1.0, 0.0)),
-            (P[:, 1] - (self.ws_min[1] + m), (0.0, -1.0)),
-            ((self.ws_max[1] - m) - P[:, 1], (0.0, 1.0)),
-        )
-        for d, n in walls:
-            n_arr = np.broadcast_to(np.array(n), f.shape)
-            f = modulation.modulate_batch(f, d, n_arr, -n_arr, self.range_m, False)
-        return f
+        dist = np.where(found, dist, self.range_m)
+        tie = np.zeros(len(P))
+        if self.on_poi:
+            for px, py in self.disc_centres_xy:
+                rel = P - np.array([px, py])
+                r = np.linalg.norm(rel, axis=-1)
+                d = r - self.disc_radius_m
+                nearer = (r > 0.0) & (d < dist)
+                e_disc = rel / np.where(r > 0.0, r, 1.0)[:, None]
+                dist = np.where(nearer, d, dist)
+                n_out = np.where(nearer[:, None], -e_disc, n_out)
+                e = np.where(nearer[:, None], e_disc, e)
+                tie = np.where(nearer, float(self.params.tie_break), tie)
+        return modulation.modulate_batch(f, dist, n_out, e, self.range_m, True, tie)
 
     def xi(self, y) -> float:
         """Where the yaw sits in the current FoV window (0 and 1 are its edges)."""
@@ -526,7 +631,7 @@ class CvfController:
     def guard(self, y, w) -> tuple[float, float, float, float]:
         """The largest ``w / 2^j`` whose step keeps the state admissible."""
         planner = self.planner
-        chi = float(planner.params.chi)
+        chi = planner.chi
         xi_now = None
         for j in range(self.max_halvings + 1):
             s = self.dt_s / (2**j)

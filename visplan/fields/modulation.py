@@ -65,9 +65,10 @@ def modulate_batch(
     e_ref: np.ndarray,
     range_m: float,
     tangent_boost: bool,
-    tie_break: float = 0.0,
+    tie_break: float | np.ndarray = 0.0,
 ) -> np.ndarray:
-    """Vectorised :func:`modulate` over ``(N, 2)`` velocities, normals and reference directions."""
+    """Vectorised :func:`modulate` over ``(N, 2)`` velocities, normals and reference directions;
+    ``tie_break`` one value or one per row."""
     active = np.flatnonzero((distance_m < range_m) & (np.einsum("ij,ij->i", f, n_out) > 0.0))
     if not len(active):
         return f
@@ -81,9 +82,9 @@ def modulate_batch(
     det = np.where(np.abs(det) < _MIN_SINE, np.where(det >= 0.0, _MIN_SINE, -_MIN_SINE), det)
     a = (fa[:, 0] * ty - fa[:, 1] * tx) / det
     b = (e[:, 0] * fa[:, 1] - e[:, 1] * fa[:, 0]) / det
-    if tie_break > 0.0:
-        floor = tie_break * np.hypot(fa[:, 0], fa[:, 1])
-        b = np.where(np.abs(b) < floor, floor, b)
+    tie = np.broadcast_to(np.asarray(tie_break, dtype=float), (len(f),))[active]
+    floor = tie * np.hypot(fa[:, 0], fa[:, 1])
+    b = np.where((tie > 0.0) & (np.abs(b) < floor), floor, b)
     lam_r_a = (1.0 - w) * a
     lam_t_b = (1.0 + w) * b if tangent_boost else b
     out = f.copy()
