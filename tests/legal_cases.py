@@ -30,7 +30,7 @@ import shapely
 from scipy import ndimage
 from shapely.affinity import rotate, translate
 
-from visplan.scenario import Camera, Obstacle, Poi, Scenario, Workspace
+from visplan.scenario import Camera, MissionSegment, Obstacle, Poi, Scenario, Workspace
 
 from tests.checker import occluded_region
 
@@ -307,3 +307,92 @@ def _opposite(rng, region, q_xy, start_xy, tries: int = 400):
         if a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) < math.cos(math.radians(150.0)):
             return p
     return None
+
+
+@dataclass(frozen=True)
+class LegalMission:
+    """A two-segment mission (watch ``tag0`` to its goal, then ``tag1`` to the end) whose
+    PoI switch needs a pose that sees both, labelled independently."""
+
+    scenario: Scenario
+    seed: int
+    switchable: bool
+    """Some position sees both tags (yaw window at least 2 x 1.5 degrees wide), lies in the
+    component of ``tag0``'s admissible floor plan that holds the start and the first goal, and in
+    the component of ``tag1``'s that holds the last goal (grid flood fills)."""
+    joint_window_deg: float
+    """The widest joint yaw window over those positions [deg]."""
+
+
+def _single(scn: Scenario, poi_id: str) -> Scenario:
+    return replace(scn, pois=tuple(p for p in scn.pois if p.id == poi_id) + tuple(p for p in scn.pois if p.id != poi_id))
+
+
+def _admissible_for(scn: Scenario, poi_id: str) -> shapely.Geometry:
+    """The admissible floor plan watching one PoI (every PoI's stand-off disc kept)."""
+    ws = shapely.box(*scn.workspace.min_xy, *scn.workspace.max_xy)
+    blocked = [shapely.Polygon(o.polygon).buffer(scn.vehicle_radius, quad_segs=32) for o in scn.obstacles]
+    blocked.append(occluded_region(scn, poi_id))
+    blocked += [shapely.Point(p.position[:2]).buffer(scn.standoff, quad_segs=64) for p in scn.pois]
+    return ws.difference(shapely.union_all(blocked))
+
+
+def legal_mission(seed: int, max_tries: int = 200) -> LegalMission:
+    """A mission whose switch lies in a narrow joint window: half FoVs of 20-30 degrees and
+    two tags at one height (so that their height bands always meet) 2-4 m apart."""
+    rng = np.random.default_rng([seed, 99])
+    ws = Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5))
+    inner = shapely.box(-3.8, -3.8, 3.8, 3.8)
+    for _ in range(max_tries):
+        q0 = rng.uniform(-3.0, 3.0, 2)
+        q1 = rng.uniform(-3.0, 3.0, 2)
+        if not 2.0 <= math.dist(q0, q1) <= 4.0:
+            continue
+        z_tag = float(rng.uniform(0.6, 1.8))
+        pois = (Poi("tag0", (float(q0[0]), float(q0[1]), z_tag), tag_id=0), Poi("tag1", (float(q1[0]), float(q1[1]), z_tag), tag_id=1))
+        polygons: list[shapely.Polygon] = []
+        for _ in range(int(rng.integers(0, 4))):
+            _place(rng, polygons, shapely.MultiPoint([q0, q1]), inner, 0.3)
+        half_h = math.radians(rng.uniform(20.0, 30.0))
+        scn = Scenario(
+            workspace=ws,
+            input_bounds=(0.5, 0.5, 0.2, 0.3),
+            standoff=0.3,
+            pois=pois,
+            start=(0.0, 0.0, 1.0, 0.0),
+            goal=(0.0, 0.0, 1.0, 0.0),
+            name=f"legal-mission-{seed}",
+            camera=Camera(half_fov_h=half_h, half_fov_v=math.radians(rng.uniform(25.0, 40.0))),
+            obstacles=_obstacles(polygons),
+        )
+        a0, a1 = _admissible_for(scn, "tag0"), _admissible_for(scn, "tag1")
+        c0, c1 = a0.buffer(-COMFORT_M), a1.buffer(-COMFORT_M)
+        start_xy, goal0_xy = _sample(rng, c0), _sample(rng, c0)
+        goal1_xy = _sample(rng, c1)
+        if start_xy is None or goal0_xy is None or goal1_xy is None:
+            continue
+        start, goal0 = _pose(rng, _single(scn, "tag0"), start_xy, True), _pose(rng, _single(scn, "tag0"), goal0_xy, True)
+        goal1 = _pose(rng, _single(scn, "tag1"), goal1_xy, True)
+        if start is None or goal0 is None or goal1 is None:
+            continue
+        labels0, origin = label_grid(scn, a0)
+        labels1, _ = label_grid(scn, a1)
+        l0 = grid_label(labels0, origin, start)
+        if l0 == 0 or grid_label(labels0, origin, goal0) != l0 or grid_label(labels1, origin, goal1) == 0:
+            continue
+        # The joint window at each grid cell: 2 ah minus the angle between the two bearings.
+        lo = np.asarray(ws.min_xy)
+        nx, ny = labels0.shape
+        X, Y = np.meshgrid(lo[0] + (np.arange(nx) + 0.5) * GRID_M, lo[1] + (np.arange(ny) + 0.5) * GRID_M, indexing="ij")
+        b0 = np.arctan2(q0[1] - Y, q0[0] - X)
+        b1 = np.arctan2(q1[1] - Y, q1[0] - X)
+        width = 2.0 * half_h - np.abs(np.remainder(b0 - b1 + math.pi, 2.0 * math.pi) - math.pi)
+        joint = (labels0 == l0) & (labels1 == grid_label(labels1, origin, goal1)) & (width >= 2.0 * COMFORT_RAD)
+        mission = (MissionSegment(goal0, ("tag0",)), MissionSegment(goal1, ("tag1",)))
+        return LegalMission(
+            scenario=replace(scn, start=start, goal=goal1, mission=mission),
+            seed=seed,
+            switchable=bool(joint.any()),
+            joint_window_deg=float(math.degrees(width[joint].max())) if joint.any() else 0.0,
+        )
+    raise RuntimeError(f"no legal mission for seed {seed}")

@@ -75,9 +75,15 @@ def shadow_pieces(
                 continue
             ua = (a - q) / np.linalg.norm(a - q)
             ub = (b - q) / np.linalg.norm(b - q)
+            along = edge / np.linalg.norm(edge)
+            # A side turned by more than its angle to the edge's own line would swing round to
+            # the viewpoint's side of the edge (a viewpoint just beside a long edge sees it under
+            # nearly 180 degrees): each side turns by at most half that angle.
+            turn_a = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(-ua @ along)))))
+            turn_b = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(ub @ along)))))
             # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
             # end), so turning outward means +turn at a and -turn at b.
-            quad = Polygon([a, b, b + far_m * _rotate(ub, -turn_rad), a + far_m * _rotate(ua, turn_rad)])
+            quad = Polygon([a, b, b + far_m * _rotate(ub, -turn_b), a + far_m * _rotate(ua, turn_a)])
             pieces.append(quad if quad.is_valid and quad.area > 0.0 else quad.buffer(0))
     return pieces
 

@@ -62,9 +62,7 @@ class MissionPlanner:
         pois = [scn.poi(pid).position for pid in poi_ids]
         x, y = float(xy[0]), float(xy[1])
         bearing = math.atan2(pois[0][1] - y, pois[0][0] - x)
-        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, bearing, [p[:2] for p in pois], scn.camera.half_fov_h)
-        pairs = horizontal.vertical_pairs(pois, scn.camera.half_fov_v)
-        f_lo, f_hi, _, _ = horizontal.joint_window(x, y, bearing, f_lo, f_hi, g_lo, g_hi, pairs)
+        f_lo, f_hi = self._window((x, y, 0.0, bearing), poi_ids)
         if f_hi - f_lo <= 0.0:
             return None
         yaw = horizontal.wrap_angle(0.5 * (f_lo + f_hi))
@@ -81,7 +79,7 @@ class MissionPlanner:
         ``insets_m`` that still joins start and goal)."""
         free = self.free_set(poi_ids)
         for inset in self.insets_m:
-            path = _visibility_path(free, free.buffer(-inset, quad_segs=2).simplify(min(0.01, 0.5 * inset)), start_xy, goal_xy)
+            path = _visibility_path(free, free.buffer(-inset, quad_segs=2).simplify(min(0.01, 0.2 * inset)), start_xy, goal_xy)
             if path is not None:
                 return path
         raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
@@ -133,7 +131,7 @@ class MissionPlanner:
         k = 1
         while k < len(poses):
             a, b = poses[k - 1], poses[k]
-            if not self._inside(self.planner(b, poi_ids), a) and math.dist(a[:2], b[:2]) > 0.1:
+            if not self._inside(self.planner(b, poi_ids), a, margin_m=0.005) and math.dist(a[:2], b[:2]) > 0.01:
                 mid = self.pose_at(((a[0] + b[0]) / 2, (a[1] + b[1]) / 2), poi_ids)
                 if mid is not None:
                     poses.insert(k, mid)
@@ -165,10 +163,11 @@ class MissionPlanner:
         that makes the detour from ``from_pose`` to ``to_goal`` shortest."""
         both = tuple(sorted(set(current) | set(following)))
         joint = self.free_set(both).buffer(-self.insets_m[1])
-        reachable = _polygon_holding(self.free_set(current), from_pose[:2])
-        joint = joint.intersection(reachable)
+        joint = joint.intersection(self.scene.working_component(current, from_pose[:2]))
+        if self.scene.outside_working_set(to_goal[:2], following) is None:
+            joint = joint.intersection(self.scene.working_component(following, to_goal[:2]))
         if joint.is_empty:
-            raise PlanningError("mission", f"no position sees {', '.join(both)} together")
+            raise PlanningError("mission", f"no position sees {', '.join(both)} together, reachable from here and on to the goal")
         step = 0.1
         minx, miny, maxx, maxy = joint.bounds
         xs, ys = np.meshgrid(np.arange(minx, maxx + step, step), np.arange(miny, maxy + step, step))
@@ -181,9 +180,33 @@ class MissionPlanner:
         )
         for k in np.argsort(cost):
             pose = self.pose_at(cand[k], both)
-            if pose is not None:
+            if pose is not None and self._safe_switch(pose, current, both):
                 return pose
-        raise PlanningError("mission", f"no pose sees {', '.join(both)} together")
+        raise PlanningError("mission", f"no pose sees {', '.join(both)} together with a yaw the switch can hold")
+
+    def _safe_switch(self, pose, current, both) -> bool:
+        """Whether the watched set may switch at ``pose``: its yaw sits where the current set's
+        barrier leaves it alone (``xi`` in ``[mu, 1 - mu]``), and the joint window is wide
+        enough that arriving within the yaw tolerance (plus a degree) keeps every PoI in view."""
+        scn = self.scn
+        tol_yaw = float(scn.planner.goal_tolerance[1])
+        f_lo, f_hi = self._window(pose, both)
+        if min(pose[3] - f_lo, f_hi - pose[3]) < tol_yaw + math.radians(1.0):
+            return False
+        f_lo, f_hi = self._window(pose, current)
+        mu = float(scn.planner.mu)
+        return f_lo + mu * (f_hi - f_lo) <= pose[3] <= f_hi - mu * (f_hi - f_lo)
+
+    def _window(self, pose, poi_ids) -> tuple[float, float]:
+        """The yaw window at a pose for ``poi_ids`` (horizontal, narrowed to the yaws at which
+        the height bands meet), unwrapped around the pose's yaw."""
+        scn = self.scn
+        pois = [scn.poi(pid).position for pid in poi_ids]
+        x, y, _, yaw = pose
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, yaw, [p[:2] for p in pois], scn.camera.half_fov_h)
+        pairs = horizontal.vertical_pairs(pois, scn.camera.half_fov_v)
+        f_lo, f_hi, _, _ = horizontal.joint_window(x, y, yaw, f_lo, f_hi, g_lo, g_hi, pairs)
+        return f_lo, f_hi
 
 
 def goal_reached(scn, y, goal) -> bool:
@@ -227,8 +250,9 @@ class MissionController:
     ``(step, from_set, to_set)`` for every change of it.
     """
 
-    def __init__(self, scn, scene: SceneGeometry | None = None):
+    def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True):
         self.scn = scn
+        self.guarded = guarded
         self.mission = MissionPlanner(scn, scene)
         self.scene = self.mission.scene
         self.dt_s = float(scn.planner.dt)
@@ -265,10 +289,15 @@ class MissionController:
         self.mission.planner(first.goal, first.pois).check_start(y)
         self.mission.check_reachable(y, first.goal, first.pois, fields[0])
         # A later segment starts where the previous one ends when that pose serves both sets;
-        # otherwise at a switch pose chosen in flight, whose reachability is checked there.
+        # otherwise from a switch pose that sees both: one must exist, reachable both ways.
         for k in range(1, len(self.segments)):
             before, segment = self.segments[k - 1], self.segments[k]
-            if self.scene.outside_working_set(before.goal[:2], segment.pois) is None:
+            if set(before.pois) != set(segment.pois) and not self._switchable_at(before.goal, segment):
+                try:
+                    self.mission.switch_pose(before.goal, segment.goal, before.pois, segment.pois)
+                except PlanningError as err:
+                    raise PlanningError(f"mission[{k}]", err.message) from None
+            elif self.scene.outside_working_set(before.goal[:2], segment.pois) is None:
                 self.mission.check_reachable(before.goal, segment.goal, segment.pois, fields[k], fields[k - 1])
         self._plan_segment(y)
 
@@ -287,7 +316,7 @@ class MissionController:
         self._leg_index = index
         if self._controller is not None:
             self._past_interventions += self._controller.guard_interventions
-        self._controller = CvfController(self._planners[index], self.dt_s)
+        self._controller = CvfController(self._planners[index], self.dt_s, guarded=self.guarded)
 
     def finished(self, y) -> bool:
         """Whether the last segment's goal is reached."""
@@ -297,10 +326,10 @@ class MissionController:
     def _advance(self, y) -> None:
         nxt = self._leg_index + 1
         if nxt < len(self._planners):
-            # Move on once inside the next leg's cell, or on reaching this leg's goal: from just
-            # outside a star cell the attraction to its goal already points into it.
-            inside = min(self._planners[nxt].planner_margins(y).values()) > 1e-3
-            if inside or goal_reached(self.scn, y, self._legs[self._leg_index].goal):
+            # Move on once inside the next leg's cell, and only then: the straight way to a
+            # goal is free only from inside its star cell. This leg's goal lies inside that
+            # cell (MissionPlanner.legs), and the robot converges to it, so it gets there.
+            if min(self._planners[nxt].planner_margins(y).values()) > 1e-4:
                 self._use_leg(nxt)
         if self._pending_switch is not None:
             if self._can_start_segment(y):
@@ -321,11 +350,16 @@ class MissionController:
             self._pending_switch = following
 
     def _can_start_segment(self, y) -> bool:
-        """Whether the current segment's PoIs are all visible, with a small margin, and the state
-        is inside its planner's working set: where the watched set may switch to them."""
-        segment = self.segments[self.segment_index]
+        """Whether the watched set may switch to the current segment's PoIs here."""
+        return self._switchable_at(y, self.segments[self.segment_index])
+
+    def _switchable_at(self, y, segment) -> bool:
+        """Whether ``segment``'s PoIs are all visible at ``y``, with a small margin, and ``y`` is
+        inside its working set, in the component that holds the segment's goal."""
         target = self.mission.planner(segment.goal, segment.pois)
-        return not target.violations(y, margin_m=0.01) and self.scene.depth_in_working_set(y[:2], segment.pois) > 0.02
+        if target.violations(y, margin_m=0.01) or self.scene.depth_in_working_set(y[:2], segment.pois) <= 0.02:
+            return False
+        return self.scene.working_component(segment.pois, y[:2]).covers(Point(segment.goal[:2]))
 
     def _switch(self, following, y) -> None:
         self.switches.append((self._step, tuple(self.active_pois), tuple(following)))

@@ -126,29 +126,32 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
     return Trajectory.from_json(d)
 
 
-def mission_controller(scn: Scenario, planner: str = "cvf", scene=None):
+def mission_controller(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = True):
     """The controller that runs a whole mission with the named planner (``scene``: a shared
-    :class:`visplan.fields.cvf.SceneGeometry` of ``scn`` for the CVF)."""
+    :class:`visplan.fields.cvf.SceneGeometry` of ``scn`` for the CVF; ``guarded=False``: the
+    CVF without its discrete guard)."""
     from visplan.mission import MissionController, SegmentSequence
 
     if planner not in CONTROLLERS:
         raise ScenarioError("planner", f"unknown planner {planner!r}; choose from {', '.join(CONTROLLERS)}")
     if planner == "cvf":
-        return MissionController(scn, scene)
+        return MissionController(scn, scene, guarded)
     return SegmentSequence(scn, CONTROLLERS[planner])
 
 
-def simulate(scn: Scenario, planner: str = "cvf", scene=None) -> Trajectory:
+def simulate(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = True) -> Trajectory:
     """Run the whole mission with the named controller (``visplan.baselines.CONTROLLERS``).
 
     ``scene``: the scenario's :class:`visplan.fields.cvf.SceneGeometry` when the caller has one
     already (the playground shares it with its field layer), so the geometry is built once.
+    ``guarded=False`` flies the CVF without its discrete guard (the safety net that shrinks an
+    input whose step would leave the admissible set), to show the field keeps it by itself.
 
     Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal.
     """
     dt = float(scn.planner.dt)
     n_max = int(math.ceil(float(scn.planner.t_max) / dt - 1e-9))
-    controller = mission_controller(scn, planner, scene)
+    controller = mission_controller(scn, planner, scene, guarded)
     y = tuple(float(v) for v in scn.start)
     controller.start(y)
     states = [y]

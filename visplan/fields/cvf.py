@@ -73,9 +73,10 @@ class ModulationGeometry:
         # Everything outside the cell, out to past the workspace, so that no point the robot can
         # reach lies outside both the cell and its complement.
         excluded = geometry.clip_box(ws_min_xy, ws_max_xy, 4.0).difference(region)
-        # Half a centimetre of simplification, well inside the margins, removes the many tiny
-        # edges of contoured virtual obstacles and arcs that would crowd the buckets.
-        excluded = shapely.simplify(excluded, 0.005, preserve_topology=True)
+        # Half a millimetre of simplification, well inside the working margin (a path may run
+        # a few millimetres inside the working set), removes the many tiny edges of contoured
+        # virtual obstacles and arcs that would crowd the buckets.
+        excluded = shapely.simplify(excluded, 0.0005, preserve_topology=True)
         return cls(tuple(reference_xy), region, geometry.BoundaryFeatures(excluded, ws_min_xy, ws_max_xy, range_m))
 
     def boundary(self, x: float, y: float):
@@ -618,15 +619,17 @@ class CvfController:
     which eq. (10) is zero again); after ``max_halvings`` it holds still, which is admissible.
     """
 
-    def __init__(self, planner: Planner, dt_s: float, max_halvings: int = 12):
+    def __init__(self, planner: Planner, dt_s: float, max_halvings: int = 12, guarded: bool = True):
         self.planner = planner
         self.dt_s = float(dt_s)
         self.max_halvings = max_halvings
+        self.guarded = guarded
+        """``False`` flies the field alone (to show that it keeps every constraint by itself)."""
         self.guard_interventions = 0
 
     def velocity(self, t_s: float, y) -> np.ndarray:
         w = self.planner.velocity(y)
-        return np.array(self.guard(y, w))
+        return np.array(self.guard(y, w) if self.guarded else w)
 
     def guard(self, y, w) -> tuple[float, float, float, float]:
         """The largest ``w / 2^j`` whose step keeps the state admissible."""

@@ -1,0 +1,171 @@
+"""The CVF's guarantees on hard but legal layouts, drawn and labelled apart from the planner.
+
+Cases come from ``tests/legal_cases.py``: obstacles 0.3-0.5 m from the PoI with start and goal
+on opposite sides, goals 1-30 cm beside shadow edges, half FoVs of 20-30 degrees, a wall with a
+narrow gap, 10-20 obstacles, and two-tag missions whose switch lies in a narrow joint window.
+Each is labelled connected (or switchable) by a grid flood fill of the exact admissible set, and
+comfortable when start and goal lie 3 cm and 1.5 degrees inside it. What must hold:
+
+* every accepted run breaks no constraint (``tests/checker.py``) and the guard never acts;
+* at least 99 % of the comfortable connected pairs are accepted and reached;
+* every disconnected pair is refused as not reachable, before any flight;
+* a refusal for the working set names the constraint and its true distance, which is within
+  the planner's stated margins;
+* with the guard switched off the field alone keeps every constraint.
+
+The quick sample runs in every test run; the ``slow`` one is ten times larger.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import shapely
+
+import visplan
+from visplan.fields.cvf import PlanningError
+
+from tests.checker import check_states, check_trajectory, occluded_region
+from tests.legal_cases import CATEGORIES, legal_case, legal_mission
+
+QUICK_PER_CATEGORY = 8
+SLOW_PER_CATEGORY = 80
+
+
+@dataclass(frozen=True)
+class Outcome:
+    case: object
+    refusal: PlanningError | None
+    reached: bool = False
+    guard_interventions: int = 0
+    violations: tuple[str, ...] = ()
+
+
+def _fly(case, guarded: bool = True) -> Outcome:
+    scn = case.scenario
+    try:
+        traj = visplan.simulate(scn, guarded=guarded)
+    except PlanningError as err:
+        return Outcome(case, err)
+    result = check_trajectory(scn, traj.t, traj.state, traj.input, traj.active_pois, traj.dt)
+    return Outcome(case, None, bool(traj.reached), int(traj.metrics["guard_interventions"]), tuple(result.violations()))
+
+
+def _single(job) -> Outcome:
+    seed, category, guarded = job
+    return _fly(legal_case(seed, category), guarded)
+
+
+def _mission(job) -> Outcome:
+    seed, guarded = job
+    return _fly(legal_mission(seed), guarded)
+
+
+def _outcomes(per_category: int, first_seed: int = 0, guarded: bool = True) -> list[Outcome]:
+    jobs = [(seed, category, guarded) for category in CATEGORIES for seed in range(first_seed, first_seed + per_category)]
+    missions = [(seed, guarded) for seed in range(first_seed, first_seed + per_category)]
+    with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        return list(pool.map(_single, jobs)) + list(pool.map(_mission, missions))
+
+
+@pytest.fixture(scope="module")
+def quick() -> list[Outcome]:
+    return _outcomes(QUICK_PER_CATEGORY)
+
+
+@pytest.fixture(scope="module")
+def large() -> list[Outcome]:
+    return _outcomes(SLOW_PER_CATEGORY, first_seed=1000)
+
+
+def _connected(outcome: Outcome) -> bool:
+    return getattr(outcome.case, "connected", getattr(outcome.case, "switchable", False))
+
+
+def _assert_guarantees(outcomes: list[Outcome]) -> None:
+    accepted = [o for o in outcomes if o.refusal is None]
+    assert not [(o.case.scenario.name, o.violations) for o in accepted if o.violations]
+    assert not [(o.case.scenario.name, o.guard_interventions) for o in accepted if o.guard_interventions]
+    comfortable = [o for o in outcomes if _connected(o) and getattr(o.case, "comfortable", True)]
+    missed = [(o.case.scenario.name, str(o.refusal)) for o in comfortable if o.refusal is not None or not o.reached]
+    assert len(missed) <= len(comfortable) // 100, missed
+    cut_off = [o for o in outcomes if not _connected(o)]
+    assert not [o.case.scenario.name for o in cut_off if o.refusal is None]
+    assert all("not reachable" in o.refusal.message or o.refusal.field.startswith("mission") for o in cut_off)
+
+
+def test_the_cases_are_legal_and_hard_as_labelled(quick):
+    for outcome in quick:
+        scn = outcome.case.scenario
+        checkpoints = [(scn.start, scn.segments()[0].pois)] + [(s.goal, s.pois) for s in scn.segments()]
+        for y, pois in checkpoints:
+            assert not check_states(scn, np.array([y]), [list(pois)]).violations(), scn.name
+        category = getattr(outcome.case, "category", "mission")
+        q = scn.pois[0].position[:2]
+        if category == "near":
+            gaps = [shapely.Polygon(o.polygon).distance(shapely.Point(q)) for o in scn.obstacles]
+            assert 0.3 - 1e-6 <= min(gaps) <= 0.5 + 1e-6
+            a, b = np.subtract(scn.start[:2], q), np.subtract(scn.goal[:2], q)
+            assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) < math.cos(math.radians(150.0))
+        elif category == "shadow_goal":
+            assert 0.005 <= occluded_region(scn, "tag0").distance(shapely.Point(scn.goal[:2])) <= 0.31
+        elif category in ("narrow_fov", "mission"):
+            assert 20.0 <= math.degrees(scn.camera.half_fov_h) <= 30.0
+        elif category == "clutter":
+            assert 10 <= len(scn.obstacles) <= 20
+    categories = {getattr(o.case, "category", "mission") for o in quick}
+    assert categories == set(CATEGORIES) | {"mission"}
+
+
+def test_guarantees_hold_on_a_quick_sample(quick):
+    _assert_guarantees(quick)
+
+
+@pytest.mark.slow
+def test_guarantees_hold_on_a_large_sample(large):
+    _assert_guarantees(large)
+
+
+def test_refusals_name_the_constraint_and_the_true_distance(quick):
+    pattern = re.compile(r"admissible but ([0-9.e-]+) m outside the planner's working set \(([a-z ,]+):")
+    seen = 0
+    for outcome in quick:
+        if outcome.refusal is None or "working set" not in outcome.refusal.message:
+            continue
+        scn = outcome.case.scenario
+        match = pattern.search(outcome.refusal.message)
+        assert match, outcome.refusal.message
+        distance_m = float(match.group(1))
+        names = set(match.group(2).split(", "))
+        field_xy = scn.start[:2] if outcome.refusal.field == "start" else scn.goal[:2]
+        q = np.asarray(scn.pois[0].position[:2])
+        # An admissible position is at most the stated margin from the working set: the working
+        # margin for the metric constraints, the shadow turn's shave for line of sight.
+        reach = scn.planner.working_margin
+        if "occlusion" in names:
+            reach = max(reach, np.linalg.norm(np.asarray(field_xy) - q) * math.sin(scn.planner.shadow_turn))
+        assert 0.0 < distance_m <= reach + 1e-3, outcome.refusal.message
+        seen += 1
+    assert seen <= len(quick) // 10
+
+
+def test_the_field_alone_keeps_every_constraint():
+    for outcome in _outcomes(3, first_seed=500, guarded=False):
+        assert not outcome.violations, (outcome.case.scenario.name, outcome.violations)
+
+
+def test_a_disconnected_pair_is_refused_before_flight_by_the_command_line(tmp_path):
+    from visplan.cli import main
+    from visplan.scenario import save_scenario
+
+    case = next(c for c in (legal_case(seed, "near") for seed in range(200)) if not c.connected)
+    path = save_scenario(case.scenario, tmp_path / "cut_off.json")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", str(path)])
+    assert exit_info.value.code == 2
