@@ -47,7 +47,7 @@ class MissionPlanner:
         self.margin_m = float(params.modulation_margin)
         # Waypoints keep this far inside the free set (the first that leaves a path wins), so
         # that the yaw window and the height band are still wide there.
-        self.insets_m = (0.25, 0.12, 0.05, 0.02, 0.008, 0.003)
+        self.insets_m = (0.25, 0.12, 0.05, 0.02, 0.008, 0.003, 0.0015)
         self._free: dict[frozenset, object] = {}
 
     def free_set(self, poi_ids):
@@ -76,12 +76,19 @@ class MissionPlanner:
     def path(self, start_xy, goal_xy, poi_ids) -> list[tuple[float, float]]:
         """Shortest path (list of points, start and goal included) through the free set of
         ``poi_ids``, by a visibility graph of its corners pulled inside it (by the largest of
-        ``insets_m`` that still joins start and goal)."""
+        ``insets_m`` that still joins start and goal). Edges between corners keep half the inset
+        clear of the boundary too: a chord past a curved boundary (a stand-off disc) would
+        otherwise graze it, and a leg's goal there would barely see the one before."""
         free = self.free_set(poi_ids)
         for inset in self.insets_m:
-            path = _visibility_path(free, free.buffer(-inset, quad_segs=2).simplify(min(0.01, 0.2 * inset)), start_xy, goal_xy)
+            inner = free.buffer(-inset, quad_segs=2).simplify(min(0.01, 0.2 * inset))
+            path = _visibility_path(free, free.buffer(-0.5 * inset, quad_segs=2), inner, start_xy, goal_xy)
             if path is not None:
                 return path
+        # A passage narrower than the smallest inset: its corners may only graze the boundary.
+        path = _visibility_path(free, free, inner, start_xy, goal_xy)
+        if path is not None:
+            return path
         raise PlanningError("goal", "not reachable from the start through the positions that see the PoIs")
 
     def planner(self, goal, poi_ids, on_poi: bool = False) -> Planner:
@@ -215,9 +222,10 @@ def goal_reached(scn, y, goal) -> bool:
     return math.dist(y[:3], goal[:3]) <= tol_pos and abs(horizontal.wrap_angle(y[3] - goal[3])) <= tol_yaw
 
 
-def _visibility_path(free, inner, start_xy, goal_xy):
+def _visibility_path(free, clear, inner, start_xy, goal_xy):
     """Dijkstra over the visibility graph of ``inner``'s corners plus start and goal, edges
-    being segments that ``free`` covers; ``None`` when start and goal are not joined."""
+    being segments that ``clear`` covers (``free``, for an edge from the start or to the goal,
+    which may lie closer to the boundary); ``None`` when start and goal are not joined."""
     nodes = [tuple(start_xy), tuple(goal_xy)]
     for polygon in _polygons(inner):
         for ring in [polygon.exterior, *polygon.interiors]:
@@ -226,7 +234,8 @@ def _visibility_path(free, inner, start_xy, goal_xy):
     n = len(pts)
     i, j = np.triu_indices(n, k=1)
     lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
-    ok = shapely.covers(free, lines)
+    at_ends = (i <= 1) | (j <= 1)
+    ok = np.where(at_ends, shapely.covers(free, lines), shapely.covers(clear, lines))
     route = shortest_path(n, np.stack([i[ok], j[ok]], axis=1), np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1), 0, 1)
     return None if route is None else [tuple(pts[k]) for k in route]
 

@@ -73,10 +73,10 @@ class ModulationGeometry:
         # Everything outside the cell, out to past the workspace, so that no point the robot can
         # reach lies outside both the cell and its complement.
         excluded = geometry.clip_box(ws_min_xy, ws_max_xy, 4.0).difference(region)
-        # Half a millimetre of simplification, well inside the working margin (a path may run
-        # a few millimetres inside the working set), removes the many tiny edges of contoured
-        # virtual obstacles and arcs that would crowd the buckets.
-        excluded = shapely.simplify(excluded, 0.0005, preserve_topology=True)
+        # A fifth of a millimetre of simplification, well inside the working margin (a path may
+        # run a millimetre or two inside the working set), removes the many tiny edges of
+        # contoured virtual obstacles and arcs that would crowd the buckets.
+        excluded = shapely.simplify(excluded, 0.0002, preserve_topology=True)
         return cls(tuple(reference_xy), region, geometry.BoundaryFeatures(excluded, ws_min_xy, ws_max_xy, range_m))
 
     def boundary(self, x: float, y: float):
