@@ -32,6 +32,7 @@ from visplan.fields.cvf import Planner
 from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
 from visplan.simulate import Trajectory
+from visplan.start_grid import OUTCOMES, plot_start_grid, start_grid
 
 Rows = dict[str, Row]
 Runs = dict[str, Trajectory]
@@ -498,6 +499,49 @@ its solve time per control step is in the last section.
 """
 
 
+START_GRID_SCENARIOS = ("fig13_two_pois", "fig11_one_obstacle")
+"""The bundled scenarios mapped start by start: the two-PoI one of Fig. 13 and a one-PoI one."""
+
+
+def start_grid_markdown(figure_dir: Path, out: Path, n_side: int = 21) -> str:
+    """Fig. 13 over the whole workspace: the CVF from ``n_side`` x ``n_side`` grid starts of
+    each :data:`START_GRID_SCENARIOS`, counted by outcome, and their maps."""
+    lines = ["## Which starts reach the goal (Fig. 13 over a grid)", "",
+             f"The CVF from {n_side} x {n_side} grid starts towards each scenario's goal, each start "
+             "yawed at the middle of the PoIs' joint window and at the middle of the height band "
+             "there. The exact admissible set of those poses is shaded beside them (from a 2 cm "
+             "grid, split into components by a flood fill): the goal is to reach the goal from every "
+             "admissible start in the goal's component.", "",
+             "| scenario | " + " | ".join(OUTCOMES) + " | admissible in the goal's component | of those reached |",
+             "|---|" + "---|" * (len(OUTCOMES) + 2)]
+    maps = []
+    for name in START_GRID_SCENARIOS:
+        grid = start_grid(load_bundled_scenario(name), n_side)
+        figure = plot_start_grid(grid, figure_dir / name / "start_grid.png")
+        in_component = sum(1 for s in grid.starts if s.in_goal_component)
+        reached = grid.count("reached", True)
+        counts = " | ".join(str(grid.count(outcome)) for outcome in OUTCOMES)
+        lines.append(f"| `{name}` | {counts} | {in_component} | {reached} |")
+        missed = [s for s in grid.starts if s.in_goal_component and s.outcome != "reached"]
+        rel = os.path.relpath(figure, out).replace(os.sep, "/")
+        maps.append(f"![{name}: outcome of every grid start]({rel})")
+        for start in missed:
+            pose = ", ".join(f"{v:.2f}" for v in start.pose)
+            maps.append(f"- `{name}` [{pose}]: {start.outcome}; {start.detail}")
+    return "\n".join(lines + [""] + maps + [""])
+
+
+def guarantees_markdown(out: Path) -> str:
+    """The hard-layout rates that ``benchmarks/guarantees.py`` measured, from
+    ``out/guarantees.md`` (the benchmark writes it; the tests draw the same cases)."""
+    path = out / "guarantees.md"
+    if not path.is_file():
+        return ("## Guarantees on hard legal layouts\n\nRun `python benchmarks/guarantees.py` "
+                "to measure them (it writes `guarantees.md` here).\n")
+    body = path.read_text(encoding="utf-8").split("\n", 1)[1]
+    return "## Guarantees on hard legal layouts\n" + body
+
+
 def report(out_dir: str | os.PathLike = "docs") -> int:
     """Regenerate ``out_dir/evaluation.md`` and ``out_dir/figures/``; returns 0."""
     out = Path(out_dir)
@@ -520,6 +564,8 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
             starts_parts.append(starts_markdown(case.scenario, results, figure, out))
         parts.append(section_markdown(section, cases, figure_dir, out, claims))
         parts.extend(starts_parts)
+    parts.append(start_grid_markdown(figure_dir, out))
+    parts.append(guarantees_markdown(out))
     parts.append(random_markdown(range(20), ("cvf", "naive", "gvg", "occmpc"), 60.0))
     parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
