@@ -160,12 +160,11 @@ def test_the_field_alone_keeps_every_constraint():
         assert not outcome.violations, (outcome.case.scenario.name, outcome.violations)
 
 
-def test_a_disconnected_pair_is_refused_before_flight_by_the_command_line(tmp_path):
+def test_a_disconnected_pair_is_refused_before_flight_by_the_command_line(tmp_path, capsys):
     from visplan.cli import main
     from visplan.scenario import save_scenario
 
     case = next(c for c in (legal_case(seed, "near") for seed in range(200)) if not c.connected)
     path = save_scenario(case.scenario, tmp_path / "cut_off.json")
-    with pytest.raises(SystemExit) as exit_info:
-        main(["run", str(path)])
-    assert exit_info.value.code == 2
+    assert main(["run", str(path)]) == 2
+    assert "not reachable" in capsys.readouterr().err

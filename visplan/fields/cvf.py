@@ -41,6 +41,10 @@ class PlanningError(ValueError):
         self.field = field
         self.message = message
 
+    def __reduce__(self):
+        # Crosses process boundaries (parallel runs) with its field and message intact.
+        return type(self), (self.field, self.message)
+
 
 # Least sine between the reference direction and the boundary it is modulated against.
 _MIN_REFERENCE_SINE = 0.05
