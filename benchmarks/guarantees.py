@@ -74,7 +74,7 @@ def main() -> int:
         "",
         f"Measured by `python benchmarks/guarantees.py --cases {args.cases} --missions {args.missions} "
         f"--unguarded {args.unguarded}` (seeds from {args.first_seed}; commit `{commit or 'unknown'}`). "
-        "Cases are drawn from the exact admissible set and labelled by a 1 cm grid flood fill, apart from "
+        "Cases are drawn from the exact admissible set and labelled by a 5 mm grid flood fill, apart from "
         "the planner (`tests/legal_cases.py`): obstacles 0.3-0.5 m from the PoI with start and goal on "
         "opposite sides (`near`), goals 1-30 cm beside a shadow edge (`shadow_goal`), half FoVs of 20-30 "
         "degrees (`narrow_fov`), a wall with a 0.25-0.5 m gap (`corridor`), 10-20 obstacles (`clutter`), and "

@@ -4,8 +4,9 @@ from the planner.
 Nothing here asks ``visplan`` what it accepts: the admissible positions are rebuilt from the
 constraints (FoV, line of sight past the original obstacles, the vehicle radius, the stand-off
 discs, the workspace) with shapely and ``tests.checker``; a start-goal pair is labelled connected
-or not by a flood fill of a 1 cm grid of that set (``scipy.ndimage.label``), and *comfortable*
-when both poses lie at least 3 cm (and, for the angles, 1.5 degrees) inside every constraint.
+or not by a flood fill of a 5 mm grid of that set (``scipy.ndimage.label``, 4-connected: it
+joins every passage wider than 7.1 mm in any direction), and *comfortable* when both poses lie
+at least 3 cm (and, for the angles, 1.5 degrees) inside every constraint.
 
 For one PoI an admissible yaw and height exist at every admissible position (the bearing and
 the PoI's own height), and the set of them varies continuously, so the 4-D admissible set is
@@ -39,7 +40,7 @@ COMFORT_M = 0.03
 """How far inside every metric constraint a comfortable pose lies [m]."""
 COMFORT_RAD = math.radians(1.5)
 """How far inside every angular constraint (yaw window, shadow edge bearing) [rad]."""
-GRID_M = 0.01
+GRID_M = 0.005
 
 
 @dataclass(frozen=True)

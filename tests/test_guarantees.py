@@ -13,7 +13,8 @@ comfortable when start and goal lie 3 cm and 1.5 degrees inside it. What must ho
   the planner's stated margins;
 * with the guard switched off the field alone keeps every constraint.
 
-The quick sample runs in every test run; the ``slow`` one is ten times larger.
+The quick sample runs in every test run; the ``slow`` one is five times larger; the
+benchmark ``benchmarks/guarantees.py`` runs 150 per category for the report.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from tests.checker import check_states, check_trajectory, occluded_region
 from tests.legal_cases import CATEGORIES, legal_case, legal_mission
 
 QUICK_PER_CATEGORY = 8
-SLOW_PER_CATEGORY = 80
+SLOW_PER_CATEGORY = 40
 
 
 @dataclass(frozen=True)
