@@ -31,7 +31,7 @@ from visplan.camera import poi_in_camera
 from visplan.export import export
 from visplan.export.crazyswarm import csv_header, part_paths
 from visplan.export.flight import FitOptions, fit_flight
-from visplan.export.mjcf import scene_mjcf, tag_facing
+from visplan.export.mjcf import scene_mjcf, tag_mounts
 from visplan.geometry import convex_partition
 from visplan.export.poly import PlanSamples, Retiming, fit_piecewise
 from visplan.export.setpoints import SETPOINT_COLUMNS
@@ -391,7 +391,7 @@ def test_mjcf_loads_in_mujoco_with_every_obstacle_and_tag(cvf_run, tmp_path):
         pois=[{"id": "tag0", "position": list(POI_XYZ), "tag_id": 0},
               {"id": "far", "position": [-3.0, -3.0, 1.5], "tag_id": 7, "tag_size": 0.2}],
     )
-    model = mujoco.MjModel.from_xml_string(scene_mjcf(scn, tag_facing(scn, None, None)))
+    model = mujoco.MjModel.from_xml_string(scene_mjcf(scn, tag_mounts(scn, None, None)))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     for obstacle in scn.obstacles:

@@ -7,18 +7,22 @@
 - ``mjcf``: a MuJoCo scene of the scenario (:mod:`visplan.export.mjcf`).
 
 Files written for ``--out F.ext``: ``F.ext``; for a flight too long for one upload also
-``F_part2.ext``, ``F_part3.ext`` ... (double-buffered parts, flown in order); for ``mjcf`` also
-the marker images in ``F_tags/``.
+``F_part2.ext``, ``F_part3.ext`` ... (double-buffered parts, flown in order, each ending at
+rest); for ``mjcf`` also the marker images in ``F_tags/``. Parts of an earlier, longer export
+under the same name (``F_partN.ext`` beyond the last one written) are removed, so that a
+script that flies every part it finds flies this flight only.
 
-The two flight formats refuse (exit 1, the reason on stderr, no file written) when no fit
-within the trajectory memory's budget keeps every constraint the plan is held to; ``force``
-writes the best fit found anyway, with a warning, and exits 0.
+Every format is fitted and re-checked (``docs/export.md``); each refuses (exit 1, the reason on
+stderr, no file written) when no fit within the trajectory memory's budget keeps every
+constraint the plan is held to and the acceleration and jerk limits; ``force`` writes the best
+fit found anyway, with a warning, and exits 0.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import shutil
 import sys
 from pathlib import Path
 from typing import TextIO
@@ -26,16 +30,41 @@ from typing import TextIO
 import numpy as np
 
 from visplan.export.crazyswarm import write_csv_parts
-from visplan.export.flight import FitOptions, FlightFit, fit_flight
-from visplan.export.mjcf import tag_facing, write_scene
+from visplan.export.flight import FIRMWARE_TILT_LIMIT_DEG, FitOptions, FlightFit, fit_flight, tilt_deg
+from visplan.export.mjcf import tag_mounts, write_scene
 from visplan.export.poly import PlanSamples
-from visplan.export.setpoints import format_setpoints_csv, sample_setpoints
+from visplan.export.setpoints import MAX_RATE_HZ, format_setpoints_csv, sample_setpoints
 from visplan.metrics import trajectory_margins
+from visplan.scenario import ScenarioError
 from visplan.simulate import Trajectory, load_trajectory
 
-__all__ = ["FORMATS", "FitOptions", "FlightFit", "export", "fit_trajectory", "format_report"]
+__all__ = [
+    "FORMATS", "FitOptions", "FlightFit", "export", "fit_trajectory", "format_report", "load_flight",
+]
 
 FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
+
+
+def load_flight(path: str | os.PathLike[str]) -> Trajectory:
+    """A trajectory file that a flight can be fitted to; ``ScenarioError`` names the bad field.
+
+    Beyond what :func:`visplan.simulate.load_trajectory` checks: at least two states, one
+    ``active_pois`` entry per state, and only PoIs that the scenario holds (an unknown id would
+    otherwise drop that PoI's visibility checks without a word).
+    """
+    traj = load_trajectory(path)
+    n_states = len(traj.t)
+    if n_states < 2:
+        raise ScenarioError("t", f"a flight needs at least 2 states, got {n_states}")
+    if len(traj.active_pois) != n_states:
+        raise ScenarioError("active_pois", f"needs one entry per state ({n_states}), got {len(traj.active_pois)}")
+    known = {poi.id for poi in traj.scenario.pois}
+    for k, ids in enumerate(traj.active_pois):
+        unknown = [poi_id for poi_id in ids if poi_id not in known]
+        if unknown:
+            raise ScenarioError(f"active_pois[{k}]", f"unknown PoI {unknown[0]!r} (the scenario has "
+                                f"{', '.join(sorted(known)) or 'none'})")
+    return traj
 
 
 def fit_trajectory(traj: Trajectory, options: FitOptions = FitOptions()) -> FlightFit:
@@ -50,24 +79,32 @@ def fit_trajectory(traj: Trajectory, options: FitOptions = FitOptions()) -> Flig
 
 
 def format_report(fit: FlightFit) -> str:
-    """What ``visplan export`` prints: the fit's size and clock, its distance from the plan, and
-    every margin of the dense re-check next to the plan's own (maxima; positive = violated)."""
-    check, clock = fit.check, fit.retiming
+    """What ``visplan export`` prints: the fit's size and clock, its distance from the plan, its
+    peak acceleration and jerk, and every margin of the dense re-check next to the plan's own
+    (maxima; positive = violated)."""
+    check, clock, options = fit.check, fit.retiming, fit.check.options
     n_turns = len(clock.stops_s) - 2
+    slowdowns = sorted(set(clock.slowdowns))
+    slowdown = f"slowdown {slowdowns[0]:g}" if len(slowdowns) == 1 else \
+        f"slowdowns {slowdowns[0]:g}-{slowdowns[-1]:g} by leg"
     lines = [
         f"fit: {fit.poly.n_pieces} pieces in {len(fit.uploads)} upload(s) "
         f"({' + '.join(str(p.n_pieces) for p in fit.uploads)}), {fit.attempts} fit(s) tried",
         f"clock: {fit.poly.duration_s:.2f} s of flight for {clock.plan_duration_s:.2f} s of plan "
-        f"(slowdown {clock.slowdown:g}, {clock.ramp_s:g} s ramps, at rest at the ends"
-        + (f" and at {n_turns} sharp turn(s))" if n_turns else ")"),
+        f"({slowdown}, {clock.ramp_s:g} s ramps, at rest at the ends"
+        + (f" and at {n_turns} stop(s))" if n_turns else ")"),
         f"distance from the plan: {check.position_error_m * 100:.2f} cm and "
         f"{math.degrees(check.yaw_error_rad):.3f} deg of yaw (allowed "
-        f"{check.max_position_error_m * 100:g} cm, {math.degrees(check.max_yaw_error_rad):g} deg)",
+        f"{options.max_position_error_m * 100:g} cm, {math.degrees(options.max_yaw_error_rad):g} deg)",
+        f"peak acceleration {check.peak_acceleration_m_s2:.2f} m/s^2 (limit {options.max_acceleration_m_s2:g}: "
+        f"tilt {tilt_deg(check.peak_acceleration_m_s2):.1f} deg, at most {options.max_tilt_deg:.1f}; the firmware "
+        f"caps {FIRMWARE_TILT_LIMIT_DEG:g}), peak jerk {check.peak_jerk_m_s3:.2f} m/s^3 (limit "
+        f"{options.max_jerk_m_s3:g})",
         f"margins over {check.t_s.size} samples      fit       plan",
     ]
     for name, value in check.max_margins.items():
-        if name in ("position_error", "yaw_error") or not math.isfinite(value):
-            continue  # distances are reported above; -inf: nothing watched or no obstacle
+        if name in ("position_error", "yaw_error", "acceleration", "jerk") or not math.isfinite(value):
+            continue  # reported above; -inf: nothing watched or no obstacle
         plan_value = fit.plan_max_margins.get(name, math.nan)
         unit = "m/s, rad/s" if name == "input" else "m"
         lines.append(f"  {name:<12}{value:+11.4f}{plan_value:+11.4f}  {unit}")
@@ -86,45 +123,66 @@ def export(
 ) -> int:
     """Write ``fmt`` for the trajectory file ``traj_path`` to ``out_path``; the exit code.
 
-    0 written; 1 refused (no fit within the budget keeps every constraint, and not ``force``);
-    2 bad input (an unreadable trajectory, an unknown format, a bad rate, an unwritable path),
-    with one line on ``stderr`` that names the file.
+    0 written; 1 refused (no fit within the budget keeps every constraint and limit, and not
+    ``force``); 2 bad input (an unreadable or inconsistent trajectory, an unknown format, a bad
+    rate, an unwritable path), with one line on ``stderr`` that names the file and the field.
     """
     stdout = stdout or sys.stdout
     stderr = stderr or sys.stderr
     if fmt not in FORMATS:
         print(f"--format: unknown format {fmt!r}; expected one of {', '.join(FORMATS)}", file=stderr)
         return 2
-    if fmt == "setpoints-csv" and not (math.isfinite(rate_hz) and rate_hz > 0.0):
-        print(f"--rate: must be a positive number of Hz, got {rate_hz}", file=stderr)
+    if fmt == "setpoints-csv" and not (math.isfinite(rate_hz) and 0.0 < rate_hz <= MAX_RATE_HZ):
+        print(f"--rate: must be a number of Hz in (0, {MAX_RATE_HZ:g}] (the Crazyflie's control loop "
+              f"rate), got {rate_hz:g}", file=stderr)
+        return 2
+    out_path = Path(out_path)
+    if not out_path.parent.is_dir():
+        print(f"{out_path}: folder {out_path.parent} does not exist", file=stderr)
         return 2
     try:
-        traj = load_trajectory(traj_path)
-        fit = None if fmt == "mjcf" else fit_trajectory(traj, options)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        traj = load_flight(traj_path)
+        fit = fit_trajectory(traj, options)
+    except ScenarioError as exc:
+        print(exc.with_path(str(traj_path)).located(), file=stderr)
+        return 2
+    except (OSError, ValueError) as exc:
         print(f"{traj_path}: {exc}", file=stderr)
         return 2
 
-    if fit is not None:
-        print(format_report(fit), file=stdout)
-        if not fit.ok and not force:
-            print(f"{traj_path}: refused: {fit.reason}", file=stderr)
-            return 1
-        if not fit.ok:
-            print(f"{traj_path}: warning (--force): {fit.reason}", file=stderr)
-    out_path = Path(out_path)
+    print(format_report(fit), file=stdout)
+    if not fit.ok and not force:
+        print(f"{traj_path}: refused: {fit.reason}", file=stderr)
+        return 1
+    if not fit.ok:
+        print(f"{traj_path}: warning (--force): {fit.reason}", file=stderr)
+    removed: list[Path] = []
     try:
         if fmt == "crazyswarm-csv":
-            written = write_csv_parts(fit.uploads, out_path)
+            written, removed = write_csv_parts(fit.uploads, out_path)
         elif fmt == "setpoints-csv":
             out_path.write_text(format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
             written = [out_path]
         else:
-            facing = tag_facing(traj.scenario, np.asarray(traj.state), traj.active_pois)
-            written = write_scene(traj.scenario, facing, out_path)
+            written = _write_mjcf(traj, fit, out_path)
     except OSError as exc:
-        print(f"{out_path}: {exc}", file=stderr)
+        print(f"{out_path}: {exc.strerror or exc}", file=stderr)
         return 2
     for path in written:
         print(f"wrote {path}", file=stdout)
+    for path in removed:
+        print(f"removed {path} (a part of an earlier export under this name)", file=stdout)
     return 0
+
+
+def _write_mjcf(traj: Trajectory, fit: FlightFit, out_path: Path) -> list[Path]:
+    """The scene with the flight's replay; on failure nothing it created is left behind."""
+    tag_dir = out_path.with_name(f"{out_path.stem}_tags")
+    existed = tag_dir.exists()
+    mounts = tag_mounts(traj.scenario, np.asarray(traj.state), traj.active_pois)
+    try:
+        return write_scene(traj.scenario, mounts, out_path, fit.poly)
+    except OSError:
+        if not existed:
+            shutil.rmtree(tag_dir, ignore_errors=True)
+        raise

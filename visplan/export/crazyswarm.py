@@ -6,12 +6,14 @@ and cflib's ``Poly4D`` takes unchanged.
 
 A flight that fits in one upload is written to the given path ``F.csv``. A longer one is
 written as consecutive parts ``F.csv``, ``F_part2.csv``, ``F_part3.csv`` ... in flight order;
-each part starts where the previous one ends, with the same velocity and acceleration.
+each part ends at rest where the next one starts. Every file holds at least two pieces:
+Crazyswarm2's reader (``np.loadtxt`` without ``ndmin``) turns a one-row file into a flat array.
 """
 
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -39,9 +41,30 @@ def part_paths(out_path: str | os.PathLike[str], n_parts: int) -> list[Path]:
     return [out_path] + [out_path.with_name(f"{out_path.stem}_part{k}{out_path.suffix}") for k in range(2, n_parts + 1)]
 
 
-def write_csv_parts(parts: tuple[PiecewisePoly, ...], out_path: str | os.PathLike[str]) -> list[Path]:
-    """Write each part to its file (see :func:`part_paths`); returns the paths written."""
+def stale_parts(out_path: str | os.PathLike[str], n_parts: int) -> list[Path]:
+    """Existing ``F_partN`` files with ``N > n_parts``: left by an earlier, longer export."""
+    out_path = Path(out_path)
+    pattern = re.compile(re.escape(out_path.stem) + r"_part(\d+)" + re.escape(out_path.suffix))
+    if not out_path.parent.is_dir():
+        return []
+    return sorted(
+        (path for path in out_path.parent.iterdir()
+         if (match := pattern.fullmatch(path.name)) and int(match.group(1)) > n_parts),
+        key=lambda path: int(pattern.fullmatch(path.name).group(1)),
+    )
+
+
+def write_csv_parts(
+    parts: tuple[PiecewisePoly, ...], out_path: str | os.PathLike[str]
+) -> tuple[list[Path], list[Path]]:
+    """Write each part to its file (see :func:`part_paths`) and remove the stale ones; returns
+    the paths written and the paths removed."""
+    if any(part.n_pieces < 2 for part in parts):
+        raise ValueError("every part needs at least two pieces (PiecewisePoly.part makes them)")
     paths = part_paths(out_path, len(parts))
     for path, part in zip(paths, parts, strict=True):
         path.write_text(format_csv(part))
-    return paths
+    stale = stale_parts(out_path, len(parts))
+    for path in stale:
+        path.unlink()
+    return paths, stale

@@ -5,15 +5,23 @@ velocity jumps wherever the field switches. The fit follows the plan's path on a
 (:class:`~visplan.export.poly.Retiming`) so that it starts and ends at rest, and is then sampled
 densely and checked against every constraint the plan kept: the visibility and safety margins
 (through the caller's ``margins_fn``, the one camera and geometry model of ``visplan.metrics``),
-the input bounds (the polynomial's velocity against ``input_bounds``), and its distance from
-the plan. A fit that breaks something is refined where it breaks it (those pieces are halved)
-up to one upload's worth of pieces; a fit whose only fault is speed then tries the next slower
-clock; a geometric fault that one upload cannot fix opens the multi-upload budget. The fit is
-refused only when the budget of pieces and the slowest allowed clock are exhausted.
+the input bounds (the polynomial's velocity against ``input_bounds``), its distance from the
+plan, and what a Crazyflie can fly: the acceleration and jerk limits of :class:`FitOptions`.
+
+Geometric faults (a margin, the distance from the plan) are refined where they occur: those
+pieces are halved, up to one upload's worth of pieces; one that one upload cannot fix opens the
+multi-upload budget. Dynamic faults (speed, acceleration, jerk) are re-timed: an acceleration
+or jerk peak while the flight cruises (the plan turning fast at full speed) becomes a further
+stop, at the plan's sharpest turn near it, so that the corner is flown slowly and exactly;
+one in a speed-up or slow-down ramp, or a speed above the bounds, slows that leg's clock to the
+next of ``FitOptions.slowdowns``. The fit is refused (``FlightFit.reason``) only when the budget
+of pieces, of stops and the slowest allowed clock are exhausted.
 
 Budget: one upload holds 31 pieces (4 KiB, 132 bytes a piece). A flight that needs more is
 split into parts of at most 15 pieces, so that two consecutive parts fit in the memory at once
 and the next one can be uploaded while the current one flies (``examples/fly_with_cflib.py``).
+Every part ends at rest (a stop), so that the hand-over does not depend on the host's timing,
+and holds at least two pieces (Crazyswarm2's CSV reader cannot read a one-row file).
 """
 
 from __future__ import annotations
@@ -35,21 +43,45 @@ TRAJECTORY_MEMORY_BYTES = 4096
 PIECE_BYTES = 132
 """One uncompressed piece in that memory: 32 float32 coefficients and a float32 duration."""
 
+GRAVITY_M_S2 = 9.81
+
+DYNAMIC_FAULTS = ("input", "acceleration", "jerk")
+"""Faults that a slower clock or a further stop cures; every other one needs finer pieces."""
+
+FIRMWARE_TILT_LIMIT_DEG = 20.0
+"""Roll and pitch cap of the Crazyflie firmware's default (PID) position controller."""
+
+
+def tilt_deg(acceleration_m_s2: float) -> float:
+    """Largest tilt of the thrust from vertical (deg) that an acceleration of this norm needs.
+
+    The thrust points along ``a + g e_z``; with ``|a| <= A`` it leans at most ``asin(A / g)``.
+    """
+    return math.degrees(math.asin(min(1.0, acceleration_m_s2 / GRAVITY_M_S2)))
+
 
 @dataclass(frozen=True)
 class FitOptions:
-    """Tolerances and budget of the flight fit."""
+    """Tolerances, limits and budget of the flight fit."""
 
     max_position_error_m: float = 0.02
     """Largest allowed distance between the fit and the plan's path on the fit's clock (m)."""
     max_yaw_error_rad: float = math.radians(2.0)
     """Largest allowed yaw difference from the plan on the fit's clock (rad)."""
+    max_acceleration_m_s2: float = 2.0
+    """Largest norm of the commanded acceleration (m/s^2). 2.0 leans the thrust at most
+    ``asin(2.0 / 9.81)`` = 11.8 degrees, which leaves 8 of the 20 degrees that the Crazyflie
+    firmware's default position controller allows (3.4 m/s^2 in any direction) to its own
+    feedback; below the 2.9 m/s^2 of climb a Crazyflie 2.1 carrying an AI-deck can still add."""
+    max_jerk_m_s3: float = 10.0
+    """Largest norm of the commanded jerk (m/s^3). The thrust axis turns at ``|j| / |a + g|``:
+    10 m/s^3 is at most 1.3 rad/s (73 deg/s) of roll or pitch rate fed forward."""
     max_pieces_per_upload: int = TRAJECTORY_MEMORY_BYTES // PIECE_BYTES
     """Pieces one upload may hold (31 fill the Crazyflie's memory; smaller for a coarser budget)."""
     max_uploads: int = 4
     """Consecutive uploads a flight may use; more than one splits it into double-buffered parts."""
     slowdowns: tuple[float, ...] = (1.0, 1.05, 1.1, 1.2, 1.35, 1.5, 2.0)
-    """Clock slowdowns tried in turn when the fit's velocity exceeds the input bounds."""
+    """Clock slowdowns tried in turn on a leg that is too fast for the bounds or the limits."""
     ramp_s: float = 1.0
     """Duration of the rest-to-speed ramps at the start, the end and every stop (s)."""
     stop_jump: float = 0.5
@@ -58,6 +90,8 @@ class FitOptions:
     fit turns the plan's corner exactly instead of rounding it."""
     min_leg_s: float = 0.2
     """Plan time (s) kept between stops; a sharp turn closer to the previous one is rounded."""
+    max_stops: int = 24
+    """Stops (rests between the start and the end) a flight may make."""
     initial_piece_s: float = 2.0
     """Piece duration of the first, coarsest fit (s)."""
     min_piece_s: float = 0.1
@@ -73,16 +107,19 @@ class FitOptions:
     def __post_init__(self) -> None:
         if self.max_pieces_per_upload < 2 or self.max_uploads < 1:
             raise ValueError("the budget needs at least 2 pieces per upload and 1 upload")
+        if self.max_uploads > 1 and self.max_pieces_per_upload < 4:
+            raise ValueError("double-buffered uploads need at least 4 pieces per upload (2 per part)")
         if not self.slowdowns or min(self.slowdowns) < 1.0 or list(self.slowdowns) != sorted(self.slowdowns):
             raise ValueError(f"slowdowns must be increasing and >= 1, got {self.slowdowns}")
         if self.continuity not in (2, 3):
             raise ValueError(f"continuity must be 2 (acceleration) or 3 (jerk), got {self.continuity}")
-
-    def uploads(self, poly: PiecewisePoly) -> tuple[PiecewisePoly, ...]:
-        """The parts of ``poly`` to upload in turn (one when it fits in an upload)."""
-        if poly.n_pieces <= self.max_pieces_per_upload:
-            return (poly,)
-        return poly.split(self.pieces_per_part)
+        for name in ("max_acceleration_m_s2", "max_jerk_m_s3"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
+        if self.max_acceleration_m_s2 >= GRAVITY_M_S2:
+            raise ValueError(f"max_acceleration_m_s2 must stay below g = {GRAVITY_M_S2} m/s^2 "
+                             f"(a Crazyflie cannot push down), got {self.max_acceleration_m_s2}")
 
     @property
     def pieces_per_part(self) -> int:
@@ -94,23 +131,29 @@ class FitOptions:
         """All the pieces the budget allows: one full upload, or the double-buffered parts."""
         return max(self.max_pieces_per_upload, self.pieces_per_part * self.max_uploads)
 
+    @property
+    def max_tilt_deg(self) -> float:
+        """The tilt that ``max_acceleration_m_s2`` may need (deg)."""
+        return tilt_deg(self.max_acceleration_m_s2)
+
 
 @dataclass(frozen=True)
 class FlightCheck:
     """Dense re-check of a fit: per-sample margins (positive = violated) and their maxima.
 
     ``margins`` holds the visibility and safety margins of ``margins_fn``, ``input`` (m/s or
-    rad/s above the bound), ``position_error`` (m) and ``yaw_error`` (rad) beyond their
-    tolerances, all on the samples ``t_s`` (s of flight time).
+    rad/s above the bound), ``acceleration`` (m/s^2) and ``jerk`` (m/s^3) above their limits,
+    ``position_error`` (m) and ``yaw_error`` (rad) beyond their tolerances, all on the samples
+    ``t_s`` (s of flight time).
     """
 
     t_s: np.ndarray
     margins: dict[str, np.ndarray]
     position_error_m: float
     yaw_error_rad: float
-    max_position_error_m: float
-    max_yaw_error_rad: float
-    tolerance: float
+    peak_acceleration_m_s2: float
+    peak_jerk_m_s3: float
+    options: FitOptions
 
     @property
     def max_margins(self) -> dict[str, float]:
@@ -119,7 +162,7 @@ class FlightCheck:
     @property
     def failures(self) -> tuple[str, ...]:
         """Names of the broken constraints, worst first."""
-        broken = [(v, k) for k, v in self.max_margins.items() if v > self.tolerance]
+        broken = [(v, k) for k, v in self.max_margins.items() if v > self.options.margin_tolerance]
         return tuple(name for _, name in sorted(broken, reverse=True))
 
     @property
@@ -140,7 +183,8 @@ class FlightFit:
     attempts: int
     reason: str
     uploads: tuple[PiecewisePoly, ...]
-    """The parts to upload in turn (one when the whole flight fits in one upload)."""
+    """The parts to upload in turn (one when the whole flight fits in one upload); each ends at
+    rest and holds at least two pieces (:meth:`PiecewisePoly.part`)."""
     plan_max_margins: dict[str, float] = field(default_factory=dict)
     """The plan's own margins (max over its steps), for comparison."""
 
@@ -164,10 +208,14 @@ def check_fit(
     sigma_s = retiming.plan_time(t_s)
     states = poly.evaluate(t_s)
     velocity = poly.evaluate(t_s, order=1)
+    acceleration = np.linalg.norm(poly.evaluate(t_s, order=2)[:, :3], axis=1)
+    jerk = np.linalg.norm(poly.evaluate(t_s, order=3)[:, :3], axis=1)
     active = [list(active_pois[k]) for k in plan.step_index(sigma_s)]
 
     margins = {name: np.asarray(values, dtype=float) for name, values in margins_fn(states, active).items()}
     margins["input"] = np.max(np.abs(velocity) - np.asarray(input_bounds, dtype=float), axis=1)
+    margins["acceleration"] = acceleration - options.max_acceleration_m_s2
+    margins["jerk"] = jerk - options.max_jerk_m_s3
     reference = plan.at(sigma_s)
     position_error = np.linalg.norm(states[:, :3] - reference[:, :3], axis=1)
     yaw_error = np.abs(states[:, 3] - reference[:, 3])
@@ -175,7 +223,7 @@ def check_fit(
     margins["yaw_error"] = yaw_error - options.max_yaw_error_rad
     return FlightCheck(
         t_s, margins, float(position_error.max()), float(yaw_error.max()),
-        options.max_position_error_m, options.max_yaw_error_rad, options.margin_tolerance,
+        float(acceleration.max()), float(jerk.max()), options,
     )
 
 
@@ -186,10 +234,128 @@ def _pieces_to_split(check: FlightCheck, poly: PiecewisePoly, names: Sequence[st
     piece = np.clip(np.searchsorted(breaks, check.t_s, side="right") - 1, 0, poly.n_pieces - 1)
     for name in names:
         values = check.margins[name]
-        bad = values > check.tolerance
+        bad = values > check.options.margin_tolerance
         np.maximum.at(worst, piece[bad], values[bad])
     order = np.argsort(-worst)
     return order[np.isfinite(worst[order])]
+
+
+@dataclass
+class _Schedule:
+    """What the fit search varies: the stops (plan times), each leg's clock, the breaks."""
+
+    stops: list[float]
+    levels: list[int]
+    """Index into ``FitOptions.slowdowns`` per leg."""
+    sigma_breaks: np.ndarray
+    """Piece breaks on the plan's clock; the stops among them."""
+
+    def retiming(self, options: FitOptions) -> Retiming:
+        return Retiming.make(self.stops, [options.slowdowns[k] for k in self.levels], options.ramp_s)
+
+    def add_stop(self, sigma: float, options: FitOptions) -> bool:
+        """Make the plan time ``sigma`` a stop, if it keeps ``min_leg_s`` from the others."""
+        if len(self.stops) - 2 >= options.max_stops:
+            return False
+        if min(abs(sigma - s) for s in self.stops) < options.min_leg_s:
+            return False
+        # The stop becomes a break: the nearest break moves onto it when that keeps the pieces
+        # long enough, so the piece count does not grow.
+        breaks = self.sigma_breaks.copy()
+        nearest = int(np.argmin(np.abs(breaks - sigma)))
+        if breaks[nearest] != sigma:
+            movable = breaks[nearest] not in self.stops
+            if movable and min(sigma - breaks[nearest - 1], breaks[nearest + 1] - sigma) > 0.5 * options.min_piece_s:
+                breaks[nearest] = sigma
+            else:
+                breaks = np.sort(np.append(breaks, sigma))
+        self.sigma_breaks = breaks
+        leg = int(np.searchsorted(self.stops, sigma)) - 1
+        self.stops.insert(leg + 1, sigma)
+        self.levels.insert(leg + 1, self.levels[leg])
+        return True
+
+
+def _initial_breaks(stops: Sequence[float], retiming: Retiming, options: FitOptions) -> np.ndarray:
+    """Evenly spaced breaks of about ``initial_piece_s`` per leg."""
+    flight_stops = retiming.flight_stops_s
+    leg_s = np.diff(flight_stops)
+    per_leg = np.maximum(1, np.ceil(leg_s / options.initial_piece_s)).astype(int)
+    while per_leg.sum() > options.max_pieces:
+        per_leg[np.argmax(per_leg)] -= 1
+    flight_breaks = np.concatenate(
+        [np.linspace(a, b, n, endpoint=False) for a, b, n in zip(flight_stops, flight_stops[1:], per_leg)]
+        + [flight_stops[-1:]]
+    )
+    sigma_breaks = retiming.plan_time(flight_breaks)
+    sigma_breaks[np.searchsorted(flight_breaks, flight_stops)] = stops
+    return sigma_breaks
+
+
+def _sharpest_turn(plan: PlanSamples, sigma: float, input_bounds: np.ndarray, window_s: float) -> float:
+    """The plan time within ``window_s`` of ``sigma`` where the plan's velocity turns most."""
+    velocity = np.diff(plan.states, axis=0) / np.diff(plan.t_s)[:, None]
+    jump = np.max(np.abs(np.diff(velocity, axis=0)) / input_bounds, axis=1)
+    near = np.flatnonzero(np.abs(plan.t_s[1:-1] - sigma) <= window_s)
+    if near.size == 0:
+        return sigma
+    return float(plan.t_s[1 + near[np.argmax(jump[near])]])
+
+
+def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: PlanSamples,
+            input_bounds: np.ndarray, options: FitOptions) -> bool:
+    """Cure the fit's dynamic faults: a further stop at a cruise peak, else a slower leg.
+
+    Returns whether anything changed (nothing can when every faulty leg is at the slowest
+    clock and no stop can be added).
+    """
+    # Per faulty leg: its worst dynamic fault (value, flight time, whether it lies in cruise).
+    faulty_legs: dict[int, tuple[float, float, bool]] = {}
+    for name in DYNAMIC_FAULTS:
+        values = check.margins[name]
+        for k in np.flatnonzero(values > options.margin_tolerance):
+            t = float(check.t_s[k])
+            leg = int(retiming.leg_of(np.array([t]))[0])
+            if leg not in faulty_legs or values[k] > faulty_legs[leg][0]:
+                cruise = name != "input" and not bool(retiming.in_ramp(np.array([t]))[0])
+                faulty_legs[leg] = (float(values[k]), t, cruise)
+    changed = False
+    # Stops first, from the last leg back, so that the legs' indices stay valid while inserting.
+    for leg in sorted(faulty_legs, reverse=True):
+        _, t_worst, cruise = faulty_legs[leg]
+        if cruise:
+            sigma = float(retiming.plan_time(np.array([t_worst]))[0])
+            turn = _sharpest_turn(plan, sigma, input_bounds, options.min_leg_s)
+            if schedule.add_stop(turn, options) or schedule.add_stop(sigma, options):
+                changed = True
+                continue
+        if schedule.levels[leg] + 1 < len(options.slowdowns):
+            schedule.levels[leg] += 1
+            changed = True
+    return changed
+
+
+def _parts(poly: PiecewisePoly, retiming: Retiming, options: FitOptions) -> list[tuple[int, int]]:
+    """Piece ranges ``[a, b)`` of the uploads: each ends at rest, at most ``pieces_per_part``."""
+    if poly.n_pieces <= options.max_pieces_per_upload:
+        return [(0, poly.n_pieces)]
+    rest = np.searchsorted(poly.t_breaks_s, retiming.flight_stops_s - 1e-9)
+    parts, start = [], 0
+    for a, b in zip(rest, rest[1:]):
+        if b - start > options.pieces_per_part and a > start:
+            parts.append((start, int(a)))
+            start = int(a)
+    parts.append((start, poly.n_pieces))
+    return parts
+
+
+def _fix_parts(parts: list[tuple[int, int]], schedule: _Schedule, options: FitOptions) -> bool:
+    """A stop inside each part too long for its half of the memory; whether one was added."""
+    changed = False
+    for a, b in reversed(parts):
+        if b - a > options.pieces_per_part:
+            changed |= schedule.add_stop(float(schedule.sigma_breaks[a + options.pieces_per_part]), options)
+    return changed
 
 
 def fit_flight(
@@ -204,75 +370,91 @@ def fit_flight(
     ``active_pois[k]`` are the PoIs watched at plan step ``k``; ``input_bounds`` ``(4,)`` the
     plan's ``wbar`` (m/s, m/s, m/s, rad/s).
     """
+    input_bounds = np.asarray(input_bounds, dtype=float)
     plan_max_margins = {
         name: float(np.max(values)) for name, values in margins_fn(plan.states, [list(a) for a in active_pois]).items()
     }
     plan_velocity = np.diff(plan.states, axis=0) / np.diff(plan.t_s)[:, None]
-    plan_max_margins["input"] = float(np.max(np.abs(plan_velocity) - np.asarray(input_bounds, dtype=float)))
+    plan_max_margins["input"] = float(np.max(np.abs(plan_velocity) - input_bounds))
     plan_failures = tuple(name for name, value in plan_max_margins.items() if value > options.margin_tolerance)
     # On a clock slowed by s the fit flies the plan's speeds over s: a plan faster than its
     # bounds needs at least that much slowdown, so the clocks below it are not worth a fit.
-    speed_ratio = float(np.max(np.abs(plan_velocity) / np.asarray(input_bounds, dtype=float)))
-    slowdowns = [s for s in options.slowdowns if s >= speed_ratio - 1e-9] or [options.slowdowns[-1]]
-    max_pieces = options.max_pieces
-    turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s, max_turns=max_pieces - 1)
-    stops = np.concatenate([[0.0], turns, [plan.duration_s]])
-    retiming = Retiming.make(stops, slowdowns[0], options.ramp_s)
-    # Breaks live on the plan's clock, so that a slower clock keeps each piece on the same stretch.
-    flight_stops = retiming.flight_stops_s
-    leg_s = np.diff(flight_stops)
-    per_leg = np.maximum(1, np.ceil(leg_s / options.initial_piece_s)).astype(int)
-    while per_leg.sum() > max_pieces:
-        per_leg[np.argmax(per_leg)] -= 1
-    flight_breaks = np.concatenate(
-        [np.linspace(a, b, n, endpoint=False) for a, b, n in zip(flight_stops, flight_stops[1:], per_leg)]
-        + [flight_stops[-1:]]
-    )
-    initial_breaks = retiming.plan_time(flight_breaks)
-    initial_breaks[np.searchsorted(flight_breaks, flight_stops)] = stops
-    # Memory is free up to one full upload, time is not: each clock gets the pieces of one
-    # upload before a slower clock is tried; only a geometric failure that one upload cannot
-    # fix (a slower clock flies the same path) opens the multi-upload budget.
+    speed_ratio = float(np.max(np.abs(plan_velocity) / input_bounds))
+    first_level = next((k for k, s in enumerate(options.slowdowns) if s >= speed_ratio - 1e-9),
+                       len(options.slowdowns) - 1)
+    turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s,
+                             max_turns=min(options.max_stops, options.max_pieces - 1))
+    stops = [0.0, *(float(t) for t in turns), plan.duration_s]
+    levels = [first_level] * (len(stops) - 1)
+    schedule = _Schedule(stops, levels, _initial_breaks(stops, Retiming.make(stops, options.slowdowns[first_level],
+                                                                             options.ramp_s), options))
+    # Memory is free up to one full upload, time is not: the pieces of one upload are tried
+    # before the flight is split; only a geometric failure that one upload cannot fix (a
+    # slower clock flies the same path) opens the multi-upload budget.
     single = options.max_pieces_per_upload
-    fits_one_upload = len(initial_breaks) - 1 <= single < max_pieces
-    caps = (single, max_pieces) if fits_one_upload else (max_pieces,)
+    caps = (single, options.max_pieces) if schedule.sigma_breaks.size - 1 <= single < options.max_pieces \
+        else (options.max_pieces,)
     attempts = 0
     for cap in caps:
-        for slowdown in slowdowns:
-            retiming = Retiming.make(stops, slowdown, options.ramp_s)
-            sigma_breaks = initial_breaks
-            while True:
-                poly, check = _fit_and_check(plan, sigma_breaks, stops, retiming, active_pois, input_bounds,
-                                             margins_fn, options)
-                attempts += 1
-                if check.ok:
-                    return FlightFit(poly, retiming, check, attempts, "", options.uploads(poly), plan_max_margins)
-                splittable = _pieces_to_split(check, poly, check.failures)
-                splittable = splittable[poly.durations_s[splittable] >= 2.0 * options.min_piece_s]
-                split = np.sort(splittable[: max(0, cap - poly.n_pieces)])
-                if split.size == 0:
-                    break
-                midpoints = 0.5 * (sigma_breaks[split] + sigma_breaks[split + 1])
-                sigma_breaks = np.sort(np.concatenate([sigma_breaks, midpoints]))
-            if any(name != "input" for name in check.failures):
+        while schedule.sigma_breaks.size - 1 <= options.max_pieces:
+            retiming = schedule.retiming(options)
+            poly, check = _fit_and_check(plan, schedule, retiming, active_pois, input_bounds, margins_fn, options)
+            attempts += 1
+            parts = _parts(poly, retiming, options)
+            if check.ok and _parts_fit(parts, options):
+                uploads = tuple(poly.part(a, b) for a, b in parts)
+                return FlightFit(poly, retiming, check, attempts, "", uploads, plan_max_margins)
+            # Geometric faults need finer pieces. Dynamic ones are re-timed: finer pieces would
+            # follow the plan's corners and its velocity steps more closely, sharpening them.
+            geometric = [name for name in check.failures if name not in DYNAMIC_FAULTS]
+            if geometric:
+                if _refine(check, poly, schedule, cap, geometric, options):
+                    continue
                 break
-    reason = _refusal(check, poly, retiming, options, plan_failures)
-    return FlightFit(poly, retiming, check, attempts, reason, options.uploads(poly), plan_max_margins)
+            if check.failures:
+                if not _retime(check, schedule, retiming, plan, input_bounds, options):
+                    break
+                continue
+            if not _fix_parts(parts, schedule, options):
+                break
+    uploads = tuple(poly.part(a, b) for a, b in parts)
+    reason = _refusal(check, poly, retiming, options, plan_failures, parts)
+    return FlightFit(poly, retiming, check, attempts, reason, uploads, plan_max_margins)
+
+
+def _parts_fit(parts: list[tuple[int, int]], options: FitOptions) -> bool:
+    if len(parts) == 1:
+        return True
+    return all(b - a <= options.pieces_per_part for a, b in parts) and len(parts) <= options.max_uploads
+
+
+def _refine(check: FlightCheck, poly: PiecewisePoly, schedule: _Schedule, cap: int, names: Sequence[str],
+            options: FitOptions) -> bool:
+    """Halve the pieces holding a fault of ``names``, worst first, up to ``cap`` pieces; whether
+    any was."""
+    splittable = _pieces_to_split(check, poly, names)
+    splittable = splittable[poly.durations_s[splittable] >= 2.0 * options.min_piece_s]
+    split = np.sort(splittable[: max(0, cap - poly.n_pieces)])
+    if split.size == 0:
+        return False
+    breaks = schedule.sigma_breaks
+    schedule.sigma_breaks = np.sort(np.concatenate([breaks, 0.5 * (breaks[split] + breaks[split + 1])]))
+    return True
 
 
 def _fit_and_check(
     plan: PlanSamples,
-    sigma_breaks: np.ndarray,
-    stops: np.ndarray,
+    schedule: _Schedule,
     retiming: Retiming,
     active_pois: Sequence[Sequence[str]],
     input_bounds: np.ndarray,
     margins_fn: MarginsFn,
     options: FitOptions,
 ) -> tuple[PiecewisePoly, FlightCheck]:
-    """The fit with breaks at plan times ``sigma_breaks`` (the stops among them), and its check."""
+    """The fit with the schedule's breaks (the stops among them), and its check."""
+    sigma_breaks = schedule.sigma_breaks
     t_breaks = retiming.flight_time(sigma_breaks)
-    rest_breaks = np.searchsorted(sigma_breaks, stops)
+    rest_breaks = np.searchsorted(sigma_breaks, schedule.stops)
     t_breaks[rest_breaks] = retiming.flight_stops_s
 
     def target(t_s: np.ndarray) -> np.ndarray:
@@ -288,18 +470,20 @@ def _refusal(
     retiming: Retiming,
     options: FitOptions,
     plan_failures: tuple[str, ...],
+    parts: list[tuple[int, int]],
 ) -> str:
     """One sentence: the budget, and what the last fit tried still breaks, by how much and when."""
     worst = check.max_margins
-    units = {"input": " m/s or rad/s", "yaw_error": " rad"}
+    units = {"input": " m/s or rad/s", "yaw_error": " rad", "acceleration": " m/s^2", "jerk": " m/s^3"}
     broken = ", ".join(
         f"{name} by {worst[name]:.4g}{units.get(name, ' m')} at t = {check.worst_time_s(name):.2f} s"
         for name in check.failures
-    )
+    ) or f"the upload budget ({len(parts)} parts of {', '.join(str(b - a) for a, b in parts)} pieces)"
     text = (
         f"no fit within the budget ({options.max_pieces} pieces in up to {options.max_uploads} uploads, "
-        f"slowdown up to {options.slowdowns[-1]:g}) keeps every constraint; the last one tried "
-        f"({poly.n_pieces} pieces, slowdown {retiming.slowdown:g}) breaks {broken}"
+        f"{options.max_stops} stops, slowdown up to {options.slowdowns[-1]:g}) keeps every constraint and "
+        f"limit; the last one tried ({poly.n_pieces} pieces, {len(retiming.stops_s) - 2} stops, slowdown up to "
+        f"{retiming.slowdown:g}) breaks {broken}"
     )
     if plan_failures:
         text += f" (the plan itself breaks {', '.join(plan_failures)})"

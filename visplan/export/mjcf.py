@@ -1,17 +1,28 @@
-"""A MuJoCo (MJCF) scene of a scenario: floor, workspace, obstacle prisms, tags, start and goal.
+"""A MuJoCo (MJCF) scene of a scenario and its flight: floor, obstacles, tags, the drone.
 
-For simulators that read MJCF (crazyflow, CrazySim); they bring their own Crazyflie model, so
-the scene holds only the environment, all of it static. MuJoCo collides a mesh as its convex
-hull, so each obstacle's floor plan is cut into convex pieces (a constrained triangulation
-whose triangles are merged while they stay convex) and each piece becomes one prism mesh.
+For simulators that read MJCF (crazyflow, CrazySim) and for replaying a flight in MuJoCo.
+MuJoCo collides a mesh as its convex hull, so each obstacle's floor plan is cut into convex
+pieces (a constrained triangulation whose triangles are merged while they stay convex) and
+each piece becomes one prism mesh.
 
 Names, for a simulator or a test to find things by: body ``obstacle:<id>`` with geoms
-``obstacle:<id>:<k>``; body ``tag:<id>`` with geom ``tag:<id>`` (a thin plate whose front
-carries the AprilTag 36h11 marker drawn by :func:`visplan.render.tag_image`, ``tag_size`` its
-black square, with the one-cell white quiet zone around it; it faces the mean position the plan
-watches it from, where the synthetic camera view turns each tag to its viewer); sites
-``workspace`` (the flight box, visual only), ``start`` and ``goal``; camera ``start_view``, the
-onboard camera at the start state. Quaternions in MJCF are w-first.
+``obstacle:<id>:<k>``; body ``tag:<id>`` (its z axis the tag's outward normal, x the marker's
+image x) with geom ``tag:<id>``, the printed face carrying the AprilTag 36h11 marker drawn by
+:func:`visplan.render.tag_image` (``tag_size`` its black square, with the one-cell white quiet
+zone around it), a fraction of a millimetre proud of the white card ``tag:<id>:back`` behind
+it, so that from behind a tag shows blank card, never a mirrored marker. A tag within
+:data:`MOUNT_DISTANCE_M` of an obstacle's face or a workspace wall is mounted on it: the card
+lies flush on that face, facing out of it; a free-standing tag faces the mean position the plan
+watches it from. Sites ``workspace`` (the flight box, visual only), ``start`` and ``goal``;
+camera ``start_view``, the onboard camera at the start state.
+
+The drone: mocap body ``drone`` (a Crazyflie-sized box, visual only, so that it never
+collides in a replay) with the onboard camera ``onboard`` looking along the body's x axis, with
+the scenario's vertical field of view. With a flight, one keyframe per ``1 / replay_hz`` s of
+it (``time`` in s of flight, ``mpos`` the position, ``mquat`` the attitude that its
+acceleration asks for, :mod:`visplan.export.flatness`) replays it: ``mj_resetDataKey(model,
+data, k)`` then ``mj_forward`` puts the drone, and its camera, where the flight is at key
+``k``'s time. Quaternions in MJCF are w-first.
 
 :func:`write_scene` writes the XML and, beside it in ``<name>_tags/``, the marker images it
 references (MuJoCo reads textures from files, relative to the model's folder).
@@ -23,50 +34,116 @@ import math
 import os
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+import shapely
 
+from visplan.export.flatness import R_world_body, quat_xyzw
+from visplan.export.poly import PiecewisePoly
 from visplan.geometry import convex_partition
 from visplan.render import QUIET_CELLS, TAG_CELLS, tag_image
 from visplan.scenario import Scenario
 
 TAG_THICKNESS_M = 0.004
-"""Thickness of a tag's plate (m): printed on card, standing just off its support."""
+"""Thickness of a tag's card (m)."""
+
+MARKER_THICKNESS_M = 0.0002
+"""Thickness of the printed face (m): half of it stands proud of the card."""
+
+MOUNT_DISTANCE_M = 0.05
+"""A PoI this close to a face (m) is a tag mounted on that face."""
+
+DRONE_HALF_SIZE_M = (0.046, 0.046, 0.015)
+"""Half extents of the drone's box (m): a Crazyflie 2.1 is about 92 mm motor to motor."""
 
 
 def _fmt(values: Sequence[float] | np.ndarray) -> str:
     return " ".join(f"{float(v):.6g}" for v in np.ravel(values))
 
 
-def tag_facing(scn: Scenario, states: np.ndarray | None, active_pois: Sequence[Sequence[str]] | None) -> dict[str, np.ndarray]:
-    """Horizontal unit vectors ``(2,)`` from each tag toward where the plan watches it from.
+@dataclass(frozen=True)
+class TagMount:
+    """Where a tag's card sits: ``normal_xy`` ``(2,)`` its horizontal outward normal,
+    ``back_xyz`` ``(3,)`` the centre of its back face (m), ``support`` what it is mounted on
+    (``obstacle:<id>``, ``wall:x_min`` ...) or ``""`` when it stands free."""
 
-    The mean position of the states that watch the PoI; without a plan (or never watched), the
-    start. A tag seen from its front is what the camera of the plan expects.
-    """
-    facing = {}
+    normal_xy: np.ndarray
+    back_xyz: np.ndarray
+    support: str
+
+
+def _faces(scn: Scenario) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """Vertical faces a tag can be mounted on: ``(name, a_xy, b_xy)`` with the outside (the
+    free side) on the right of ``a -> b``."""
+    faces = []
+    for obstacle in scn.obstacles:
+        ring = shapely.Polygon(obstacle.polygon).exterior
+        if not ring.is_ccw:
+            ring = shapely.LinearRing(list(ring.coords)[::-1])
+        coords = np.asarray(ring.coords)
+        # Along a counter-clockwise ring the interior is on the left, the outside on the right.
+        faces.extend((f"obstacle:{obstacle.id}", a, b) for a, b in zip(coords[:-1], coords[1:]))
+    (x0, y0, _), (x1, y1, _) = scn.workspace.min, scn.workspace.max
+    corners = {"x_min": ((x0, y1), (x0, y0)), "y_min": ((x0, y0), (x1, y0)),
+               "x_max": ((x1, y0), (x1, y1)), "y_max": ((x1, y1), (x0, y1))}
+    # The workspace's counter-clockwise ring has the free side on its left: listed reversed.
+    faces.extend((f"wall:{name}", np.asarray(b), np.asarray(a)) for name, (a, b) in corners.items())
+    return faces
+
+
+def tag_mounts(
+    scn: Scenario, states: np.ndarray | None, active_pois: Sequence[Sequence[str]] | None
+) -> dict[str, TagMount]:
+    """Each tag's card: on the nearest face within :data:`MOUNT_DISTANCE_M`, else free-standing
+    and facing the mean position of the plan's states that watch it (the start without a plan,
+    or if it is never watched)."""
+    faces = _faces(scn)
+    mounts = {}
     for poi in scn.pois:
-        p_xy = np.asarray(poi.position[:2])
+        p = np.asarray(poi.position, dtype=float)
+        best = None
+        for name, a, b in faces:
+            edge = b - a
+            u = float(np.clip(np.dot(p[:2] - a, edge) / np.dot(edge, edge), 0.0, 1.0))
+            foot = a + u * edge
+            distance = float(np.linalg.norm(p[:2] - foot))
+            if distance <= MOUNT_DISTANCE_M and (best is None or distance < best[0]):
+                # The outside of a -> b is on its right: normal (e_y, -e_x).
+                normal = np.array([edge[1], -edge[0]]) / np.linalg.norm(edge)
+                plane_foot = p[:2] - np.dot(p[:2] - a, normal) * normal
+                best = (distance, name, normal, plane_foot)
+        if best is not None:
+            _, name, normal, foot = best
+            mounts[poi.id] = TagMount(normal, np.array([foot[0], foot[1], p[2]]), name)
+            continue
         viewpoints = np.asarray(scn.start[:2])[None, :]
         if states is not None and active_pois is not None:
             watching = np.array([poi.id in active for active in active_pois], dtype=bool)
             if watching.any():
                 viewpoints = np.asarray(states)[watching, :2]
-        direction = viewpoints.mean(axis=0) - p_xy
+        direction = viewpoints.mean(axis=0) - p[:2]
         norm = float(np.hypot(*direction))
-        facing[poi.id] = direction / norm if norm > 1e-9 else np.array([-1.0, 0.0])
-    return facing
+        normal = direction / norm if norm > 1e-9 else np.array([-1.0, 0.0])
+        # The card stands just behind the PoI, so its printed face is the visible point.
+        mounts[poi.id] = TagMount(normal, p - TAG_THICKNESS_M * np.array([normal[0], normal[1], 0.0]), "")
+    return mounts
 
 
 def scene_mjcf(
-    scn: Scenario, facing_xy: Mapping[str, np.ndarray], texture_files: Mapping[str, str] | None = None
+    scn: Scenario,
+    mounts: Mapping[str, TagMount],
+    texture_files: Mapping[str, str] | None = None,
+    flight: PiecewisePoly | None = None,
+    replay_hz: float = 10.0,
 ) -> str:
     """MJCF text of the scene.
 
-    ``facing_xy[poi id]``: the tag's horizontal front (:func:`tag_facing`); ``texture_files[poi
-    id]``: its marker image, relative to the model's folder (plain white plates without).
+    ``mounts[poi id]``: where the tag's card sits (:func:`tag_mounts`); ``texture_files[poi
+    id]``: its marker image, relative to the model's folder (plain white faces without);
+    ``flight``: the flight to replay (the drone at the start without one).
     """
     ws = scn.workspace
     lo, hi = np.asarray(ws.min), np.asarray(ws.max)
@@ -113,16 +190,19 @@ def scene_mjcf(
 
     plate_side = (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS
     for poi in scn.pois:
-        n_xy = np.asarray(facing_xy[poi.id], dtype=float)
+        mount = mounts[poi.id]
+        n_xy = np.asarray(mount.normal_xy, dtype=float)
         right = np.array([-n_xy[1], n_xy[0], 0.0])  # up x normal: the tag's image x axis
-        # The plate stands just behind the PoI, so its printed face is the visible point.
-        centre_tag = np.asarray(poi.position) - 0.5 * TAG_THICKNESS_M * np.array([n_xy[0], n_xy[1], 0.0])
-        body = ET.SubElement(world, "body", name=f"tag:{poi.id}", pos=_fmt(centre_tag),
+        body = ET.SubElement(world, "body", name=f"tag:{poi.id}", pos=_fmt(mount.back_xyz),
                              xyaxes=_fmt(np.concatenate([right, [0.0, 0.0, 1.0]])))
         half_side = 0.5 * plate_side * poi.tag_size
         material = f"tag:{poi.id}" if texture_files and poi.id in texture_files else "tag"
-        ET.SubElement(body, "geom", name=f"tag:{poi.id}", type="box", material=material,
+        ET.SubElement(body, "geom", name=f"tag:{poi.id}:back", type="box", material="tag",
+                      pos=_fmt([0.0, 0.0, 0.5 * TAG_THICKNESS_M]),
                       size=_fmt([half_side, half_side, 0.5 * TAG_THICKNESS_M]))
+        ET.SubElement(body, "geom", name=f"tag:{poi.id}", type="box", material=material,
+                      pos=_fmt([0.0, 0.0, TAG_THICKNESS_M]),
+                      size=_fmt([half_side, half_side, 0.5 * MARKER_THICKNESS_M]))
 
     for name, state, rgba in (("start", scn.start, "0.1 0.7 0.2 0.6"), ("goal", scn.goal, "0.8 0.2 0.1 0.6")):
         yaw = state[3]
@@ -131,15 +211,41 @@ def scene_mjcf(
 
     x, y, z, yaw = scn.start
     # MuJoCo cameras look along their -z with +y up: x right = (sin, -cos, 0) gives -z forward.
+    fovy = f"{math.degrees(2.0 * scn.camera.half_fov_v):.6g}"
     ET.SubElement(world, "camera", name="start_view", pos=_fmt([x, y, z]),
-                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]),
-                  fovy=f"{math.degrees(2.0 * scn.camera.half_fov_v):.6g}")
+                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]), fovy=fovy)
+
+    drone = ET.SubElement(world, "body", name="drone", mocap="true", pos=_fmt([x, y, z]),
+                          quat=_fmt([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]))
+    ET.SubElement(drone, "geom", name="drone", type="box", size=_fmt(DRONE_HALF_SIZE_M), rgba="0.15 0.15 0.15 1",
+                  contype="0", conaffinity="0")
+    # Body x forward: camera x right = body -y, camera y up = body z.
+    ET.SubElement(drone, "camera", name="onboard", pos="0 0 0", xyaxes="0 -1 0 0 0 1", fovy=fovy)
+    if flight is not None:
+        keyframe = ET.SubElement(root, "keyframe")
+        for t, position, quat in zip(*replay_poses(flight, replay_hz)):
+            ET.SubElement(keyframe, "key", time=f"{t:.6g}", mpos=_fmt(position),
+                          mquat=_fmt([quat[3], quat[0], quat[1], quat[2]]))
 
     ET.indent(root)
     return ET.tostring(root, encoding="unicode") + "\n"
 
 
-def write_scene(scn: Scenario, facing_xy: Mapping[str, np.ndarray], out_path: str | os.PathLike[str]) -> list[Path]:
+def replay_poses(flight: PiecewisePoly, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(t (N,), position (N, 3), quaternion xyzw (N, 4))`` every ``1 / rate_hz`` s of the
+    flight and at its end: the keyframes of the replay."""
+    t = np.append(np.arange(0.0, flight.duration_s, 1.0 / rate_hz), flight.duration_s)
+    state = flight.evaluate(t)
+    acceleration = flight.evaluate(t, order=2)[:, :3]
+    return t, state[:, :3], quat_xyzw(R_world_body(acceleration, state[:, 3]))
+
+
+def write_scene(
+    scn: Scenario,
+    mounts: Mapping[str, TagMount],
+    out_path: str | os.PathLike[str],
+    flight: PiecewisePoly | None = None,
+) -> list[Path]:
     """Write the MJCF to ``out_path`` and its marker images to ``<stem>_tags/``; the paths written."""
     out_path = Path(out_path)
     tag_dir = out_path.with_name(f"{out_path.stem}_tags")
@@ -151,5 +257,5 @@ def write_scene(scn: Scenario, facing_xy: Mapping[str, np.ndarray], out_path: st
             raise OSError(f"could not write {image_path}")
         written.append(image_path)
         texture_files[poi.id] = f"{tag_dir.name}/{image_path.name}"
-    out_path.write_text(scene_mjcf(scn, facing_xy, texture_files))
+    out_path.write_text(scene_mjcf(scn, mounts, texture_files, flight))
     return [out_path, *dict.fromkeys(written)]

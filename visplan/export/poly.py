@@ -89,12 +89,20 @@ class PiecewisePoly:
         rows = _basis(tau, order)
         return np.einsum("nk,nak->na", rows, self.coeffs[piece])
 
-    def split(self, max_pieces: int) -> tuple[PiecewisePoly, ...]:
-        """Consecutive parts of at most ``max_pieces`` pieces each, in flight order."""
-        return tuple(
-            PiecewisePoly(self.durations_s[i : i + max_pieces], self.coeffs[i : i + max_pieces])
-            for i in range(0, self.n_pieces, max_pieces)
-        )
+    def part(self, start: int, stop: int) -> PiecewisePoly:
+        """Pieces ``start .. stop - 1``, one piece halved when that would be all (exactly: the
+        second half is the same polynomial re-expanded about its mid-time), so that no part is
+        a one-row CSV, which Crazyswarm2's reader cannot read."""
+        durations, coeffs = self.durations_s[start:stop], self.coeffs[start:stop]
+        if durations.size != 1:
+            return PiecewisePoly(durations, coeffs)
+        half = 0.5 * durations[0]
+        k = np.arange(N_COEFFS)
+        # Taylor shift: q_j = sum_i c_i binom(i, j) half^(i - j).
+        binom = np.array([[math.comb(i, j) for i in k] for j in k], dtype=float)
+        shift = binom * half ** np.clip(k[None, :] - k[:, None], 0, None)
+        second = np.einsum("ji,ai->aj", shift, coeffs[0])
+        return PiecewisePoly(np.array([half, half]), np.stack([coeffs[0], second]))
 
 
 def fit_piecewise(
@@ -180,58 +188,82 @@ def _smootherstep_integral(x: np.ndarray) -> np.ndarray:
 class Retiming:
     """A monotone clock ``sigma(t)`` mapping flight time to plan time, at rest at every stop.
 
-    The plan is cut at ``stops_s`` (plan times: 0, the plan's sharp turns, its end) into legs.
-    On each leg the plan's clock rate ``d sigma / dt`` rises from 0 to ``1 / slowdown`` along a
-    quintic smootherstep over ``ramp_s`` (so the rate's first two derivatives vanish at rest
-    too), stays there, and falls back to 0 over the last ``ramp_s``. A ramp costs ``ramp_s / 2``
-    of extra time: a leg of plan length ``L`` lasts ``slowdown * L + ramp_s`` (a short leg gets
-    shorter ramps, ``slowdown * L`` each). Following the plan on this clock keeps its path and its
-    yaw along the path, slows every speed by at least ``slowdown``, and turns a sharp turn of the
-    plan, where a single integrator's velocity jumps, into a smooth stop and start.
+    The plan is cut at ``stops_s`` (plan times: 0, the plan's sharp turns, its end) into legs,
+    each flown ``slowdowns[k]`` times slower than planned. On each leg the plan's clock rate
+    ``d sigma / dt`` rises from 0 to ``1 / slowdown`` along a quintic smootherstep over
+    ``ramp_s`` (so the rate's first two derivatives vanish at rest too), stays there, and falls
+    back to 0 over the last ``ramp_s``. A ramp costs ``ramp_s / 2`` of extra time: a leg of plan
+    length ``L`` lasts ``slowdown * L + ramp_s`` (a short leg gets shorter ramps, ``slowdown * L``
+    each). Following the plan on this clock keeps its path and its yaw along the path, slows
+    every speed of a leg by at least its slowdown (accelerations by its square), and turns a
+    sharp turn of the plan, where a single integrator's velocity jumps, into a smooth stop and
+    start.
     """
 
     stops_s: tuple[float, ...]
-    slowdown: float
+    slowdowns: tuple[float, ...]
+    """One slowdown (>= 1) per leg."""
     ramp_s: float
 
     @classmethod
-    def make(cls, stops_s: Sequence[float] | np.ndarray, slowdown: float, ramp_s: float) -> Retiming:
-        """The retiming through the plan times ``stops_s`` (first 0, last the plan's duration)."""
+    def make(
+        cls, stops_s: Sequence[float] | np.ndarray, slowdown: float | Sequence[float], ramp_s: float
+    ) -> Retiming:
+        """The retiming through the plan times ``stops_s`` (first 0, last the plan's duration);
+        ``slowdown``: one for every leg, or one per leg."""
         stops = tuple(float(v) for v in stops_s)
         if len(stops) < 2 or stops[0] != 0.0 or not all(b > a for a, b in zip(stops, stops[1:])):
             raise ValueError(f"stops must increase from 0, got {stops}")
-        if slowdown < 1.0 or ramp_s <= 0.0:
-            raise ValueError("need a positive ramp and a slowdown >= 1")
-        return cls(stops, float(slowdown), float(ramp_s))
+        per_leg = np.broadcast_to(np.asarray(slowdown, dtype=float), (len(stops) - 1,))
+        if np.any(per_leg < 1.0) or ramp_s <= 0.0:
+            raise ValueError("need a positive ramp and slowdowns >= 1")
+        return cls(stops, tuple(float(v) for v in per_leg), float(ramp_s))
+
+    @property
+    def slowdown(self) -> float:
+        """The largest slowdown of any leg."""
+        return max(self.slowdowns)
 
     @property
     def plan_duration_s(self) -> float:
         return self.stops_s[-1]
 
     @property
-    def _legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Per leg: plan length, ramp and flight duration (s)."""
+    def _legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per leg: plan length, slowdown, ramp and flight duration (s)."""
         length = np.diff(self.stops_s)
-        ramp = np.minimum(self.ramp_s, self.slowdown * length)
-        return length, ramp, self.slowdown * length + ramp
+        slowdown = np.asarray(self.slowdowns)
+        ramp = np.minimum(self.ramp_s, slowdown * length)
+        return length, slowdown, ramp, slowdown * length + ramp
 
     @property
     def flight_stops_s(self) -> np.ndarray:
         """Flight times ``(K + 1,)`` at which the flight is at rest."""
-        return np.concatenate([[0.0], np.cumsum(self._legs[2])])
+        return np.concatenate([[0.0], np.cumsum(self._legs[3])])
 
     @property
     def duration_s(self) -> float:
-        return float(np.sum(self._legs[2]))
+        return float(np.sum(self._legs[3]))
+
+    def leg_of(self, t_s: np.ndarray) -> np.ndarray:
+        """Index of the leg each flight time ``t_s`` ``(N,)`` lies in."""
+        return np.clip(np.searchsorted(self.flight_stops_s, t_s, side="right") - 1, 0, len(self.slowdowns) - 1)
+
+    def in_ramp(self, t_s: np.ndarray) -> np.ndarray:
+        """Whether each flight time lies in a leg's speed-up or slow-down ramp."""
+        _, _, ramp, duration = self._legs
+        leg = self.leg_of(t_s)
+        tau = np.asarray(t_s, dtype=float) - self.flight_stops_s[leg]
+        return (tau < ramp[leg]) | (duration[leg] - tau < ramp[leg])
 
     def plan_time(self, t_s: np.ndarray) -> np.ndarray:
         """``sigma(t)`` (s of plan time) at flight times ``t_s`` ``(N,)``, clipped to the flight."""
-        _, ramp_all, duration_all = self._legs
+        _, slowdown_all, ramp_all, duration_all = self._legs
         flight_stops = self.flight_stops_s
         t_s = np.clip(np.asarray(t_s, dtype=float), 0.0, flight_stops[-1])
-        leg = np.clip(np.searchsorted(flight_stops, t_s, side="right") - 1, 0, len(ramp_all) - 1)
+        leg = self.leg_of(t_s)
         tau, ramp, duration = t_s - flight_stops[leg], ramp_all[leg], duration_all[leg]
-        rate = 1.0 / self.slowdown
+        rate = 1.0 / slowdown_all[leg]
         head = rate * ramp * _smootherstep_integral(np.clip(tau / ramp, 0.0, 1.0))
         middle = rate * np.clip(tau - ramp, 0.0, duration - 2.0 * ramp)
         tail = rate * ramp * (0.5 - _smootherstep_integral(np.clip((duration - tau) / ramp, 0.0, 1.0)))

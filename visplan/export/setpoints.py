@@ -16,6 +16,9 @@ import numpy as np
 
 from visplan.export.poly import PiecewisePoly
 
+MAX_RATE_HZ = 1000.0
+"""The Crazyflie's control loop rate: setpoints streamed faster would never be used."""
+
 SETPOINT_COLUMNS = (
     "t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "ax_m_s2", "ay_m_s2", "az_m_s2",
     "yaw_rad", "yaw_deg", "yaw_rate_rad_s", "yaw_rate_deg_s",
@@ -24,8 +27,8 @@ SETPOINT_COLUMNS = (
 
 def sample_setpoints(poly: PiecewisePoly, rate_hz: float) -> np.ndarray:
     """``(N, 14)`` rows of :data:`SETPOINT_COLUMNS` every ``1 / rate_hz`` s, the end included."""
-    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
-        raise ValueError(f"rate must be a positive number of Hz, got {rate_hz}")
+    if not (math.isfinite(rate_hz) and 0.0 < rate_hz <= MAX_RATE_HZ):
+        raise ValueError(f"rate must be a number of Hz in (0, {MAX_RATE_HZ:g}], got {rate_hz}")
     n_steps = math.floor(poly.duration_s * rate_hz + 1e-9)
     t_s = np.arange(n_steps + 1) / rate_hz
     if t_s[-1] < poly.duration_s:
