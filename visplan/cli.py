@@ -1,4 +1,4 @@
-"""The ``visplan`` command: run, check, serve, compare, report, film, export, bench.
+"""The ``visplan`` command: run, check, serve, compare, report, film, export, fly, bench.
 
 This module owns argument parsing and the handling of bad input: a scenario or trajectory
 that cannot be used, a bad option or an unwritable output ends with one line on stderr
@@ -28,7 +28,7 @@ EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 TOL = 1e-9
 """Margins at or below this count as satisfied ("zero violations", FORMATS.md)."""
-OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report"}
+OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "jax": "sim"}
 """Packages only some commands need -> the extra that installs them."""
 
 
@@ -60,6 +60,16 @@ def _positive_hz(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not (math.isfinite(value) and value > 0.0):
         raise argparse.ArgumentTypeError(f"must be a positive number of Hz, got {text}")
+    return value
+
+
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
     return value
 
 
@@ -111,6 +121,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write the best flight fit even when it breaks a constraint")
     p.add_argument("--rate", type=_positive_hz, default=50.0, metavar="HZ",
                    help="setpoints-csv sample rate (default %(default)s)")
+
+    p = sub.add_parser("fly", help="fly the exported flight on a simulated Crazyflie and re-check it")
+    p.add_argument("trajectory", type=Path, metavar="TRAJ")
+    p.add_argument("--noise", type=_non_negative, default=0.0, metavar="M",
+                   help="standard deviation of the position estimate's noise in m (default %(default)s)")
+    p.add_argument("--gust", type=_non_negative, default=0.0, metavar="N",
+                   help="peak force of one horizontal gust in N (default %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the noise and the gust (default %(default)s)")
 
     sub.add_parser("bench", help="the benchmark report (further arguments go to it)",
                    add_help=False)
@@ -287,6 +305,12 @@ def cmd_export(args: argparse.Namespace) -> int | None:
     )
 
 
+def cmd_fly(args: argparse.Namespace) -> int | None:
+    from visplan.fly import Disturbance, fly_file
+
+    return fly_file(args.trajectory, Disturbance(args.noise, args.gust, seed=args.seed))
+
+
 def cmd_bench(argv: list[str]) -> int | None:
     from visplan.bench import main as bench_main
 
@@ -301,6 +325,7 @@ COMMANDS = {
     "report": cmd_report,
     "film": cmd_film,
     "export": cmd_export,
+    "fly": cmd_fly,
 }
 
 

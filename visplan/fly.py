@@ -1,0 +1,475 @@
+"""Closed-loop flight of an exported plan on an identified Crazyflie model: ``visplan fly``.
+
+The plan is fitted exactly as ``visplan export`` fits it (:func:`visplan.export.fit_trajectory`,
+re-checked, within the acceleration and jerk limits) and its polynomials are flown as
+full-state setpoints (position, velocity, acceleration, the attitude and body rates that the
+acceleration and jerk ask for, :mod:`visplan.export.flatness`) on crazyflow's identified
+Crazyflie 2.x model (``cf2x_L250``: 250 mAh battery, the stock propellers; its first-principles
+dynamics, motor lag included) under its port of the firmware's Mellinger controller, at
+``control_hz`` of a ``sim_hz`` simulation. Install it with ``pip install 'visplan[sim]'``.
+
+As on the real Crazyflie (``examples/fly_with_cflib.py``) the drone starts at rest on the floor
+under the flight's first point, takes off to it, hovers there for ``settle_s`` and then flies;
+after the flight it hovers ``hold_s`` more at the end. Every constraint is re-checked on the
+*flown* states of the flight and that last hover: the margins of :mod:`visplan.metrics` on the
+flown position and yaw, and the field of view again with the camera tilted as the body flies
+(``camera_margins``, the camera being fixed to the body); the tracking error against the
+setpoints; the time to the goal.
+
+Disturbances, seeded: white noise on the position estimate (the controller sees ``p + n``;
+the position controller is linear in ``p_setpoint - p``, so this is flown as the setpoint
+``p_setpoint - n``), and one gust, a horizontal force rising and falling as ``sin^2`` over
+``gust_duration_s``, in a random direction at a random time of the flight.
+
+Sim frame: crazyflow's floor is at z = 0; the flight is flown shifted down by the workspace's
+floor height and reported back in the scenario's frame.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+import os
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TextIO
+
+import numpy as np
+
+from visplan.export import FitOptions, fit_trajectory, format_report, load_flight
+from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
+from visplan.export.flight import FlightFit
+from visplan.export.poly import PiecewisePoly, PlanSamples
+from visplan.metrics import trajectory_margins
+from visplan.scenario import Scenario, ScenarioError
+from visplan.simulate import Trajectory
+
+CAMERA_MARGINS = ("fov_h", "fov_v", "front")
+
+
+@dataclass(frozen=True)
+class Disturbance:
+    """What the flight meets beyond the model: estimate noise and one gust, drawn from ``seed``."""
+
+    position_noise_m: float = 0.0
+    """Standard deviation of the position estimate's white noise, per control step (m)."""
+    gust_force_n: float = 0.0
+    """Peak horizontal force of the gust (N; 0.01 N accelerates a 33 g Crazyflie by 0.3 m/s^2)."""
+    gust_duration_s: float = 1.0
+    """Duration of the gust (s)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("position_noise_m", "gust_force_n"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a number >= 0, got {value}")
+        if not (math.isfinite(self.gust_duration_s) and self.gust_duration_s > 0.0):
+            raise ValueError(f"gust_duration_s must be a positive number, got {self.gust_duration_s}")
+
+
+@dataclass(frozen=True)
+class FlightModel:
+    """The simulated Crazyflie and the flight's phases around the trajectory."""
+
+    drone: str = "cf2x_L250"
+    """crazyflow's drone model (``crazyflow.drones.Drone``)."""
+    sim_hz: int = 500
+    """Dynamics step rate (Hz); the firmware's attitude loop runs at this rate too."""
+    control_hz: int = 100
+    """Rate of the position controller and of the setpoints (Hz)."""
+    takeoff_s: float = 2.0
+    """Duration of the vertical take-off from the floor to the flight's first point (s)."""
+    settle_s: float = 2.0
+    """Hover at the first point before the flight starts (s)."""
+    hold_s: float = 2.0
+    """Hover at the last point after the flight, still re-checked (s)."""
+    chunk_s: float = 5.0
+    """Flight time simulated per compiled call (s): one compilation serves every flight."""
+
+    def __post_init__(self) -> None:
+        if self.sim_hz % self.control_hz:
+            raise ValueError(f"sim_hz ({self.sim_hz}) must be a multiple of control_hz ({self.control_hz})")
+
+
+@dataclass(frozen=True)
+class FlownFlight:
+    """A flight flown in simulation, on the control steps from the trajectory's start.
+
+    ``t_s`` ``(N,)`` s from the start of the trajectory; ``setpoint`` ``(N, 4)`` the commanded
+    ``[x, y, z, yaw]``; ``state`` ``(N, 4)`` the flown ``[x, y, z, yaw]`` (m, rad, scenario
+    frame, yaw unwrapped); ``quat_xyzw`` ``(N, 4)`` the flown attitude; ``active_pois`` the PoIs
+    watched at each step; ``margins`` every constraint's margin (positive = violated) on the
+    flown position and yaw, ``camera_margins`` the field of view with the camera tilted with
+    the body; ``bearing_error_deg`` ``(N, 2)`` the largest difference, over the watched PoIs,
+    of the PoI's horizontal and vertical angle in the camera between the flown pose and the
+    setpoint's (level) pose.
+    """
+
+    t_s: np.ndarray
+    setpoint: np.ndarray
+    state: np.ndarray
+    quat_xyzw: np.ndarray
+    active_pois: tuple[tuple[str, ...], ...]
+    margins: dict[str, np.ndarray]
+    camera_margins: dict[str, np.ndarray]
+    bearing_error_deg: np.ndarray
+    flight_s: float
+    """Duration of the trajectory proper; the hover after it follows."""
+    time_to_goal_s: float | None
+    """First time from which the flown position stays within the planner's goal tolerance of
+    the plan's last position, or None."""
+    plan_time_to_goal_s: float | None
+    wall_s: float
+    """Wall-clock time of the simulation (s), without building the simulator."""
+    fit: FlightFit = field(repr=False)
+
+    @property
+    def tracking_error_m(self) -> np.ndarray:
+        return np.linalg.norm(self.state[:, :3] - self.setpoint[:, :3], axis=1)
+
+    @property
+    def yaw_error_rad(self) -> np.ndarray:
+        return np.abs(np.angle(np.exp(1j * (self.state[:, 3] - self.setpoint[:, 3]))))
+
+    @property
+    def tracking(self) -> dict[str, float]:
+        """Position (m), yaw and bearing (deg) errors: max and 95th percentile."""
+        e, yaw = self.tracking_error_m, np.degrees(self.yaw_error_rad)
+        out = {"max_m": float(e.max()), "p95_m": float(np.percentile(e, 95)),
+               "yaw_max_deg": float(yaw.max()), "yaw_p95_deg": float(np.percentile(yaw, 95))}
+        out["bearing_h_max_deg"], out["bearing_v_max_deg"] = (float(v) for v in self.bearing_error_deg.max(axis=0))
+        return out
+
+    @property
+    def max_margins(self) -> dict[str, float]:
+        """Worst margin of each constraint on the flown states (the tilted camera's FoV)."""
+        worst = {name: float(np.max(values)) for name, values in self.margins.items()}
+        worst.update({name: float(np.max(values)) for name, values in self.camera_margins.items()})
+        return worst
+
+    def violations(self, tolerance: float = 1e-9) -> dict[str, float]:
+        return {name: value for name, value in self.max_margins.items() if value > tolerance}
+
+    @property
+    def flown_s_per_wall_s(self) -> float:
+        return float(self.t_s[-1] - self.t_s[0] + self.t_s[1] - self.t_s[0]) / self.wall_s if self.wall_s else math.inf
+
+
+@contextlib.contextmanager
+def _quiet_stderr_fd():
+    """Silence file descriptor 2 (what C libraries print to), restoring it on exit."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+class CrazyflieSim:
+    """One crazyflow simulator, built and compiled once, that flies any number of flights.
+
+    Building takes a few seconds (the JAX compilation of :attr:`FlightModel.chunk_s` of flight);
+    each flight then runs far faster than real time.
+    """
+
+    def __init__(self, model: FlightModel = FlightModel()) -> None:
+        # crazyflow's MuJoCo import prints a notice about a missing optional GPU backend, and
+        # its scene builder warns (in Python and from MuJoCo's C library) about a naming
+        # detail: none of it concerns this use.
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), _quiet_stderr_fd():
+            warnings.simplefilter("ignore")
+            import jax
+            import jax.numpy as jnp
+            import crazyflow.sim.functional as F
+            from crazyflow.control import Control
+            from crazyflow.drones import Drone
+            from crazyflow.sim import Sim
+
+            self.sim = Sim(n_worlds=1, n_drones=1, drone=Drone(model.drone), control=Control.state,
+                           freq=model.sim_hz, state_freq=model.control_hz)
+        self.model = model
+        self.mass_kg = float(self.sim.mj_model.body("drone:0").mass[0])
+        self._jnp = jnp
+        self.chunk_steps = int(round(model.chunk_s * model.control_hz))
+        substeps = model.sim_hz // model.control_hz
+        step = self.sim._step
+
+        def chunk(data, commands, forces):
+            def one(d, inputs):
+                command, force = inputs
+                d = F.state_control(d, command[None, None, :])
+                d = d.replace(states=d.states.replace(force=force[None, None, :]))
+                d = step(d, n_steps=substeps)
+                return d, (d.states.pos[0, 0], d.states.quat[0, 0])
+
+            return jax.lax.scan(one, data, (commands, forces))
+
+        self._chunk = jax.jit(chunk)
+        self.sim.reset()
+        self._initial = self.sim.data
+        # Two chunks compile both calls: the first starts from the reset data, whose array
+        # types differ slightly from those that a chunk returns.
+        hover = np.zeros((self.chunk_steps + 1, 16))
+        hover[:, 2], hover[:, 12] = 0.5, 1.0
+        self.run(hover, np.zeros((len(hover), 3)), np.zeros(3))
+
+    def run(self, commands: np.ndarray, forces_n: np.ndarray, start_xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fly ``commands`` ``(N, 16)`` (crazyflow's state command, one per control step) with
+        the world-frame forces ``forces_n`` ``(N, 3)``, from rest at ``start_xyz`` (sim frame).
+
+        Returns the position ``(N, 3)`` and attitude quaternion xyzw ``(N, 4)`` after each step.
+        """
+        jnp = self._jnp
+        n = len(commands)
+        n_chunks = max(1, math.ceil(n / self.chunk_steps))
+        pad = n_chunks * self.chunk_steps - n
+        # Past the end the last command holds: a hover, never a jump.
+        commands = np.concatenate([commands, np.repeat(commands[-1:], pad, axis=0)])
+        forces_n = np.concatenate([forces_n, np.zeros((pad, 3))])
+        data = self._initial
+        data = data.replace(states=data.states.replace(pos=jnp.asarray(start_xyz, dtype=jnp.float32)[None, None, :]))
+        positions, quats = [], []
+        for k in range(n_chunks):
+            rows = slice(k * self.chunk_steps, (k + 1) * self.chunk_steps)
+            data, (position, quat) = self._chunk(data, jnp.asarray(commands[rows], dtype=jnp.float32),
+                                                 jnp.asarray(forces_n[rows], dtype=jnp.float32))
+            positions.append(np.asarray(position))
+            quats.append(np.asarray(quat))
+        return np.concatenate(positions)[:n].astype(float), np.concatenate(quats)[:n].astype(float)
+
+
+def _smootherstep(x: np.ndarray, order: int) -> np.ndarray:
+    """``6x^5 - 15x^4 + 10x^3`` on [0, 1] and its first two derivatives (held at the ends)."""
+    x = np.clip(x, 0.0, 1.0)
+    if order == 0:
+        return x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+    if order == 1:
+        return 30.0 * x**2 * (1.0 - x) ** 2
+    return 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x)
+
+
+def setpoint_arrays(poly: PiecewisePoly, t_s: np.ndarray) -> np.ndarray:
+    """Crazyflow's ``(N, 16)`` full-state commands of the flight ``poly`` at times ``t_s``:
+    position, velocity, acceleration, the flat attitude (xyzw) and body rates."""
+    state, velocity = poly.evaluate(t_s), poly.evaluate(t_s, 1)
+    acceleration, jerk = poly.evaluate(t_s, 2), poly.evaluate(t_s, 3)
+    quat = quat_xyzw(R_world_body(acceleration[:, :3], state[:, 3]))
+    rates = body_rates(acceleration[:, :3], jerk[:, :3], state[:, 3], velocity[:, 3])
+    return np.column_stack([state[:, :3], velocity[:, :3], acceleration[:, :3], quat, rates])
+
+
+def _takeoff(start: np.ndarray, floor_z: float, model: FlightModel) -> np.ndarray:
+    """Commands of the vertical take-off to ``start`` ``(4,)`` and the hover there."""
+    dt = 1.0 / model.control_hz
+    t = np.arange(round((model.takeoff_s + model.settle_s) * model.control_hz)) * dt
+    x = t / model.takeoff_s
+    height = start[2] - floor_z
+    commands = np.zeros((t.size, 16))
+    commands[:, 0:2] = start[:2]
+    commands[:, 2] = floor_z + height * _smootherstep(x, 0)
+    commands[:, 5] = height / model.takeoff_s * _smootherstep(x, 1)
+    commands[:, 8] = height / model.takeoff_s**2 * _smootherstep(x, 2)
+    commands[:, 9:13] = [0.0, 0.0, math.sin(0.5 * start[3]), math.cos(0.5 * start[3])]
+    return commands
+
+
+def _gust(n_steps: int, dt: float, disturbance: Disturbance, rng: np.random.Generator) -> np.ndarray:
+    """``(n_steps, 3)`` world-frame force (N) of one gust at a random time and direction."""
+    force = np.zeros((n_steps, 3))
+    if disturbance.gust_force_n == 0.0:
+        return force
+    t = np.arange(n_steps) * dt
+    start = rng.uniform(0.0, max(0.0, t[-1] - disturbance.gust_duration_s))
+    heading = rng.uniform(0.0, 2.0 * math.pi)
+    phase = np.clip((t - start) / disturbance.gust_duration_s, 0.0, 1.0)
+    profile = disturbance.gust_force_n * np.sin(math.pi * phase) ** 2
+    force[:, 0], force[:, 1] = profile * math.cos(heading), profile * math.sin(heading)
+    return force
+
+
+def camera_margins(
+    scn: Scenario, position: np.ndarray, quat: np.ndarray, active_pois: Sequence[Sequence[str]]
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """FoV margins (m, FORMATS.md's definitions) with the camera fixed to a tilted body, and
+    the PoIs' camera bearings ``(N, P, 2)`` (rad; NaN where not watched).
+
+    ``position`` ``(N, 3)``; ``quat`` ``(N, 4)`` xyzw, body x forward. The camera looks along
+    the body's x axis, image x to the body's -y, image y to its -z (``visplan.camera``'s frame
+    when the body is level).
+    """
+    q = np.asarray(quat, dtype=float)
+    x, y, z, w = q.T
+    R = np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+    ], axis=1)
+    margins = {name: np.full(len(q), -np.inf) for name in CAMERA_MARGINS}
+    bearings = np.full((len(q), len(scn.pois), 2), np.nan)
+    tan_h, tan_v = math.tan(scn.camera.half_fov_h), math.tan(scn.camera.half_fov_v)
+    for j, poi in enumerate(scn.pois):
+        watched = np.array([poi.id in ids for ids in active_pois], dtype=bool)
+        if not watched.any():
+            continue
+        d_body = np.einsum("nji,nj->ni", R, np.asarray(poi.position) - position)
+        z_c, x_c, y_c = d_body[:, 0], -d_body[:, 1], -d_body[:, 2]
+        for name, value in (("fov_h", np.abs(x_c) - tan_h * z_c), ("fov_v", np.abs(y_c) - tan_v * z_c),
+                            ("front", -z_c)):
+            margins[name] = np.where(watched, np.maximum(margins[name], value), margins[name])
+        bearings[watched, j] = np.column_stack([np.arctan2(x_c, z_c), np.arctan2(y_c, z_c)])[watched]
+    return margins, bearings
+
+
+def _level_quat(yaw: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.zeros_like(yaw), np.zeros_like(yaw), np.sin(0.5 * yaw), np.cos(0.5 * yaw)])
+
+
+def fly_plan(
+    scn: Scenario,
+    t_s: np.ndarray,
+    states: np.ndarray,
+    active_pois: Sequence[Sequence[str]],
+    sim: CrazyflieSim,
+    options: FitOptions = FitOptions(),
+    disturbance: Disturbance = Disturbance(),
+    plan_time_to_goal_s: float | None = None,
+) -> FlownFlight:
+    """Fit the plan ``t_s (M,)``, ``states (M, 4)`` (``active_pois[k]`` watched at step ``k``),
+    fly the fit on ``sim`` and re-check it on the flown states.
+
+    Raises ``ValueError`` when the fit is refused (its reason): what the export would not write
+    is not flown.
+    """
+    traj = Trajectory(scenario=scn, planner="", dt=float(np.mean(np.diff(t_s))), t=np.asarray(t_s, dtype=float),
+                      state=np.asarray(states, dtype=float), input=np.zeros((0, 4)),
+                      active_pois=[list(a) for a in active_pois], reached=True, time_to_goal=plan_time_to_goal_s)
+    fit = fit_trajectory(traj, options)
+    if not fit.ok:
+        raise ValueError(f"refused: {fit.reason}")
+    model = sim.model
+    dt = 1.0 / model.control_hz
+    floor_z = float(scn.workspace.min[2])
+    shift = np.array([0.0, 0.0, floor_z])
+    start = fit.poly.evaluate(np.zeros(1))[0]
+    pre = _takeoff(start, floor_z, model)
+    t_flight = np.arange(math.floor((fit.poly.duration_s + model.hold_s) / dt) + 1) * dt
+    flight = setpoint_arrays(fit.poly, np.minimum(t_flight, fit.poly.duration_s))
+    commands = np.concatenate([pre, flight])
+    rng = np.random.default_rng(disturbance.seed)
+    noise = rng.normal(0.0, disturbance.position_noise_m, (len(commands), 3)) if disturbance.position_noise_m else 0.0
+    flown_commands = commands.copy()
+    flown_commands[:, 0:3] += -shift - noise
+    forces = np.zeros((len(commands), 3))
+    forces[len(pre):] = _gust(len(flight), dt, disturbance, rng)
+
+    tic = time.perf_counter()
+    position, quat = sim.run(flown_commands, forces, np.array([start[0], start[1], 0.0]))
+    wall_s = time.perf_counter() - tic
+    # The state after step k is the state at the next command's time.
+    position, quat = position[len(pre) - 1 : -1] + shift, quat[len(pre) - 1 : -1]
+    flown_yaw = np.arctan2(2 * (quat[:, 3] * quat[:, 2] + quat[:, 0] * quat[:, 1]),
+                           1 - 2 * (quat[:, 1] ** 2 + quat[:, 2] ** 2))
+    setpoint = np.column_stack([flight[:, 0:3], fit.poly.evaluate(np.minimum(t_flight, fit.poly.duration_s))[:, 3]])
+    flown_yaw = setpoint[:, 3] + np.angle(np.exp(1j * (flown_yaw - setpoint[:, 3])))
+    state = np.column_stack([position, flown_yaw])
+
+    plan = PlanSamples.from_arrays(t_s, states)
+    sigma = fit.retiming.plan_time(np.minimum(t_flight, fit.poly.duration_s))
+    active = tuple(tuple(active_pois[k]) for k in plan.step_index(sigma))
+    # The planner's model (a level camera at the flown position and yaw), its FoV margins
+    # renamed ``*_level``, beside the camera tilted with the body.
+    margins = {f"{name}_level" if name in CAMERA_MARGINS else name: values
+               for name, values in trajectory_margins(scn, state, [list(a) for a in active]).items()}
+    tilted, bearings = camera_margins(scn, position, quat, active)
+    _, reference = camera_margins(scn, setpoint[:, :3], _level_quat(setpoint[:, 3]), active)
+    # Unwatched PoIs have no bearing (NaN) and no error.
+    bearing_error = np.degrees(np.max(np.nan_to_num(np.abs(bearings - reference), nan=0.0), axis=1, initial=0.0))
+
+    # The goal of the flight is where the plan ended (within the planner's goal tolerance of
+    # the scenario's goal), so that the tolerance measures the tracking, not the plan again.
+    goal = np.asarray(states[-1][:3], dtype=float)
+    outside = np.flatnonzero(np.linalg.norm(position - goal, axis=1) > scn.planner.goal_tolerance[0])
+    if outside.size == 0:
+        time_to_goal = 0.0
+    elif outside[-1] + 1 < len(t_flight):
+        time_to_goal = float(t_flight[outside[-1] + 1])
+    else:
+        time_to_goal = None
+    return FlownFlight(t_flight, setpoint, state, quat, active, margins, tilted, bearing_error,
+                       fit.poly.duration_s, time_to_goal, plan_time_to_goal_s, wall_s, fit)
+
+
+def fly_trajectory(traj: Trajectory, sim: CrazyflieSim, options: FitOptions = FitOptions(),
+                   disturbance: Disturbance = Disturbance()) -> FlownFlight:
+    """:func:`fly_plan` of a trajectory (``visplan run``'s file)."""
+    return fly_plan(traj.scenario, traj.t, traj.state, traj.active_pois, sim, options, disturbance,
+                    traj.time_to_goal)
+
+
+def format_flight(flown: FlownFlight, model: FlightModel) -> str:
+    """What ``visplan fly`` prints after the fit's report: the simulation, the tracking, the time
+    to the goal and the worst margins on the flown states."""
+    tr = flown.tracking
+    flown_s = flown.t_s[-1] + flown.t_s[1]
+    ttg = "not reached" if flown.time_to_goal_s is None else f"{flown.time_to_goal_s:.2f} s"
+    plan_ttg = "" if flown.plan_time_to_goal_s is None else f", the plan {flown.plan_time_to_goal_s:.2f} s"
+    lines = [
+        f"flown on crazyflow's {model.drone} (Mellinger, setpoints at {model.control_hz} Hz, dynamics at "
+        f"{model.sim_hz} Hz): {flown.flight_s:.2f} s of flight and {model.hold_s:g} s of hover in "
+        f"{flown.wall_s:.2f} s ({flown_s / flown.wall_s:.0f} flown s per wall s)",
+        f"tracking error: max {tr['max_m'] * 100:.2f} cm, p95 {tr['p95_m'] * 100:.2f} cm; yaw max "
+        f"{tr['yaw_max_deg']:.2f} deg, p95 {tr['yaw_p95_deg']:.2f} deg; PoI bearing in the camera off by up to "
+        f"{tr['bearing_h_max_deg']:.2f} deg across, {tr['bearing_v_max_deg']:.2f} deg up or down",
+        f"time to goal: {ttg} from the start of the flight (the flight lasts {flown.flight_s:.2f} s{plan_ttg})",
+        "margins on the flown states (max; positive = violated; fov_* with the camera tilted with the body, "
+        "*_level with it level):",
+    ]
+    for name, value in flown.max_margins.items():
+        if math.isfinite(value):
+            lines.append(f"  {name:<12}{value:+10.4f} m")
+    violated = flown.violations()
+    lines.append("VIOLATED " + ", ".join(f"{k} by {v:.4f} m" for k, v in violated.items()) if violated
+                 else "no violation on the flown states")
+    return "\n".join(lines)
+
+
+def fly_file(
+    traj_path: str | os.PathLike[str],
+    disturbance: Disturbance = Disturbance(),
+    options: FitOptions = FitOptions(),
+    model: FlightModel = FlightModel(),
+    stdout: TextIO | None = None,
+    stderr: TextIO | None = None,
+) -> int:
+    """``visplan fly``: fit, fly and re-check the trajectory file ``traj_path``; the exit code.
+
+    0 flown with every constraint kept; 1 refused by the fit, or a constraint broken on the
+    flown states, or the goal not reached; 2 bad input (one line on ``stderr``).
+    """
+    stdout = stdout or sys.stdout
+    stderr = stderr or sys.stderr
+    try:
+        traj = load_flight(traj_path)
+        fit = fit_trajectory(traj, options)
+    except ScenarioError as exc:
+        print(exc.with_path(str(traj_path)).located(), file=stderr)
+        return 2
+    except (OSError, ValueError) as exc:
+        print(f"{traj_path}: {exc}", file=stderr)
+        return 2
+    print(format_report(fit), file=stdout)
+    if not fit.ok:
+        print(f"{traj_path}: refused: {fit.reason}", file=stderr)
+        return 1
+    flown = fly_trajectory(traj, CrazyflieSim(model), options, disturbance)
+    print(format_flight(flown, model), file=stdout)
+    return 0 if flown.time_to_goal_s is not None and not flown.violations() else 1
