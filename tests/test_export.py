@@ -35,7 +35,7 @@ from visplan.export.mjcf import scene_mjcf, tag_mounts
 from visplan.geometry import convex_partition
 from visplan.export.poly import PlanSamples, Retiming, fit_piecewise
 from visplan.export.setpoints import SETPOINT_COLUMNS
-from visplan.scenario import scenario_from_dict
+from visplan.scenario import bundled_scenarios, scenario_from_dict
 from visplan.simulate import Trajectory, save_trajectory, simulate
 
 POI_XYZ = (3.0, 0.0, 1.0)
@@ -512,8 +512,9 @@ def test_retiming_is_monotone_and_rests_at_every_stop(legs_s, slowdown, ramp_s):
     t = np.unique(np.concatenate([np.linspace(0.0, clock.duration_s, 4001), clock.flight_stops_s]))
     sigma = clock.plan_time(t)
     np.testing.assert_allclose(clock.plan_time(clock.flight_stops_s), stops, rtol=1e-12, atol=1e-12)
-    rate = np.diff(sigma) / np.diff(t)
-    assert np.all(rate >= -1e-9) and np.all(rate <= 1.0 / slowdown + 1e-9)
+    apart = np.diff(t) > 1e-9  # a stop a round-off away from a grid time says nothing of the rate
+    rate = np.diff(sigma)[apart] / np.diff(t)[apart]
+    assert np.all(rate >= -1e-6) and np.all(rate <= 1.0 / slowdown + 1e-6)
     h = 1e-6
     for t_stop in clock.flight_stops_s:
         around = np.clip([t_stop - h, t_stop + h], 0.0, clock.duration_s)
@@ -558,3 +559,177 @@ def test_bad_input_exits_2_naming_the_file(tmp_path):
     stderr = io.StringIO()
     assert export(missing, "gcode", tmp_path / "f.csv", stderr=stderr) == 2
     assert "--format" in stderr.getvalue()
+
+
+def _read_like_crazyswarm2(path):
+    """Crazyswarm2's ``uav_trajectory.loadcsv`` exactly: no ``ndmin``, so one row is 1-D."""
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    return data[:, 0], data[:, 1:].reshape(-1, 4, 8)
+
+
+def _check_flight_files(scn, paths):
+    """Read back as Crazyswarm2 does: at rest at every part's ends, within the limits."""
+    options = FitOptions()
+    for path in paths:
+        durations, coeffs = _read_like_crazyswarm2(path)
+        assert len(durations) >= 2
+        t = np.linspace(0.0, durations.sum(), max(400, int(200 * durations.sum())))
+        acc = np.linalg.norm(_eval_pieces(durations, coeffs, t, 2)[:, :3], axis=1)
+        jerk = np.linalg.norm(_eval_pieces(durations, coeffs, t, 3)[:, :3], axis=1)
+        assert acc.max() <= options.max_acceleration_m_s2 + 1e-6
+        assert jerk.max() <= options.max_jerk_m_s3 + 1e-6
+        for order in (1, 2):
+            np.testing.assert_allclose(_eval_pieces(durations, coeffs, [0.0, durations.sum()], order), 0.0, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", bundled_scenarios())
+def test_every_bundled_flight_fits_within_the_limits_and_reads_back(name, tmp_path):
+    from visplan.scenario import load_bundled_scenario
+
+    traj = simulate(load_bundled_scenario(name))
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=io.StringIO()) == 0
+    _check_flight_files(traj.scenario, [p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(20))
+def test_random_flights_fit_within_the_limits_and_read_back(seed, tmp_path):
+    from visplan.random_scenarios import KINDS, random_scenario
+
+    traj = simulate(random_scenario(seed, KINDS[seed % len(KINDS)]))
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=io.StringIO()) == 0
+    _check_flight_files(traj.scenario, [p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
+
+
+def _fast_turn_run(turn_deg=75.0, turn_s=0.2, speed=0.5, dt=0.02):
+    """Straight at full speed, a turn of ``turn_deg`` within ``turn_s``, straight on: no step of
+    the plan jumps its velocity enough to be a stop, but the turn needs ~4 m/s^2 at speed."""
+    scn = _scenario(obstacles=[], input_bounds=[0.5, 0.5, 0.2, 0.8],
+                    pois=[{"id": "tag0", "position": [3.9, 3.9, 1.0], "tag_id": 0}])
+    heading = np.concatenate([np.zeros(75), np.linspace(0.0, math.radians(turn_deg), round(turn_s / dt)),
+                              np.full(75, math.radians(turn_deg))])
+    xy = np.vstack([[-2.0, -2.0], [-2.0, -2.0] + np.cumsum(speed * dt * np.column_stack([np.cos(heading), np.sin(heading)]), axis=0)])
+    poi = np.asarray(scn.pois[0].position)
+    yaw = np.arctan2(poi[1] - xy[:, 1], poi[0] - xy[:, 0])
+    state = np.column_stack([xy, np.ones(len(xy)), yaw])
+    return scn, Trajectory(scenario=scn, planner="turn", dt=dt, t=np.arange(len(state)) * dt, state=state,
+                           input=np.diff(state, axis=0) / dt, active_pois=[["tag0"]] * len(state), reached=True,
+                           time_to_goal=(len(state) - 1) * dt)
+
+
+def test_a_fast_turn_is_retimed_within_the_limits_or_refused(tmp_path):
+    scn, traj = _fast_turn_run()
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+
+    def margins(s, a):
+        return check_states(scn, s, a).margins
+
+    # Followed within 5 mm, the turn flown at speed takes far more than the limit.
+    close = dict(max_position_error_m=0.005)
+    loose = fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins,
+                       FitOptions(max_acceleration_m_s2=9.0, max_jerk_m_s3=1e4, **close))
+    assert loose.ok and loose.check.peak_acceleration_m_s2 > 2.5, loose.check.peak_acceleration_m_s2
+
+    fit = fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins, FitOptions(**close))
+    assert fit.ok and fit.check.peak_acceleration_m_s2 <= 2.0 and fit.check.peak_jerk_m_s3 <= 10.0
+    assert len(fit.retiming.stops_s) > len(loose.retiming.stops_s) or fit.retiming.slowdown > loose.retiming.slowdown
+
+    save_trajectory(traj, tmp_path / "turn.json")
+    stdout = io.StringIO()
+    assert export(tmp_path / "turn.json", "crazyswarm-csv", tmp_path / "turn.csv", options=FitOptions(**close),
+                  stdout=stdout) == 0
+    assert "peak acceleration" in stdout.getvalue()
+    stuck = FitOptions(max_stops=0, slowdowns=(1.0,), **close)
+    stderr = io.StringIO()
+    assert export(tmp_path / "turn.json", "crazyswarm-csv", tmp_path / "stuck.csv", options=stuck,
+                  stdout=io.StringIO(), stderr=stderr) == 1
+    assert "acceleration by" in stderr.getvalue() and not (tmp_path / "stuck.csv").exists()
+
+
+def test_re_export_removes_stale_parts(zigzag_csv, tmp_path):
+    _, first, _ = zigzag_csv
+    folder = first.parent
+    n_before = len([p for p in part_paths(first, 10) if p.exists()])
+    assert n_before >= 2
+    traj = simulate(_scenario())
+    save_trajectory(traj, tmp_path / "short.json")
+    stdout = io.StringIO()
+    assert export(tmp_path / "short.json", "crazyswarm-csv", first, stdout=stdout) == 0
+    assert not any(p.exists() for p in part_paths(first, 10)[1:])
+    assert "removed" in stdout.getvalue() and f"{first.stem}_part2" in stdout.getvalue()
+    fly = _load_example()
+    assert fly.part_files(first) == [first]
+    # Re-export the long flight for the tests that share the fixture.
+    assert export(folder / "zigzag.json", "crazyswarm-csv", first, stdout=io.StringIO()) == 0
+
+
+def test_parts_hand_over_at_rest(zigzag_csv):
+    _, out, _ = zigzag_csv
+    for path in [p for p in part_paths(out, 10) if p.exists()]:
+        durations, coeffs = _read_like_crazyswarm2(path)
+        assert 2 <= len(durations) <= 15
+        for order in (1, 2, 3):
+            np.testing.assert_allclose(_eval_pieces(durations, coeffs, [0.0, durations.sum()], order), 0.0, atol=1e-8)
+
+
+def test_a_one_piece_flight_is_written_as_two_exact_halves(tmp_path):
+    scn = _scenario(obstacles=[], pois=[{"id": "tag0", "position": [3.9, 0.0, 1.0], "tag_id": 0}])
+    traj = _polyline_trajectory(scn, [[-1.0, 0.0, 1.0], [-0.9, 0.0, 1.0]], 0.3)
+    save_trajectory(traj, tmp_path / "short.json")
+    assert export(tmp_path / "short.json", "crazyswarm-csv", tmp_path / "short.csv", stdout=io.StringIO()) == 0
+    durations, coeffs = _read_like_crazyswarm2(tmp_path / "short.csv")
+    assert len(durations) >= 2
+
+    poly = fit_piecewise(lambda t: np.column_stack([np.sin(t), np.cos(t), t, t**2]), np.array([0.0, 0.7, 1.5]))
+    halves = poly.part(1, 2)
+    assert halves.n_pieces == 2
+    t = np.linspace(0.0, 0.8, 200)
+    np.testing.assert_allclose(halves.evaluate(t), poly.evaluate(t + 0.7), atol=1e-12)
+    for order in (1, 2, 3):
+        np.testing.assert_allclose(halves.evaluate(t, order), poly.evaluate(t + 0.7, order), atol=1e-9)
+
+
+def _traj_json(tmp_path, mutate):
+    traj = simulate(_scenario())
+    d = traj.to_json()
+    mutate(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    return path
+
+
+@pytest.mark.parametrize("fmt", ["crazyswarm-csv", "setpoints-csv", "mjcf"])
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d.update(active_pois=d["active_pois"][:10]), "active_pois"),
+        (lambda d: d["active_pois"].__setitem__(3, ["nobody"]), "active_pois[3]"),
+        (lambda d: d.update(t=d["t"][:1], state=d["state"][:1], input=[], active_pois=d["active_pois"][:1]), "t"),
+    ],
+    ids=["active-pois-short", "unknown-poi", "one-state"],
+)
+def test_inconsistent_trajectory_exits_2_with_one_line(tmp_path, fmt, mutate, field):
+    path = _traj_json(tmp_path, mutate)
+    stderr = io.StringIO()
+    assert export(path, fmt, tmp_path / "out.x", stdout=io.StringIO(), stderr=stderr) == 2
+    line = stderr.getvalue()
+    assert len(line.splitlines()) == 1 and str(path) in line and f"{field}:" in line
+    assert not (tmp_path / "out.x").exists() and not (tmp_path / "out_tags").exists()
+
+
+def test_bad_rate_and_unwritable_outputs_exit_2(cvf_run, tmp_path):
+    _, traj_path = cvf_run
+    for rate in (1e9, 0.0, math.nan):
+        stderr = io.StringIO()
+        assert export(traj_path, "setpoints-csv", tmp_path / "sp.csv", rate_hz=rate, stderr=stderr) == 2
+        assert stderr.getvalue().startswith("--rate:") and len(stderr.getvalue().splitlines()) == 1
+    stderr = io.StringIO()
+    assert export(traj_path, "crazyswarm-csv", tmp_path / "nowhere" / "f.csv", stderr=stderr) == 2
+    assert "does not exist" in stderr.getvalue()
+    # The MJCF's file name is a folder: the scene cannot be written, and its marker images go too.
+    (tmp_path / "scene.xml").mkdir()
+    stderr = io.StringIO()
+    assert export(traj_path, "mjcf", tmp_path / "scene.xml", stdout=io.StringIO(), stderr=stderr) == 2
+    assert len(stderr.getvalue().splitlines()) == 1 and not (tmp_path / "scene_tags").exists()

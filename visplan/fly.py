@@ -449,8 +449,11 @@ def fly_file(
     model: FlightModel = FlightModel(),
     stdout: TextIO | None = None,
     stderr: TextIO | None = None,
+    sim: CrazyflieSim | None = None,
 ) -> int:
     """``visplan fly``: fit, fly and re-check the trajectory file ``traj_path``; the exit code.
+
+    ``sim``: a simulator of ``model`` already built (one is built otherwise).
 
     0 flown with every constraint kept; 1 refused by the fit, or a constraint broken on the
     flown states, or the goal not reached; 2 bad input (one line on ``stderr``).
@@ -470,6 +473,6 @@ def fly_file(
     if not fit.ok:
         print(f"{traj_path}: refused: {fit.reason}", file=stderr)
         return 1
-    flown = fly_trajectory(traj, CrazyflieSim(model), options, disturbance)
+    flown = fly_trajectory(traj, sim or CrazyflieSim(model), options, disturbance)
     print(format_flight(flown, model), file=stdout)
     return 0 if flown.time_to_goal_s is not None and not flown.violations() else 1

@@ -58,13 +58,22 @@ def body_rates(
     acceleration_m_s2: np.ndarray, jerk_m_s3: np.ndarray, yaw_rad: np.ndarray, yaw_rate_rad_s: np.ndarray
 ) -> np.ndarray:
     """Body-frame angular velocity ``(N, 3)`` (rad/s) that flies the given acceleration, jerk
-    and yaw rate: ``h = (j - (z_b . j) z_b) / |a + g|``, ``w = (-h . y_b, h . x_b, yaw_rate z_b . e_z)``."""
+    and yaw rate, with the body axes of :func:`R_world_body`.
+
+    Roll and pitch rates from ``h = (j - (z_b . j) z_b) / |a + g|``: ``(-h . y_b, h . x_b)``. The
+    yaw rate keeps ``y_b`` normal to the heading ``x_c`` (``d/dt (y_b . x_c) = 0``):
+    ``(w_x z_b . x_c + yaw_rate y_b . y_c) / (x_b . x_c)``, ``y_c`` the heading's left, exact
+    where the firmware's ``yaw_rate z_b . e_z`` is a small-tilt approximation.
+    """
     R = R_world_body(acceleration_m_s2, yaw_rad)
     thrust = np.linalg.norm(np.asarray(acceleration_m_s2, dtype=float) + np.array([0.0, 0.0, GRAVITY_M_S2]), axis=1)
     jerk = np.asarray(jerk_m_s3, dtype=float)
     x_b, y_b, z_b = R[:, :, 0], R[:, :, 1], R[:, :, 2]
     h = (jerk - np.sum(z_b * jerk, axis=1, keepdims=True) * z_b) / thrust[:, None]
-    return np.stack(
-        [-np.sum(h * y_b, axis=1), np.sum(h * x_b, axis=1), np.asarray(yaw_rate_rad_s, dtype=float) * z_b[:, 2]],
-        axis=1,
-    )
+    w_x, w_y = -np.sum(h * y_b, axis=1), np.sum(h * x_b, axis=1)
+    yaw = np.asarray(yaw_rad, dtype=float)
+    x_c = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1)
+    y_c = np.stack([-np.sin(yaw), np.cos(yaw), np.zeros_like(yaw)], axis=1)
+    w_z = (w_x * np.sum(z_b * x_c, axis=1) + np.asarray(yaw_rate_rad_s, dtype=float) * np.sum(y_b * y_c, axis=1)) \
+        / np.sum(x_b * x_c, axis=1)
+    return np.stack([w_x, w_y, w_z], axis=1)
