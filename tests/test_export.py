@@ -25,6 +25,7 @@ import shapely
 from hypothesis import given
 from hypothesis import strategies as st
 from numpy.polynomial import polynomial as P
+from shapely.ops import nearest_points
 
 from tests.checker import check_states
 from visplan.camera import poi_in_camera
@@ -733,3 +734,192 @@ def test_bad_rate_and_unwritable_outputs_exit_2(cvf_run, tmp_path):
     stderr = io.StringIO()
     assert export(traj_path, "mjcf", tmp_path / "scene.xml", stdout=io.StringIO(), stderr=stderr) == 2
     assert len(stderr.getvalue().splitlines()) == 1 and not (tmp_path / "scene_tags").exists()
+
+
+def test_mjcf_tags_sit_flush_on_their_faces_facing_out(tmp_path):
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("hw2_heights")
+    traj = simulate(scn)
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    column = shapely.Polygon(scn.obstacles[0].polygon)
+    for poi in scn.pois:
+        back = model.geom(f"tag:{poi.id}:back").id
+        centre, R, half = data.geom_xpos[back], data.geom_xmat[back].reshape(3, 3), model.geom_size[back]
+        corners = np.array([centre + R @ (half * (2 * np.array(s) - 1)) for s in np.ndindex(2, 2, 2)])
+        depth = [column.exterior.distance(shapely.Point(c[:2])) if column.contains(shapely.Point(c[:2])) else 0.0
+                 for c in corners]
+        assert max(depth) <= 1e-6, f"{poi.id}: the card reaches {max(depth) * 100:.2f} cm into the column"
+        normal = R[:, 2]
+        assert abs(normal[2]) <= 1e-9
+        # Facing out of the face it is mounted on: the face's normal, away from the column.
+        nearest = np.asarray(nearest_points(column.exterior, shapely.Point(poi.position[:2]))[0].coords[0])
+        assert column.exterior.distance(shapely.Point(centre[:2] - (half[2] + 1e-6) * normal[:2])) <= 2e-6
+        assert not column.contains(shapely.Point(centre[:2] + 0.05 * normal[:2]))
+        assert np.linalg.norm(nearest - poi.position[:2]) <= 1e-9
+    # A tag free of any face still faces where the plan watches it from.
+    free = tag_mounts(_scenario(), None, None)["tag0"]
+    assert free.support == ""
+    toward_start = np.asarray(_scenario().start[:2]) - POI_XYZ[:2]
+    np.testing.assert_allclose(free.normal_xy, toward_start / np.linalg.norm(toward_start))
+
+
+def test_mjcf_drone_replays_the_flight(cvf_run, tmp_path):
+    traj, traj_path = cvf_run
+    assert export(traj_path, "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    data = mujoco.MjData(model)
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+    fit = fit_flight(plan, traj.active_pois, np.asarray(traj.scenario.input_bounds),
+                     lambda s, a: check_states(traj.scenario, s, a).margins)
+    assert model.nkey == len(np.arange(0.0, fit.poly.duration_s, 0.1)) + 1
+    drone = model.body("drone")
+    assert drone.mocapid[0] >= 0
+    for k in (0, model.nkey // 2, model.nkey - 1):
+        mujoco.mj_resetDataKeyframe(model, data, k)
+        mujoco.mj_forward(model, data)
+        expected = fit.poly.evaluate(np.array([data.time]))[0]
+        np.testing.assert_allclose(data.xpos[drone.id], expected[:3], atol=1e-5)
+        camera = model.camera("onboard").id
+        forward = -data.cam_xmat[camera].reshape(3, 3)[:, 2]
+        assert math.atan2(forward[1], forward[0]) == pytest.approx(math.remainder(expected[3], 2 * math.pi), abs=1e-4)
+
+
+_RENDER_ONBOARD = """
+import json, sys
+import cv2, mujoco
+model = mujoco.MjModel.from_xml_path(sys.argv[1])
+data = mujoco.MjData(model)
+renderer = mujoco.Renderer(model, 1296, 1296)
+dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+detector = cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())
+seen = []
+poses = json.loads(sys.argv[2])
+for pos, quat in poses:
+    data.mocap_pos[0], data.mocap_quat[0] = pos, quat
+    mujoco.mj_forward(model, data)
+    renderer.update_scene(data, camera="onboard")
+    _, ids, _ = detector.detectMarkers(cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2GRAY))
+    seen.append([] if ids is None else sorted(int(i) for i in ids.ravel()))
+print(json.dumps(seen))
+"""
+
+
+def _render_onboard(scene, poses):
+    run = subprocess.run([sys.executable, "-c", _RENDER_ONBOARD, str(scene), json.dumps(poses)], capture_output=True,
+                         text=True, env={**os.environ, "MUJOCO_GL": "egl"}, timeout=300)
+    if run.returncode != 0:
+        pytest.skip(f"no headless OpenGL for MuJoCo here: {run.stderr.strip().splitlines()[-1:]}")
+    return json.loads(run.stdout)
+
+
+def test_mjcf_onboard_camera_finds_the_mounted_tags_from_the_plan_and_none_from_behind(tmp_path):
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("hw2_heights")
+    traj = simulate(scn)
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
+    # From the plan's own states (level camera), a sample per watched tag.
+    ids = {poi.id: poi.tag_id for poi in scn.pois}
+    poses, expected = [], []
+    for poi_id in ids:
+        watching = [k for k, active in enumerate(traj.active_pois) if active == [poi_id]]
+        for k in watching[len(watching) // 4 :: max(1, len(watching) // 4)][:3]:
+            x, y, z, yaw = traj.state[k]
+            poses.append([[x, y, z], [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
+            expected.append(ids[poi_id])
+    seen = _render_onboard(tmp_path / "scene.xml", poses)
+    found = sum(tag in got for tag, got in zip(expected, seen))
+    assert found >= 0.75 * len(expected), list(zip(expected, seen))
+
+    # Behind a free-standing tag, looking at its back: blank card, no (mirrored) marker.
+    scn = _scenario(obstacles=[])
+    traj = simulate(scn)
+    save_trajectory(traj, tmp_path / "free.json")
+    assert export(tmp_path / "free.json", "mjcf", tmp_path / "free.xml", stdout=io.StringIO()) == 0
+    n = tag_mounts(scn, np.asarray(traj.state), traj.active_pois)["tag0"].normal_xy
+    front = np.asarray(POI_XYZ) + 1.0 * np.array([n[0], n[1], 0.0])
+    behind = np.asarray(POI_XYZ) - 1.0 * np.array([n[0], n[1], 0.0])
+    poses = []
+    for eye in (front, behind):
+        yaw = math.atan2(POI_XYZ[1] - eye[1], POI_XYZ[0] - eye[0])
+        poses.append([eye.tolist(), [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
+    assert _render_onboard(tmp_path / "free.xml", poses) == [[0], []]
+
+
+class _FakeCommander:
+    def __init__(self, log, fail_on=None):
+        self.log, self.fail_on = log, fail_on
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.log.append(name)
+            if name == self.fail_on:
+                raise RuntimeError("radio link lost")
+        return call
+
+
+class _FakeLink:
+    """Stands in for a connected Crazyflie: memory acked, commands logged, a fixed estimate."""
+
+    def __init__(self, position, fail_on=None):
+        from cflib.crazyflie.mem import MemoryElement, TrajectoryMemory
+
+        self.log = []
+        self.commander = _FakeCommander(self.log, fail_on)
+        self.trajectory_mem = TrajectoryMemory(id=1, type=MemoryElement.TYPE_TRAJ, size=4096,
+                                               mem_handler=_RadioStandIn())
+        self._position = np.asarray(position, dtype=float)
+
+    def reset_estimator(self):
+        self.log.append("reset_estimator")
+
+    def position(self):
+        return self._position
+
+
+def test_example_checks_the_start_and_lands_on_any_error(zigzag_csv):
+    pytest.importorskip("cflib")
+    fly = _load_example()
+    _, out, _ = zigzag_csv
+    parts = [fly.read_pieces(p) for p in fly.part_files(out)]
+    x, y, z, _ = fly.start_state(parts[0])
+
+    far = _FakeLink([x + 1.0, y, 0.0])
+    with pytest.raises(fly.FlightError, match="from under the flight's start"):
+        fly.fly(far, parts, sleep=lambda s: None)
+    assert far.log == ["reset_estimator"], "nothing flies before the estimate and the start are checked"
+
+    near = _FakeLink([x + 0.1, y, 0.0])
+    fly.fly(near, parts, sleep=lambda s: None)
+    assert near.log[:2] == ["reset_estimator", "define_trajectory"]
+    assert near.log.count("start_trajectory") == len(parts) and near.log[-2:] == ["land", "stop"]
+
+    failing = _FakeLink([x, y, 0.0], fail_on="start_trajectory")
+    with pytest.raises(RuntimeError, match="radio link lost"):
+        fly.fly(failing, parts, sleep=lambda s: None)
+    assert failing.log[-2:] == ["land", "stop"]
+
+
+def test_example_names_a_missing_or_mismatched_file_in_one_line(zigzag_csv, tmp_path, capsys):
+    pytest.importorskip("cflib")
+    fly = _load_example()
+    assert fly.main([str(tmp_path / "missing.csv")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "missing.csv" in err
+    (tmp_path / "bad.csv").write_text("duration,x^0\n1.0,abc\n")
+    assert fly.main([str(tmp_path / "bad.csv")]) == 2
+    assert "bad.csv" in capsys.readouterr().err
+    # A second part that does not start where the first ends (from another export) is refused.
+    _, out, _ = zigzag_csv
+    first = fly.part_files(out)[0]
+    (tmp_path / "mix.csv").write_text(first.read_text())
+    (tmp_path / "mix_part2.csv").write_text(fly.part_files(out)[-1].read_text())
+    assert fly.main([str(tmp_path / "mix.csv")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "mix_part2.csv" in err and "re-export" in err

@@ -150,3 +150,15 @@ def test_fly_command_exit_codes(sim, tmp_path, capsys):
     tight = FitOptions(max_acceleration_m_s2=0.05)
     assert fly_file(path, options=tight, stdout=io.StringIO(), stderr=stderr) == 1
     assert "refused" in stderr.getvalue() and "acceleration" in stderr.getvalue()
+
+
+@pytest.mark.parametrize("args, option", [(["--noise", "-0.1"], "--noise"), (["--gust", "nan"], "--gust"),
+                                          (["--seed", "x"], "--seed")])
+def test_fly_command_rejects_bad_numbers_in_one_line(capsys, tmp_path, args, option):
+    from visplan.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fly", str(tmp_path / "t.json"), *args])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and option in err

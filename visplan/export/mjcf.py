@@ -20,7 +20,7 @@ The drone: mocap body ``drone`` (a Crazyflie-sized box, visual only, so that it 
 collides in a replay) with the onboard camera ``onboard`` looking along the body's x axis, with
 the scenario's vertical field of view. With a flight, one keyframe per ``1 / replay_hz`` s of
 it (``time`` in s of flight, ``mpos`` the position, ``mquat`` the attitude that its
-acceleration asks for, :mod:`visplan.export.flatness`) replays it: ``mj_resetDataKey(model,
+acceleration asks for, :mod:`visplan.export.flatness`) replays it: ``mj_resetDataKeyframe(model,
 data, k)`` then ``mj_forward`` puts the drone, and its camera, where the flight is at key
 ``k``'s time. Quaternions in MJCF are w-first.
 
