@@ -209,6 +209,15 @@ def _optional_sections(cvf_median_us: float) -> list[str]:
             f"OccMPC solve per control step: median {mpc['median_ms']:.2f} ms, p95 {mpc['p95_ms']:.2f} ms; "
             f"CVF update is {ratio:,.0f}x faster (goal: 1000x)"
         )
+    try:
+        from visplan.fly import bench_lines
+    except ImportError as err:
+        lines.append(f"Flights on crazyflow: not measured ({err})")
+    else:
+        try:
+            lines.extend(bench_lines())
+        except ModuleNotFoundError as err:
+            lines.append(f"Flights on crazyflow: not measured ({err}; pip install '.[sim]')")
     for title, module, name in (
         ("Camera rendering", "visplan.render", "bench_fps"),
         ("Playground drag to re-planned layers", "visplan_app.bench", "drag_replan_ms"),

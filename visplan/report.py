@@ -436,6 +436,16 @@ def random_markdown(seeds: Sequence[int], planners: Sequence[str], t_max_s: floa
     return "\n".join(lines)
 
 
+def _flown_markdown() -> str:
+    """The flown-tracking table (``visplan.fly``), or why it is missing."""
+    try:
+        from visplan.fly import tracking_markdown, tracking_rows
+
+        return tracking_markdown(tracking_rows())
+    except ModuleNotFoundError as err:
+        return f"## Flown on a simulated Crazyflie\n\nNot measured: {err} (`pip install '.[sim]'`).\n"
+
+
 def _planner_update_cpu_us(scn: Scenario, states: np.ndarray, repeats: int = 5) -> float:
     """Median process CPU time of one ``Planner.velocity`` call over ``states`` [us].
 
@@ -567,6 +577,7 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
     parts.append(start_grid_markdown(figure_dir, out))
     parts.append(guarantees_markdown(out))
     parts.append(random_markdown(range(20), ("cvf", "naive", "gvg", "occmpc"), 60.0))
+    parts.append(_flown_markdown())
     parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
                  f"{platform.python_version()}, CasADi {casadi.__version__}.\n")
