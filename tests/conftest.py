@@ -36,6 +36,8 @@ MINIMAL_SCENARIO: dict[str, Any] = {
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # crazyflow (tests/test_fly.py) needs scipy's array API mode, set before scipy is imported.
+    os.environ.setdefault("SCIPY_ARRAY_API", "1")
     settings.register_profile("dev", max_examples=25, deadline=None)
     settings.register_profile("ci", max_examples=150, deadline=None, derandomize=True)
     settings.load_profile("ci" if os.environ.get("CI") else "dev")

@@ -63,7 +63,7 @@ def test_every_documented_command_is_there() -> None:
     ("argv", "needle"),
     [
         ([], "choose a command"),
-        (["fly"], "invalid choice"),
+        (["launch"], "invalid choice"),
         (["run"], "SCENARIO"),
         (["run", DEFAULT, "--planner", "bogus"], "--planner"),
         (["run", DEFAULT, "--frobnicate"], "unrecognized"),

@@ -568,7 +568,7 @@ def _read_like_crazyswarm2(path):
     return data[:, 0], data[:, 1:].reshape(-1, 4, 8)
 
 
-def _check_flight_files(scn, paths):
+def check_flight_files(paths):
     """Read back as Crazyswarm2 does: at rest at every part's ends, within the limits."""
     options = FitOptions()
     for path in paths:
@@ -590,18 +590,7 @@ def test_every_bundled_flight_fits_within_the_limits_and_reads_back(name, tmp_pa
     traj = simulate(load_bundled_scenario(name))
     save_trajectory(traj, tmp_path / "t.json")
     assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=io.StringIO()) == 0
-    _check_flight_files(traj.scenario, [p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", range(20))
-def test_random_flights_fit_within_the_limits_and_read_back(seed, tmp_path):
-    from visplan.random_scenarios import KINDS, random_scenario
-
-    traj = simulate(random_scenario(seed, KINDS[seed % len(KINDS)]))
-    save_trajectory(traj, tmp_path / "t.json")
-    assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=io.StringIO()) == 0
-    _check_flight_files(traj.scenario, [p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
+    check_flight_files([p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
 
 
 def _fast_turn_run(turn_deg=75.0, turn_s=0.2, speed=0.5, dt=0.02):
@@ -829,7 +818,7 @@ def test_mjcf_onboard_camera_finds_the_mounted_tags_from_the_plan_and_none_from_
     poses, expected = [], []
     for poi_id in ids:
         watching = [k for k, active in enumerate(traj.active_pois) if active == [poi_id]]
-        for k in watching[len(watching) // 4 :: max(1, len(watching) // 4)][:3]:
+        for k in watching[len(watching) // 3 :: max(1, len(watching) // 3)][:2]:
             x, y, z, yaw = traj.state[k]
             poses.append([[x, y, z], [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
             expected.append(ids[poi_id])

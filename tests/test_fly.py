@@ -16,6 +16,8 @@ import pytest
 pytest.importorskip("crazyflow")
 
 from tests.checker import check_states  # noqa: E402
+from tests.test_export import check_flight_files  # noqa: E402
+from visplan.export.crazyswarm import write_csv_parts  # noqa: E402
 from visplan.camera import fov_margins  # noqa: E402
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw  # noqa: E402
 from visplan.export.flight import FitOptions  # noqa: E402
@@ -55,10 +57,14 @@ def test_every_bundled_plan_flies_within_the_limits_and_keeps_its_constraints(si
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(20))
-def test_random_plans_fly_within_the_limits_and_keep_their_constraints(sim, seed):
+def test_random_plans_fly_within_the_limits_and_keep_their_constraints(sim, seed, tmp_path):
     traj = simulate(random_scenario(seed, KINDS[seed % len(KINDS)]))
     assert traj.reached
-    _flight_checks(traj, fly_trajectory(traj, sim))
+    flown = fly_trajectory(traj, sim)
+    _flight_checks(traj, flown)
+    # The files of that very fit, read back as Crazyswarm2 reads them.
+    written, _ = write_csv_parts(flown.fit.uploads, tmp_path / "f.csv")
+    check_flight_files(written)
 
 
 def test_disturbances_are_seeded_and_cost_tracking(sim):

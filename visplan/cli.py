@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -28,7 +29,7 @@ EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 TOL = 1e-9
 """Margins at or below this count as satisfied ("zero violations", FORMATS.md)."""
-OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "jax": "sim"}
+OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim"}
 """Packages only some commands need -> the extra that installs them."""
 
 
@@ -332,6 +333,9 @@ COMMANDS = {
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``visplan`` command; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    # `fly`, `bench` and `report` may fly in crazyflow, which needs scipy's array API mode set
+    # before anything imports scipy (visplan.fly.CrazyflieSim).
+    os.environ.setdefault("SCIPY_ARRAY_API", "1")
     parser = build_parser()
     try:
         # The benchmark parses its own options; everything after `bench` is handed on.

@@ -182,6 +182,11 @@ class CrazyflieSim:
     """
 
     def __init__(self, model: FlightModel = FlightModel()) -> None:
+        # crazyflow runs scipy's rotations on JAX arrays, which needs scipy's array API mode,
+        # chosen once per process before scipy is first imported.
+        os.environ.setdefault("SCIPY_ARRAY_API", "1")
+        if "scipy" in sys.modules and os.environ["SCIPY_ARRAY_API"] != "1":
+            raise RuntimeError("crazyflow needs SCIPY_ARRAY_API=1 set before scipy is imported")
         # crazyflow's MuJoCo import prints a notice about a missing optional GPU backend, and
         # its scene builder warns (in Python and from MuJoCo's C library) about a naming
         # detail: none of it concerns this use.
