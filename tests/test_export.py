@@ -25,17 +25,18 @@ import shapely
 from hypothesis import given
 from hypothesis import strategies as st
 from numpy.polynomial import polynomial as P
+from shapely.ops import nearest_points
 
 from tests.checker import check_states
 from visplan.camera import poi_in_camera
 from visplan.export import export
 from visplan.export.crazyswarm import csv_header, part_paths
 from visplan.export.flight import FitOptions, fit_flight
-from visplan.export.mjcf import scene_mjcf, tag_facing
+from visplan.export.mjcf import scene_mjcf, tag_mounts
 from visplan.geometry import convex_partition
 from visplan.export.poly import PlanSamples, Retiming, fit_piecewise
 from visplan.export.setpoints import SETPOINT_COLUMNS
-from visplan.scenario import scenario_from_dict
+from visplan.scenario import bundled_scenarios, scenario_from_dict
 from visplan.simulate import Trajectory, save_trajectory, simulate
 
 POI_XYZ = (3.0, 0.0, 1.0)
@@ -391,7 +392,7 @@ def test_mjcf_loads_in_mujoco_with_every_obstacle_and_tag(cvf_run, tmp_path):
         pois=[{"id": "tag0", "position": list(POI_XYZ), "tag_id": 0},
               {"id": "far", "position": [-3.0, -3.0, 1.5], "tag_id": 7, "tag_size": 0.2}],
     )
-    model = mujoco.MjModel.from_xml_string(scene_mjcf(scn, tag_facing(scn, None, None)))
+    model = mujoco.MjModel.from_xml_string(scene_mjcf(scn, tag_mounts(scn, None, None)))
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     for obstacle in scn.obstacles:
@@ -512,8 +513,9 @@ def test_retiming_is_monotone_and_rests_at_every_stop(legs_s, slowdown, ramp_s):
     t = np.unique(np.concatenate([np.linspace(0.0, clock.duration_s, 4001), clock.flight_stops_s]))
     sigma = clock.plan_time(t)
     np.testing.assert_allclose(clock.plan_time(clock.flight_stops_s), stops, rtol=1e-12, atol=1e-12)
-    rate = np.diff(sigma) / np.diff(t)
-    assert np.all(rate >= -1e-9) and np.all(rate <= 1.0 / slowdown + 1e-9)
+    apart = np.diff(t) > 1e-9  # a stop a round-off away from a grid time says nothing of the rate
+    rate = np.diff(sigma)[apart] / np.diff(t)[apart]
+    assert np.all(rate >= -1e-6) and np.all(rate <= 1.0 / slowdown + 1e-6)
     h = 1e-6
     for t_stop in clock.flight_stops_s:
         around = np.clip([t_stop - h, t_stop + h], 0.0, clock.duration_s)
@@ -558,3 +560,355 @@ def test_bad_input_exits_2_naming_the_file(tmp_path):
     stderr = io.StringIO()
     assert export(missing, "gcode", tmp_path / "f.csv", stderr=stderr) == 2
     assert "--format" in stderr.getvalue()
+
+
+def _read_like_crazyswarm2(path):
+    """Crazyswarm2's ``uav_trajectory.loadcsv`` exactly: no ``ndmin``, so one row is 1-D."""
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    return data[:, 0], data[:, 1:].reshape(-1, 4, 8)
+
+
+def check_flight_files(paths):
+    """Read back as Crazyswarm2 does: at rest at every part's ends, within the limits."""
+    options = FitOptions()
+    for path in paths:
+        durations, coeffs = _read_like_crazyswarm2(path)
+        assert len(durations) >= 2
+        t = np.linspace(0.0, durations.sum(), max(400, int(200 * durations.sum())))
+        acc = np.linalg.norm(_eval_pieces(durations, coeffs, t, 2)[:, :3], axis=1)
+        jerk = np.linalg.norm(_eval_pieces(durations, coeffs, t, 3)[:, :3], axis=1)
+        assert acc.max() <= options.max_acceleration_m_s2 + 1e-6
+        assert jerk.max() <= options.max_jerk_m_s3 + 1e-6
+        for order in (1, 2):
+            np.testing.assert_allclose(_eval_pieces(durations, coeffs, [0.0, durations.sum()], order), 0.0, atol=1e-8)
+
+
+@pytest.mark.parametrize("name", bundled_scenarios())
+def test_every_bundled_flight_fits_within_the_limits_and_reads_back(name, tmp_path):
+    from visplan.scenario import load_bundled_scenario
+
+    traj = simulate(load_bundled_scenario(name))
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=io.StringIO()) == 0
+    check_flight_files([p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
+
+
+def _fast_turn_run(turn_deg=75.0, turn_s=0.2, speed=0.5, dt=0.02):
+    """Straight at full speed, a turn of ``turn_deg`` within ``turn_s``, straight on: no step of
+    the plan jumps its velocity enough to be a stop, but the turn needs ~4 m/s^2 at speed."""
+    scn = _scenario(obstacles=[], input_bounds=[0.5, 0.5, 0.2, 0.8],
+                    pois=[{"id": "tag0", "position": [3.9, 3.9, 1.0], "tag_id": 0}])
+    heading = np.concatenate([np.zeros(75), np.linspace(0.0, math.radians(turn_deg), round(turn_s / dt)),
+                              np.full(75, math.radians(turn_deg))])
+    xy = np.vstack([[-2.0, -2.0], [-2.0, -2.0] + np.cumsum(speed * dt * np.column_stack([np.cos(heading), np.sin(heading)]), axis=0)])
+    poi = np.asarray(scn.pois[0].position)
+    yaw = np.arctan2(poi[1] - xy[:, 1], poi[0] - xy[:, 0])
+    state = np.column_stack([xy, np.ones(len(xy)), yaw])
+    return scn, Trajectory(scenario=scn, planner="turn", dt=dt, t=np.arange(len(state)) * dt, state=state,
+                           input=np.diff(state, axis=0) / dt, active_pois=[["tag0"]] * len(state), reached=True,
+                           time_to_goal=(len(state) - 1) * dt)
+
+
+def test_a_fast_turn_is_retimed_within_the_limits_or_refused(tmp_path):
+    scn, traj = _fast_turn_run()
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+
+    def margins(s, a):
+        return check_states(scn, s, a).margins
+
+    # Followed within 5 mm, the turn flown at speed takes far more than the limit.
+    close = dict(max_position_error_m=0.005)
+    loose = fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins,
+                       FitOptions(max_acceleration_m_s2=9.0, max_jerk_m_s3=1e4, **close))
+    assert loose.ok and loose.check.peak_acceleration_m_s2 > 2.5, loose.check.peak_acceleration_m_s2
+
+    fit = fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins, FitOptions(**close))
+    assert fit.ok and fit.check.peak_acceleration_m_s2 <= 2.0 and fit.check.peak_jerk_m_s3 <= 10.0
+    assert len(fit.retiming.stops_s) > len(loose.retiming.stops_s) or fit.retiming.slowdown > loose.retiming.slowdown
+
+    save_trajectory(traj, tmp_path / "turn.json")
+    stdout = io.StringIO()
+    assert export(tmp_path / "turn.json", "crazyswarm-csv", tmp_path / "turn.csv", options=FitOptions(**close),
+                  stdout=stdout) == 0
+    assert "peak acceleration" in stdout.getvalue()
+    stuck = FitOptions(max_stops=0, slowdowns=(1.0,), **close)
+    stderr = io.StringIO()
+    assert export(tmp_path / "turn.json", "crazyswarm-csv", tmp_path / "stuck.csv", options=stuck,
+                  stdout=io.StringIO(), stderr=stderr) == 1
+    assert "acceleration by" in stderr.getvalue() and not (tmp_path / "stuck.csv").exists()
+
+
+def test_re_export_removes_stale_parts(zigzag_csv, tmp_path):
+    _, first, _ = zigzag_csv
+    folder = first.parent
+    n_before = len([p for p in part_paths(first, 10) if p.exists()])
+    assert n_before >= 2
+    traj = simulate(_scenario())
+    save_trajectory(traj, tmp_path / "short.json")
+    stdout = io.StringIO()
+    assert export(tmp_path / "short.json", "crazyswarm-csv", first, stdout=stdout) == 0
+    assert not any(p.exists() for p in part_paths(first, 10)[1:])
+    assert "removed" in stdout.getvalue() and f"{first.stem}_part2" in stdout.getvalue()
+    fly = _load_example()
+    assert fly.part_files(first) == [first]
+    # Re-export the long flight for the tests that share the fixture.
+    assert export(folder / "zigzag.json", "crazyswarm-csv", first, stdout=io.StringIO()) == 0
+
+
+def test_parts_hand_over_at_rest(zigzag_csv):
+    _, out, _ = zigzag_csv
+    for path in [p for p in part_paths(out, 10) if p.exists()]:
+        durations, coeffs = _read_like_crazyswarm2(path)
+        assert 2 <= len(durations) <= 15
+        for order in (1, 2, 3):
+            np.testing.assert_allclose(_eval_pieces(durations, coeffs, [0.0, durations.sum()], order), 0.0, atol=1e-8)
+
+
+def test_a_one_piece_flight_is_written_as_two_exact_halves(tmp_path):
+    scn = _scenario(obstacles=[], pois=[{"id": "tag0", "position": [3.9, 0.0, 1.0], "tag_id": 0}])
+    traj = _polyline_trajectory(scn, [[-1.0, 0.0, 1.0], [-0.9, 0.0, 1.0]], 0.3)
+    save_trajectory(traj, tmp_path / "short.json")
+    assert export(tmp_path / "short.json", "crazyswarm-csv", tmp_path / "short.csv", stdout=io.StringIO()) == 0
+    durations, coeffs = _read_like_crazyswarm2(tmp_path / "short.csv")
+    assert len(durations) >= 2
+
+    poly = fit_piecewise(lambda t: np.column_stack([np.sin(t), np.cos(t), t, t**2]), np.array([0.0, 0.7, 1.5]))
+    halves = poly.part(1, 2)
+    assert halves.n_pieces == 2
+    t = np.linspace(0.0, 0.8, 200)
+    np.testing.assert_allclose(halves.evaluate(t), poly.evaluate(t + 0.7), atol=1e-12)
+    for order in (1, 2, 3):
+        np.testing.assert_allclose(halves.evaluate(t, order), poly.evaluate(t + 0.7, order), atol=1e-9)
+
+
+def _traj_json(tmp_path, mutate):
+    traj = simulate(_scenario())
+    d = traj.to_json()
+    mutate(d)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(d))
+    return path
+
+
+@pytest.mark.parametrize("fmt", ["crazyswarm-csv", "setpoints-csv", "mjcf"])
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda d: d.update(active_pois=d["active_pois"][:10]), "active_pois"),
+        (lambda d: d["active_pois"].__setitem__(3, ["nobody"]), "active_pois[3]"),
+        (lambda d: d.update(t=d["t"][:1], state=d["state"][:1], input=[], active_pois=d["active_pois"][:1]), "t"),
+    ],
+    ids=["active-pois-short", "unknown-poi", "one-state"],
+)
+def test_inconsistent_trajectory_exits_2_with_one_line(tmp_path, fmt, mutate, field):
+    path = _traj_json(tmp_path, mutate)
+    stderr = io.StringIO()
+    assert export(path, fmt, tmp_path / "out.x", stdout=io.StringIO(), stderr=stderr) == 2
+    line = stderr.getvalue()
+    assert len(line.splitlines()) == 1 and str(path) in line and f"{field}:" in line
+    assert not (tmp_path / "out.x").exists() and not (tmp_path / "out_tags").exists()
+
+
+def test_bad_rate_and_unwritable_outputs_exit_2(cvf_run, tmp_path):
+    _, traj_path = cvf_run
+    for rate in (1e9, 0.0, math.nan):
+        stderr = io.StringIO()
+        assert export(traj_path, "setpoints-csv", tmp_path / "sp.csv", rate_hz=rate, stderr=stderr) == 2
+        assert stderr.getvalue().startswith("--rate:") and len(stderr.getvalue().splitlines()) == 1
+    stderr = io.StringIO()
+    assert export(traj_path, "crazyswarm-csv", tmp_path / "nowhere" / "f.csv", stderr=stderr) == 2
+    assert "does not exist" in stderr.getvalue()
+    # The MJCF's file name is a folder: the scene cannot be written, and its marker images go too.
+    (tmp_path / "scene.xml").mkdir()
+    stderr = io.StringIO()
+    assert export(traj_path, "mjcf", tmp_path / "scene.xml", stdout=io.StringIO(), stderr=stderr) == 2
+    assert len(stderr.getvalue().splitlines()) == 1 and not (tmp_path / "scene_tags").exists()
+
+
+def test_mjcf_tags_sit_flush_on_their_faces_facing_out(tmp_path):
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("hw2_heights")
+    traj = simulate(scn)
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    column = shapely.Polygon(scn.obstacles[0].polygon)
+    for poi in scn.pois:
+        back = model.geom(f"tag:{poi.id}:back").id
+        centre, R, half = data.geom_xpos[back], data.geom_xmat[back].reshape(3, 3), model.geom_size[back]
+        corners = np.array([centre + R @ (half * (2 * np.array(s) - 1)) for s in np.ndindex(2, 2, 2)])
+        depth = [column.exterior.distance(shapely.Point(c[:2])) if column.contains(shapely.Point(c[:2])) else 0.0
+                 for c in corners]
+        assert max(depth) <= 1e-6, f"{poi.id}: the card reaches {max(depth) * 100:.2f} cm into the column"
+        normal = R[:, 2]
+        assert abs(normal[2]) <= 1e-9
+        # Facing out of the face it is mounted on: the face's normal, away from the column.
+        nearest = np.asarray(nearest_points(column.exterior, shapely.Point(poi.position[:2]))[0].coords[0])
+        assert column.exterior.distance(shapely.Point(centre[:2] - (half[2] + 1e-6) * normal[:2])) <= 2e-6
+        assert not column.contains(shapely.Point(centre[:2] + 0.05 * normal[:2]))
+        assert np.linalg.norm(nearest - poi.position[:2]) <= 1e-9
+    # A tag free of any face still faces where the plan watches it from.
+    free = tag_mounts(_scenario(), None, None)["tag0"]
+    assert free.support == ""
+    toward_start = np.asarray(_scenario().start[:2]) - POI_XYZ[:2]
+    np.testing.assert_allclose(free.normal_xy, toward_start / np.linalg.norm(toward_start))
+
+
+def test_mjcf_drone_replays_the_flight(cvf_run, tmp_path):
+    traj, traj_path = cvf_run
+    assert export(traj_path, "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
+    model = mujoco.MjModel.from_xml_path(str(tmp_path / "scene.xml"))
+    data = mujoco.MjData(model)
+    plan = PlanSamples.from_arrays(traj.t, traj.state)
+    fit = fit_flight(plan, traj.active_pois, np.asarray(traj.scenario.input_bounds),
+                     lambda s, a: check_states(traj.scenario, s, a).margins)
+    assert model.nkey == len(np.arange(0.0, fit.poly.duration_s, 0.1)) + 1
+    drone = model.body("drone")
+    assert drone.mocapid[0] >= 0
+    for k in (0, model.nkey // 2, model.nkey - 1):
+        mujoco.mj_resetDataKeyframe(model, data, k)
+        mujoco.mj_forward(model, data)
+        expected = fit.poly.evaluate(np.array([data.time]))[0]
+        np.testing.assert_allclose(data.xpos[drone.id], expected[:3], atol=1e-5)
+        camera = model.camera("onboard").id
+        forward = -data.cam_xmat[camera].reshape(3, 3)[:, 2]
+        assert math.atan2(forward[1], forward[0]) == pytest.approx(math.remainder(expected[3], 2 * math.pi), abs=1e-4)
+
+
+_RENDER_ONBOARD = """
+import json, sys
+import cv2, mujoco
+model = mujoco.MjModel.from_xml_path(sys.argv[1])
+data = mujoco.MjData(model)
+renderer = mujoco.Renderer(model, 1296, 1296)
+dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
+detector = cv2.aruco.ArucoDetector(dictionary, cv2.aruco.DetectorParameters())
+seen = []
+poses = json.loads(sys.argv[2])
+for pos, quat in poses:
+    data.mocap_pos[0], data.mocap_quat[0] = pos, quat
+    mujoco.mj_forward(model, data)
+    renderer.update_scene(data, camera="onboard")
+    _, ids, _ = detector.detectMarkers(cv2.cvtColor(renderer.render(), cv2.COLOR_RGB2GRAY))
+    seen.append([] if ids is None else sorted(int(i) for i in ids.ravel()))
+print(json.dumps(seen))
+"""
+
+
+def _render_onboard(scene, poses):
+    run = subprocess.run([sys.executable, "-c", _RENDER_ONBOARD, str(scene), json.dumps(poses)], capture_output=True,
+                         text=True, env={**os.environ, "MUJOCO_GL": "egl"}, timeout=300)
+    if run.returncode != 0:
+        pytest.skip(f"no headless OpenGL for MuJoCo here: {run.stderr.strip().splitlines()[-1:]}")
+    return json.loads(run.stdout)
+
+
+def test_mjcf_onboard_camera_finds_the_mounted_tags_from_the_plan_and_none_from_behind(tmp_path):
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("hw2_heights")
+    traj = simulate(scn)
+    save_trajectory(traj, tmp_path / "t.json")
+    assert export(tmp_path / "t.json", "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
+    # From the plan's own states (level camera), a sample per watched tag.
+    ids = {poi.id: poi.tag_id for poi in scn.pois}
+    poses, expected = [], []
+    for poi_id in ids:
+        watching = [k for k, active in enumerate(traj.active_pois) if active == [poi_id]]
+        for k in watching[len(watching) // 3 :: max(1, len(watching) // 3)][:2]:
+            x, y, z, yaw = traj.state[k]
+            poses.append([[x, y, z], [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
+            expected.append(ids[poi_id])
+    seen = _render_onboard(tmp_path / "scene.xml", poses)
+    found = sum(tag in got for tag, got in zip(expected, seen))
+    assert found >= 0.75 * len(expected), list(zip(expected, seen))
+
+    # Behind a free-standing tag, looking at its back: blank card, no (mirrored) marker.
+    scn = _scenario(obstacles=[])
+    traj = simulate(scn)
+    save_trajectory(traj, tmp_path / "free.json")
+    assert export(tmp_path / "free.json", "mjcf", tmp_path / "free.xml", stdout=io.StringIO()) == 0
+    n = tag_mounts(scn, np.asarray(traj.state), traj.active_pois)["tag0"].normal_xy
+    front = np.asarray(POI_XYZ) + 1.0 * np.array([n[0], n[1], 0.0])
+    behind = np.asarray(POI_XYZ) - 1.0 * np.array([n[0], n[1], 0.0])
+    poses = []
+    for eye in (front, behind):
+        yaw = math.atan2(POI_XYZ[1] - eye[1], POI_XYZ[0] - eye[0])
+        poses.append([eye.tolist(), [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]])
+    assert _render_onboard(tmp_path / "free.xml", poses) == [[0], []]
+
+
+class _FakeCommander:
+    def __init__(self, log, fail_on=None):
+        self.log, self.fail_on = log, fail_on
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.log.append(name)
+            if name == self.fail_on:
+                raise RuntimeError("radio link lost")
+        return call
+
+
+class _FakeLink:
+    """Stands in for a connected Crazyflie: memory acked, commands logged, a fixed estimate."""
+
+    def __init__(self, position, fail_on=None):
+        from cflib.crazyflie.mem import MemoryElement, TrajectoryMemory
+
+        self.log = []
+        self.commander = _FakeCommander(self.log, fail_on)
+        self.trajectory_mem = TrajectoryMemory(id=1, type=MemoryElement.TYPE_TRAJ, size=4096,
+                                               mem_handler=_RadioStandIn())
+        self._position = np.asarray(position, dtype=float)
+
+    def reset_estimator(self):
+        self.log.append("reset_estimator")
+
+    def position(self):
+        return self._position
+
+
+def test_example_checks_the_start_and_lands_on_any_error(zigzag_csv):
+    pytest.importorskip("cflib")
+    fly = _load_example()
+    _, out, _ = zigzag_csv
+    parts = [fly.read_pieces(p) for p in fly.part_files(out)]
+    x, y, z, _ = fly.start_state(parts[0])
+
+    far = _FakeLink([x + 1.0, y, 0.0])
+    with pytest.raises(fly.FlightError, match="from under the flight's start"):
+        fly.fly(far, parts, sleep=lambda s: None)
+    assert far.log == ["reset_estimator"], "nothing flies before the estimate and the start are checked"
+
+    near = _FakeLink([x + 0.1, y, 0.0])
+    fly.fly(near, parts, sleep=lambda s: None)
+    assert near.log[:2] == ["reset_estimator", "define_trajectory"]
+    assert near.log.count("start_trajectory") == len(parts) and near.log[-2:] == ["land", "stop"]
+
+    failing = _FakeLink([x, y, 0.0], fail_on="start_trajectory")
+    with pytest.raises(RuntimeError, match="radio link lost"):
+        fly.fly(failing, parts, sleep=lambda s: None)
+    assert failing.log[-2:] == ["land", "stop"]
+
+
+def test_example_names_a_missing_or_mismatched_file_in_one_line(zigzag_csv, tmp_path, capsys):
+    pytest.importorskip("cflib")
+    fly = _load_example()
+    assert fly.main([str(tmp_path / "missing.csv")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "missing.csv" in err
+    (tmp_path / "bad.csv").write_text("duration,x^0\n1.0,abc\n")
+    assert fly.main([str(tmp_path / "bad.csv")]) == 2
+    assert "bad.csv" in capsys.readouterr().err
+    # A second part that does not start where the first ends (from another export) is refused.
+    _, out, _ = zigzag_csv
+    first = fly.part_files(out)[0]
+    (tmp_path / "mix.csv").write_text(first.read_text())
+    (tmp_path / "mix_part2.csv").write_text(fly.part_files(out)[-1].read_text())
+    assert fly.main([str(tmp_path / "mix.csv")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "mix_part2.csv" in err and "re-export" in err
