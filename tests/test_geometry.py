@@ -214,3 +214,20 @@ def test_boundary_side_is_right_next_to_a_sharp_spike():
     assert np.allclose(dist[near], signed[near], atol=1e-12)
     for p, s in zip(points[near][:500], signed[near][:500]):
         assert features.nearest(*p).distance_m == pytest.approx(s, abs=1e-12)
+
+
+def test_turned_shadow_sides_never_swing_to_the_viewpoints_side():
+    # From 1 cm beside a 4 m wall the wall spans almost 180 degrees: a side turned by its full
+    # degree would swing past the wall's own line and shadow the viewpoint's side.
+    wall = shapely.box(-2.0, 0.0, 2.0, 0.2)
+    viewpoint = (0.3, -0.01)
+    far = 30.0
+    pieces = geometry.shadow_pieces(viewpoint, wall, far, turn_rad=math.radians(1.0))
+    shadow = shapely.union_all(pieces)
+    near_side = shapely.box(-10.0, -10.0, 10.0, 0.0)
+    assert shadow.intersection(near_side).area < 1e-9
+    # and it still covers the exact shadow (the turn only widens it), far behind the wall too
+    exact = shapely.union_all(geometry.shadow_pieces(viewpoint, wall, far, turn_rad=0.0))
+    near = shapely.Point(viewpoint).buffer(10.0)
+    assert exact.difference(shadow).intersection(near).area < 1e-9
+    assert exact.covers(shapely.Point(0.0, 5.0)) and exact.covers(shapely.Point(-3.0, 1.0))

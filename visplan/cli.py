@@ -22,13 +22,13 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from visplan.baselines import CONTROLLERS
+from visplan.metrics import VIOLATION_TOL
 from visplan.scenario import Scenario, ScenarioError, load_scenario
 
 PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
-TOL = 1e-9
-"""Margins at or below this count as satisfied ("zero violations", FORMATS.md)."""
+TOL = VIOLATION_TOL
 OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim"}
 """Packages only some commands need -> the extra that installs them."""
 

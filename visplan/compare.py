@@ -34,7 +34,7 @@ from visplan.baselines import CONTROLLERS
 from visplan.scenario import Scenario, load_scenario
 from visplan.simulate import Trajectory, save_trajectory, simulate
 
-TOL = 1e-9
+TOL = metrics.VIOLATION_TOL
 """Margins at or below this count as satisfied (FORMATS.md: "zero violations")."""
 
 VIOLATIONS = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace", "input")

@@ -44,7 +44,7 @@ from visplan.export import FitOptions, fit_trajectory, format_report, load_fligh
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
 from visplan.export.flight import FlightFit
 from visplan.export.poly import PiecewisePoly, PlanSamples
-from visplan.metrics import trajectory_margins
+from visplan.metrics import VIOLATION_TOL, trajectory_margins
 from visplan.scenario import Scenario, ScenarioError
 from visplan.simulate import Trajectory
 
@@ -152,7 +152,7 @@ class FlownFlight:
         worst.update({name: float(np.max(values)) for name, values in self.camera_margins.items()})
         return worst
 
-    def violations(self, tolerance: float = 1e-9) -> dict[str, float]:
+    def violations(self, tolerance: float = VIOLATION_TOL) -> dict[str, float]:
         return {name: value for name, value in self.max_margins.items() if value > tolerance}
 
     @property

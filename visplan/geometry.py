@@ -83,8 +83,17 @@ def shadow_pieces(
             turn_b = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(ub @ along)))))
             # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
             # end), so turning outward means +turn at a and -turn at b.
-            quad = Polygon([a, b, b + far_m * _rotate(ub, -turn_b), a + far_m * _rotate(ua, turn_a)])
-            pieces.append(quad if quad.is_valid and quad.area > 0.0 else quad.buffer(0))
+            ub_far = _rotate(ub, -turn_b)
+            ua_far = _rotate(ua, turn_a)
+            # The far side follows an arc about the viewpoint: a straight chord between the two
+            # far corners would cut into the shadow of an edge seen under a wide angle.
+            t_b = math.atan2(ub_far[1], ub_far[0])
+            sweep = (math.atan2(ua_far[1], ua_far[0]) - t_b) % (2.0 * math.pi)
+            reach = far_m + max(np.linalg.norm(a - q), np.linalg.norm(b - q))
+            steps = int(math.ceil(sweep / (math.pi / 8.0)))
+            arc = [q + reach * np.array([math.cos(t_b + sweep * k / steps), math.sin(t_b + sweep * k / steps)]) for k in range(1, steps)]
+            piece = Polygon([a, b, b + far_m * ub_far, *arc, a + far_m * ua_far])
+            pieces.append(piece if piece.is_valid and piece.area > 0.0 else piece.buffer(0))
     return pieces
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from shapely.geometry import Point, box
+from shapely.geometry import Point
 
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
@@ -244,12 +244,6 @@ def _polygons(geometry) -> list:
     if geometry.is_empty:
         return []
     return list(geometry.geoms) if hasattr(geometry, "geoms") else [geometry]
-
-
-def _polygon_holding(geometry, xy):
-    point = Point(xy)
-    parts = _polygons(geometry)
-    return min(parts, key=lambda p: p.distance(point)) if parts else geometry
 
 
 class MissionController:

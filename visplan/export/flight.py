@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from visplan.export.poly import PiecewisePoly, PlanSamples, Retiming, fit_piecewise
+from visplan.metrics import VIOLATION_TOL
 
 MarginsFn = Callable[[np.ndarray, list[list[str]]], dict[str, np.ndarray]]
 """``(states (N, 4), active PoI ids per state) -> {name: (N,) margins}``, positive = violated."""
@@ -101,8 +102,8 @@ class FitOptions:
     """Highest derivative kept continuous across joints (3: jerk, so body rates do not step)."""
     check_rate_hz: float = 200.0
     """Sampling rate of the re-check (Hz)."""
-    margin_tolerance: float = 1e-9
-    """A margin above this counts as a violation (FORMATS.md's "zero violations")."""
+    margin_tolerance: float = VIOLATION_TOL
+    """A margin above this counts as a violation (``visplan.metrics.VIOLATION_TOL``)."""
 
     def __post_init__(self) -> None:
         if self.max_pieces_per_upload < 2 or self.max_uploads < 1:
