@@ -66,6 +66,11 @@ def test_at_least_99_percent_reach_the_goal(runs):
     assert len(missed) <= N_CASES // 100, missed
 
 
+def test_the_guard_never_has_to_act(runs):
+    acted = [(seed, kind, traj.metrics["guard_interventions"]) for seed, kind, _, traj in runs if traj.metrics["guard_interventions"]]
+    assert not acted
+
+
 def test_states_follow_the_inputs_exactly(runs):
     for _, _, _, traj in runs[:50]:
         predicted = traj.state[:-1] + traj.input * traj.dt

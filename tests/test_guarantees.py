@@ -31,6 +31,7 @@ import shapely
 
 import visplan
 from visplan.fields.cvf import PlanningError
+from visplan.scenario import bundled_scenarios, load_bundled_scenario
 
 from tests.checker import check_states, check_trajectory, occluded_region
 from tests.legal_cases import CATEGORIES, legal_case, legal_mission
@@ -169,3 +170,31 @@ def test_a_disconnected_pair_is_refused_before_flight_by_the_command_line(tmp_pa
     path = save_scenario(case.scenario, tmp_path / "cut_off.json")
     assert main(["run", str(path)]) == 2
     assert "not reachable" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", bundled_scenarios())
+def test_every_bundled_scenario_is_flown_without_the_guard_acting(name):
+    scn = load_bundled_scenario(name)
+    traj = visplan.simulate(scn)
+    assert traj.reached
+    assert traj.metrics["guard_interventions"] == 0
+    assert not check_trajectory(scn, traj.t, traj.state, traj.input, traj.active_pois, traj.dt).violations()
+
+
+def test_check_and_run_agree_that_every_stand_off_disc_counts(tmp_path, capsys):
+    from dataclasses import replace
+
+    from visplan.cli import main
+    from visplan.scenario import save_scenario
+
+    scn = load_bundled_scenario("hw1_waypoints")
+    # 20 cm from tagB, which the first leg does not watch, facing tagA, which it does.
+    start = (1.0, 1.75, 1.0, float(np.arctan2(1.95 - 1.75, 0.0 - 1.0)))
+    path = save_scenario(replace(scn, start=start), tmp_path / "near_tag_b.json")
+    assert main(["check", str(path)]) == 1
+    out = capsys.readouterr().out
+    assert "start (watching tagA): NOT admissible" in out and "standoff" in out
+    assert main(["run", str(path)]) == 2
+    assert "standoff" in capsys.readouterr().err
+    margins = visplan.metrics.state_margins(scn, start, ["tagA"])
+    assert margins["standoff"] == pytest.approx(0.1)

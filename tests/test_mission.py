@@ -94,6 +94,11 @@ def test_random_multi_poi_runs_reach_the_goal(random_runs):
     assert len(missed) <= len(random_runs) // 100, missed
 
 
+def test_the_guard_never_has_to_act_on_random_multi_poi_runs(random_runs):
+    acted = [(n_pois, seed) for n_pois, seed, _, traj in random_runs if traj.metrics["guard_interventions"]]
+    assert not acted
+
+
 def test_a_fig13_start_the_old_margins_refused_is_flown():
     from dataclasses import replace
 
