@@ -6,7 +6,8 @@ narrow gap, 10-20 obstacles, and two-tag missions whose switch lies in a narrow 
 Each is labelled connected (or switchable) by a grid flood fill of the exact admissible set, and
 comfortable when start and goal lie 3 cm and 1.5 degrees inside it. What must hold:
 
-* every accepted run breaks no constraint (``tests/checker.py``) and the guard never acts;
+* every accepted run breaks no constraint (``tests/checker.py``), the guard never acts, and the
+  planar velocity never turns back on itself from one step to the next (no period-2 chatter);
 * at least 99 % of the comfortable connected pairs are accepted and reached;
 * every disconnected pair is refused as not reachable, before any flight;
 * a refusal for the working set names the constraint and its true distance, which is within
@@ -47,6 +48,8 @@ class Outcome:
     reached: bool = False
     guard_interventions: int = 0
     violations: tuple[str, ...] = ()
+    reversals: int = 0
+    """Steps at which the planar velocity turns back on itself (period-2 chatter)."""
 
 
 def _fly(case, guarded: bool = True) -> Outcome:
@@ -56,7 +59,13 @@ def _fly(case, guarded: bool = True) -> Outcome:
     except PlanningError as err:
         return Outcome(case, err)
     result = check_trajectory(scn, traj.t, traj.state, traj.input, traj.active_pois, traj.dt)
-    return Outcome(case, None, bool(traj.reached), int(traj.metrics["guard_interventions"]), tuple(result.violations()))
+    v = traj.input[:, :2]
+    speed = np.linalg.norm(v, axis=1)
+    moving = (speed[:-1] > 0.05) & (speed[1:] > 0.05)
+    back = np.sum(v[:-1] * v[1:], axis=1) < -0.5 * speed[:-1] * speed[1:]
+    return Outcome(
+        case, None, bool(traj.reached), int(traj.metrics["guard_interventions"]), tuple(result.violations()), int(np.sum(moving & back))
+    )
 
 
 def _single(job) -> Outcome:
@@ -94,6 +103,7 @@ def _assert_guarantees(outcomes: list[Outcome]) -> None:
     accepted = [o for o in outcomes if o.refusal is None]
     assert not [(o.case.scenario.name, o.violations) for o in accepted if o.violations]
     assert not [(o.case.scenario.name, o.guard_interventions) for o in accepted if o.guard_interventions]
+    assert not [(o.case.scenario.name, o.reversals) for o in accepted if o.reversals]
     comfortable = [o for o in outcomes if _connected(o) and getattr(o.case, "comfortable", True)]
     missed = [(o.case.scenario.name, str(o.refusal)) for o in comfortable if o.refusal is not None or not o.reached]
     assert len(missed) <= len(comfortable) // 100, missed
