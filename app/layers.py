@@ -1,11 +1,12 @@
-"""Scene nodes drawn from the document and the plan; only the worker thread calls these.
+"""Scene nodes drawn from a room's document and plan, one :class:`BrowserScene` per browser.
 
-Shared nodes live in ``server.scene`` (every browser sees them): the workspace, the editable
-objects with their gizmos, and the plan's layers under ``/layers/<name>``. Each browser has its
-own drone with its camera frustum (following its timeline) and its own vector field (at its
-drone's height), in ``client.scene``. A browser hides a layer by shadowing ``/layers/<name>``
-with an invisible client-scoped frame, which hides the shared children beneath it for that
-browser only.
+Every node lives in the browser's own ``client.scene``: browsers in different rooms see
+different scenes, so nothing is drawn in the server's shared scene. A room's planner thread
+draws its objects and plan layers into each of its browsers, and the view thread draws each
+browser's own drone with its camera frustum, vector field and teaching layer (at its time on
+the timeline); the browser's lock keeps the two from interleaving. The plan's layers hang
+under ``/layers/<name>`` frames, so hiding a frame hides its layer. A follower's scene has the
+objects without gizmos (it cannot edit).
 """
 
 from __future__ import annotations
@@ -18,10 +19,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import viser
 
-from visplan_app import meshes
 from visplan.render import tag_mounts
+from visplan_app import meshes
 from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document
 from visplan_app.state import LAYER_DEFAULTS, ObstacleFrame
+from visplan_app.teaching import Teaching
 
 #: Layer frames; the field is drawn per browser under its frame, the others are shared.
 LAYER_NAMES = tuple(LAYER_DEFAULTS)
@@ -42,6 +44,7 @@ _BASELINE_BAD_RGB = (230, 30, 30)
 _BLOCKED_RGB = (150, 150, 150)
 _START_RGB = (30, 150, 60)
 _GOAL_RGB = (200, 60, 30)
+_WEDGE_RGB = (250, 200, 60)
 
 MoveCallback = Callable[[ObjectRef, viser.TransformControlsEvent], None]
 
@@ -85,30 +88,44 @@ def node_of(target: ObjectRef) -> str:
     return f"/objects/{target.kind}_{_slug(target.key)}"
 
 
-@dataclass
-class SharedScene:
-    """The shared scene: workspace, editable objects with gizmos, the plan's layers."""
+def drone_pose(y: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """Position and orientation (body x along the heading) of a state ``[x, y, z, yaw]``."""
+    return (float(y[0]), float(y[1]), float(y[2])), meshes.quat_z(float(y[3]))
 
-    server: viser.ViserServer
+
+@dataclass
+class BrowserScene:
+    """One browser's scene: workspace, the room's objects (with gizmos where it may edit them),
+    the plan's layers, and its own drone, field and teaching layer."""
+
+    client: viser.ClientHandle
     on_move: MoveCallback
-    gizmos: dict[ObjectRef, viser.TransformControlsHandle] = field(default_factory=dict)
+    gizmos: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
     error_label: viser.LabelHandle | None = None
     region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
     baseline_path: viser.LineSegmentsHandle | None = None
-    segments_drawn: int = 0
+    layer_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
+    segment_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
+    segment_shown: int = 0
+    drone: viser.FrameHandle | None = None
+    frustum: viser.CameraFrustumHandle | None = None
+    frustum_key: tuple | None = None
+    editable: bool = True
 
-    def draw_frames(self) -> None:
+    def __post_init__(self) -> None:
         for name in LAYER_NAMES:
-            self.server.scene.add_frame(f"/layers/{name}", show_axes=False)
+            self.layer_frames[name] = self.client.scene.add_frame(
+                f"/layers/{name}", show_axes=False, visible=LAYER_DEFAULTS[name]
+            )
 
     def draw_workspace(self, doc: dict) -> None:
         ws = doc.get("workspace", {})
         p_min = _float3(ws.get("min"), (-4.0, -4.0, 0.0))
         p_max = _float3(ws.get("max"), (4.0, 4.0, 2.5))
-        self.server.scene.add_line_segments(
+        self.client.scene.add_line_segments(
             "/workspace/bounds", meshes.box_edges(p_min, p_max), (110, 110, 120), thickness=0.015
         )
-        self.server.scene.add_grid(
+        self.client.scene.add_grid(
             "/workspace/floor",
             width=p_max[0] - p_min[0],
             height=p_max[1] - p_min[1],
@@ -117,9 +134,11 @@ class SharedScene:
             section_size=1.0,
         )
 
-    def rebuild_objects(self, doc: dict, frames: dict[str, ObstacleFrame]) -> None:
-        """Draw every editable object anew with its gizmo (after a load, an add or a delete)."""
-        scene = self.server.scene
+    def rebuild_objects(self, doc: dict, frames: dict[str, ObstacleFrame], editable: bool = True) -> None:
+        """Draw every object anew, with its gizmo when ``editable`` (after a load, an add or a
+        delete, a change of room)."""
+        scene = self.client.scene
+        self.editable = editable
         for handle in self.gizmos.values():
             handle.remove()
         self.gizmos.clear()
@@ -134,9 +153,7 @@ class SharedScene:
             height = obstacle.get("height")
             top = float(height) if isinstance(height, (int, float)) else ceiling
             target = ObjectRef("obstacle", key)
-            gizmo = self._gizmo(
-                target, (*frame.origin_xy, top), 0.0, scale=0.6, active_axes=(True, True, False)
-            )
+            gizmo = self._gizmo(target, (*frame.origin_xy, top), 0.0, scale=0.6, active_axes=(True, True, False))
             mesh = meshes.prism_mesh(frame.local_xy, top)
             scene.add_mesh_simple(
                 f"{gizmo.name}/prism",
@@ -185,8 +202,13 @@ class SharedScene:
             scene.add_line_segments(f"{gizmo.name}/heading", meshes.heading_arrow(0.35), rgb, thickness=0.02)
             scene.add_label(f"{gizmo.name}/name", title, position=(0.0, 0.0, 0.12))
 
-    def _gizmo(self, target: ObjectRef, position, yaw: float, **options) -> viser.TransformControlsHandle:
-        gizmo = self.server.scene.add_transform_controls(
+    def _gizmo(self, target: ObjectRef, position, yaw: float, **options):
+        """The object's node: a transform gizmo to drag, or a plain frame for a follower."""
+        if not self.editable:
+            node = self.client.scene.add_frame(node_of(target), show_axes=False, position=position, wxyz=meshes.quat_z(yaw))
+            self.gizmos[target] = node
+            return node
+        gizmo = self.client.scene.add_transform_controls(
             node_of(target), position=position, wxyz=meshes.quat_z(yaw), depth_test=False, **options
         )
 
@@ -197,6 +219,22 @@ class SharedScene:
         self.gizmos[target] = gizmo
         return gizmo
 
+    def move_objects(self, poses: dict) -> None:
+        """Put the objects another browser of the room moved where it left them.
+
+        ``poses``: target -> ``(position, yaw_rad, source)``; this browser's own moves are
+        skipped (its gizmo is under its mouse already). Obstacles keep their gizmo's height.
+        """
+        for target, (position, yaw_rad, source) in poses.items():
+            node = self.gizmos.get(target)
+            if node is None or source == self.client.client_id:
+                continue
+            if target.kind == "obstacle":
+                position = (position[0], position[1], float(node.position[2]))
+            node.position = tuple(float(v) for v in position)
+            if target.kind != "poi":
+                node.wxyz = meshes.quat_z(yaw_rad)
+
     def show_error(self, target: ObjectRef | None, message: str | None) -> None:
         """Put the message of an invalid edit next to its object (or remove the old one)."""
         if self.error_label is not None:
@@ -204,13 +242,13 @@ class SharedScene:
             self.error_label = None
         if message is None or target is None or target not in self.gizmos:
             return
-        self.error_label = self.server.scene.add_label(
+        self.error_label = self.client.scene.add_label(
             f"{self.gizmos[target].name}/error", f"⚠ {message}", position=(0.0, 0.0, 0.3), anchor="bottom-center"
         )
 
     def draw_plan(self, plan: Plan) -> None:
-        """Every shared layer of a plan; call inside ``server.atomic()``."""
-        scene = self.server.scene
+        """Every layer of a room's plan; call inside ``client.atomic()``."""
+        scene = self.client.scene
         outlines = [
             scene.add_line_segments(
                 f"/layers/regions/poi_{index}",
@@ -225,10 +263,8 @@ class SharedScene:
         self.region_outlines = outlines
         for k, (region, virtual) in enumerate(zip(plan.region_watched, plan.virtual)):
             self._draw_segment_areas(k, region, virtual)
-        for k in range(len(plan.region_watched), self.segments_drawn):
-            scene.remove_by_name(f"/layers/regions/seg{k}")
-            scene.remove_by_name(f"/layers/virtual/seg{k}")
-        self.segments_drawn = len(plan.region_watched)
+        for name in [n for n in self.segment_frames if int(n.rsplit("seg", 1)[1]) >= len(plan.region_watched)]:
+            self.segment_frames.pop(name).remove()
         p_world = plan.state[:, :3]
         if len(p_world) >= 2:
             scene.add_line_segments(
@@ -245,7 +281,7 @@ class SharedScene:
 
     def _fill(self, name: str, geometry, z_m: float, rgb, opacity: float) -> None:
         vertices, faces = meshes.polygon_fill(geometry, z_m)
-        self.server.scene.add_mesh_simple(
+        self.client.scene.add_mesh_simple(
             name,
             vertices if len(faces) else np.zeros((3, 3)),
             faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
@@ -258,9 +294,10 @@ class SharedScene:
     def _draw_segment_areas(self, k: int, region, virtual) -> None:
         """Segment ``k``'s watched region and virtual obstacles, each under a per-segment frame
         that every browser shows only while its timeline is in that segment."""
-        scene = self.server.scene
+        scene = self.client.scene
         for layer in ("regions", "virtual"):
-            scene.add_frame(f"/layers/{layer}/seg{k}", show_axes=False)
+            name = f"/layers/{layer}/seg{k}"
+            self.segment_frames[name] = scene.add_frame(name, show_axes=False, visible=k == self.segment_shown)
         self._fill(f"/layers/regions/seg{k}/watched", region, 0.004, _WATCHED_FILL_RGB, 0.3)
         for index, (name, geometry, rgb) in enumerate(
             (
@@ -286,52 +323,23 @@ class SharedScene:
         segments = np.stack([run.p_world[:-1], run.p_world[1:]], axis=1)
         bad = run.violated[:-1] | run.violated[1:]
         colors = np.where(bad[:, None, None], np.array(_BASELINE_BAD_RGB), np.array(_BASELINE_OK_RGB))
-        self.baseline_path = self.server.scene.add_line_segments(
+        self.baseline_path = self.client.scene.add_line_segments(
             "/layers/baseline/path", segments, np.broadcast_to(colors, segments.shape).astype(np.uint8), thickness=0.04
         )
 
-
-def drone_pose(y: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
-    """Position and orientation (body x along the heading) of a state ``[x, y, z, yaw]``."""
-    return (float(y[0]), float(y[1]), float(y[2])), meshes.quat_z(float(y[3]))
-
-
-@dataclass
-class ClientScene:
-    """One browser's own nodes: its layer toggle frames, its drone with frustum, its field."""
-
-    client: viser.ClientHandle
-    toggles: dict[str, viser.FrameHandle] = field(default_factory=dict)
-    drone: viser.FrameHandle | None = None
-    frustum: viser.CameraFrustumHandle | None = None
-    frustum_key: tuple | None = None
-    segment_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
-
     def set_layers(self, layers: dict[str, bool]) -> None:
-        for name in LAYER_NAMES:
+        for name, handle in self.layer_frames.items():
             visible = bool(layers.get(name, True))
-            handle = self.toggles.get(name)
-            if handle is None:
-                self.toggles[name] = self.client.scene.add_frame(f"/layers/{name}", show_axes=False, visible=visible)
-            elif handle.visible != visible:
+            if handle.visible != visible:
                 handle.visible = visible
 
-    def show_segment(self, segment: int, count: int) -> None:
+    def show_segment(self, segment: int) -> None:
         """Show the watched region and virtual obstacles of the segment the timeline is in."""
-        for k in range(max(count, len(self.segment_frames))):
-            for layer in ("regions", "virtual"):
-                name = f"/layers/{layer}/seg{k}"
-                handle = self.segment_frames.get(name)
-                if k >= count:
-                    if handle is not None:
-                        handle.remove()
-                        del self.segment_frames[name]
-                    continue
-                visible = k == segment
-                if handle is None:
-                    self.segment_frames[name] = self.client.scene.add_frame(name, show_axes=False, visible=visible)
-                elif handle.visible != visible:
-                    handle.visible = visible
+        self.segment_shown = segment
+        for name, handle in self.segment_frames.items():
+            visible = name.endswith(f"/seg{segment}")
+            if handle.visible != visible:
+                handle.visible = visible
 
     def draw_drone(self, plan: Plan, y: np.ndarray, image: np.ndarray | None) -> None:
         scene = self.client.scene
@@ -379,4 +387,19 @@ class ClientScene:
             _BLOCKED_RGB,
             point_size=0.05,
             point_shape="circle",
+        )
+
+    def draw_teaching(self, teaching: Teaching) -> None:
+        """The FoV wedge and yaw-window arc on the floor, and the vertical band at the drone."""
+        scene = self.client.scene
+        n = len(teaching.wedge)
+        faces = np.column_stack([np.zeros(n - 2, dtype=np.int64), np.arange(1, n - 1), np.arange(2, n)])
+        scene.add_mesh_simple(
+            "/layers/teaching/wedge", teaching.wedge, faces, color=_WEDGE_RGB, opacity=0.35, side="double"
+        )
+        scene.add_line_segments("/layers/teaching/window", teaching.arc, teaching.arc_colors, thickness=0.05)
+        band = teaching.band if len(teaching.band) else np.zeros((1, 2, 3))
+        scene.add_line_segments(
+            "/layers/teaching/band", band, teaching.band_colors if len(teaching.band) else (0, 0, 0),
+            thickness=0.05, visible=bool(len(teaching.band)),
         )

@@ -1,9 +1,11 @@
-"""The GUI: shared controls (every browser edits the same scenario) and each browser's own panel.
+"""The GUI of one browser: its room, its timeline and views, and the controls of its room's scenario.
 
-``make_shared_gui`` and ``make_client_gui`` build the folders and return their handles in a
-dataclass; the callbacks they attach only hand the new value to ``Handlers`` (the app), which
-records it. A callback fired by a value set from Python (``event.client_id is None``) is the
-app echoing a new document into the controls, not an edit, and is ignored.
+Every browser has its own copy of every control (``client.gui``): browsers in different rooms
+edit different scenarios. ``make_client_gui`` builds the folders and returns their handles in
+a dataclass; the callbacks it attaches only hand the new value to ``Handlers`` (the app), which
+records it for the browser's room. A callback fired by a value set from Python
+(``event.client_id is None``) is the app echoing a document into the controls, not an edit,
+and is ignored. A follower's edit controls are disabled (:func:`set_read_only`).
 """
 
 from __future__ import annotations
@@ -50,6 +52,15 @@ LAYER_HELP = {
         "The baseline chosen under Compare, grey where it keeps every constraint, red where it "
         "breaks one (FoV, in front, line of sight, collision).",
     ),
+    "teaching": (
+        "Teaching views",
+        "At the timeline's time: the camera's field of view as a yellow wedge on the floor; the yaw "
+        "window (the headings that keep every watched PoI in view) as an arc around the drone, "
+        "green where the barrier leaves the yaw alone, orange where it pushes back (xi below mu), "
+        "red beyond its pole (xi below chi), black the heading now; the green vertical band at the "
+        "drone: the heights that keep every watched PoI in the vertical field of view. The "
+        "Timeline folder says which constraint is closest to active.",
+    ),
 }
 
 PLANNER_SLIDERS = (
@@ -71,28 +82,47 @@ BOUND_SLIDERS = (
 
 NO_BASELINE = "none"
 
-
 class Handlers(Protocol):
-    """What the GUI asks of the app; each method records and returns at once."""
+    """What the GUI asks of the app; each method records (or switches) and returns at once."""
 
-    def preset(self, name: str) -> None: ...
-    def load_file(self, name: str, client: viser.ClientHandle) -> None: ...
-    def save_file(self, name: str, client: viser.ClientHandle) -> None: ...
+    def preset(self, client: viser.ClientHandle, name: str) -> None: ...
+    def load_file(self, client: viser.ClientHandle, name: str) -> None: ...
+    def save_file(self, client: viser.ClientHandle, name: str) -> None: ...
     def download(self, client: viser.ClientHandle) -> None: ...
-    def add_obstacle(self) -> None: ...
-    def add_poi(self) -> None: ...
-    def delete(self, target: ObjectRef) -> None: ...
-    def set_value(self, path: tuple, value) -> None: ...
-    def set_half_fov(self, axis: str, value_rad: float) -> None: ...
-    def set_baseline(self, planner: str | None) -> None: ...
+    def add_obstacle(self, client: viser.ClientHandle) -> None: ...
+    def add_poi(self, client: viser.ClientHandle) -> None: ...
+    def delete(self, client: viser.ClientHandle, target: ObjectRef) -> None: ...
+    def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None: ...
+    def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None: ...
+    def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None: ...
+    def undo(self, client: viser.ClientHandle) -> None: ...
+    def redo(self, client: viser.ClientHandle) -> None: ...
+    def join(self, client: viser.ClientHandle, name: str) -> None: ...
+    def follow(self, client: viser.ClientHandle, name: str) -> None: ...
+    def fork(self, client: viser.ClientHandle) -> None: ...
+    def unfollow(self, client: viser.ClientHandle) -> None: ...
     def set_time(self, client_id: int, t_s: float) -> None: ...
     def set_playing(self, client_id: int, playing: bool) -> None: ...
     def set_layer(self, client_id: int, name: str, on: bool) -> None: ...
 
 
 @dataclass
-class SharedGui:
+class ClientGui:
+    """Every control of one browser. ``editing`` lists those a follower may not use."""
+
     status: viser.GuiMarkdownHandle
+    room_status: viser.GuiMarkdownHandle
+    room_name: viser.GuiTextHandle
+    fork: viser.GuiButtonHandle
+    unfollow: viser.GuiButtonHandle
+    time: viser.GuiSliderHandle
+    play: viser.GuiButtonHandle
+    pause: viser.GuiButtonHandle
+    why: viser.GuiMarkdownHandle
+    layers: dict[str, viser.GuiCheckboxHandle]
+    camera: viser.GuiImageHandle
+    inputs_chart: viser.GuiUplotHandle
+    margins_chart: viser.GuiUplotHandle
     preset: viser.GuiDropdownHandle
     file_name: viser.GuiTextHandle
     saved: viser.GuiDropdownHandle
@@ -102,42 +132,62 @@ class SharedGui:
     bounds: tuple[viser.GuiSliderHandle, ...]
     planner: dict[str, viser.GuiSliderHandle]
     baseline: viser.GuiDropdownHandle
+    editing: tuple = ()
 
 
-@dataclass
-class ClientGui:
-    time: viser.GuiSliderHandle
-    play: viser.GuiButtonHandle
-    pause: viser.GuiButtonHandle
-    layers: dict[str, viser.GuiCheckboxHandle]
-    camera: viser.GuiImageHandle
-    inputs_chart: viser.GuiUplotHandle
-    margins_chart: viser.GuiUplotHandle
+def _user(event) -> bool:
+    return event.client_id is not None
 
 
-def _object_options(doc: dict) -> list[str]:
-    options = [f"obstacle: {o.get('id')}" for o in doc.get("obstacles", [])]
-    options += [f"poi: {p.get('id')}" for p in doc.get("pois", [])]
-    return options or ["(nothing to delete)"]
+def _room_folder(client: viser.ClientHandle, handlers: Handlers):
+    gui = client.gui
+    with gui.add_folder("Room", order=5):
+        room_status = gui.add_markdown("")
+        room_name = gui.add_text("Room name", initial_value="")
+        join = gui.add_button("Join room", hint="Edit the scenario of the room named above (made if new).")
+        follow = gui.add_button("Follow room", hint="Watch the room named above read-only, as it is edited.")
+        fork = gui.add_button("Fork into my room", visible=False, hint="Copy the followed scenario into your own room and edit it there.")
+        unfollow = gui.add_button("Stop following", visible=False)
+        undo = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP, hint="Ctrl+Z")
+        redo = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, hint="Ctrl+Shift+Z")
+    undo_key = gui.add_command("Undo", hotkey="Z", modifier="cmd/ctrl")
+    redo_key = gui.add_command("Redo", hotkey="Z", modifier="cmd/ctrl+shift")
+
+    @join.on_click
+    def _(event) -> None:
+        handlers.join(client, room_name.value)
+
+    @follow.on_click
+    def _(event) -> None:
+        handlers.follow(client, room_name.value)
+
+    @fork.on_click
+    def _(event) -> None:
+        handlers.fork(client)
+
+    @unfollow.on_click
+    def _(event) -> None:
+        handlers.unfollow(client)
+
+    def undo_now(event) -> None:
+        handlers.undo(client)
+
+    def redo_now(event) -> None:
+        handlers.redo(client)
+
+    undo.on_click(undo_now)
+    redo.on_click(redo_now)
+    undo_key.on_trigger(undo_now)
+    redo_key.on_trigger(redo_now)
+    return room_status, room_name, fork, unfollow, (undo, redo)
 
 
-def _object_of_option(option: str) -> ObjectRef | None:
-    kind, _, key = option.partition(": ")
-    return ObjectRef(kind, key) if kind in ("obstacle", "poi") and key else None
-
-
-def make_shared_gui(server: viser.ViserServer, handlers: Handlers, presets: list[str], doc: dict) -> SharedGui:
-    """The controls every browser shares, filled from ``doc``."""
-    gui = server.gui
-    status = gui.add_markdown("Planning ...", order=0)
-
-    def user(event) -> bool:
-        return event.client_id is not None
-
+def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str]):
+    gui = client.gui
     with gui.add_folder("Scenario", order=50, expand_by_default=False):
         preset = gui.add_dropdown("Preset", presets or ["(none)"], initial_value=(presets or ["(none)"])[0])
         load_preset = gui.add_button("Load preset")
-        file_name = gui.add_text("File name", initial_value=str(doc.get("name", "scenario")))
+        file_name = gui.add_text("File name", initial_value="scenario")
         saved = gui.add_dropdown("Saved", ["(none)"])
         load_saved = gui.add_button("Load saved")
         save = gui.add_button("Save")
@@ -145,39 +195,39 @@ def make_shared_gui(server: viser.ViserServer, handlers: Handlers, presets: list
 
     @load_preset.on_click
     def _(event) -> None:
-        handlers.preset(preset.value)
+        handlers.preset(client, preset.value)
 
     @load_saved.on_click
     def _(event) -> None:
-        handlers.load_file(saved.value, event.client)
+        handlers.load_file(client, saved.value)
 
     @save.on_click
     def _(event) -> None:
-        handlers.save_file(file_name.value, event.client)
+        handlers.save_file(client, file_name.value)
 
     @download.on_click
     def _(event) -> None:
-        handlers.download(event.client)
+        handlers.download(client)
 
     with gui.add_folder("Objects", order=60, expand_by_default=False):
         add_obstacle = gui.add_button("Add obstacle")
         add_poi = gui.add_button("Add PoI")
-        object_choice = gui.add_dropdown("Object", _object_options(doc))
+        object_choice = gui.add_dropdown("Object", ["(nothing to delete)"])
         delete = gui.add_button("Delete object")
 
     @add_obstacle.on_click
     def _(event) -> None:
-        handlers.add_obstacle()
+        handlers.add_obstacle(client)
 
     @add_poi.on_click
     def _(event) -> None:
-        handlers.add_poi()
+        handlers.add_poi(client)
 
     @delete.on_click
     def _(event) -> None:
         target = _object_of_option(object_choice.value)
         if target is not None:
-            handlers.delete(target)
+            handlers.delete(client, target)
 
     with gui.add_folder("Camera and bounds", order=70, expand_by_default=False):
         half_fov_h = gui.add_slider("Half FoV h [deg]", 5.0, 89.0, 0.5, 45.0)
@@ -186,19 +236,19 @@ def make_shared_gui(server: viser.ViserServer, handlers: Handlers, presets: list
 
     @half_fov_h.on_update
     def _(event) -> None:
-        if user(event):
-            handlers.set_half_fov("h", math.radians(half_fov_h.value))
+        if _user(event):
+            handlers.set_half_fov(client, "h", math.radians(half_fov_h.value))
 
     @half_fov_v.on_update
     def _(event) -> None:
-        if user(event):
-            handlers.set_half_fov("v", math.radians(half_fov_v.value))
+        if _user(event):
+            handlers.set_half_fov(client, "v", math.radians(half_fov_v.value))
 
     def bound_callback(index: int, slider: viser.GuiSliderHandle) -> None:
         def changed(event) -> None:
-            if user(event):
+            if _user(event):
                 value = math.radians(slider.value) if index == 3 else float(slider.value)
-                handlers.set_value(("input_bounds", index), value)
+                handlers.set_value(client, ("input_bounds", index), value)
 
         slider.on_update(changed)
 
@@ -212,8 +262,8 @@ def make_shared_gui(server: viser.ViserServer, handlers: Handlers, presets: list
 
     def planner_callback(name: str, slider: viser.GuiSliderHandle) -> None:
         def changed(event) -> None:
-            if user(event):
-                handlers.set_value(("planner", name), float(slider.value))
+            if _user(event):
+                handlers.set_value(client, ("planner", name), float(slider.value))
 
         slider.on_update(changed)
 
@@ -225,12 +275,24 @@ def make_shared_gui(server: viser.ViserServer, handlers: Handlers, presets: list
 
     @baseline.on_update
     def _(event) -> None:
-        if user(event):
-            handlers.set_baseline(None if baseline.value == NO_BASELINE else baseline.value)
+        if _user(event):
+            handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
 
-    shared = SharedGui(status, preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline)
-    sync_shared_gui(shared, doc, [])
-    return shared
+    editing = (load_preset, load_saved, save, add_obstacle, add_poi, delete, half_fov_h, half_fov_v, *bounds, *planner.values(), baseline)
+    return preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing
+
+
+def _object_options(doc: dict) -> list[str]:
+    options = [f"obstacle: {o.get('id')}" for o in doc.get("obstacles", [])]
+    options += [f"poi: {p.get('id')}" for p in doc.get("pois", [])]
+    return options or ["(nothing to delete)"]
+
+
+def _object_of_option(option: str) -> ObjectRef | None:
+    kind, _, key = option.partition(": ")
+    return ObjectRef(kind, key) if kind in ("obstacle", "poi") and key else None
+
+
 
 
 def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
@@ -238,26 +300,6 @@ def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
         slider.value = float(min(max(value, slider.min), slider.max))
 
 
-def sync_shared_gui(shared: SharedGui, doc: dict, saved_files: list[str]) -> None:
-    """Show a (new) document's values in the shared controls (values set from Python)."""
-    try:
-        h, v = half_fovs(doc.get("camera", {}))
-        _set_slider(shared.half_fov_h, math.degrees(h))
-        _set_slider(shared.half_fov_v, math.degrees(v))
-        for (index, *_), slider in zip(BOUND_SLIDERS, shared.bounds):
-            value = float(doc["input_bounds"][index])
-            _set_slider(slider, math.degrees(value) if index == 3 else value)
-        for name, slider in shared.planner.items():
-            if name in doc.get("planner", {}):
-                _set_slider(slider, float(doc["planner"][name]))
-    except (KeyError, IndexError, TypeError, ValueError):
-        pass
-    options = _object_options(doc)
-    if tuple(options) != tuple(shared.object_choice.options):
-        shared.object_choice.options = options
-    saved = saved_files or ["(none)"]
-    if tuple(saved) != tuple(shared.saved.options):
-        shared.saved.options = saved
 
 
 def status_text(plan: Plan | None, error: str | None) -> str:
@@ -267,7 +309,12 @@ def status_text(plan: Plan | None, error: str | None) -> str:
         lines.append(f"**⚠ {error}**")
         if plan is not None:
             lines.append("Showing the last valid plan.")
-    if plan is not None:
+    if plan is not None and not plan.final:
+        lines.append(
+            f"Preview while dragging: the first {plan.duration_s:.1f} s of the flight, planned in "
+            f"{plan.plan_ms:.0f} ms; the whole flight follows when the mouse rests."
+        )
+    elif plan is not None:
         outcome = (
             f"reaches the goal in {plan.time_to_goal_s:.1f} s" if plan.reached else "does not reach the goal"
         )
@@ -283,6 +330,8 @@ def status_text(plan: Plan | None, error: str | None) -> str:
     elif error is None:
         lines.append("Planning ...")
     return "\n\n".join(lines)
+
+
 
 
 def _downsample(n: int, max_points: int) -> np.ndarray:
@@ -346,14 +395,21 @@ def _cursor_series() -> viser.uplot.Series:
     return viser.uplot.Series(label="now", stroke="#000000", width=1.5)
 
 
-def make_client_gui(client: viser.ClientHandle, handlers: Handlers, camera_shape: tuple[int, int]) -> ClientGui:
-    """One browser's own panel: timeline, camera view, charts, layer toggles."""
+
+def make_client_gui(
+    client: viser.ClientHandle, handlers: Handlers, presets: list[str], camera_shape: tuple[int, int]
+) -> ClientGui:
+    """Every folder of one browser: status, room, timeline, camera view, charts, layers, and the
+    scenario's controls (filled in later by :func:`sync_room_gui`)."""
     gui = client.gui
     client_id = client.client_id
+    status = gui.add_markdown("Planning ...", order=0)
+    room_status, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers)
     with gui.add_folder("Timeline", order=10):
         time_slider = gui.add_slider("Time [s]", 0.0, 1.0, 0.02, 0.0)
         play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
         pause = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
+        why = gui.add_markdown("")
     with gui.add_folder("Camera view", order=20):
         camera = gui.add_image(np.zeros((*camera_shape, 3), dtype=np.uint8), label="Onboard camera", format="jpeg")
     with gui.add_folder("Charts", order=30, expand_by_default=False):
@@ -392,7 +448,7 @@ def make_client_gui(client: viser.ClientHandle, handlers: Handlers, camera_shape
 
     @time_slider.on_update
     def _(event) -> None:
-        if event.client_id is not None:
+        if _user(event):
             handlers.set_time(client_id, float(time_slider.value))
 
     @play.on_click
@@ -405,11 +461,81 @@ def make_client_gui(client: viser.ClientHandle, handlers: Handlers, camera_shape
 
     def layer_callback(name: str, checkbox: viser.GuiCheckboxHandle) -> None:
         def changed(event) -> None:
-            if event.client_id is not None:
+            if _user(event):
                 handlers.set_layer(client_id, name, bool(checkbox.value))
 
         checkbox.on_update(changed)
 
     for name, checkbox in layers.items():
         layer_callback(name, checkbox)
-    return ClientGui(time_slider, play, pause, layers, camera, inputs_chart, margins_chart)
+    preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
+        _scenario_folders(client, handlers, presets)
+    )
+    return ClientGui(
+        status=status,
+        room_status=room_status,
+        room_name=room_name,
+        fork=fork,
+        unfollow=unfollow,
+        time=time_slider,
+        play=play,
+        pause=pause,
+        why=why,
+        layers=layers,
+        camera=camera,
+        inputs_chart=inputs_chart,
+        margins_chart=margins_chart,
+        preset=preset,
+        file_name=file_name,
+        saved=saved,
+        object_choice=object_choice,
+        half_fov_h=half_fov_h,
+        half_fov_v=half_fov_v,
+        bounds=bounds,
+        planner=planner,
+        baseline=baseline,
+        editing=(*editing, *history_buttons),
+    )
+
+
+def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: str | None) -> None:
+    """Show a room's document in the browser's scenario controls (values set from Python)."""
+    try:
+        h, v = half_fovs(doc.get("camera", {}))
+        _set_slider(gui.half_fov_h, math.degrees(h))
+        _set_slider(gui.half_fov_v, math.degrees(v))
+        for (index, *_), slider in zip(BOUND_SLIDERS, gui.bounds):
+            value = float(doc["input_bounds"][index])
+            _set_slider(slider, math.degrees(value) if index == 3 else value)
+        for name, slider in gui.planner.items():
+            if name in doc.get("planner", {}):
+                _set_slider(slider, float(doc["planner"][name]))
+    except (KeyError, IndexError, TypeError, ValueError):
+        pass
+    options = _object_options(doc)
+    if tuple(options) != tuple(gui.object_choice.options):
+        gui.object_choice.options = options
+    saved = saved_files or ["(none)"]
+    if tuple(saved) != tuple(gui.saved.options):
+        gui.saved.options = saved
+    shown = baseline or NO_BASELINE
+    if gui.baseline.value != shown:
+        gui.baseline.value = shown
+
+
+def set_read_only(gui: ClientGui, read_only: bool) -> None:
+    """Disable (or enable again) every control that would edit the room's scenario."""
+    for handle in gui.editing:
+        if handle.disabled != read_only:
+            handle.disabled = read_only
+    gui.fork.visible = read_only
+    gui.unfollow.visible = read_only
+
+
+def room_text(name: str, browsers: int, following: bool, home: str) -> str:
+    """The Room folder's line: where this browser is and whether it may edit."""
+    others = browsers - 1
+    company = f"{others} other browser{'s' if others != 1 else ''} here" if others > 0 else "no other browser here"
+    if following:
+        return f"Following room **{name}** (read-only; {company}). *Fork into my room* copies it into **{home}**."
+    return f"Room **{name}**: {company}. Edits, undo and autosave belong to this room."

@@ -2,7 +2,8 @@
 
 ``compute_plan`` turns a scenario document (the JSON shape of FORMATS.md) into a frozen
 :class:`Plan`: the CVF trajectory, its constraint margins, the occlusion-free regions and the
-virtual obstacles; ``run_baseline`` adds a baseline's run with the steps where it breaks a
+virtual obstacles (with ``horizon_s``, a drag preview: the same geometry and only the first
+seconds of the flight); ``run_baseline`` adds a baseline's run with the steps where it breaks a
 constraint. An edit that cannot be planned raises :class:`InvalidEdit` naming the object it is
 about, so the app can put the message next to that object while the last valid plan stays.
 ``vector_field`` samples the planner on a grid for the field layer.
@@ -10,6 +11,7 @@ about, so the app can put the message next to that object while the last valid p
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 import time
@@ -77,7 +79,9 @@ class Plan:
     ``regions`` the exact occlusion-free polygon of each PoI; per mission segment,
     ``region_watched`` the intersection of its watched PoIs' regions and ``virtual`` their
     virtual obstacles (empty for one PoI),
-    ``planners`` the CVF of each segment (for the field layer).
+    ``planners`` the CVF of each segment (for the field layer). ``final``: the flight was
+    simulated to its end (a preview stops at its horizon); ``plan_ms`` the whole computation, of
+    which ``simulate_ms`` the core's simulation.
     """
 
     scenario: Scenario
@@ -95,6 +99,8 @@ class Plan:
     baseline: BaselineRun | None
     planners: tuple[visplan.Planner, ...]
     plan_ms: float
+    simulate_ms: float = 0.0
+    final: bool = True
 
     @property
     def duration_s(self) -> float:
@@ -186,10 +192,13 @@ class VirtualLayer:
         return cls(key, vo.horizontal, vo.vertical, vo.joint)
 
 
-def compute_plan(doc: dict, version: int, previous: Plan | None = None) -> Plan:
+def compute_plan(doc: dict, version: int, previous: Plan | None = None, horizon_s: float | None = None) -> Plan:
     """Plan the whole mission of ``doc``; raises :class:`InvalidEdit` for an unplannable edit.
 
     ``previous``: the last plan, whose parts that the edit cannot have changed are reused.
+    ``horizon_s``: simulate only the first seconds of the flight (a preview while dragging);
+    the core's ``simulate`` stops at the scenario's ``t_max``, so the preview runs a copy of the
+    scenario with ``t_max`` cut to the horizon.
     """
     t0 = time.perf_counter()
     scn = parse_document(doc)
@@ -207,10 +216,15 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None) -> Plan:
         except PlanningError as error:
             raise InvalidEdit(target, str(error)) from error
         planners.append(planner)
+    flown = scn
+    if horizon_s is not None and horizon_s < scn.planner.t_max:
+        flown = dataclasses.replace(scn, planner=dataclasses.replace(scn.planner, t_max=float(horizon_s)))
+    t_sim = time.perf_counter()
     try:
-        traj = visplan.simulate(scn, planner="cvf", scene=scene)
+        traj = visplan.simulate(flown, planner="cvf", scene=scene)
     except PlanningError as error:
         raise InvalidEdit(target_of_field(doc, error.field), str(error)) from error
+    simulate_ms = 1e3 * (time.perf_counter() - t_sim)
     states = np.asarray(traj.state, dtype=float)
     margins = traj.margins
     known = {poi_id: region for planner in planners for poi_id, region in planner.regions.items()}
@@ -242,6 +256,8 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None) -> Plan:
         baseline=None,
         planners=tuple(planners),
         plan_ms=1e3 * (time.perf_counter() - t0),
+        simulate_ms=simulate_ms,
+        final=flown is scn or bool(traj.reached),
     )
 
 

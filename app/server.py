@@ -1,7 +1,15 @@
-"""The playground's server: one shared scene, one panel per browser, one re-planning worker.
+"""The playground's server: rooms of browsers, a pool of planner threads, one view thread.
 
 ``serve`` is the entry of ``visplan serve``; ``Playground`` is the running app (tests and the
-benchmark start one with ``start_playground`` and stop it when done).
+benchmarks start one with ``start_playground`` and stop it when done).
+
+A browser opens ``/?room=NAME`` (or the bare page: the default room) and edits that room's
+scenario with every other browser in it; ``/?room=NAME&follow=TEACHER`` (or the Room folder)
+shows another room read-only, and *Fork into my room* copies it into the browser's own room.
+viser does not tell the server the page's address (the browser opens its websocket at the
+page URL with the query cut off, and a ``ClientHandle`` carries no URL), so on connecting a
+one-line script in the page copies ``location.search`` into the browser's localStorage, under
+the namespace viser's public ``client.local_storage`` reads, and the server reads it from there.
 """
 
 from __future__ import annotations
@@ -11,51 +19,65 @@ import os
 import sys
 import threading
 import time
-import traceback
-from dataclasses import dataclass
+import urllib.parse
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import viser
+from viser import _messages as viser_messages
 
 from visplan.render import Renderer
 from visplan.scenario import Scenario, ScenarioError, bundled_scenarios, load_bundled_scenario, load_scenario, scenario_to_dict
 from visplan_app import meshes
-from visplan_app.layers import ClientScene, SharedScene
+from visplan_app.layers import BrowserScene
 from visplan_app.panels import (
     ClientGui,
-    SharedGui,
     input_chart_data,
     make_client_gui,
-    make_shared_gui,
     margin_chart_data,
+    room_text,
+    set_read_only,
     status_text,
-    sync_shared_gui,
+    sync_room_gui,
 )
-from visplan_app.plan import InvalidEdit, ObjectRef, Plan, compute_plan, parse_document, vector_field
+from visplan_app.plan import InvalidEdit, ObjectRef, compute_plan, parse_document, vector_field
+from visplan_app.rooms import DEFAULT_ROOM, Room, RoomLimit, RoomLimits, Rooms, room_name
 from visplan_app.state import (
     AddObstacle,
     AddPoi,
-    ClientView,
     DeleteObject,
     MoveObject,
     PlaygroundState,
+    Redo,
     ReplaceDocument,
     SetBaseline,
     SetHalfFov,
     SetValue,
+    Undo,
     WorkdirError,
     saved_scenarios,
     scenario_file,
     write_json_atomic,
 )
-from visplan_app.worker import Update, Worker
+from visplan_app.teaching import teaching_view
+from visplan_app.views import ClientView, Views
+from visplan_app.worker import PlannerPool, Update
 
 DEFAULT_PRESET = "default"
 
+#: The localStorage key (in viser's namespace) the page's query is copied to.
+QUERY_KEY = "visplan-page-query"
+
+#: How long a new browser has to report its page's query (s); then it joins the default room.
+QUERY_TIMEOUT_S = 5.0
+
+#: viser's client prefixes the keys of ``client.local_storage`` with this.
+_VISER_STORAGE_PREFIX = "viser-user:"
+
 
 def initial_document(scenario: str | os.PathLike | Scenario | None, workdir: Path) -> tuple[dict, str]:
-    """The document to start with and where it came from.
+    """The document the default room starts with and where it came from.
 
     ``scenario``: a loaded scenario, or a path that must load (``ScenarioError`` otherwise, for
     the command line to report); without one, the autosave of ``workdir`` if it still loads,
@@ -76,110 +98,241 @@ def initial_document(scenario: str | os.PathLike | Scenario | None, workdir: Pat
     return scenario_to_dict(load_bundled_scenario(DEFAULT_PRESET)), f"bundled {DEFAULT_PRESET}"
 
 
+def page_query(search: str | None) -> tuple[str | None, str | None]:
+    """``(room, follow)`` from a page's ``location.search`` (``?room=a&follow=b``)."""
+    fields = urllib.parse.parse_qs((search or "").lstrip("?"))
+    room = fields.get("room", [None])[0]
+    follow = fields.get("follow", [None])[0]
+    return room or None, follow or None
+
+
+def _run_script(client: viser.ClientHandle, source: str) -> None:
+    # viser has no public call for this; RunJavascriptMessage is the message its own GUI
+    # code sends to load plotly in the page.
+    client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(source=source))
+
+
 @dataclass
-class ClientPanel:
-    """One browser's GUI and scene nodes, and what was last drawn for it."""
+class Panel:
+    """One browser: its GUI and scene, its room, and what was last drawn for it.
+
+    ``home``: the room the browser edits (where a fork goes); ``room``: the room it shows, its
+    home or, while ``following``, the followed one. ``lock`` keeps the room's planner thread and
+    the view thread from drawing into this browser at once.
+    """
 
     client: viser.ClientHandle
     gui: ClientGui
-    scene: ClientScene
-    drawn_plan: int | None = None
+    scene: BrowserScene
+    home: str = DEFAULT_ROOM
+    room: Room | None = None
+    following: bool = False
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    drawn_objects: tuple | None = None
+    drawn_poses: dict = field(default_factory=dict)
+    drawn_doc: dict | None = None
+    drawn_plan: object = None
+    drawn_status: tuple | None = None
+    framed_workspace: object = None
+    view_plan: object = None
     drawn_t_s: float | None = None
 
 
 class Playground:
-    """The running app. Callbacks only record edits; the worker plans and calls :meth:`publish`."""
+    """The running app. Callbacks only record edits; planners and the view thread draw."""
 
-    def __init__(self, doc: dict, workdir: Path, host: str = "127.0.0.1", port: int = 8080, compute=compute_plan):
+    def __init__(
+        self,
+        doc: dict,
+        workdir: Path,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        compute=compute_plan,
+        limits: RoomLimits = RoomLimits(),
+        workers: int = 2,
+        **pool_options,
+    ):
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        (workdir / "scenarios").mkdir(exist_ok=True)
-        self.state = PlaygroundState(doc, workdir)
         self.server = viser.ViserServer(host=host, port=port, label="visplan playground", verbose=False)
         self.server.gui.configure_theme(control_width="large", show_share_button=False)
-        self._framed_workspace: dict | None = None
-        self._frame_camera(doc)
+        self._initial_camera(doc)
         self.presets = list(bundled_scenarios())
-        self.scene = SharedScene(self.server, self._moved)
-        self.scene.draw_frames()
-        self.shared_gui: SharedGui = make_shared_gui(self.server, self, self.presets, doc)
-        self.panels: dict[int, ClientPanel] = {}
-        self._renderer: tuple[int, Renderer] | None = None
-        self._shown_error: tuple | None = None
-        self.worker = Worker(self.state, self, compute)
+        self.pool = PlannerPool(self, compute, workers=workers, **pool_options)
+        self.rooms = Rooms(workdir, doc, limits, attach=self.pool.attach, busy=self.pool.busy)
+        self.default_room = self.rooms.open(DEFAULT_ROOM, doc)
+        self.views = Views(self._draw_view, self._duration_of)
+        self.panels: dict[int, Panel] = {}
+        self._renderers: dict[str, tuple[object, Renderer]] = {}
+        self._stopped = threading.Event()
+        self._janitor = threading.Thread(target=self._unload_idle_rooms, name="visplan-rooms", daemon=True)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
-        self.worker.start()
+        self.pool.start()
+        self.views.start()
+        self._janitor.start()
 
     @property
     def port(self) -> int:
         return self.server.get_port()
 
+    @property
+    def state(self) -> PlaygroundState:
+        """The default room's state."""
+        return self.default_room.state
+
+    def room(self, name: str) -> Room:
+        """A room by name, loaded if need be (``RoomLimit`` past the limit)."""
+        return self.rooms.open(room_name(name))
+
     def stop(self) -> None:
-        self.worker.stop()
+        self._stopped.set()
+        self._janitor.join(5.0)
+        self.views.stop()
+        self.pool.stop()
+        self.rooms.save_all()
         self.server.stop()
 
-    def _frame_camera(self, doc: dict, clients=()) -> None:
-        """Look at the whole workspace from above one corner: new browsers, and ``clients``."""
-        ws = doc.get("workspace", {})
-        try:
-            lo, hi = np.asarray(ws["min"], dtype=float), np.asarray(ws["max"], dtype=float)
-        except (KeyError, TypeError, ValueError):
-            return
-        centre = 0.5 * (lo + hi)
-        span = float(np.max(hi - lo))
-        position = tuple(float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
-        look_at = (float(centre[0]), float(centre[1]), float(lo[2]))
-        self.server.initial_camera.position = position
-        self.server.initial_camera.look_at = look_at
-        self.server.initial_camera.up = (0.0, 0.0, 1.0)
-        for client in clients:
-            client.camera.position = position
-            client.camera.look_at = look_at
-        self._framed_workspace = ws
+    def _unload_idle_rooms(self) -> None:
+        period_s = min(5.0, max(self.rooms.limits.idle_unload_s / 4.0, 0.05))
+        while not self._stopped.wait(period_s):
+            self.rooms.unload_idle()
+
+    def _initial_camera(self, doc: dict) -> None:
+        framing = _framing(doc)
+        if framing is not None:
+            camera = self.server.initial_camera
+            camera.position, camera.look_at = framing
+            camera.up = (0.0, 0.0, 1.0)
 
     # ---------------------------------------------------------------- browsers
     def _connect(self, client: viser.ClientHandle) -> None:
-        doc = self.state.document()
+        client_id = client.client_id
+        try:
+            self.rooms.admit(client_id)
+        except RoomLimit as error:
+            client.gui.add_markdown(f"**⚠ {error}**")
+            self._notify(client, "Server full", str(error))
+            return
+        home, follow = page_query(self._read_query(client))
+        doc = self.default_room.state.document()
         resolution = doc.get("camera", {}).get("resolution", [324, 324])
-        gui = make_client_gui(client, self, (int(resolution[1]), int(resolution[0])))
-        panel = ClientPanel(client, gui, ClientScene(client))
-        with self.state.lock:
-            self.panels[client.client_id] = panel
-        self.state.connect(client.client_id)
+        gui = make_client_gui(client, self, self.presets, (int(resolution[1]), int(resolution[0])))
+        panel = Panel(client, gui, BrowserScene(client, self._moved))
+        self.panels[client_id] = panel
+        self.views.add(client_id)
+        try:
+            self._enter(panel, room_name(home) if home else DEFAULT_ROOM, following=False)
+        except RoomLimit as error:
+            self._notify(client, "Room", f"{error}; you are in the default room")
+            self._enter(panel, DEFAULT_ROOM, following=False)
+        if follow:
+            self.follow(client, follow)
+
+    def _read_query(self, client: viser.ClientHandle) -> str | None:
+        key = json.dumps(_VISER_STORAGE_PREFIX + QUERY_KEY)
+        _run_script(client, f"try {{ localStorage.setItem({key}, window.location.search); }} catch (e) {{}}")
+        try:
+            return client.local_storage.get_item(QUERY_KEY, timeout=QUERY_TIMEOUT_S)
+        except (RuntimeError, TimeoutError):
+            return None
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
-        self.state.disconnect(client.client_id)
-        with self.state.lock:
-            self.panels.pop(client.client_id, None)
+        panel = self.panels.pop(client.client_id, None)
+        self.rooms.forget(client.client_id)
+        self.views.drop(client.client_id)
+        if panel is not None and panel.room is not None:
+            self.rooms.leave(panel.room, client.client_id)
+            self._announce(panel.room)
+
+    def _enter(self, panel: Panel, name: str, following: bool) -> None:
+        """Show room ``name`` in this browser, to edit or (``following``) to watch."""
+        room = self.rooms.open(name)
+        client_id = panel.client.client_id
+        old = panel.room
+        if old is not None:
+            self.rooms.leave(old, client_id)
+        self.rooms.enter(room, client_id, following)
+        with panel.lock:
+            panel.room = room
+            panel.following = following
+            if not following:
+                panel.home = name
+            panel.drawn_objects = panel.drawn_plan = panel.drawn_status = panel.drawn_doc = None
+            panel.view_plan = None
+            set_read_only(panel.gui, following)
+            panel.gui.room_name.value = name
+        # The address bar names the room, so that a reload (or the address passed on) comes back here.
+        query = {"room": panel.home} if panel.home != DEFAULT_ROOM else {}
+        if following:
+            query["follow"] = name
+        search = "?" + urllib.parse.urlencode(query) if query else ""
+        _run_script(panel.client, f"history.replaceState(null, '', window.location.pathname + {json.dumps(search)});")
+        self._sync(panel)
+        self.views.update(client_id, t_s=0.0, playing=False)
+        if old is not None and old is not room:
+            self._announce(old)
+        self._announce(room)
+
+    def _announce(self, room: Room) -> None:
+        """Tell every browser of a room who is there."""
+        for client_id in sorted(room.browsers):
+            panel = self.panels.get(client_id)
+            if panel is not None:
+                panel.gui.room_status.content = room_text(room.name, len(room.browsers), panel.following, panel.home)
 
     # ------------------------------------------------------- handlers (record)
+    def _editable_state(self, client: viser.ClientHandle) -> PlaygroundState | None:
+        """The state of the room this browser may edit, or ``None`` (told why) if following."""
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None:
+            return None
+        if panel.following:
+            self._notify(client, "Read-only", f"you follow room {panel.room.name}; fork it into your room to edit")
+            return None
+        return panel.room.state
+
+    def _record(self, client: viser.ClientHandle, edit) -> None:
+        state = self._editable_state(client)
+        if state is not None:
+            state.record(edit)
+
     def _moved(self, target: ObjectRef, event: viser.TransformControlsEvent) -> None:
+        client = event.client
+        if client is None:
+            return
         position = tuple(float(v) for v in event.target.position)
         yaw = meshes.yaw_of_quat(event.target.wxyz)
-        self.state.record(MoveObject(target, position, yaw, event.phase == "end"))
+        self._record(client, MoveObject(target, position, yaw, event.phase == "end", client.client_id))
 
-    def preset(self, name: str) -> None:
+    def preset(self, client: viser.ClientHandle, name: str) -> None:
         try:
             doc = scenario_to_dict(load_bundled_scenario(name))
         except ScenarioError as error:
-            self._notify_all("Preset", str(error))
+            self._notify(client, "Preset", str(error))
             return
-        self.state.record(ReplaceDocument(doc, f"preset {name}"))
+        self._record(client, ReplaceDocument(doc, f"preset {name}"))
 
-    def load_file(self, name: str, client: viser.ClientHandle) -> None:
+    def load_file(self, client: viser.ClientHandle, name: str) -> None:
+        panel = self.panels.get(client.client_id)
+        if panel is None or self._editable_state(client) is None:
+            return
         try:
-            path = scenario_file(self.workdir, name)
+            path = scenario_file(panel.room.workdir, name)
             doc = scenario_to_dict(load_scenario(path))
         except (WorkdirError, ScenarioError) as error:
             self._notify(client, "Load failed", str(error))
             return
-        self.state.record(ReplaceDocument(doc, str(path)))
+        self._record(client, ReplaceDocument(doc, str(path)))
 
-    def save_file(self, name: str, client: viser.ClientHandle) -> None:
-        doc = self.state.document()
+    def save_file(self, client: viser.ClientHandle, name: str) -> None:
+        panel = self.panels.get(client.client_id)
+        if panel is None or self._editable_state(client) is None:
+            return
+        room = panel.room
+        doc = room.state.document()
         try:
-            path = scenario_file(self.workdir, name)
+            path = scenario_file(room.workdir, name)
             parse_document(doc)
             write_json_atomic(path, doc)
         except (WorkdirError, OSError) as error:
@@ -188,139 +341,263 @@ class Playground:
         except InvalidEdit as error:
             self._notify(client, "Save failed", f"the scenario is not valid: {error.message}")
             return
-        self.shared_gui.saved.options = saved_scenarios(self.workdir)
+        saved = saved_scenarios(room.workdir)
+        for client_id in room.browsers:
+            other = self.panels.get(client_id)
+            if other is not None:
+                other.gui.saved.options = saved
         self._notify(client, "Saved", f"scenarios/{path.name}", color="green")
 
     def download(self, client: viser.ClientHandle) -> None:
-        doc = self.state.document()
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None:
+            return
+        doc = panel.room.state.document()
         name = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(doc.get("name", "scenario"))) or "scenario"
         client.send_file_download(f"{name}.json", json.dumps(doc, indent=2).encode("utf-8"), save_immediately=True)
 
-    def add_obstacle(self) -> None:
-        self.state.record(AddObstacle())
+    def add_obstacle(self, client: viser.ClientHandle) -> None:
+        self._record(client, AddObstacle())
 
-    def add_poi(self) -> None:
-        self.state.record(AddPoi())
+    def add_poi(self, client: viser.ClientHandle) -> None:
+        self._record(client, AddPoi())
 
-    def delete(self, target: ObjectRef) -> None:
-        self.state.record(DeleteObject(target))
+    def delete(self, client: viser.ClientHandle, target: ObjectRef) -> None:
+        self._record(client, DeleteObject(target))
 
-    def set_value(self, path: tuple, value) -> None:
-        self.state.record(SetValue(path, value))
+    def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None:
+        self._record(client, SetValue(path, value))
 
-    def set_half_fov(self, axis: str, value_rad: float) -> None:
-        self.state.record(SetHalfFov(axis, value_rad))
+    def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None:
+        self._record(client, SetHalfFov(axis, value_rad))
 
-    def set_baseline(self, planner: str | None) -> None:
-        self.state.record(SetBaseline(planner))
+    def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None:
+        self._record(client, SetBaseline(planner))
+
+    def undo(self, client: viser.ClientHandle) -> None:
+        self._record(client, Undo())
+
+    def redo(self, client: viser.ClientHandle) -> None:
+        self._record(client, Redo())
+
+    def join(self, client: viser.ClientHandle, name: str) -> None:
+        self._switch(client, name, following=False)
+
+    def follow(self, client: viser.ClientHandle, name: str) -> None:
+        self._switch(client, name, following=True)
+
+    def unfollow(self, client: viser.ClientHandle) -> None:
+        panel = self.panels.get(client.client_id)
+        if panel is not None:
+            self._switch(client, panel.home, following=False)
+
+    def _switch(self, client: viser.ClientHandle, name: str, following: bool) -> None:
+        panel = self.panels.get(client.client_id)
+        if panel is None:
+            return
+        try:
+            name = room_name(name)
+            if following and name == panel.home:
+                raise RoomLimit(f"room {name!r} is your own room: join it to edit it")
+            self._enter(panel, name, following)
+        except RoomLimit as error:
+            self._notify(client, "Room", str(error))
+
+    def fork(self, client: viser.ClientHandle) -> None:
+        """Copy the followed room's scenario into the browser's own room, and go there to edit."""
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None or not panel.following:
+            self._notify(client, "Fork", "follow a room first")
+            return
+        source = panel.room
+        try:
+            target = self.rooms.open(panel.home)
+        except RoomLimit as error:
+            self._notify(client, "Fork", str(error))
+            return
+        target.state.record(ReplaceDocument(source.state.document(), f"fork of room {source.name}"))
+        self._enter(panel, target.name, following=False)
 
     def set_time(self, client_id: int, t_s: float) -> None:
-        self.state.update_view(client_id, t_s=t_s, playing=False)
+        self.views.update(client_id, t_s=t_s, playing=False)
 
     def set_playing(self, client_id: int, playing: bool) -> None:
-        with self.state.lock:
-            view = self.state.clients.get(client_id)
-            plan = self.state.published.plan
-            restart = view is not None and plan is not None and view.t_s >= plan.duration_s - 1e-9
-        if restart and playing:
-            self.state.update_view(client_id, t_s=0.0, playing=True)
+        view = self.views.get(client_id)
+        restart = view is not None and playing and view.t_s >= self._duration_of(client_id) - 1e-9
+        if restart:
+            self.views.update(client_id, t_s=0.0, playing=True)
         else:
-            self.state.update_view(client_id, playing=playing)
+            self.views.update(client_id, playing=playing)
 
     def set_layer(self, client_id: int, name: str, on: bool) -> None:
-        self.state.update_view(client_id, layers={name: on})
+        self.views.update(client_id, layers={name: on})
 
     def _notify(self, client: viser.ClientHandle | None, title: str, body: str, color: str = "red") -> None:
         if client is not None:
             client.add_notification(title, body, auto_close_seconds=8.0, color=color)
 
-    def _notify_all(self, title: str, body: str) -> None:
-        for client in self.server.get_clients().values():
-            self._notify(client, title, body)
+    # ------------------------------------------------- publish (planner threads)
+    def publish(self, state: PlaygroundState, update: Update) -> None:
+        """A room has news: bring each of its browsers up to date, then their own views."""
+        room = self.rooms.of_state(state)
+        if room is None:
+            return
+        browsers = sorted(room.browsers)
+        for client_id in browsers:
+            panel = self.panels.get(client_id)
+            if panel is not None and panel.room is room:
+                self._sync(panel)
+        if update.plan:
+            self.views.mark(browsers)
 
-    # ------------------------------------------------------ publish (worker)
-    def publish(self, update: Update) -> None:
-        """Draw one update: shared layers together in ``server.atomic()``, then each browser."""
-        with self.server.atomic():
-            if update.rebuild:
-                if update.doc.get("workspace") != self._framed_workspace:
-                    self._frame_camera(update.doc, self.server.get_clients().values())
-                self.scene.rebuild_objects(update.doc, update.frames)
-                sync_shared_gui(self.shared_gui, update.doc, saved_scenarios(self.workdir))
-                self._shown_error = None
-            if update.new_plan and update.plan is not None:
-                self.scene.draw_plan(update.plan)
-            plan = update.plan
-            shown = (
-                update.error,
-                update.error_target,
-                plan.version if plan else None,
-                plan.baseline.planner if plan and plan.baseline else None,
-            )
-            if shown != self._shown_error:
-                self.scene.show_error(update.error_target, update.error)
-                self.shared_gui.status.content = status_text(update.plan, update.error)
-                self._shown_error = shown
-            if update.plan is not None:
-                with self.state.lock:
-                    panels = {cid: self.panels.get(cid) for cid in update.views}
-                for client_id, view in update.views.items():
-                    panel = panels.get(client_id)
-                    if panel is None:
-                        continue
-                    try:
-                        self._refresh_client(panel, update.plan, view, update.new_plan)
-                    except Exception:  # noqa: BLE001 - one browser (e.g. one leaving) must not stall the rest
-                        traceback.print_exc(file=sys.stderr)
+    def _sync(self, panel: Panel) -> None:
+        """Draw what a browser lacks of its room's published scene and plan (idempotent)."""
+        room = panel.room
+        state = room.state
+        with state.lock:
+            published = state.published
+            doc, frames, poses = published.doc, published.frames, dict(published.poses)
+            objects = (room.name, published.objects_version, panel.following)
+            plan, error, target = published.plan, published.error, published.error_target
+            baseline = state.baseline
+        with panel.lock, panel.client.atomic():
+            if panel.room is not room:
+                return
+            scene = panel.scene
+            if panel.drawn_objects != objects:
+                workspace = doc.get("workspace")
+                if workspace != panel.framed_workspace:
+                    framing = _framing(doc)
+                    if framing is not None:
+                        panel.client.camera.position, panel.client.camera.look_at = framing
+                    panel.framed_workspace = workspace
+                scene.rebuild_objects(doc, frames, editable=not panel.following)
+                panel.drawn_objects = objects
+                panel.drawn_poses = {}
+                panel.drawn_status = None
+            moved = {t: pose for t, pose in poses.items() if panel.drawn_poses.get(t) != pose}
+            if moved:
+                scene.move_objects(moved)
+                panel.drawn_poses.update(moved)
+            if panel.drawn_doc is not doc:
+                sync_room_gui(panel.gui, doc, saved_scenarios(room.workdir), baseline)
+                panel.drawn_doc = doc
+            if plan is not None and panel.drawn_plan is not plan:
+                scene.draw_plan(plan)
+                panel.drawn_plan = plan
+            shown = (error, target, id(plan), objects)
+            if shown != panel.drawn_status:
+                scene.show_error(target, error)
+                panel.gui.status.content = status_text(plan, error)
+                panel.drawn_status = shown
 
-    def _camera_image(self, plan: Plan, y: np.ndarray) -> np.ndarray:
-        if self._renderer is None or self._renderer[0] != plan.version:
-            self._renderer = (plan.version, Renderer(plan.scenario))
-        grey = self._renderer[1].render(y)
+    # ------------------------------------------------------------ the view thread
+    def _duration_of(self, client_id: int) -> float:
+        panel = self.panels.get(client_id)
+        if panel is None or panel.room is None:
+            return 0.0
+        plan = panel.room.state.published.plan
+        return plan.duration_s if plan is not None else 0.0
+
+    def _camera_image(self, room: Room, plan, y: np.ndarray) -> np.ndarray:
+        cached = self._renderers.get(room.name)
+        if cached is None or cached[0] is not plan.scenario:
+            cached = (plan.scenario, Renderer(plan.scenario))
+            self._renderers[room.name] = cached
+        grey = cached[1].render(y)
         return np.repeat(grey[:, :, None], 3, axis=2)
 
-    def _refresh_client(self, panel: ClientPanel, plan: Plan, view: ClientView, new_plan: bool) -> None:
+    def _draw_view(self, client_id: int, view: ClientView) -> None:
+        """One browser's own view at its time, from the last plan of its room."""
+        panel = self.panels.get(client_id)
+        if panel is None or panel.room is None:
+            return
+        room = panel.room
+        plan = room.state.published.plan
+        if plan is None:
+            return
         t_s = min(max(view.t_s, 0.0), plan.duration_s)
         k = plan.step_at(t_s)
         y = plan.state[k]
-        replanned = new_plan or panel.drawn_plan != plan.version
-        moved = panel.drawn_t_s != t_s
-        with panel.client.atomic():
-            panel.scene.set_layers(view.layers)
-            panel.scene.show_segment(plan.segment_at(k), len(plan.planners))
-            gui = panel.gui
+        image = self._camera_image(room, plan, y)
+        field_layer = vector_field(plan, y, plan.segment_at(k)) if view.layers.get("field", True) else None
+        teaching = teaching_view(plan, k) if view.layers.get("teaching", True) else None
+        with panel.lock, panel.client.atomic():
+            if panel.room is not room:
+                return
+            scene, gui = panel.scene, panel.gui
+            replanned = panel.view_plan is not plan
+            scene.set_layers(view.layers)
+            scene.show_segment(plan.segment_at(k))
             if replanned:
                 gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)
                 gui.time.step = plan.scenario.planner.dt
             gui.time.value = float(t_s)
-            if replanned or moved:
-                image = self._camera_image(plan, y)
-                gui.camera.image = image
-                panel.scene.draw_drone(plan, y, image)
-                panel.scene.draw_field(vector_field(plan, y, plan.segment_at(k)))
-                gui.inputs_chart.data = input_chart_data(plan, t_s)
-                gui.margins_chart.data = margin_chart_data(plan, t_s)
-        panel.drawn_plan = plan.version
-        panel.drawn_t_s = t_s
+            gui.camera.image = image
+            scene.draw_drone(plan, y, image)
+            if field_layer is not None:
+                scene.draw_field(field_layer)
+            if teaching is not None:
+                scene.draw_teaching(teaching)
+                gui.why.content = teaching.why
+            gui.inputs_chart.data = input_chart_data(plan, t_s)
+            gui.margins_chart.data = margin_chart_data(plan, t_s)
+            panel.view_plan = plan
+            panel.drawn_t_s = t_s
+
+
+def _framing(doc: dict):
+    """Camera position and look-at point that show a document's whole workspace from above a
+    corner, or ``None`` when its workspace does not read."""
+    ws = doc.get("workspace", {})
+    try:
+        lo, hi = np.asarray(ws["min"], dtype=float), np.asarray(ws["max"], dtype=float)
+    except (KeyError, TypeError, ValueError):
+        return None
+    if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        return None
+    centre = 0.5 * (lo + hi)
+    span = float(np.max(hi - lo))
+    position = tuple(float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
+    return position, (float(centre[0]), float(centre[1]), float(lo[2]))
 
 
 def start_playground(
-    scenario: str | os.PathLike | Scenario | None, host: str, port: int, workdir: Path, compute=compute_plan
+    scenario: str | os.PathLike | Scenario | None,
+    host: str,
+    port: int,
+    workdir: Path,
+    compute=compute_plan,
+    limits: RoomLimits = RoomLimits(),
+    workers: int = 2,
+    **pool_options,
 ) -> Playground:
-    """Start the playground without blocking (tests, the benchmark); ``stop()`` it when done."""
+    """Start the playground without blocking (tests, the benchmarks); ``stop()`` it when done."""
     doc, _ = initial_document(scenario, workdir)
-    return Playground(doc, workdir, host=host, port=port, compute=compute)
+    return Playground(doc, workdir, host=host, port=port, compute=compute, limits=limits, workers=workers, **pool_options)
 
 
-def serve(scenario: str | os.PathLike | Scenario | None, host: str, port: int, workdir: Path) -> None:
+def serve(
+    scenario: str | os.PathLike | Scenario | None,
+    host: str,
+    port: int,
+    workdir: Path,
+    limits: RoomLimits = RoomLimits(),
+    workers: int = 2,
+) -> None:
     """``visplan serve``: run the playground until interrupted (see :func:`initial_document`).
 
     Raises ``ScenarioError`` when a ``scenario`` path does not load.
     """
     workdir = Path(workdir).expanduser()
     doc, source = initial_document(scenario, workdir)
-    app = Playground(doc, workdir, host=host, port=port)
-    print(f"visplan playground on http://{host}:{app.port} ({source}; workdir {workdir})", flush=True)
+    app = Playground(doc, workdir, host=host, port=port, limits=limits, workers=workers)
+    print(
+        f"visplan playground on http://{host}:{app.port} ({source}; workdir {workdir}); rooms at "
+        f"/?room=NAME, at most {limits.max_rooms} rooms and {limits.max_browsers} browsers, an empty "
+        f"room unloaded after {limits.idle_unload_s:g} s",
+        flush=True,
+    )
     stopped = threading.Event()
     try:
         while not stopped.wait(3600.0):

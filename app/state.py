@@ -1,8 +1,10 @@
-"""The edited scenario, the edits waiting for the worker, and each browser's view, behind one lock.
+"""One room's edited scenario, the edits waiting for a planner, and its undo history, behind one lock.
 
-GUI and gizmo callbacks only call :meth:`PlaygroundState.record` (or the per-client setters):
-they append what changed and wake the worker. The worker drains the queue in arrival order,
-applies every edit to the document with the pure functions below, and plans once per burst.
+GUI and gizmo callbacks only call :meth:`PlaygroundState.record`: it appends what changed and
+wakes the planner pool. A planner drains the queue in arrival order, applies every edit to the
+document with the pure functions below, and plans once per burst. Each browser's own view (its
+timeline, layers) is not here but in :mod:`visplan_app.views`: nothing a browser does alone
+waits for a planner.
 
 The document is the scenario in its JSON shape (FORMATS.md), so an edit that makes it invalid
 can still be held, shown and fixed; it is parsed into a ``Scenario`` only for planning.
@@ -17,6 +19,9 @@ import json
 import math
 import os
 import threading
+import time
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,6 +38,7 @@ LAYER_DEFAULTS = {
     "virtual": True,
     "trajectory": True,
     "baseline": True,
+    "teaching": True,
 }
 
 
@@ -61,12 +67,16 @@ class ObstacleFrame:
 
 @dataclass(frozen=True)
 class MoveObject:
-    """A gizmo moved ``target`` to ``position`` (m) with heading ``yaw_rad``; ``final`` at release."""
+    """A gizmo moved ``target`` to ``position`` (m) with heading ``yaw_rad``; ``final`` at release.
+
+    ``source``: the browser whose gizmo it was (its own gizmo is not moved back under the mouse).
+    """
 
     target: ObjectRef
     position: tuple[float, float, float]
     yaw_rad: float
     final: bool
+    source: int | None = None
 
 
 @dataclass(frozen=True)
@@ -115,7 +125,17 @@ class SetBaseline:
     planner: str | None
 
 
-Edit = MoveObject | SetValue | SetHalfFov | ReplaceDocument | AddObstacle | AddPoi | DeleteObject | SetBaseline
+@dataclass(frozen=True)
+class Undo:
+    """Go back to the document before the last user action of the room."""
+
+
+@dataclass(frozen=True)
+class Redo:
+    """Apply again the action last undone."""
+
+
+Edit = MoveObject | SetValue | SetHalfFov | ReplaceDocument | AddObstacle | AddPoi | DeleteObject | SetBaseline | Undo | Redo
 
 
 def half_fovs(camera: dict) -> tuple[float, float]:
@@ -244,6 +264,74 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
     raise TypeError(f"unknown edit {edit!r}")
 
 
+#: Slider or text edits of the same field closer together than this (s) are one action for
+#: undo: a slider dragged across its range sends dozens of values.
+ACTION_GAP_S = 1.0
+
+#: Undo steps kept per room (each a whole document, a few kB).
+HISTORY_LIMIT = 100
+
+
+def _action_key(edit: Edit):
+    """What makes consecutive edits one action (``None``: each is its own)."""
+    if isinstance(edit, MoveObject):
+        return ("move", edit.target)
+    if isinstance(edit, SetValue):
+        return ("set", edit.path)
+    if isinstance(edit, SetHalfFov):
+        return ("fov", edit.axis)
+    return None
+
+
+@dataclass
+class History:
+    """A room's undo and redo stacks of whole documents, one entry per user action.
+
+    A drag from press to release is one action, and so is a run of changes to one field with no
+    gap over ``ACTION_GAP_S``; adding, deleting and loading are one each.
+    """
+
+    undo: list[dict] = field(default_factory=list)
+    redo: list[dict] = field(default_factory=list)
+    limit: int = HISTORY_LIMIT
+    _key: Any = None
+    _last_s: float = -math.inf
+
+    def changed(self, doc_before: dict, edit: Edit, now_s: float) -> None:
+        """Note that ``edit`` changed the document away from ``doc_before``."""
+        key = _action_key(edit)
+        if key is None or key != self._key or now_s - self._last_s > ACTION_GAP_S:
+            self.undo.append(doc_before)
+            del self.undo[: -self.limit]
+            self.redo.clear()
+        released = isinstance(edit, MoveObject) and edit.final
+        self._key = None if released else key
+        self._last_s = now_s
+
+    def step(self, doc: dict, back: bool) -> dict | None:
+        """The document an undo (``back``) or redo leads to from ``doc``, or ``None``."""
+        source, target = (self.undo, self.redo) if back else (self.redo, self.undo)
+        if not source:
+            return None
+        target.append(doc)
+        self._key = None
+        return source.pop()
+
+    def to_json(self) -> dict:
+        return {"undo": self.undo, "redo": self.redo}
+
+    @classmethod
+    def from_json(cls, data) -> "History":
+        """A history read back from :meth:`to_json`; anything malformed gives an empty one."""
+        if not isinstance(data, dict):
+            return cls()
+        undo, redo = data.get("undo"), data.get("redo")
+        if not (isinstance(undo, list) and isinstance(redo, list)):
+            return cls()
+        docs_only = [d for d in undo if isinstance(d, dict)], [d for d in redo if isinstance(d, dict)]
+        return cls(*docs_only)
+
+
 class WorkdirError(ValueError):
     """A file name the browser asked for that is not a scenario file inside the workdir."""
 
@@ -285,84 +373,63 @@ def write_json_atomic(path: Path, doc: dict) -> None:
 
 
 @dataclass
-class ClientView:
-    """One browser's own view: its time on the timeline, playback, and layer toggles."""
-
-    t_s: float = 0.0
-    playing: bool = False
-    layers: dict[str, bool] = field(default_factory=lambda: dict(LAYER_DEFAULTS))
-    dirty: bool = True
-
-
-@dataclass
 class Published:
-    """What the worker last produced; read by the GUI, the tests and the benchmark.
+    """What a planner last produced for a room; read by the drawing code, the tests, the benchmark.
 
-    ``drawn_version``: the document version of the plan whose layers were last published.
+    ``doc``, ``frames``, ``poses`` and ``objects_version`` describe the edited scene as last taken
+    from the queue (``poses``: the last gizmo pose of each moved object, with the browser that
+    moved it; ``objects_version`` counts the times the set of objects changed). ``plan`` is the
+    last valid plan (``plan_final``: planned to the end, not a drag preview), ``drawn_version`` the
+    document version of the plan last drawn, ``final_version`` the last document version planned
+    to the end or refused (so nothing more is coming for it), ``latency_s`` recent (kind, seconds) from an edit's
+    arrival to the plan drawn for it, kind ``"preview"`` or ``"final"``.
     """
 
+    doc: dict = field(default_factory=dict)
+    frames: dict[str, ObstacleFrame] = field(default_factory=dict)
+    poses: dict[ObjectRef, tuple[tuple[float, float, float], float, int | None]] = field(default_factory=dict)
+    objects_version: int = 0
     plan: Plan | None = None
+    plan_final: bool = False
     error: str | None = None
     error_target: ObjectRef | None = None
     plans_done: int = 0
     drawn_version: int = -1
+    final_version: int = -1
     faults: int = 0
+    latency_s: deque = field(default_factory=lambda: deque(maxlen=4096))
 
 
 class PlaygroundState:
-    """The shared document, the pending edits and the clients' views, behind one lock.
+    """One room's document, its pending edits and its history, behind one lock.
 
-    ``changed`` (a condition on the same lock) wakes the worker when something is recorded.
+    ``wake`` is called (lock released) whenever an edit is recorded: the planner pool hooks it.
     """
 
-    def __init__(self, doc: dict, workdir: Path):
+    def __init__(self, doc: dict, workdir: Path, history: History | None = None):
         self.lock = threading.Lock()
-        self.changed = threading.Condition(self.lock)
         self.workdir = workdir
         self.doc = copy.deepcopy(doc)
         self.frames = obstacle_frames(doc)
         self.doc_version = 0
         self.baseline: str | None = None
-        self.pending: list[Edit] = [ReplaceDocument(copy.deepcopy(doc), "start")]
-        self.clients: dict[int, ClientView] = {}
-        self.published = Published()
-        self.stopping = False
+        self.pending: list[tuple[Edit, float]] = [(ReplaceDocument(copy.deepcopy(doc), "start"), time.monotonic())]
+        self.history = history if history is not None else History()
+        self.published = Published(doc=copy.deepcopy(doc), frames=dict(self.frames))
+        self.wake: Callable[[], None] = lambda: None
 
     def record(self, edit: Edit) -> None:
-        """Queue an edit for the worker (callbacks call only this)."""
-        with self.changed:
-            self.pending.append(edit)
-            self.changed.notify()
-
-    def connect(self, client_id: int) -> None:
-        with self.changed:
-            self.clients[client_id] = ClientView()
-            self.changed.notify()
-
-    def disconnect(self, client_id: int) -> None:
-        with self.changed:
-            self.clients.pop(client_id, None)
-
-    def update_view(self, client_id: int, **changes: Any) -> None:
-        """Change a browser's own view (``t_s``, ``playing``, or ``layers={name: on}``)."""
-        with self.changed:
-            view = self.clients.get(client_id)
-            if view is None:
-                return
-            for name, value in changes.items():
-                if name == "layers":
-                    view.layers.update(value)
-                else:
-                    setattr(view, name, value)
-            view.dirty = True
-            self.changed.notify()
+        """Queue an edit for a planner (callbacks call only this)."""
+        with self.lock:
+            self.pending.append((edit, time.monotonic()))
+        self.wake()
 
     def document(self) -> dict:
         """A copy of the current document (for saving and downloading)."""
         with self.lock:
             return copy.deepcopy(self.doc)
 
-    def stop(self) -> None:
-        with self.changed:
-            self.stopping = True
-            self.changed.notify_all()
+    def settled(self) -> bool:
+        """Nothing queued and the current document planned to the end (or refused)."""
+        with self.lock:
+            return not self.pending and self.published.final_version == self.doc_version

@@ -1,9 +1,19 @@
-"""The one thread that re-plans: drains the recorded edits, plans once per burst, publishes.
+"""The planner pool: a few threads re-plan the rooms, in turn, never two of them on one room.
 
-While a drag is in progress (edits with ``final=False``) the worker plans the CVF run only; the
-baseline overlay, which can take seconds for the MPC, is recomputed once the drag ends and no
-newer edit waits. A re-plan that fails for any reason is reported through the published state
-and the GUI; the loop goes on.
+Recording an edit wakes the pool for that room (:meth:`PlannerPool.wake`). A room with work
+waits in one first-in first-out queue; a free thread takes the room at its head, drains all of
+its queued edits at once (a burst of drag events is planned once, with the last pose), plans,
+publishes, and puts the room back at the tail if more edits came meanwhile. So a room whose
+plans are slow delays only itself: the other rooms keep taking turns on the other threads, and
+no browser's own view (timeline, camera, layers) ever waits here (:mod:`visplan_app.views`).
+
+While a drag is in progress (edits with ``final=False``) a room gets a *preview*: the field,
+the regions and the first seconds of the flight, as many as fit in ``preview_budget_s`` going
+by the room's last full plan. Once the mouse has rested for ``rest_s`` (no newer edit) the
+plan is *refined* to the whole flight; a released drag or any other edit is planned in full at
+once. A baseline overlay, which can take seconds for the MPC, is added after a full plan when
+no newer edit waits. A re-plan that fails for any reason is reported through the room's
+published state; the pool goes on.
 """
 
 from __future__ import annotations
@@ -14,251 +24,350 @@ import sys
 import threading
 import time
 import traceback
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from visplan_app.plan import InvalidEdit, ObjectRef, Plan, compute_plan, parse_document, run_baseline
+from visplan_app.plan import InvalidEdit, Plan, compute_plan, parse_document, run_baseline
 from visplan_app.state import (
-    ClientView,
     MoveObject,
-    ObstacleFrame,
     PlaygroundState,
+    Redo,
     SetBaseline,
+    Undo,
     apply_edit,
+    obstacle_frames,
     write_json_atomic,
 )
 
-#: How often playing timelines advance (s); the software-rendered page draws at about 10 fps.
-PLAYBACK_TICK_S = 0.1
+#: A drag preview should be on screen within one frame of a 30 fps page (s).
+PREVIEW_BUDGET_S = 0.030
+
+#: The mouse has rested once no edit came for this long (s); then the preview is refined.
+REST_S = 0.15
+
+#: Drawing a plan into a browser, counted against the preview budget (s).
+DRAW_ALLOWANCE_S = 0.004
+
+#: A preview flies at least this many steps, however slow the room's last plan was.
+MIN_PREVIEW_STEPS = 25
 
 
 @dataclass(frozen=True)
 class Batch:
-    """The worker's share of one wake-up, taken under the lock: the document after the queued
-    edits, whether they changed it or the objects, whether any was final (not mid-drag)."""
+    """One room's share of one turn, taken under its lock: the version of the document after the
+    queued edits, whether they changed it or its objects, whether any was final (not mid-drag),
+    and when the edits that changed something arrived (``time.monotonic``)."""
 
     doc: dict
-    frames: dict[str, ObstacleFrame]
     version: int
-    rebuild: bool
     doc_changed: bool
     final: bool
     baseline_changed: bool
     baseline: str | None
-    views: dict[int, ClientView]
+    arrivals_s: tuple[float, ...]
 
 
 @dataclass(frozen=True)
 class Update:
-    """One publication: the document and plan to draw, and the browsers whose view changed.
+    """What a room's publication carries: ``scene`` (its edited objects changed or moved, see
+    ``Published.doc``/``poses``), ``plan`` (a new plan or a new refusal to plan)."""
 
-    ``rebuild``: the set of objects changed, so the editable scene is drawn anew.
-    ``new_plan``: ``plan`` differs from the one last published (every layer is redrawn).
-    ``views``: a snapshot of each browser view to refresh (all of them after a new plan).
-    """
-
-    doc: dict
-    frames: dict[str, ObstacleFrame]
-    rebuild: bool
-    plan: Plan | None
-    new_plan: bool
-    error: str | None
-    error_target: ObjectRef | None
-    views: dict[int, ClientView]
+    scene: bool
+    plan: bool
 
 
 class View(Protocol):
-    """Where updates go: the viser scene in the app, a recorder in tests."""
+    """Where a room's news goes: the browsers in it in the app, a recorder in tests."""
 
-    def publish(self, update: Update) -> None: ...
+    def publish(self, state: PlaygroundState, update: Update) -> None: ...
 
 
-class Worker:
-    """Re-plans off the callbacks' threads; see the module docstring.
+def take_batch(state: PlaygroundState) -> Batch | None:
+    """Apply a room's queued edits to its document (its lock held by the caller); ``None`` when
+    nothing was queued. Updates the room's history and its published scene snapshot."""
+    edits, state.pending = state.pending, []
+    if not edits:
+        return None
+    doc_before = state.doc
+    rebuild = final = baseline_changed = False
+    moved = {}
+    arrivals = []
+    for edit, arrived_s in edits:
+        if isinstance(edit, (Undo, Redo)):
+            doc = state.history.step(state.doc, back=isinstance(edit, Undo))
+            if doc is None:
+                continue
+            state.doc = doc
+            state.frames.clear()
+            state.frames.update(obstacle_frames(doc))
+            rebuild = final = True
+            arrivals.append(arrived_s)
+            continue
+        try:
+            doc, changed_objects = apply_edit(state.doc, state.frames, edit)
+        except Exception:  # noqa: BLE001 - one edit that does not fit the document (a browser
+            # acting on an object another one has just removed) is dropped, so that it can
+            # neither stop the planner nor take the other edits with it
+            traceback.print_exc(file=sys.stderr)
+            continue
+        if doc != state.doc or changed_objects:
+            state.history.changed(state.doc, edit, arrived_s)
+            arrivals.append(arrived_s)
+        state.doc = doc
+        rebuild |= changed_objects
+        final |= not (isinstance(edit, MoveObject) and not edit.final)
+        if isinstance(edit, MoveObject):
+            moved[edit.target] = (edit.position, edit.yaw_rad, edit.source)
+        if isinstance(edit, SetBaseline) and edit.planner != state.baseline:
+            state.baseline = edit.planner
+            baseline_changed = True
+            arrivals.append(arrived_s)
+    doc_changed = rebuild or state.doc != doc_before
+    published = state.published
+    if doc_changed:
+        state.doc_version += 1
+        published.doc = copy.deepcopy(state.doc)
+        published.frames = dict(state.frames)
+        if rebuild:
+            published.objects_version += 1
+            published.poses = {}
+        else:
+            published.poses = {**published.poses, **moved}
+    return Batch(
+        doc=copy.deepcopy(state.doc),
+        version=state.doc_version,
+        doc_changed=doc_changed,
+        final=final,
+        baseline_changed=baseline_changed,
+        baseline=state.baseline,
+        arrivals_s=tuple(arrivals),
+    )
 
-    ``compute(doc, version, previous_plan)`` plans a document (the core's CVF by default);
-    ``tick_s`` is the playback step.
+
+def preview_horizon_s(plan: Plan | None, budget_s: float) -> float | None:
+    """How many seconds of flight a preview can simulate within ``budget_s``, judged by the
+    room's last full plan; ``None`` when the whole flight fits (or nothing is known yet)."""
+    if plan is None or not plan.final or len(plan.t_s) < 2 or plan.simulate_ms <= 0.0:
+        return None
+    per_step_s = 1e-3 * plan.simulate_ms / (len(plan.t_s) - 1)
+    other_s = 1e-3 * (plan.plan_ms - plan.simulate_ms) + DRAW_ALLOWANCE_S
+    steps = (budget_s - other_s) / per_step_s
+    if steps >= len(plan.t_s):
+        return None
+    return max(steps, MIN_PREVIEW_STEPS) * plan.scenario.planner.dt
+
+
+class PlannerPool:
+    """``workers`` threads re-planning the rooms attached to it; see the module docstring.
+
+    ``compute(doc, version, previous_plan, horizon_s=None)`` plans a document (the core's CVF by
+    default).
     """
 
     def __init__(
         self,
-        state: PlaygroundState,
         view: View,
-        compute: Callable[[dict, int, Plan | None], Plan] = compute_plan,
-        tick_s: float = PLAYBACK_TICK_S,
+        compute: Callable[..., Plan] = compute_plan,
+        workers: int = 2,
+        preview_budget_s: float = PREVIEW_BUDGET_S,
+        rest_s: float = REST_S,
     ):
-        self.state = state
+        if workers < 1:
+            raise ValueError(f"workers: need at least 1, got {workers}")
         self.view = view
         self.compute = compute
-        self.tick_s = tick_s
-        self._thread = threading.Thread(target=self._run, name="visplan-replan", daemon=True)
-        self._was_playing: set[int] = set()
-        self._last_tick = time.monotonic()
+        self.preview_budget_s = preview_budget_s
+        self.rest_s = rest_s
+        self._cond = threading.Condition()
+        self._queue: deque[PlaygroundState] = deque()
+        self._running: set[PlaygroundState] = set()
+        self._unrefined: dict[PlaygroundState, tuple[int, float]] = {}
+        self._stopping = False
+        self._threads = [
+            threading.Thread(target=self._run, name=f"visplan-planner-{i}", daemon=True) for i in range(workers)
+        ]
 
     def start(self) -> None:
-        self._thread.start()
+        for thread in self._threads:
+            thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        self.state.stop()
-        self._thread.join(timeout_s)
+        with self._cond:
+            self._stopping = True
+            self._cond.notify_all()
+        for thread in self._threads:
+            thread.join(timeout_s)
 
     def is_alive(self) -> bool:
-        return self._thread.is_alive()
+        return all(thread.is_alive() for thread in self._threads)
+
+    def attach(self, state: PlaygroundState) -> None:
+        """Plan this room from now on (its first plan is queued at once)."""
+        state.wake = lambda: self.wake(state)
+        self.wake(state)
+
+    def wake(self, state: PlaygroundState) -> None:
+        """The room has new edits: queue it unless it is queued or being planned already."""
+        with self._cond:
+            if state not in self._running and state not in self._queue:
+                self._queue.append(state)
+                self._cond.notify()
+
+    def busy(self, state: PlaygroundState) -> bool:
+        """Whether the room has planning queued, running or waiting for the mouse to rest."""
+        with self._cond:
+            queued = state in self._running or state in self._queue or state in self._unrefined
+        with state.lock:
+            return queued or bool(state.pending)
+
+    # ------------------------------------------------------------ the threads
+    def _next(self) -> PlaygroundState | None:
+        with self._cond:
+            while not self._stopping:
+                now = time.monotonic()
+                for state, (_, due_s) in list(self._unrefined.items()):
+                    if due_s <= now and state not in self._running and state not in self._queue:
+                        self._queue.append(state)
+                if self._queue:
+                    state = self._queue.popleft()
+                    self._running.add(state)
+                    return state
+                dues = [due_s for _, due_s in self._unrefined.values()]
+                self._cond.wait(max(min(dues) - now, 0.001) if dues else None)
+            return None
 
     def _run(self) -> None:
         while True:
-            batch = self._take_batch()
-            if batch is None:
+            state = self._next()
+            if state is None:
                 return
             try:
-                self._handle(batch)
+                self._turn(state)
             except Exception:  # noqa: BLE001 - the server must outlive any failure of a publish
                 traceback.print_exc(file=sys.stderr)
+            finally:
+                with self._cond:
+                    self._running.discard(state)
+                    with state.lock:
+                        more = bool(state.pending)
+                    if more and state not in self._queue:
+                        self._queue.append(state)
+                    self._cond.notify()
 
-    def _take_batch(self) -> Batch | None:
-        """Wait for work, then (under the lock) apply the queued edits and snapshot the views."""
-        state = self.state
-        with state.changed:
-            while not state.stopping:
-                playing = any(view.playing for view in state.clients.values())
-                if state.pending or any(view.dirty for view in state.clients.values()):
-                    break
-                if playing:
-                    state.changed.wait(self.tick_s)
-                    break
-                state.changed.wait()
-            if state.stopping:
-                return None
-            edits, state.pending = state.pending, []
-            self._advance_playback()
-            doc_before = state.doc
-            rebuild = False
-            final = False
-            baseline_changed = False
-            for edit in edits:
-                try:
-                    state.doc, changed_objects = apply_edit(state.doc, state.frames, edit)
-                except Exception:  # noqa: BLE001 - one edit that does not fit the document (a
-                    # browser acting on an object another one has just removed) is dropped,
-                    # so that it can neither stop the worker nor take the other edits with it
-                    traceback.print_exc(file=sys.stderr)
-                    continue
-                rebuild |= changed_objects
-                final |= not (isinstance(edit, MoveObject) and not edit.final)
-                if isinstance(edit, SetBaseline) and edit.planner != state.baseline:
-                    state.baseline = edit.planner
-                    baseline_changed = True
-            doc_changed = rebuild or state.doc != doc_before
-            if doc_changed:
-                state.doc_version += 1
-            views = {}
-            for client_id, view in state.clients.items():
-                if view.dirty or doc_changed or baseline_changed:
-                    views[client_id] = copy.deepcopy(view)
-                    view.dirty = False
-            return Batch(
-                doc=copy.deepcopy(state.doc),
-                frames=dict(state.frames),
-                version=state.doc_version,
-                rebuild=rebuild,
-                doc_changed=doc_changed,
-                final=final,
-                baseline_changed=baseline_changed,
-                baseline=state.baseline,
-                views=views,
-            )
-
-    def _advance_playback(self) -> None:
-        """Move every playing timeline on by the wall time since the last tick (lock held)."""
-        now = time.monotonic()
-        elapsed = now - self._last_tick
-        self._last_tick = now
-        plan = self.state.published.plan
-        duration = plan.duration_s if plan is not None else 0.0
-        playing_now = set()
-        for client_id, view in self.state.clients.items():
-            if not view.playing:
-                continue
-            playing_now.add(client_id)
-            if client_id in self._was_playing:
-                view.t_s = view.t_s + elapsed
-            if view.t_s >= duration:
-                view.t_s = duration
-                view.playing = False
-            view.dirty = True
-        self._was_playing = playing_now
-
-    def _handle(self, batch: Batch) -> None:
-        published = self.state.published
-        new_plan = False
-        if batch.doc_changed:
-            self._autosave(batch.doc)
-            try:
-                plan = self.compute(batch.doc, batch.version, published.plan)
-            except InvalidEdit as error:
-                self._set_result(error=error.message, target=error.target)
-            except Exception as error:  # noqa: BLE001 - a broken re-plan is shown, never fatal
-                traceback.print_exc(file=sys.stderr)
-                with self.state.lock:
-                    published.faults += 1
-                self._set_result(error=f"re-plan failed ({type(error).__name__}): {error}", target=None)
+    def _turn(self, state: PlaygroundState) -> None:
+        """One room's turn: its queued edits, else the refinement that came due."""
+        with state.lock:
+            batch = take_batch(state)
+        if batch is not None:
+            if batch.doc_changed:
+                self.view.publish(state, Update(scene=True, plan=False))
+                self._autosave(state, batch.doc)
+                horizon = None if batch.final else preview_horizon_s(self._last_full(state), self.preview_budget_s)
+                kind = "final" if horizon is None else "preview"
+                plan = self._plan(state, batch.doc, batch.version, horizon, batch.arrivals_s, kind)
+                if plan is not None and not plan.final:
+                    with self._cond:
+                        self._unrefined[state] = (batch.version, time.monotonic() + self.rest_s)
+                        self._cond.notify()
             else:
-                with self.state.lock:
-                    published.plan = plan
-                    published.plans_done += 1
-                self._set_result(error=None, target=None)
-                new_plan = True
-        self._publish(batch.doc, batch.frames, batch.rebuild, new_plan, batch.views)
-        plan = published.plan
-        if plan is not None and batch.final and (new_plan or batch.baseline_changed):
-            self._add_baseline(batch.doc, batch.frames, plan, batch.baseline)
+                plan = None
+            if batch.final and (plan is None or plan.final) and (batch.doc_changed or batch.baseline_changed):
+                self._add_baseline(state, batch.baseline)
+            return
+        with self._cond:
+            version, due_s = self._unrefined.get(state, (None, 0.0))
+            if version is None or due_s > time.monotonic():
+                return
+            del self._unrefined[state]
+        with state.lock:
+            if state.doc_version != version:
+                return
+            doc = copy.deepcopy(state.doc)
+            rested_s = due_s - self.rest_s
+        if self._plan(state, doc, version, None, (rested_s,), "refined") is not None:
+            self._add_baseline(state, state.baseline)
 
-    def _add_baseline(self, doc, frames, plan: Plan, baseline: str | None) -> None:
-        """Second phase of a final edit: the baseline overlay, unless newer edits wait."""
+    def _last_full(self, state: PlaygroundState) -> Plan | None:
+        with state.lock:
+            plan = state.published.plan
+        return plan if plan is not None and plan.final else None
+
+    def _plan(self, state, doc, version: int, horizon_s, arrivals_s, kind: str) -> Plan | None:
+        published = state.published
+        with state.lock:
+            previous = published.plan
+        try:
+            plan = self.compute(doc, version, previous, horizon_s=horizon_s)
+        except InvalidEdit as error:
+            self._set_result(state, version, error=error.message, target=error.target)
+            return None
+        except Exception as error:  # noqa: BLE001 - a broken re-plan is shown, never fatal
+            traceback.print_exc(file=sys.stderr)
+            with state.lock:
+                published.faults += 1
+            self._set_result(state, version, error=f"re-plan failed ({type(error).__name__}): {error}", target=None)
+            return None
+        with state.lock:
+            if version < (published.plan.version if published.plan is not None else -1):
+                return None
+            published.plan = plan
+            published.plan_final = plan.final
+            published.plans_done += 1
+            published.error = None
+            published.error_target = None
+            if plan.final:
+                published.final_version = max(published.final_version, version)
+        if plan.final:
+            with self._cond:
+                entry = self._unrefined.get(state)
+                if entry is not None and entry[0] <= version:
+                    del self._unrefined[state]
+        self.view.publish(state, Update(scene=False, plan=True))
+        now = time.monotonic()
+        with state.lock:
+            published.drawn_version = max(published.drawn_version, version)
+            published.latency_s.extend((kind, now - t) for t in arrivals_s)
+        return plan
+
+    def _set_result(self, state, version: int, error: str, target) -> None:
+        with state.lock:
+            state.published.error = error
+            state.published.error_target = target
+            state.published.final_version = max(state.published.final_version, version)
+        self.view.publish(state, Update(scene=False, plan=True))
+
+    def _add_baseline(self, state: PlaygroundState, baseline: str | None) -> None:
+        """Second phase of a full plan: the baseline overlay, unless newer edits wait."""
+        with state.lock:
+            plan = state.published.plan
+            if state.pending or plan is None or not plan.final:
+                return
         if baseline is None and plan.baseline is None:
             return
-        with self.state.lock:
-            if self.state.pending:
-                return
         run = None
         if baseline is not None:
             try:
                 run = run_baseline(plan.scenario, baseline)
             except Exception as error:  # noqa: BLE001 - a baseline that fails is shown, never fatal
                 traceback.print_exc(file=sys.stderr)
-                self._set_result(error=f"baseline {baseline} failed ({type(error).__name__}): {error}", target=None)
-        with self.state.lock:
-            if self.state.pending or self.state.published.plan is not plan:
+                with state.lock:
+                    state.published.error = f"baseline {baseline} failed ({type(error).__name__}): {error}"
+        with state.lock:
+            if state.pending or state.published.plan is not plan:
                 return
-            plan = dataclasses.replace(plan, baseline=run)
-            self.state.published.plan = plan
-            views = {client_id: copy.deepcopy(view) for client_id, view in self.state.clients.items()}
-        self._publish(doc, frames, False, True, views)
+            state.published.plan = dataclasses.replace(plan, baseline=run)
+        self.view.publish(state, Update(scene=False, plan=True))
 
-    def _set_result(self, error: str | None, target: ObjectRef | None) -> None:
-        with self.state.lock:
-            self.state.published.error = error
-            self.state.published.error_target = target
-
-    def _autosave(self, doc: dict) -> None:
-        """Keep the last loadable document on disc, so a reload or restart loses nothing."""
+    def _autosave(self, state: PlaygroundState, doc: dict) -> None:
+        """Keep the room's last loadable document on disc, so a reload or restart loses nothing."""
         try:
             parse_document(doc)
         except InvalidEdit:
             return
         try:
-            write_json_atomic(self.state.workdir / "autosave.json", doc)
+            write_json_atomic(state.workdir / "autosave.json", doc)
         except OSError as error:
-            self._set_result(error=f"autosave failed: {error}", target=None)
-
-    def _publish(self, doc, frames, rebuild: bool, new_plan: bool, views: dict[int, ClientView]) -> None:
-        with self.state.lock:
-            published = self.state.published
-            plan, error, target = published.plan, published.error, published.error_target
-            if new_plan:
-                views = {client_id: copy.deepcopy(view) for client_id, view in self.state.clients.items()}
-        self.view.publish(Update(doc, frames, rebuild, plan, new_plan, error, target, views))
-        if plan is not None:
-            with self.state.lock:
-                published.drawn_version = max(published.drawn_version, plan.version)
+            with state.lock:
+                state.published.error = f"autosave failed: {error}"
