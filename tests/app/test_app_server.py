@@ -1,4 +1,5 @@
-"""The app's handlers without a browser: presets, save/load inside the workdir, download."""
+"""The app's handlers with a browser-less client: presets, save/load inside the room's folder,
+download, and rooms: independent, followed read-only, forked."""
 
 from __future__ import annotations
 
@@ -6,15 +7,19 @@ import json
 
 import pytest
 
+from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.server import Playground, wait_for
+from visplan_app.rooms import RoomLimit, RoomLimits
+from visplan_app.server import Playground, page_query, wait_for
 
 
-class FakeClient:
-    """Stands in for a browser: records downloads and notifications."""
+class Handle:
+    """Stands in for a browser's ClientHandle in direct handler calls: its id, and what the app
+    sends it (downloads, notifications)."""
 
-    def __init__(self):
+    def __init__(self, client_id: int):
+        self.client_id = client_id
         self.files: list[tuple[str, bytes]] = []
         self.notes: list[tuple[str, str]] = []
 
@@ -25,62 +30,125 @@ class FakeClient:
         self.notes.append((title, body))
 
 
-def _settled(app) -> bool:
-    with app.state.lock:
-        return not app.state.pending and app.state.published.drawn_version == app.state.doc_version
-
-
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     doc = scenario_to_dict(load_bundled_scenario("default"))
-    playground = Playground(doc, tmp_path_factory.mktemp("workdir"), port=free_port())
-    assert wait_for(lambda: _settled(playground), 120.0)
+    playground = Playground(doc, tmp_path_factory.mktemp("workdir"), port=free_port(), limits=RoomLimits(max_rooms=4))
+    assert wait_for(lambda: playground.state.settled(), 120.0)
     yield playground
     playground.stop()
 
 
-def test_save_and_load_stay_inside_the_scenarios_folder(app):
-    client = FakeClient()
-    app.save_file("mine", client)
+def connect(app, query: str = "") -> tuple[RawClient, Handle]:
+    known = set(app.panels)
+    raw = RawClient(app.port, query)
+    assert wait_for(lambda: set(app.panels) - known and app.panels[max(set(app.panels) - known)].room is not None, 60.0)
+    return raw, Handle(max(set(app.panels) - known))
+
+
+@pytest.fixture(scope="module")
+def browser(app):
+    raw, handle = connect(app)
+    yield handle
+    raw.close()
+
+
+def test_the_page_query_names_the_room_and_the_followed_room():
+    assert page_query("?room=alice&follow=teacher") == ("alice", "teacher")
+    assert page_query("") == (None, None) and page_query(None) == (None, None)
+    assert page_query("?room=") == (None, None)
+
+
+def test_save_and_load_stay_inside_the_scenarios_folder(app, browser):
+    app.save_file(browser, "mine")
     saved = app.workdir / "scenarios" / "mine.json"
     assert json.loads(saved.read_text()) == app.state.document()
-    assert client.notes[-1][0] == "Saved"
+    assert browser.notes[-1][0] == "Saved"
     for name in ("../evil", "/tmp/evil.json", "..\\evil"):
-        app.save_file(name, client)
-        assert client.notes[-1][0] == "Save failed"
+        app.save_file(browser, name)
+        assert browser.notes[-1][0] == "Save failed"
     assert not (app.workdir / "evil.json").exists() and not (app.workdir.parent / "evil.json").exists()
     assert sorted(p.name for p in (app.workdir / "scenarios").iterdir()) == ["mine.json"]
-    app.load_file("../autosave", client)
-    assert client.notes[-1][0] == "Load failed"
-    assert "saved" in app.shared_gui.saved.label.lower() and "mine.json" in app.shared_gui.saved.options
+    app.load_file(browser, "../autosave")
+    assert browser.notes[-1][0] == "Load failed"
+    gui = app.panels[browser.client_id].gui
+    assert "saved" in gui.saved.label.lower() and "mine.json" in gui.saved.options
 
 
-def test_load_replaces_the_scenario_for_everyone(app):
-    client = FakeClient()
+def test_load_replaces_the_scenario_of_the_room(app, browser):
     other = scenario_to_dict(load_bundled_scenario("fig6_fov45"))
     (app.workdir / "scenarios" / "other.json").write_text(json.dumps(other))
-    app.load_file("other", client)
-    assert wait_for(lambda: app.state.document()["name"] == other["name"] and _settled(app), 120.0)
+    app.load_file(browser, "other")
+    assert wait_for(lambda: app.state.document()["name"] == other["name"] and app.state.settled(), 120.0)
     assert app.state.published.plan.scenario.name == other["name"]
-    app.preset("default")
-    assert wait_for(lambda: app.state.document()["name"] == "default" and _settled(app), 120.0)
+    app.preset(browser, "default")
+    assert wait_for(lambda: app.state.document()["name"] == "default" and app.state.settled(), 120.0)
 
 
-def test_a_broken_file_is_refused_with_its_field(app):
-    client = FakeClient()
+def test_a_broken_file_is_refused_with_its_field(app, browser):
     bad = scenario_to_dict(load_bundled_scenario("default"))
     bad["pois"][0]["position"] = ["high", 0, 1]
     (app.workdir / "scenarios" / "bad.json").write_text(json.dumps(bad))
     before = app.state.document()
-    app.load_file("bad", client)
-    title, body = client.notes[-1]
+    app.load_file(browser, "bad")
+    title, body = browser.notes[-1]
     assert title == "Load failed" and "pois[0].position" in body
     assert app.state.document() == before
 
 
-def test_download_sends_the_current_scenario_as_json(app):
-    client = FakeClient()
-    app.download(client)
-    filename, content = client.files[-1]
+def test_download_sends_the_current_scenario_as_json(app, browser):
+    app.download(browser)
+    filename, content = browser.files[-1]
     assert filename == "default.json"
     assert json.loads(content) == app.state.document()
+
+
+CRATE = "/objects/obstacle_crate"
+
+
+def test_rooms_follow_and_fork(app):
+    teacher, teacher_handle = connect(app, "?room=teacher")
+    other, _ = connect(app, "?room=other")
+    follower, follower_handle = connect(app, "?room=student&follow=teacher")
+    try:
+        room_t, room_o = app.room("teacher"), app.room("other")
+        assert wait_for(lambda: room_t.state.settled() and room_o.state.settled(), 120.0)
+        panel_f = app.panels[follower_handle.client_id]
+        assert panel_f.following and panel_f.room is room_t and panel_f.home == "student"
+        assert wait_for(lambda: teacher.has_gizmo(CRATE), 60.0)
+        assert not follower.has_gizmo(CRATE), "a follower gets no gizmo to drag"
+        other_plan, other_doc = room_o.state.published.plan, room_o.state.document()
+
+        teacher.drag(CRATE, (0.0, 0.45, 1.0), phase="start")
+        teacher.drag(CRATE, (0.0, 0.45, 1.0), phase="end")
+        assert wait_for(lambda: room_t.state.settled() and room_t.state.document() != other_doc, 120.0)
+        # The follower is drawn the teacher's new plan; the other room did not move.
+        assert wait_for(lambda: panel_f.drawn_plan is room_t.state.published.plan, 30.0)
+        assert room_o.state.published.plan is other_plan and room_o.state.document() == other_doc
+
+        # A follower's edit is refused; a fork copies the room and is its own afterwards.
+        app.add_obstacle(follower_handle)
+        assert follower_handle.notes[-1][0] == "Read-only"
+        app.fork(follower_handle)
+        room_s = app.room("student")
+        assert wait_for(lambda: room_s.state.settled() and room_s.state.document() == room_t.state.document(), 120.0)
+        assert not panel_f.following and panel_f.room is room_s
+        assert wait_for(lambda: follower.has_gizmo(CRATE), 60.0)
+        forked = room_s.state.document()
+        teacher.drag(CRATE, (0.0, 0.5, 1.0), phase="end")
+        assert wait_for(lambda: room_t.state.settled() and room_t.state.document() != forked, 120.0)
+        assert room_s.state.document() == forked
+        assert (app.rooms.folder("student") / "autosave.json").is_file()
+    finally:
+        for raw in (teacher, other, follower):
+            raw.close()
+
+
+def test_past_the_room_limit_a_browser_is_told_and_stays_where_it_is(app, browser):
+    with pytest.raises(RoomLimit):
+        for i in range(10):
+            app.room(f"fill{i}")
+    app.join(browser, "one-too-many")
+    title, body = browser.notes[-1]
+    assert title == "Room" and "rooms are open, the limit" in body
+    assert app.panels[browser.client_id].room.name == "default"

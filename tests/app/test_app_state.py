@@ -17,6 +17,7 @@ from visplan_app.state import (
     AddObstacle,
     AddPoi,
     DeleteObject,
+    History,
     MoveObject,
     ObstacleFrame,
     ReplaceDocument,
@@ -184,3 +185,21 @@ def test_symlink_out_of_the_folder_is_rejected_and_not_listed(tmp_path):
         scenario_file(tmp_path, "link.json")
     assert saved_scenarios(tmp_path) == ["mine.json"]
     assert scenario_file(tmp_path, "mine") == (folder / "mine.json").resolve()
+
+
+def test_history_makes_one_step_of_a_drag_and_of_a_quick_run_on_one_field(doc):
+    history = History()
+    crate = ObjectRef("obstacle", doc["obstacles"][0]["id"])
+    docs = [dict(doc, name=f"v{i}") for i in range(6)]
+    history.changed(docs[0], MoveObject(crate, (0.0, 0.0, 0.0), 0.0, False), 0.0)
+    history.changed(docs[1], MoveObject(crate, (0.1, 0.0, 0.0), 0.0, True), 0.1)
+    history.changed(docs[2], SetValue(("planner", "gain"), 1.0), 5.0)
+    history.changed(docs[3], SetValue(("planner", "gain"), 1.1), 5.5)
+    history.changed(docs[4], SetValue(("planner", "gain"), 1.2), 7.0)
+    assert history.undo == [docs[0], docs[2], docs[4]]
+    assert history.step(docs[5], back=True) == docs[4]
+    assert history.redo == [docs[5]]
+    history.changed(docs[4], AddPoi(), 8.0)
+    assert history.redo == [], "a new action drops what was undone"
+    assert History.from_json(history.to_json()).undo == history.undo
+    assert History.from_json("garbage").undo == []

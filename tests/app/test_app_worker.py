@@ -1,4 +1,5 @@
-"""The re-planning worker without a browser: coalescing, order, faults, invalid edits, autosave."""
+"""The planner pool without a browser: coalescing, order, faults, invalid edits, autosave,
+drag previews and their refinement, undo, and rooms that do not wait for each other."""
 
 from __future__ import annotations
 
@@ -14,20 +15,20 @@ from hypothesis import strategies as st
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.plan import ObjectRef, compute_plan
 from visplan_app.server import initial_document, wait_for
-from visplan_app.state import MoveObject, PlaygroundState, SetBaseline, SetValue, obstacle_frames
-from visplan_app.worker import Update, Worker
+from visplan_app.state import MoveObject, PlaygroundState, Redo, SetBaseline, SetValue, Undo, obstacle_frames
+from visplan_app.worker import PlannerPool, Update, preview_horizon_s
 
 
 class RecordingView:
-    """Collects what the worker publishes."""
+    """Collects what the pool publishes, with the room's error at that moment."""
 
     def __init__(self):
-        self.updates: list[Update] = []
+        self.updates: list[tuple[PlaygroundState, Update, str | None]] = []
         self.lock = threading.Lock()
 
-    def publish(self, update: Update) -> None:
+    def publish(self, state: PlaygroundState, update: Update) -> None:
         with self.lock:
-            self.updates.append(update)
+            self.updates.append((state, update, state.published.error))
 
 
 class GatedCompute:
@@ -35,18 +36,20 @@ class GatedCompute:
 
     def __init__(self):
         self.calls: list[dict] = []
+        self.horizons: list[float | None] = []
         self.gate = threading.Event()
         self.gate.set()
         self.entered = threading.Event()
         self.fail = False
 
-    def __call__(self, doc: dict, version: int, previous=None):
+    def __call__(self, doc: dict, version: int, previous=None, horizon_s=None):
         self.calls.append(doc)
+        self.horizons.append(horizon_s)
         self.entered.set()
         self.gate.wait(30.0)
         if self.fail:
             raise RuntimeError("forced fault")
-        return compute_plan(doc, version, previous)
+        return compute_plan(doc, version, previous, horizon_s=horizon_s)
 
 
 @pytest.fixture
@@ -54,23 +57,28 @@ def doc() -> dict:
     return scenario_to_dict(load_bundled_scenario("default"))
 
 
+def start_pool(view, compute, *states, **options) -> PlannerPool:
+    pool = PlannerPool(view, compute, **options)
+    pool.start()
+    for state in states:
+        pool.attach(state)
+    return pool
+
+
 @pytest.fixture
 def running(doc, tmp_path):
     state = PlaygroundState(doc, tmp_path)
     view = RecordingView()
     compute = GatedCompute()
-    worker = Worker(state, view, compute)
-    worker.start()
+    pool = start_pool(view, compute, state, workers=1)
     assert wait_for(lambda: state.published.plans_done == 1, 120.0)
-    yield state, view, compute, worker
+    yield state, view, compute, pool
     compute.gate.set()
-    worker.stop()
+    pool.stop()
 
 
 def settled(state: PlaygroundState) -> bool:
-    """Nothing queued and the plan of the current document published."""
-    with state.lock:
-        return not state.pending and state.published.drawn_version == state.doc_version
+    return state.settled()
 
 
 def _crate_moves(doc: dict, n: int, final_last: bool = True) -> list[MoveObject]:
@@ -78,7 +86,7 @@ def _crate_moves(doc: dict, n: int, final_last: bool = True) -> list[MoveObject]
     key = doc["obstacles"][0]["id"]
     ox, oy = frames[key].origin_xy
     return [
-        MoveObject(ObjectRef("obstacle", key), (ox + 0.004 * i, oy, 0.0), 0.0, final_last and i == n - 1)
+        MoveObject(ObjectRef("obstacle", key), (ox + 0.004 * i, oy, 0.0), 0.0, final_last and i == n)
         for i in range(1, n + 1)
     ]
 
@@ -126,7 +134,7 @@ def test_a_failing_replan_is_reported_and_the_worker_goes_on(running):
     assert wait_for(lambda: state.published.faults == 1, 60.0)
     assert "forced fault" in state.published.error
     assert state.published.plan is good, "the last valid plan stays"
-    assert view.updates[-1].error == state.published.error
+    assert view.updates[-1][2] == state.published.error
     assert worker.is_alive()
     compute.fail = False
     state.record(SetValue(("planner", "gain"), 1.2))
@@ -144,7 +152,6 @@ def test_an_invalid_edit_names_its_object_and_keeps_the_last_plan(running, doc):
     assert state.published.error_target == ObjectRef("poi", poi["id"])
     assert "pois[0]" in state.published.error
     assert state.published.plan is good
-    assert view.updates[-1].error_target == ObjectRef("poi", poi["id"])
 
 
 def test_an_inadmissible_goal_is_shown_on_the_goal(running):
@@ -186,41 +193,21 @@ def test_baseline_is_added_after_the_plan_and_marks_violations(running):
     assert wait_for(lambda: state.published.plan.baseline is None, 120.0)
 
 
-def test_client_views_are_made_and_dropped(running):
-    state, view, compute, worker = running
-    state.connect(7)
-    assert wait_for(lambda: any(7 in u.views for u in list(view.updates)), 30.0)
-    state.update_view(7, t_s=3.0)
-    assert wait_for(lambda: any(u.views.get(7) is not None and u.views[7].t_s == 3.0 for u in list(view.updates)), 30.0)
-    state.disconnect(7)
-    assert 7 not in state.clients
-
-
-def test_playback_advances_and_stops_at_the_end(running):
-    state, view, compute, worker = running
-    state.connect(3)
-    duration = state.published.plan.duration_s
-    state.update_view(3, t_s=max(duration - 0.3, 0.0), playing=True)
-    assert wait_for(lambda: not state.clients[3].playing, 30.0)
-    assert state.clients[3].t_s == pytest.approx(duration)
-
-
 def test_an_unplannable_start_is_shown_and_can_be_fixed(doc, tmp_path):
     """A scenario that loads but cannot be planned (an autosave, say) still opens for editing."""
     bad = json.loads(json.dumps(doc))
     bad["goal"][3] += np.pi
     state = PlaygroundState(bad, tmp_path)
     view = RecordingView()
-    worker = Worker(state, view)
-    worker.start()
+    pool = start_pool(view, compute_plan, state, workers=1)
     try:
         assert wait_for(lambda: state.published.error is not None, 120.0)
         assert state.published.plan is None and state.published.error_target == ObjectRef("goal")
-        assert view.updates[0].rebuild, "the objects are drawn so that they can be fixed"
+        assert view.updates[0][1].scene, "the objects are drawn so that they can be fixed"
         state.record(SetValue(("goal",), doc["goal"]))
         assert wait_for(lambda: state.published.plan is not None and state.published.error is None, 120.0)
     finally:
-        worker.stop()
+        pool.stop()
 
 
 class StubPlan:
@@ -231,6 +218,7 @@ class StubPlan:
         self.version = version
         self.baseline = None
         self.duration_s = 1.0
+        self.final = True
 
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -238,13 +226,12 @@ class StubPlan:
 def test_any_burst_ends_in_its_last_edit_planned_in_order(tmp_path, doc, gains, pauses):
     calls: list[tuple[int, float]] = []
 
-    def stub(d: dict, version: int, previous=None) -> StubPlan:
+    def stub(d: dict, version: int, previous=None, horizon_s=None) -> StubPlan:
         calls.append((version, d["planner"]["gain"]))
         return StubPlan(d, version)
 
     state = PlaygroundState(doc, tmp_path)
-    worker = Worker(state, RecordingView(), stub)
-    worker.start()
+    worker = start_pool(RecordingView(), stub, state, workers=1)
     try:
         for gain, pause in zip(gains, pauses + [False] * len(gains)):
             state.record(SetValue(("planner", "gain"), gain))
@@ -267,3 +254,91 @@ def test_an_edit_of_a_vanished_object_is_dropped_and_the_worker_goes_on(running)
     state.record(SetValue(("planner", "gain"), 1.3))
     assert wait_for(lambda: settled(state) and state.published.plan.scenario.planner.gain == 1.3, 120.0)
     assert worker.is_alive()
+
+
+def test_a_drag_is_previewed_then_refined_to_the_same_flight_when_the_mouse_rests(running, doc):
+    state, view, compute, worker = running
+    full_before = state.published.plan
+    assert preview_horizon_s(full_before, worker.preview_budget_s) is not None, "the default flight needs a preview"
+    move = _crate_moves(doc, 1, final_last=False)[0]
+    state.record(move)
+    assert wait_for(lambda: state.published.plan.version > full_before.version, 60.0)
+    preview = state.published.plan
+    assert not preview.final and preview.duration_s < full_before.duration_s
+    assert wait_for(lambda: state.published.plan.final and state.published.plan.version == preview.version, 60.0)
+    refined = state.published.plan
+    assert compute.horizons[-2] is not None and compute.horizons[-1] is None
+    # The preview is the first part of the very flight the refinement plans.
+    assert np.array_equal(refined.state[: len(preview.state)], preview.state)
+    kinds = {kind for kind, _ in state.published.latency_s}
+    assert {"preview", "refined"} <= kinds
+
+
+def test_undo_restores_the_previous_plan_exactly_and_redo_the_edit(running):
+    state, view, compute, worker = running
+    before_doc = state.document()
+    before = state.published.plan
+    state.record(SetValue(("planner", "gain"), 1.7))
+    assert wait_for(lambda: settled(state) and state.published.plan.scenario.planner.gain == 1.7, 120.0)
+    edited = state.published.plan
+    state.record(Undo())
+    assert wait_for(lambda: settled(state) and state.published.plan.scenario.planner.gain != 1.7, 120.0)
+    undone = state.published.plan
+    assert state.document() == before_doc
+    assert np.array_equal(undone.state, before.state) and np.array_equal(undone.input, before.input)
+    for name in before.margins:
+        assert np.array_equal(undone.margins[name], before.margins[name])
+    state.record(Redo())
+    assert wait_for(lambda: settled(state) and state.published.plan.scenario.planner.gain == 1.7, 120.0)
+    assert np.array_equal(state.published.plan.state, edited.state)
+
+
+def test_a_whole_drag_is_one_undo_step(running, doc):
+    state, view, compute, worker = running
+    before = state.document()
+    for move in _crate_moves(doc, 8):
+        state.record(move)
+    assert wait_for(lambda: settled(state), 120.0)
+    assert state.document() != before
+    state.record(Undo())
+    assert wait_for(lambda: settled(state) and state.document() == before, 120.0)
+    state.record(Undo())
+    assert wait_for(lambda: settled(state), 120.0)
+    assert state.document() == before, "nothing older to undo: the document stays"
+
+
+def test_a_slow_room_does_not_hold_up_another(doc, tmp_path):
+    slow_doc = json.loads(json.dumps(doc))
+    slow_doc["name"] = "slow"
+    release = threading.Event()
+    slow_started = threading.Event()
+
+    def compute(d, version, previous=None, horizon_s=None):
+        if d["name"] == "slow" and version > 1:
+            slow_started.set()
+            release.wait(60.0)
+        return compute_plan(d, version, previous, horizon_s=horizon_s)
+
+    slow = PlaygroundState(slow_doc, tmp_path / "slow")
+    quick = PlaygroundState(doc, tmp_path / "quick")
+    pool = start_pool(RecordingView(), compute, slow, quick, workers=2)
+    try:
+        assert wait_for(lambda: settled(slow) and settled(quick), 120.0)
+        slow.record(SetValue(("planner", "gain"), 1.4))
+        assert slow_started.wait(30.0)
+        quick.record(SetValue(("planner", "gain"), 1.3))
+        assert wait_for(lambda: settled(quick), 120.0)
+        assert quick.published.plan.scenario.planner.gain == 1.3
+        assert not slow.settled(), "the quick room was planned while the slow one was still planning"
+    finally:
+        release.set()
+        pool.stop()
+
+
+def test_preview_horizon_follows_the_last_full_plan(running):
+    state, view, compute, worker = running
+    plan = state.published.plan
+    assert preview_horizon_s(None, 0.03) is None
+    assert preview_horizon_s(plan, 1e3 * plan.plan_ms) is None, "a budget the whole flight fits in needs no preview"
+    short = preview_horizon_s(plan, 0.0)
+    assert short is not None and short == pytest.approx(25 * plan.scenario.planner.dt)

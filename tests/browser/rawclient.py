@@ -1,0 +1,207 @@
+"""A viser client with no browser: a websocket speaking viser's wire format, for load tests.
+
+It reports a camera (which is when viser counts a client as connected), answers the
+playground's request for the page's query with ``query`` (what ``/?room=NAME`` would give),
+keeps the names of the gizmos and the ids of the GUI controls it is sent, and can drag a gizmo
+or set a control the way the page does. Messages from the server are decoded on a reader
+thread (zstd-compressed msgpack, binary arrays left undecoded).
+
+    python -m tests.browser.rawclient --port P --rooms 6 --per-room 4 --hz 10 --seconds 60
+
+runs that many clients dragging an obstacle back and forth each (see :func:`drag_load`) and
+prints a JSON summary; the load test and the benchmark run it in a process of its own, so that
+decoding the server's messages does not compete with the server for the same interpreter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import threading
+import time
+
+import msgspec.msgpack
+import viser
+import websockets.sync.client
+import zstandard
+
+_DECODE = zstandard.ZstdDecompressor()
+
+
+def decode_frame(frame: bytes) -> list[dict]:
+    """The messages of one server frame."""
+    inner_len = int.from_bytes(frame[:8], "little")
+    compressed_len = int.from_bytes(frame[8:16], "little")
+    inner = _DECODE.decompress(frame[16 : 16 + compressed_len], max_output_size=inner_len)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+class RawClient:
+    """One websocket client of a viser server on 127.0.0.1 (see the module docstring)."""
+
+    def __init__(self, port: int, query: str = ""):
+        self.query = query
+        self.socket = websockets.sync.client.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=30
+        )
+        self.lock = threading.Lock()
+        self.gizmos: dict[str, str] = {}
+        self.controls: dict[str, str] = {}
+        self.received = 0
+        self.notes: list[tuple[str, str]] = []
+        self.errors: list[str] = []
+        self.closed = threading.Event()
+        self._send_lock = threading.Lock()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        self.send(
+            "ViewerCameraMessage",
+            wxyz=(1.0, 0.0, 0.0, 0.0),
+            position=(0.0, -6.0, 4.0),
+            fov=1.0,
+            near=0.01,
+            far=100.0,
+            image_height=600,
+            image_width=800,
+            look_at=(0.0, 0.0, 0.0),
+            up_direction=(0.0, 0.0, 1.0),
+        )
+
+    def send(self, message_type: str, **fields) -> None:
+        with self._send_lock:
+            self.socket.send(msgspec.msgpack.encode({"type": message_type, **fields}))
+
+    def _read(self) -> None:
+        try:
+            for frame in self.socket:
+                for message in decode_frame(frame):
+                    self._handle(message)
+        except websockets.exceptions.ConnectionClosedOK:
+            pass
+        except Exception as error:  # noqa: BLE001 - a test reads it from ``errors``
+            self.errors.append(f"{type(error).__name__}: {error}")
+        finally:
+            self.closed.set()
+
+    def _handle(self, message: dict) -> None:
+        kind = message.get("type")
+        with self.lock:
+            self.received += 1
+            if kind == "TransformControlsMessage":
+                self.gizmos[message["name"]] = message.get("owner", "")
+            elif kind == "NotificationShowMessage":
+                props = message.get("props") or {}
+                self.notes.append((props.get("title", ""), props.get("body", "")))
+            elif kind == "RemoveSceneNodeMessage":
+                self.gizmos.pop(message.get("name"), None)
+            elif kind == "GuiComponentMessage" or (isinstance(kind, str) and kind.startswith("Gui") and "props" in message):
+                label = (message.get("props") or {}).get("label")
+                if label:
+                    self.controls[label] = message["uuid"]
+        if kind == "LocalStorageGetItemRequestMessage":
+            self.send("LocalStorageGetItemResponseMessage", value=self.query, error=None, request_uuid=message["request_uuid"])
+
+    def has_gizmo(self, name: str) -> bool:
+        with self.lock:
+            return name in self.gizmos
+
+    def drag(self, name: str, position, yaw_rad: float = 0.0, phase: str = "update") -> None:
+        """Move gizmo ``name`` as a mouse drag does (``phase``: start, update or end)."""
+        with self.lock:
+            owner = self.gizmos.get(name, "")
+        if phase == "start":
+            self.send("TransformControlsDragStartMessage", name=name, owner=owner)
+        half = 0.5 * yaw_rad
+        self.send(
+            "TransformControlsUpdateMessage",
+            name=name,
+            wxyz=(math.cos(half), 0.0, 0.0, math.sin(half)),
+            position=tuple(float(v) for v in position),
+            owner=owner,
+        )
+        if phase == "end":
+            self.send("TransformControlsDragEndMessage", name=name, owner=owner)
+
+    def set_control(self, label: str, value) -> None:
+        """Set a GUI control's value (a slider moved, a box typed into, a button pressed)."""
+        with self.lock:
+            uuid = self.controls[label]
+        self.send("GuiUpdateMessage", uuid=uuid, updates={"value": value})
+
+    def close(self) -> None:
+        self.socket.close()
+        self._reader.join(10.0)
+
+
+def wait_until(predicate, timeout_s: float = 60.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return bool(predicate())
+
+
+def drag_load(port: int, rooms: int, per_room: int, hz: float, seconds: float, gizmo: str, origin, amplitude_m: float) -> dict:
+    """``rooms x per_room`` clients, each dragging ``gizmo`` of its room at ``hz`` for ``seconds``:
+    back and forth along y by ``amplitude_m`` around ``origin``, a release at the end. Returns
+    what was sent (the last pose per room), what each received, and any error."""
+    clients = [(f"load{r}", RawClient(port, f"?room=load{r}")) for r in range(rooms) for _ in range(per_room)]
+    ready = all(wait_until(lambda c=c: c.has_gizmo(gizmo), 120.0) for _, c in clients)
+    sent = {name: 0 for name, _ in clients}
+    last = {}
+    errors = [] if ready else [f"not every client received gizmo {gizmo}"]
+    start = time.monotonic()
+    period_s = 1.0 / hz
+    tick = 0
+    if ready:
+        for _, client in clients:
+            client.drag(gizmo, origin, phase="start")
+        while time.monotonic() - start < seconds:
+            for index, (room, client) in enumerate(clients):
+                phase_rad = 2.0 * math.pi * (tick * period_s / 4.0 + index / len(clients))
+                position = (origin[0], origin[1] + amplitude_m * math.sin(phase_rad), origin[2])
+                try:
+                    client.drag(gizmo, position)
+                except websockets.exceptions.ConnectionClosed as error:
+                    errors.append(f"{room}: {error}")
+                    continue
+                sent[room] += 1
+                last[room] = position
+            tick += 1
+            time.sleep(max(0.0, start + tick * period_s - time.monotonic()))
+        for room, client in clients:
+            client.drag(gizmo, last[room], phase="end")
+    time.sleep(1.0)
+    for room, client in clients:
+        errors.extend(f"{room}: {e}" for e in client.errors)
+        client.close()
+    return {
+        "clients": len(clients),
+        "sent": sent,
+        "last": {room: list(pose) for room, pose in last.items()},
+        "received": [client.received for _, client in clients],
+        "errors": errors,
+        "seconds": time.monotonic() - start,
+    }
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--port", type=int, required=True)
+    parser.add_argument("--rooms", type=int, default=6)
+    parser.add_argument("--per-room", type=int, default=4)
+    parser.add_argument("--hz", type=float, default=10.0)
+    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--gizmo", required=True, help="scene name of the gizmo every client drags")
+    parser.add_argument("--origin", type=float, nargs=3, required=True, help="the gizmo's pose to drag around")
+    parser.add_argument("--amplitude", type=float, default=0.05, help="drag amplitude along y (m)")
+    args = parser.parse_args(argv)
+    result = drag_load(args.port, args.rooms, args.per_room, args.hz, args.seconds, args.gizmo, args.origin, args.amplitude)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
