@@ -70,7 +70,8 @@ DEFAULT_PRESET = "default"
 QUERY_KEY = "visplan-page-query"
 
 #: How long a new browser has to report its page's query (s); then it joins the default room.
-QUERY_TIMEOUT_S = 5.0
+#: A page answers within a few seconds even in software WebGL next to other busy pages.
+QUERY_TIMEOUT_S = 30.0
 
 #: viser's client prefixes the keys of ``client.local_storage`` with this.
 _VISER_STORAGE_PREFIX = "viser-user:"
@@ -214,13 +215,16 @@ class Playground:
             client.gui.add_markdown(f"**⚠ {error}**")
             self._notify(client, "Server full", str(error))
             return
-        home, follow = page_query(self._read_query(client))
         doc = self.default_room.state.document()
         resolution = doc.get("camera", {}).get("resolution", [324, 324])
         gui = make_client_gui(client, self, self.presets, (int(resolution[1]), int(resolution[0])))
         panel = Panel(client, gui, BrowserScene(client, self._moved))
         self.panels[client_id] = panel
         self.views.add(client_id)
+        # The GUI is up while the page reports its address; then the browser enters its room.
+        home, follow = page_query(self._read_query(client))
+        if client_id not in self.panels:
+            return
         try:
             self._enter(panel, room_name(home) if home else DEFAULT_ROOM, following=False)
         except RoomLimit as error:

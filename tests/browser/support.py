@@ -146,14 +146,14 @@ def client_of(app, known: set[int]):
 def view_drawn(app, client) -> bool:
     """The browser's own view (drone, camera, field, charts) has been drawn once."""
     panel = app.panels.get(client.client_id)
-    return panel is not None and panel.drawn_plan is not None
+    return panel is not None and panel.view_plan is not None
 
 
-def open_session(app, browser, errors: list[str], settle_ms: int = 2500):
-    """A new page on the playground, once its viser client has drawn its own view:
-    ``(page, client)``; console errors land in ``errors``."""
+def open_session(app, browser, errors: list[str], settle_ms: int = 2500, query: str = ""):
+    """A new page on the playground (``query``: e.g. ``?room=a``), once its viser client has
+    drawn its own view: ``(page, client)``; console errors land in ``errors``."""
     known = set(app.server.get_clients())
-    page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
+    page = open_page(browser, f"http://127.0.0.1:{app.port}/{query}", errors)
     assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
     client = client_of(app, known)
     assert wait_until(page, lambda: view_drawn(app, client), 60.0)

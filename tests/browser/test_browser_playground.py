@@ -46,10 +46,10 @@ class SwitchableFault:
     def __init__(self):
         self.armed = threading.Event()
 
-    def __call__(self, doc: dict, version: int, previous=None):
+    def __call__(self, doc: dict, version: int, previous=None, horizon_s=None):
         if self.armed.is_set():
             raise RuntimeError("forced fault for the test")
-        return compute_plan(doc, version, previous)
+        return compute_plan(doc, version, previous, horizon_s=horizon_s)
 
 
 @pytest.fixture(scope="module")
@@ -83,9 +83,7 @@ def session(app, browser):
 
 
 def _settled(app) -> bool:
-    state = app.state
-    with state.lock:
-        return not state.pending and state.published.drawn_version == state.doc_version
+    return app.state.settled()
 
 
 def _expand(page, folder: str) -> None:
@@ -132,7 +130,7 @@ def test_dragging_an_obstacle_gizmo_replans(app, session):
     page, errors, client = session
     scn = app.state.published.plan.scenario
     obstacle = scn.obstacles[0]
-    gizmo = app.scene.gizmos[ObjectRef("obstacle", obstacle.id)]
+    gizmo = app.panels[client.client_id].scene.gizmos[ObjectRef("obstacle", obstacle.id)]
     origin = np.asarray(gizmo.position, dtype=float)
     # Pull the obstacle 0.3 m along the gizmo axis that points most directly away from the PoI:
     # its shadow shrinks, so the start and the goal stay admissible.
@@ -169,7 +167,7 @@ def test_moving_the_timeline_changes_the_camera_image(app, session):
     duration = app.state.published.plan.duration_s
     set_number(page, "Time [s]", round(0.6 * duration, 2))
     assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
-    assert app.state.clients[client.client_id].t_s == pytest.approx(round(0.6 * duration, 2), abs=0.05)
+    assert app.views.get(client.client_id).t_s == pytest.approx(round(0.6 * duration, 2), abs=0.05)
     assert wait_until(page, lambda: changed_fraction(before, element_pixels(page, image)) > 0.01, 20.0)
 
 
@@ -188,14 +186,14 @@ def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
     shown = message.split(" (")[0]
     assert wait_until(page, lambda: page.get_by_text(shown).count() >= 1, 20.0), "the panel shows it"
     # Next to the object: a scene label under the gizmo of the object the message names.
-    label = app.scene.error_label
+    label = app.panels[client.client_id].scene.error_label
     assert label is not None and label.name.startswith(node_of(target) + "/") and message in label.text
     set_number(page, "Half FoV h [deg]", original)
     assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
     assert wait_until(page, lambda: page.get_by_text(shown).count() == 0, 20.0)
 
 
-def test_two_browsers_see_the_same_scene(app, browser, session):
+def test_two_browsers_in_one_room_see_the_same_scene(app, browser, session):
     page, errors, client = session
     errors_2: list[str] = []
     page_2, client_2 = open_session(app, browser, errors_2, settle_ms=1500)
@@ -204,21 +202,21 @@ def test_two_browsers_see_the_same_scene(app, browser, session):
         page.get_by_text("Objects", exact=True).first.click()
         page.get_by_role("button", name="Add obstacle", exact=True).click()
         assert wait_until(page, lambda: "obstacle1" in {o["id"] for o in app.state.document()["obstacles"]}, 20.0)
-        assert wait_until(page_2, lambda: ObjectRef("obstacle", "obstacle1") in app.scene.gizmos, 20.0)
+        assert wait_until(page_2, lambda: ObjectRef("obstacle", "obstacle1") in app.panels[client_2.client_id].scene.gizmos, 20.0)
         assert wait_until(page_2, lambda: changed_fraction(before_2, canvas_pixels(page_2)) > 0.002, 20.0)
         # Layer toggles are each browser's own.
         page_2.wait_for_timeout(1000)
         before_2 = canvas_pixels(page_2)
         checkbox(page_2, "Vector field").click()
-        assert wait_until(page_2, lambda: not app.state.clients[client_2.client_id].layers["field"], 20.0)
-        assert app.state.clients[client.client_id].layers["field"]
+        assert wait_until(page_2, lambda: not app.views.get(client_2.client_id).layers["field"], 20.0)
+        assert app.views.get(client.client_id).layers["field"]
         assert wait_until(page_2, lambda: changed_fraction(before_2, canvas_pixels(page_2)) > 0.002, 20.0)
         assert errors_2 == []
     finally:
         app.state.record(DeleteObject(ObjectRef("obstacle", "obstacle1")))
         page_2.close()
     assert wait_until(page, lambda: _settled(app) and app.state.published.error is None, 60.0)
-    assert wait_for(lambda: len(app.state.clients) == 1, 20.0), "the second browser's view is dropped"
+    assert wait_for(lambda: len(app.views.views) == 1, 20.0), "the second browser's view is dropped"
 
 
 def test_a_forced_fault_in_a_replan_leaves_the_server_serving(app, browser, session, fault):
@@ -232,7 +230,7 @@ def test_a_forced_fault_in_a_replan_leaves_the_server_serving(app, browser, sess
         assert wait_until(page, lambda: page.get_by_text("re-plan failed", exact=False).count() >= 1, 20.0)
     finally:
         fault.armed.clear()
-    assert app.worker.is_alive()
+    assert app.pool.is_alive()
     set_number(page, "Gain k", 1.1)
     assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
     assert app.state.published.plan.scenario.planner.gain == pytest.approx(1.1)
