@@ -100,6 +100,7 @@ class Plan:
     planners: tuple[visplan.Planner, ...]
     plan_ms: float
     simulate_ms: float = 0.0
+    cpu_ms: float = 0.0
     final: bool = True
 
     @property
@@ -201,6 +202,7 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None, horizon_
     scenario with ``t_max`` cut to the horizon.
     """
     t0 = time.perf_counter()
+    cpu0 = time.thread_time()
     scn = parse_document(doc)
     segments = scn.segments()
     scene = SceneGeometry(scn)
@@ -257,6 +259,7 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None, horizon_
         planners=tuple(planners),
         plan_ms=1e3 * (time.perf_counter() - t0),
         simulate_ms=simulate_ms,
+        cpu_ms=1e3 * (time.thread_time() - cpu0),
         final=flown is scn or bool(traj.reached),
     )
 

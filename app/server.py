@@ -586,13 +586,17 @@ def serve(
     host: str,
     port: int,
     workdir: Path,
-    limits: RoomLimits = RoomLimits(),
+    max_rooms: int = RoomLimits.max_rooms,
+    max_browsers: int = RoomLimits.max_browsers,
+    idle_unload_s: float = RoomLimits.idle_unload_s,
     workers: int = 2,
 ) -> None:
-    """``visplan serve``: run the playground until interrupted (see :func:`initial_document`).
+    """``visplan serve``: run the playground until interrupted (see :func:`initial_document`
+    and :class:`visplan_app.rooms.RoomLimits`).
 
     Raises ``ScenarioError`` when a ``scenario`` path does not load.
     """
+    limits = RoomLimits(max_rooms, max_browsers, idle_unload_s)
     workdir = Path(workdir).expanduser()
     doc, source = initial_document(scenario, workdir)
     app = Playground(doc, workdir, host=host, port=port, limits=limits, workers=workers)

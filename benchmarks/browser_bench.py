@@ -1,6 +1,12 @@
-"""Update to changed pixels in headless chromium, and the playground's screenshots.
+"""Drag latency, the load of many browsers, and update to changed pixels in headless chromium.
 
-    python benchmarks/browser_bench.py [--updates 12] [--screenshots docs/screenshots]
+    python benchmarks/browser_bench.py [--updates 12] [--load-seconds 60] [--screenshots docs/screenshots]
+
+First the drag-to-preview and release-to-final latencies of ``visplan_app.bench`` (server
+side). Then the load: raw websocket clients (``tests.browser.rawclient``, in a process of their
+own) dragging their room's crate at 10 Hz, for rooms x clients of 1 x 1, 2 x 2 and 6 x 4; the
+figure is the p95 from a drag event's arrival to the plan drawn for it, over every room, with
+the single client's as the reference (goal: 6 x 4 within 2x of it).
 
 Starts the playground on the default scenario, opens it in Debian's chromium (Playwright with
 ``executable_path``; never a downloaded browser) and, for each sample, moves an obstacle on
@@ -25,7 +31,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.browser.support import (  # noqa: E402 - the repository root must be on the path first
+from tests.app.test_app_load import run_load  # noqa: E402 - the repository root must be on the path first
+from tests.browser.support import (  # noqa: E402
     canvas_pixels,
     changed_fraction,
     client_of,
@@ -37,6 +44,7 @@ from tests.browser.support import (  # noqa: E402 - the repository root must be 
     wait_until,
 )
 from visplan.scenario import bundled_scenarios, load_bundled_scenario, scenario_to_dict  # noqa: E402
+from visplan_app.bench import drag_replan_ms, percentiles_ms  # noqa: E402
 from visplan_app.meshes import quat_z  # noqa: E402
 from visplan_app.plan import ObjectRef  # noqa: E402
 from visplan_app.server import DEFAULT_PRESET, Playground, wait_for  # noqa: E402
@@ -44,8 +52,34 @@ from visplan_app.state import MoveObject, SetBaseline, obstacle_frames  # noqa: 
 
 
 def _settled(app) -> bool:
-    with app.state.lock:
-        return not app.state.pending and app.state.published.drawn_version == app.state.doc_version
+    return app.state.settled()
+
+
+def measure_load(doc: dict, rooms: int, per_room: int, seconds: float) -> dict[str, float]:
+    """p50/p95 (ms) from a drag's arrival to its plan drawn, over all rooms of a load run."""
+    with tempfile.TemporaryDirectory() as workdir:
+        app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
+        try:
+            assert wait_for(lambda: _settled(app), 120.0)
+            result = run_load(app, rooms, per_room, seconds)
+            samples = []
+            for r in range(rooms):
+                room = app.room(f"load{r}")
+                wait_for(room.state.settled, 120.0)
+                samples += [s for kind, s in room.state.published.latency_s if kind == "preview"]
+        finally:
+            app.stop()
+    p50, p95 = percentiles_ms(samples)
+    rss = result["rss_mb"]
+    return {
+        "p50_ms": p50,
+        "p95_ms": p95,
+        "samples": float(len(samples)),
+        "sent": float(sum(result["sent"].values())),
+        "errors": float(len(result["errors"])),
+        "rss_start_mb": rss[len(rss) // 3] if rss else float("nan"),
+        "rss_end_mb": rss[-1] if rss else float("nan"),
+    }
 
 
 def _until_changed(page, before: np.ndarray, t0: float, shot_s: list[float]) -> float:
@@ -183,10 +217,29 @@ def main(argv=None) -> int:
     parser.add_argument("--updates", type=int, default=12, help="samples (default %(default)s)")
     parser.add_argument("--screenshots", type=Path, default=None, help="also write PNGs into this folder")
     parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
+    parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run (default %(default)s)")
     args = parser.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
     doc = scenario_to_dict(load_bundled_scenario(args.scenario))
+    drag = drag_replan_ms()
+    print(
+        f"Drag to preview p50 {drag['preview_p50_ms']:.1f} ms, p95 {drag['preview_p95_ms']:.1f} ms (goal p95 <= 30); "
+        f"release to final p50 {drag['final_p50_ms']:.1f} ms, p95 {drag['final_p95_ms']:.1f} ms (goal p95 <= 50); "
+        f"planning CPU: preview p50 {drag['preview_cpu_p50_ms']:.1f} ms, full p50 {drag['final_cpu_p50_ms']:.1f} ms",
+        flush=True,
+    )
+    single = None
+    for rooms, per_room in ((1, 1), (2, 2), (6, 4)):
+        load = measure_load(doc, rooms, per_room, args.load_seconds)
+        single = single or load["p95_ms"]
+        print(
+            f"Load {rooms} rooms x {per_room} clients at 10 Hz for {args.load_seconds:g} s: drag to drawn plan "
+            f"p50 {load['p50_ms']:.0f} ms, p95 {load['p95_ms']:.0f} ms ({load['p95_ms'] / single:.1f}x the single "
+            f"client; {load['sent']:.0f} drags sent; "
+            f"{load['errors']:.0f} errors; server RSS {load['rss_start_mb']:.0f} -> {load['rss_end_mb']:.0f} MB)",
+            flush=True,
+        )
     with tempfile.TemporaryDirectory() as workdir, sync_playwright() as playwright:
         app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
         browser = launch(playwright)

@@ -54,13 +54,28 @@ def _port(text: str) -> int:
     return port
 
 
-def _positive_hz(text: str) -> float:
+def _positive_number(unit: str):
+    """An argument type: a finite number above zero, in ``unit``."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(value) and value > 0.0):
+            raise argparse.ArgumentTypeError(f"must be a positive number of {unit}, got {text}")
+        return value
+
+    return parse
+
+
+def _positive_int(text: str) -> int:
     try:
-        value = float(text)
+        value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a positive number of Hz, got {text}")
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
     return value
 
 
@@ -88,8 +103,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default %(default)s)")
     p.add_argument("--port", type=_port, default=8080, help="port (default %(default)s)")
     p.add_argument("--workdir", type=Path, default=Path("~/.visplan"),
-                   help="the only folder the browser reads and writes; autosaves go here "
-                        "(default %(default)s)")
+                   help="the only folder the browser reads and writes; autosaves go here, other "
+                        "rooms' in rooms/NAME/ (default %(default)s)")
+    p.add_argument("--max-rooms", type=_positive_int, default=12,
+                   help="rooms loaded at once (default %(default)s)")
+    p.add_argument("--max-browsers", type=_positive_int, default=48,
+                   help="browsers connected at once (default %(default)s)")
+    p.add_argument("--idle-unload", type=_positive_number("seconds"), default=300.0, metavar="S",
+                   help="seconds an empty room stays loaded before it is saved and unloaded (default %(default)s)")
+    p.add_argument("--workers", type=_positive_int, default=2,
+                   help="planner threads shared by the rooms (default %(default)s)")
 
     p = sub.add_parser("run", help="simulate a scenario and write the trajectory")
     p.add_argument("scenario", type=Path, metavar="SCENARIO")
@@ -120,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="F")
     p.add_argument("--force", action="store_true",
                    help="write the best flight fit even when it breaks a constraint")
-    p.add_argument("--rate", type=_positive_hz, default=50.0, metavar="HZ",
+    p.add_argument("--rate", type=_positive_number("Hz"), default=50.0, metavar="HZ",
                    help="setpoints-csv sample rate (default %(default)s)")
 
     p = sub.add_parser("fly", help="fly the exported flight on a simulated Crazyflie and re-check it")
@@ -260,6 +283,10 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
             host=args.host,
             port=args.port,
             workdir=args.workdir.expanduser(),
+            max_rooms=args.max_rooms,
+            max_browsers=args.max_browsers,
+            idle_unload_s=args.idle_unload,
+            workers=args.workers,
         )
     except ScenarioError as err:
         raise BadInput(err.located()) from None

@@ -20,7 +20,6 @@ from tests.browser.support import (
     drag,
     element_pixels,
     free_port,
-    launch,
     open_session,
     open_page,
     project,
@@ -36,8 +35,6 @@ pytestmark = [
     pytest.mark.browser,
     pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"), reason="needs Debian's chromium (apt-get install chromium)"),
 ]
-
-playwright_api = pytest.importorskip("playwright.sync_api")
 
 
 class SwitchableFault:
@@ -63,14 +60,6 @@ def app(tmp_path_factory, fault):
     assert wait_for(lambda: playground.state.published.plans_done >= 1, 120.0), playground.state.published.error
     yield playground
     playground.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright_api.sync_playwright() as playwright:
-        chromium = launch(playwright)
-        yield chromium
-        chromium.close()
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import os
 import numpy as np
 import pytest
 
-from tests.browser.support import canvas_pixels, changed_fraction, free_port, launch, open_session, wait_until
+from tests.browser.support import canvas_pixels, changed_fraction, free_port, open_session, wait_until
 from visplan_app.plan import ObjectRef
 from visplan_app.server import start_playground, wait_for
 
@@ -21,8 +21,6 @@ pytestmark = [
     pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"), reason="needs Debian's chromium (apt-get install chromium)"),
 ]
 
-playwright_api = pytest.importorskip("playwright.sync_api")
-
 
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
@@ -30,14 +28,6 @@ def app(tmp_path_factory):
     assert wait_for(lambda: playground.state.settled(), 120.0), playground.state.published.error
     yield playground
     playground.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright_api.sync_playwright() as playwright:
-        chromium = launch(playwright)
-        yield chromium
-        chromium.close()
 
 
 @pytest.fixture(scope="module")
