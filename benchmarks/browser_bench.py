@@ -45,10 +45,9 @@ from tests.browser.support import (  # noqa: E402
 )
 from visplan.scenario import bundled_scenarios, load_bundled_scenario, scenario_to_dict  # noqa: E402
 from visplan_app.bench import drag_replan_ms, percentiles_ms  # noqa: E402
-from visplan_app.meshes import quat_z  # noqa: E402
 from visplan_app.plan import ObjectRef  # noqa: E402
 from visplan_app.server import DEFAULT_PRESET, Playground, wait_for  # noqa: E402
-from visplan_app.state import MoveObject, SetBaseline, obstacle_frames  # noqa: E402
+from visplan_app.state import MoveObject, ReplaceDocument, SetBaseline, obstacle_frames  # noqa: E402
 
 
 def _settled(app) -> bool:
@@ -100,9 +99,9 @@ def measure_view_updates(app, page, client, updates: int) -> dict[str, float]:
         page.wait_for_timeout(700)
         before = canvas_pixels(page)
         t0 = time.perf_counter()
-        app.state.update_view(client.client_id, layers={"trajectory": i % 2 == 1, "field": i % 2 == 1})
+        app.views.update(client.client_id, layers={"trajectory": i % 2 == 1, "field": i % 2 == 1})
         samples.append(_until_changed(page, before, t0, shot_s))
-    app.state.update_view(client.client_id, layers={"trajectory": True, "field": True})
+    app.views.update(client.client_id, layers={"trajectory": True, "field": True})
     return {"median_ms": 1e3 * statistics.median(samples), "p95_ms": 1e3 * float(np.percentile(samples, 95))}
 
 
@@ -133,10 +132,7 @@ def _expand(page, folder: str) -> None:
 
 
 def _move_obstacle(app, key: str, x_m: float, y_m: float, yaw_rad: float) -> None:
-    """Move an obstacle as its gizmo would: the gizmo in every browser, and the edit."""
-    gizmo = app.scene.gizmos[ObjectRef("obstacle", key)]
-    gizmo.position = (x_m, y_m, float(gizmo.position[2]))
-    gizmo.wxyz = quat_z(yaw_rad)
+    """Move an obstacle as a released drag would (every browser's gizmo follows the edit)."""
     app.state.record(MoveObject(ObjectRef("obstacle", key), (x_m, y_m, 0.0), yaw_rad, final=True))
 
 
@@ -168,7 +164,7 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     written.append(_shoot(page, out / "playground_overview.png"))
 
     duration = app.state.published.plan.duration_s
-    app.state.update_view(client.client_id, t_s=0.55 * duration)
+    app.views.update(client.client_id, t_s=0.55 * duration)
     _expand(page, "Charts")
     page.get_by_text("Camera view", exact=True).first.click()
     assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
@@ -201,11 +197,11 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     ]
     several.sort(key=lambda name: "virtual" not in name)
     if several:
-        app.preset(several[0])
+        app.state.record(ReplaceDocument(scenario_to_dict(load_bundled_scenario(several[0])), "preset"))
         assert wait_until(page, lambda: app.state.document()["name"] == several[0] and _settled(app), 120.0)
         page.wait_for_timeout(3000)
         written.append(_shoot(page, out / "playground_virtual_obstacles.png"))
-        app.preset(DEFAULT_PRESET)
+        app.state.record(ReplaceDocument(scenario_to_dict(load_bundled_scenario(DEFAULT_PRESET)), "preset"))
     page.close()
     if errors:
         print("console errors while taking screenshots:", *errors, sep="\n  ", file=sys.stderr)
@@ -217,7 +213,7 @@ def main(argv=None) -> int:
     parser.add_argument("--updates", type=int, default=12, help="samples (default %(default)s)")
     parser.add_argument("--screenshots", type=Path, default=None, help="also write PNGs into this folder")
     parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
-    parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run (default %(default)s)")
+    parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run, 0 for none (default %(default)s)")
     args = parser.parse_args(argv)
     from playwright.sync_api import sync_playwright
 
@@ -230,7 +226,7 @@ def main(argv=None) -> int:
         flush=True,
     )
     single = None
-    for rooms, per_room in ((1, 1), (2, 2), (6, 4)):
+    for rooms, per_room in ((1, 1), (2, 2), (6, 4)) if args.load_seconds > 0 else ():
         load = measure_load(doc, rooms, per_room, args.load_seconds)
         single = single or load["p95_ms"]
         print(
