@@ -161,7 +161,7 @@ class Playground:
         self.presets = list(bundled_scenarios())
         self.pool = PlannerPool(self, compute, workers=workers, **pool_options)
         self.rooms = Rooms(workdir, doc, limits, attach=self.pool.attach, busy=self.pool.busy)
-        self.default_room = self.rooms.open(DEFAULT_ROOM, doc)
+        self.rooms.open(DEFAULT_ROOM, doc)
         self.views = Views(self._draw_view, self._duration_of)
         self.panels: dict[int, Panel] = {}
         self._renderers: dict[str, tuple[object, Renderer]] = {}
@@ -176,6 +176,11 @@ class Playground:
     @property
     def port(self) -> int:
         return self.server.get_port()
+
+    @property
+    def default_room(self) -> Room:
+        """The default room (loaded again if it was unloaded while empty)."""
+        return self.rooms.open(DEFAULT_ROOM)
 
     @property
     def state(self) -> PlaygroundState:

@@ -68,9 +68,14 @@ def _page_pixels(page, box) -> np.ndarray:
 SCENE_WIDTH_SHARE = 0.6
 
 
+def scene_canvas(page):
+    """The 3-D canvas (three.js marks it with ``data-engine``; the page has other canvases)."""
+    return page.locator("canvas[data-engine]").first
+
+
 def canvas_pixels(page) -> np.ndarray:
     """The part of the 3-D canvas that the GUI panel does not cover, as RGB (H, W, 3)."""
-    box = dict(page.locator("canvas").first.bounding_box())
+    box = dict(scene_canvas(page).bounding_box())
     box["width"] = SCENE_WIDTH_SHARE * box["width"]
     return _page_pixels(page, box)
 

@@ -23,6 +23,7 @@ from tests.browser.support import (
     open_session,
     open_page,
     project,
+    scene_canvas,
     set_number,
     wait_until,
 )
@@ -128,7 +129,7 @@ def test_dragging_an_obstacle_gizmo_replans(app, session):
     e_axis = np.eye(3)[axis]
     before_plan = app.state.published.plan
     before_pixels = canvas_pixels(page)
-    box = page.locator("canvas").first.bounding_box()
+    box = scene_canvas(page).bounding_box()
     grab = project(client, origin + 0.45 * e_axis, box["width"], box["height"])
     drop = project(client, origin + (0.45 + 0.3 * np.sign(away[axis])) * e_axis, box["width"], box["height"])
     drag(page, (box["x"] + grab[0], box["y"] + grab[1]), (box["x"] + drop[0], box["y"] + drop[1]))
