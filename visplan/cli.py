@@ -1,4 +1,4 @@
-"""The ``visplan`` command: run, check, serve, compare, report, film, export, fly, bench.
+"""The ``visplan`` command: run, check, serve, compare, report, film, export, fly, sweep, bench.
 
 This module owns argument parsing and the handling of bad input: a scenario or trajectory
 that cannot be used, a bad option or an unwritable output ends with one line on stderr
@@ -29,7 +29,8 @@ PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 TOL = VIOLATION_TOL
-OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim"}
+OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "dask": "sweep",
+                     "pyarrow": "sweep"}
 """Packages only some commands need -> the extra that installs them."""
 
 
@@ -86,6 +87,16 @@ def _non_negative(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not (math.isfinite(value) and value >= 0.0):
         raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
     return value
 
 
@@ -153,6 +164,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gust", type=_non_negative, default=0.0, metavar="N",
                    help="peak force of one horizontal gust in N (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the gust (default %(default)s)")
+
+    from visplan.sweep.example import EXAMPLE
+
+    p = sub.add_parser("sweep", help="many seeded runs over scenarios, planners and parameters, "
+                       "on Dask", epilog=EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("spec", type=Path, metavar="SPEC", help="the sweep's JSON or TOML file")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR",
+                   help="folder of the table (Parquet); a sweep started again skips what is there")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_positive_int, metavar="N",
+                       help="a LocalCluster of N single-threaded workers (default: one per core)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask cluster")
+
+    p = sub.add_parser("sweep-report", help="a sweep's tables and figures as markdown")
+    p.add_argument("dir", type=Path, metavar="DIR", help="the folder `visplan sweep` wrote")
 
     sub.add_parser("bench", help="the benchmark report (further arguments go to it)",
                    add_help=False)
@@ -339,6 +365,37 @@ def cmd_fly(args: argparse.Namespace) -> int | None:
     return fly_file(args.trajectory, Disturbance(args.noise, args.gust, seed=args.seed))
 
 
+def cmd_sweep(args: argparse.Namespace) -> int | None:
+    from visplan.sweep.spec import SpecError, load_spec
+
+    try:
+        spec = load_spec(args.spec)
+    except SpecError as err:
+        raise BadInput(err.located()) from None
+    out = _folder_target(args.out, "--out")
+    from visplan.sweep.engine import SweepError, run_sweep
+
+    try:
+        outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler)
+    except SweepError as err:
+        raise BadInput(str(err)) from None
+    print(outcome.summary(out))
+    return 0
+
+
+def cmd_sweep_report(args: argparse.Namespace) -> int | None:
+    from visplan.sweep.report import write_report
+
+    if not args.dir.is_dir():
+        raise BadInput(f"{args.dir}: not a folder")
+    try:
+        path = write_report(args.dir)
+    except FileNotFoundError as err:
+        raise BadInput(str(err)) from None
+    print(f"sweep-report: wrote {path} and its figures")
+    return 0
+
+
 def cmd_bench(argv: list[str]) -> int | None:
     from visplan.bench import main as bench_main
 
@@ -354,6 +411,8 @@ COMMANDS = {
     "film": cmd_film,
     "export": cmd_export,
     "fly": cmd_fly,
+    "sweep": cmd_sweep,
+    "sweep-report": cmd_sweep_report,
 }
 
 
