@@ -43,22 +43,10 @@ SCENE_PARAMETERS = ("camera.half_fov_h", "camera.half_fov_v", "standoff", "vehic
 """Grid keys outside ``planner.*``: the camera's half-angles [rad] and two distances [m]."""
 
 
-class SpecError(ValueError):
+class SpecError(ScenarioError):
     """A spec that cannot be used: ``field`` is the path to the bad entry
-    (``blocks[0].grid.planner.gain[1]``); ``str(err)`` is ``"field: message"``."""
-
-    def __init__(self, field: str, message: str, path: str | None = None) -> None:
-        super().__init__(field, message)
-        self.field = field
-        self.message = message
-        self.path = path
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.message}"
-
-    def located(self) -> str:
-        """One line naming the file (when known) and the field."""
-        return str(self) if self.path is None else f"{self.path}: {self}"
+    (``blocks[0].grid.planner.gain[1]``), ``path`` the spec file; ``located()`` is the one
+    line naming both."""
 
 
 @dataclass(frozen=True)
@@ -163,7 +151,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         text = Path(path).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
         reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise SpecError(source, f"cannot read: {reason}", None) from None
+        raise SpecError(source, f"cannot read: {reason}") from None
     try:
         if Path(path).suffix.lower() == ".toml":
             raw = tomllib.loads(text)
@@ -171,7 +159,7 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
             raw = json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
         kind = "TOML" if Path(path).suffix.lower() == ".toml" else "JSON"
-        raise SpecError(source, f"not valid {kind}: {err}", None) from None
+        raise SpecError(source, f"not valid {kind}: {err}") from None
     try:
         return parse_spec(raw, Path(path).resolve().parent, text, Path(path).stem)
     except SpecError as err:
@@ -294,7 +282,8 @@ def _sources(value: Any, where: str, base_dir: Path) -> list[Source]:
         try:
             scn = load_scenario(path)
         except ScenarioError as err:
-            raise SpecError(f"{where}.file", f"{file_name}: {err}") from None
+            detail = err.message if err.field == err.path else str(err)
+            raise SpecError(f"{where}.file", f"{file_name}: {detail}") from None
         return [Source("file", scn.name, "file", scn)]
     if kind == "random":
         args = _mapping(arg, f"{where}.random")
