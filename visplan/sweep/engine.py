@@ -53,7 +53,11 @@ class SweepError(RuntimeError):
 
 
 class SandboxPlugin(WorkerPlugin):
-    """Gives each thread of a worker its own :class:`Sandbox`; kills them all at teardown."""
+    """Gives each thread of a worker its own :class:`Sandbox`; kills them all at teardown.
+
+    Idempotent: registering it again keeps the running sandboxes."""
+
+    idempotent = True
 
     def setup(self, worker) -> None:
         self._sandboxes: dict[int, Sandbox] = {}
@@ -221,9 +225,11 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
               stream: TextIO | None = sys.stderr, flush_s: float = 1.0) -> SweepOutcome:
     """Run every run of ``spec`` not yet stored in ``out_dir``, storing rows as they come.
 
-    The cluster is ``client``'s when given, else one from :func:`connect`. Messages and the
-    progress bar go to ``stream`` (``None``: silent). ``KeyboardInterrupt`` stores the rows
-    that arrived before it and propagates.
+    The cluster is ``client``'s when given, else one from :func:`connect`. The run
+    processes stay on a given client's workers, for its next sweep, until its cluster closes
+    or ``client.unregister_worker_plugin(PLUGIN_NAME)``; on a cluster of its own they end with
+    the sweep. Messages and the progress bar go to ``stream`` (``None``: silent).
+    ``KeyboardInterrupt`` stores the rows that arrived before it and propagates.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -234,15 +240,17 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     write_manifest(spec, out_dir)
     if pending:
         with contextlib.ExitStack() as stack:
-            if client is None:
+            own_client = client is None
+            if own_client:
                 client = stack.enter_context(connect(workers, scheduler))
             _say(stream, f"sweep {spec.name}: {len(pending)} runs to go of {len(spec.runs)} "
-                         f"({outcome.stored_before} stored already) on "
-                         f"{sum(client.nthreads().values())} worker threads")
+                         f"({outcome.stored_before} stored already), "
+                         f"{sum(client.nthreads().values())} worker threads so far")
             line, outcome.dashboard = dashboard_line(client)
             _say(stream, line)
             client.register_plugin(SandboxPlugin(), name=PLUGIN_NAME)
-            stack.callback(client.unregister_worker_plugin, PLUGIN_NAME)
+            if own_client:
+                stack.callback(client.unregister_worker_plugin, PLUGIN_NAME)
             progress = Progress(len(spec.runs), outcome.stored_before, stream)
             tic = time.monotonic()
             try:

@@ -36,8 +36,9 @@ worker died."""
 FAILED = ("error", "timeout", "lost")
 """The statuses that count as failures on the progress bar."""
 
-TIMING_COLUMNS = ("wall_s", "update_median_us", "update_p95_us", "solve_median_us")
-"""Columns that measure the machine rather than the run."""
+TIMING_COLUMNS = ("wall_s", "cpu_s", "update_median_us", "update_p95_us", "solve_median_us")
+"""Columns that measure the machine rather than the run: the wall and CPU time of the
+simulation and its row [s] (not of building the scenario), the controller's update times."""
 
 SCENARIO_CACHE_SIZE = 64
 """Generated scenarios kept by a process, so that the runs of one seed draw it once."""
@@ -118,7 +119,7 @@ def execute_run(run: RunSpec, cache: OrderedDict | None = None) -> dict[str, Any
     except ScenarioError as err:
         return failed_row(run, "refused", f"scenario: {err}")
     facts = scenario_facts(scn)
-    tic = time.perf_counter()
+    tic, cpu_tic = time.perf_counter(), time.process_time()
     try:
         if run.planner not in CONTROLLERS:
             # A module:function planner joins the registry of the process that flies it.
@@ -128,9 +129,9 @@ def execute_run(run: RunSpec, cache: OrderedDict | None = None) -> dict[str, Any
         return {**failed_row(run, "refused", str(err)), **facts}
     except Exception as err:
         return {**failed_row(run, "error", exception_text(err)), **facts}
-    wall_s = time.perf_counter() - tic
+    wall_s, cpu_s = time.perf_counter() - tic, time.process_time() - cpu_tic
     return {**identity_row(run), "status": "done", "error": None, **facts,
-            **trajectory_columns(traj), "wall_s": wall_s}
+            **trajectory_columns(traj), "wall_s": wall_s, "cpu_s": cpu_s}
 
 
 def scenario_facts(scn: Scenario) -> dict[str, Any]:
