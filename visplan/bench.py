@@ -221,6 +221,7 @@ def _optional_sections(cvf_median_us: float) -> list[str]:
     for title, module, name in (
         ("Camera rendering", "visplan.render", "bench_fps"),
         ("Playground drag to re-planned layers", "visplan_app.bench", "drag_replan_ms"),
+        ("Sweep engine", "visplan.sweep.bench", "summary"),
     ):
         try:
             measure = getattr(importlib.import_module(module), name)

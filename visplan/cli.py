@@ -176,6 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--workers", type=_positive_int, metavar="N",
                        help="a LocalCluster of N single-threaded workers (default: one per core)")
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask cluster")
+    p.add_argument("--runs-per-task", type=_positive_int, default=1, metavar="K",
+                   help="runs per Dask task: more relieve a large cluster's scheduler "
+                        "(default %(default)s)")
 
     p = sub.add_parser("sweep-report", help="a sweep's tables and figures as markdown")
     p.add_argument("dir", type=Path, metavar="DIR", help="the folder `visplan sweep` wrote")
@@ -376,7 +379,8 @@ def cmd_sweep(args: argparse.Namespace) -> int | None:
     from visplan.sweep.engine import SweepError, run_sweep
 
     try:
-        outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler)
+        outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
+                            runs_per_task=args.runs_per_task)
     except SweepError as err:
         raise BadInput(str(err)) from None
     print(outcome.summary(out))

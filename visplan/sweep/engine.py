@@ -74,9 +74,11 @@ class SandboxPlugin(WorkerPlugin):
             return self._sandboxes.setdefault(threading.get_ident(), Sandbox())
 
 
-def fly(run: RunSpec) -> dict[str, Any]:
-    """The Dask task: ``run`` flown in the calling worker thread's sandbox."""
-    return get_worker().plugins[PLUGIN_NAME].sandbox().run(run)
+def fly(runs: tuple[RunSpec, ...]) -> list[dict[str, Any]]:
+    """The Dask task: ``runs`` flown one after the other in the calling worker thread's
+    sandbox, each within its own time limit."""
+    sandbox = get_worker().plugins[PLUGIN_NAME].sandbox()
+    return [sandbox.run(run) for run in runs]
 
 
 @dataclass
@@ -206,24 +208,32 @@ def write_manifest(spec: SweepSpec, out_dir: Path) -> None:
     path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
 
 
-def _row_of(future, run: RunSpec) -> dict[str, Any]:
+def _rows_of(future, runs: tuple[RunSpec, ...]) -> list[dict[str, Any]]:
+    """The rows a finished task brought back, or one failed row per run of a task that did
+    not finish."""
     if future.status == "finished":
         return future.result()
     if future.status == "cancelled":
-        return failed_row(run, "lost", "the task was cancelled (the scheduler lost it)")
-    try:
-        err = future.exception()
-    except FutureCancelledError as cancelled:
-        return failed_row(run, "lost", f"the task was cancelled: {cancelled}")
-    if isinstance(err, KilledWorker):
-        return failed_row(run, "lost", f"its worker died: {err}")
-    return failed_row(run, "error", exception_text(err))
+        reason = ("lost", "the task was cancelled (the scheduler lost it)")
+    else:
+        try:
+            err = future.exception()
+        except FutureCancelledError as cancelled:
+            reason = ("lost", f"the task was cancelled: {cancelled}")
+        else:
+            reason = (("lost", f"its worker died: {err}") if isinstance(err, KilledWorker)
+                      else ("error", exception_text(err)))
+    return [failed_row(run, *reason) for run in runs]
 
 
 def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
               scheduler: str | None = None, client: Client | None = None,
-              stream: TextIO | None = sys.stderr, flush_s: float = 1.0) -> SweepOutcome:
+              runs_per_task: int = 1, stream: TextIO | None = sys.stderr,
+              flush_s: float = 1.0) -> SweepOutcome:
     """Run every run of ``spec`` not yet stored in ``out_dir``, storing rows as they come.
+
+    ``runs_per_task`` consecutive runs make one Dask task (a large cluster's scheduler then
+    handles that many times fewer tasks; each run keeps its own time limit).
 
     The cluster is ``client``'s when given, else one from :func:`connect`. The run
     processes stay on a given client's workers, for its next sweep, until its cluster closes
@@ -254,7 +264,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
             progress = Progress(len(spec.runs), outcome.stored_before, stream)
             tic = time.monotonic()
             try:
-                for row in _submit_all(client, pending):
+                for row in _submit_all(client, pending, runs_per_task):
                     store.add(row)
                     outcome.statuses[row["status"]] += 1
                     progress.update(row["status"])
@@ -266,23 +276,24 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     return outcome
 
 
-def _submit_all(client: Client, runs: list[RunSpec]) -> Iterator[dict[str, Any]]:
-    """Rows of ``runs`` as they finish; a few times the cluster's threads are in flight at a
-    time, so that the scheduler never holds a whole large sweep."""
-    window = max(256, 4 * sum(client.nthreads().values()))
-    todo = iter(runs)
-    by_key: dict[str, RunSpec] = {}
+def _submit_all(client: Client, runs: list[RunSpec], runs_per_task: int
+                ) -> Iterator[dict[str, Any]]:
+    """Rows of ``runs`` as their tasks finish; a few times the cluster's threads are in
+    flight at a time, so that the scheduler never holds a whole large sweep."""
+    window = max(64, 4 * sum(client.nthreads().values()))
+    batches = (tuple(runs[i:i + runs_per_task]) for i in range(0, len(runs), runs_per_task))
+    by_key: dict[str, tuple[RunSpec, ...]] = {}
 
-    def submit(run: RunSpec):
-        future = client.submit(fly, run, key=f"visplan-run-{run.run_id}")
-        by_key[future.key] = run
+    def submit(batch: tuple[RunSpec, ...]):
+        future = client.submit(fly, batch, key=f"visplan-runs-{batch[0].run_id}-{len(batch)}")
+        by_key[future.key] = batch
         return future
 
-    flying = as_completed([submit(run) for run in itertools.islice(todo, window)])
+    flying = as_completed([submit(batch) for batch in itertools.islice(batches, window)])
     for future in flying:
-        yield _row_of(future, by_key.pop(future.key))
+        yield from _rows_of(future, by_key.pop(future.key))
         future.release()
-        following = next(todo, None)
+        following = next(batches, None)
         if following is not None:
             flying.add(submit(following))
 

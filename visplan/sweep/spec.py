@@ -166,9 +166,11 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         raise SpecError(err.field, err.message, source) from None
 
 
-def parse_spec(raw: Any, base_dir: Path, text: str = "", default_name: str = "sweep"
-               ) -> SweepSpec:
-    """Check and expand a spec already read into ``raw``; files are found from ``base_dir``."""
+def parse_spec(raw: Any, base_dir: Path | None = None, text: str = "",
+               default_name: str = "sweep") -> SweepSpec:
+    """Check and expand a spec already read into ``raw``; scenario files are found from
+    ``base_dir`` (default: the current folder)."""
+    base_dir = Path.cwd() if base_dir is None else base_dir
     top = _mapping(raw, "spec")
     _keys(top, "spec", required=("blocks",), optional=("name", "time_limit_s"))
     name = _string(top.get("name", default_name), "name")
