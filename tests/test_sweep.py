@@ -117,6 +117,14 @@ def test_a_sweep_started_again_runs_nothing(small_sweep, client) -> None:
     assert read_rows(out).equals(before)
 
 
+def test_several_runs_per_task_give_the_same_table(small_sweep, client, tmp_path) -> None:
+    spec, out, _ = small_sweep
+    run_sweep(spec, tmp_path, client=client, runs_per_task=4, stream=None)
+    drop = list(TIMING_COLUMNS)
+    one, four = (read_rows(d).drop_columns(drop).sort_by("run_id") for d in (out, tmp_path))
+    assert one.equals(four)
+
+
 def test_raising_hanging_and_dying_runs_become_rows(client, tmp_path) -> None:
     spec = parse_spec({"time_limit_s": 3, "blocks": [{
         "scenarios": [{"bundled": "fig11_one_obstacle"}],

@@ -5,8 +5,9 @@ runs :func:`visplan.compare.run_comparison` on the bundled analogs (``fig6*``, `
 ``fig12*``, ``fig13*``), copies the figures and tables to ``OUT/figures/<scenario>/`` and
 sets each claim of the paper next to what the run shows, held or not: a baseline that does
 not fail the way the paper says is reported as such. Then every planner runs on seeded random
-scenarios, and a last section measures the OccMPC's solve time per control step against one
-CVF update, in this one process, and how the OccMPC's behaviour depends on its slack weights.
+scenarios, the rates of the sweep stored in ``OUT/sweep`` are included when there is one, and a
+last section measures the OccMPC's solve time per control step against one CVF update, in
+this one process, and how the OccMPC's behaviour depends on its slack weights.
 """
 
 from __future__ import annotations
@@ -446,6 +447,21 @@ def _flown_markdown() -> str:
         return f"## Flown on a simulated Crazyflie\n\nNot measured: {err} (`pip install '.[sim]'`).\n"
 
 
+def sweep_markdown(out: Path) -> str:
+    """The rates of the sweep in ``out/sweep`` (its ``summary.md``, written by
+    ``visplan sweep-report``) and a link to its report; nothing without one."""
+    summary = out / "sweep" / "summary.md"
+    if not summary.is_file():
+        return ""
+    return "\n".join([
+        "## Beyond the figures: a sweep of many runs", "",
+        "The claims above rest on a handful of scenarios; the sweep in `sweep/` (its spec "
+        "`sweep/spec.toml`, run with `visplan sweep`, see `sweeps.md`) gives rates over many. "
+        "Its [report](sweep/report.md) breaks them down by scenario category, constraint, "
+        "swept parameter and start (the Fig. 13 map).", "",
+        summary.read_text(encoding="utf-8").strip(), ""])
+
+
 def _planner_update_cpu_us(scn: Scenario, states: np.ndarray, repeats: int = 5) -> float:
     """Median process CPU time of one ``Planner.velocity`` call over ``states`` [us].
 
@@ -578,6 +594,7 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
     parts.append(guarantees_markdown(out))
     parts.append(random_markdown(range(20), ("cvf", "naive", "gvg", "occmpc"), 60.0))
     parts.append(_flown_markdown())
+    parts.append(sweep_markdown(out))
     parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
                  f"{platform.python_version()}, CasADi {casadi.__version__}.\n")

@@ -24,6 +24,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -164,14 +165,18 @@ def connect(workers: int | None = None, scheduler: str | None = None) -> Iterato
     if scheduler is not None:
         try:
             client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError) as err:
+        except (OSError, TimeoutError, ValueError) as err:
             raise SweepError(f"--scheduler {scheduler}: cannot connect: {err}") from None
         with client:
             yield client
         return
-    with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                      processes=True, dashboard_address="127.0.0.1:8787",
-                      silence_logs=logging.CRITICAL) as cluster, Client(cluster) as client:
+    with warnings.catch_warnings():
+        # A busy dashboard port moves to a free one, whose address is printed anyway.
+        warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
+        cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                               processes=True, dashboard_address="127.0.0.1:8787",
+                               silence_logs=logging.CRITICAL)
+    with cluster, Client(cluster) as client:
         yield client
 
 
