@@ -3,8 +3,9 @@
 Seeded runs (random single-PoI scenarios of every kind, flown by ``cvf``, ``naive``, ``gvg``
 and ``straight``) are flown serially in this process (:func:`visplan.sweep.engine.run_serial`,
 the reference) and through the engine on a LocalCluster of one worker and on one of two,
-each started and warmed up first (run processes started on other runs, so that the one-off
-start-up is timed on its own). Each repeat takes new seeds, flown by all three, so that no
+each started and warmed up first (run processes started, and every planner's modules
+imported, on other runs, so that the one-off start-up is timed on its own; this process is
+warmed up the same way). Each repeat takes new seeds, flown by all three, so that no
 run finds its scenario drawn already; the figures are medians over the repeats.
 
 Two clocks: wall time, which on a shared machine moves with the others' load (the load
@@ -48,9 +49,11 @@ def bench_spec(seeds: int, first_seed: int = 100) -> SweepSpec:
 
 
 def _warm_up_spec(workers: int) -> SweepSpec:
+    """Runs of every bench planner, enough for each worker to fly each (and so to import
+    its modules) before anything is timed."""
     return parse_spec({"name": "warm-up", "blocks": [{
-        "scenarios": [{"bundled": "fig6_fov45"}], "planners": ["naive"],
-        "grid": {"planner.gain": [0.5 + 0.1 * i for i in range(4 * workers)]}}]})
+        "scenarios": [{"bundled": "fig11_one_obstacle"}], "planners": list(BENCH_PLANNERS),
+        "grid": {"planner.gain": [0.5 + 0.1 * i for i in range(2 * workers)]}}]})
 
 
 def _noop(i: int) -> int:
@@ -99,6 +102,7 @@ def measure(seeds: int = 6, repeats: int = 3) -> dict:
     flown serially, then on one worker, then on two, one cluster alive at a time."""
     load = os.getloadavg()[0]
     samples: dict[str, list[float]] = {}
+    run_serial(_warm_up_spec(1))
     with tempfile.TemporaryDirectory() as tmp:
         for rep in range(repeats):
             spec = bench_spec(seeds, 100 + rep * seeds)

@@ -175,8 +175,9 @@ def margin_table(rows: Sequence[Row]) -> list[str]:
             bad = [r for r in group if violated(r, (name,))]
             steps = [r[f"steps_{name}"] for r in bad]
             lines.append([f"`{planner}`", name, str(len(group)), _pct(len(bad), len(group)),
-                          f"{np.median(worst):+.3f}", f"{np.percentile(worst, 95):+.3f}",
-                          f"{max(worst):+.3f}", f"{np.median(steps):.0f}" if steps else "-"])
+                          _margin(float(np.median(worst))),
+                          _margin(float(np.percentile(worst, 95))), _margin(max(worst)),
+                          f"{np.median(steps):.0f}" if steps else "-"])
     return _table(head, lines)
 
 
@@ -186,9 +187,16 @@ def swept(rows: Sequence[Row], parameters: Sequence[str]) -> list[str]:
             if len({row.get(key) for row in rows if row.get(key) is not None}) > 1]
 
 
+def _margin(value: float) -> str:
+    """A margin with its sign; one too small for three decimals in scientific notation, so
+    that a violation does not read as zero."""
+    return f"{value:+.3f}" if value == 0.0 or abs(value) >= 5e-4 else f"{value:+.1e}"
+
+
 def parameter_table(rows: Sequence[Row], key: str) -> list[str]:
-    """Reached and reached-with-no-violation per value of ``key`` and planner."""
-    planners = _planners(rows)
+    """Reached and reached-with-no-violation per value of ``key`` and planner (the planners
+    whose runs set it)."""
+    planners = _planners([row for row in rows if row.get(key) is not None])
     values = sorted({row[key] for row in rows if row.get(key) is not None})
     head = [key] + [f"`{p}` reached / no violation" for p in planners]
     lines = []
@@ -355,17 +363,19 @@ def failure_table(rows: Sequence[Row], most: int = 15) -> list[str]:
 
 
 def cost_table(rows: Sequence[Row]) -> list[str]:
-    """Wall time of a flown run per planner, and what one worker does in an hour."""
+    """Wall and CPU time of a flown run per planner (the simulation, not the scenario's
+    drawing), and what one core does in an hour at the mean CPU time."""
     head = ["planner", "flown runs", "median wall per run [s]", "95th percentile [s]",
-            "total [min]", "runs per worker-hour at the mean"]
+            "median CPU per run [s]", "total CPU [min]", "runs per core-hour"]
     lines = []
     for (planner,), group in _by([r for r in rows if _flown(r)], "planner").items():
         wall = np.array([r["wall_s"] for r in group if r["wall_s"] is not None])
-        if not wall.size:
+        cpu = np.array([r["cpu_s"] for r in group if r["cpu_s"] is not None])
+        if not wall.size or not cpu.size:
             continue
         lines.append([f"`{planner}`", str(len(group)), f"{np.median(wall):.3f}",
-                      f"{np.percentile(wall, 95):.3f}", f"{wall.sum() / 60:.1f}",
-                      f"{3600 / wall.mean():,.0f}"])
+                      f"{np.percentile(wall, 95):.3f}", f"{np.median(cpu):.3f}",
+                      f"{cpu.sum() / 60:.1f}", f"{3600 / cpu.mean():,.0f}"])
     return _table(head, lines)
 
 
@@ -386,7 +396,7 @@ def write_report(sweep_dir: str | os.PathLike) -> Path:
     name = manifest.get("name", out.name)
     intro = (f"{len(rows)} runs ({', '.join(f'{n} {s}' for s, n in statuses.most_common())}) "
              f"of {len(_planners(rows))} planners over {len({r['scenario'] for r in rows})} "
-             f"scenarios, each run stopped after {manifest.get('time_limit_s', '?')} s of wall "
+             f"scenarios, each run stopped after {manifest.get('time_limit_s', '?'):g} s of wall "
              "time at most. Rates are shares of each planner's runs (a refused or failed run "
              "counts as not reaching the goal); a constraint is violated when its largest "
              f"margin exceeds {TOL:g} (m, or m/s and rad/s for the input bound).")

@@ -59,8 +59,8 @@ class Source:
     label: str
     """The scenario's name in the table (``fig11_one_obstacle``, ``random-crossing-7``)."""
     category: str
-    """The group it is counted in: the generator's kind (``crossing``, ``2 PoIs``), or the
-    bundled name, or ``file``."""
+    """The group it is counted in: the generator's kind (``crossing``, ``2 PoIs``),
+    ``bundled``, ``file`` or ``start grid``."""
     scenario: Scenario | None = None
     """The loaded scenario (``bundled``, ``file``); ``None`` for a generator."""
     seed: int | None = None
@@ -277,7 +277,7 @@ def _sources(value: Any, where: str, base_dir: Path) -> list[Source]:
             scn = load_bundled_scenario(name)
         except ScenarioError as err:
             raise SpecError(f"{where}.bundled", err.message) from None
-        return [Source("bundled", name, name, scn)]
+        return [Source("bundled", name, "bundled", scn)]
     if kind == "file":
         file_name = _string(arg, f"{where}.file")
         path = base_dir / Path(file_name).expanduser()
