@@ -34,3 +34,14 @@ def hanging_planner(scn, segment):
 
 def dying_planner(scn, segment):
     return _KillsItsProcess()
+
+
+class _KillsItsWorker:
+    def velocity(self, t_s, y):
+        os.kill(os.getppid(), signal.SIGKILL)
+        while True:
+            pass
+
+
+def worker_killing_planner(scn, segment):
+    return _KillsItsWorker()

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+dask = pytest.importorskip("dask")
 pytest.importorskip("distributed")
 pytest.importorskip("pyarrow")
 
@@ -59,7 +60,7 @@ def repo_on_path():
 @pytest.fixture(scope="module")
 def client(repo_on_path):
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                      dashboard_address=None) as cluster, Client(cluster) as c:
+                      dashboard_address=":0") as cluster, Client(cluster) as c:
         yield c
 
 
@@ -141,6 +142,24 @@ def test_raising_hanging_and_dying_runs_become_rows(client, tmp_path) -> None:
     assert "killed by SIGKILL" in rows["dying_planner"]["error"]
     assert rows["cvf"]["status"] == rows["naive"]["status"] == "done"
     assert rows["cvf"]["reached"] and rows["cvf"]["max_occlusion"] < 0
+
+
+def test_a_run_that_kills_its_worker_is_a_row_and_the_sweep_ends(repo_on_path,
+                                                                 tmp_path) -> None:
+    spec = parse_spec({"blocks": [{
+        "scenarios": [{"bundled": "fig6_fov45"}],
+        "planners": ["naive", "tests.sweep_planners:worker_killing_planner"]}]}, ROOT)
+    # Dask gives up on a task at the first worker that dies running it (by default it tries
+    # three more workers, and this run would kill each of them).
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
+            LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                         dashboard_address=":0") as cluster, Client(cluster) as own:
+        outcome = run_sweep(spec, tmp_path, client=own, stream=None)
+    rows = {row["planner"]: row for row in read_rows(tmp_path).to_pylist()}
+    assert outcome.statuses == {"lost": 1, "done": 1}
+    lost = rows["tests.sweep_planners:worker_killing_planner"]
+    assert lost["status"] == "lost" and lost["error"].startswith("its worker died")
+    assert rows["naive"]["status"] == "done"
 
 
 def test_the_report_has_its_tables_and_figures(small_sweep) -> None:
