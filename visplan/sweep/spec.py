@@ -35,6 +35,7 @@ from visplan.baselines import CONTROLLERS
 from visplan.random_scenarios import KINDS
 from visplan.scenario import (PlannerParams, Scenario, ScenarioError, load_bundled_scenario,
                               load_scenario, scenario_to_dict, validate_scenario)
+from visplan.start_grid import grid_pose
 
 DEFAULT_TIME_LIMIT_S = 300.0
 """Wall time after which a run is stopped, unless the spec says otherwise [s]."""
@@ -316,36 +317,34 @@ def _sources(value: Any, where: str, base_dir: Path) -> list[Source]:
 
 def _start_grid(value: Any, where: str, base_dir: Path) -> StartGrid:
     args = _mapping(value, where)
-    _keys(args, where, required=("scenario", "spacing_m"), optional=("z_m",))
+    _keys(args, where, required=("scenario", "spacing_m"))
     sources = _sources(args["scenario"], f"{where}.scenario", base_dir)
     if sources[0].scenario is None:
         raise SpecError(f"{where}.scenario", "needs a bundled or file scenario")
     source = dataclasses.replace(sources[0], category="start grid")
     spacing = _positive(args["spacing_m"], f"{where}.spacing_m")
-    scn = source.scenario
-    z_m = _number(args.get("z_m", scn.start[2]), f"{where}.z_m")
-    starts = grid_starts(scn, spacing, z_m)
+    starts = grid_starts(source.scenario, spacing)
     if not starts:
-        raise SpecError(where, f"no admissible start on a {spacing:g} m grid at z = {z_m:g} m")
+        raise SpecError(where, f"no admissible start on a {spacing:g} m grid")
     return StartGrid(source, starts, spacing)
 
 
-def grid_starts(scn: Scenario, spacing_m: float, z_m: float
+def grid_starts(scn: Scenario, spacing_m: float
                 ) -> tuple[tuple[float, float, float, float], ...]:
-    """Starts at the centres of a ``spacing_m`` grid over the workspace, at height ``z_m``,
-    yawed at the first leg's PoIs' centroid; those that break an exact constraint (FORMATS.md
-    margins above zero) are left out, the planners' own working sets are not applied."""
-    segment = scn.segments()[0]
+    """Starts at the centres of a ``spacing_m`` grid over the workspace, each the pose one
+    would pick there (:func:`visplan.start_grid.grid_pose`: the yaw in the middle of the first
+    leg's PoIs' joint window, the height in the middle of the band), kept where it breaks no
+    exact constraint (:func:`visplan.metrics.violated`); the planners' working sets are left
+    to the planners."""
+    poi_ids = scn.segments()[0].pois
     (x0, y0, _), (x1, y1, _) = scn.workspace.min, scn.workspace.max
-    xs = np.arange(x0 + spacing_m / 2, x1, spacing_m)
-    ys = np.arange(y0 + spacing_m / 2, y1, spacing_m)
-    p_xy = np.array([(x, y) for y in ys for x in xs], dtype=float)
-    centre = np.mean([scn.poi(i).position for i in segment.pois], axis=0)
-    yaw = np.arctan2(centre[1] - p_xy[:, 1], centre[0] - p_xy[:, 0])
-    states = np.column_stack([p_xy, np.full(len(p_xy), z_m), yaw])
-    margins = metrics.trajectory_margins(scn, states, [segment.pois] * len(states))
-    worst = np.max(np.column_stack(list(margins.values())), axis=1)
-    return tuple(tuple(round(float(v), 9) for v in y) for y in states[worst <= 0.0])
+    starts = []
+    for y in np.arange(y0 + spacing_m / 2, y1, spacing_m):
+        for x in np.arange(x0 + spacing_m / 2, x1, spacing_m):
+            pose = grid_pose(scn, (x, y), poi_ids)
+            if pose is not None and not metrics.violated(scn, pose, poi_ids):
+                starts.append(tuple(round(float(v), 9) for v in pose))
+    return tuple(starts)
 
 
 def _counts(args: Mapping[str, Any], where: str) -> tuple[int, int]:
