@@ -13,13 +13,15 @@ average is printed), and the CPU time of this process and all its children (the 
 the workers, their run processes), which measures the engine's own work whatever the load.
 Printed: overhead per run against the serial runs [ms] (in CPU, split into the work per run
 and the idle cluster's background work, measured over a few idle seconds), throughput with 1
-and 2 workers and their ratio, the scheduler's cost per task (no-op tasks), and the runs per
-hour of 100 workers at the measured per-run cost.
+and 2 workers and their ratio, with the CPU the processes got per second of wall time (which
+bounds that ratio on a shared machine), the scheduler's cost per task (no-op tasks), and the
+runs per hour of 100 workers at the measured per-run cost.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import statistics
@@ -107,7 +109,7 @@ def measure(seeds: int = 6, repeats: int = 3) -> dict:
         for rep in range(repeats):
             spec = bench_spec(seeds, 100 + rep * seeds)
             n = len(spec.runs)
-            serial_wall, serial_cpu = _timed(lambda: run_serial(spec))
+            serial_wall, serial_cpu = _timed(functools.partial(run_serial, spec))
             one = engine_run(spec, 1, Path(tmp) / f"{rep}-1")
             two = engine_run(spec, 2, Path(tmp) / f"{rep}-2")
             for key, value in (
@@ -120,6 +122,8 @@ def measure(seeds: int = 6, repeats: int = 3) -> dict:
                                          - serial_cpu) / n),
                     ("runs_per_s_1", n / one["wall_s"]), ("runs_per_s_2", n / two["wall_s"]),
                     ("speedup_2", one["wall_s"] / two["wall_s"]),
+                    ("cores_1", one["cpu_s"] / one["wall_s"]),
+                    ("cores_2", two["cpu_s"] / two["wall_s"]),
                     ("cluster_start_s", two["start_s"]), ("warm_up_s", two["warm_s"]),
                     ("scheduler_ms_per_task", two["noop_s"])):
                 samples.setdefault(key, []).append(value)
@@ -149,7 +153,8 @@ def report_lines(m: dict) -> list[str]:
         f"({100 * m['background_cpu_share']:.1f} % of a core while idle)",
         f"  throughput: {m['runs_per_s_1']:.2f} runs/s with 1 worker, {m['runs_per_s_2']:.2f} "
         f"with 2: {m['speedup_2']:.2f}x (goal: >= 1.8x; each repeat: "
-        f"{', '.join(f'{s:.2f}x' for s in m['speedup_2_all'])})",
+        f"{', '.join(f'{s:.2f}x' for s in m['speedup_2_all'])}); the processes got "
+        f"{m['cores_1']:.2f} cores' worth of CPU with 1 worker, {m['cores_2']:.2f} with 2",
         f"  one-off: a 2-worker cluster starts in {m['cluster_start_s']:.1f} s, its run "
         f"processes start and fly their first runs in {m['warm_up_s']:.1f} s",
         f"  scheduler: {m['scheduler_ms_per_task']:.2f} ms per no-op task here, a ceiling of "
