@@ -130,12 +130,20 @@ class CheckResult:
 
 
 def check_states(
-    scn: Scenario, states: np.ndarray, active_pois: Sequence[Sequence[str]]
+    scn: Scenario, states: np.ndarray, active_pois: Sequence[Sequence[str]], keep: tuple[float, float] = (0.0, 0.0)
 ) -> CheckResult:
-    """Margins of the states ``(K, 4)`` watching ``active_pois[k]`` at step k."""
+    """Margins of the states ``(K, 4)`` watching ``active_pois[k]`` at step k.
+
+    ``keep`` ``(m, rad)``: every constraint tightened by a tracking margin (what a planner
+    keeping it claims): half-angles ``rad`` smaller, the vehicle radius and the stand-off ``m``
+    larger, the box ``m`` smaller on every side, and line of sight clear from every point
+    within ``m`` (``occlusion`` is then at least ``m`` minus the distance to the occluded
+    region).
+    """
     Y = np.atleast_2d(np.asarray(states, dtype=float))
     if Y.shape[1] != 4 or len(active_pois) != len(Y):
         raise ValueError(f"states {Y.shape} and {len(active_pois)} PoI lists do not match")
+    keep_m, keep_rad = keep
     K = len(Y)
     P_world = np.array([p.position for p in scn.pois], dtype=float).reshape(-1, 3)
     mask = watched_mask(scn, active_pois)
@@ -143,8 +151,8 @@ def check_states(
     cam = camera_coordinates(P_world[None, :, :], Y[:, None, :])
     xc, yc, zc = cam[..., 0], cam[..., 1], cam[..., 2]
     per_poi = {
-        "fov_h": np.abs(xc) - math.tan(scn.camera.half_fov_h) * zc,
-        "fov_v": np.abs(yc) - math.tan(scn.camera.half_fov_v) * zc,
+        "fov_h": np.abs(xc) - math.tan(scn.camera.half_fov_h - keep_rad) * zc,
+        "fov_v": np.abs(yc) - math.tan(scn.camera.half_fov_v - keep_rad) * zc,
         "front": -zc,
     }
     blockers = obstacle_union(scn)
@@ -154,18 +162,22 @@ def check_states(
         if rows.size:
             poi_xy = np.broadcast_to(P_world[j, :2], (rows.size, 2))
             occ[rows, j] = occlusion_margins(Y[rows, :2], poi_xy, blockers)
+            hidden = occluded_region(scn, scn.pois[j].id) if keep_m > 0.0 else shapely.Polygon()
+            if not hidden.is_empty:
+                near_hidden = keep_m - shapely.distance(shapely.points(Y[rows, :2]), hidden)
+                occ[rows, j] = np.maximum(occ[rows, j], near_hidden)
     per_poi["occlusion"] = occ
     per_poi = {k: np.where(mask, v, -np.inf) for k, v in per_poi.items()}
 
     margins = {k: v.max(axis=1, initial=-np.inf) for k, v in per_poi.items()}
-    margins["collision"] = scn.vehicle_radius - _signed_distance(Y[:, :2], blockers)
+    margins["collision"] = scn.vehicle_radius + keep_m - _signed_distance(Y[:, :2], blockers)
     if len(P_world):
         dist_xy = np.linalg.norm(Y[:, None, :2] - P_world[None, :, :2], axis=-1)
-        margins["standoff"] = scn.standoff - dist_xy.min(axis=1)
+        margins["standoff"] = scn.standoff + keep_m - dist_xy.min(axis=1)
     else:
         margins["standoff"] = np.full(K, -np.inf)
-    lo = np.asarray(scn.workspace.min)
-    hi = np.asarray(scn.workspace.max)
+    lo = np.asarray(scn.workspace.min) + keep_m
+    hi = np.asarray(scn.workspace.max) - keep_m
     margins["workspace"] = np.maximum(lo - Y[:, :3], Y[:, :3] - hi).max(axis=1)
     return CheckResult(margins=margins, per_poi=per_poi, poi_ids=scn.poi_ids)
 

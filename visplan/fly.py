@@ -29,13 +29,14 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import math
 import os
 import sys
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TextIO
 
 import numpy as np
@@ -486,25 +487,37 @@ def fly_file(
 BENCH_DISTURBANCE = Disturbance(position_noise_m=0.005, gust_force_n=0.02, gust_duration_s=1.0, seed=0)
 """The disturbed flights of the benchmark: 5 mm estimate noise and a 0.02 N gust (0.6 m/s^2)."""
 
+RECOMMENDED_TRACKING_MARGIN = (0.05, math.radians(8.0))
+"""``planner.tracking_margin`` ``(m, rad)`` for a plan flown on this model: the bundled plans,
+flown undisturbed, track within 4.2 cm, and the PoIs' bearings in the tilted camera move by up
+to 2.5 degrees across and 7.7 up or down (mostly the camera pitching with the acceleration);
+one angle serves both axes. Under ``BENCH_DISTURBANCE`` the tracking error reaches 6.7 cm."""
 
-def tracking_rows(sim: CrazyflieSim | None = None, disturbances: Sequence[Disturbance] = (Disturbance(), BENCH_DISTURBANCE)
-                  ) -> list[dict]:
-    """Every bundled scenario's CVF plan flown under each disturbance: tracking, worst margins
-    on the flown states, and the speed of the simulation."""
+
+def with_tracking_margin(scn: Scenario, margin: tuple[float, float]) -> Scenario:
+    """``scn`` with its planner keeping ``margin`` ``(m, rad)``."""
+    return replace(scn, planner=replace(scn.planner, tracking_margin=tuple(float(v) for v in margin)))
+
+
+def tracking_rows(sim: CrazyflieSim | None = None, disturbances: Sequence[Disturbance] = (Disturbance(), BENCH_DISTURBANCE),
+                  margins: Sequence[tuple[float, float]] = ((0.0, 0.0), RECOMMENDED_TRACKING_MARGIN)) -> list[dict]:
+    """Every bundled scenario's CVF plan, planned with each tracking margin and flown under each
+    disturbance: tracking, worst margins on the flown states, and the speed of the simulation."""
     from visplan.scenario import bundled_scenarios, load_bundled_scenario
     from visplan.simulate import simulate
 
     sim = sim or CrazyflieSim()
     rows = []
-    for name in bundled_scenarios():
-        traj = simulate(load_bundled_scenario(name))
+    for name, margin in itertools.product(bundled_scenarios(), margins):
+        traj = simulate(with_tracking_margin(load_bundled_scenario(name), margin))
         for disturbance in disturbances:
             flown = fly_trajectory(traj, sim, disturbance=disturbance)
             worst = flown.max_margins
             level = {k: v for k, v in worst.items() if k not in CAMERA_MARGINS and math.isfinite(v)}
             tilted = {k: worst[k] for k in CAMERA_MARGINS if math.isfinite(worst[k])}
             rows.append({
-                "scenario": name, "disturbed": disturbance != Disturbance(), "flight_s": flown.flight_s,
+                "scenario": name, "tracking_margin": tuple(margin), "disturbed": disturbance != Disturbance(),
+                "flight_s": flown.flight_s,
                 **flown.tracking, "worst_level": max(level.items(), key=lambda kv: kv[1]),
                 "worst_tilted": max(tilted.items(), key=lambda kv: kv[1]) if tilted else ("-", -math.inf),
                 "violations": flown.violations(), "time_to_goal_s": flown.time_to_goal_s,
@@ -517,29 +530,41 @@ def _worst(pair: tuple[str, float]) -> str:
     return f"{pair[0]} {pair[1]:+.3f}"
 
 
+def _margin_text(margin: tuple[float, float]) -> str:
+    return f"{100 * margin[0]:g} cm, {math.degrees(margin[1]):g} deg" if any(margin) else "none"
+
+
 def tracking_markdown(rows: Sequence[dict]) -> str:
     """The flown-tracking table of ``docs/evaluation.md``."""
     lines = ["## Flown on a simulated Crazyflie", "",
              "Each bundled scenario's CVF plan, fitted as `visplan export` fits it and flown by `visplan fly` "
              "(crazyflow's identified `cf2x_L250` under its Mellinger port, setpoints at 100 Hz; docs/export.md), "
              f"undisturbed and with {BENCH_DISTURBANCE.position_noise_m * 1000:g} mm of position-estimate noise and "
-             f"a {BENCH_DISTURBANCE.gust_force_n:g} N gust. Margins on the flown states in m (positive = violated): "
-             "the worst of the planner's level-camera model at the flown position and yaw, and the worst FoV margin "
-             "with the camera tilted with the body. The planner keeps no tracking margin yet: every plan is flown "
-             "as planned, so a positive margin here is what such a margin would have to absorb.", "",
-             "| scenario | disturbed | flight [s] | tracking max / p95 [cm] | yaw max [deg] | "
+             f"a {BENCH_DISTURBANCE.gust_force_n:g} N gust, each planned without a tracking margin and with "
+             f"`planner.tracking_margin` = {_margin_text(RECOMMENDED_TRACKING_MARGIN)} (the recommendation from "
+             "the tracking error measured here: docs/export.md). Margins on the flown states in m (positive = "
+             "violated): the worst of the planner's level-camera model at the flown position and yaw, and the worst "
+             "FoV margin with the camera tilted with the body; the more negative, the more tracking error the "
+             "flight could still absorb.", "",
+             "| scenario | tracking margin | disturbed | flight [s] | tracking max / p95 [cm] | yaw max [deg] | "
              "PoI bearing max across / up-down [deg] | worst margin, level camera | worst FoV, tilted camera | "
              "time to goal [s] | flown s per wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ttg = "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}"
         lines.append(
-            f"| `{r['scenario']}` | {'yes' if r['disturbed'] else 'no'} | {r['flight_s']:.1f} | "
+            f"| `{r['scenario']}` | {_margin_text(r['tracking_margin'])} | {'yes' if r['disturbed'] else 'no'} | "
+            f"{r['flight_s']:.1f} | "
             f"{100 * r['max_m']:.1f} / {100 * r['p95_m']:.1f} | {r['yaw_max_deg']:.2f} | "
             f"{r['bearing_h_max_deg']:.1f} / {r['bearing_v_max_deg']:.1f} | {_worst(r['worst_level'])} | "
             f"{_worst(r['worst_tilted'])} | {ttg} | {r['flown_s_per_wall_s']:.0f} |")
-    clean = sum(not r["violations"] for r in rows)
-    lines += ["", f"{clean} of {len(rows)} flights keep every PoI in view and every constraint on the flown states.", ""]
+    lines.append("")
+    for margin in dict.fromkeys(r["tracking_margin"] for r in rows):
+        same = [r for r in rows if r["tracking_margin"] == margin]
+        clean = sum(not r["violations"] for r in same)
+        lines.append(f"Tracking margin {_margin_text(margin)}: {clean} of {len(same)} flights keep every PoI in view "
+                     "and every constraint on the flown states.")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -553,7 +578,7 @@ def bench_lines() -> list[str]:
     for r in rows:
         label = "disturbed" if r["disturbed"] else "calm"
         lines.append(
-            f"Flown {r['scenario']} ({label}): tracking max {100 * r['max_m']:.1f} cm, p95 {100 * r['p95_m']:.1f} cm, "
+            f"Flown {r['scenario']} ({label}, tracking margin {_margin_text(r['tracking_margin'])}): tracking max {100 * r['max_m']:.1f} cm, p95 {100 * r['p95_m']:.1f} cm, "
             f"yaw max {r['yaw_max_deg']:.2f} deg, bearing {r['bearing_h_max_deg']:.1f}/{r['bearing_v_max_deg']:.1f} deg; "
             f"worst {_worst(r['worst_level'])} m (level), {_worst(r['worst_tilted'])} m (tilted camera); "
             f"{r['flown_s_per_wall_s']:.0f} flown s per wall s")

@@ -57,8 +57,10 @@ class MissionPlanner:
     def pose_at(self, xy, poi_ids) -> tuple[float, float, float, float] | None:
         """An admissible pose at a position: the yaw in the middle of the joint window (the
         horizontal FoV window narrowed to where the height bands meet) and the height in the
-        middle of the joint band (``None`` where either is empty)."""
+        middle of the joint band (``None`` where either is empty); both as the planner keeps
+        them, tightened by the tracking margin."""
         scn = self.scn
+        scene = self.scene
         pois = [scn.poi(pid).position for pid in poi_ids]
         x, y = float(xy[0]), float(xy[1])
         bearing = math.atan2(pois[0][1] - y, pois[0][0] - x)
@@ -67,7 +69,7 @@ class MissionPlanner:
             return None
         yaw = horizontal.wrap_angle(0.5 * (f_lo + f_hi))
         z_lo, z_hi, _, _ = vertical.height_band(
-            x, y, yaw, pois, math.tan(scn.camera.half_fov_v), scn.workspace.min[2] + 0.1, scn.workspace.max[2] - 0.1
+            x, y, yaw, pois, math.tan(scene.half_fov_v), scene.z_floor_m + 0.1, scene.z_ceiling_m - 0.1
         )
         if z_hi - z_lo <= 4.0 * scn.planner.eps_z:
             return None
@@ -206,12 +208,12 @@ class MissionPlanner:
 
     def _window(self, pose, poi_ids) -> tuple[float, float]:
         """The yaw window at a pose for ``poi_ids`` (horizontal, narrowed to the yaws at which
-        the height bands meet), unwrapped around the pose's yaw."""
-        scn = self.scn
-        pois = [scn.poi(pid).position for pid in poi_ids]
+        the height bands meet, the half-angles less the tracking margin), unwrapped around the
+        pose's yaw."""
+        pois = [self.scn.poi(pid).position for pid in poi_ids]
         x, y, _, yaw = pose
-        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, yaw, [p[:2] for p in pois], scn.camera.half_fov_h)
-        pairs = horizontal.vertical_pairs(pois, scn.camera.half_fov_v)
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, yaw, [p[:2] for p in pois], self.scene.half_fov_h)
+        pairs = horizontal.vertical_pairs(pois, self.scene.half_fov_v)
         f_lo, f_hi, _, _ = horizontal.joint_window(x, y, yaw, f_lo, f_hi, g_lo, g_hi, pairs)
         return f_lo, f_hi
 

@@ -19,7 +19,7 @@ from shapely.geometry import Polygon, box
 
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import Planner, PlanningError
-from visplan.scenario import Camera, Obstacle, Poi, Scenario, Workspace
+from visplan.scenario import Camera, Obstacle, Poi, PlannerParams, Scenario, Workspace
 
 KINDS = ("any", "crossing", "opposite")
 
@@ -52,9 +52,16 @@ def _random_obstacle(rng: np.random.Generator) -> Polygon:
 
 
 def random_scenario(
-    seed: int, kind: str = "any", n_obstacles: tuple[int, int] = (1, 5), max_tries: int = 400
+    seed: int,
+    kind: str = "any",
+    n_obstacles: tuple[int, int] = (1, 5),
+    max_tries: int = 400,
+    planner: PlannerParams = PlannerParams(),
 ) -> Scenario:
-    """A random admissible single-PoI scenario; raises ``RuntimeError`` if none is found."""
+    """A random admissible single-PoI scenario; raises ``RuntimeError`` if none is found.
+
+    ``planner``: its planner parameters; the start and goal keep to their working set and
+    tracking margin."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     rng = np.random.default_rng(seed)
@@ -75,6 +82,7 @@ def random_scenario(
             name=f"random-{kind}-{seed}",
             camera=Camera(half_fov_h=half_fov_h, half_fov_v=half_fov_v),
             obstacles=obstacles,
+            planner=planner,
         )
         pair = _draw_pair(rng, base, kind)
         if pair is not None:

@@ -311,6 +311,11 @@ class PlannerParams:
     """``kappa``: rate at which the vertical slide restores the margin to ``eps_z`` [1/s]."""
     tie_break: float = _param(0.05)
     """Least tangential share of the attraction around a stand-off disc (breaks its saddle)."""
+    tracking_margin: tuple[float, float] = _param((0.0, 0.0), inclusive=True)
+    """``(position [m], angle [rad])`` the planner keeps beyond the exact constraints, so that a
+    flight off its plan by that much still keeps them: every obstacle, stand-off disc, wall,
+    floor and ceiling that much farther, every line of sight clear from every position within
+    that distance, every PoI that angle inside the field of view's edges. Metrics stay exact."""
 
     def __post_init__(self) -> None:
         for f, hint in _planner_hints().items():

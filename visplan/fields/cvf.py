@@ -22,13 +22,13 @@ outside the admissible set, or jump across a barrier's pole, is halved (``dt`` s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
 
 from visplan import geometry
-from visplan.camera import fov_margins_scalar
+from visplan.camera import fov_margins_scalar, poi_in_camera
 from visplan.fields import horizontal, modulation, vertical
 from visplan.scenario import MissionSegment
 
@@ -44,6 +44,33 @@ class PlanningError(ValueError):
     def __reduce__(self):
         # Crosses process boundaries (parallel runs) with its field and message intact.
         return type(self), (self.field, self.message)
+
+
+def _check_tracking_margin(scene: "SceneGeometry") -> None:
+    """Raise :class:`PlanningError` for a tracking margin that leaves no field of view or no
+    room to fly in."""
+    scn = scene.scn
+    room_m = min(np.subtract(scn.workspace.max, scn.workspace.min))
+    if scene.half_fov_h > 0.0 and scene.half_fov_v > 0.0 and 2.0 * scene.tracking_m < room_m:
+        return
+    raise PlanningError(
+        "planner.tracking_margin",
+        f"[{scene.tracking_m:g} m, {scene.tracking_rad:g} rad] leaves nothing to fly in: the angle must be below "
+        f"the camera's half-angles ({scn.camera.half_fov_h:.4g}, {scn.camera.half_fov_v:.4g} rad) and the distance "
+        f"below half the workspace's smallest side ({0.5 * room_m:g} m)",
+    )
+
+
+def _fov_slack_rad(scn, y, pois_xyz) -> dict[str, float]:
+    """How far inside the camera's exact horizontal and vertical edges the nearest watched PoI
+    lies, as an angle [rad] (``fov_h``, ``fov_v``)."""
+    p_cam = poi_in_camera(np.asarray(pois_xyz, dtype=float), np.asarray(y, dtype=float))
+    across = np.arctan2(np.abs(p_cam[:, 0]), p_cam[:, 2])
+    up_down = np.arctan2(np.abs(p_cam[:, 1]), p_cam[:, 2])
+    return {
+        "fov_h": float(scn.camera.half_fov_h - across.max()),
+        "fov_v": float(scn.camera.half_fov_v - up_down.max()),
+    }
 
 
 # Least sine between the reference direction and the boundary it is modulated against.
@@ -134,15 +161,21 @@ class SceneGeometry:
     obstacles as they are (sides turned outward by ``shadow_turn``) and the grown shadows of the
     PoI's own modulation cell; per set of PoIs: the virtual obstacles (``visplan.multi``) grown by
     the modulation margin, and the **working set**: the positions the planner starts from, ends
-    at and flies through. It is the exact admissible floor plan less small stated margins:
+    at and flies through. It is the exact admissible floor plan less small stated margins, and
+    less the tracking margin ``(m, rad)`` (``planner.tracking_margin``; none by default):
 
-    * ``collision``: the obstacles grown by the vehicle radius plus ``working_margin``;
-    * ``occlusion``: the shadows of the original obstacles, sides turned by ``shadow_turn``
-      (line of sight needs no clearance, so nothing is grown there);
-    * ``standoff``: every PoI's stand-off disc grown by ``working_margin``;
-    * ``virtual obstacle``: where no yaw and height see the watched PoIs together, grown by
-      ``modulation_margin`` (the yaw window closes there, so the field keeps well away);
-    * ``workspace``: the walls, moved in by ``working_margin``.
+    * ``collision``: the obstacles grown by the vehicle radius plus ``working_margin`` plus ``m``;
+    * ``occlusion``: the shadows of the original obstacles, sides turned by ``shadow_turn``,
+      grown by ``m`` (so that every position within ``m`` sees the PoI; with no tracking margin
+      line of sight needs no clearance, so nothing is grown);
+    * ``standoff``: every PoI's stand-off disc grown by ``working_margin`` plus ``m``;
+    * ``virtual obstacle``: where no yaw and height see the watched PoIs together within the
+      half-angles less ``rad``, grown by ``modulation_margin`` (the yaw window closes there, so
+      the field keeps well away);
+    * ``workspace``: the walls, moved in by ``working_margin`` plus ``m``.
+
+    The planner's yaw window and height band use the camera's half-angles less ``rad``
+    (:attr:`half_fov_h`, :attr:`half_fov_v`) and the floor and ceiling moved in by ``m``.
     """
 
     def __init__(self, scn):
@@ -152,26 +185,38 @@ class SceneGeometry:
         self.obstacle_polygons = geometry.obstacle_polygons(scn.obstacles)
         union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
         self.obstacle_union = union
+        tracking_m, tracking_rad = (float(v) for v in scn.planner.tracking_margin)
+        self.tracking_m = tracking_m
+        """The tracking margin's distance [m]: kept beyond every metric constraint and line of sight."""
+        self.tracking_rad = tracking_rad
+        """The tracking margin's angle [rad]: kept inside the field of view's edges."""
+        self.half_fov_h = float(scn.camera.half_fov_h) - tracking_rad
+        """The horizontal half-angle the planner keeps the PoIs within [rad]."""
+        self.half_fov_v = float(scn.camera.half_fov_v) - tracking_rad
+        """The vertical half-angle the planner keeps the PoIs within [rad]."""
+        self.z_floor_m = float(scn.workspace.min[2]) + tracking_m
+        self.z_ceiling_m = float(scn.workspace.max[2]) - tracking_m
         self.obstacle_features = geometry.BoundaryFeatures(
-            union, self.ws_min_xy, self.ws_max_xy, float(scn.vehicle_radius) + 0.05
+            union, self.ws_min_xy, self.ws_max_xy, float(scn.vehicle_radius) + tracking_m + 0.05
         )
         self.margin_m = float(scn.planner.modulation_margin)
-        self.grow_m = float(scn.vehicle_radius) + self.margin_m
+        self.grow_m = float(scn.vehicle_radius) + self.margin_m + tracking_m
         self.turn_rad = float(scn.planner.shadow_turn)
         self.working_margin_m = float(scn.planner.working_margin)
-        self.inner_box = self._inner_box(self.working_margin_m)
-        self.walls = self._walls(self.working_margin_m)
-        self.cell_walls = self._walls(self.margin_m)
-        """The walls of the PoI's own modulation cell, moved in by the modulation margin."""
+        self.inner_box = self._inner_box(self.working_margin_m + tracking_m)
+        self.walls = self._walls(self.working_margin_m + tracking_m)
+        self.cell_walls = self._walls(self.margin_m + tracking_m)
+        """The walls of the PoI's own modulation cell, moved in by the modulation and tracking margins."""
         # Polygonal buffers run inside the round ones by their chords' sagitta (under 1 mm here).
-        grow = float(scn.vehicle_radius) + self.working_margin_m
+        grow = float(scn.vehicle_radius) + self.working_margin_m + tracking_m
         self.collision_zone = union.buffer(grow, quad_segs=8) if not union.is_empty else shapely.Polygon()
-        disc_m = float(scn.standoff) + self.working_margin_m
+        disc_m = float(scn.standoff) + self.working_margin_m + tracking_m
         self.discs = shapely.union_all([shapely.Point(p.position[:2]).buffer(disc_m, quad_segs=16) for p in scn.pois])
         self._regions: dict[str, object] = {}
         self._radial: dict[str, geometry.RadialFunction] = {}
         self._grown: dict[str, object] = {}
         self._shadows: dict[str, object] = {}
+        self._shadow_features: dict[str, geometry.BoundaryFeatures | None] = {}
         self._virtual: dict[frozenset, object] = {}
         self._working: dict[frozenset, object] = {}
         self._planners: dict[tuple, Planner] = {}
@@ -210,12 +255,30 @@ class SceneGeometry:
         return self._grown[poi_id]
 
     def shadows(self, poi_id: str):
-        """The obstacles as they are and their shadows from a PoI, sides turned outward."""
+        """The obstacles as they are and their shadows from a PoI, sides turned outward, grown
+        by the tracking margin."""
         if poi_id not in self._shadows:
-            self._shadows[poi_id] = geometry.turned_shadows(
+            shadows = geometry.turned_shadows(
                 self._xy(poi_id), self.obstacle_polygons, self.ws_min_xy, self.ws_max_xy, self.turn_rad
             )
+            if self.tracking_m > 0.0 and not shadows.is_empty:
+                shadows = shadows.buffer(self.tracking_m, quad_segs=8)
+            self._shadows[poi_id] = shadows
         return self._shadows[poi_id]
+
+    def shadow_features(self, poi_id: str) -> geometry.BoundaryFeatures | None:
+        """Nearest-boundary queries on the obstacles and their exact shadows from a PoI, out to
+        the tracking margin, for the planner's line-of-sight test (``None`` without a tracking
+        margin: the exact radial test is the whole test then)."""
+        if poi_id not in self._shadow_features:
+            features = None
+            if self.tracking_m > 0.0:
+                # A union of the shadow pieces rather than the workspace less the occlusion-free
+                # region, whose difference leaves zero-width slivers along the walls.
+                exact = geometry.turned_shadows(self._xy(poi_id), self.obstacle_polygons, self.ws_min_xy, self.ws_max_xy, 0.0)
+                features = geometry.BoundaryFeatures(exact, self.ws_min_xy, self.ws_max_xy, self.tracking_m + 0.05)
+            self._shadow_features[poi_id] = features
+        return self._shadow_features[poi_id]
 
     def virtual_obstacles(self, poi_ids):
         """Where no yaw and height sees all the PoIs together, grown by the modulation margin
@@ -230,10 +293,13 @@ class SceneGeometry:
                 scn = self.scn
                 pois = [scn.poi(pid).position for pid in sorted(key)]
                 # A 4 cm contour grid (refined by bisection) is ample: the grown margin covers
-                # the contour's error, and the field keeps the exact FoV through the yaw window.
-                vo = multi.virtual_obstacles(
-                    pois, scn.camera.half_fov_h, scn.camera.half_fov_v, scn.workspace, grid_m=0.04
+                # the contour's error, and the field keeps the FoV through the yaw window.
+                heights = replace(
+                    scn.workspace,
+                    min=(*scn.workspace.min[:2], self.z_floor_m),
+                    max=(*scn.workspace.max[:2], self.z_ceiling_m),
                 )
+                vo = multi.virtual_obstacles(pois, self.half_fov_h, self.half_fov_v, heights, grid_m=0.04)
                 self._virtual[key] = vo.union.buffer(self.margin_m, quad_segs=3)
         return self._virtual[key]
 
@@ -316,11 +382,16 @@ class Planner:
 
     The yaw barrier's ``mu`` and ``chi`` are the scenario's, narrowed for a goal whose yaw sits
     closer to the window's edge than ``mu``: the barrier must not hold the yaw away from its goal.
+
+    Everything the planner keeps (its window, its height band, the admissibility tests of its
+    guard, its start and goal checks) is the exact constraint tightened by the scenario's
+    tracking margin (:class:`SceneGeometry`); metrics stay exact.
     """
 
     def __init__(self, scn, segment=None, reference_xy=None, scene: SceneGeometry | None = None):
         self.scn = scn
         self.scene = scene if scene is not None else SceneGeometry(scn)
+        _check_tracking_margin(self.scene)
         segment = segment if segment is not None else scn.segments()[0]
         self.segment = segment
         self.goal = tuple(float(v) for v in segment.goal)
@@ -333,30 +404,40 @@ class Planner:
         self._pois_xy_np = self._pois_xyz_np[:, :2]
         params = scn.planner
         self.params = params
-        self.half_fov_h = float(scn.camera.half_fov_h)
-        self.half_fov_v = float(scn.camera.half_fov_v)
+        scene = self.scene
+        tracking_m = scene.tracking_m
+        self.half_fov_h = scene.half_fov_h
+        """Horizontal half-angle the planner keeps the PoIs within (the camera's less the
+        tracking margin) [rad]."""
+        self.half_fov_v = scene.half_fov_v
+        """Vertical half-angle the planner keeps the PoIs within [rad]."""
         self.tan_h = math.tan(self.half_fov_h)
         self.tan_v = math.tan(self.half_fov_v)
         self.bounds = tuple(float(b) for b in scn.input_bounds)
-        self.ws_min = tuple(float(v) for v in scn.workspace.min)
-        self.ws_max = tuple(float(v) for v in scn.workspace.max)
-        self.standoff_m = float(scn.standoff)
-        self.vehicle_radius_m = float(scn.vehicle_radius)
+        self.ws_min = tuple(float(v) + tracking_m for v in scn.workspace.min)
+        """Lower corner of the box the planner keeps to (the workspace's, moved in by the
+        tracking margin) [m]."""
+        self.ws_max = tuple(float(v) - tracking_m for v in scn.workspace.max)
+        self.standoff_m = float(scn.standoff) + tracking_m
+        """Stand-off radius the planner keeps (the scenario's plus the tracking margin) [m]."""
+        self.vehicle_radius_m = float(scn.vehicle_radius) + tracking_m
+        """Distance from every obstacle the planner keeps (vehicle radius plus tracking margin) [m]."""
         self.range_m = float(params.modulation_range)
         self.margin_m = float(params.modulation_margin)
         self.disc_radius_m = self.standoff_m + self.margin_m
 
-        scene = self.scene
         self.obstacle_polygons = scene.obstacle_polygons
         self.obstacle_features = scene.obstacle_features
         self.regions = {pid: scene.region(pid) for pid in self.poi_ids}
         self.radial = {pid: scene.radial(pid) for pid in self.poi_ids}
+        self.shadow_features = {pid: scene.shadow_features(pid) for pid in self.poi_ids}
+        self.tracking_m = tracking_m
         if reference_xy is None:
             reference_xy = self.pois_xy[0] if len(self.poi_ids) == 1 else self.goal[:2]
         reference_xy = (float(reference_xy[0]), float(reference_xy[1]))
         self.on_poi = len(self.poi_ids) == 1 and reference_xy == self.pois_xy[0]
         """Whether the modulation cell is the PoI's own (else the goal's star cell)."""
-        lo, hi = self.ws_min[:2], self.ws_max[:2]
+        lo, hi = scene.ws_min_xy, scene.ws_max_xy
         if self.on_poi:
             # A PoI's own grown shadows are radially closed from it: the free set is the cell.
             blocked = shapely.union_all([scene.grown_shadows(self.poi_ids[0]), scene.cell_walls])
@@ -397,9 +478,12 @@ class Planner:
 
     # ------------------------------------------------------------ admissibility
     def _margins(self, y):
-        """``(name, margin)`` of every exact constraint at a state (positive = violated), each
-        watched PoI in turn, cheap tests first so that a caller can stop early: the scalar
-        fast path of :func:`visplan.metrics.state_margins`, the one definition."""
+        """``(name, margin)`` of every constraint the planner keeps at a state (positive =
+        violated), each watched PoI in turn, cheap tests first so that a caller can stop early:
+        the exact constraints tightened by the tracking margin (the half-angles, the workspace,
+        the vehicle radius and the stand-off as stated on the planner; line of sight clear from
+        every position within the margin). Without a tracking margin these are the scalar fast
+        path of :func:`visplan.metrics.state_margins`, the one definition."""
         x, yy, z = y[0], y[1], y[2]
         yield "workspace", max(
             self.ws_min[0] - x, x - self.ws_max[0], self.ws_min[1] - yy, yy - self.ws_max[1], self.ws_min[2] - z, z - self.ws_max[2]
@@ -412,7 +496,12 @@ class Planner:
             dx, dy = x - poi[0], yy - poi[1]
             r = math.hypot(dx, dy)
             if r > 0.0:
-                yield "occlusion", r - self.radial[pid].radius(math.atan2(dy, dx))
+                occlusion = r - self.radial[pid].radius(math.atan2(dy, dx))
+                features = self.shadow_features[pid]
+                near = features.nearest(x, yy) if features is not None else None
+                if near is not None:
+                    occlusion = max(occlusion, self.tracking_m - near.distance_m)
+                yield "occlusion", occlusion
         for cx, cy in self.disc_centres_xy:
             yield "standoff", self.standoff_m - math.hypot(x - cx, yy - cy)
         near = self.obstacle_features.nearest(x, yy)
@@ -420,8 +509,8 @@ class Planner:
             yield "collision", self.vehicle_radius_m - near.distance_m
 
     def violations(self, y, margin_m: float = 0.0) -> dict[str, float]:
-        """Exact constraints at a state: ``{name: margin}`` of those violated (positive
-        margins), checking each watched PoI; ``margin_m`` tightens every test."""
+        """The planner's constraints (:meth:`_margins`) at a state: ``{name: margin}`` of those
+        violated (positive margins), checking each watched PoI; ``margin_m`` tightens every test."""
         out: dict[str, float] = {}
         for name, value in self._margins(y):
             if value > -margin_m and value > out.get(name, -math.inf):
@@ -429,7 +518,7 @@ class Planner:
         return out
 
     def admissible(self, y, margin_m: float = 0.0) -> bool:
-        """Whether every exact constraint holds at a state with ``margin_m`` to spare."""
+        """Whether every constraint the planner keeps holds at a state with ``margin_m`` to spare."""
         return all(value <= -margin_m for _, value in self._margins(y))
 
     def planner_margins(self, y) -> dict[str, float]:
@@ -450,29 +539,47 @@ class Planner:
         self._check_state(field, self.goal, goal=True)
 
     def _check_state(self, field: str, y, goal: bool) -> None:
-        from visplan.metrics import violated
+        from visplan.metrics import state_margins, violated
 
         bad = violated(self.scn, y, self.poi_ids)
         if bad:
             detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
             raise PlanningError(field, f"not admissible ({detail})")
-        outside = self.scene.outside_working_set(y[:2], self.poi_ids)
+        scene = self.scene
+        outside = scene.outside_working_set(y[:2], self.poi_ids)
         if outside is not None:
             distance_m, names = outside
+            tracking = f"; its tracking margin adds {scene.tracking_m:g} m to each, shadows included" if scene.tracking_m else ""
             raise PlanningError(
                 field,
                 f"admissible but {distance_m:.3g} m outside the planner's working set ({', '.join(names)}: the "
                 f"planner keeps {self.params.working_margin:g} m beyond the vehicle radius, the stand-off and the "
                 f"walls, {self.margin_m:g} m beyond the virtual obstacles, and turns shadow edges "
-                f"{math.degrees(self.params.shadow_turn):g} deg outward)",
+                f"{math.degrees(self.params.shadow_turn):g} deg outward{tracking})",
+            )
+        kept = self.violations(y) if scene.tracking_m or scene.tracking_rad else {}
+        if kept:
+            exact = state_margins(self.scn, y, self.poi_ids)
+            slack_rad = _fov_slack_rad(self.scn, y, self.pois_xyz)
+            detail = ", ".join(
+                f"{k} {math.degrees(slack_rad[k]):.3g} deg inside the camera's edge" if k in slack_rad
+                else f"{k} {-exact[k]:.3g} m clear"
+                for k in sorted(kept)
+            )
+            raise PlanningError(
+                field,
+                f"admissible but inside the planner's tracking margin ({detail}; it keeps "
+                f"{scene.tracking_m:g} m beyond every obstacle, stand-off disc, wall, floor, ceiling and line of "
+                f"sight, and every PoI {math.degrees(scene.tracking_rad):g} deg inside the camera's edges)",
             )
         if goal:
+            narrowed = " (narrowed by the tracking margin)" if scene.tracking_m or scene.tracking_rad else ""
             f_lo, f_hi, _, _ = self.window(y[0], y[1], y[3])
             edge_rad = min(y[3] - f_lo, f_hi - y[3])
             if not edge_rad >= _MIN_GOAL_YAW_EDGE_RAD:
                 raise PlanningError(
                     field,
-                    f"yaw within {math.degrees(max(edge_rad, 0.0)):.2f} deg of the FoV window's edge; the planner "
+                    f"yaw within {math.degrees(max(edge_rad, 0.0)):.2f} deg of the FoV window's edge{narrowed}; the planner "
                     f"needs {math.degrees(_MIN_GOAL_YAW_EDGE_RAD):g} deg",
                 )
             z_lo, z_hi, _, _ = vertical.height_band(
@@ -482,7 +589,7 @@ class Planner:
             if min(y[2] - z_lo, z_hi - y[2]) < need:
                 raise PlanningError(
                     field,
-                    f"height within {need:g} m of the vertical FoV band [{z_lo:.3f}, {z_hi:.3f}] m; "
+                    f"height within {need:g} m of the vertical FoV band [{z_lo:.3f}, {z_hi:.3f}] m{narrowed}; "
                     f"the planner needs {_GOAL_HEIGHT_EPS_SHARE:g} eps_z, beyond which its height law settles",
                 )
 
@@ -618,8 +725,8 @@ class Planner:
 class CvfController:
     """The CVF as a controller for :func:`visplan.simulate.simulate`, with the discrete guard.
 
-    The guard halves an input (never the step ``dt``) whose step would leave the exact admissible
-    set (with a tolerance of ``1e-7`` m) or jump across the yaw barrier's pole at ``chi`` (below
+    The guard halves an input (never the step ``dt``) whose step would leave the planner's
+    admissible set (the exact one tightened by the tracking margin, with a tolerance of ``1e-7`` m) or jump across the yaw barrier's pole at ``chi`` (below
     which eq. (10) is zero again); after ``max_halvings`` it holds still, which is admissible.
     """
 
