@@ -21,9 +21,19 @@ from visplan.export.crazyswarm import write_csv_parts  # noqa: E402
 from visplan.camera import fov_margins  # noqa: E402
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw  # noqa: E402
 from visplan.export.flight import FitOptions  # noqa: E402
-from visplan.fly import CrazyflieSim, Disturbance, camera_margins, fly_file, fly_plan, fly_trajectory  # noqa: E402
+from visplan.fly import (  # noqa: E402
+    BENCH_DISTURBANCE,
+    RECOMMENDED_TRACKING_MARGIN,
+    CrazyflieSim,
+    Disturbance,
+    camera_margins,
+    fly_file,
+    fly_plan,
+    fly_trajectory,
+    with_tracking_margin,
+)
 from visplan.random_scenarios import KINDS, random_scenario  # noqa: E402
-from visplan.scenario import bundled_scenarios, load_bundled_scenario  # noqa: E402
+from visplan.scenario import PlannerParams, bundled_scenarios, load_bundled_scenario  # noqa: E402
 from visplan.simulate import save_trajectory, simulate  # noqa: E402
 
 TRACKING_BOUND_M = 0.06
@@ -47,6 +57,32 @@ def _flight_checks(traj, flown):
     np.testing.assert_allclose(flown.setpoint[0], flown.fit.poly.evaluate(np.zeros(1))[0], atol=1e-9)
 
 
+def _tilted_fov_margins(scn, flown) -> dict[str, float]:
+    """The worst FoV margins on the flown states with the camera fixed to the flown body:
+    forward along body x, image right along body -y, image down along body -z."""
+    from scipy.spatial.transform import Rotation
+
+    R_world_body = Rotation.from_quat(flown.quat_xyzw).as_matrix()
+    worst = {"fov_h": -math.inf, "fov_v": -math.inf, "front": -math.inf}
+    for poi in scn.pois:
+        watched = np.array([poi.id in ids for ids in flown.active_pois])
+        d_body = np.einsum("nij,ni->nj", R_world_body, np.asarray(poi.position) - flown.state[:, :3])[watched]
+        forward, right, down = d_body[:, 0], -d_body[:, 1], -d_body[:, 2]
+        for name, value in (("fov_h", np.abs(right) - math.tan(scn.camera.half_fov_h) * forward),
+                            ("fov_v", np.abs(down) - math.tan(scn.camera.half_fov_v) * forward), ("front", -forward)):
+            worst[name] = max(worst[name], float(value.max(initial=-math.inf)))
+    return worst
+
+
+def _every_poi_in_view(traj, flown):
+    """What the tracking margin must bring: every constraint kept on the flown states with the
+    camera level (the planner's model) and tilted with the body."""
+    level = check_states(traj.scenario, flown.state, [list(a) for a in flown.active_pois])
+    assert level.ok, level.maxima
+    tilted = _tilted_fov_margins(traj.scenario, flown)
+    assert max(tilted.values()) <= 1e-9, tilted
+
+
 @pytest.mark.parametrize("name", bundled_scenarios())
 def test_every_bundled_plan_flies_within_the_limits_and_keeps_its_constraints(sim, name):
     traj = simulate(load_bundled_scenario(name))
@@ -55,13 +91,24 @@ def test_every_bundled_plan_flies_within_the_limits_and_keeps_its_constraints(si
     assert flown.flown_s_per_wall_s > 1.0
 
 
+@pytest.mark.parametrize("name", bundled_scenarios())
+def test_every_bundled_plan_with_the_tracking_margin_keeps_every_poi_in_view(sim, name):
+    traj = simulate(with_tracking_margin(load_bundled_scenario(name), RECOMMENDED_TRACKING_MARGIN))
+    calm = fly_trajectory(traj, sim)
+    _flight_checks(traj, calm)
+    _every_poi_in_view(traj, calm)
+    _every_poi_in_view(traj, fly_trajectory(traj, sim, disturbance=BENCH_DISTURBANCE))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(20))
 def test_random_plans_fly_within_the_limits_and_keep_their_constraints(sim, seed, tmp_path):
-    traj = simulate(random_scenario(seed, KINDS[seed % len(KINDS)]))
+    params = PlannerParams(tracking_margin=RECOMMENDED_TRACKING_MARGIN)
+    traj = simulate(random_scenario(seed, KINDS[seed % len(KINDS)], planner=params))
     assert traj.reached
     flown = fly_trajectory(traj, sim)
     _flight_checks(traj, flown)
+    _every_poi_in_view(traj, flown)
     # The files of that very fit, read back as Crazyswarm2 reads them.
     written, _ = write_csv_parts(flown.fit.uploads, tmp_path / "f.csv")
     check_flight_files(written)

@@ -12,7 +12,9 @@ comfortable when start and goal lie 3 cm and 1.5 degrees inside it. What must ho
 * every disconnected pair is refused as not reachable, before any flight;
 * a refusal for the working set names the constraint and its true distance, which is within
   the planner's stated margins;
-* with the guard switched off the field alone keeps every constraint.
+* with the guard switched off the field alone keeps every constraint;
+* with a tracking margin (``planner.tracking_margin``) the guard never acts either, and every
+  accepted run keeps every constraint tightened by that margin.
 
 The quick sample runs in every test run; the ``slow`` one is five times larger; the
 benchmark ``benchmarks/guarantees.py`` runs 150 per category for the report.
@@ -24,7 +26,7 @@ import math
 import os
 import re
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -50,10 +52,13 @@ class Outcome:
     violations: tuple[str, ...] = ()
     reversals: int = 0
     """Steps at which the planar velocity turns back on itself (period-2 chatter)."""
+    kept_violations: tuple[str, ...] = ()
+    """The constraints tightened by the tracking margin that the run breaks."""
 
 
-def _fly(case, guarded: bool = True) -> Outcome:
-    scn = case.scenario
+def _fly(case, guarded: bool = True, margin: tuple[float, float] = (0.0, 0.0)) -> Outcome:
+    scn = replace(case.scenario, planner=replace(case.scenario.planner, tracking_margin=margin))
+    case = replace(case, scenario=scn)
     try:
         traj = visplan.simulate(scn, guarded=guarded)
     except PlanningError as err:
@@ -63,24 +68,26 @@ def _fly(case, guarded: bool = True) -> Outcome:
     speed = np.linalg.norm(v, axis=1)
     moving = (speed[:-1] > 0.05) & (speed[1:] > 0.05)
     back = np.sum(v[:-1] * v[1:], axis=1) < -0.5 * speed[:-1] * speed[1:]
+    kept = check_states(scn, traj.state, traj.active_pois, keep=margin) if any(margin) else result
     return Outcome(
-        case, None, bool(traj.reached), int(traj.metrics["guard_interventions"]), tuple(result.violations()), int(np.sum(moving & back))
+        case, None, bool(traj.reached), int(traj.metrics["guard_interventions"]), tuple(result.violations()),
+        int(np.sum(moving & back)), tuple(kept.violations()),
     )
 
 
 def _single(job) -> Outcome:
-    seed, category, guarded = job
-    return _fly(legal_case(seed, category), guarded)
+    seed, category, guarded, margin = job
+    return _fly(legal_case(seed, category), guarded, margin)
 
 
 def _mission(job) -> Outcome:
-    seed, guarded = job
-    return _fly(legal_mission(seed), guarded)
+    seed, guarded, margin = job
+    return _fly(legal_mission(seed), guarded, margin)
 
 
-def _outcomes(per_category: int, first_seed: int = 0, guarded: bool = True) -> list[Outcome]:
-    jobs = [(seed, category, guarded) for category in CATEGORIES for seed in range(first_seed, first_seed + per_category)]
-    missions = [(seed, guarded) for seed in range(first_seed, first_seed + per_category)]
+def _outcomes(per_category: int, first_seed: int = 0, guarded: bool = True, margin=(0.0, 0.0)) -> list[Outcome]:
+    jobs = [(seed, category, guarded, margin) for category in CATEGORIES for seed in range(first_seed, first_seed + per_category)]
+    missions = [(seed, guarded, margin) for seed in range(first_seed, first_seed + per_category)]
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         return list(pool.map(_single, jobs)) + list(pool.map(_mission, missions))
 
@@ -170,6 +177,22 @@ def test_refusals_name_the_constraint_and_the_true_distance(quick):
 def test_the_field_alone_keeps_every_constraint():
     for outcome in _outcomes(3, first_seed=500, guarded=False):
         assert not outcome.violations, (outcome.case.scenario.name, outcome.violations)
+
+
+def test_with_a_tracking_margin_the_guard_never_acts_and_every_run_keeps_the_margin():
+    # The cases keep 3 cm and 1.5 degrees inside the exact constraints, not inside a margin:
+    # one that fits within that (2 cm, 1 degree) leaves them plannable. (The recommended
+    # margin refuses most of them; the bundled and random plans drawn for it keep it:
+    # tests/test_tracking_margin.py.)
+    margin = (0.02, math.radians(1.0))
+    outcomes = _outcomes(3, first_seed=700, margin=margin)
+    accepted = [o for o in outcomes if o.refusal is None]
+    assert not [(o.case.scenario.name, o.violations) for o in accepted if o.violations]
+    assert not [(o.case.scenario.name, o.kept_violations) for o in accepted if o.kept_violations]
+    assert not [(o.case.scenario.name, o.guard_interventions) for o in accepted if o.guard_interventions]
+    assert not [(o.case.scenario.name, o.reversals) for o in accepted if o.reversals]
+    assert all(o.reached for o in accepted)
+    assert len(accepted) >= 0.9 * len(outcomes), [str(o.refusal) for o in outcomes if o.refusal]
 
 
 def test_a_disconnected_pair_is_refused_before_flight_by_the_command_line(tmp_path, capsys):
