@@ -212,3 +212,17 @@ def test_random_plans_keep_the_recommended_margin(seed):
     params = PlannerParams(tracking_margin=RECOMMENDED_TRACKING_MARGIN)
     scn = random_scenario(seed, ("any", "crossing", "opposite")[seed % 3], planner=params)
     _keeps_the_margin(scn, RECOMMENDED_TRACKING_MARGIN)
+
+
+def test_scalar_and_batch_paths_agree_with_the_margin_on():
+    from visplan.fly import RECOMMENDED_TRACKING_MARGIN, with_tracking_margin
+
+    params = PlannerParams(tracking_margin=RECOMMENDED_TRACKING_MARGIN)
+    scenarios = [random_scenario(seed, "crossing", planner=params) for seed in range(2)]
+    scenarios += [with_tracking_margin(load_bundled_scenario(name), RECOMMENDED_TRACKING_MARGIN) for name in ("fig13_two_pois", "fig9_virtual")]
+    rng = np.random.default_rng(5)
+    for scn in scenarios:
+        planner = Planner(scn)
+        Y = np.column_stack([rng.uniform(-4, 4, (3000, 2)), rng.uniform(0, 2.5, 3000), rng.uniform(-math.pi, math.pi, 3000)])
+        scalar = np.array([planner.velocity(y) for y in Y])
+        np.testing.assert_allclose(planner.velocity_batch(Y), scalar, rtol=0, atol=1e-9)

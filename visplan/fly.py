@@ -487,11 +487,12 @@ def fly_file(
 BENCH_DISTURBANCE = Disturbance(position_noise_m=0.005, gust_force_n=0.02, gust_duration_s=1.0, seed=0)
 """The disturbed flights of the benchmark: 5 mm estimate noise and a 0.02 N gust (0.6 m/s^2)."""
 
-RECOMMENDED_TRACKING_MARGIN = (0.05, math.radians(8.0))
-"""``planner.tracking_margin`` ``(m, rad)`` for a plan flown on this model: the bundled plans,
-flown undisturbed, track within 4.2 cm, and the PoIs' bearings in the tilted camera move by up
-to 2.5 degrees across and 7.7 up or down (mostly the camera pitching with the acceleration);
-one angle serves both axes. Under ``BENCH_DISTURBANCE`` the tracking error reaches 6.7 cm."""
+RECOMMENDED_TRACKING_MARGIN = (0.06, math.radians(8.0))
+"""``planner.tracking_margin`` ``(m, rad)`` for a plan flown on this model, from the tracking
+error of the bundled plans flown with and without it (docs/export.md): within 4.2 cm undisturbed
+and 5.6 cm under ``BENCH_DISTURBANCE``; the PoIs' bearings in the tilted camera move by up to
+3.4 degrees across and 7.9 up or down (mostly the camera pitching with the acceleration), and
+one angle serves both axes."""
 
 
 def with_tracking_margin(scn: Scenario, margin: tuple[float, float]) -> Scenario:
