@@ -261,7 +261,7 @@ def test_compare_report_film_export_bench_dispatch(capsys, monkeypatch, tmp_path
     assert report.calls == [((), {"out_dir": Path("docs")})]
 
     assert run_cli(capsys, "film", "t.json", "--out", tmp_path / "f.gif")[0] == 1
-    assert film.calls == [((Path("t.json"), tmp_path / "f.gif"), {})]
+    assert film.calls == [((Path("t.json"), tmp_path / "f.gif"), {"progress": sys.stderr})]
 
     assert run_cli(capsys, "export", "t.json", "--format", "mjcf", "--out", "s.xml")[0] == 2
     assert export.calls == [((Path("t.json"), "mjcf", Path("s.xml")),

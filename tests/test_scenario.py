@@ -431,10 +431,9 @@ def test_save_refuses_an_invalid_scenario_and_keeps_the_old_file(tmp_path, defau
         (b"{\"format\": ", "not valid JSON"),
         (b"", "not valid JSON"),
         (b"\xff\xfe\x00", "UTF-8"),
-        (b"{\"standoff\": NaN}", "NaN"),
         (b"{\"a\": 1, \"a\": 2}", "duplicate key 'a'"),
     ],
-    ids=["truncated", "empty", "binary", "nan-literal", "duplicate-key"],
+    ids=["truncated", "empty", "binary", "duplicate-key"],
 )
 def test_unparsable_file_names_the_file(tmp_path: Path, content: bytes, text: str) -> None:
     path = tmp_path / "bad.json"
@@ -483,6 +482,10 @@ def star_polygon(draw: st.DrawFn) -> list[list[float]]:
             for a, r in zip(angles, radii)]
 
 
+PRINTABLE_TEXT = st.text(st.characters(categories=("L", "M", "N", "P", "S")) | st.just(" "), max_size=12)
+"""Names a scenario may carry: printable text (letters, marks, digits, punctuation, symbols)."""
+
+
 @st.composite
 def scenario_dicts(draw: st.DrawFn) -> dict[str, Any]:
     """Valid scenario files naming every field, in the writer's canonical form."""
@@ -513,7 +516,7 @@ def scenario_dicts(draw: st.DrawFn) -> dict[str, Any]:
                                 draw(st.floats(0.5, width - 0.5)),
                                 draw(st.floats(0.5, height - 0.5))]
     d: dict[str, Any] = {
-        "format": "visplan-scenario", "version": 1, "name": draw(st.text(max_size=12)),
+        "format": "visplan-scenario", "version": 1, "name": draw(PRINTABLE_TEXT),
         "workspace": {"min": [-3.0, -3.0, 0.0], "max": [3.0, 3.0, 2.5]},
         "camera": camera,
         "input_bounds": [draw(st.floats(0.01, 5.0)) for _ in range(4)],

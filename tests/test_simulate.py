@@ -50,10 +50,10 @@ def test_metrics_match_the_independent_checker(default_run):
         (lambda d: d.update(format="something"), "format"),
         (lambda d: d.update(version=7), "version"),
         (lambda d: d.pop("state"), "state"),
-        (lambda d: d["state"].__setitem__(0, [0.0, 0.0]), "state"),
+        (lambda d: d["state"].__setitem__(0, [0.0, 0.0]), "state[0]"),
         (lambda d: d["input"].append([0.0, 0.0, 0.0, 0.0]), "input"),
         (lambda d: d["scenario"].update(standoff=-1.0), "scenario.standoff"),
-        (lambda d: d["t"].__setitem__(3, float("nan")), "t"),
+        (lambda d: d["t"].__setitem__(3, float("nan")), "t[3]"),
     ],
 )
 def test_bad_trajectory_files_name_the_field(default_run, mutate, field):

@@ -14,6 +14,7 @@ The subcommands' work lives elsewhere and is imported only when that subcommand 
 from __future__ import annotations
 
 import argparse
+import io
 import math
 import os
 import sys
@@ -21,7 +22,9 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+from visplan.atomic import WriteError
 from visplan.baselines import CONTROLLERS
+from visplan.fields.cvf import PlanningError
 from visplan.metrics import VIOLATION_TOL
 from visplan.scenario import Scenario, ScenarioError, load_scenario
 
@@ -255,10 +258,13 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def _writable_target(path: Path, option: str) -> None:
     parent = path.expanduser().parent
-    if not parent.is_dir():
-        raise BadInput(f"{option} {path}: folder {parent} does not exist")
-    if path.is_dir():
-        raise BadInput(f"{option} {path}: is a folder, expected a file name")
+    try:
+        if not parent.is_dir():
+            raise BadInput(f"{option} {path}: folder {parent} does not exist")
+        if path.expanduser().is_dir():
+            raise BadInput(f"{option} {path}: is a folder, expected a file name")
+    except OSError as err:  # a name too long, a folder that cannot be searched
+        raise BadInput(f"{option} {path}: {err.strerror or err}") from None
 
 
 def _summary(traj: Any, out: Path | None) -> tuple[str, bool]:
@@ -275,7 +281,7 @@ def _summary(traj: Any, out: Path | None) -> tuple[str, bool]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from visplan import PlanningError, simulate
+    from visplan import simulate
     from visplan.simulate import save_trajectory
 
     scn = _load(args.scenario)
@@ -292,10 +298,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (ScenarioError, PlanningError) as err:
         raise BadInput(f"{args.scenario}: {err}") from None
     if args.out is not None:
-        try:
-            save_trajectory(traj, args.out.expanduser())
-        except OSError as err:
-            raise BadInput(f"--out {args.out}: cannot write: {err.strerror or err}") from None
+        save_trajectory(traj, args.out.expanduser())
     line, ok = _summary(traj, args.out)
     print(line)
     return 0 if ok else 1
@@ -304,6 +307,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int | None:
     if args.scenario is not None:
         _load(args.scenario)  # a bad file is reported here, before any server starts
+    workdir = args.workdir.expanduser()
+    try:
+        (workdir / "scenarios").mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise BadInput(f"--workdir {args.workdir}: cannot be used as a folder: {err.strerror or err}") from None
     from visplan_app.server import serve
 
     try:
@@ -311,7 +319,7 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
             None if args.scenario is None else str(args.scenario),
             host=args.host,
             port=args.port,
-            workdir=args.workdir.expanduser(),
+            workdir=workdir,
             max_rooms=args.max_rooms,
             max_browsers=args.max_browsers,
             idle_unload_s=args.idle_unload,
@@ -351,7 +359,7 @@ def cmd_film(args: argparse.Namespace) -> int | None:
     _writable_target(args.out, "--out")
     from visplan.film import film
 
-    return film(args.trajectory, args.out.expanduser())
+    return film(args.trajectory, args.out.expanduser(), progress=sys.stderr)
 
 
 def cmd_export(args: argparse.Namespace) -> int | None:
@@ -420,9 +428,24 @@ COMMANDS = {
 }
 
 
+def _one_line(err: Exception) -> str:
+    text = err.located() if isinstance(err, ScenarioError) else str(err)
+    return " ".join(text.split("\n"))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``visplan`` command; returns the exit code."""
+    """Entry point of the ``visplan`` command; returns the exit code.
+
+    The project's errors for bad input (``ScenarioError``, ``PlanningError``) and for a file
+    that cannot be written (``WriteError``) end as one line on stderr and exit code 2; anything
+    else is a bug and keeps its traceback.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
+    # Ids and names may hold any printable character; a terminal or a log that cannot show one
+    # (PYTHONIOENCODING=ascii, a C locale) gets an escape instead of a UnicodeEncodeError.
+    for stream in (sys.stdout, sys.stderr):
+        if isinstance(stream, io.TextIOWrapper):
+            stream.reconfigure(errors="backslashreplace")
     # `fly`, `bench` and `report` may fly in crazyflow, which needs scipy's array API mode set
     # before anything imports scipy (visplan.fly.CrazyflieSim).
     os.environ.setdefault("SCIPY_ARRAY_API", "1")
@@ -435,8 +458,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.error("choose a command")
         return COMMANDS[args.command](args) or 0
-    except BadInput as err:
-        print(f"visplan {argv[0]}: {err}", file=sys.stderr)
+    except (BadInput, ScenarioError, PlanningError, WriteError) as err:
+        print(f"visplan {argv[0]}: {_one_line(err)}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as err:
         package = (err.name or "").partition(".")[0]

@@ -13,13 +13,13 @@ detection, not only a geometric claim.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from visplan.atomic import WriteError, atomic_path
 from visplan.render import Renderer, expected_tag_views, sample_times, tag_detector
 
 VIEW_PX = 324
@@ -123,6 +123,9 @@ def annotated_view(renderer: Renderer, detector, scn, y, watched, label: str) ->
 
 
 def _caption(img: np.ndarray, text: str, row: int = 16) -> None:
+    # OpenCV's Hershey fonts draw ASCII only (and a lone surrogate crashes the call): other
+    # characters of an id are shown as escapes.
+    text = text.encode("ascii", "backslashreplace").decode("ascii")
     cv2.putText(img, text, (6, row), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(img, text, (6, row), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
 
@@ -163,12 +166,22 @@ def film_frames(traj, fps: float):
         yield n, len(index), np.hstack([view, plan])
 
 
-def film(traj_path, out_path, *, fps: float | None = None, progress=sys.stderr) -> None:
+MAX_GIF_FRAMES = 1200
+"""Longest GIF film [frames] (150 s of flight at 8 fps): a GIF is held whole in memory until it
+is written, about 0.2 MB a frame; longer runs are filmed as MP4, which is streamed."""
+
+
+def film(traj_path, out_path, *, fps: float | None = None, progress=None) -> None:
     """Write the film of the trajectory file ``traj_path`` to ``out_path`` (``.mp4``/``.gif``).
 
     ``fps``: frames per second of simulated time (and of the film: it plays in real time);
     default 15 for MP4 and 8 for GIF (the AI-deck's own rate), which keeps GIFs small.
-    A progress bar goes to ``progress`` (``None`` for none).
+    A progress bar goes to the stream ``progress`` (none by default).
+
+    The film is written next to ``out_path`` and renamed over it once complete and read back
+    (:func:`visplan.atomic.atomic_path`): a full disk or a failed encoder raises
+    ``WriteError`` and leaves an earlier film as it was. A bad trajectory raises
+    ``ScenarioError`` naming the file and the field.
     """
     from visplan.simulate import load_trajectory
 
@@ -176,26 +189,39 @@ def film(traj_path, out_path, *, fps: float | None = None, progress=sys.stderr) 
     out_path = Path(out_path)
     gif = out_path.suffix.lower() == ".gif"
     fps = float(fps if fps is not None else (8.0 if gif else 15.0))
-    if gif:
-        _write_gif(traj, out_path, fps, progress)
-    else:
-        _write_mp4(traj, out_path, fps, progress)
+    if gif and len(sample_times(traj.t, fps)) > MAX_GIF_FRAMES:
+        n_frames = len(sample_times(traj.t, fps))
+        raise WriteError(out_path, f"a GIF of {n_frames} frames at {fps:g} fps; at most {MAX_GIF_FRAMES} "
+                         "(docs/limits.md): film it as .mp4")
+    with atomic_path(out_path) as tmp:
+        if gif:
+            _write_gif(traj, tmp, out_path, fps, progress)
+        else:
+            _write_mp4(traj, tmp, out_path, fps, progress)
 
 
-def _write_mp4(traj, out_path: Path, fps: float, progress) -> None:
-    writer = cv2.VideoWriter(str(out_path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * VIEW_PX, VIEW_PX))
+def _write_mp4(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * VIEW_PX, VIEW_PX))
     if not writer.isOpened():
-        raise OSError(f"{out_path}: OpenCV cannot write an mp4v video here")
+        raise WriteError(out_path, "OpenCV cannot write an mp4v video here")
+    written = 0
     try:
         for n, total, frame in film_frames(traj, fps):
             writer.write(frame)
+            written += 1
             if progress is not None:
                 _progress(n + 1, total, progress)
     finally:
         writer.release()
+    # OpenCV's writer reports no error (a full disk gives a truncated file): read the count back.
+    video = cv2.VideoCapture(str(tmp))
+    found = int(video.get(cv2.CAP_PROP_FRAME_COUNT)) if video.isOpened() else 0
+    video.release()
+    if found != written:
+        raise WriteError(out_path, f"the video reads back with {found} of {written} frames (is the disk full?)")
 
 
-def _write_gif(traj, out_path: Path, fps: float, progress) -> None:
+def _write_gif(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:
     from PIL import Image
 
     images = []
@@ -205,9 +231,12 @@ def _write_gif(traj, out_path: Path, fps: float, progress) -> None:
         images.append(Image.fromarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).quantize(64))
         if progress is not None:
             _progress(n + 1, total, progress)
-    images[0].save(
-        out_path, save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0
-    )
+    try:
+        images[0].save(
+            tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0
+        )
+    except OSError as err:
+        raise WriteError(out_path, err.strerror or str(err)) from None
 
 
 def _loss_frame(scn, cvf, other, rate_hz: float):

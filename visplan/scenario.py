@@ -22,7 +22,6 @@ import functools
 import json
 import math
 import os
-import tempfile
 import typing
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -31,6 +30,8 @@ from pathlib import Path
 from typing import Any
 
 import shapely
+
+from visplan.atomic import write_atomic
 
 FORMAT = "visplan-scenario"
 VERSION = 1
@@ -42,6 +43,32 @@ AI_DECK_INTRINSICS = (181.9, 182.6, 162.5, 160.8)
 
 APRILTAG_36H11_IDS = 587
 """Number of markers in the AprilTag 36h11 family; valid ``tag_id`` are below it."""
+
+# Limits on the work a scenario may ask for (docs/limits.md). A real scenario stays far inside
+# them; they exist so that a mistyped or hostile file is refused at load, naming the field,
+# instead of planning for hours or allocating gigabytes.
+MAX_FILE_BYTES = 8_000_000
+"""Largest scenario file read [bytes] (the bundled ones are under 4 kB)."""
+MAX_ID_CHARS = 64
+"""Longest obstacle or PoI id [characters]."""
+MAX_NAME_CHARS = 200
+"""Longest scenario name [characters]."""
+MAX_OBSTACLES = 200
+MAX_POLYGON_VERTICES = 500
+"""Vertices of one obstacle's outline."""
+MAX_TOTAL_VERTICES = 2_000
+"""Vertices of all obstacles together."""
+MAX_POIS = 16
+MAX_MISSION_LEGS = 100
+MAX_WORKSPACE_SIDE_M = 50.0
+"""Longest horizontal side of the workspace [m] (a large hall or a small yard)."""
+MAX_WORKSPACE_HEIGHT_M = 20.0
+MIN_DT_S = 1e-4
+"""Shortest integration step [s] (10 kHz, ten times the Crazyflie's control loop)."""
+MAX_STEPS = 200_000
+"""Most integration steps of a run, ``t_max / dt`` (40 min of flight at the default 0.02 s)."""
+MAX_RESOLUTION_PX = 4096
+"""Widest and tallest camera image [px]."""
 
 
 class ScenarioError(ValueError):
@@ -415,6 +442,8 @@ def _replace_by_id(items: tuple[Any, ...], new: Any) -> tuple[Any, ...]:
 
 
 def _json_type(value: Any) -> str:
+    if isinstance(value, NonFinite):
+        return f"{value.token} (not a JSON number)"
     if isinstance(value, bool):
         return "a boolean"
     if isinstance(value, (int, float)):
@@ -503,6 +532,7 @@ def _read_camera(value: Any) -> Camera:
     if "resolution" in d:
         raw = _array(d["resolution"], "camera.resolution", 2)
         resolution = tuple(_integer(v, f"camera.resolution[{i}]") for i, v in enumerate(raw))
+        _check_resolution(resolution)
     intrinsics = None
     if "intrinsics" in d:
         intrinsics = _vector(d["intrinsics"], "camera.intrinsics", 4)
@@ -624,14 +654,74 @@ def _positive(values: Sequence[float], where: str) -> None:
             raise ScenarioError(f"{where}[{i}]", f"must be positive, got {v}")
 
 
+def id_slug(item_id: str) -> str:
+    """The id as a name in the playground's scene tree: every character but ASCII letters,
+    digits, ``_`` and ``-`` becomes ``_``. Ids of one kind must differ here too (the loader
+    checks), so that two objects never share a scene node."""
+    return "".join(c if c.isascii() and (c.isalnum() or c in "_-") else "_" for c in item_id) or "_"
+
+
+def check_text(value: str, where: str, max_chars: int) -> None:
+    """Printable text that any output can carry: no control characters, no lone surrogates
+    (which no encoding can write), not longer than ``max_chars``."""
+    if not value.isprintable():
+        bad = next(c for c in value if not c.isprintable())
+        raise ScenarioError(
+            where, f"must be printable text, got {ascii(value)[:80]} (character {ascii(bad)})"
+        )
+    if len(value) > max_chars:
+        raise ScenarioError(where, f"longer than {max_chars} characters ({len(value)})")
+
+
 def _unique_ids(items: Sequence[Obstacle] | Sequence[Poi], where: str) -> None:
-    seen: set[str] = set()
+    seen: dict[str, int] = {}
+    slugs: dict[str, int] = {}
     for i, item in enumerate(items):
         if not item.id:
             raise ScenarioError(f"{where}[{i}].id", "empty")
+        check_text(item.id, f"{where}[{i}].id", MAX_ID_CHARS)
         if item.id in seen:
             raise ScenarioError(f"{where}[{i}].id", f"duplicate id {item.id!r}")
-        seen.add(item.id)
+        slug = id_slug(item.id)
+        if slug in slugs:
+            other = items[slugs[slug]].id
+            raise ScenarioError(
+                f"{where}[{i}].id",
+                f"{item.id!r} and {where}[{slugs[slug]}].id {other!r} are both {slug!r} as scene "
+                "names (only ASCII letters, digits, _ and - tell ids apart there)",
+            )
+        seen[item.id] = i
+        slugs[slug] = i
+
+
+def _check_counts(scn: Scenario) -> None:
+    """The counts and sizes of docs/limits.md."""
+    for name, items, most in (("obstacles", scn.obstacles, MAX_OBSTACLES), ("pois", scn.pois, MAX_POIS),
+                              ("mission", scn.mission, MAX_MISSION_LEGS)):
+        if len(items) > most:
+            raise ScenarioError(name, f"{len(items)} entries; at most {most} (docs/limits.md)")
+    total = 0
+    for i, obs in enumerate(scn.obstacles):
+        if len(obs.polygon) > MAX_POLYGON_VERTICES:
+            raise ScenarioError(
+                f"obstacles[{i}].polygon",
+                f"{len(obs.polygon)} vertices; at most {MAX_POLYGON_VERTICES} (docs/limits.md)",
+            )
+        total += len(obs.polygon)
+        if total > MAX_TOTAL_VERTICES:
+            raise ScenarioError(
+                f"obstacles[{i}].polygon",
+                f"{total} vertices in obstacles[0..{i}]; at most {MAX_TOTAL_VERTICES} in all "
+                "(docs/limits.md)",
+            )
+    ws = scn.workspace
+    for i, most in ((0, MAX_WORKSPACE_SIDE_M), (1, MAX_WORKSPACE_SIDE_M), (2, MAX_WORKSPACE_HEIGHT_M)):
+        if ws.max[i] - ws.min[i] > most:
+            raise ScenarioError(
+                f"workspace.max[{i}]",
+                f"the workspace spans {ws.max[i] - ws.min[i]:g} m along {'xyz'[i]}; at most "
+                f"{most:g} m (docs/limits.md)",
+            )
 
 
 def _inside(ws: Workspace, p_world: Sequence[float], where: str) -> None:
@@ -654,10 +744,17 @@ def _check_intrinsics(intrinsics: Sequence[float], resolution: Sequence[int]) ->
             )
 
 
+def _check_resolution(resolution: Sequence[int]) -> None:
+    for i, v in enumerate(resolution):
+        if not 0 < v <= MAX_RESOLUTION_PX:
+            raise ScenarioError(
+                f"camera.resolution[{i}]",
+                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v:.6g}",
+            )
+
+
 def _validate_camera(cam: Camera) -> None:
-    for i, v in enumerate(cam.resolution):
-        if v <= 0:
-            raise ScenarioError(f"camera.resolution[{i}]", f"must be positive, got {v}")
+    _check_resolution(cam.resolution)
     if cam.intrinsics is not None:
         _check_intrinsics(cam.intrinsics, cam.resolution)
     for name in ("half_fov_h", "half_fov_v"):
@@ -673,6 +770,13 @@ def _validate_obstacle(obs: Obstacle, ws: Workspace, where: str) -> shapely.Poly
         if len(vertex) != 2:
             raise ScenarioError(f"{where}.polygon[{i}]", f"expected 2 values, got {len(vertex)}")
         _finite(vertex, f"{where}.polygon[{i}]")
+        outside_m = max(ws.min[0] - vertex[0], vertex[0] - ws.max[0], ws.min[1] - vertex[1], vertex[1] - ws.max[1])
+        if outside_m > MAX_WORKSPACE_SIDE_M:
+            raise ScenarioError(
+                f"{where}.polygon[{i}]",
+                f"({vertex[0]:g}, {vertex[1]:g}) lies {outside_m:g} m outside the workspace; at most "
+                f"{MAX_WORKSPACE_SIDE_M:g} m (docs/limits.md)",
+            )
     if len(set(obs.polygon)) < 3:
         raise ScenarioError(f"{where}.polygon", "needs at least 3 distinct vertices")
     if not shapely.LinearRing(obs.polygon).is_simple:
@@ -713,6 +817,16 @@ def _validate_planner(params: PlannerParams) -> None:
         )
     if not params.dt < params.t_max:
         raise ScenarioError("planner.dt", f"must be below t_max ({params.t_max}), got {params.dt}")
+    if not params.dt >= MIN_DT_S:
+        raise ScenarioError(
+            "planner.dt", f"must be at least {MIN_DT_S:g} s (docs/limits.md), got {params.dt:g}"
+        )
+    if params.t_max / params.dt > MAX_STEPS:
+        raise ScenarioError(
+            "planner.t_max",
+            f"t_max / dt = {params.t_max:g} / {params.dt:g} = {params.t_max / params.dt:.0f} steps; "
+            f"at most {MAX_STEPS} (docs/limits.md)",
+        )
 
 
 def validate_scenario(scn: Scenario) -> None:
@@ -720,6 +834,7 @@ def validate_scenario(scn: Scenario) -> None:
 
     Checks values, not admissibility: a start that cannot see a PoI passes.
     """
+    check_text(scn.name, "name", MAX_NAME_CHARS)
     ws = scn.workspace
     _finite(ws.min, "workspace.min")
     _finite(ws.max, "workspace.max")
@@ -728,6 +843,7 @@ def validate_scenario(scn: Scenario) -> None:
             raise ScenarioError(
                 f"workspace.max[{i}]", f"must exceed workspace.min[{i}] ({lo} >= {hi})"
             )
+    _check_counts(scn)
     _validate_camera(scn.camera)
     _finite(scn.input_bounds, "input_bounds")
     _positive(scn.input_bounds, "input_bounds")
@@ -854,24 +970,21 @@ def dumps_scenario(scn: Scenario) -> str:
 def save_scenario(scn: Scenario, path: str | os.PathLike[str]) -> Path:
     """Validate ``scn`` and write it to ``path`` atomically; returns the path.
 
-    The file is written next to its destination and renamed over it, so a reader (or an
-    autosave interrupted half-way) never sees a truncated scenario.
+    A reader (or an autosave interrupted half-way) never sees a truncated scenario
+    (:func:`visplan.atomic.write_atomic`; ``WriteError`` when it cannot be written).
     """
-    text = dumps_scenario(scn)
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, dumps_scenario(scn))
 
 
-def _reject_constant(name: str) -> Any:
-    raise ValueError(f"{name} is not a JSON number")
+class NonFinite:
+    """A ``NaN``, ``Infinity`` or ``-Infinity`` token that Python's JSON reader accepts but JSON
+    does not: kept as this marker so that the field holding it is named when it is refused."""
+
+    def __init__(self, token: str) -> None:
+        self.token = token
+
+    def __repr__(self) -> str:
+        return self.token
 
 
 def _reject_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
@@ -883,30 +996,51 @@ def _reject_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return d
 
 
-def parse_scenario_text(text: str, source: str) -> Scenario:
-    """The scenario in the JSON ``text``; errors name ``source`` (a file name)."""
+def parse_json(text: str, source: str) -> Any:
+    """The JSON value of ``text`` (a scenario or a trajectory file named ``source``).
+
+    A syntax error, a duplicate key or nesting too deep for the reader raise ``ScenarioError``
+    naming ``source`` (with the line and column of a syntax error); ``NaN`` and ``Infinity``
+    come back as :class:`NonFinite`, refused by the reader of the field that holds them.
+    """
     try:
-        d = json.loads(
-            text, parse_constant=_reject_constant, object_pairs_hook=_reject_duplicates
-        )
+        return json.loads(text, parse_constant=NonFinite, object_pairs_hook=_reject_duplicates)
+    except RecursionError:
+        raise ScenarioError(source, "not valid JSON: nested too deeply", source) from None
     except ValueError as err:
         raise ScenarioError(source, f"not valid JSON: {err}", source) from None
+
+
+def parse_scenario_text(text: str, source: str) -> Scenario:
+    """The scenario in the JSON ``text``; errors name ``source`` (a file name)."""
+    d = parse_json(text, source)
     try:
         return scenario_from_dict(d)
     except ScenarioError as err:
         raise err.with_path(source) from None
 
 
-def load_scenario(path: str | os.PathLike[str]) -> Scenario:
-    """Read and validate the scenario file at ``path``; ``ScenarioError`` naming the field."""
+def read_text_file(path: str | os.PathLike[str], max_bytes: int) -> str:
+    """The UTF-8 text of a file at most ``max_bytes`` long; ``ScenarioError`` naming the file."""
     source = os.fspath(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise ScenarioError(source, "not valid JSON: not UTF-8 text", source) from None
+        with open(path, "rb") as f:
+            data = f.read(max_bytes + 1)
     except OSError as err:
         raise ScenarioError(source, f"cannot read: {err.strerror or err}", source) from None
-    return parse_scenario_text(text, source)
+    if len(data) > max_bytes:
+        raise ScenarioError(
+            source, f"larger than {max_bytes / 1e6:g} MB (docs/limits.md)", source
+        )
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ScenarioError(source, "not valid JSON: not UTF-8 text", source) from None
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Read and validate the scenario file at ``path``; ``ScenarioError`` naming the field."""
+    return parse_scenario_text(read_text_file(path, MAX_FILE_BYTES), os.fspath(path))
 
 
 def _bundled_dir() -> resources.abc.Traversable:

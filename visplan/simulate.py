@@ -17,9 +17,23 @@ from pathlib import Path
 import numpy as np
 
 from visplan import metrics
+from visplan.atomic import write_atomic
 from visplan.baselines import CONTROLLERS
 from visplan.fields.horizontal import wrap_angle
-from visplan.scenario import Scenario, ScenarioError, scenario_from_dict, scenario_to_dict
+from visplan.scenario import (
+    MAX_ID_CHARS,
+    MAX_STEPS,
+    MAX_WORKSPACE_SIDE_M,
+    MIN_DT_S,
+    NonFinite,
+    Scenario,
+    ScenarioError,
+    check_text,
+    parse_json,
+    read_text_file,
+    scenario_from_dict,
+    scenario_to_dict,
+)
 
 TRAJECTORY_FORMAT = "visplan-trajectory"
 TRAJECTORY_VERSION = 1
@@ -64,66 +78,175 @@ class Trajectory:
 
     @classmethod
     def from_json(cls, d: dict) -> "Trajectory":
-        """Read a trajectory dict; raises :class:`ScenarioError` naming the bad field."""
+        """Read a trajectory dict; raises :class:`ScenarioError` naming the bad field.
+
+        Checks what every reader relies on: the scenario; ``t`` evenly spaced by ``dt`` from 0
+        (FORMATS.md: the step is fixed) and at most ``MAX_STEPS`` steps; one state of four
+        finite numbers per time, near the workspace, the yaw wrapped to [-pi, pi]; one input
+        fewer (or none); one ``active_pois`` entry per state naming the scenario's PoIs.
+        """
         if not isinstance(d, dict) or d.get("format") != TRAJECTORY_FORMAT:
             raise ScenarioError("format", f"expected {TRAJECTORY_FORMAT!r}")
-        if d.get("version") != TRAJECTORY_VERSION:
+        if d.get("version") != TRAJECTORY_VERSION or isinstance(d.get("version"), bool):
             raise ScenarioError("version", f"expected {TRAJECTORY_VERSION}, got {d.get('version')!r}")
+        if "scenario" not in d:
+            raise ScenarioError("scenario", "missing")
         try:
             scn = scenario_from_dict(d["scenario"])
         except ScenarioError as err:
             raise ScenarioError(f"scenario.{err.field}", err.message) from None
-        except KeyError:
-            raise ScenarioError("scenario", "missing") from None
-        arrays = {}
-        for name, width in (("t", None), ("state", 4), ("input", 4)):
+        planner = d.get("planner", "")
+        if not isinstance(planner, str):
+            raise ScenarioError("planner", f"expected a string, got {_kind(planner)}")
+        check_text(planner, "planner", MAX_ID_CHARS)
+        dt = _finite_number(d.get("dt", scn.planner.dt), "dt")
+        if not dt >= MIN_DT_S:
+            raise ScenarioError("dt", f"must be at least {MIN_DT_S:g} s (docs/limits.md), got {dt:g}")
+        for name in ("t", "state"):
             if name not in d:
                 raise ScenarioError(name, "missing")
-            try:
-                arr = np.asarray(d[name], dtype=float)
-            except (TypeError, ValueError):
-                raise ScenarioError(name, "not an array of numbers") from None
-            if width is not None and (arr.size and (arr.ndim != 2 or arr.shape[1] != width)):
-                raise ScenarioError(name, f"expected rows of {width} numbers")
-            if not np.all(np.isfinite(arr)):
-                raise ScenarioError(name, "non-finite number")
-            arrays[name] = arr.reshape(-1, width) if width else arr
-        if len(arrays["state"]) != len(arrays["t"]):
-            raise ScenarioError("state", "needs one row per time")
-        if len(arrays["input"]) not in (len(arrays["t"]) - 1, 0):
-            raise ScenarioError("input", "needs one row fewer than the states")
+        t = _number_rows(d["t"], "t", None)
+        if not len(t):
+            raise ScenarioError("t", "empty; a run holds at least its start")
+        if len(t) > MAX_STEPS + 1:
+            raise ScenarioError("t", f"{len(t)} times; at most {MAX_STEPS + 1} (docs/limits.md)")
+        off_clock = np.abs(t - dt * np.arange(len(t))) > 1e-6 * dt * np.maximum(1.0, np.arange(len(t)))
+        if np.any(off_clock):
+            k = int(np.argmax(off_clock))
+            raise ScenarioError(f"t[{k}]", f"expected {k} * dt = {k * dt:g} s (the step is fixed), got {t[k]:g}")
+        state = _number_rows(d["state"], "state", 4)
+        if len(state) != len(t):
+            raise ScenarioError("state", f"needs one row per time ({len(t)}), got {len(state)}")
+        _check_states(state, scn)
+        inputs = _number_rows(d.get("input", []), "input", 4)
+        if len(inputs) not in (len(t) - 1, 0):
+            raise ScenarioError("input", f"needs one row fewer than the states ({len(t) - 1}), got {len(inputs)}")
+        active = _active_pois(d.get("active_pois"), len(t), set(scn.poi_ids))
+        reached = d.get("reached", False)
+        if not isinstance(reached, bool):
+            raise ScenarioError("reached", f"expected true or false, got {_kind(reached)}")
+        time_to_goal = d.get("time_to_goal")
+        if time_to_goal is not None:
+            time_to_goal = _finite_number(time_to_goal, "time_to_goal")
+        run_metrics = d.get("metrics", {})
+        if not isinstance(run_metrics, dict):
+            raise ScenarioError("metrics", f"expected an object, got {_kind(run_metrics)}")
         return cls(
             scenario=scn,
-            planner=str(d.get("planner", "")),
-            dt=float(d.get("dt", scn.planner.dt)),
-            t=arrays["t"],
-            state=arrays["state"],
-            input=arrays["input"],
-            active_pois=[list(ids) for ids in d.get("active_pois", [])],
-            reached=bool(d.get("reached", False)),
-            time_to_goal=d.get("time_to_goal"),
-            metrics=dict(d.get("metrics", {})),
+            planner=planner,
+            dt=dt,
+            t=t,
+            state=state,
+            input=inputs,
+            active_pois=active,
+            reached=reached,
+            time_to_goal=time_to_goal,
+            metrics=dict(run_metrics),
         )
 
 
+def _kind(value) -> str:
+    """What a JSON value is, for a message."""
+    if isinstance(value, NonFinite):
+        return f"{value.token} (not a JSON number)"
+    for kinds, name in ((bool, "a boolean"), ((int, float), "a number"), (str, "a string"),
+                        (dict, "an object"), (list, "an array")):
+        if isinstance(value, kinds):
+            return name
+    return "null" if value is None else type(value).__name__
+
+
+def _finite_number(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(where, f"expected a number, got {_kind(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
+        number = math.inf
+    if not math.isfinite(number):
+        raise ScenarioError(where, "not a finite number")
+    return number
+
+
+def _number_rows(value, where: str, width: int | None) -> np.ndarray:
+    """An array of finite numbers: ``(N,)`` for ``width`` None, else ``(N, width)``; the first
+    bad element is named (``state[12][3]``)."""
+    if not isinstance(value, list):
+        raise ScenarioError(where, f"expected an array, got {_kind(value)}")
+    expected = (len(value),) if width is None else (len(value), width)
+    try:
+        arr = np.array(value)
+    except (ValueError, OverflowError):  # rows of different lengths, an integer too large
+        arr = np.zeros(0, dtype=object)
+    # numpy would read "1.5" or true as numbers: only an array it reads as numbers is taken whole.
+    if arr.dtype.kind in "iuf" and (arr.shape == expected or not value):
+        arr = arr.astype(float).reshape(expected)
+        if np.all(np.isfinite(arr)):
+            return arr
+    rows = []
+    for i, row in enumerate(value):
+        if width is None:
+            rows.append(_finite_number(row, f"{where}[{i}]"))
+            continue
+        if not isinstance(row, list) or len(row) != width:
+            shown = f"{len(row)} values" if isinstance(row, list) else _kind(row)
+            raise ScenarioError(f"{where}[{i}]", f"expected a row of {width} numbers, got {shown}")
+        rows.append([_finite_number(v, f"{where}[{i}][{j}]") for j, v in enumerate(row)])
+    return np.array(rows, dtype=float).reshape(expected)
+
+
+def _check_states(state: np.ndarray, scn: Scenario) -> None:
+    """States near the workspace (a run that left it by more than the loader's reach of
+    ``MAX_WORKSPACE_SIDE_M`` is not a run of this scenario) with the yaw wrapped."""
+    lo = np.asarray(scn.workspace.min) - MAX_WORKSPACE_SIDE_M
+    hi = np.asarray(scn.workspace.max) + MAX_WORKSPACE_SIDE_M
+    far = np.any((state[:, :3] < lo) | (state[:, :3] > hi), axis=1)
+    if np.any(far):
+        k = int(np.argmax(far))
+        raise ScenarioError(f"state[{k}]", f"position more than {MAX_WORKSPACE_SIDE_M:g} m outside the workspace "
+                            "(docs/limits.md)")
+    unwrapped = np.abs(state[:, 3]) > math.pi + 1e-9
+    if np.any(unwrapped):
+        k = int(np.argmax(unwrapped))
+        raise ScenarioError(f"state[{k}][3]", f"yaw {state[k, 3]:g} rad is not wrapped to [-pi, pi]")
+
+
+def _active_pois(value, n_states: int, known: set[str]) -> list[list[str]]:
+    if not isinstance(value, list):
+        raise ScenarioError("active_pois", f"expected an array, got {_kind(value)}")
+    if len(value) != n_states:
+        raise ScenarioError("active_pois", f"needs one entry per state ({n_states}), got {len(value)}")
+    active = []
+    for k, ids in enumerate(value):
+        if not isinstance(ids, list):
+            raise ScenarioError(f"active_pois[{k}]", f"expected an array of PoI ids, got {_kind(ids)}")
+        for poi_id in ids:
+            if not isinstance(poi_id, str) or poi_id not in known:
+                shown = repr(poi_id) if isinstance(poi_id, str) else _kind(poi_id)
+                raise ScenarioError(f"active_pois[{k}]", f"unknown PoI {shown} (the scenario has "
+                                    f"{', '.join(sorted(known)) or 'none'})")
+        active.append(list(ids))
+    return active
+
+
 def save_trajectory(traj: Trajectory, path: str | os.PathLike) -> Path:
-    """Write a trajectory file."""
-    path = Path(path)
-    path.write_text(json.dumps(traj.to_json()) + "\n", encoding="utf-8")
-    return path
+    """Write a trajectory file atomically: a crash or a full disk half-way leaves the previous
+    file whole (:func:`visplan.atomic.write_atomic`; ``WriteError`` when it cannot be written)."""
+    return write_atomic(path, json.dumps(traj.to_json()) + "\n")
+
+
+MAX_TRAJECTORY_BYTES = 100_000_000
+"""Largest trajectory file read [bytes]: ``MAX_STEPS`` steps of a run take about 40 MB."""
 
 
 def load_trajectory(path: str | os.PathLike) -> Trajectory:
-    """Read a trajectory file; errors name the file and the field."""
+    """Read a trajectory file; errors (:class:`ScenarioError`) name the file and the field."""
+    source = os.fspath(path)
+    d = parse_json(read_text_file(path, MAX_TRAJECTORY_BYTES), source)
     try:
-        d = json.loads(Path(path).read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ScenarioError(str(path), f"not JSON ({err.msg} at line {err.lineno})") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(str(path), "not JSON: not UTF-8 text") from None
-    except OSError as err:
-        raise ScenarioError(str(path), f"cannot read: {err.strerror or err}") from None
-    return Trajectory.from_json(d)
+        return Trajectory.from_json(d)
+    except ScenarioError as err:
+        raise err.with_path(source) from None
 
 
 def mission_controller(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = True):

@@ -48,22 +48,13 @@ FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 def load_flight(path: str | os.PathLike[str]) -> Trajectory:
     """A trajectory file that a flight can be fitted to; ``ScenarioError`` names the bad field.
 
-    Beyond what :func:`visplan.simulate.load_trajectory` checks: at least two states, one
-    ``active_pois`` entry per state, and only PoIs that the scenario holds (an unknown id would
-    otherwise drop that PoI's visibility checks without a word).
+    Beyond what :func:`visplan.simulate.load_trajectory` checks (one ``active_pois`` entry per
+    state, naming only PoIs the scenario holds, among others): at least two states.
     """
     traj = load_trajectory(path)
     n_states = len(traj.t)
     if n_states < 2:
-        raise ScenarioError("t", f"a flight needs at least 2 states, got {n_states}")
-    if len(traj.active_pois) != n_states:
-        raise ScenarioError("active_pois", f"needs one entry per state ({n_states}), got {len(traj.active_pois)}")
-    known = {poi.id for poi in traj.scenario.pois}
-    for k, ids in enumerate(traj.active_pois):
-        unknown = [poi_id for poi_id in ids if poi_id not in known]
-        if unknown:
-            raise ScenarioError(f"active_pois[{k}]", f"unknown PoI {unknown[0]!r} (the scenario has "
-                                f"{', '.join(sorted(known)) or 'none'})")
+        raise ScenarioError("t", f"a flight needs at least 2 states, got {n_states}", os.fspath(path))
     return traj
 
 
