@@ -231,3 +231,40 @@ def test_turned_shadow_sides_never_swing_to_the_viewpoints_side():
     near = shapely.Point(viewpoint).buffer(10.0)
     assert exact.difference(shadow).intersection(near).area < 1e-9
     assert exact.covers(shapely.Point(0.0, 5.0)) and exact.covers(shapely.Point(-3.0, 1.0))
+
+
+def _first_edges_by_matrix(theta, rel_edges):
+    """The first edge of every ray by the full rays x edges matrix (the exact test, no pruning)."""
+    hits = [_first_hit(np.zeros(2), t, rel_edges) for t in theta]
+    return np.array([index if np.isfinite(s) else 0 for index, s in hits], dtype=int)
+
+
+@pytest.mark.parametrize("seed", range(12))
+@pytest.mark.parametrize("budget", [1, 7, 1 << 20])
+def test_first_edges_of_the_sweep_match_every_pair_tried(seed, budget):
+    """The sweep tries only the rays within each edge's angular span, a few pairs at a time: it
+    must pick the edge that trying every pair picks, for loose edges and for rings alike."""
+    rng = np.random.default_rng(300 + seed)
+    n = int(rng.integers(1, 40))
+    if seed % 2:
+        ring = rng.uniform(-4, 4, (n + 1, 2))
+        rel = np.stack([ring[:-1], ring[1:]], axis=1)
+    else:
+        rel = rng.uniform(-4, 4, (n, 2, 2))
+    angles = np.unique(np.arctan2(rel[:, 0, 1], rel[:, 0, 0]))
+    theta = np.sort(np.concatenate([
+        0.5 * (angles[:-1] + angles[1:]), rng.uniform(angles[0], angles[0] + 2.0 * math.pi, 60)
+    ]))
+    assert np.array_equal(geometry._first_edges(theta, rel, budget), _first_edges_by_matrix(theta, rel))
+
+
+def test_a_five_thousand_vertex_outline_gives_the_shadow_union_region():
+    """An outline whose rays x edges matrix would hold 25 million pairs (over a gigabyte in its
+    temporaries); the sweep tries a few per ray."""
+    angle = np.linspace(0.0, 2.0 * math.pi, 5_000, endpoint=False)
+    radius = 1.0 + 0.3 * np.sin(7.0 * angle)
+    wavy = shapely.geometry.polygon.orient(Polygon(np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])))
+    q = (3.0, 0.5)
+    region = geometry.occlusion_free_region(q, [wavy], WS)
+    reference = union_region(q, [wavy], WS)
+    assert region.symmetric_difference(reference).area <= 1e-9 * reference.area

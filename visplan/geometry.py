@@ -170,18 +170,70 @@ def occlusion_free_region(p_world_poi_xy, obstacles, workspace) -> Polygon:
     return Polygon(corners)
 
 
-def _first_edges(theta: np.ndarray, rel_edges: np.ndarray) -> np.ndarray:
-    """For rays from the origin at ``theta``, the index of the edge each meets first."""
-    ux = np.cos(theta)[:, None]
-    uy = np.sin(theta)[:, None]
-    a = rel_edges[None, :, 0]
-    e = rel_edges[None, :, 1] - a
-    denom = ux * e[..., 1] - uy * e[..., 0]
+PAIR_BUDGET = 1 << 20
+"""Most (ray or cell, edge) pairs evaluated at once: about 8 MB a temporary array, whatever the
+number of edges (a 2,000-vertex scene with a matrix of every pair would take gigabytes)."""
+
+_SPAN_SLACK_RAD = 1e-7
+"""How far past an edge's angular span a ray still counts as a candidate for it: far above the
+rounding of ``atan2``, so that every ray the exact test says hits the edge is tried."""
+
+
+def _first_edges(theta: np.ndarray, rel_edges: np.ndarray, budget: int = PAIR_BUDGET) -> np.ndarray:
+    """For rays from the origin at ascending angles ``theta`` (less than a turn apart), the index
+    of the edge each meets first (0 where none is met).
+
+    Only the rays inside an edge's angular span (seen from the origin, plus a little slack) are
+    tried against it, with the exact test, at most ``budget`` pairs at a time: the work follows
+    the number of edges a ray crosses, not rays x edges. Equally near edges go to the lowest
+    index, as ``argmin`` over every edge would.
+    """
+    best = np.zeros(len(theta), dtype=int)
+    if not len(theta) or not len(rel_edges):
+        return best
+    best_s = np.full(len(theta), np.inf)
+    a, b = rel_edges[:, 0], rel_edges[:, 1]
+    sweep = np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1])
+    lo = np.arctan2(a[:, 1], a[:, 0]) + np.minimum(sweep, 0.0) - _SPAN_SLACK_RAD
+    lo = theta[0] + np.mod(lo - theta[0], 2.0 * math.pi)
+    hi = lo + np.abs(sweep) + 2.0 * _SPAN_SLACK_RAD
+    first = np.searchsorted(theta, lo, side="left")
+    count = np.searchsorted(theta, hi, side="right") - first
+    wrapped = np.searchsorted(theta, hi - 2.0 * math.pi, side="right")  # rays [0, wrapped) past a turn
+    pairs = np.cumsum(count + wrapped)
+    group_start = 0
+    while group_start < len(rel_edges):
+        done = pairs[group_start - 1] if group_start else 0
+        group_end = max(group_start + 1, int(np.searchsorted(pairs, done + budget, side="right")))
+        edges = np.arange(group_start, min(group_end, len(rel_edges)))
+        starts = np.concatenate([first[edges], np.zeros(len(edges), dtype=int)])
+        lengths = np.concatenate([count[edges], wrapped[edges]])
+        owner = np.concatenate([edges, edges])
+        offsets = np.cumsum(lengths) - lengths
+        ray = np.arange(lengths.sum()) - np.repeat(offsets - starts, lengths)
+        edge = np.repeat(owner, lengths)
+        s = _ray_edge_hits(theta[ray], rel_edges[edge])
+        order = np.lexsort((edge, s, ray))
+        ray, edge, s = ray[order], edge[order], s[order]
+        lead = np.flatnonzero(np.r_[True, ray[1:] != ray[:-1]]) if len(ray) else np.zeros(0, dtype=int)
+        better = s[lead] < best_s[ray[lead]]
+        best_s[ray[lead[better]]] = s[lead[better]]
+        best[ray[lead[better]]] = edge[lead[better]]
+        group_start = group_end
+    return best
+
+
+def _ray_edge_hits(theta: np.ndarray, rel_edges: np.ndarray) -> np.ndarray:
+    """Distance along each ray at ``theta`` to the edge paired with it, ``inf`` for a miss."""
+    ux, uy = np.cos(theta), np.sin(theta)
+    a = rel_edges[:, 0]
+    e = rel_edges[:, 1] - a
+    denom = ux * e[:, 1] - uy * e[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
-        s = (a[..., 0] * e[..., 1] - a[..., 1] * e[..., 0]) / denom
-        t = (a[..., 0] * uy - a[..., 1] * ux) / denom
+        s = (a[:, 0] * e[:, 1] - a[:, 1] * e[:, 0]) / denom
+        t = (a[:, 0] * uy - a[:, 1] * ux) / denom
     hit = (denom != 0.0) & (s > 0.0) & (t >= 0.0) & (t <= 1.0)
-    return np.argmin(np.where(hit, s, np.inf), axis=1)
+    return np.where(hit, s, np.inf)
 
 
 def _line_hits(theta: np.ndarray, a: np.ndarray, e: np.ndarray) -> np.ndarray:
@@ -373,8 +425,9 @@ class BoundaryFeatures:
         i, j = np.divmod(missing, self._shape[1])
         centres = np.stack([self._origin[0] + (i + 0.5) * self._cell_m, self._origin[1] + (j + 0.5) * self._cell_m], axis=-1)
         h = self._half_diag
-        for start in range(0, len(missing), 1024):
-            block = slice(start, start + 1024)
+        rows = max(1, PAIR_BUDGET // len(self.segments))
+        for start in range(0, len(missing), rows):
+            block = slice(start, start + rows)
             dist = _point_segment_distance(centres[block, None, :], self.segments[None, :, :4])
             keep = (dist <= self.range_m + h) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
             rows, segs = np.nonzero(keep)
