@@ -72,9 +72,10 @@ class TopView:
                                     scn.workspace.max_xy, [scn.workspace.min_xy[0], scn.workspace.max_xy[1]]]))
         cv2.fillPoly(img, [np.rint(corners).astype(np.int32)], (235, 235, 235))
         cv2.polylines(img, [np.rint(corners).astype(np.int32)], True, (120, 120, 120), 1, cv2.LINE_AA)
-        ceiling = scn.workspace.ceiling
+        floor, ceiling = scn.workspace.floor, scn.workspace.ceiling
         for obstacle in scn.obstacles:
-            shade = int(200 - 110 * obstacle.top(scn.workspace) / ceiling)
+            height = min(max((obstacle.top(scn.workspace) - floor) / (ceiling - floor), 0.0), 1.0)
+            shade = int(200 - 110 * height)
             pts = np.rint(self.px(np.array(obstacle.polygon))).astype(np.int32)
             cv2.fillPoly(img, [pts], (shade, shade, shade), cv2.LINE_AA)
         for poi in scn.pois:
@@ -204,21 +205,40 @@ def _write_mp4(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * VIEW_PX, VIEW_PX))
     if not writer.isOpened():
         raise WriteError(out_path, "OpenCV cannot write an mp4v video here")
-    written = 0
     try:
         for n, total, frame in film_frames(traj, fps):
             writer.write(frame)
-            written += 1
             if progress is not None:
                 _progress(n + 1, total, progress)
     finally:
         writer.release()
-    # OpenCV's writer reports no error (a full disk gives a truncated file): read the count back.
-    video = cv2.VideoCapture(str(tmp))
-    found = int(video.get(cv2.CAP_PROP_FRAME_COUNT)) if video.isOpened() else 0
-    video.release()
-    if found != written:
-        raise WriteError(out_path, f"the video reads back with {found} of {written} frames (is the disk full?)")
+    # OpenCV's writer reports no error: a full disk gives a file cut short, found by its boxes.
+    if not _mp4_complete(tmp):
+        raise WriteError(out_path, f"the video came out incomplete ({tmp.stat().st_size} bytes; is the disk full?)")
+
+
+def _mp4_complete(path: Path) -> bool:
+    """Whether an MP4 file is whole: its top-level boxes fill it exactly and include the
+    index (``moov``), which the writer appends last (ISO/IEC 14496-12 box headers)."""
+    size = path.stat().st_size
+    kinds = set()
+    with open(path, "rb") as f:
+        at = 0
+        while at < size:
+            f.seek(at)
+            header = f.read(16)
+            if len(header) < 8:
+                return False
+            length = int.from_bytes(header[:4], "big")
+            if length == 1 and len(header) == 16:
+                length = int.from_bytes(header[8:16], "big")
+            elif length == 0:
+                length = size - at
+            if length < 8:
+                return False
+            kinds.add(header[4:8])
+            at += length
+    return at == size and b"moov" in kinds
 
 
 def _write_gif(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:

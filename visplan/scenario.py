@@ -53,14 +53,14 @@ MAX_ID_CHARS = 64
 """Longest obstacle or PoI id [characters]."""
 MAX_NAME_CHARS = 200
 """Longest scenario name [characters]."""
-MAX_OBSTACLES = 200
-MAX_POLYGON_VERTICES = 500
+MAX_OBSTACLES = 500
+MAX_POLYGON_VERTICES = 1_000
 """Vertices of one obstacle's outline."""
-MAX_TOTAL_VERTICES = 2_000
+MAX_TOTAL_VERTICES = 10_000
 """Vertices of all obstacles together."""
 MAX_POIS = 16
 MAX_MISSION_LEGS = 100
-MAX_WORKSPACE_SIDE_M = 50.0
+MAX_WORKSPACE_SIDE_M = 100.0
 """Longest horizontal side of the workspace [m] (a large hall or a small yard)."""
 MAX_WORKSPACE_HEIGHT_M = 20.0
 MIN_DT_S = 1e-4
@@ -749,7 +749,7 @@ def _check_resolution(resolution: Sequence[int]) -> None:
         if not 0 < v <= MAX_RESOLUTION_PX:
             raise ScenarioError(
                 f"camera.resolution[{i}]",
-                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v:.6g}",
+                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v if abs(v) < 10**9 else 'about 10^%d' % (len(str(abs(v))) - 1)}",
             )
 
 
