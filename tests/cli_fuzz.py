@@ -25,7 +25,8 @@ The mutation classes:
   scene names, no PoI, a lone-surrogate id, ``resolution = 10**400``, 1e308 coordinates);
 - ``options``: absurd option values (``--rate 1e9``, a 300-character ``--out``, ``--workdir
   /dev/null``, ``--noise nan``);
-- ``ascii-terminal``: non-ASCII ids with ``PYTHONIOENCODING=ascii``;
+- ``ascii-terminal``: non-ASCII ids printed to streams whose encoding is ASCII (what
+  ``PYTHONIOENCODING=ascii`` or a C locale gives);
 - ``disk-full``: every write past 4 kB refused (``RLIMIT_FSIZE``), as on a full disk.
 """
 
@@ -73,7 +74,9 @@ class Case:
     id: str
     cls: str
     argv: list[str]
-    env: dict[str, str] = dataclasses.field(default_factory=dict)
+    encoding: str | None = None
+    """The encoding of stdout and stderr for this case (``ascii``: as ``PYTHONIOENCODING=ascii``
+    sets it), or the worker's own."""
 
 
 # ------------------------------------------------------------------------------- mutations
@@ -193,8 +196,8 @@ def _dumps(doc: Any) -> str:
     return json.dumps(doc)
 
 
-def _scenario_command(rng: random.Random, path: Path, folder: Path, tag: str) -> list[str]:
-    command = rng.choice(("check", "check", "run", "run", "run", "serve", "compare"))
+def _scenario_command(rng: random.Random, path: Path, folder: Path, tag: str, heavy: bool) -> list[str]:
+    command = rng.choice(("check", "check", "run", "run", "run", "serve") + (("compare",) if heavy else ()))
     if command == "run":
         out = folder / f"{tag}.traj.json"
         planner = rng.choice(("cvf", "cvf", "naive", "straight", "gvg"))
@@ -207,8 +210,8 @@ def _scenario_command(rng: random.Random, path: Path, folder: Path, tag: str) ->
     return ["check", str(path)]
 
 
-def _trajectory_command(rng: random.Random, path: Path, folder: Path, tag: str, fly: bool) -> list[str]:
-    choices = ["film", "film", "export", "export", "export"] + (["fly"] if fly else [])
+def _trajectory_command(rng: random.Random, path: Path, folder: Path, tag: str, heavy: bool) -> list[str]:
+    choices = ["film", "film", "export", "export", "export"] + (["fly"] if heavy else [])
     command = rng.choice(choices)
     if command == "film":
         out = folder / f"{tag}.{rng.choice(('mp4', 'gif'))}"
@@ -230,7 +233,7 @@ def _bases() -> dict[str, dict[str, Any]]:
     return docs
 
 
-def short_trajectories(folder: Path) -> dict[str, dict[str, Any]]:
+def short_trajectories() -> dict[str, dict[str, Any]]:
     """Short runs (one PoI, two PoIs) to mutate, as trajectory documents."""
     import visplan
     from visplan.scenario import load_bundled_scenario
@@ -243,35 +246,41 @@ def short_trajectories(folder: Path) -> dict[str, dict[str, Any]]:
     return out
 
 
-def make_cases(folder: Path, counts: dict[str, int], seed: int, fly: bool = False) -> list[Case]:
-    """``counts[cls]`` cases of each class, their files written under ``folder``."""
+def make_cases(folder: Path, counts: dict[str, int], seed: int, heavy: bool = False) -> list[Case]:
+    """``counts[cls]`` cases of each class, their files written under ``folder``.
+
+    ``heavy``: mutated files go to ``compare`` (every figure drawn) and ``fly`` (a simulator
+    compiled) too, which take seconds to a minute a case; otherwise those two commands get only
+    the ``options`` class's bad inputs.
+    """
     rng = random.Random(seed)
     folder.mkdir(parents=True, exist_ok=True)
     scenarios = _bases()
-    trajectories = short_trajectories(folder) if any(
-        counts.get(c, 0) for c in ("trajectory-value", "trajectory-text", "options", "disk-full")) else {}
+    trajectories = short_trajectories()
+    good = _write(folder, "good.traj.json", _dumps(trajectories["fig6_fov45"]))
+    scenario = SCENARIO_DIR / "fig6_fov45.json"
     cases: list[Case] = []
 
-    def add(cls: str, argv: list[str], env: dict[str, str] | None = None) -> None:
-        cases.append(Case(f"{cls}-{len(cases)}", cls, argv, env or {}))
+    def add(cls: str, argv: list[str], encoding: str | None = None) -> None:
+        cases.append(Case(f"{cls}-{len(cases)}", cls, argv, encoding))
 
     for k in range(counts.get("scenario-value", 0)):
         name = rng.choice(sorted(scenarios))
         what, doc = mutate_doc(scenarios[name], rng)
         path = _write(folder, f"sv{k}.json", _dumps(doc))
-        add("scenario-value", _scenario_command(rng, path, folder, f"sv{k}"))
+        add("scenario-value", _scenario_command(rng, path, folder, f"sv{k}", heavy))
         cases[-1].id += f" {name}: {what}"
     for k in range(counts.get("scenario-text", 0)):
         name = rng.choice(sorted(scenarios))
         what, data = mutate_text(_dumps(scenarios[name]), rng)
         path = _write(folder, f"st{k}.json", data)
-        add("scenario-text", _scenario_command(rng, path, folder, f"st{k}"))
+        add("scenario-text", _scenario_command(rng, path, folder, f"st{k}", heavy))
         cases[-1].id += f" {name}: {what}"
     limit_docs = _limit_docs(scenarios["default"])
     for k in range(counts.get("scenario-limits", 0)):
         what, doc = limit_docs[k % len(limit_docs)]
         path = _write(folder, f"sl{k}.json", _dumps(doc))
-        add("scenario-limits", _scenario_command(rng, path, folder, f"sl{k}"))
+        add("scenario-limits", _scenario_command(rng, path, folder, f"sl{k}", heavy))
         cases[-1].id += f": {what}"
     for cls, damage in (("trajectory-value", "doc"), ("trajectory-text", "text")):
         for k in range(counts.get(cls, 0)):
@@ -282,11 +291,8 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, fly: bool = Fals
             else:
                 what, data = mutate_text(_dumps(trajectories[name]), rng)
             path = _write(folder, f"{cls[0]}{damage[0]}{k}.json", data)
-            add(cls, _trajectory_command(rng, path, folder, f"{cls[0]}{damage[0]}{k}", fly))
+            add(cls, _trajectory_command(rng, path, folder, f"{cls[0]}{damage[0]}{k}", heavy))
             cases[-1].id += f" {name}: {what}"
-    if counts.get("options", 0) or counts.get("disk-full", 0):
-        good = _write(folder, "good.traj.json", _dumps(trajectories["fig6_fov45"]))
-        scenario = SCENARIO_DIR / "fig6_fov45.json"
     long_name = folder / ("n" * 300 + ".json")
     options = [
         ["export", str(good), "--format", "setpoints-csv", "--out", str(folder / "r.csv"), "--rate", "1e9"],
@@ -301,6 +307,10 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, fly: bool = Fals
         ["run", str(folder / "missing.json")],
         ["film", str(folder), "--out", str(folder / "f.gif")],
         ["check", "/dev/zero"],
+        ["compare", str(folder / "missing.json"), "--out", str(folder / "c")],
+        ["compare", str(good), "--out", str(folder / "c")],
+        ["fly", str(scenario)],
+        ["fly", str(folder / "missing.json")],
     ]
     for k in range(counts.get("options", 0)):
         add("options", options[k % len(options)])
@@ -310,7 +320,7 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, fly: bool = Fals
         doc["obstacles"][0]["id"] = "Kr\u00e4te"
         path = _write(folder, f"at{k}.json", _dumps(doc))
         argv = ["check", str(path)] if k % 2 == 0 else ["run", str(path), "--out", str(folder / f"at{k}.traj.json")]
-        add("ascii-terminal", argv, {"PYTHONIOENCODING": "ascii"})
+        add("ascii-terminal", argv, "ascii")
     disk_full = [
         lambda k: ["run", str(scenario), "--out", str(folder / f"df{k}.json")],
         lambda k: ["film", str(good), "--out", str(folder / f"df{k}.mp4")],
@@ -326,17 +336,12 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, fly: bool = Fals
 
 
 def run_cases(cases: list[Case], folder: Path, time_limit_s: float) -> list[dict[str, Any]]:
-    """Run the cases in worker processes (one per environment); one result dict per case."""
-    results: list[dict[str, Any]] = []
-    groups: dict[tuple, list[Case]] = {}
-    for case in cases:
-        groups.setdefault(tuple(sorted(case.env.items())), []).append(case)
-    for env_items, group in groups.items():
-        results.extend(_run_worker(group, folder, time_limit_s, dict(env_items)))
-    return results
+    """Run the cases in a worker process (a new one after a case that kills it); one result
+    dict per case."""
+    return _run_worker(cases, folder, time_limit_s)
 
 
-def _run_worker(cases: list[Case], folder: Path, time_limit_s: float, env: dict[str, str]) -> list[dict[str, Any]]:
+def _run_worker(cases: list[Case], folder: Path, time_limit_s: float) -> list[dict[str, Any]]:
     """The cases in one worker; a case that kills it (or blocks where the alarm cannot stop it)
     is recorded, and a new worker goes on with the ones after it."""
     pending = list(cases)
@@ -347,7 +352,7 @@ def _run_worker(cases: list[Case], folder: Path, time_limit_s: float, env: dict[
         spec.write_text(json.dumps({"time_limit_s": time_limit_s,
                                     "cases": [dataclasses.asdict(c) for c in pending]}))
         out.write_text("")
-        worker_env = {**os.environ, "PYTHONPATH": str(ROOT), **env}
+        worker_env = {**os.environ, "PYTHONPATH": str(ROOT)}
         try:
             done = subprocess.run(
                 [sys.executable, "-m", "tests.cli_fuzz", str(spec), str(out)], cwd=ROOT, env=worker_env,
@@ -425,13 +430,35 @@ def _serve_stand_in(scenario, host, port, workdir):
     return 0
 
 
+def _install_serve_stand_in() -> None:
+    """``visplan_app.server`` as a module whose ``serve`` returns at once (the real one would
+    start a server, and importing it costs seconds)."""
+    import types
+
+    module = types.ModuleType("visplan_app.server")
+    module.serve = _serve_stand_in
+    sys.modules["visplan_app.server"] = module
+
+
+def _set_encoding(encoding: str | None) -> list[tuple]:
+    """Python's stdout and stderr switched to ``encoding``; what to restore afterwards."""
+    saved = [(s, s.encoding, s.errors) for s in (sys.stdout, sys.stderr)]
+    if encoding is not None:
+        for stream in (sys.stdout, sys.stderr):
+            stream.reconfigure(encoding=encoding, errors="strict")
+    return saved
+
+
+def _restore_encoding(saved: list[tuple]) -> None:
+    for stream, encoding, errors in saved:
+        stream.reconfigure(encoding=encoding, errors=errors)
+
+
 def worker(spec_path: str, out_path: str) -> None:
     """Run every case of ``spec_path`` through ``visplan.cli.main``, one JSON line per case."""
-    import visplan_app.server
-
     from visplan.cli import main
 
-    visplan_app.server.serve = _serve_stand_in
+    _install_serve_stand_in()
     spec = json.loads(Path(spec_path).read_text())
     signal.signal(signal.SIGALRM, _on_alarm)
     # Past the disk-full class's limit a write fails with EFBIG instead of killing the process.
@@ -444,6 +471,7 @@ def worker(spec_path: str, out_path: str) -> None:
             tb = None
             hang = False
             tic = time.perf_counter()
+            streams = _set_encoding(case["encoding"])
             with _captured_fds() as texts:
                 signal.setitimer(signal.ITIMER_REAL, spec["time_limit_s"])
                 if case["cls"] == "disk-full":
@@ -459,6 +487,7 @@ def worker(spec_path: str, out_path: str) -> None:
                 finally:
                     signal.setitimer(signal.ITIMER_REAL, 0)
                     resource.setrlimit(resource.RLIMIT_FSIZE, (hard_fsize, hard_fsize))
+            _restore_encoding(streams)
             result = {**{k: case[k] for k in ("id", "cls", "argv")}, "code": code, "stdout": texts[0][-2000:],
                       "stderr": texts[1][-4000:], "traceback": tb, "hang": hang,
                       "seconds": time.perf_counter() - tic,
