@@ -122,6 +122,47 @@ def test_trajectory_given_as_a_scenario(capsys, tmp_path) -> None:
     assert_one_line_error(err, str(path), "format", "visplan-scenario")
 
 
+@pytest.mark.parametrize("command", ["film", "export", "fly"])
+def test_a_trajectory_whose_last_time_is_1e9_is_refused_naming_it(capsys, tmp_path, command) -> None:
+    """Once a hang of the export (a billion seconds of flight to sample)."""
+    import dataclasses
+
+    from visplan import simulate
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("fig6_fov45")
+    d = simulate(dataclasses.replace(scn, planner=dataclasses.replace(scn.planner, t_max=0.5))).to_json()
+    d["t"][-1] = 1e9
+    path = _write(tmp_path, "late.json", d)
+    extra = {"film": ["--out", tmp_path / "f.mp4"], "export": ["--format", "setpoints-csv", "--out", tmp_path / "f.csv"]}
+    code, _, err = run_cli(capsys, command, path, *extra.get(command, []))
+    assert code == 2
+    assert_one_line_error(err, str(path), f"t[{len(d['t']) - 1}]", "the step is fixed")
+    assert not list(tmp_path.glob("f.*"))
+
+
+def test_unwritable_outputs_exit_2_naming_the_file(capsys, tmp_path) -> None:
+    code, _, err = run_cli(capsys, "run", FIG6, "--out", tmp_path / ("n" * 300 + ".json"))
+    assert code == 2
+    assert_one_line_error(err, "--out", "File name too long")
+    code, _, err = run_cli(capsys, "serve", "--workdir", "/dev/null")
+    assert code == 2
+    assert_one_line_error(err, "--workdir /dev/null", "cannot be used as a folder")
+
+
+def test_non_ascii_ids_print_on_an_ascii_terminal(capsys, tmp_path) -> None:
+    d = json.loads(DEFAULT.read_text())
+    d["pois"][0]["id"] = "t\u00e4g"
+    path = _write(tmp_path, "umlaut.json", d)
+    sys.stdout.reconfigure(encoding="ascii")
+    try:
+        code, out, err = run_cli(capsys, "check", path)
+    finally:
+        sys.stdout.reconfigure(encoding="utf-8", errors="strict")
+    assert (code, err) == (0, "")
+    assert "watching t\\xe4g" in out
+
+
 # ------------------------------------------------------------------------ check
 
 

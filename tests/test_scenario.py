@@ -28,6 +28,7 @@ from visplan.scenario import (
     Workspace,
     bundled_scenarios,
     dumps_scenario,
+    id_slug,
     load_bundled_scenario,
     load_scenario,
     parse_scenario_text,
@@ -362,6 +363,35 @@ BAD = [
     ("start-outside", _set("start", [-5.0, 0.0, 1.0, 0.0]), "start", "outside"),
     ("goal-above-ceiling", _set("goal", [0.0, 0.0, 2.6, 0.0]), "goal", "outside"),
     ("name-number", _set("name", 7), "name", "expected a string"),
+    # Ids and names: text every output can carry, and ids that stay apart as scene names.
+    ("id-lone-surrogate", _set("pois.0.id", "\ud800"), "pois[0].id", "printable"),
+    ("id-control-character", _set("obstacles.0.id", "a\tb"), "obstacles[0].id", "printable"),
+    ("id-too-long", _set("obstacles.0.id", "o" * 65), "obstacles[0].id", "longer than 64"),
+    ("ids-one-scene-name", lambda d: d["pois"].extend([{"id": "a.b", "position": [3.0, 1.0, 1.0]},
+                                                       {"id": "a_b", "position": [3.0, 2.0, 1.0]}]),
+     "pois[2].id", "'a_b' and pois[1].id 'a.b' are both 'a_b' as scene names"),
+    ("name-control-character", _set("name", "a\x00b"), "name", "printable"),
+    # The limits on work (docs/limits.md).
+    ("too-many-obstacles", lambda d: d.update(obstacles=[dict(BOX2, id=f"b{k}") for k in range(501)]),
+     "obstacles", "at most 500"),
+    ("too-many-vertices", _set("obstacles.0.polygon", [[0.5 + 1e-4 * k, -0.5] for k in range(1001)]),
+     "obstacles[0].polygon", "at most 1000"),
+    ("too-many-vertices-in-all",
+     lambda d: d.update(obstacles=[{"id": f"b{k}", "polygon": [[0.0, 0.0]] * 910} for k in range(11)]),
+     "obstacles[10].polygon", "at most 10000 in all"),
+    ("too-many-pois", lambda d: d.update(pois=[{"id": f"p{k}", "position": [3.0, 0.1 * k, 1.0]} for k in range(17)]),
+     "pois", "at most 16"),
+    ("too-many-legs", _set("mission", [{"goal": [0, 0, 1, 0], "pois": ["tag0"]}] * 101), "mission",
+     "at most 100"),
+    ("workspace-too-wide", _set("workspace", {"min": [-60.0, -4.0, 0.0], "max": [60.0, 4.0, 2.5]}),
+     "workspace.max[0]", "at most 100 m"),
+    ("workspace-too-tall", _set("workspace.max", [4.0, 4.0, 25.0]), "workspace.max[2]", "at most 20 m"),
+    ("vertex-far-outside", _set("obstacles.0.polygon", [[1e308, 1e308], [-1e308, 1e308], [0.0, -1e308]]),
+     "obstacles[0].polygon[0]", "outside the workspace"),
+    ("dt-too-small", _set("planner", {"dt": 1e-5}), "planner.dt", "at least 0.0001 s"),
+    ("too-many-steps", _set("planner", {"t_max": 1e5}), "planner.t_max", "at most 200000"),
+    ("resolution-too-large", _set("camera", {"half_fov_h": 0.5, "half_fov_v": 0.5, "resolution": [10**400, 324]}),
+     "camera.resolution[0]", "at most 4096 px"),
 ]
 
 
@@ -443,6 +473,50 @@ def test_unparsable_file_names_the_file(tmp_path: Path, content: bytes, text: st
     assert err.value.field == str(path) == err.value.path
     assert text in err.value.message
     assert err.value.located() == str(err.value)
+
+
+def test_nan_and_infinity_tokens_are_refused_naming_the_field(tmp_path, minimal_scenario_dict) -> None:
+    path = tmp_path / "nan.json"
+    text = json.dumps(minimal_scenario_dict)
+    path.write_text(text.replace('"standoff": 0.3', '"standoff": NaN'))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert (err.value.field, err.value.path) == ("standoff", str(path))
+    assert "NaN" in err.value.message
+    path.write_text(text.replace('"start": [-3.0', '"start": [-Infinity'))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert err.value.field == "start[0]" and "-Infinity" in err.value.message
+
+
+def test_deep_nesting_and_huge_files_are_refused_naming_the_file(tmp_path, minimal_scenario_dict) -> None:
+    path = tmp_path / "deep.json"
+    path.write_text(json.dumps(minimal_scenario_dict).replace('"format"', '"name": ' + "[" * 1000 + "]" * 1000 + ', "format"'))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert err.value.field == str(path) and "nested too deeply" in err.value.message
+    path.write_text(json.dumps(minimal_scenario_dict).replace('"format"', '"name": ' + "[" * 100 + "]" * 100 + ', "format"'))
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert err.value.field == "name"
+    path.write_bytes(b" " * 8_000_001)
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(path)
+    assert err.value.field == str(path) and "larger than 8 MB" in err.value.message
+
+
+def test_ids_as_scene_names() -> None:
+    assert id_slug("crate_1") == "crate_1"
+    assert id_slug("a.b") == id_slug("a_b") == id_slug("a b") == "a_b"
+    assert id_slug("Kr\u00e4te") == "Kr_te"
+    assert id_slug("") == "_"
+
+
+def test_printable_non_ascii_ids_load(minimal_scenario_dict) -> None:
+    minimal_scenario_dict["pois"][0]["id"] = "Etikett \u00e4"
+    minimal_scenario_dict["obstacles"][0]["id"] = "\u6807\u7b7e"
+    scn = scenario_from_dict(minimal_scenario_dict)
+    assert scn.poi_ids == ("Etikett \u00e4",)
 
 
 def test_missing_file_and_folder(tmp_path: Path) -> None:
