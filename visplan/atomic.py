@@ -1,6 +1,7 @@
 """Atomic file writes: a reader, or a crash half-way, never sees a truncated file.
 
-Every file visplan writes goes through here (scenarios, trajectories, films, exports, tables).
+Every file visplan writes goes through here (scenarios, trajectories, films, exports, tables,
+the report), figures and marker images aside.
 The content is written to a temporary file next to the destination (same folder, so the same
 file system), flushed to the disk (``fsync``) and renamed over the destination (``os.replace``,
 atomic on POSIX and Windows); the folder is synced too, so that the rename itself survives a
@@ -23,12 +24,13 @@ from pathlib import Path
 
 
 class WriteError(OSError):
-    """A file that could not be written; ``str(err)`` is one line naming the file and the reason."""
+    """A file that could not be written; ``str(err)`` is one line naming the file and the reason
+    (``strerror``)."""
 
     def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
         super().__init__(f"cannot write {os.fspath(path)}: {reason}")
         self.path = os.fspath(path)
-        self.reason = reason
+        self.strerror = reason
 
     def __str__(self) -> str:
         return self.args[0]

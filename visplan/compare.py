@@ -30,6 +30,7 @@ import numpy as np
 import shapely
 
 from visplan import geometry, metrics, multi
+from visplan.atomic import write_atomic
 from visplan.baselines import CONTROLLERS
 from visplan.scenario import Scenario, load_scenario
 from visplan.simulate import Trajectory, save_trajectory, simulate
@@ -374,11 +375,10 @@ def run_comparison(scn: Scenario, out: Path, planners: Sequence[str] | None = No
 def write_tables(scenario_name: str, rows: Sequence[Row], out: Path) -> tuple[Path, Path]:
     """``table.md`` and ``table.json`` in ``out``."""
     md = out / "table.md"
-    md.write_text(table_markdown(scenario_name, rows), encoding="utf-8")
+    write_atomic(md, table_markdown(scenario_name, rows))
     js = out / "table.json"
-    js.write_text(json.dumps({"scenario": scenario_name, "tolerance": TOL,
-                              "rows": [r.to_json() for r in rows]}, indent=2) + "\n",
-                  encoding="utf-8")
+    write_atomic(js, json.dumps({"scenario": scenario_name, "tolerance": TOL,
+                                 "rows": [r.to_json() for r in rows]}, indent=2) + "\n")
     return md, js
 
 

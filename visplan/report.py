@@ -26,6 +26,7 @@ import casadi
 import numpy as np
 
 from visplan import metrics
+from visplan.atomic import write_atomic
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
 from visplan.compare import (FIGURES, TOL, VIOLATIONS, VISIBILITY, Row, format_number,
                              plot_top_view, row_of, run_comparison, run_planners)
@@ -598,5 +599,5 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
     parts.append(_cost_markdown(all_cases))
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
                  f"{platform.python_version()}, CasADi {casadi.__version__}.\n")
-    (out / "evaluation.md").write_text("\n".join(parts), encoding="utf-8")
+    write_atomic(out / "evaluation.md", "\n".join(parts))
     return 0

@@ -29,6 +29,7 @@ from typing import TextIO
 
 import numpy as np
 
+from visplan.atomic import write_atomic
 from visplan.export.crazyswarm import write_csv_parts
 from visplan.export.flight import FIRMWARE_TILT_LIMIT_DEG, FitOptions, FlightFit, fit_flight, tilt_deg
 from visplan.export.mjcf import tag_mounts, write_scene
@@ -152,7 +153,7 @@ def export(
         if fmt == "crazyswarm-csv":
             written, removed = write_csv_parts(fit.uploads, out_path)
         elif fmt == "setpoints-csv":
-            out_path.write_text(format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
+            write_atomic(out_path, format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
             written = [out_path]
         else:
             written = _write_mjcf(traj, fit, out_path)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from visplan.atomic import write_atomic
 from visplan.export.poly import N_COEFFS, PiecewisePoly
 
 AXES = ("x", "y", "z", "yaw")
@@ -63,7 +64,7 @@ def write_csv_parts(
         raise ValueError("every part needs at least two pieces (PiecewisePoly.part makes them)")
     paths = part_paths(out_path, len(parts))
     for path, part in zip(paths, parts, strict=True):
-        path.write_text(format_csv(part))
+        write_atomic(path, format_csv(part))
     stale = stale_parts(out_path, len(parts))
     for path in stale:
         path.unlink()

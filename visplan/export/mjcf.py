@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 import shapely
 
+from visplan.atomic import write_atomic
 from visplan.export.flatness import R_world_body, quat_xyzw
 from visplan.export.poly import PiecewisePoly
 from visplan.geometry import convex_partition
@@ -257,5 +258,5 @@ def write_scene(
             raise OSError(f"could not write {image_path}")
         written.append(image_path)
         texture_files[poi.id] = f"{tag_dir.name}/{image_path.name}"
-    out_path.write_text(scene_mjcf(scn, mounts, texture_files, flight))
+    write_atomic(out_path, scene_mjcf(scn, mounts, texture_files, flight))
     return [out_path, *dict.fromkeys(written)]
