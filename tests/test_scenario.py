@@ -519,6 +519,16 @@ def test_printable_non_ascii_ids_load(minimal_scenario_dict) -> None:
     assert scn.poi_ids == ("Etikett \u00e4",)
 
 
+@pytest.mark.parametrize("name", ["nope", "../scenarios/default", "default.json", "/etc/passwd", "",
+                                  "default\x00", "\ud800"])
+def test_a_bundled_scenario_is_found_by_its_name_only(name: str) -> None:
+    """A name from a client is looked up in the bundled list, never joined to a path."""
+    with pytest.raises(ScenarioError) as err:
+        load_bundled_scenario(name)
+    assert err.value.field == "name" and "bundled: default" in err.value.message
+    assert len(str(err.value).splitlines()) == 1 and str(err.value).isascii()
+
+
 def test_missing_file_and_folder(tmp_path: Path) -> None:
     for path in (tmp_path / "nope.json", tmp_path):
         with pytest.raises(ScenarioError) as err:

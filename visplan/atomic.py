@@ -76,9 +76,9 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
         with atomic_path(out) as tmp:
             image.save(tmp)
 
-    An exception inside the block removes the temporary file and propagates; a failure to
-    create, sync or rename raises :class:`WriteError` (an ``OSError``) and leaves ``path`` as
-    it was.
+    An exception inside the block removes the temporary file and propagates, an ``OSError``
+    (the writer's own: a full disk, a name too long) as :class:`WriteError` naming ``path``; a
+    failure to create, sync or rename raises :class:`WriteError` too. ``path`` is left as it was.
     """
     path = Path(path)
     try:
@@ -86,7 +86,12 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     except OSError as err:
         raise WriteError(path, _reason(err)) from None
     try:
-        yield tmp
+        try:
+            yield tmp
+        except WriteError:
+            raise
+        except OSError as err:
+            raise WriteError(path, _reason(err)) from None
         try:
             _sync(tmp)
             os.replace(tmp, path)
@@ -108,10 +113,14 @@ def write_atomic(path: str | os.PathLike[str], data: str | bytes) -> Path:
     """
     path = Path(path)
     payload = data.encode("utf-8") if isinstance(data, str) else data
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        f.write(payload)
+    return path
+
+
+def save_figure(fig, path: str | os.PathLike[str], dpi: int = 110) -> Path:
+    """A matplotlib figure written atomically to ``path`` (its format from the suffix)."""
+    path = Path(path)
     with atomic_path(path) as tmp:
-        try:
-            with open(tmp, "wb") as f:
-                f.write(payload)
-        except OSError as err:
-            raise WriteError(path, _reason(err)) from None
+        fig.savefig(tmp, dpi=dpi, format=path.suffix.lstrip(".") or None)
     return path

@@ -333,6 +333,10 @@ def _folder_target(path: Path, option: str) -> Path:
     out = path.expanduser()
     if out.exists() and not out.is_dir():
         raise BadInput(f"{option} {path}: exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise BadInput(f"{option} {path}: cannot be used as a folder: {err.strerror or err}") from None
     return out
 
 

@@ -30,7 +30,7 @@ import numpy as np
 import shapely
 
 from visplan import geometry, metrics, multi
-from visplan.atomic import write_atomic
+from visplan.atomic import save_figure, write_atomic
 from visplan.baselines import CONTROLLERS
 from visplan.scenario import Scenario, load_scenario
 from visplan.simulate import Trajectory, save_trajectory, simulate
@@ -249,7 +249,7 @@ def plot_top_view(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pa
     ax.set_ylabel("y [m]")
     ax.set_title(f"{scn.name}: paths (arrows: camera heading)")
     ax.legend(loc="best", fontsize=8)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     return path
 
 
@@ -276,7 +276,7 @@ def plot_velocity(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pa
     axes[0].legend(loc="upper right", fontsize=8, ncol=len(trajs))
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"{scn.name}: inputs against their bounds (dashed)")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     return path
 
 
@@ -298,7 +298,7 @@ def plot_margins(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pat
     axes[0].legend(loc="lower right", fontsize=8, ncol=len(trajs))
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"{scn.name}: constraint margins (> 0 violated)")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     return path
 
 
@@ -325,7 +325,7 @@ def plot_height(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Path
         ax.set_title(name)
     if points is not None:
         fig.colorbar(points, ax=list(axes), label="z [m]")
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     return path
 
 

@@ -196,7 +196,7 @@ def film(traj_path, out_path, *, fps: float | None = None, progress=None) -> Non
                          "(docs/limits.md): film it as .mp4")
     with atomic_path(out_path) as tmp:
         if gif:
-            _write_gif(traj, tmp, out_path, fps, progress)
+            _write_gif(traj, tmp, fps, progress)
         else:
             _write_mp4(traj, tmp, out_path, fps, progress)
 
@@ -241,7 +241,7 @@ def _mp4_complete(path: Path) -> bool:
     return at == size and b"moov" in kinds
 
 
-def _write_gif(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:
+def _write_gif(traj, tmp: Path, fps: float, progress) -> None:
     from PIL import Image
 
     images = []
@@ -251,12 +251,7 @@ def _write_gif(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:
         images.append(Image.fromarray(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)).quantize(64))
         if progress is not None:
             _progress(n + 1, total, progress)
-    try:
-        images[0].save(
-            tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0
-        )
-    except OSError as err:
-        raise WriteError(out_path, err.strerror or str(err)) from None
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000.0 / fps)), loop=0)
 
 
 def _loss_frame(scn, cvf, other, rate_hz: float):

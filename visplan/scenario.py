@@ -1059,10 +1059,15 @@ def bundled_scenarios() -> tuple[str, ...]:
 
 
 def load_bundled_scenario(name: str = "default") -> Scenario:
-    """A scenario shipped with visplan, by name; ``ScenarioError`` for an unknown name."""
+    """A scenario shipped with visplan, by name; ``ScenarioError`` for a name not in
+    :func:`bundled_scenarios`.
+
+    The name is looked up in that list, never joined to a path, so a name from a client
+    (``"../../home/me/notes"``, an absolute path) cannot reach a file outside the bundle.
+    """
+    bundled = bundled_scenarios()
+    if not isinstance(name, str) or name not in bundled:
+        shown = ascii(name)[:80] if isinstance(name, str) else type(name).__name__
+        raise ScenarioError("name", f"no bundled scenario {shown}; bundled: {', '.join(bundled)}")
     entry = _bundled_dir().joinpath(f"{name}.json")
-    if not entry.is_file():
-        raise ScenarioError(
-            "name", f"no bundled scenario {name!r}; bundled: {', '.join(bundled_scenarios())}"
-        )
     return parse_scenario_text(entry.read_text(encoding="utf-8"), f"{name}.json")

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from visplan import metrics
+from visplan.atomic import save_figure
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import PlanningError, SceneGeometry
 from visplan.scenario import Scenario
@@ -207,5 +208,5 @@ def plot_start_grid(grid: StartGrid, path: str | Path) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     return path
