@@ -1,6 +1,6 @@
 """The command line under seeded mutations of its input: the table of outcomes by class.
 
-    python benchmarks/fuzz_cli.py [--scale 1.0] [--seed 0] [--heavy] [--time-limit 120]
+    python benchmarks/fuzz_cli.py [--scale 1.0] [--seed 0] [--heavy] [--time-limit 300]
 
 The cases are those of ``tests/test_cli_fuzz.py`` (``tests/cli_fuzz.py`` lists the classes),
 ``--scale`` times the large set's counts. Prints one row per class: the cases, how many ended
@@ -30,7 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scale", type=float, default=1.0, help="times the large set's counts")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--heavy", action="store_true", help="send mutated files to compare and fly too")
-    parser.add_argument("--time-limit", type=float, default=120.0, help="seconds a case may take")
+    parser.add_argument("--time-limit", type=float, default=300.0,
+                        help="seconds a case may take (the first flight compiles the simulator: over a minute)")
     args = parser.parse_args(argv)
     counts = {cls: max(1, round(n * args.scale)) for cls, n in LARGE.items()}
     with tempfile.TemporaryDirectory() as folder:

@@ -56,7 +56,8 @@ def test_every_command_survives_the_quick_mutations(tmp_path):
 def test_every_command_survives_the_large_mutations(tmp_path):
     seed = _seed()
     cases = cli_fuzz.make_cases(tmp_path, LARGE, seed, heavy=True)
-    results = cli_fuzz.run_cases(cases, tmp_path, time_limit_s=120.0)
+    # The first flight a worker flies compiles the simulator: over a minute on a loaded machine.
+    results = cli_fuzz.run_cases(cases, tmp_path, time_limit_s=300.0)
     assert len(results) == len(cases)
     assert not _failures(results), f"seed {seed}:\n" + "\n".join(_failures(results))
     assert not _leftovers(tmp_path)

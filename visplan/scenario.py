@@ -674,8 +674,9 @@ def check_text(value: str, where: str, max_chars: int) -> None:
 
 
 def _unique_ids(items: Sequence[Obstacle] | Sequence[Poi], where: str) -> None:
-    seen: dict[str, int] = {}
+    seen: set[str] = set()
     slugs: dict[str, int] = {}
+    """Scene name -> index of the item that has it."""
     for i, item in enumerate(items):
         if not item.id:
             raise ScenarioError(f"{where}[{i}].id", "empty")
@@ -690,7 +691,7 @@ def _unique_ids(items: Sequence[Obstacle] | Sequence[Poi], where: str) -> None:
                 f"{item.id!r} and {where}[{slugs[slug]}].id {other!r} are both {slug!r} as scene "
                 "names (only ASCII letters, digits, _ and - tell ids apart there)",
             )
-        seen[item.id] = i
+        seen.add(item.id)
         slugs[slug] = i
 
 
