@@ -311,6 +311,10 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, heavy: bool = Fa
         ["compare", str(good), "--out", str(folder / "c")],
         ["fly", str(scenario)],
         ["fly", str(folder / "missing.json")],
+        ["sweep", str(scenario), "--out", str(folder / "sweep")],
+        ["sweep", str(good), "--out", str(folder / ("n" * 300))],
+        ["sweep-report", str(folder / "missing")],
+        ["sweep-report", str(good)],
     ]
     for k in range(counts.get("options", 0)):
         add("options", options[k % len(options)])

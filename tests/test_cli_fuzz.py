@@ -19,9 +19,9 @@ import pytest
 from tests import cli_fuzz
 
 QUICK = {"scenario-value": 10, "scenario-text": 6, "scenario-limits": 13, "trajectory-value": 10,
-         "trajectory-text": 6, "options": 16, "ascii-terminal": 2, "disk-full": 4}
+         "trajectory-text": 6, "options": 20, "ascii-terminal": 2, "disk-full": 4}
 LARGE = {"scenario-value": 150, "scenario-text": 60, "scenario-limits": 13, "trajectory-value": 150,
-         "trajectory-text": 60, "options": 16, "ascii-terminal": 6, "disk-full": 8}
+         "trajectory-text": 60, "options": 20, "ascii-terminal": 6, "disk-full": 8}
 
 
 def _seed() -> int:
@@ -43,7 +43,8 @@ def test_every_command_survives_the_quick_mutations(tmp_path):
     results = cli_fuzz.run_cases(cases, tmp_path, time_limit_s=30.0)
     assert len(results) == len(cases)
     assert {r["cls"] for r in results} == set(cli_fuzz.CLASSES)
-    assert {r["argv"][0] for r in results} >= {"check", "run", "serve", "film", "export", "compare", "fly"}
+    assert {r["argv"][0] for r in results} >= {"check", "run", "serve", "film", "export", "compare", "fly", "sweep",
+                                               "sweep-report"}
     assert not _failures(results), f"seed {seed}:\n" + "\n".join(_failures(results))
     assert not _leftovers(tmp_path)
     # The limits are refused naming the field, whatever command reads the file.
