@@ -29,6 +29,7 @@ from typing import TextIO
 
 import numpy as np
 
+from visplan.atomic import write_atomic
 from visplan.export.crazyswarm import write_csv_parts
 from visplan.export.flight import FIRMWARE_TILT_LIMIT_DEG, FitOptions, FlightFit, fit_flight, tilt_deg
 from visplan.export.mjcf import tag_mounts, write_scene
@@ -48,22 +49,13 @@ FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 def load_flight(path: str | os.PathLike[str]) -> Trajectory:
     """A trajectory file that a flight can be fitted to; ``ScenarioError`` names the bad field.
 
-    Beyond what :func:`visplan.simulate.load_trajectory` checks: at least two states, one
-    ``active_pois`` entry per state, and only PoIs that the scenario holds (an unknown id would
-    otherwise drop that PoI's visibility checks without a word).
+    Beyond what :func:`visplan.simulate.load_trajectory` checks (one ``active_pois`` entry per
+    state, naming only PoIs the scenario holds, among others): at least two states.
     """
     traj = load_trajectory(path)
     n_states = len(traj.t)
     if n_states < 2:
-        raise ScenarioError("t", f"a flight needs at least 2 states, got {n_states}")
-    if len(traj.active_pois) != n_states:
-        raise ScenarioError("active_pois", f"needs one entry per state ({n_states}), got {len(traj.active_pois)}")
-    known = {poi.id for poi in traj.scenario.pois}
-    for k, ids in enumerate(traj.active_pois):
-        unknown = [poi_id for poi_id in ids if poi_id not in known]
-        if unknown:
-            raise ScenarioError(f"active_pois[{k}]", f"unknown PoI {unknown[0]!r} (the scenario has "
-                                f"{', '.join(sorted(known)) or 'none'})")
+        raise ScenarioError("t", f"a flight needs at least 2 states, got {n_states}", os.fspath(path))
     return traj
 
 
@@ -161,7 +153,7 @@ def export(
         if fmt == "crazyswarm-csv":
             written, removed = write_csv_parts(fit.uploads, out_path)
         elif fmt == "setpoints-csv":
-            out_path.write_text(format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
+            write_atomic(out_path, format_setpoints_csv(sample_setpoints(fit.poly, rate_hz)))
             written = [out_path]
         else:
             written = _write_mjcf(traj, fit, out_path)
