@@ -62,10 +62,10 @@ def main() -> int:
     args = parser.parse_args()
     seeds = range(args.first_seed, args.first_seed + args.cases)
     with ProcessPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        by_category = {c: list(pool.map(_single, [(s, c, True) for s in seeds])) for c in CATEGORIES}
-        missions = list(pool.map(_mission, [(s, True) for s in range(args.first_seed, args.first_seed + args.missions)]))
+        by_category = {c: list(pool.map(_single, [(s, c, True, (0.0, 0.0)) for s in seeds])) for c in CATEGORIES}
+        missions = list(pool.map(_mission, [(s, True, (0.0, 0.0)) for s in range(args.first_seed, args.first_seed + args.missions)]))
         unguarded = [
-            o for c in CATEGORIES for o in pool.map(_single, [(s, c, False) for s in range(args.first_seed, args.first_seed + args.unguarded)])
+            o for c in CATEGORIES for o in pool.map(_single, [(s, c, False, (0.0, 0.0)) for s in range(args.first_seed, args.first_seed + args.unguarded)])
         ]
     everything = [o for rows in by_category.values() for o in rows] + missions
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()

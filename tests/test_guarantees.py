@@ -7,7 +7,7 @@ Each is labelled connected (or switchable) by a grid flood fill of the exact adm
 comfortable when start and goal lie 3 cm and 1.5 degrees inside it. What must hold:
 
 * every accepted run breaks no constraint (``tests/checker.py``), the guard never acts, and the
-  planar velocity never turns back on itself from one step to the next (no period-2 chatter);
+  planar velocity never turns back on itself at two steps in a row (no period-2 chatter);
 * at least 99 % of the comfortable connected pairs are accepted and reached;
 * every disconnected pair is refused as not reachable, before any flight;
 * a refusal for the working set names the constraint and its true distance, which is within
@@ -51,7 +51,7 @@ class Outcome:
     guard_interventions: int = 0
     violations: tuple[str, ...] = ()
     reversals: int = 0
-    """Steps at which the planar velocity turns back on itself (period-2 chatter)."""
+    """Steps at which the planar velocity turns back on itself twice in a row (period-2 chatter)."""
     kept_violations: tuple[str, ...] = ()
     """The constraints tightened by the tracking margin that the run breaks."""
 
@@ -67,11 +67,13 @@ def _fly(case, guarded: bool = True, margin: tuple[float, float] = (0.0, 0.0)) -
     v = traj.input[:, :2]
     speed = np.linalg.norm(v, axis=1)
     moving = (speed[:-1] > 0.05) & (speed[1:] > 0.05)
-    back = np.sum(v[:-1] * v[1:], axis=1) < -0.5 * speed[:-1] * speed[1:]
+    # One turn back is a leg or a PoI switch sending the robot the other way; chatter turns back
+    # at two steps in a row (there, back, there).
+    back = moving & (np.sum(v[:-1] * v[1:], axis=1) < -0.5 * speed[:-1] * speed[1:])
     kept = check_states(scn, traj.state, traj.active_pois, keep=margin) if any(margin) else result
     return Outcome(
         case, None, bool(traj.reached), int(traj.metrics["guard_interventions"]), tuple(result.violations()),
-        int(np.sum(moving & back)), tuple(kept.violations()),
+        int(np.sum(back[:-1] & back[1:])), tuple(kept.violations()),
     )
 
 
