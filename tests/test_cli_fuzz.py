@@ -20,8 +20,9 @@ from tests import cli_fuzz
 
 QUICK = {"scenario-value": 10, "scenario-text": 6, "scenario-limits": 13, "trajectory-value": 10,
          "trajectory-text": 6, "options": 20, "ascii-terminal": 2, "disk-full": 4}
-LARGE = {"scenario-value": 150, "scenario-text": 60, "scenario-limits": 13, "trajectory-value": 150,
-         "trajectory-text": 60, "options": 20, "ascii-terminal": 6, "disk-full": 8}
+LARGE = {"scenario-value": 40, "scenario-text": 20, "scenario-limits": 13, "trajectory-value": 40,
+         "trajectory-text": 20, "options": 20, "ascii-terminal": 6, "disk-full": 8}
+"""About three minutes here; ``benchmarks/fuzz_cli.py --scale N`` runs N times as many."""
 
 
 def _seed() -> int:

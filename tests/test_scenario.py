@@ -372,8 +372,8 @@ BAD = [
      "pois[2].id", "'a_b' and pois[1].id 'a.b' are both 'a_b' as scene names"),
     ("name-control-character", _set("name", "a\x00b"), "name", "printable"),
     # The limits on work (docs/limits.md).
-    ("too-many-obstacles", lambda d: d.update(obstacles=[dict(BOX2, id=f"b{k}") for k in range(501)]),
-     "obstacles", "at most 500"),
+    ("too-many-obstacles", lambda d: d.update(obstacles=[dict(BOX2, id=f"b{k}") for k in range(1001)]),
+     "obstacles", "at most 1000"),
     ("too-many-vertices", _set("obstacles.0.polygon", [[0.5 + 1e-4 * k, -0.5] for k in range(1001)]),
      "obstacles[0].polygon", "at most 1000"),
     ("too-many-vertices-in-all",

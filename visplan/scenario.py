@@ -53,7 +53,7 @@ MAX_ID_CHARS = 64
 """Longest obstacle or PoI id [characters]."""
 MAX_NAME_CHARS = 200
 """Longest scenario name [characters]."""
-MAX_OBSTACLES = 500
+MAX_OBSTACLES = 1_000
 MAX_POLYGON_VERTICES = 1_000
 """Vertices of one obstacle's outline."""
 MAX_TOTAL_VERTICES = 10_000
