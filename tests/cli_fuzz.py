@@ -430,7 +430,7 @@ def _drain(fd: int, sink: list[bytes]) -> None:
             sink.append(data)
 
 
-def _serve_stand_in(scenario, host, port, workdir):
+def _serve_stand_in(scenario, host, port, workdir, **limits):
     return 0
 
 

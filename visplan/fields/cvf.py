@@ -637,19 +637,25 @@ class Planner:
         return fx / scale, fy / scale, z_rate / scale, yaw_rate / scale
 
     def _modulated_planar(self, x: float, yy: float, fx: float, fy: float) -> tuple[float, float]:
-        """The attraction modulated against the nearest boundary only: the cell's (walls
-        included) or, in the PoI's own cell, a stand-off disc. Modulating against each in turn
-        lets one undo another where they meet (a period-2 chatter between a disc and a shadow)."""
+        """In the PoI's own cell, the attraction modulated against the nearest boundary only: the
+        cell's (walls included) or a stand-off disc. Modulating against each in turn lets one undo
+        another where they meet (a period-2 chatter between a disc and a shadow).
+
+        A goal's cell is star-shaped about the goal, so the attraction, which runs along the ray
+        to it, never leaves the cell: it goes unmodulated. Modulated, it could only slow down or,
+        where the nearest edge faces away from the goal, be turned sideways by the reference
+        direction's floor (a one-step swerve at full speed)."""
+        if not self.on_poi:
+            return fx, fy
         hit = self.modulation_geometry.boundary(x, yy)
         best = hit[0] if hit is not None else self.range_m
         disc = None
-        if self.on_poi:
-            for px, py in self.disc_centres_xy:
-                dx, dy = x - px, yy - py
-                r = math.hypot(dx, dy)
-                if 0.0 < r and r - self.disc_radius_m < best:
-                    best = r - self.disc_radius_m
-                    disc = (dx / r, dy / r)
+        for px, py in self.disc_centres_xy:
+            dx, dy = x - px, yy - py
+            r = math.hypot(dx, dy)
+            if 0.0 < r and r - self.disc_radius_m < best:
+                best = r - self.disc_radius_m
+                disc = (dx / r, dy / r)
         if disc is not None:
             return modulation.modulate(
                 fx, fy, best, (-disc[0], -disc[1]), disc, self.range_m, True, float(self.params.tie_break)
@@ -701,20 +707,21 @@ class Planner:
         return np.stack([fx / scale, fy / scale, z_rate / scale, yaw_rate / scale], axis=-1)
 
     def _modulated_planar_batch(self, P: np.ndarray, f: np.ndarray) -> np.ndarray:
+        if not self.on_poi:
+            return f
         dist, n_out, e, found = self.modulation_geometry.boundary_batch(P)
         dist = np.where(found, dist, self.range_m)
         tie = np.zeros(len(P))
-        if self.on_poi:
-            for px, py in self.disc_centres_xy:
-                rel = P - np.array([px, py])
-                r = np.linalg.norm(rel, axis=-1)
-                d = r - self.disc_radius_m
-                nearer = (r > 0.0) & (d < dist)
-                e_disc = rel / np.where(r > 0.0, r, 1.0)[:, None]
-                dist = np.where(nearer, d, dist)
-                n_out = np.where(nearer[:, None], -e_disc, n_out)
-                e = np.where(nearer[:, None], e_disc, e)
-                tie = np.where(nearer, float(self.params.tie_break), tie)
+        for px, py in self.disc_centres_xy:
+            rel = P - np.array([px, py])
+            r = np.linalg.norm(rel, axis=-1)
+            d = r - self.disc_radius_m
+            nearer = (r > 0.0) & (d < dist)
+            e_disc = rel / np.where(r > 0.0, r, 1.0)[:, None]
+            dist = np.where(nearer, d, dist)
+            n_out = np.where(nearer[:, None], -e_disc, n_out)
+            e = np.where(nearer[:, None], e_disc, e)
+            tie = np.where(nearer, float(self.params.tie_break), tie)
         return modulation.modulate_batch(f, dist, n_out, e, self.range_m, True, tie)
 
     def xi(self, y) -> float:
