@@ -6,7 +6,8 @@ The cases are those of ``tests/test_guarantees.py`` (``tests/legal_cases.py``: d
 exact admissible set, labelled by a grid flood fill, never by the planner). For each category:
 how many pairs are connected, how many of the comfortable connected ones (start and goal 3 cm
 and 1.5 degrees inside the exact set) are accepted and reached, how the others end, and that no
-accepted run breaks a constraint or needs the guard. A sample is flown again with the guard off.
+accepted run breaks a constraint, needs the guard or chatters (its planar velocity turning back
+at two steps in a row). A sample is flown again with the guard off.
 """
 
 from __future__ import annotations
@@ -48,7 +49,8 @@ def _row(name: str, outcomes: list[Outcome]) -> str:
     return (
         f"| {name} | {len(outcomes)} | {len(connected)} | {len(comfortable)} | {len(ok)} ({share}) | "
         f"{len(accepted)} | {sum(o.reached for o in accepted)} | {refusals} | {len(cut_refused)} of {len(cut_off)} | "
-        f"{sum(1 for o in accepted if o.violations)} | {sum(1 for o in accepted if o.guard_interventions)} |"
+        f"{sum(1 for o in accepted if o.violations)} | {sum(1 for o in accepted if o.guard_interventions)} | "
+        f"{sum(1 for o in accepted if o.reversals)} |"
     )
 
 
@@ -82,8 +84,9 @@ def main() -> int:
         "*Comfortable*: start and goal at least 3 cm and 1.5 degrees inside the exact set.",
         "",
         "| category | cases | connected | comfortable connected | of those reached | accepted | accepted and reached "
-        "| refused (reason) | disconnected refused | runs with a violation | runs the guard acted in |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| refused (reason) | disconnected refused | runs with a violation | runs the guard acted in "
+        "| runs with chatter |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     lines += [_row(c, rows) for c, rows in by_category.items()]
     lines.append(_row("mission", missions))

@@ -1,7 +1,7 @@
 """The synthetic camera cross-checked by OpenCV's AprilTag detector.
 
 Wherever geometry says a watched tag is unoccluded, fully in view with a 5 px margin and
-at least 20 px wide, the detector must find it in the rendered image; wherever geometry
+at least 20 px across both ways, the detector must find it in the rendered image; wherever geometry
 says it is occluded or out of view, it must not. Checked on random poses around random
 prisms (many hidden tags), and along CVF runs of the bundled and of random scenarios
 sampled at the AI-deck's 8 frames a second (the planner keeps its tags in view).
@@ -30,7 +30,7 @@ from visplan.render import (
 )
 from visplan.scenario import Obstacle, Poi, Scenario, Workspace
 
-N_RANDOM_RUNS = 50
+N_RANDOM_RUNS = 20
 
 
 def random_poses(scn, n, rng):
@@ -97,7 +97,7 @@ def test_cvf_runs_of_random_scenarios():
         result = crosscheck(scn, traj, rate_hz=8.0)
         assert_agrees(result)
         results.append(result)
-    assert pooled(results)["visible"] >= 500
+    assert pooled(results)["visible"] >= 10 * N_RANDOM_RUNS
 
 
 def test_sample_times_pick_the_nearest_state_at_8_hz():

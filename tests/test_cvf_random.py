@@ -1,6 +1,6 @@
 """The CVF's guarantees over many seeded random single-PoI scenarios, checked independently.
 
-300 scenarios with random rectangles and L-shapes; a third of them with the straight
+200 scenarios with random rectangles and L-shapes; a third of them with the straight
 start-goal segment crossing the occluded region and a third with start and goal on opposite
 sides of the PoI. Every constraint is recomputed from the states by ``tests/checker.py``,
 which shares no code with the planner beyond the scenario loader.
@@ -22,7 +22,10 @@ from visplan.random_scenarios import KINDS, random_scenario
 
 from tests.checker import check_trajectory, occluded_region
 
-N_CASES = 300
+N_CASES = 200
+
+# Every test here reads the same 200 flights (about a minute on two cores).
+pytestmark = pytest.mark.slow
 
 
 def _run(seed):

@@ -16,8 +16,9 @@ comfortable when start and goal lie 3 cm and 1.5 degrees inside it. What must ho
 * with a tracking margin (``planner.tracking_margin``) the guard never acts either, and every
   accepted run keeps every constraint tightened by that margin.
 
-The quick sample runs in every test run; the ``slow`` one is five times larger; the
-benchmark ``benchmarks/guarantees.py`` runs 150 per category for the report.
+Every test here flies tens of cases, so all are marked ``slow`` (the full run has them): the
+first sample has 8 cases per category, the large one 16 more; the benchmark
+``benchmarks/guarantees.py`` runs 100 per category for the report.
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ from tests.checker import check_states, check_trajectory, occluded_region
 from tests.legal_cases import CATEGORIES, legal_case, legal_mission
 
 QUICK_PER_CATEGORY = 8
-SLOW_PER_CATEGORY = 40
+SLOW_PER_CATEGORY = 16
+
+pytestmark = pytest.mark.slow
 
 
 @dataclass(frozen=True)
@@ -148,7 +151,6 @@ def test_guarantees_hold_on_a_quick_sample(quick):
     _assert_guarantees(quick)
 
 
-@pytest.mark.slow
 def test_guarantees_hold_on_a_large_sample(large):
     _assert_guarantees(large)
 

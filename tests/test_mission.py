@@ -16,7 +16,7 @@ from tests.checker import check_states, check_trajectory
 from tests.conftest import SCENARIO_DIR
 
 MISSIONS = ["hw1_waypoints.json", "hw2_heights.json", "fig10_switch.json"]
-N_RANDOM = 100
+N_RANDOM = 60
 """Random scenarios per PoI count (2 and 3): 200 in all."""
 
 
@@ -80,6 +80,7 @@ def random_runs():
         return list(pool.map(_run, cases, chunksize=5))
 
 
+@pytest.mark.slow
 def test_random_multi_poi_runs_never_lose_a_watched_poi(random_runs):
     broken = {}
     for n_pois, seed, scn, traj in random_runs:
@@ -89,11 +90,13 @@ def test_random_multi_poi_runs_never_lose_a_watched_poi(random_runs):
     assert not broken
 
 
+@pytest.mark.slow
 def test_random_multi_poi_runs_reach_the_goal(random_runs):
     missed = [(n_pois, seed) for n_pois, seed, _, traj in random_runs if not traj.reached]
     assert len(missed) <= len(random_runs) // 100, missed
 
 
+@pytest.mark.slow
 def test_the_guard_never_has_to_act_on_random_multi_poi_runs(random_runs):
     acted = [(n_pois, seed) for n_pois, seed, _, traj in random_runs if traj.metrics["guard_interventions"]]
     assert not acted

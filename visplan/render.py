@@ -1018,7 +1018,7 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole, mounts=None) -> list[d
 
     * ``"visible"``: the lines of sight to a 5 x 5 grid over the black square, its corners
       included, are clear; every corner is :data:`TAG_MARGIN_PX` inside the image; the tag
-      is at least :data:`TAG_MIN_WIDTH_PX` wide;
+      is at least :data:`TAG_MIN_WIDTH_PX` across both ways (between opposite sides);
     * ``"hidden"``: the PoI itself, the tag's centre, is occluded (``"occluded"``), a
       corner is behind the camera (``"behind"``), or the centre is outside the image
       (``"outside"``);
@@ -1059,7 +1059,11 @@ def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole, mounts=None) -> list[d
         radius = np.hypot(p_cam[:, 0], p_cam[:, 1]) / p_cam[:, 2]
         px[radius > lens_fold_radius(pinhole.distortion)] = np.inf
         with np.errstate(invalid="ignore"):
-            width = min(np.linalg.norm(px[1] - px[0]), np.linalg.norm(px[2] - px[3]))
+            # The distance across the tag between opposite sides, the smaller way: foreshortening
+            # shrinks the cells one way only, and the shorter side's cells decide the decode.
+            side = np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1)
+            area = 0.5 * abs(float(np.dot(px[:, 0], np.roll(px[:, 1], -1)) - np.dot(px[:, 1], np.roll(px[:, 0], -1))))
+            width = min(2.0 * area / (side[0] + side[2]), 2.0 * area / (side[1] + side[3]))
         entry.update(corners_px=px, width_px=float(width))
         centre = px.mean(axis=0)
         if blocked[0]:
