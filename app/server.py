@@ -231,12 +231,19 @@ class Playground:
         if client_id not in self.panels:
             return
         try:
-            self._enter(panel, room_name(home) if home else DEFAULT_ROOM, following=False)
+            panel.home = room_name(home) if home else DEFAULT_ROOM
         except RoomLimit as error:
             self._notify(client, "Room", f"{error}; you are in the default room")
-            self._enter(panel, DEFAULT_ROOM, following=False)
+        # A follower goes straight to the followed room: entering its own first would hand it,
+        # for a moment, gizmos it may not drag (and open a room it may never use).
         if follow:
             self.follow(client, follow)
+        if panel.room is None:
+            try:
+                self._enter(panel, panel.home, following=False)
+            except RoomLimit as error:
+                self._notify(client, "Room", f"{error}; you are in the default room")
+                self._enter(panel, DEFAULT_ROOM, following=False)
 
     def _read_query(self, client: viser.ClientHandle) -> str | None:
         key = json.dumps(_VISER_STORAGE_PREFIX + QUERY_KEY)

@@ -26,14 +26,12 @@ import viser
 import websockets.sync.client
 import zstandard
 
-_DECODE = zstandard.ZstdDecompressor()
-
-
-def decode_frame(frame: bytes) -> list[dict]:
-    """The messages of one server frame."""
+def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor) -> list[dict]:
+    """The messages of one server frame. ``decompressor``: the reading thread's own (zstandard's
+    are not thread-safe: one shared by the reader threads of several clients can crash the process)."""
     inner_len = int.from_bytes(frame[:8], "little")
     compressed_len = int.from_bytes(frame[8:16], "little")
-    inner = _DECODE.decompress(frame[16 : 16 + compressed_len], max_output_size=inner_len)
+    inner = decompressor.decompress(frame[16 : 16 + compressed_len], max_output_size=inner_len)
     return list(msgspec.msgpack.decode(inner)["messages"])
 
 
@@ -73,9 +71,10 @@ class RawClient:
             self.socket.send(msgspec.msgpack.encode({"type": message_type, **fields}))
 
     def _read(self) -> None:
+        decompressor = zstandard.ZstdDecompressor()
         try:
             for frame in self.socket:
-                for message in decode_frame(frame):
+                for message in decode_frame(frame, decompressor):
                     self._handle(message)
         except websockets.exceptions.ConnectionClosedOK:
             pass
