@@ -204,6 +204,7 @@ def test_reference_runs_straight_to_the_goal_at_the_bounds_and_stops_there():
 
 # --- the OccMPC in closed loop ----------------------------------------------------------
 
+@pytest.mark.slow
 def test_occmpc_solves_at_10_hz_holds_its_input_and_keeps_the_bounds():
     scn = load_scenario(FIG11)
     states, inputs, controller = occmpc.closed_loop(scn, t_max_s=2.0)
@@ -217,6 +218,7 @@ def test_occmpc_solves_at_10_hz_holds_its_input_and_keeps_the_bounds():
                for s in controller.statuses)
 
 
+@pytest.mark.slow
 def test_occmpc_keeps_the_poi_in_view_where_the_naive_field_loses_it():
     """Fig. 6: the soft FoV constraint does hold when it can (exact-penalty weights)."""
     scn = load_scenario(FIG6)
@@ -229,6 +231,7 @@ def test_occmpc_keeps_the_poi_in_view_where_the_naive_field_loses_it():
     assert result.maxima["input"] <= 1e-9
 
 
+@pytest.mark.slow
 def test_bench_solve_times_reports_per_step_statistics():
     stats = occmpc.bench_solve_times(load_scenario(FIG11), t_max_s=1.0)
     assert stats["n_solves"] == 10
@@ -239,6 +242,7 @@ def test_bench_solve_times_reports_per_step_statistics():
 
 # --- every bundled scenario -------------------------------------------------------------
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", SCENARIOS, ids=[p.stem for p in SCENARIOS])
 @pytest.mark.parametrize("planner,t_max_s", [("gvg", None), ("occmpc", 1.5)])
 def test_baseline_runs_on_every_bundled_scenario_and_writes_a_valid_trajectory(

@@ -30,6 +30,7 @@ def compared(tmp_path_factory):
     return scn, out, json.loads((out / "table.json").read_text()), rows, runs
 
 
+@pytest.mark.slow
 def test_compare_writes_its_table_figures_and_trajectories(compared):
     _, out, table, _, _ = compared
     assert [row["planner"] for row in table["rows"]] == PLANNERS
@@ -49,6 +50,7 @@ def _maximum(values: np.ndarray) -> float | None:
     return float(finite.max()) if finite.size else None
 
 
+@pytest.mark.slow
 def test_table_matches_an_independent_recomputation_from_the_trajectory_files(compared):
     scn, out, table, _, _ = compared
     bounds = np.asarray(scn.input_bounds)
@@ -77,6 +79,7 @@ def test_table_matches_an_independent_recomputation_from_the_trajectory_files(co
         assert row["update_time_us"] == d["metrics"]["update_time_us"]
 
 
+@pytest.mark.slow
 def test_the_comparison_shows_the_baselines_failures(compared):
     """Within the first seconds the naive field is occluded and the GVG overturns the
     yaw-rate bound; the CVF breaks nothing."""
@@ -103,6 +106,7 @@ def test_a_planner_that_refuses_gets_a_row_saying_why(tmp_path, minimal_scenario
     assert (tmp_path / "out" / "top_view.png").is_file()
 
 
+@pytest.mark.slow
 def test_report_claims_read_the_comparison(compared):
     _, _, _, rows, runs = compared
     by_name = {row.planner: row for row in rows}
@@ -122,6 +126,7 @@ def test_report_says_when_a_figure_has_no_bundled_analog(tmp_path):
     assert f"No `{section.prefix}*` analog is bundled yet" in text
 
 
+@pytest.mark.slow
 def test_report_section_runs_an_analog_and_links_its_figures(tmp_path):
     fig6 = report.SECTIONS[0]
     section = dataclasses.replace(fig6, planners=("cvf", "naive"))

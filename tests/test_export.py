@@ -433,6 +433,7 @@ print(json.dumps(found))
 """
 
 
+@pytest.mark.slow
 def test_mjcf_start_view_sees_each_tag_where_the_camera_model_puts_it(cvf_run, tmp_path):
     """MuJoCo renders the onboard view at the start; OpenCV finds the marker at the pixel the
     project's pinhole model predicts, so texture, facing, camera pose and FoV all agree."""
@@ -583,6 +584,7 @@ def check_flight_files(paths):
             np.testing.assert_allclose(_eval_pieces(durations, coeffs, [0.0, durations.sum()], order), 0.0, atol=1e-8)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", bundled_scenarios())
 def test_every_bundled_flight_fits_within_the_limits_and_reads_back(name, tmp_path):
     from visplan.scenario import load_bundled_scenario
@@ -725,6 +727,7 @@ def test_bad_rate_and_unwritable_outputs_exit_2(cvf_run, tmp_path):
     assert len(stderr.getvalue().splitlines()) == 1 and not (tmp_path / "scene_tags").exists()
 
 
+@pytest.mark.slow
 def test_mjcf_tags_sit_flush_on_their_faces_facing_out(tmp_path):
     from visplan.scenario import load_bundled_scenario
 
@@ -757,6 +760,7 @@ def test_mjcf_tags_sit_flush_on_their_faces_facing_out(tmp_path):
     np.testing.assert_allclose(free.normal_xy, toward_start / np.linalg.norm(toward_start))
 
 
+@pytest.mark.slow
 def test_mjcf_drone_replays_the_flight(cvf_run, tmp_path):
     traj, traj_path = cvf_run
     assert export(traj_path, "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
@@ -806,6 +810,7 @@ def _render_onboard(scene, poses):
     return json.loads(run.stdout)
 
 
+@pytest.mark.slow
 def test_mjcf_onboard_camera_finds_the_mounted_tags_from_the_plan_and_none_from_behind(tmp_path):
     from visplan.scenario import load_bundled_scenario
 

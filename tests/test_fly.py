@@ -83,6 +83,7 @@ def _every_poi_in_view(traj, flown):
     assert max(tilted.values()) <= 1e-9, tilted
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", bundled_scenarios())
 def test_every_bundled_plan_flies_within_the_limits_and_keeps_its_constraints(sim, name):
     traj = simulate(load_bundled_scenario(name))
@@ -91,6 +92,7 @@ def test_every_bundled_plan_flies_within_the_limits_and_keeps_its_constraints(si
     assert flown.flown_s_per_wall_s > 1.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", bundled_scenarios())
 def test_every_bundled_plan_with_the_tracking_margin_keeps_every_poi_in_view(sim, name):
     traj = simulate(with_tracking_margin(load_bundled_scenario(name), RECOMMENDED_TRACKING_MARGIN))
@@ -114,6 +116,7 @@ def test_random_plans_fly_within_the_limits_and_keep_their_constraints(sim, seed
     check_flight_files(written)
 
 
+@pytest.mark.slow
 def test_disturbances_are_seeded_and_cost_tracking(sim):
     traj = simulate(load_bundled_scenario("fig11_one_obstacle"))
     calm = fly_trajectory(traj, sim)
@@ -128,6 +131,7 @@ def test_disturbances_are_seeded_and_cost_tracking(sim):
         Disturbance(position_noise_m=-1.0)
 
 
+@pytest.mark.slow
 def test_fly_plan_takes_arrays_and_returns_the_flown_path(sim):
     traj = simulate(load_bundled_scenario("fig6_fov45"))
     flown = fly_plan(traj.scenario, traj.t, traj.state, traj.active_pois, sim)
@@ -141,6 +145,7 @@ def test_fly_plan_takes_arrays_and_returns_the_flown_path(sim):
     assert np.linalg.norm(flown.state[-1, :3] - traj.state[-1, :3]) <= TRACKING_BOUND_M
 
 
+@pytest.mark.slow
 def test_level_camera_margins_are_the_planner_models(sim):
     scn = load_bundled_scenario("fig13_two_pois")
     rng = np.random.default_rng(1)
@@ -188,6 +193,7 @@ def test_flat_attitude_and_rates():
     np.testing.assert_allclose(body_rates(acc_t, jerk_t, yaw_t, yaw_rate)[1:-1], finite, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_fly_command_exit_codes(sim, tmp_path, capsys):
     traj = simulate(load_bundled_scenario("fig6_fov45"))
     path = tmp_path / "traj.json"

@@ -92,6 +92,7 @@ def test_the_help_example_is_a_valid_spec() -> None:
     assert len(spec.runs) >= 1000 and spec.start_grids
 
 
+@pytest.mark.slow
 def test_a_local_cluster_gives_the_serial_table(small_sweep) -> None:
     spec, out, outcome = small_sweep
     assert outcome.stored_before == 0 and sum(outcome.statuses.values()) == len(spec.runs)
@@ -110,6 +111,7 @@ def test_a_local_cluster_gives_the_serial_table(small_sweep) -> None:
                 assert got[name] == expected.get(name), (expected["run_id"], name)
 
 
+@pytest.mark.slow
 def test_a_sweep_started_again_runs_nothing(small_sweep, client) -> None:
     spec, out, _ = small_sweep
     before = read_rows(out)
@@ -118,6 +120,7 @@ def test_a_sweep_started_again_runs_nothing(small_sweep, client) -> None:
     assert read_rows(out).equals(before)
 
 
+@pytest.mark.slow
 def test_several_runs_per_task_give_the_same_table(small_sweep, client, tmp_path) -> None:
     spec, out, _ = small_sweep
     run_sweep(spec, tmp_path, client=client, runs_per_task=4, stream=None)
@@ -126,6 +129,7 @@ def test_several_runs_per_task_give_the_same_table(small_sweep, client, tmp_path
     assert one.equals(four)
 
 
+@pytest.mark.slow
 def test_raising_hanging_and_dying_runs_become_rows(client, tmp_path) -> None:
     spec = parse_spec({"time_limit_s": 3, "blocks": [{
         "scenarios": [{"bundled": "fig11_one_obstacle"}],
@@ -144,6 +148,7 @@ def test_raising_hanging_and_dying_runs_become_rows(client, tmp_path) -> None:
     assert rows["cvf"]["reached"] and rows["cvf"]["max_occlusion"] < 0
 
 
+@pytest.mark.slow
 def test_a_run_that_kills_its_worker_is_a_row_and_the_sweep_ends(repo_on_path,
                                                                  tmp_path) -> None:
     spec = parse_spec({"blocks": [{
@@ -162,6 +167,7 @@ def test_a_run_that_kills_its_worker_is_a_row_and_the_sweep_ends(repo_on_path,
     assert rows["naive"]["status"] == "done"
 
 
+@pytest.mark.slow
 def test_the_report_has_its_tables_and_figures(small_sweep) -> None:
     spec, out, _ = small_sweep
     report = write_report(out)

@@ -23,6 +23,9 @@ from tests.conftest import ROOT  # noqa: E402
 from visplan.sweep.spec import load_spec  # noqa: E402
 from visplan.sweep.store import read_rows, row_files  # noqa: E402
 
+# Real schedulers and workers in processes of their own: tens of seconds each.
+pytestmark = pytest.mark.slow
+
 WAIT_S = 120.0
 """Longest wait for a process to come up or go away: only a bound, so a broken test ends."""
 

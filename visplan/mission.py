@@ -26,6 +26,9 @@ from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
 from visplan.graphs import shortest_path
 
+_ADVANCE_DEPTH_M = 1e-4
+"""How deep inside the next leg's cell the robot moves on, where the leg's goal lies deeper [m]."""
+
 
 @dataclass(frozen=True)
 class Leg:
@@ -314,6 +317,12 @@ class MissionController:
     def _set_legs(self, legs: list[Leg]) -> None:
         self._legs = legs
         self._planners = [self.mission.planner(leg.goal, leg.pois, leg.on_poi) for leg in legs]
+        # Where a path hugs a boundary, a leg's goal may lie less than 0.1 mm inside the next
+        # cell: then half its depth will do, since the robot converges to the goal.
+        self._advance_depth_m = [
+            min(_ADVANCE_DEPTH_M, 0.5 * min(nxt.planner_margins(leg.goal).values()))
+            for leg, nxt in zip(legs, self._planners[1:])
+        ]
         self._leg_index = 0
         self._use_leg(0)
 
@@ -334,7 +343,7 @@ class MissionController:
             # Move on once inside the next leg's cell, and only then: the straight way to a
             # goal is free only from inside its star cell. This leg's goal lies inside that
             # cell (MissionPlanner.legs), and the robot converges to it, so it gets there.
-            if min(self._planners[nxt].planner_margins(y).values()) > 1e-4:
+            if min(self._planners[nxt].planner_margins(y).values()) > self._advance_depth_m[self._leg_index]:
                 self._use_leg(nxt)
         if self._pending_switch is not None:
             if self._can_start_segment(y):
