@@ -80,7 +80,37 @@ BOUND_SLIDERS = (
     (3, "Max yaw rate [deg/s]", 1.0, 180.0, 1.0),
 )
 
+#: The half field of view sliders' range (deg).
+FOV_RANGE_DEG = (5.0, 89.0)
+
 NO_BASELINE = "none"
+
+
+def edit_range(path: tuple) -> tuple[float, float] | None:
+    """The range, in the document's units (m, m/s, rad/s), of the slider that edits the field at
+    ``path``; ``None`` when no slider edits it."""
+    if len(path) != 2:
+        return None
+    group, key = path
+    if group == "planner":
+        return next(((lo, hi) for name, _, lo, hi, _ in PLANNER_SLIDERS if name == key), None)
+    if group == "input_bounds":
+        for index, _, lo, hi, _ in BOUND_SLIDERS:
+            if index == key:
+                return (math.radians(lo), math.radians(hi)) if index == 3 else (lo, hi)
+    return None
+
+
+def clamped(value, lo: float, hi: float) -> float | None:
+    """``value`` held to ``[lo, hi]``; ``None`` when it is not a finite number."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    if not math.isfinite(number):
+        return None
+    return min(max(number, lo), hi)
+
 
 class Handlers(Protocol):
     """What the GUI asks of the app; each method records (or switches) and returns at once."""
@@ -91,7 +121,7 @@ class Handlers(Protocol):
     def download(self, client: viser.ClientHandle) -> None: ...
     def add_obstacle(self, client: viser.ClientHandle) -> None: ...
     def add_poi(self, client: viser.ClientHandle) -> None: ...
-    def delete(self, client: viser.ClientHandle, target: ObjectRef) -> None: ...
+    def delete(self, client: viser.ClientHandle, option: str) -> None: ...
     def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None: ...
     def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None: ...
     def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None: ...
@@ -212,7 +242,7 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
     with gui.add_folder("Objects", order=60, expand_by_default=False):
         add_obstacle = gui.add_button("Add obstacle")
         add_poi = gui.add_button("Add PoI")
-        object_choice = gui.add_dropdown("Object", ["(nothing to delete)"])
+        object_choice = gui.add_dropdown("Object", [NOTHING_TO_DELETE])
         delete = gui.add_button("Delete object")
 
     @add_obstacle.on_click
@@ -225,13 +255,11 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
 
     @delete.on_click
     def _(event) -> None:
-        target = _object_of_option(object_choice.value)
-        if target is not None:
-            handlers.delete(client, target)
+        handlers.delete(client, object_choice.value)
 
     with gui.add_folder("Camera and bounds", order=70, expand_by_default=False):
-        half_fov_h = gui.add_slider("Half FoV h [deg]", 5.0, 89.0, 0.5, 45.0)
-        half_fov_v = gui.add_slider("Half FoV v [deg]", 5.0, 89.0, 0.5, 30.0)
+        half_fov_h = gui.add_slider("Half FoV h [deg]", *FOV_RANGE_DEG, 0.5, 45.0)
+        half_fov_v = gui.add_slider("Half FoV v [deg]", *FOV_RANGE_DEG, 0.5, 30.0)
         bounds = tuple(gui.add_slider(label, lo, hi, step, lo) for _, label, lo, hi, step in BOUND_SLIDERS)
 
     @half_fov_h.on_update
@@ -282,15 +310,17 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
     return preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing
 
 
-def _object_options(doc: dict) -> list[str]:
-    options = [f"obstacle: {o.get('id')}" for o in doc.get("obstacles", [])]
-    options += [f"poi: {p.get('id')}" for p in doc.get("pois", [])]
-    return options or ["(nothing to delete)"]
+NOTHING_TO_DELETE = "(nothing to delete)"
 
 
-def _object_of_option(option: str) -> ObjectRef | None:
-    kind, _, key = option.partition(": ")
-    return ObjectRef(kind, key) if kind in ("obstacle", "poi") and key else None
+def object_options(doc: dict) -> dict[ObjectRef, str]:
+    """The deletable objects of a document and how the Object dropdown names each."""
+    options = {}
+    for kind, group in (("obstacle", "obstacles"), ("poi", "pois")):
+        for item in doc.get(group, []):
+            if isinstance(item, dict) and "id" in item:
+                options[ObjectRef(kind, str(item["id"]))] = f"{kind}: {item['id']}"
+    return options
 
 
 
@@ -302,9 +332,22 @@ def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
 
 
 
-def status_text(plan: Plan | None, error: str | None) -> str:
-    """The status line: the plan's outcome, or why the last edit was not planned."""
+def status_text(
+    plan: Plan | None,
+    error: str | None,
+    planning_s: float | None = None,
+    time_limit_s: float | None = None,
+    autosave_error: str | None = None,
+) -> str:
+    """The status line: a failed autosave (until one succeeds), the time a plan in progress has
+    taken (``planning_s``, against ``time_limit_s``), then the plan's outcome or why the last
+    edit was not planned."""
     lines = []
+    if autosave_error is not None:
+        lines.append(f"**⚠ {autosave_error}** (the edits since are not on disc)")
+    if planning_s is not None:
+        limit = f" (given up at {time_limit_s:g} s)" if time_limit_s is not None else ""
+        lines.append(f"**planning... {planning_s:.1f} s**{limit}")
     if error is not None:
         lines.append(f"**⚠ {error}**")
         if plan is not None:
@@ -327,7 +370,7 @@ def status_text(plan: Plan | None, error: str | None) -> str:
                 f"Baseline {run.planner}: {'reaches' if run.reached else 'misses'} the goal, "
                 f"{broken} of {len(run.violated)} steps break a constraint."
             )
-    elif error is None:
+    elif error is None and planning_s is None:
         lines.append("Planning ...")
     return "\n\n".join(lines)
 
@@ -512,7 +555,7 @@ def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: s
                 _set_slider(slider, float(doc["planner"][name]))
     except (KeyError, IndexError, TypeError, ValueError):
         pass
-    options = _object_options(doc)
+    options = list(object_options(doc).values()) or [NOTHING_TO_DELETE]
     if tuple(options) != tuple(gui.object_choice.options):
         gui.object_choice.options = options
     saved = saved_files or ["(none)"]

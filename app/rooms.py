@@ -21,12 +21,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from visplan_app.plan import InvalidEdit, parse_document
-from visplan_app.state import History, PlaygroundState, write_json_atomic
+from visplan.atomic import WriteError
+from visplan_app.state import History, PlaygroundState, remove_left_temps, slow_mark, write_json
 
 DEFAULT_ROOM = "default"
 
 #: A room name: letters, digits, ``-`` and ``_``, at most 32 characters.
-ROOM_NAME = re.compile(r"^[A-Za-z0-9_-]{1,32}$")
+ROOM_NAME = re.compile(r"[A-Za-z0-9_-]{1,32}")
 
 
 @dataclass(frozen=True)
@@ -48,8 +49,8 @@ class RoomLimit(Exception):
 def room_name(text: str) -> str:
     """A valid room name from what a browser sent; ``RoomLimit`` naming the problem otherwise."""
     name = str(text).strip()
-    if not ROOM_NAME.match(name):
-        raise RoomLimit(f"room name {name!r}: use 1 to 32 letters, digits, '-' or '_'")
+    if not ROOM_NAME.fullmatch(name):
+        raise RoomLimit(f"room name {name[:40]!r}: use 1 to 32 letters, digits, '-' or '_'")
     return name
 
 
@@ -73,18 +74,29 @@ class Room:
         return self.editors | self.followers
 
     def save(self) -> None:
-        """Write the document (when it loads) and the undo history to the room's folder."""
+        """Write the document (when it loads) and the undo history to the room's folder.
+
+        Raises ``WriteError`` naming the file when a write fails (the room's state says so
+        until a write succeeds)."""
         with self.state.lock:
             doc = copy.deepcopy(self.state.doc)
             history = copy.deepcopy(self.state.history.to_json())
-        self.workdir.mkdir(parents=True, exist_ok=True)
         try:
-            parse_document(doc)
-        except InvalidEdit:
-            pass
-        else:
-            write_json_atomic(self.workdir / "autosave.json", doc)
-        write_json_atomic(self.workdir / "history.json", history)
+            self.workdir.mkdir(parents=True, exist_ok=True)
+            try:
+                parse_document(doc)
+            except InvalidEdit:
+                pass
+            else:
+                write_json(self.workdir / "autosave.json", doc)
+            write_json(self.workdir / "history.json", history)
+        except OSError as error:
+            failure = error if isinstance(error, WriteError) else WriteError(self.workdir, error.strerror or str(error))
+            with self.state.lock:
+                self.state.published.autosave_error = f"saving room {self.name} failed: {failure}"
+            raise failure from None
+        with self.state.lock:
+            self.state.published.autosave_error = None
 
 
 def _read_json(path: Path):
@@ -118,10 +130,18 @@ class Rooms:
     def _load(self, name: str, doc: dict | None) -> Room:
         folder = self.folder(name)
         (folder / "scenarios").mkdir(parents=True, exist_ok=True)
+        remove_left_temps(folder)
         if doc is None:
             doc = self._resumed(folder)
         history = History.from_json(_read_json(folder / "history.json"))
-        room = Room(name, PlaygroundState(doc, folder, history), folder, empty_since=time.monotonic())
+        slow_s = slow_mark(folder, doc)
+        paused = None
+        if slow_s is not None:
+            paused = (
+                f"planning is paused: this scenario's last plan ran {slow_s:.1f} s and was given up at "
+                "the time limit; edit it (or load a preset) to plan again"
+            )
+        room = Room(name, PlaygroundState(doc, folder, history, paused), folder, empty_since=time.monotonic())
         self.loaded[name] = room
         self._attach(room.state)
         return room
@@ -194,14 +214,28 @@ class Rooms:
                 and now_s - room.empty_since >= self.limits.idle_unload_s
                 and not self._busy(room.state)
             ]
+            unloaded = []
             for room in idle:
                 # Saved under the lock: a browser opening the room meanwhile reloads what is saved.
-                room.save()
+                try:
+                    room.save()
+                except WriteError as error:
+                    # Kept loaded: unloading it would lose what could not be written.
+                    print(f"visplan serve: {error}", file=sys.stderr)
+                    continue
                 del self.loaded[room.name]
-        return [room.name for room in idle]
+                unloaded.append(room.name)
+        return unloaded
 
-    def save_all(self) -> None:
+    def save_all(self) -> list[WriteError]:
+        """Save every loaded room; the failures (each also reported on stderr)."""
         with self.lock:
             rooms = list(self.loaded.values())
+        failures = []
         for room in rooms:
-            room.save()
+            try:
+                room.save()
+            except WriteError as error:
+                print(f"visplan serve: {error}", file=sys.stderr)
+                failures.append(error)
+        return failures

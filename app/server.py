@@ -14,8 +14,11 @@ the namespace viser's public ``client.local_storage`` reads, and the server read
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -28,20 +31,32 @@ import viser
 from viser import _messages as viser_messages
 
 from visplan.render import Renderer
-from visplan.scenario import Scenario, ScenarioError, bundled_scenarios, load_bundled_scenario, load_scenario, scenario_to_dict
+from visplan.scenario import (
+    Scenario,
+    ScenarioError,
+    bundled_scenarios,
+    id_slug,
+    load_bundled_scenario,
+    load_scenario,
+    scenario_to_dict,
+)
 from visplan_app import meshes
 from visplan_app.layers import BrowserScene
 from visplan_app.panels import (
+    FOV_RANGE_DEG,
     ClientGui,
+    clamped,
+    edit_range,
     input_chart_data,
     make_client_gui,
     margin_chart_data,
+    object_options,
     room_text,
     set_read_only,
     status_text,
     sync_room_gui,
 )
-from visplan_app.plan import InvalidEdit, ObjectRef, compute_plan, parse_document, vector_field
+from visplan_app.plan import InvalidEdit, ObjectRef, baseline_names, compute_plan, parse_document, vector_field
 from visplan_app.rooms import DEFAULT_ROOM, Room, RoomLimit, RoomLimits, Rooms, room_name
 from visplan_app.state import (
     AddObstacle,
@@ -58,11 +73,11 @@ from visplan_app.state import (
     WorkdirError,
     saved_scenarios,
     scenario_file,
-    write_json_atomic,
+    write_json,
 )
 from visplan_app.teaching import teaching_view
 from visplan_app.views import ClientView, Views
-from visplan_app.worker import PlannerPool, Update
+from visplan_app.worker import PLAN_TIME_LIMIT_S, PlannerPool, Update
 
 DEFAULT_PRESET = "default"
 
@@ -75,6 +90,53 @@ QUERY_TIMEOUT_S = 30.0
 
 #: viser's client prefixes the keys of ``client.local_storage`` with this.
 _VISER_STORAGE_PREFIX = "viser-user:"
+
+#: How often the status of a room that is planning counts up (s).
+STATUS_TICK_S = 0.25
+
+#: Host names that always mean this machine (a page there is served by this machine).
+_LOOPBACK_NAMES = ("localhost",)
+
+#: The websocket close code for a refused origin (RFC 6455: policy violation).
+_POLICY_VIOLATION = 1008
+
+
+class OriginPolicy:
+    """Which pages may open the playground's websocket (a page on another site must not drive a
+    local playground through the visitor's browser).
+
+    A browser names the page's origin in the handshake's ``Origin`` header. Accepted: an origin
+    listed in ``allowed`` (``--allow-origin``, exact ``scheme://host[:port]``), and the
+    playground's own origin: ``Origin`` equal to ``http(s)://`` + the ``Host`` the browser
+    connected to, where that host is an IP address, ``localhost`` or the ``--host`` served on
+    (a name that merely resolves here, as DNS rebinding makes one, is not enough). A handshake
+    without ``Origin`` comes from a program, not a page, and is accepted.
+    """
+
+    def __init__(self, host: str, allowed: tuple[str, ...] = ()):
+        self.host = host.lower()
+        self.allowed = frozenset(origin.rstrip("/").lower() for origin in allowed)
+
+    def allows(self, origin: str | None, host_header: str | None) -> bool:
+        if origin is None:
+            return True
+        origin = origin.strip().rstrip("/").lower()
+        if origin in self.allowed:
+            return True
+        parts = urllib.parse.urlsplit(origin)
+        if parts.scheme not in ("http", "https") or host_header is None:
+            return False
+        if parts.netloc != host_header.strip().lower() or parts.hostname is None:
+            return False
+        return parts.hostname in (*_LOOPBACK_NAMES, self.host) or _is_ip_address(parts.hostname)
+
+
+def _is_ip_address(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
 
 
 def initial_document(scenario: str | os.PathLike | Scenario | None, workdir: Path) -> tuple[dict, str]:
@@ -151,11 +213,18 @@ class Playground:
         compute=compute_plan,
         limits: RoomLimits = RoomLimits(),
         workers: int = 2,
+        allow_origins: tuple[str, ...] = (),
         **pool_options,
     ):
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
+        self.origins = OriginPolicy(host, allow_origins)
+        self.refused: set[int] = set()
         self.server = viser.ViserServer(host=host, port=port, label="visplan playground", verbose=False)
+        # viser takes every Origin and has no hook in its handshake; its connection callbacks
+        # run before the connection's first message is read, so a refused page is closed there
+        # (and ``_connect`` ignores it, should a message it sent at once still be read).
+        self.server._websock_server.on_client_connect(self._check_origin)
         self.server.gui.configure_theme(control_width="large", show_share_button=False)
         self._initial_camera(doc)
         self.presets = list(bundled_scenarios())
@@ -166,7 +235,7 @@ class Playground:
         self.panels: dict[int, Panel] = {}
         self._renderers: dict[str, tuple[object, Renderer]] = {}
         self._stopped = threading.Event()
-        self._janitor = threading.Thread(target=self._unload_idle_rooms, name="visplan-rooms", daemon=True)
+        self._janitor = threading.Thread(target=self._housekeeping, name="visplan-rooms", daemon=True)
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         self.pool.start()
@@ -191,18 +260,52 @@ class Playground:
         """A room by name, loaded if need be (``RoomLimit`` past the limit)."""
         return self.rooms.open(room_name(name))
 
-    def stop(self) -> None:
+    def stop(self) -> list:
+        """Stop, keeping every edit: the planners give up what they are planning, the browsers
+        are disconnected, the edits their last messages made are applied, and every room is
+        saved. Returns the saves that failed (``WriteError``, each also on stderr)."""
         self._stopped.set()
         self._janitor.join(5.0)
         self.views.stop()
         self.pool.stop()
-        self.rooms.save_all()
         self.server.stop()
+        # viser runs GUI callbacks on its thread pool and stop() does not wait for them; each
+        # only records an edit, so waiting for those already queued is short.
+        self.server._thread_executor.shutdown(wait=True)
+        with self.rooms.lock:
+            rooms = list(self.rooms.loaded.values())
+        for room in rooms:
+            self.pool.flush(room.state)
+        return self.rooms.save_all()
 
-    def _unload_idle_rooms(self) -> None:
-        period_s = min(5.0, max(self.rooms.limits.idle_unload_s / 4.0, 0.05))
-        while not self._stopped.wait(period_s):
-            self.rooms.unload_idle()
+    def _housekeeping(self) -> None:
+        """Count up the status of the rooms planning; save and unload the idle ones."""
+        unload_period_s = min(5.0, max(self.rooms.limits.idle_unload_s / 4.0, 0.05))
+        next_unload_s = time.monotonic() + unload_period_s
+        while not self._stopped.wait(min(STATUS_TICK_S, unload_period_s)):
+            self._show_planning()
+            if time.monotonic() >= next_unload_s:
+                self.rooms.unload_idle()
+                next_unload_s = time.monotonic() + unload_period_s
+
+    def _show_planning(self) -> None:
+        now_s = time.monotonic()
+        for panel in list(self.panels.values()):
+            room = panel.room
+            if room is None:
+                continue
+            with room.state.lock:
+                published = room.state.published
+                since_s, plan, error, saving = published.planning_since_s, published.plan, published.error, published.autosave_error
+            if since_s is None or now_s - since_s < STATUS_TICK_S:
+                continue
+            with panel.lock:
+                if panel.room is room:
+                    panel.gui.status.content = status_text(
+                        plan, error, planning_s=now_s - since_s, time_limit_s=self.pool.time_limit_s, autosave_error=saving
+                    )
+                    # The plan's outcome replaces the count when it is published.
+                    panel.drawn_status = None
 
     def _initial_camera(self, doc: dict) -> None:
         framing = _framing(doc)
@@ -212,8 +315,25 @@ class Playground:
             camera.up = (0.0, 0.0, 1.0)
 
     # ---------------------------------------------------------------- browsers
+    async def _check_origin(self, connection) -> None:
+        """Close a websocket opened by a page of a foreign origin (:class:`OriginPolicy`)."""
+        raw = self.server._websock_server._live_connections.get(connection.client_id)
+        if raw is None or raw.request is None:
+            return
+        headers = raw.request.headers
+        if self.origins.allows(headers.get("Origin"), headers.get("Host")):
+            return
+        self.refused.add(connection.client_id)
+        shown = (headers.get("Origin") or "")[:100].encode("ascii", "backslashreplace").decode("ascii")
+        print(f"visplan serve: refused a websocket from origin {shown!r} (see --allow-origin)", file=sys.stderr)
+        await raw.close(_POLICY_VIOLATION, "origin not allowed")
+
     def _connect(self, client: viser.ClientHandle) -> None:
         client_id = client.client_id
+        # A refused page is removed from viser's live connections before its disconnect
+        # callback forgets the refusal, so one of the two tests catches it.
+        if client_id in self.refused or client_id not in self.server._websock_server._live_connections:
+            return
         try:
             self.rooms.admit(client_id)
         except RoomLimit as error:
@@ -254,6 +374,7 @@ class Playground:
             return None
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
+        self.refused.discard(client.client_id)
         panel = self.panels.pop(client.client_id, None)
         self.rooms.forget(client.client_id)
         self.views.drop(client.client_id)
@@ -317,11 +438,24 @@ class Playground:
         client = event.client
         if client is None:
             return
-        position = tuple(float(v) for v in event.target.position)
-        yaw = meshes.yaw_of_quat(event.target.wxyz)
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None:
+            return
+        # viser passes on whatever pose the page sends: a non-finite one is dropped, and a
+        # position is held inside the workspace (where every object of a scenario must be).
+        position = np.asarray(event.target.position, dtype=float)
+        yaw = meshes.yaw_of_quat(np.asarray(event.target.wxyz, dtype=float))
+        box = _workspace_box(panel.room.state.published.doc)
+        if box is None or position.shape != (3,) or not (np.all(np.isfinite(position)) and math.isfinite(yaw)):
+            return
+        position = tuple(float(v) for v in np.clip(position, box[0], box[1]))
         self._record(client, MoveObject(target, position, yaw, event.phase == "end", client.client_id))
 
     def preset(self, client: viser.ClientHandle, name: str) -> None:
+        # The dropdown's value is whatever the page sends: only a bundled name is looked up.
+        if name not in self.presets:
+            self._notify(client, "Preset", "choose one of the bundled scenarios")
+            return
         try:
             doc = scenario_to_dict(load_bundled_scenario(name))
         except ScenarioError as error:
@@ -335,11 +469,13 @@ class Playground:
             return
         try:
             path = scenario_file(panel.room.workdir, name)
+            if path.name not in saved_scenarios(panel.room.workdir):
+                raise WorkdirError(f"file name {path.name!r}: choose one of the saved scenarios of this room")
             doc = scenario_to_dict(load_scenario(path))
         except (WorkdirError, ScenarioError) as error:
             self._notify(client, "Load failed", str(error))
             return
-        self._record(client, ReplaceDocument(doc, str(path)))
+        self._record(client, ReplaceDocument(doc, f"scenarios/{path.name}"))
 
     def save_file(self, client: viser.ClientHandle, name: str) -> None:
         panel = self.panels.get(client.client_id)
@@ -350,7 +486,7 @@ class Playground:
         try:
             path = scenario_file(room.workdir, name)
             parse_document(doc)
-            write_json_atomic(path, doc)
+            write_json(path, doc)
         except (WorkdirError, OSError) as error:
             self._notify(client, "Save failed", str(error))
             return
@@ -369,7 +505,7 @@ class Playground:
         if panel is None or panel.room is None:
             return
         doc = panel.room.state.document()
-        name = "".join(c if c.isalnum() or c in "-_" else "_" for c in str(doc.get("name", "scenario"))) or "scenario"
+        name = id_slug(str(doc.get("name", "scenario")))[:64]
         client.send_file_download(f"{name}.json", json.dumps(doc, indent=2).encode("utf-8"), save_immediately=True)
 
     def add_obstacle(self, client: viser.ClientHandle) -> None:
@@ -378,17 +514,35 @@ class Playground:
     def add_poi(self, client: viser.ClientHandle) -> None:
         self._record(client, AddPoi())
 
-    def delete(self, client: viser.ClientHandle, target: ObjectRef) -> None:
+    def delete(self, client: viser.ClientHandle, option: str) -> None:
+        """Delete the object the Object dropdown names (``"obstacle: ID"``), if it is one of the
+        room's objects now."""
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None:
+            return
+        choices = object_options(panel.room.state.document())
+        if option not in choices.values():
+            return
+        target = next(ref for ref, text in choices.items() if text == option)
         self._record(client, DeleteObject(target))
 
     def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None:
-        self._record(client, SetValue(path, value))
+        """Set a field that a slider edits, held to the slider's range (a page may send any
+        number); a field no slider edits, or a value that is not a finite number, is ignored."""
+        bounds = edit_range(path)
+        value = None if bounds is None else clamped(value, *bounds)
+        if value is not None:
+            self._record(client, SetValue(path, value))
 
     def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None:
-        self._record(client, SetHalfFov(axis, value_rad))
+        lo, hi = (math.radians(v) for v in FOV_RANGE_DEG)
+        value_rad = clamped(value_rad, lo, hi)
+        if axis in ("h", "v") and value_rad is not None:
+            self._record(client, SetHalfFov(axis, value_rad))
 
     def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None:
-        self._record(client, SetBaseline(planner))
+        if planner is None or planner in baseline_names():
+            self._record(client, SetBaseline(planner))
 
     def undo(self, client: viser.ClientHandle) -> None:
         self._record(client, Undo())
@@ -435,7 +589,9 @@ class Playground:
         self._enter(panel, target.name, following=False)
 
     def set_time(self, client_id: int, t_s: float) -> None:
-        self.views.update(client_id, t_s=t_s, playing=False)
+        # Held to the plan when drawn; a value that is no number at all starts from the beginning.
+        t_s = clamped(t_s, 0.0, math.inf)
+        self.views.update(client_id, t_s=0.0 if t_s is None else t_s, playing=False)
 
     def set_playing(self, client_id: int, playing: bool) -> None:
         view = self.views.get(client_id)
@@ -475,6 +631,7 @@ class Playground:
             doc, frames, poses = published.doc, published.frames, dict(published.poses)
             objects = (room.name, published.objects_version, panel.following)
             plan, error, target = published.plan, published.error, published.error_target
+            saving = published.autosave_error
             baseline = state.baseline
         with panel.lock, panel.client.atomic():
             if panel.room is not room:
@@ -501,10 +658,10 @@ class Playground:
             if plan is not None and panel.drawn_plan is not plan:
                 scene.draw_plan(plan)
                 panel.drawn_plan = plan
-            shown = (error, target, id(plan), objects)
+            shown = (error, target, id(plan), objects, saving)
             if shown != panel.drawn_status:
                 scene.show_error(target, error)
-                panel.gui.status.content = status_text(plan, error)
+                panel.gui.status.content = status_text(plan, error, autosave_error=saving)
                 panel.drawn_status = shown
 
     # ------------------------------------------------------------ the view thread
@@ -562,16 +719,25 @@ class Playground:
             panel.drawn_t_s = t_s
 
 
-def _framing(doc: dict):
-    """Camera position and look-at point that show a document's whole workspace from above a
-    corner, or ``None`` when its workspace does not read."""
-    ws = doc.get("workspace", {})
+def _workspace_box(doc: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """A document's workspace corners ``(min, max)`` (m), or ``None`` when they do not read."""
+    ws = doc.get("workspace", {}) if isinstance(doc, dict) else {}
     try:
         lo, hi = np.asarray(ws["min"], dtype=float), np.asarray(ws["max"], dtype=float)
     except (KeyError, TypeError, ValueError):
         return None
     if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         return None
+    return lo, hi
+
+
+def _framing(doc: dict):
+    """Camera position and look-at point that show a document's whole workspace from above a
+    corner, or ``None`` when its workspace does not read."""
+    box = _workspace_box(doc)
+    if box is None:
+        return None
+    lo, hi = box
     centre = 0.5 * (lo + hi)
     span = float(np.max(hi - lo))
     position = tuple(float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
@@ -586,11 +752,11 @@ def start_playground(
     compute=compute_plan,
     limits: RoomLimits = RoomLimits(),
     workers: int = 2,
-    **pool_options,
+    **options,
 ) -> Playground:
     """Start the playground without blocking (tests, the benchmarks); ``stop()`` it when done."""
     doc, _ = initial_document(scenario, workdir)
-    return Playground(doc, workdir, host=host, port=port, compute=compute, limits=limits, workers=workers, **pool_options)
+    return Playground(doc, workdir, host=host, port=port, compute=compute, limits=limits, workers=workers, **options)
 
 
 def serve(
@@ -602,30 +768,56 @@ def serve(
     max_browsers: int = RoomLimits.max_browsers,
     idle_unload_s: float = RoomLimits.idle_unload_s,
     workers: int = 2,
-) -> None:
-    """``visplan serve``: run the playground until interrupted (see :func:`initial_document`
-    and :class:`visplan_app.rooms.RoomLimits`).
+    allow_origins: tuple[str, ...] = (),
+    time_limit_s: float = PLAN_TIME_LIMIT_S,
+) -> int | None:
+    """``visplan serve``: run the playground until SIGTERM or SIGINT (Ctrl-C), then stop it
+    keeping every edit (:meth:`Playground.stop`); 2 when a room could not be saved (each
+    failure on stderr). See :func:`initial_document`,
+    :class:`visplan_app.rooms.RoomLimits`, :class:`OriginPolicy` and
+    :mod:`visplan_app.worker` (``time_limit_s``).
 
     Raises ``ScenarioError`` when a ``scenario`` path does not load.
     """
     limits = RoomLimits(max_rooms, max_browsers, idle_unload_s)
     workdir = Path(workdir).expanduser()
     doc, source = initial_document(scenario, workdir)
-    app = Playground(doc, workdir, host=host, port=port, limits=limits, workers=workers)
-    print(
-        f"visplan playground on http://{host}:{app.port} ({source}; workdir {workdir}); rooms at "
-        f"/?room=NAME, at most {limits.max_rooms} rooms and {limits.max_browsers} browsers, an empty "
-        f"room unloaded after {limits.idle_unload_s:g} s",
-        flush=True,
-    )
-    stopped = threading.Event()
+    stopping = threading.Event()
+
+    def request_stop(signum, frame) -> None:
+        stopping.set()
+
+    # Installed before the server starts, so that no signal can end it without the flush.
+    previous = {number: signal.signal(number, request_stop) for number in (signal.SIGTERM, signal.SIGINT)}
     try:
-        while not stopped.wait(3600.0):
-            pass
-    except KeyboardInterrupt:
-        pass
+        app = Playground(
+            doc,
+            workdir,
+            host=host,
+            port=port,
+            limits=limits,
+            workers=workers,
+            allow_origins=allow_origins,
+            time_limit_s=time_limit_s,
+        )
+        try:
+            print(
+                f"visplan playground on http://{host}:{app.port} ({source}; workdir {workdir}); rooms at "
+                f"/?room=NAME, at most {limits.max_rooms} rooms and {limits.max_browsers} browsers, an empty "
+                f"room unloaded after {limits.idle_unload_s:g} s, plans given up after {time_limit_s:g} s",
+                flush=True,
+            )
+            while not stopping.wait(0.5):
+                pass
+        finally:
+            failures = app.stop()
+        if failures:
+            return 2
+        print("visplan playground stopped; every room saved", flush=True)
+        return None
     finally:
-        app.stop()
+        for number, handler in previous.items():
+            signal.signal(number, handler)
 
 
 def wait_for(predicate, timeout_s: float = 30.0, poll_s: float = 0.02) -> bool:

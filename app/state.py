@@ -15,9 +15,10 @@ Obstacles are moved as rigid bodies: each keeps its polygon in a local frame at 
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import math
-import os
+import re
 import threading
 import time
 from collections import deque
@@ -28,7 +29,8 @@ from typing import Any
 
 import shapely
 
-from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, Camera
+from visplan.atomic import write_atomic
+from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, MAX_NAME_CHARS, Camera, id_slug
 from visplan_app.plan import ObjectRef, Plan
 
 #: Per-browser layers and whether each is on for a new browser.
@@ -322,54 +324,146 @@ class History:
 
     @classmethod
     def from_json(cls, data) -> "History":
-        """A history read back from :meth:`to_json`; anything malformed gives an empty one."""
+        """A history read back from :meth:`to_json`; anything malformed gives an empty one, and
+        a document that is not :func:`showable` is left out."""
         if not isinstance(data, dict):
             return cls()
         undo, redo = data.get("undo"), data.get("redo")
         if not (isinstance(undo, list) and isinstance(redo, list)):
             return cls()
-        docs_only = [d for d in undo if isinstance(d, dict)], [d for d in redo if isinstance(d, dict)]
-        return cls(*docs_only)
+        return cls([d for d in undo if showable(d)], [d for d in redo if showable(d)])
 
 
 class WorkdirError(ValueError):
     """A file name the browser asked for that is not a scenario file inside the workdir."""
 
 
+#: A saved scenario's name: letters, digits, ``_`` and ``-`` (and ``.`` after the first
+#: character), at most 64 characters, ``.json`` optional. Nothing else reaches the disc: no
+#: separator, no ``..``, no hidden or temporary name, no character a file system may refuse.
+SCENARIO_FILE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}")
+
+
 def scenario_file(workdir: Path, name: str) -> Path:
     """The path of scenario ``name`` in ``workdir/scenarios``; never a path outside it.
 
-    Accepts a bare file name (``.json`` added when missing); rejects separators, ``..``,
-    hidden names and anything that resolves outside the folder (a symlink included).
+    ``name`` must match :data:`SCENARIO_FILE_NAME` (``.json`` is added when missing); a name
+    that resolves outside the folder (through a symlink) is refused too.
     """
-    name = name.strip()
-    if not name:
-        raise WorkdirError("file name: empty")
-    if "/" in name or "\\" in name or name.startswith(".") or "\x00" in name:
-        raise WorkdirError(f"file name: {name!r} must be a plain name inside the scenarios folder")
-    if not name.endswith(".json"):
-        name += ".json"
+    text = name.strip() if isinstance(name, str) else ""
+    stem = text[: -len(".json")] if text.endswith(".json") else text
+    if not SCENARIO_FILE_NAME.fullmatch(stem) or ".." in stem:
+        shown = text if text.isprintable() else text.encode("unicode_escape", "backslashreplace").decode("ascii")
+        raise WorkdirError(
+            f"file name {shown[:80]!r}: use 1 to 64 letters, digits, '_', '-' or '.' (not first), "
+            "a plain name inside the scenarios folder"
+        )
     folder = (workdir / "scenarios").resolve()
-    path = (folder / name).resolve()
+    path = (folder / f"{stem}.json").resolve()
     if path.parent != folder:
-        raise WorkdirError(f"file name: {name!r} leaves the scenarios folder")
+        raise WorkdirError(f"file name {stem!r} leaves the scenarios folder")
     return path
 
 
 def saved_scenarios(workdir: Path) -> list[str]:
-    """Names of the scenario files in ``workdir/scenarios``, sorted."""
+    """Names of the scenario files in ``workdir/scenarios`` that a browser may load, sorted."""
     folder = workdir / "scenarios"
     if not folder.is_dir():
         return []
-    return sorted(p.name for p in folder.glob("*.json") if p.is_file() and not p.is_symlink())
+    return sorted(
+        p.name
+        for p in folder.glob("*.json")
+        if p.is_file() and not p.is_symlink() and SCENARIO_FILE_NAME.fullmatch(p.stem) and ".." not in p.stem
+    )
 
 
-def write_json_atomic(path: Path, doc: dict) -> None:
-    """Write ``doc`` as JSON so that a crash mid-write leaves the old file whole."""
+def write_json(path: Path, data) -> None:
+    """Write ``data`` as JSON atomically (``visplan.atomic``): a crash or a full disc mid-write
+    leaves the old file whole; ``WriteError`` (an ``OSError``) names the file and the reason."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(doc, indent=2))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(data, indent=2))
+
+
+#: A temporary file of a write to one of the room's JSON files that a killed process left
+#: behind (``visplan.atomic``'s name, or the fixed name earlier versions used).
+_LEFT_TEMP = re.compile(r"\.[^/]+\.json\.(?:[0-9a-f]{8}\.tmp\.json|tmp)")
+
+
+def remove_left_temps(folder: Path) -> list[Path]:
+    """Delete the temporary files an interrupted write left in ``folder`` and its ``scenarios``
+    (a room's folder is written by one server only); the paths removed."""
+    removed = []
+    for where in (folder, folder / "scenarios"):
+        if not where.is_dir():
+            continue
+        for path in where.iterdir():
+            if _LEFT_TEMP.fullmatch(path.name) and path.is_file() and not path.is_symlink():
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
+
+
+#: Where a room notes the document whose plan ran past the time limit, so that a restart does
+#: not plan it again unasked.
+SLOW_MARK = "planning.json"
+
+
+def document_digest(doc: dict) -> str:
+    """A fingerprint of a document (the same after a round trip through its JSON file)."""
+    return hashlib.sha256(json.dumps(doc, sort_keys=True).encode("utf-8", "backslashreplace")).hexdigest()
+
+
+def mark_slow(folder: Path, doc: dict, elapsed_s: float) -> None:
+    """Note that planning ``doc`` took ``elapsed_s`` and was given up (see :func:`slow_mark`)."""
+    write_json(folder / SLOW_MARK, {"digest": document_digest(doc), "elapsed_s": round(elapsed_s, 3)})
+
+
+def clear_slow(folder: Path) -> None:
+    (folder / SLOW_MARK).unlink(missing_ok=True)
+
+
+def slow_mark(folder: Path, doc: dict) -> float | None:
+    """How long planning ``doc`` ran before it was given up, when the room noted exactly this
+    document (:func:`mark_slow`); ``None`` otherwise."""
+    try:
+        mark = json.loads((folder / SLOW_MARK).read_text(encoding="utf-8"))
+        if mark["digest"] == document_digest(doc):
+            return float(mark["elapsed_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return None
+
+
+def _showable_text(value) -> bool:
+    return not isinstance(value, str) or (value.isprintable() and len(value) <= MAX_NAME_CHARS)
+
+
+def showable(doc) -> bool:
+    """Whether a document read back from the room's own files is safe to draw and send: a JSON
+    object whose every string is printable (no lone surrogate: no encoding can send one) and at
+    most ``MAX_NAME_CHARS`` long, whose obstacle and PoI ids differ as scene names
+    (:func:`visplan.scenario.id_slug`). The loader holds scenario files to this and more; the
+    undo history is the one thing the app reads back unparsed, since it may hold documents
+    that do not plan."""
+    if not isinstance(doc, dict):
+        return False
+    stack = [doc]
+    while stack:
+        node = stack.pop()
+        items = list(node.items()) if isinstance(node, dict) else list(enumerate(node))
+        for key, value in items:
+            if not (_showable_text(key) and _showable_text(value)):
+                return False
+            if isinstance(value, (dict, list)):
+                stack.append(value)
+    for group in ("obstacles", "pois"):
+        items = doc.get(group, [])
+        if not isinstance(items, list):
+            continue
+        slugs = [id_slug(str(item.get("id"))) for item in items if isinstance(item, dict)]
+        if len(set(slugs)) != len(slugs):
+            return False
+    return True
 
 
 @dataclass
@@ -382,7 +476,9 @@ class Published:
     last valid plan (``plan_final``: planned to the end, not a drag preview), ``drawn_version`` the
     document version of the plan last drawn, ``final_version`` the last document version planned
     to the end or refused (so nothing more is coming for it), ``latency_s`` recent (kind, seconds) from an edit's
-    arrival to the plan drawn for it, kind ``"preview"`` or ``"final"``.
+    arrival to the plan drawn for it, kind ``"preview"`` or ``"final"``. ``planning_since_s``
+    (``time.monotonic``) while a plan is in progress; ``autosave_error`` the last failure to
+    write the room's files, until a write succeeds.
     """
 
     doc: dict = field(default_factory=dict)
@@ -398,15 +494,19 @@ class Published:
     final_version: int = -1
     faults: int = 0
     latency_s: deque = field(default_factory=lambda: deque(maxlen=4096))
+    planning_since_s: float | None = None
+    autosave_error: str | None = None
 
 
 class PlaygroundState:
     """One room's document, its pending edits and its history, behind one lock.
 
     ``wake`` is called (lock released) whenever an edit is recorded: the planner pool hooks it.
+    ``paused``: why the opening document is not planned (it ran past the time limit before);
+    the first edit plans again.
     """
 
-    def __init__(self, doc: dict, workdir: Path, history: History | None = None):
+    def __init__(self, doc: dict, workdir: Path, history: History | None = None, paused: str | None = None):
         self.lock = threading.Lock()
         self.workdir = workdir
         self.doc = copy.deepcopy(doc)
@@ -416,6 +516,7 @@ class PlaygroundState:
         self.pending: list[tuple[Edit, float]] = [(ReplaceDocument(copy.deepcopy(doc), "start"), time.monotonic())]
         self.history = history if history is not None else History()
         self.published = Published(doc=copy.deepcopy(doc), frames=dict(self.frames))
+        self.paused = paused
         self.wake: Callable[[], None] = lambda: None
 
     def record(self, edit: Edit) -> None:

@@ -14,6 +14,13 @@ plan is *refined* to the whole flight; a released drag or any other edit is plan
 once. A baseline overlay, which can take seconds for the MPC, is added after a full plan when
 no newer edit waits. A re-plan that fails for any reason is reported through the room's
 published state; the pool goes on.
+
+No plan holds a thread for long: a run (the CVF's or a baseline's) is given up between two
+steps once a newer edit of its room has waited ``cancel_grace_s`` (the newest document is
+planned instead) or once it has run ``time_limit_s`` (the room says so and keeps its last plan;
+the document is noted in the room's folder, so that a restart opens it with planning paused,
+``visplan_app.state.mark_slow``). The geometry built before the run is bounded by the loader's
+limits and is not interrupted.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
+from visplan.simulate import Cancelled, stop_when
 from visplan_app.plan import InvalidEdit, Plan, compute_plan, parse_document, run_baseline
 from visplan_app.state import (
     MoveObject,
@@ -37,8 +45,10 @@ from visplan_app.state import (
     SetBaseline,
     Undo,
     apply_edit,
+    clear_slow,
+    mark_slow,
     obstacle_frames,
-    write_json_atomic,
+    write_json,
 )
 
 #: A drag preview should be on screen within one frame of a 30 fps page (s).
@@ -52,6 +62,13 @@ DRAW_ALLOWANCE_S = 0.004
 
 #: A preview flies at least this many steps, however slow the room's last plan was.
 MIN_PREVIEW_STEPS = 25
+
+#: A plan (or baseline run) is given up after this long (s); the status counts up to it.
+PLAN_TIME_LIMIT_S = 5.0
+
+#: A plan in progress yields to a newer edit of its room once it has run this long (s): a plan
+#: quicker than this is cheaper to finish than to start again.
+CANCEL_GRACE_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -163,7 +180,7 @@ class PlannerPool:
     """``workers`` threads re-planning the rooms attached to it; see the module docstring.
 
     ``compute(doc, version, previous_plan, horizon_s=None)`` plans a document (the core's CVF by
-    default).
+    default); its runs are bounded by ``time_limit_s`` and ``cancel_grace_s`` (module docstring).
     """
 
     def __init__(
@@ -173,13 +190,21 @@ class PlannerPool:
         workers: int = 2,
         preview_budget_s: float = PREVIEW_BUDGET_S,
         rest_s: float = REST_S,
+        time_limit_s: float = PLAN_TIME_LIMIT_S,
+        cancel_grace_s: float = CANCEL_GRACE_S,
     ):
         if workers < 1:
             raise ValueError(f"workers: need at least 1, got {workers}")
+        if not time_limit_s > 0.0:
+            raise ValueError(f"time_limit_s: must be positive, got {time_limit_s}")
         self.view = view
         self.compute = compute
         self.preview_budget_s = preview_budget_s
         self.rest_s = rest_s
+        self.time_limit_s = time_limit_s
+        self.cancel_grace_s = cancel_grace_s
+        # Rooms whose plan yielded to a newer edit: planned again even if that edit changed nothing.
+        self._interrupted: set[PlaygroundState] = set()
         self._cond = threading.Condition()
         self._queue: deque[PlaygroundState] = deque()
         self._running: set[PlaygroundState] = set()
@@ -194,11 +219,18 @@ class PlannerPool:
             thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the threads; a plan in progress is given up at its next step."""
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
         for thread in self._threads:
             thread.join(timeout_s)
+
+    def flush(self, state: PlaygroundState) -> None:
+        """Apply the room's queued edits to its document without planning (at shutdown, once
+        the threads are stopped), so that saving the room keeps them."""
+        with state.lock:
+            take_batch(state)
 
     def is_alive(self) -> bool:
         return all(thread.is_alive() for thread in self._threads)
@@ -261,9 +293,18 @@ class PlannerPool:
         with state.lock:
             batch = take_batch(state)
         if batch is not None:
+            with self._cond:
+                interrupted = state in self._interrupted
+                self._interrupted.discard(state)
+            with state.lock:
+                paused, state.paused = state.paused, None
             if batch.doc_changed:
                 self.view.publish(state, Update(scene=True, plan=False))
                 self._autosave(state, batch.doc)
+            if paused is not None:
+                self._set_result(state, batch.version, error=paused, target=None)
+                return
+            if batch.doc_changed or interrupted:
                 horizon = None if batch.final else preview_horizon_s(self._last_full(state), self.preview_budget_s)
                 kind = "final" if horizon is None else "preview"
                 plan = self._plan(state, batch.doc, batch.version, horizon, batch.arrivals_s, kind)
@@ -294,12 +335,31 @@ class PlannerPool:
             plan = state.published.plan
         return plan if plan is not None and plan.final else None
 
+    def _bounded(self, state: PlaygroundState, started_s: float):
+        """The stop check of a run for ``state`` started at ``started_s``: the pool stops, a newer
+        edit has waited past the grace, or the time limit has passed."""
+
+        def check() -> bool:
+            elapsed_s = time.monotonic() - started_s
+            # Read without the room's lock: a list's truth is read whole, and a check that
+            # misses an edit by one step sees it at the next.
+            newer = bool(state.pending) and elapsed_s >= self.cancel_grace_s
+            return self._stopping or newer or elapsed_s >= self.time_limit_s
+
+        return check
+
     def _plan(self, state, doc, version: int, horizon_s, arrivals_s, kind: str) -> Plan | None:
         published = state.published
+        started_s = time.monotonic()
         with state.lock:
             previous = published.plan
+            published.planning_since_s = started_s
         try:
-            plan = self.compute(doc, version, previous, horizon_s=horizon_s)
+            with stop_when(self._bounded(state, started_s)):
+                plan = self.compute(doc, version, previous, horizon_s=horizon_s)
+        except Cancelled:
+            self._given_up(state, doc, version, time.monotonic() - started_s)
+            return None
         except InvalidEdit as error:
             self._set_result(state, version, error=error.message, target=error.target)
             return None
@@ -309,6 +369,11 @@ class PlannerPool:
                 published.faults += 1
             self._set_result(state, version, error=f"re-plan failed ({type(error).__name__}): {error}", target=None)
             return None
+        finally:
+            with state.lock:
+                published.planning_since_s = None
+        if plan.final:
+            clear_slow(state.workdir)
         with state.lock:
             if version < (published.plan.version if published.plan is not None else -1):
                 return None
@@ -331,6 +396,30 @@ class PlannerPool:
             published.latency_s.extend((kind, now - t) for t in arrivals_s)
         return plan
 
+    def _given_up(self, state: PlaygroundState, doc: dict, version: int, elapsed_s: float) -> None:
+        """A run was stopped: for a newer edit (planned next), or at the time limit (said, and
+        the document noted so that a restart does not plan it again unasked)."""
+        if self._stopping:
+            return
+        if elapsed_s < self.time_limit_s:
+            with self._cond:
+                self._interrupted.add(state)
+            return
+        try:
+            mark_slow(state.workdir, doc, elapsed_s)
+        except OSError as error:
+            print(f"visplan serve: {error}", file=sys.stderr)
+        self._set_result(
+            state,
+            version,
+            error=(
+                f"planning stopped after {elapsed_s:.1f} s, the time limit of {self.time_limit_s:g} s; "
+                "make the scenario smaller (fewer obstacles or vertices, fewer steps: planner.t_max / "
+                "planner.dt) or edit it to plan again"
+            ),
+            target=None,
+        )
+
     def _set_result(self, state, version: int, error: str, target) -> None:
         with state.lock:
             state.published.error = error
@@ -348,8 +437,16 @@ class PlannerPool:
             return
         run = None
         if baseline is not None:
+            started_s = time.monotonic()
             try:
-                run = run_baseline(plan.scenario, baseline)
+                with stop_when(self._bounded(state, started_s)):
+                    run = run_baseline(plan.scenario, baseline)
+            except Cancelled:
+                if time.monotonic() - started_s >= self.time_limit_s:
+                    with state.lock:
+                        state.published.error = f"baseline {baseline} stopped at the time limit of {self.time_limit_s:g} s"
+                    self.view.publish(state, Update(scene=False, plan=True))
+                return
             except Exception as error:  # noqa: BLE001 - a baseline that fails is shown, never fatal
                 traceback.print_exc(file=sys.stderr)
                 with state.lock:
@@ -367,7 +464,13 @@ class PlannerPool:
         except InvalidEdit:
             return
         try:
-            write_json_atomic(state.workdir / "autosave.json", doc)
+            write_json(state.workdir / "autosave.json", doc)
         except OSError as error:
-            with state.lock:
-                state.published.error = f"autosave failed: {error}"
+            failure = f"autosave failed: {error}"
+        else:
+            failure = None
+        with state.lock:
+            changed = state.published.autosave_error != failure
+            state.published.autosave_error = failure
+        if changed:
+            self.view.publish(state, Update(scene=False, plan=True))

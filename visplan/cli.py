@@ -18,6 +18,7 @@ import io
 import math
 import os
 import sys
+import urllib.parse
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -56,6 +57,19 @@ def _port(text: str) -> int:
     if not 0 < port < 65536:
         raise argparse.ArgumentTypeError(f"port must lie in 1..65535, got {port}")
     return port
+
+
+def _origin(text: str) -> str:
+    """A page origin for ``serve --allow-origin``: ``http(s)://host[:port]``, nothing more."""
+    parts = urllib.parse.urlsplit(text.strip())
+    try:
+        port_ok = parts.port is None or 0 < parts.port < 65536
+    except ValueError:
+        port_ok = False
+    plain = not (parts.path.strip("/") or parts.query or parts.fragment or parts.username or parts.password)
+    if parts.scheme not in ("http", "https") or not parts.hostname or not plain or not port_ok:
+        raise argparse.ArgumentTypeError(f"not an origin (scheme://host[:port]): {text!r}")
+    return f"{parts.scheme}://{parts.netloc}".lower()
 
 
 def _positive_number(unit: str):
@@ -127,6 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds an empty room stays loaded before it is saved and unloaded (default %(default)s)")
     p.add_argument("--workers", type=_positive_int, default=2,
                    help="planner threads shared by the rooms (default %(default)s)")
+    p.add_argument("--allow-origin", type=_origin, action="append", default=[], metavar="ORIGIN",
+                   help="a page origin (scheme://host[:port]) allowed to open the playground besides "
+                        "its own, e.g. behind a reverse proxy; repeat for several (docs/limits.md)")
+    p.add_argument("--time-limit", type=_positive_number("seconds"), default=5.0, metavar="S",
+                   help="seconds after which a plan in progress is given up (default %(default)s)")
 
     p = sub.add_parser("run", help="simulate a scenario and write the trajectory")
     p.add_argument("scenario", type=Path, metavar="SCENARIO")
@@ -324,6 +343,8 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
             max_browsers=args.max_browsers,
             idle_unload_s=args.idle_unload,
             workers=args.workers,
+            allow_origins=tuple(args.allow_origin),
+            time_limit_s=args.time_limit,
         )
     except ScenarioError as err:
         raise BadInput(err.located()) from None

@@ -7,10 +7,13 @@ where the robot is; the run stops at ``t_max`` or when the last goal is reached.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import json
 import math
 import os
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +37,27 @@ from visplan.scenario import (
     scenario_from_dict,
     scenario_to_dict,
 )
+
+class Cancelled(Exception):
+    """A run given up because its caller's stop check (:func:`stop_when`) asked for it; not an
+    error of the scenario."""
+
+
+# A context variable rather than a parameter: a caller (the playground's planner threads) can
+# bound every run made on its behalf, also those started by code it does not own.
+_STOP_CHECK: contextvars.ContextVar[Callable[[], bool] | None] = contextvars.ContextVar("visplan_stop_check", default=None)
+
+
+@contextlib.contextmanager
+def stop_when(check: Callable[[], bool]) -> Iterator[None]:
+    """Within this block (in this thread), :func:`simulate` calls ``check()`` before every step
+    and raises :class:`Cancelled` as soon as it returns true."""
+    token = _STOP_CHECK.set(check)
+    try:
+        yield
+    finally:
+        _STOP_CHECK.reset(token)
+
 
 TRAJECTORY_FORMAT = "visplan-trajectory"
 TRAJECTORY_VERSION = 1
@@ -270,8 +294,10 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = Tr
     ``guarded=False`` flies the CVF without its discrete guard (the safety net that shrinks an
     input whose step would leave the admissible set), to show the field keeps it by itself.
 
-    Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal.
+    Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal,
+    :class:`Cancelled` when the stop check of an enclosing :func:`stop_when` says so.
     """
+    stop = _STOP_CHECK.get()
     dt = float(scn.planner.dt)
     n_max = int(math.ceil(float(scn.planner.t_max) / dt - 1e-9))
     controller = mission_controller(scn, planner, scene, guarded)
@@ -283,6 +309,8 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = Tr
     times = []
     clock = time.perf_counter
     while not controller.finished(y) and len(inputs) < n_max:
+        if stop is not None and stop():
+            raise Cancelled(f"stopped after {len(inputs)} of at most {n_max} steps")
         tic = clock()
         w = controller.velocity(len(inputs) * dt, np.asarray(y))
         times.append(clock() - tic)
