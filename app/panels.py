@@ -11,6 +11,8 @@ and is ignored. A follower's edit controls are disabled (:func:`set_read_only`).
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -169,6 +171,21 @@ def _user(event) -> bool:
     return event.client_id is not None
 
 
+def _on_edit(handle, order: threading.Lock, act: Callable[[], None]) -> None:
+    """Call ``act`` when the page changes ``handle`` (not when the app sets it).
+
+    viser runs callbacks on a thread pool, so the callbacks of two quick changes may run out of
+    order; ``act`` reads the control itself, under one lock per browser, so that the value
+    recorded last is the control's last value."""
+
+    def changed(event) -> None:
+        if _user(event):
+            with order:
+                act()
+
+    handle.on_update(changed)
+
+
 def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     gui = client.gui
     with gui.add_folder("Room", order=5):
@@ -212,7 +229,7 @@ def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     return room_status, room_name, fork, unfollow, (undo, redo)
 
 
-def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str]):
+def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str], order: threading.Lock):
     gui = client.gui
     with gui.add_folder("Scenario", order=50, expand_by_default=False):
         preset = gui.add_dropdown("Preset", presets or ["(none)"], initial_value=(presets or ["(none)"])[0])
@@ -262,49 +279,29 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
         half_fov_v = gui.add_slider("Half FoV v [deg]", *FOV_RANGE_DEG, 0.5, 30.0)
         bounds = tuple(gui.add_slider(label, lo, hi, step, lo) for _, label, lo, hi, step in BOUND_SLIDERS)
 
-    @half_fov_h.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_half_fov(client, "h", math.radians(half_fov_h.value))
-
-    @half_fov_v.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_half_fov(client, "v", math.radians(half_fov_v.value))
-
-    def bound_callback(index: int, slider: viser.GuiSliderHandle) -> None:
-        def changed(event) -> None:
-            if _user(event):
-                value = math.radians(slider.value) if index == 3 else float(slider.value)
-                handlers.set_value(client, ("input_bounds", index), value)
-
-        slider.on_update(changed)
-
+    _on_edit(half_fov_h, order, lambda: handlers.set_half_fov(client, "h", math.radians(half_fov_h.value)))
+    _on_edit(half_fov_v, order, lambda: handlers.set_half_fov(client, "v", math.radians(half_fov_v.value)))
     for (index, *_), slider in zip(BOUND_SLIDERS, bounds):
-        bound_callback(index, slider)
+        _on_edit(
+            slider,
+            order,
+            lambda i=index, s=slider: handlers.set_value(
+                client, ("input_bounds", i), math.radians(s.value) if i == 3 else float(s.value)
+            ),
+        )
 
     planner = {}
     with gui.add_folder("Planner", order=80, expand_by_default=False):
         for name, label, lo, hi, step in PLANNER_SLIDERS:
             planner[name] = gui.add_slider(label, lo, hi, step, lo)
-
-    def planner_callback(name: str, slider: viser.GuiSliderHandle) -> None:
-        def changed(event) -> None:
-            if _user(event):
-                handlers.set_value(client, ("planner", name), float(slider.value))
-
-        slider.on_update(changed)
-
     for name, slider in planner.items():
-        planner_callback(name, slider)
+        _on_edit(slider, order, lambda n=name, s=slider: handlers.set_value(client, ("planner", n), float(s.value)))
 
     with gui.add_folder("Compare", order=90, expand_by_default=False):
         baseline = gui.add_dropdown("Baseline", (NO_BASELINE, *baseline_names()), initial_value=NO_BASELINE)
-
-    @baseline.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
+    _on_edit(
+        baseline, order, lambda: handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
+    )
 
     editing = (load_preset, load_saved, save, add_obstacle, add_poi, delete, half_fov_h, half_fov_v, *bounds, *planner.values(), baseline)
     return preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing
@@ -489,10 +486,8 @@ def make_client_gui(
             layers[name] = gui.add_checkbox(label, LAYER_DEFAULTS[name], hint=text)
             gui.add_markdown(f"<small>{text}</small>")
 
-    @time_slider.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_time(client_id, float(time_slider.value))
+    order = threading.Lock()
+    _on_edit(time_slider, order, lambda: handlers.set_time(client_id, float(time_slider.value)))
 
     @play.on_click
     def _(event) -> None:
@@ -502,17 +497,10 @@ def make_client_gui(
     def _(event) -> None:
         handlers.set_playing(client_id, False)
 
-    def layer_callback(name: str, checkbox: viser.GuiCheckboxHandle) -> None:
-        def changed(event) -> None:
-            if _user(event):
-                handlers.set_layer(client_id, name, bool(checkbox.value))
-
-        checkbox.on_update(changed)
-
     for name, checkbox in layers.items():
-        layer_callback(name, checkbox)
+        _on_edit(checkbox, order, lambda n=name, c=checkbox: handlers.set_layer(client_id, n, bool(c.value)))
     preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
-        _scenario_folders(client, handlers, presets)
+        _scenario_folders(client, handlers, presets, order)
     )
     return ClientGui(
         status=status,
