@@ -338,10 +338,11 @@ class WorkdirError(ValueError):
     """A file name the browser asked for that is not a scenario file inside the workdir."""
 
 
-#: A saved scenario's name: letters, digits, ``_`` and ``-`` (and ``.`` after the first
-#: character), at most 64 characters, ``.json`` optional. Nothing else reaches the disc: no
-#: separator, no ``..``, no hidden or temporary name, no character a file system may refuse.
-SCENARIO_FILE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}")
+#: A saved scenario's name: ASCII letters, digits and ``_``, then also ``-`` and ``.``, at most
+#: 64 characters, ``.json`` optional. Nothing else reaches the disc: no separator, no ``..``,
+#: no hidden or temporary name, nothing a shell takes for an option, no character a file
+#: system may refuse.
+SCENARIO_FILE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,63}")
 
 
 def scenario_file(workdir: Path, name: str) -> Path:
@@ -355,7 +356,7 @@ def scenario_file(workdir: Path, name: str) -> Path:
     if not SCENARIO_FILE_NAME.fullmatch(stem) or ".." in stem:
         shown = text if text.isprintable() else text.encode("unicode_escape", "backslashreplace").decode("ascii")
         raise WorkdirError(
-            f"file name {shown[:80]!r}: use 1 to 64 letters, digits, '_', '-' or '.' (not first), "
+            f"file name {shown[:80]!r}: use 1 to 64 letters, digits, '_', '-' or '.' ('-' and '.' not first), "
             "a plain name inside the scenarios folder"
         )
     folder = (workdir / "scenarios").resolve()

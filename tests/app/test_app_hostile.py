@@ -26,10 +26,21 @@ from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan.simulate import Cancelled
-from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS
+from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS, status_text
 from visplan_app.plan import compute_plan
+from visplan_app.rooms import RoomLimits, Rooms
 from visplan_app.server import OriginPolicy, Playground, wait_for
-from visplan_app.state import SLOW_MARK, History, ReplaceDocument, showable
+from visplan_app.state import (
+    SLOW_MARK,
+    History,
+    PlaygroundState,
+    ReplaceDocument,
+    SetValue,
+    WorkdirError,
+    scenario_file,
+    showable,
+)
+from visplan_app.worker import PlannerPool
 
 CRATE = "/objects/obstacle_crate"
 MU_RANGE = next((lo, hi) for name, _, lo, hi, _ in PLANNER_SLIDERS if name == "mu")
@@ -362,3 +373,64 @@ def test_a_signal_after_an_edit_burst_loses_no_edit(tmp_path, signal_number):
 
 def wait_until_ready(raw: RawClient) -> bool:
     return wait_for(lambda: raw.has_gizmo(CRATE) and {"Barrier mu", "Gain k"} <= set(raw.controls), 120.0)
+
+
+class Recording:
+    def __init__(self):
+        self.updates = []
+
+    def publish(self, state, update) -> None:
+        self.updates.append(update)
+
+
+def test_a_failed_autosave_stays_on_screen_until_one_succeeds_and_leaves_no_temporary_file(tmp_path):
+    blocker = tmp_path / "autosave.json"
+    blocker.mkdir()  # a folder where the file should be: every write of it fails
+    state = PlaygroundState(default_doc(), tmp_path)
+    pool = PlannerPool(Recording(), workers=1)
+    pool.start()
+    pool.attach(state)
+    try:
+        assert wait_for(lambda: state.settled() and state.published.plan is not None, 120.0)
+        failure = state.published.autosave_error
+        assert failure is not None and "autosave.json" in failure
+        state.record(SetValue(("planner", "gain"), 1.2))
+        assert wait_for(lambda: state.settled() and state.doc["planner"]["gain"] == 1.2, 120.0)
+        assert state.published.error is None and state.published.autosave_error is not None, "a new plan does not hide it"
+        text = status_text(state.published.plan, state.published.error, autosave_error=state.published.autosave_error)
+        assert text.startswith("**⚠ autosave failed")
+        blocker.rmdir()
+        state.record(SetValue(("planner", "gain"), 1.3))
+        assert wait_for(lambda: state.settled() and state.published.autosave_error is None, 120.0)
+        assert json.loads(blocker.read_text())["planner"]["gain"] == 1.3
+        assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+    finally:
+        pool.stop()
+
+
+def test_a_room_removes_the_temporary_files_a_killed_server_left(tmp_path):
+    left = [".autosave.json.tmp", ".history.json.0123abcd.tmp.json", "scenarios/.mine.json.89abcdef.tmp.json"]
+    kept = [".hidden", "scenarios/mine.json", ".autosave.json.notes"]
+    (tmp_path / "scenarios").mkdir()
+    for name in left + kept:
+        (tmp_path / name).write_text("{}")
+    rooms = Rooms(tmp_path, default_doc(), RoomLimits(), attach=lambda state: None, busy=lambda state: False)
+    rooms.open("default")
+    assert [name for name in left if (tmp_path / name).exists()] == []
+    assert all((tmp_path / name).exists() for name in kept)
+
+
+@pytest.mark.parametrize("name", ["mine", "mine.json", "run-2.v1", "A_b-3.json"])
+def test_a_saved_file_name_is_a_plain_name(tmp_path, name):
+    assert scenario_file(tmp_path, name).parent == (tmp_path / "scenarios").resolve()
+
+
+@pytest.mark.parametrize("name", ["a..b", ".json", "-", "x" * 65, "a b", "né", "a:b", "con\u200b", "a\nb", 7])
+def test_other_saved_file_names_are_refused(tmp_path, name):
+    with pytest.raises(WorkdirError):
+        scenario_file(tmp_path, name)
+
+
+def test_the_status_counts_a_plan_in_progress_against_the_limit():
+    text = status_text(None, None, planning_s=2.345, time_limit_s=5.0)
+    assert "planning... 2.3 s" in text and "5 s" in text and "Planning ..." not in text
