@@ -88,6 +88,9 @@ QUERY_KEY = "visplan-page-query"
 #: A page answers within a few seconds even in software WebGL next to other busy pages.
 QUERY_TIMEOUT_S = 30.0
 
+#: The most of a page's query read (a room and a followed room need under 100 characters).
+MAX_QUERY_CHARS = 1000
+
 #: viser's client prefixes the keys of ``client.local_storage`` with this.
 _VISER_STORAGE_PREFIX = "viser-user:"
 
@@ -279,11 +282,13 @@ class Playground:
         return self.rooms.save_all()
 
     def _housekeeping(self) -> None:
-        """Count up the status of the rooms planning; save and unload the idle ones."""
+        """Count up the status of the rooms planning, note the plans past the time limit, save
+        and unload the idle ones."""
         unload_period_s = min(5.0, max(self.rooms.limits.idle_unload_s / 4.0, 0.05))
         next_unload_s = time.monotonic() + unload_period_s
         while not self._stopped.wait(min(STATUS_TICK_S, unload_period_s)):
             self._show_planning()
+            self.pool.note_overdue()
             if time.monotonic() >= next_unload_s:
                 self.rooms.unload_idle()
                 next_unload_s = time.monotonic() + unload_period_s
@@ -369,9 +374,11 @@ class Playground:
         key = json.dumps(_VISER_STORAGE_PREFIX + QUERY_KEY)
         _run_script(client, f"try {{ localStorage.setItem({key}, window.location.search); }} catch (e) {{}}")
         try:
-            return client.local_storage.get_item(QUERY_KEY, timeout=QUERY_TIMEOUT_S)
+            search = client.local_storage.get_item(QUERY_KEY, timeout=QUERY_TIMEOUT_S)
         except (RuntimeError, TimeoutError):
             return None
+        # Whatever the page reports: a real query names two rooms of 32 characters at most.
+        return search[:MAX_QUERY_CHARS] if isinstance(search, str) else None
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         self.refused.discard(client.client_id)

@@ -19,6 +19,7 @@ import hashlib
 import json
 import math
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -420,7 +421,12 @@ def mark_slow(folder: Path, doc: dict, elapsed_s: float) -> None:
 
 
 def clear_slow(folder: Path) -> None:
-    (folder / SLOW_MARK).unlink(missing_ok=True)
+    """Forget the note of :func:`mark_slow` (the room's document planned in time)."""
+    try:
+        (folder / SLOW_MARK).unlink(missing_ok=True)
+    except OSError as error:
+        # A note that stays only pauses the next start on this very document.
+        print(f"visplan serve: {error}", file=sys.stderr)
 
 
 def slow_mark(folder: Path, doc: dict) -> float | None:

@@ -205,6 +205,8 @@ class PlannerPool:
         self.cancel_grace_s = cancel_grace_s
         # Rooms whose plan yielded to a newer edit: planned again even if that edit changed nothing.
         self._interrupted: set[PlaygroundState] = set()
+        # The plans in progress: when each started, its document, whether it is noted as slow.
+        self._in_progress: dict[PlaygroundState, list] = {}
         self._cond = threading.Condition()
         self._queue: deque[PlaygroundState] = deque()
         self._running: set[PlaygroundState] = set()
@@ -225,6 +227,21 @@ class PlannerPool:
             self._cond.notify_all()
         for thread in self._threads:
             thread.join(timeout_s)
+
+    def note_overdue(self) -> None:
+        """Note the document of every plan in progress past the time limit (called now and then:
+        a plan cannot be stopped while it builds its geometry, and a server killed then would
+        otherwise plan the same document again at its restart)."""
+        now_s = time.monotonic()
+        with self._cond:
+            overdue = [(state, entry) for state, entry in self._in_progress.items() if not entry[2] and now_s - entry[0] >= self.time_limit_s]
+            for _, entry in overdue:
+                entry[2] = True
+        for state, (started_s, doc, _) in overdue:
+            try:
+                mark_slow(state.workdir, doc, now_s - started_s)
+            except OSError as error:
+                print(f"visplan serve: {error}", file=sys.stderr)
 
     def flush(self, state: PlaygroundState) -> None:
         """Apply the room's queued edits to its document without planning (at shutdown, once
@@ -354,6 +371,8 @@ class PlannerPool:
         with state.lock:
             previous = published.plan
             published.planning_since_s = started_s
+        with self._cond:
+            self._in_progress[state] = [started_s, doc, False]
         try:
             with stop_when(self._bounded(state, started_s)):
                 plan = self.compute(doc, version, previous, horizon_s=horizon_s)
@@ -372,6 +391,8 @@ class PlannerPool:
         finally:
             with state.lock:
                 published.planning_since_s = None
+            with self._cond:
+                self._in_progress.pop(state, None)
         if plan.final:
             clear_slow(state.workdir)
         with state.lock:

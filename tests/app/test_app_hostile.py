@@ -39,6 +39,7 @@ from visplan_app.state import (
     WorkdirError,
     scenario_file,
     showable,
+    slow_mark,
 )
 from visplan_app.worker import PlannerPool
 
@@ -434,3 +435,32 @@ def test_other_saved_file_names_are_refused(tmp_path, name):
 def test_the_status_counts_a_plan_in_progress_against_the_limit():
     text = status_text(None, None, planning_s=2.345, time_limit_s=5.0)
     assert "planning... 2.3 s" in text and "5 s" in text and "Planning ..." not in text
+
+
+def test_a_plan_held_up_before_its_run_is_noted_once_past_the_limit(tmp_path):
+    release = threading.Event()
+
+    def held(doc, version, previous=None, horizon_s=None):
+        if doc.get("name") == "held":
+            release.wait(60.0)  # as a long geometry build does, which no stop check reaches
+        return compute_plan(doc, version, previous, horizon_s=horizon_s)
+
+    state = PlaygroundState(default_doc(), tmp_path)
+    pool = PlannerPool(Recording(), held, workers=1, time_limit_s=0.5)
+    pool.start()
+    pool.attach(state)
+    try:
+        assert wait_for(lambda: state.settled(), 120.0)
+        doc = dict(default_doc(), name="held")
+        state.record(ReplaceDocument(doc, "test"))
+        since = lambda: state.published.planning_since_s  # noqa: E731
+        assert wait_for(lambda: since() is not None and time.monotonic() - since() > 0.6, 60.0)
+        assert slow_mark(tmp_path, doc) is None
+        pool.note_overdue()
+        assert slow_mark(tmp_path, doc) is not None, "a restart now opens it paused"
+        release.set()
+        assert wait_for(lambda: state.settled(), 60.0)
+        assert "time limit" in state.published.error and slow_mark(tmp_path, doc) is not None
+    finally:
+        release.set()
+        pool.stop()
