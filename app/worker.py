@@ -16,8 +16,9 @@ no newer edit waits. A re-plan that fails for any reason is reported through the
 published state; the pool goes on.
 
 No plan holds a thread for long: a run (the CVF's or a baseline's) is given up between two
-steps once a newer edit of its room has waited ``cancel_grace_s`` (the newest document is
-planned instead) or once it has run ``time_limit_s`` (the room says so and keeps its last plan;
+steps once a newer edit of its room waits and the run has gone on for ``cancel_grace_s`` (the
+newest document is planned instead), or once the plan has taken ``time_limit_s`` (the room
+says so and keeps its last plan;
 the document is noted in the room's folder, so that a restart opens it with planning paused,
 ``visplan_app.state.mark_slow``). The geometry built before the run is bounded by the loader's
 limits and is not interrupted.
@@ -64,10 +65,10 @@ DRAW_ALLOWANCE_S = 0.004
 MIN_PREVIEW_STEPS = 25
 
 #: A plan (or baseline run) is given up after this long (s); the status counts up to it.
-PLAN_TIME_LIMIT_S = 5.0
+PLAN_TIME_LIMIT_S = 10.0
 
-#: A plan in progress yields to a newer edit of its room once it has run this long (s): a plan
-#: quicker than this is cheaper to finish than to start again.
+#: A run in progress yields to a newer edit of its room once it has gone on this long (s): a
+#: run quicker than this is cheaper to finish than to start again.
 CANCEL_GRACE_S = 0.2
 
 
@@ -353,15 +354,21 @@ class PlannerPool:
         return plan if plan is not None and plan.final else None
 
     def _bounded(self, state: PlaygroundState, started_s: float):
-        """The stop check of a run for ``state`` started at ``started_s``: the pool stops, a newer
-        edit has waited past the grace, or the time limit has passed."""
+        """The stop check of a plan for ``state`` started at ``started_s``: the pool stops, the
+        time limit has passed, or a newer edit waits and the run has gone on for the grace (its
+        first check is its first step: the geometry built before it is never thrown away for an
+        edit, so that a drag over a heavy scenario still shows its previews)."""
+        run_started_s = None
 
         def check() -> bool:
-            elapsed_s = time.monotonic() - started_s
+            nonlocal run_started_s
+            now_s = time.monotonic()
+            if run_started_s is None:
+                run_started_s = now_s
             # Read without the room's lock: a list's truth is read whole, and a check that
             # misses an edit by one step sees it at the next.
-            newer = bool(state.pending) and elapsed_s >= self.cancel_grace_s
-            return self._stopping or newer or elapsed_s >= self.time_limit_s
+            newer = bool(state.pending) and now_s - run_started_s >= self.cancel_grace_s
+            return self._stopping or newer or now_s - started_s >= self.time_limit_s
 
         return check
 

@@ -144,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-origin", type=_origin, action="append", default=[], metavar="ORIGIN",
                    help="a page origin (scheme://host[:port]) allowed to open the playground besides "
                         "its own, e.g. behind a reverse proxy; repeat for several (docs/limits.md)")
-    p.add_argument("--time-limit", type=_positive_number("seconds"), default=5.0, metavar="S",
+    p.add_argument("--time-limit", type=_positive_number("seconds"), default=10.0, metavar="S",
                    help="seconds after which a plan in progress is given up (default %(default)s)")
 
     p = sub.add_parser("run", help="simulate a scenario and write the trajectory")
