@@ -464,3 +464,28 @@ def test_a_plan_held_up_before_its_run_is_noted_once_past_the_limit(tmp_path):
     finally:
         release.set()
         pool.stop()
+
+
+def test_ids_that_would_share_a_scene_node_or_cannot_be_sent_are_refused_and_others_get_a_node_each(tmp_path):
+    app = Playground(default_doc(), tmp_path, port=free_port())
+    raw = None
+    try:
+        raw, handle = connect(app)
+        assert wait_for(lambda: app.state.settled() and raw.has_gizmo(CRATE), 120.0)
+        for name, ids in (("clash", ("a.b", "a_b")), ("surrogate", ("\ud800", "b")), ("apart", ("a.b", "a-b"))):
+            doc = default_doc()
+            doc["name"] = name
+            doc["obstacles"][0]["id"], doc["obstacles"][1]["id"] = ids
+            (tmp_path / "scenarios" / f"{name}.json").write_text(json.dumps(doc))
+        for name in ("clash", "surrogate"):
+            app.load_file(handle, name)
+            title, body = handle.notes[-1]
+            assert title == "Load failed" and "obstacles[" in body and body.isprintable()
+        app.load_file(handle, "apart")
+        assert wait_for(lambda: app.state.settled() and app.state.document()["name"] == "apart", 120.0)
+        assert wait_for(lambda: raw.has_gizmo("/objects/obstacle_a_b") and raw.has_gizmo("/objects/obstacle_a-b"), 60.0)
+        assert not raw.closed.is_set() and raw.errors == []
+    finally:
+        if raw is not None:
+            raw.close()
+        app.stop()
