@@ -228,6 +228,7 @@ class Playground:
         # run before the connection's first message is read, so a refused page is closed there
         # (and ``_connect`` ignores it, should a message it sent at once still be read).
         self.server._websock_server.on_client_connect(self._check_origin)
+        self.server._websock_server.on_client_disconnect(self._forget_refusal)
         self.server.gui.configure_theme(control_width="large", show_share_button=False)
         self._initial_camera(doc)
         self.presets = list(bundled_scenarios())
@@ -333,6 +334,9 @@ class Playground:
         print(f"visplan serve: refused a websocket from origin {shown!r} (see --allow-origin)", file=sys.stderr)
         await raw.close(_POLICY_VIOLATION, "origin not allowed")
 
+    async def _forget_refusal(self, connection) -> None:
+        self.refused.discard(connection.client_id)
+
     def _connect(self, client: viser.ClientHandle) -> None:
         client_id = client.client_id
         # A refused page is removed from viser's live connections before its disconnect
@@ -381,7 +385,6 @@ class Playground:
         return search[:MAX_QUERY_CHARS] if isinstance(search, str) else None
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
-        self.refused.discard(client.client_id)
         panel = self.panels.pop(client.client_id, None)
         self.rooms.forget(client.client_id)
         self.views.drop(client.client_id)
