@@ -15,7 +15,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 import shapely
 import viser
@@ -24,8 +23,8 @@ import websockets.sync.client
 
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
+from visplan.cli import main as cli_main
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan.simulate import Cancelled
 from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS, status_text
 from visplan_app.plan import compute_plan
 from visplan_app.rooms import RoomLimits, Rooms
@@ -164,8 +163,8 @@ def test_a_raw_client_reads_and_writes_nothing_outside_the_workdir_and_values_ke
         assert doc["planner"]["gain"] == default_doc()["planner"]["gain"], "NaN is not a value"
         assert {o["id"] for o in doc["obstacles"]} == {o["id"] for o in default_doc()["obstacles"]}
         crate = shapely.Polygon(next(o["polygon"] for o in doc["obstacles"] if o["id"] == "crate")).centroid
-        (x0, y0, _), (x1, y1, _) = doc["workspace"]["min"], doc["workspace"]["max"]
-        assert (crate.x, crate.y) == pytest.approx((x1, y0)), "the gizmo was held to the workspace corner"
+        x_max, y_min = doc["workspace"]["max"][0], doc["workspace"]["min"][1]
+        assert (crate.x, crate.y) == pytest.approx((x_max, y_min)), "the gizmo was held to the workspace corner"
         assert all(math.isfinite(v) for v in (*doc["input_bounds"], *doc["planner"].values()) if isinstance(v, float))
         view = app.views.get(handle.client_id)
         assert view is not None and view.t_s == 0.0
@@ -489,3 +488,14 @@ def test_ids_that_would_share_a_scene_node_or_cannot_be_sent_are_refused_and_oth
         if raw is not None:
             raw.close()
         app.stop()
+
+
+@pytest.mark.parametrize(
+    "option",
+    [["--allow-origin", "evil.example"], ["--allow-origin", "http://a.example/path"], ["--allow-origin", "ftp://a.example"],
+     ["--time-limit", "0"], ["--time-limit", "nan"]],
+)
+def test_serve_refuses_a_bad_origin_or_time_limit_with_exit_2(tmp_path, option, capsys):
+    with pytest.raises(SystemExit) as exited:
+        cli_main(["serve", "--workdir", str(tmp_path), *option])
+    assert exited.value.code == 2 and option[0] in capsys.readouterr().err
