@@ -290,7 +290,7 @@ def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp
 
 
 def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(tmp_path):
-    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=1.5)
+    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=3.0)
     try:
         app.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
@@ -300,7 +300,7 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
         print(f"\nscrub answered in {1e3 * answered_s:.0f} ms during the plan")
         published = app.state.published
         assert compute.outcomes[-1] == ("endless", "Cancelled")
-        assert "time limit of 1.5 s" in published.error and published.plan.scenario.name == "default"
+        assert "time limit of 3 s" in published.error and published.plan.scenario.name == "default"
         assert wait_for(lambda: "time limit" in panel.gui.status.content and "planning..." not in panel.gui.status.content, 30.0)
         assert (tmp_path / SLOW_MARK).is_file()
         assert json.loads((tmp_path / "autosave.json").read_text())["name"] == "endless"
@@ -311,7 +311,7 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
 
     compute = RecordedCompute()
     doc = json.loads((tmp_path / "autosave.json").read_text())
-    again = Playground(doc, tmp_path, port=free_port(), compute=compute, time_limit_s=1.5)
+    again = Playground(doc, tmp_path, port=free_port(), compute=compute, time_limit_s=3.0)
     try:
         assert wait_for(lambda: again.state.settled(), 60.0)
         assert compute.outcomes == [], "the document that ran past the limit is not planned at start"
