@@ -11,6 +11,8 @@ and is ignored. A follower's edit controls are disabled (:func:`set_read_only`).
 from __future__ import annotations
 
 import math
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -80,7 +82,37 @@ BOUND_SLIDERS = (
     (3, "Max yaw rate [deg/s]", 1.0, 180.0, 1.0),
 )
 
+#: The half field of view sliders' range (deg).
+FOV_RANGE_DEG = (5.0, 89.0)
+
 NO_BASELINE = "none"
+
+
+def edit_range(path: tuple) -> tuple[float, float] | None:
+    """The range, in the document's units (m, m/s, rad/s), of the slider that edits the field at
+    ``path``; ``None`` when no slider edits it."""
+    if len(path) != 2:
+        return None
+    group, key = path
+    if group == "planner":
+        return next(((lo, hi) for name, _, lo, hi, _ in PLANNER_SLIDERS if name == key), None)
+    if group == "input_bounds":
+        for index, _, lo, hi, _ in BOUND_SLIDERS:
+            if index == key:
+                return (math.radians(lo), math.radians(hi)) if index == 3 else (lo, hi)
+    return None
+
+
+def clamped(value, lo: float, hi: float) -> float | None:
+    """``value`` held to ``[lo, hi]``; ``None`` when it is not a finite number."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    if not math.isfinite(number):
+        return None
+    return min(max(number, lo), hi)
+
 
 class Handlers(Protocol):
     """What the GUI asks of the app; each method records (or switches) and returns at once."""
@@ -91,7 +123,7 @@ class Handlers(Protocol):
     def download(self, client: viser.ClientHandle) -> None: ...
     def add_obstacle(self, client: viser.ClientHandle) -> None: ...
     def add_poi(self, client: viser.ClientHandle) -> None: ...
-    def delete(self, client: viser.ClientHandle, target: ObjectRef) -> None: ...
+    def delete(self, client: viser.ClientHandle, option: str) -> None: ...
     def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None: ...
     def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None: ...
     def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None: ...
@@ -139,6 +171,21 @@ def _user(event) -> bool:
     return event.client_id is not None
 
 
+def _on_edit(handle, order: threading.Lock, act: Callable[[], None]) -> None:
+    """Call ``act`` when the page changes ``handle`` (not when the app sets it).
+
+    viser runs callbacks on a thread pool, so the callbacks of two quick changes may run out of
+    order; ``act`` reads the control itself, under one lock per browser, so that the value
+    recorded last is the control's last value."""
+
+    def changed(event) -> None:
+        if _user(event):
+            with order:
+                act()
+
+    handle.on_update(changed)
+
+
 def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     gui = client.gui
     with gui.add_folder("Room", order=5):
@@ -182,7 +229,7 @@ def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     return room_status, room_name, fork, unfollow, (undo, redo)
 
 
-def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str]):
+def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str], order: threading.Lock):
     gui = client.gui
     with gui.add_folder("Scenario", order=50, expand_by_default=False):
         preset = gui.add_dropdown("Preset", presets or ["(none)"], initial_value=(presets or ["(none)"])[0])
@@ -212,7 +259,7 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
     with gui.add_folder("Objects", order=60, expand_by_default=False):
         add_obstacle = gui.add_button("Add obstacle")
         add_poi = gui.add_button("Add PoI")
-        object_choice = gui.add_dropdown("Object", ["(nothing to delete)"])
+        object_choice = gui.add_dropdown("Object", [NOTHING_TO_DELETE])
         delete = gui.add_button("Delete object")
 
     @add_obstacle.on_click
@@ -225,72 +272,52 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
 
     @delete.on_click
     def _(event) -> None:
-        target = _object_of_option(object_choice.value)
-        if target is not None:
-            handlers.delete(client, target)
+        handlers.delete(client, object_choice.value)
 
     with gui.add_folder("Camera and bounds", order=70, expand_by_default=False):
-        half_fov_h = gui.add_slider("Half FoV h [deg]", 5.0, 89.0, 0.5, 45.0)
-        half_fov_v = gui.add_slider("Half FoV v [deg]", 5.0, 89.0, 0.5, 30.0)
+        half_fov_h = gui.add_slider("Half FoV h [deg]", *FOV_RANGE_DEG, 0.5, 45.0)
+        half_fov_v = gui.add_slider("Half FoV v [deg]", *FOV_RANGE_DEG, 0.5, 30.0)
         bounds = tuple(gui.add_slider(label, lo, hi, step, lo) for _, label, lo, hi, step in BOUND_SLIDERS)
 
-    @half_fov_h.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_half_fov(client, "h", math.radians(half_fov_h.value))
-
-    @half_fov_v.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_half_fov(client, "v", math.radians(half_fov_v.value))
-
-    def bound_callback(index: int, slider: viser.GuiSliderHandle) -> None:
-        def changed(event) -> None:
-            if _user(event):
-                value = math.radians(slider.value) if index == 3 else float(slider.value)
-                handlers.set_value(client, ("input_bounds", index), value)
-
-        slider.on_update(changed)
-
+    _on_edit(half_fov_h, order, lambda: handlers.set_half_fov(client, "h", math.radians(half_fov_h.value)))
+    _on_edit(half_fov_v, order, lambda: handlers.set_half_fov(client, "v", math.radians(half_fov_v.value)))
     for (index, *_), slider in zip(BOUND_SLIDERS, bounds):
-        bound_callback(index, slider)
+        _on_edit(
+            slider,
+            order,
+            lambda i=index, s=slider: handlers.set_value(
+                client, ("input_bounds", i), math.radians(s.value) if i == 3 else float(s.value)
+            ),
+        )
 
     planner = {}
     with gui.add_folder("Planner", order=80, expand_by_default=False):
         for name, label, lo, hi, step in PLANNER_SLIDERS:
             planner[name] = gui.add_slider(label, lo, hi, step, lo)
-
-    def planner_callback(name: str, slider: viser.GuiSliderHandle) -> None:
-        def changed(event) -> None:
-            if _user(event):
-                handlers.set_value(client, ("planner", name), float(slider.value))
-
-        slider.on_update(changed)
-
     for name, slider in planner.items():
-        planner_callback(name, slider)
+        _on_edit(slider, order, lambda n=name, s=slider: handlers.set_value(client, ("planner", n), float(s.value)))
 
     with gui.add_folder("Compare", order=90, expand_by_default=False):
         baseline = gui.add_dropdown("Baseline", (NO_BASELINE, *baseline_names()), initial_value=NO_BASELINE)
-
-    @baseline.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
+    _on_edit(
+        baseline, order, lambda: handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
+    )
 
     editing = (load_preset, load_saved, save, add_obstacle, add_poi, delete, half_fov_h, half_fov_v, *bounds, *planner.values(), baseline)
     return preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing
 
 
-def _object_options(doc: dict) -> list[str]:
-    options = [f"obstacle: {o.get('id')}" for o in doc.get("obstacles", [])]
-    options += [f"poi: {p.get('id')}" for p in doc.get("pois", [])]
-    return options or ["(nothing to delete)"]
+NOTHING_TO_DELETE = "(nothing to delete)"
 
 
-def _object_of_option(option: str) -> ObjectRef | None:
-    kind, _, key = option.partition(": ")
-    return ObjectRef(kind, key) if kind in ("obstacle", "poi") and key else None
+def object_options(doc: dict) -> dict[ObjectRef, str]:
+    """The deletable objects of a document and how the Object dropdown names each."""
+    options = {}
+    for kind, group in (("obstacle", "obstacles"), ("poi", "pois")):
+        for item in doc.get(group, []):
+            if isinstance(item, dict) and "id" in item:
+                options[ObjectRef(kind, str(item["id"]))] = f"{kind}: {item['id']}"
+    return options
 
 
 
@@ -302,9 +329,22 @@ def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
 
 
 
-def status_text(plan: Plan | None, error: str | None) -> str:
-    """The status line: the plan's outcome, or why the last edit was not planned."""
+def status_text(
+    plan: Plan | None,
+    error: str | None,
+    planning_s: float | None = None,
+    time_limit_s: float | None = None,
+    autosave_error: str | None = None,
+) -> str:
+    """The status line: a failed autosave (until one succeeds), the time a plan in progress has
+    taken (``planning_s``, against ``time_limit_s``), then the plan's outcome or why the last
+    edit was not planned."""
     lines = []
+    if autosave_error is not None:
+        lines.append(f"**⚠ {autosave_error}** (the edits since are not on disc)")
+    if planning_s is not None:
+        limit = f" (given up at {time_limit_s:g} s)" if time_limit_s is not None else ""
+        lines.append(f"**planning... {planning_s:.1f} s**{limit}")
     if error is not None:
         lines.append(f"**⚠ {error}**")
         if plan is not None:
@@ -327,7 +367,7 @@ def status_text(plan: Plan | None, error: str | None) -> str:
                 f"Baseline {run.planner}: {'reaches' if run.reached else 'misses'} the goal, "
                 f"{broken} of {len(run.violated)} steps break a constraint."
             )
-    elif error is None:
+    elif error is None and planning_s is None:
         lines.append("Planning ...")
     return "\n\n".join(lines)
 
@@ -446,10 +486,8 @@ def make_client_gui(
             layers[name] = gui.add_checkbox(label, LAYER_DEFAULTS[name], hint=text)
             gui.add_markdown(f"<small>{text}</small>")
 
-    @time_slider.on_update
-    def _(event) -> None:
-        if _user(event):
-            handlers.set_time(client_id, float(time_slider.value))
+    order = threading.Lock()
+    _on_edit(time_slider, order, lambda: handlers.set_time(client_id, float(time_slider.value)))
 
     @play.on_click
     def _(event) -> None:
@@ -459,17 +497,10 @@ def make_client_gui(
     def _(event) -> None:
         handlers.set_playing(client_id, False)
 
-    def layer_callback(name: str, checkbox: viser.GuiCheckboxHandle) -> None:
-        def changed(event) -> None:
-            if _user(event):
-                handlers.set_layer(client_id, name, bool(checkbox.value))
-
-        checkbox.on_update(changed)
-
     for name, checkbox in layers.items():
-        layer_callback(name, checkbox)
+        _on_edit(checkbox, order, lambda n=name, c=checkbox: handlers.set_layer(client_id, n, bool(c.value)))
     preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
-        _scenario_folders(client, handlers, presets)
+        _scenario_folders(client, handlers, presets, order)
     )
     return ClientGui(
         status=status,
@@ -512,7 +543,7 @@ def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: s
                 _set_slider(slider, float(doc["planner"][name]))
     except (KeyError, IndexError, TypeError, ValueError):
         pass
-    options = _object_options(doc)
+    options = list(object_options(doc).values()) or [NOTHING_TO_DELETE]
     if tuple(options) != tuple(gui.object_choice.options):
         gui.object_choice.options = options
     saved = saved_files or ["(none)"]
