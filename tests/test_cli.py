@@ -274,13 +274,14 @@ def test_serve_dispatch(capsys, monkeypatch, tmp_path) -> None:
                    "--workdir", tmp_path)[0] == 0
     (first_args, first_kw), (second_args, second_kw) = serve.calls
     assert first_args == (None,)
-    rooms = {"max_rooms": 12, "max_browsers": 48, "idle_unload_s": 300.0, "workers": 2}
+    rooms = {"max_rooms": 12, "max_browsers": 48, "idle_unload_s": 300.0, "workers": 2, "allow_origins": (), "time_limit_s": 10.0}
     assert first_kw == {"host": "127.0.0.1", "port": 8080, "workdir": Path("~/.visplan").expanduser(), **rooms}
     assert second_args == (str(DEFAULT),)
     assert second_kw == {"host": "0.0.0.0", "port": 9000, "workdir": tmp_path, **rooms}
     run_cli(capsys, "serve", "--max-rooms", "3", "--max-browsers", "5", "--idle-unload", "9", "--workers", "1")
     assert serve.calls[-1][1] == {"host": "127.0.0.1", "port": 8080, "workdir": Path("~/.visplan").expanduser(),
-                                  "max_rooms": 3, "max_browsers": 5, "idle_unload_s": 9.0, "workers": 1}
+                                  "max_rooms": 3, "max_browsers": 5, "idle_unload_s": 9.0, "workers": 1,
+                                  "allow_origins": (), "time_limit_s": 10.0}
 
 
 def test_compare_report_film_export_bench_dispatch(capsys, monkeypatch, tmp_path) -> None:
