@@ -23,6 +23,7 @@ import shapely
 import visplan
 from visplan import multi
 from visplan.baselines import CONTROLLERS
+from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError, SceneGeometry
 from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
 from visplan.fields.vertical import height_band_batch
@@ -51,13 +52,12 @@ class ObjectRef:
     key: str = ""
 
 
-class InvalidEdit(Exception):
+class InvalidEdit(VisplanError):
     """The edited scenario cannot be planned; ``target`` is the object the message is about."""
 
     def __init__(self, target: ObjectRef | None, message: str):
         super().__init__(message)
         self.target = target
-        self.message = message
 
 
 @dataclass(frozen=True)

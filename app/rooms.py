@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from visplan.errors import VisplanError
 from visplan_app.plan import InvalidEdit, parse_document
 from visplan.atomic import WriteError
 from visplan_app.state import History, PlaygroundState, remove_left_temps, slow_mark, write_json
@@ -42,7 +43,7 @@ class RoomLimits:
     """Seconds a room stays loaded with no browser in it."""
 
 
-class RoomLimit(Exception):
+class RoomLimit(VisplanError):
     """A room cannot be opened or a browser admitted; the message says why, for the page."""
 
 

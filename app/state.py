@@ -31,6 +31,7 @@ from typing import Any
 import shapely
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, MAX_NAME_CHARS, Camera, id_slug
 from visplan_app.plan import ObjectRef, Plan
 
@@ -335,7 +336,7 @@ class History:
         return cls([d for d in undo if showable(d)], [d for d in redo if showable(d)])
 
 
-class WorkdirError(ValueError):
+class WorkdirError(VisplanError):
     """A file name the browser asked for that is not a scenario file inside the workdir."""
 
 

@@ -22,18 +22,19 @@ import secrets
 from collections.abc import Iterator
 from pathlib import Path
 
+from visplan.errors import VisplanError
 
-class WriteError(OSError):
+
+class WriteError(VisplanError, OSError):
     """A file that could not be written; ``str(err)`` is one line naming the file and the reason
-    (``strerror``)."""
+    (``strerror``). An ``OSError`` too, for the callers that clean up after any failed write."""
 
     def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
-        super().__init__(f"cannot write {os.fspath(path)}: {reason}")
-        self.path = os.fspath(path)
+        super().__init__(f"cannot write {os.fspath(path)}: {reason}", None, path)
         self.strerror = reason
 
-    def __str__(self) -> str:
-        return self.args[0]
+    def __reduce__(self) -> tuple[type[WriteError], tuple[str, str]]:
+        return type(self), (str(self.path), self.strerror)
 
 
 def _reason(err: OSError) -> str:

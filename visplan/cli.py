@@ -23,8 +23,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from visplan.atomic import WriteError
 from visplan.baselines import CONTROLLERS
+from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError
 from visplan.metrics import VIOLATION_TOL
 from visplan.scenario import Scenario, ScenarioError, load_scenario
@@ -38,8 +38,9 @@ OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim"
 """Packages only some commands need -> the extra that installs them."""
 
 
-class BadInput(Exception):
-    """Input the command cannot use; its message is the one line printed on stderr."""
+class BadInput(VisplanError):
+    """An option or an output the command cannot use; its message is the one line printed on
+    stderr (it names the option or the file itself)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -200,13 +201,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _load(path: Path) -> Scenario:
-    try:
-        return load_scenario(path)
-    except ScenarioError as err:
-        raise BadInput(err.located()) from None
-
-
 def _fmt_margin(name: str, value: float) -> str:
     unit = "m/s or rad/s" if name == "input" else "m"
     shown = f"{value:+.3f}"
@@ -252,7 +246,7 @@ def _watching(pois: Sequence[str]) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    scn = _load(args.scenario)
+    scn = load_scenario(args.scenario)
     all_ok = True
     for name, y, pois in _checkpoints(scn):
         margins = _margins(scn, y, pois)
@@ -293,7 +287,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from visplan import simulate
     from visplan.simulate import save_trajectory
 
-    scn = _load(args.scenario)
+    scn = load_scenario(args.scenario)
     if args.out is not None:
         _writable_target(args.out, "--out")
     for name, y, pois in _checkpoints(scn):
@@ -305,7 +299,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         traj = simulate(scn, planner=args.planner)
     except (ScenarioError, PlanningError) as err:
-        raise BadInput(f"{args.scenario}: {err}") from None
+        raise err.with_path(args.scenario) from None
     if args.out is not None:
         save_trajectory(traj, args.out.expanduser())
     line, ok = _summary(traj, args.out)
@@ -315,7 +309,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int | None:
     if args.scenario is not None:
-        _load(args.scenario)  # a bad file is reported here, before any server starts
+        load_scenario(args.scenario)  # a bad file is reported here, before any server starts
     workdir = args.workdir.expanduser()
     try:
         (workdir / "scenarios").mkdir(parents=True, exist_ok=True)
@@ -323,21 +317,18 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
         raise BadInput(f"--workdir {args.workdir}: cannot be used as a folder: {err.strerror or err}") from None
     from visplan_app.server import serve
 
-    try:
-        return serve(
-            None if args.scenario is None else str(args.scenario),
-            host=args.host,
-            port=args.port,
-            workdir=workdir,
-            max_rooms=args.max_rooms,
-            max_browsers=args.max_browsers,
-            idle_unload_s=args.idle_unload,
-            workers=args.workers,
-            allow_origins=tuple(args.allow_origin),
-            time_limit_s=args.time_limit,
-        )
-    except ScenarioError as err:
-        raise BadInput(err.located()) from None
+    return serve(
+        None if args.scenario is None else str(args.scenario),
+        host=args.host,
+        port=args.port,
+        workdir=workdir,
+        max_rooms=args.max_rooms,
+        max_browsers=args.max_browsers,
+        idle_unload_s=args.idle_unload,
+        workers=args.workers,
+        allow_origins=tuple(args.allow_origin),
+        time_limit_s=args.time_limit,
+    )
 
 
 def _folder_target(path: Path, option: str) -> Path:
@@ -352,7 +343,7 @@ def _folder_target(path: Path, option: str) -> Path:
 
 
 def cmd_compare(args: argparse.Namespace) -> int | None:
-    scn = _load(args.scenario)
+    scn = load_scenario(args.scenario)
     out = _folder_target(args.out, "--out")
     from visplan.compare import compare
 
@@ -392,20 +383,14 @@ def cmd_fly(args: argparse.Namespace) -> int | None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int | None:
-    from visplan.sweep.spec import SpecError, load_spec
+    from visplan.sweep.spec import load_spec
 
-    try:
-        spec = load_spec(args.spec)
-    except SpecError as err:
-        raise BadInput(err.located()) from None
+    spec = load_spec(args.spec)
     out = _folder_target(args.out, "--out")
-    from visplan.sweep.engine import SweepError, run_sweep
+    from visplan.sweep.engine import run_sweep
 
-    try:
-        outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
-                            runs_per_task=args.runs_per_task)
-    except SweepError as err:
-        raise BadInput(str(err)) from None
+    outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
+                        runs_per_task=args.runs_per_task)
     print(outcome.summary(out))
     return 0
 
@@ -443,17 +428,17 @@ COMMANDS = {
 }
 
 
-def _one_line(err: Exception) -> str:
-    text = err.located() if isinstance(err, ScenarioError) else str(err)
-    return " ".join(text.split("\n"))
+def _one_line(err: VisplanError) -> str:
+    return " ".join(err.located().split("\n"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``visplan`` command; returns the exit code.
 
-    The project's errors for bad input (``ScenarioError``, ``PlanningError``) and for a file
-    that cannot be written (``WriteError``) end as one line on stderr and exit code 2; anything
-    else is a bug and keeps its traceback.
+    Bad input, every :class:`visplan.errors.VisplanError` (a scenario, a trajectory or a spec
+    that cannot be used, a start the planner refuses, a bad option, a file that cannot be
+    written), ends as one line on stderr and exit code 2, and so does a command whose optional
+    package is not installed; anything else is a bug and keeps its traceback.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     # Ids and names may hold any printable character; a terminal or a log that cannot show one
@@ -473,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.error("choose a command")
         return COMMANDS[args.command](args) or 0
-    except (BadInput, ScenarioError, PlanningError, WriteError) as err:
+    except VisplanError as err:
         print(f"visplan {argv[0]}: {_one_line(err)}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as err:

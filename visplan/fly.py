@@ -46,7 +46,8 @@ from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
 from visplan.export.flight import FlightFit
 from visplan.export.poly import PiecewisePoly, PlanSamples
 from visplan.metrics import VIOLATION_TOL, trajectory_margins
-from visplan.scenario import Scenario, ScenarioError
+from visplan.errors import VisplanError
+from visplan.scenario import Scenario
 from visplan.simulate import Trajectory
 
 CAMERA_MARGINS = ("fov_h", "fov_v", "front")
@@ -469,11 +470,8 @@ def fly_file(
     try:
         traj = load_flight(traj_path)
         fit = fit_trajectory(traj, options)
-    except ScenarioError as exc:
+    except VisplanError as exc:
         print(exc.with_path(str(traj_path)).located(), file=stderr)
-        return 2
-    except (OSError, ValueError) as exc:
-        print(f"{traj_path}: {exc}", file=stderr)
         return 2
     print(format_report(fit), file=stdout)
     if not fit.ok:

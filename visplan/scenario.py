@@ -32,6 +32,7 @@ from typing import Any
 import shapely
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 
 FORMAT = "visplan-scenario"
 VERSION = 1
@@ -71,7 +72,7 @@ MAX_RESOLUTION_PX = 4096
 """Widest and tallest camera image [px]."""
 
 
-class ScenarioError(ValueError):
+class ScenarioError(VisplanError):
     """A scenario that cannot be used, with the field that is wrong.
 
     ``field`` is a path into the file (``pois[0].position``, ``planner.dt``) or, for a
@@ -79,24 +80,10 @@ class ScenarioError(ValueError):
     came from, when it came from one. ``str(err)`` is ``"field: message"``.
     """
 
+    field: str
+
     def __init__(self, field: str, message: str, path: str | None = None) -> None:
-        super().__init__(field, message)
-        self.field = field
-        self.message = message
-        self.path = path
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.message}"
-
-    def with_path(self, path: str) -> ScenarioError:
-        """The same error, located in the file ``path``."""
-        return ScenarioError(self.field, self.message, path)
-
-    def located(self) -> str:
-        """One line naming the file (when known) and the field: ``"a.json: start: ..."``."""
-        if self.path is None or self.path == self.field:
-            return str(self)
-        return f"{self.path}: {self}"
+        super().__init__(message, field, path)
 
 
 def _floats(values: Iterable[Any]) -> tuple[float, ...]:

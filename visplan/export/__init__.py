@@ -36,6 +36,7 @@ from visplan.export.mjcf import tag_mounts, write_scene
 from visplan.export.poly import PlanSamples
 from visplan.export.setpoints import MAX_RATE_HZ, format_setpoints_csv, sample_setpoints
 from visplan.metrics import trajectory_margins
+from visplan.errors import VisplanError
 from visplan.scenario import ScenarioError
 from visplan.simulate import Trajectory, load_trajectory
 
@@ -135,11 +136,8 @@ def export(
     try:
         traj = load_flight(traj_path)
         fit = fit_trajectory(traj, options)
-    except ScenarioError as exc:
+    except VisplanError as exc:
         print(exc.with_path(str(traj_path)).located(), file=stderr)
-        return 2
-    except (OSError, ValueError) as exc:
-        print(f"{traj_path}: {exc}", file=stderr)
         return 2
 
     print(format_report(fit), file=stdout)

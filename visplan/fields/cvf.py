@@ -28,22 +28,19 @@ import numpy as np
 import shapely
 
 from visplan import geometry
+from visplan.errors import VisplanError
 from visplan.camera import fov_margins_scalar, poi_in_camera
 from visplan.fields import horizontal, modulation, vertical
 from visplan.scenario import MissionSegment
 
 
-class PlanningError(ValueError):
+class PlanningError(VisplanError):
     """A start or goal the planner refuses; ``field`` names it (``start``, ``goal``, ...)."""
 
-    def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
+    field: str
 
-    def __reduce__(self):
-        # Crosses process boundaries (parallel runs) with its field and message intact.
-        return type(self), (self.field, self.message)
+    def __init__(self, field: str, message: str):
+        super().__init__(message, field)
 
 
 def _check_tracking_margin(scene: "SceneGeometry") -> None:

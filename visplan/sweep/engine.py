@@ -34,6 +34,7 @@ from distributed import Client, LocalCluster, WorkerPlugin, as_completed, get_wo
 from distributed.client import FutureCancelledError
 from distributed.scheduler import KilledWorker
 
+from visplan.errors import VisplanError
 from visplan.scenario import save_scenario
 from visplan.sweep.runs import FAILED, columns, exception_text, execute_run, failed_row
 from visplan.sweep.sandbox import Sandbox
@@ -49,7 +50,7 @@ CONNECT_TIMEOUT_S = 20.0
 """Longest wait for an existing scheduler to answer [s]."""
 
 
-class SweepError(RuntimeError):
+class SweepError(VisplanError):
     """A sweep that cannot start (a scheduler that does not answer); the message is one line."""
 
 
