@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import viser
 
-from visplan.render import tag_mounts
+from visplan.tags import tag_mounts
 from visplan_app import meshes
 from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document
 from visplan_app.state import LAYER_DEFAULTS, ObstacleFrame
@@ -70,7 +70,7 @@ def _pose4(values) -> tuple[tuple[float, float, float], float] | None:
 
 
 def _wall_normals(doc: dict) -> dict[str, tuple[float, float]]:
-    """PoI id -> floor-plan normal of the wall its tag is fixed to (``visplan.render.tag_mounts``);
+    """PoI id -> floor-plan normal of the wall its tag is fixed to (``visplan.tags.tag_mounts``);
     empty while the document does not load, so that the editor can still draw it."""
     try:
         scn = parse_document(doc)

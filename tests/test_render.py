@@ -23,18 +23,11 @@ from PIL import Image
 import visplan
 from visplan.camera import Pinhole, R_world_cam, poi_in_camera
 from visplan.film import baseline_views, film
-from visplan.render import (
-    AI_DECK_DISTORTION,
-    QUIET_CELLS,
-    TAG_CELLS,
-    Renderer,
-    bench_fps,
-    bench_scene,
-    camera_view,
-    sample_times,
-    tag_corners,
-    tag_mounts,
-)
+from visplan.bench import bench_fps, bench_scene
+from visplan.camera import AI_DECK_DISTORTION
+from visplan.crosscheck import sample_times
+from visplan.render import Renderer, camera_view
+from visplan.tags import QUIET_CELLS, TAG_CELLS, tag_corners, tag_mounts
 from visplan.scenario import Camera, Obstacle, Poi, Scenario, Workspace
 from visplan.simulate import save_trajectory
 

@@ -7,21 +7,27 @@ on the same machine, so that a slower or faster machine moves both. Timings are 
 
 from __future__ import annotations
 
-import importlib
 import math
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import replace
+from importlib.metadata import entry_points
 
 import numpy as np
+import shapely
+from shapely import affinity
 from shapely.affinity import rotate, translate
 from shapely.geometry import box
 
 from visplan import geometry
 from visplan.baselines.naive import NaiveController
+from visplan.camera import AI_DECK_DISTORTION
+from visplan.crosscheck import tag_detector
 from visplan.fields.cvf import Planner
 from visplan.random_scenarios import random_scenario
-from visplan.scenario import Workspace
+from visplan.render import Renderer
+from visplan.scenario import Obstacle, Poi, Scenario, Workspace
 from visplan.simulate import simulate
 
 
@@ -194,6 +200,79 @@ def multi_poi_update(ns=(1, 2, 4, 8), n_states: int = 2000) -> list[dict]:
     return rows
 
 
+def bench_scene(seed: int = 0, n_obstacles: int = 20, n_tags: int = 3) -> tuple[Scenario, np.ndarray]:
+    """A 8 x 8 m room with ``n_obstacles`` disjoint boxes and ``n_tags`` tags, AI-deck camera,
+    and the states of a circuit through it (the benchmark's workload)."""
+    rng = np.random.default_rng(seed)
+    taken = shapely.Point(0.0, 0.0).buffer(1.0)
+    obstacles = []
+    while len(obstacles) < n_obstacles:
+        centre = rng.uniform(-3.5, 3.5, 2)
+        size = rng.uniform(0.2, 0.8, 2)
+        footprint = affinity.rotate(
+            shapely.box(*(centre - size / 2), *(centre + size / 2)), rng.uniform(0, 180)
+        )
+        if footprint.buffer(0.1).intersects(taken) or not shapely.box(-4, -4, 4, 4).contains(footprint):
+            continue
+        taken = taken.union(footprint)
+        height = float(rng.uniform(0.5, 2.5))
+        obstacles.append(Obstacle(f"box{len(obstacles)}", tuple(footprint.exterior.coords[:-1]), height))
+    angles = np.linspace(0.0, 2 * math.pi, n_tags, endpoint=False)
+    pois = tuple(
+        Poi(f"tag{k}", (0.8 * math.cos(a), 0.8 * math.sin(a), 1.0), k, 0.16) for k, a in enumerate(angles)
+    )
+    scn = Scenario(
+        workspace=Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5)),
+        input_bounds=(0.5, 0.5, 0.2, 0.3),
+        standoff=0.3,
+        obstacles=tuple(obstacles),
+        pois=pois,
+        start=(-3.0, 0.0, 1.0, 0.0),
+        goal=(3.0, 0.0, 1.0, 0.0),
+    )
+    phase = np.linspace(0.0, 2 * math.pi, 240, endpoint=False)
+    states = np.stack(
+        [1.6 * np.cos(phase), 1.6 * np.sin(phase), 1.0 + 0.3 * np.sin(3 * phase), phase + math.pi], axis=1
+    )
+    return scn, states
+
+
+def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
+    """Rendering and detection speed on :func:`bench_scene` (20 boxes, 3 tags, 324 x 324).
+
+    Returns ``fps`` and ``ms_per_frame`` of :meth:`Renderer.render` (wall clock) and
+    ``cpu_fps`` (per second of this process's CPU time), the same with the AI-deck
+    distortion (``distorted_*``), and the detection time per frame of
+    :func:`tag_detector` (``detect_ms_median``, ``detect_ms_p95``).
+    """
+    scn, states = bench_scene(seed)
+    result = {"width": scn.camera.width, "height": scn.camera.height,
+              "obstacles": len(scn.obstacles), "tags": len(scn.pois), "frames": n_frames}
+    for key, distortion in (("", None), ("distorted_", AI_DECK_DISTORTION)):
+        renderer = Renderer(scn, distortion=distortion)
+        renderer.render(states[0])
+        start, start_cpu = time.perf_counter(), time.process_time()
+        for k in range(n_frames):
+            renderer.render(states[k % len(states)])
+        elapsed = time.perf_counter() - start
+        cpu = time.process_time() - start_cpu
+        result[f"{key}fps"] = n_frames / elapsed
+        result[f"{key}ms_per_frame"] = 1e3 * elapsed / n_frames
+        # Frames per CPU second: on a shared machine wall time also counts the others' work.
+        result[f"{key}cpu_fps"] = n_frames / max(cpu, 1e-9)
+    renderer = Renderer(scn)
+    detector = tag_detector()
+    times = []
+    for y in states[: max(n_frames, 1)]:
+        image = renderer.render(y)
+        start = time.perf_counter()
+        detector.detectMarkers(image)
+        times.append(time.perf_counter() - start)
+    result["detect_ms_median"] = 1e3 * float(np.median(times))
+    result["detect_ms_p95"] = 1e3 * float(np.percentile(times, 95))
+    return result
+
+
 def _optional_sections(cvf_median_us: float) -> list[str]:
     """Figures of the parts that live in optional modules: printed when those are installed."""
     lines = []
@@ -218,18 +297,27 @@ def _optional_sections(cvf_median_us: float) -> list[str]:
             lines.extend(bench_lines())
         except ModuleNotFoundError as err:
             lines.append(f"Flights on crazyflow: not measured ({err}; pip install '.[sim]')")
-    for title, module, name in (
-        ("Camera rendering", "visplan.render", "bench_fps"),
-        ("Playground drag to re-planned layers", "visplan_app.bench", "drag_replan_ms"),
-        ("Sweep engine", "visplan.sweep.bench", "summary"),
-    ):
+    lines.append(_figures("Camera rendering", bench_fps()))
+    # Packages built on visplan add their benchmarks under the entry point group `visplan.bench`
+    # (a title -> a function returning named figures): the playground adds its drag-to-re-plan.
+    measures: list[tuple[str, Callable[[], dict]]] = []
+    for entry in entry_points(group="visplan.bench"):
         try:
-            measure = getattr(importlib.import_module(module), name)
+            measures.append((entry.name, entry.load()))
         except ImportError as err:
-            lines.append(f"{title}: not measured ({err})")
-        else:
-            lines.append(f"{title}: " + ", ".join(f"{k} {v:.4g}" for k, v in measure().items()))
+            lines.append(f"{entry.name}: not measured ({err})")
+    try:
+        from visplan.sweep.bench import summary
+    except ImportError as err:
+        lines.append(f"Sweep engine: not measured ({err})")
+    else:
+        measures.append(("Sweep engine", summary))
+    lines.extend(_figures(title, measure()) for title, measure in measures)
     return lines
+
+
+def _figures(title: str, figures: dict[str, float]) -> str:
+    return f"{title}: " + ", ".join(f"{k} {v:.4g}" for k, v in figures.items())
 
 
 def report(include_optional: bool = True) -> list[str]:

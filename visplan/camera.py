@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
+"""Plumb-bob coefficients ``(k1, k2, p1, p2, k3)`` measured for the AI-deck camera."""
+
 
 def R_world_cam(yaw: float | np.ndarray) -> np.ndarray:
     """Rotation taking camera-frame vectors to the world frame, ``(..., 3, 3)``.
@@ -113,3 +116,15 @@ class Pinhole:
             y_d = y_n * radial + p1 * (r2 + 2.0 * y_n * y_n) + 2.0 * p2 * x_n * y_n
             x_n, y_n = x_d, y_d
         return np.stack([self.fx * x_n + self.cx, self.fy * y_n + self.cy], axis=-1)
+
+
+def lens_fold_radius(distortion: tuple[float, float, float, float, float]) -> float:
+    """Normalised radius ``r = |(xc, yc)| / zc`` where the radial distortion stops growing.
+
+    The smallest positive root of ``d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)]``; ``inf`` when
+    it keeps growing. Beyond it the plumb-bob model maps points back towards the centre.
+    """
+    k1, k2, _, _, k3 = distortion
+    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if any((k1, k2, k3)) else []
+    r2 = [z.real for z in np.atleast_1d(roots) if abs(z.imag) < 1e-12 and z.real > 0.0]
+    return math.sqrt(min(r2)) if r2 else math.inf

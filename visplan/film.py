@@ -20,7 +20,8 @@ import cv2
 import numpy as np
 
 from visplan.atomic import WriteError, atomic_path
-from visplan.render import Renderer, expected_tag_views, sample_times, tag_detector
+from visplan.crosscheck import detect_tags, expected_tag_views, sample_times, tag_detector
+from visplan.render import Renderer
 
 VIEW_PX = 324
 """Side of each panel of a film frame [px] (the AI-deck's image size)."""
@@ -108,17 +109,13 @@ def annotated_view(renderer: Renderer, detector, scn, y, watched, label: str) ->
     """The onboard view as BGR with found tags outlined and a caption; also, per watched
     PoI, whether it was found."""
     grey = renderer.render(y)
-    corners, ids, _ = detector.detectMarkers(grey)
-    found_ids = set() if ids is None else {int(i) for i in ids.ravel()}
+    detected = detect_tags(detector, grey)
     img = cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR)
-    if ids is not None:
-        for quad, tag_id in zip(corners, ids.ravel()):
-            pts = np.rint(quad.reshape(4, 2)).astype(np.int32)
-            cv2.polylines(img, [pts], True, _GREEN, 2, cv2.LINE_AA)
-            cv2.putText(
-                img, str(int(tag_id)), _ipt(pts[0] + [0, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _GREEN, 1, cv2.LINE_AA
-            )
-    found = {poi_id: scn.poi(poi_id).tag_id in found_ids for poi_id in watched}
+    for tag_id, quad in detected.items():
+        pts = np.rint(quad).astype(np.int32)
+        cv2.polylines(img, [pts], True, _GREEN, 2, cv2.LINE_AA)
+        cv2.putText(img, str(tag_id), _ipt(pts[0] + [0, -4]), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _GREEN, 1, cv2.LINE_AA)
+    found = {poi_id: scn.poi(poi_id).tag_id in detected for poi_id in watched}
     _caption(img, label)
     return img, found
 

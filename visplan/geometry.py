@@ -21,10 +21,14 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon, box
+
+if TYPE_CHECKING:
+    from visplan.scenario import Scenario
 
 
 def obstacle_polygon(vertices_world_xy) -> Polygon:
@@ -661,3 +665,43 @@ def star_cell(reference_xy, blocked, ws_min_xy, ws_max_xy, turn_rad: float) -> P
     for polygon in _polygons_of(blocked):
         pieces.extend(shadow_pieces(reference_xy, polygon, far_m, turn_rad))
     return free_piece(reference_xy, shapely.union_all(pieces) if pieces else Polygon(), ws_min_xy, ws_max_xy)
+
+
+def sight_blocked(scn: Scenario, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> np.ndarray:
+    """Whether the segment from the camera to each target ``(N, 3)`` passes through a prism
+    below its top, or the target lies outside the workspace box: ``(N,)`` bool.
+
+    Exact for prisms: the segment's height is linear along its floor-plan projection, so it
+    passes a prism iff it is above the top at both ends of each piece of that projection
+    inside the footprint.
+    """
+    targets = np.atleast_2d(np.asarray(p_world_targets, dtype=float))
+    cam = np.asarray(p_world_cam, dtype=float)
+    lo = np.asarray(scn.workspace.min)
+    hi = np.asarray(scn.workspace.max)
+    blocked = ~np.all((targets >= lo) & (targets <= hi), axis=1)
+    if not scn.obstacles:
+        return blocked
+    polygons = np.array([shapely.Polygon(o.polygon) for o in scn.obstacles])
+    tops = np.array([o.top(scn.workspace) for o in scn.obstacles])
+    # The ends themselves, for segments too short for shapely to intersect.
+    for end in (cam[None], targets):
+        inside = shapely.contains_xy(polygons[None, :], end[:, 0:1], end[:, 1:2]) & (end[:, 2:3] <= tops)
+        blocked |= inside.any(axis=1)
+    lines = shapely.linestrings(
+        np.stack([np.broadcast_to(cam[:2], targets[:, :2].shape), targets[:, :2]], axis=1)
+    )
+    pieces = shapely.intersection(lines[:, None], polygons[None, :]).ravel()
+    # A point of contact is a graze, or a target on the prism's wall (a tag on it): only
+    # a stretch of positive length inside a footprint can hide anything.
+    pieces[shapely.length(pieces) <= 1e-12] = None
+    coords, flat = shapely.get_coordinates(pieces, return_index=True)
+    if len(coords) == 0:
+        return blocked
+    target, obstacle = np.divmod(flat, len(polygons))
+    length = np.linalg.norm(targets[target, :2] - cam[:2], axis=1)
+    fraction = np.linalg.norm(coords - cam[:2], axis=1) / np.maximum(length, 1e-12)
+    z = cam[2] + fraction * (targets[target, 2] - cam[2])
+    under = z <= tops[obstacle] + 1e-9
+    blocked[np.unique(target[under])] = True
+    return blocked

@@ -21,41 +21,26 @@ Hidden surfaces are resolved exactly, without a per-pixel depth search:
 Each PoI is an AprilTag 36h11 marker (``cv2.aruco``) with a one-cell white quiet zone,
 ``tag_size`` the side of its black square, centred on the PoI in a vertical plane: the one
 perpendicular to the horizontal line of sight, or, for a PoI on a wall, the wall's
-(:func:`tag_mounts`). Lens distortion (plumb bob) is added
+(:func:`visplan.tags.tag_mounts`). Lens distortion (plumb bob) is added
 by rendering a wider undistorted canvas and remapping it, so straight edges bend as a real
-lens bends them. :func:`crosscheck` compares what ``cv2.aruco.ArucoDetector`` finds in these
-images with what the geometry predicts.
+lens bends them. :func:`visplan.crosscheck.crosscheck` compares what ``cv2.aruco.ArucoDetector``
+finds in these images with what the geometry predicts.
 """
 
 from __future__ import annotations
 
 import heapq
 import math
-import time
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import shapely
-from shapely import affinity
 
-from visplan.camera import Pinhole, R_world_cam, poi_in_camera
+from visplan.camera import Pinhole, R_world_cam
 from visplan.geometry import convex_partition
-from visplan.scenario import Obstacle, Poi, Scenario, Workspace
-
-AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
-"""Plumb-bob coefficients ``(k1, k2, p1, p2, k3)`` measured for the AI-deck camera."""
-
-TAG_CELLS = 8
-"""Cells across a 36h11 marker's black square (6 data cells and a one-cell border)."""
-QUIET_CELLS = 1
-"""White cells drawn around the black square, so the border has contrast on any background."""
-
-TAG_MARGIN_PX = 5.0
-"""How far inside the image every corner of a tag must be for the detector to be expected
-to find it [px]."""
-TAG_MIN_WIDTH_PX = 20.0
-"""Smallest tag width the detector is expected to find [px] (TOOLCHAIN.md)."""
+from visplan.scenario import Scenario
+from visplan.tags import printed_side_m, tag_image, tag_mounts
 
 _SHIFT = 4
 """Fractional bits of the vertex coordinates given to OpenCV's polygon fills."""
@@ -326,91 +311,20 @@ def _back_to_front(s: np.ndarray, w: np.ndarray, s_view: tuple[float, float]) ->
                 heapq.heappush(ready, (int(rank[f]), f))
     return order
 
-
-def tag_image(tag_id: int, cell_px: int) -> np.ndarray:
-    """AprilTag 36h11 marker ``tag_id`` with its white quiet zone, ``cell_px`` pixels a cell."""
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    marker = cv2.aruco.generateImageMarker(dictionary, int(tag_id), TAG_CELLS * cell_px, borderBits=1)
-    pad = QUIET_CELLS * cell_px
-    return cv2.copyMakeBorder(marker, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=255)
-
-
-def tag_mounts(scn) -> np.ndarray:
-    """Per PoI, the unit floor-plan normal ``(n, 2)`` of the wall its tag is fixed to, or
-    ``nan`` for a tag that stands free and turns to face the camera.
-
-    A PoI closer to an obstacle's outline or to a workspace wall than half its printed
-    square (quiet zone included) is on that wall: a turning square would cut into it, so
-    its tag lies flat on the wall, facing away from it, as a printed tag does.
-    """
-    ws = scn.workspace
-    walls = [shapely.box(*ws.min_xy, *ws.max_xy).exterior]
-    walls += [shapely.Polygon(o.polygon).exterior for o in scn.obstacles]
-    mounts = np.full((len(scn.pois), 2), np.nan)
-    for k, poi in enumerate(scn.pois):
-        point = shapely.Point(poi.position[:2])
-        reach = 0.5 * poi.tag_size * (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS
-        distance = [w.distance(point) for w in walls]
-        nearest = int(np.argmin(distance))
-        if distance[nearest] >= reach:
-            continue
-        wall = walls[nearest]
-        s = wall.project(point)
-        foot = np.asarray(wall.interpolate(s).coords[0])
-        # Which side is out: the one away from the obstacle's inside (into the room for
-        # the workspace walls), judged a little off the foot along the wall's normal.
-        ahead = np.asarray(wall.interpolate(min(s + 1e-6, wall.length)).coords[0])
-        behind = np.asarray(wall.interpolate(max(s - 1e-6, 0.0)).coords[0])
-        tangent = ahead - behind
-        normal = np.array([tangent[1], -tangent[0]]) / np.linalg.norm(tangent)
-        probe = shapely.Point(*(foot + 1e-4 * normal))
-        inside = shapely.Polygon(wall).contains(probe)
-        outward = -normal if inside != (nearest == 0) else normal
-        mounts[k] = outward
-    return mounts
-
-
-def tag_corners(
-    p_world_poi: np.ndarray, p_world_cam: np.ndarray, side_m: float, mount_xy=None
-) -> np.ndarray:
-    """World corners ``(..., 4, 3)`` of a PoI's square of side ``side_m``, centred on it.
-
-    A free tag (``mount_xy`` ``None`` or ``nan``) stands in the vertical plane perpendicular
-    to the horizontal line of sight from ``p_world_cam`` to ``p_world_poi`` (both
-    ``(..., 3)``); a wall tag in the vertical plane with floor-plan normal ``mount_xy``.
-    Corners in ArUco's order as seen from the front: top-left, top-right, bottom-right,
-    bottom-left.
-    """
-    p_world_poi = np.asarray(p_world_poi, dtype=float)
-    p_world_cam = np.asarray(p_world_cam, dtype=float)
-    if mount_xy is not None and np.all(np.isfinite(mount_xy)):
-        sight = np.broadcast_to(-np.asarray(mount_xy, dtype=float), p_world_poi[..., :2].shape)
-    else:
-        sight = p_world_poi[..., :2] - p_world_cam[..., :2]
-    sight = sight / np.maximum(np.linalg.norm(sight, axis=-1, keepdims=True), 1e-12)
-    zeros = np.zeros(sight.shape[:-1] + (1,))
-    right = np.concatenate([sight[..., 1:2], -sight[..., 0:1], zeros], axis=-1)
-    up = np.concatenate([zeros, zeros, zeros + 1.0], axis=-1)
-    half = 0.5 * side_m
-    signs = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
-    return (
-        p_world_poi[..., None, :]
-        + half * signs[:, 0, None] * right[..., None, :]
-        + half * signs[:, 1, None] * up[..., None, :]
-    )
-
-
 class Renderer:
     """The camera view of one scenario; build once, then :meth:`render` many states.
 
     ``distortion``: plumb-bob ``(k1, k2, p1, p2, k3)`` or ``None`` for an ideal pinhole
-    (:data:`AI_DECK_DISTORTION` looks like the real camera). ``near_m``: the near plane [m],
+    (:data:`visplan.camera.AI_DECK_DISTORTION` looks like the real camera). ``near_m``: the near plane [m],
     below the vehicle radius so that no admissible state ever cuts an obstacle with it.
     ``max_cell_px``: resolution of the largest marker image [px a cell]; closer tags are
     magnified from it.
     """
 
-    def __init__(self, scn, *, distortion=None, near_m: float = 0.02, max_cell_px: int = 32):
+    def __init__(
+        self, scn: Scenario, *, distortion: tuple[float, float, float, float, float] | None = None,
+        near_m: float = 0.02, max_cell_px: int = 32,
+    ) -> None:
         self.pinhole = Pinhole.from_camera(scn.camera, distortion or (0.0,) * 5)
         self.near_m = float(near_m)
         self._pieces = _build_pieces(scn)
@@ -425,9 +339,7 @@ class Renderer:
         # the per-pixel depth test does not fight over a PoI placed exactly on the face.
         proud = np.nan_to_num(np.concatenate([self._mount_xy, np.zeros((len(scn.pois), 1))], axis=1))
         self._p_world_poi = np.array([poi.position for poi in scn.pois], dtype=float).reshape(-1, 3) + 1e-3 * proud
-        self._tag_full_m = np.array(
-            [poi.tag_size * (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS for poi in scn.pois]
-        )
+        self._tag_full_m = np.array([printed_side_m(poi.tag_size) for poi in scn.pois])
         x0, y0 = self._ws_min[:2]
         x1, y1 = self._ws_max[:2]
         self._floor_xy = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
@@ -858,294 +770,12 @@ def _boxes_meet(bbox: np.ndarray, rois: np.ndarray) -> np.ndarray:
     ).any(axis=1)
 
 
-def camera_view(scn, y, *, distortion=None, blur: float = 0.0, noise: float = 0.0, rng=None) -> np.ndarray:
+def camera_view(
+    scn: Scenario, y: np.ndarray, *, distortion: tuple[float, float, float, float, float] | None = None,
+    blur: float = 0.0, noise: float = 0.0, rng: np.random.Generator | None = None,
+) -> np.ndarray:
     """Grey image ``(H, W)`` uint8 of scenario ``scn`` from state ``y = [x, y, z, yaw]``.
 
     One-off convenience over :class:`Renderer`; build a ``Renderer`` to render many frames.
     """
     return Renderer(scn, distortion=distortion).render(y, blur=blur, noise=noise, rng=rng)
-
-
-def bench_scene(seed: int = 0, n_obstacles: int = 20, n_tags: int = 3):
-    """A 8 x 8 m room with ``n_obstacles`` disjoint boxes and ``n_tags`` tags, AI-deck camera,
-    and the states of a circuit through it (the benchmark's workload)."""
-    rng = np.random.default_rng(seed)
-    taken = shapely.Point(0.0, 0.0).buffer(1.0)
-    obstacles = []
-    while len(obstacles) < n_obstacles:
-        centre = rng.uniform(-3.5, 3.5, 2)
-        size = rng.uniform(0.2, 0.8, 2)
-        footprint = affinity.rotate(
-            shapely.box(*(centre - size / 2), *(centre + size / 2)), rng.uniform(0, 180)
-        )
-        if footprint.buffer(0.1).intersects(taken) or not shapely.box(-4, -4, 4, 4).contains(footprint):
-            continue
-        taken = taken.union(footprint)
-        height = float(rng.uniform(0.5, 2.5))
-        obstacles.append(Obstacle(f"box{len(obstacles)}", tuple(footprint.exterior.coords[:-1]), height))
-    angles = np.linspace(0.0, 2 * math.pi, n_tags, endpoint=False)
-    pois = tuple(
-        Poi(f"tag{k}", (0.8 * math.cos(a), 0.8 * math.sin(a), 1.0), k, 0.16) for k, a in enumerate(angles)
-    )
-    scn = Scenario(
-        workspace=Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5)),
-        input_bounds=(0.5, 0.5, 0.2, 0.3),
-        standoff=0.3,
-        obstacles=tuple(obstacles),
-        pois=pois,
-        start=(-3.0, 0.0, 1.0, 0.0),
-        goal=(3.0, 0.0, 1.0, 0.0),
-    )
-    phase = np.linspace(0.0, 2 * math.pi, 240, endpoint=False)
-    states = np.stack(
-        [1.6 * np.cos(phase), 1.6 * np.sin(phase), 1.0 + 0.3 * np.sin(3 * phase), phase + math.pi], axis=1
-    )
-    return scn, states
-
-
-def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
-    """Rendering and detection speed on :func:`bench_scene` (20 boxes, 3 tags, 324 x 324).
-
-    Returns ``fps`` and ``ms_per_frame`` of :meth:`Renderer.render` (wall clock) and
-    ``cpu_fps`` (per second of this process's CPU time), the same with the AI-deck
-    distortion (``distorted_*``), and the detection time per frame of
-    :func:`tag_detector` (``detect_ms_median``, ``detect_ms_p95``).
-    """
-    scn, states = bench_scene(seed)
-    result = {"width": scn.camera.width, "height": scn.camera.height,
-              "obstacles": len(scn.obstacles), "tags": len(scn.pois), "frames": n_frames}
-    for key, distortion in (("", None), ("distorted_", AI_DECK_DISTORTION)):
-        renderer = Renderer(scn, distortion=distortion)
-        renderer.render(states[0])
-        start, start_cpu = time.perf_counter(), time.process_time()
-        for k in range(n_frames):
-            renderer.render(states[k % len(states)])
-        elapsed = time.perf_counter() - start
-        cpu = time.process_time() - start_cpu
-        result[f"{key}fps"] = n_frames / elapsed
-        result[f"{key}ms_per_frame"] = 1e3 * elapsed / n_frames
-        # Frames per CPU second: on a shared machine wall time also counts the others' work.
-        result[f"{key}cpu_fps"] = n_frames / max(cpu, 1e-9)
-    renderer = Renderer(scn)
-    detector = tag_detector()
-    times = []
-    for y in states[: max(n_frames, 1)]:
-        image = renderer.render(y)
-        start = time.perf_counter()
-        detector.detectMarkers(image)
-        times.append(time.perf_counter() - start)
-    result["detect_ms_median"] = 1e3 * float(np.median(times))
-    result["detect_ms_p95"] = 1e3 * float(np.percentile(times, 95))
-    return result
-
-
-def tag_detector() -> cv2.aruco.ArucoDetector:
-    """OpenCV's AprilTag 36h11 detector, no corner refinement, two parameters changed.
-
-    * ``minDistanceToBorder = 0``: adaptive thresholding draws a dark halo around a tag's
-      white quiet zone and OpenCV groups that halo's contour with the marker's; when the
-      halo reaches the image border the whole group is dropped, though the marker itself
-      is well inside. Which tags are in view is decided by the corners' margin instead
-      (:func:`expected_tag_views`).
-    * ``perspectiveRemoveIgnoredMarginPerCell = 0.3``: the default 0.13 of a 4-pixel cell
-      rounds down to no margin, so each bit is read over its whole cell, and the unrefined
-      corners (on the centres of the outermost black pixels, half a pixel inside the true
-      edge) shift cell boundaries enough at 3 pixels a cell to flip bits of a 20-25 px tag.
-    """
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    params = cv2.aruco.DetectorParameters()
-    params.minDistanceToBorder = 0
-    params.perspectiveRemoveIgnoredMarginPerCell = 0.3
-    return cv2.aruco.ArucoDetector(dictionary, params)
-
-
-def sight_blocked(scn, p_world_cam: np.ndarray, p_world_targets: np.ndarray) -> np.ndarray:
-    """Whether the segment from the camera to each target ``(N, 3)`` passes through a prism
-    below its top, or the target lies outside the workspace box: ``(N,)`` bool.
-
-    Exact for prisms: the segment's height is linear along its floor-plan projection, so it
-    passes a prism iff it is above the top at both ends of each piece of that projection
-    inside the footprint.
-    """
-    targets = np.atleast_2d(np.asarray(p_world_targets, dtype=float))
-    cam = np.asarray(p_world_cam, dtype=float)
-    lo = np.asarray(scn.workspace.min)
-    hi = np.asarray(scn.workspace.max)
-    blocked = ~np.all((targets >= lo) & (targets <= hi), axis=1)
-    if not scn.obstacles:
-        return blocked
-    polygons = np.array([shapely.Polygon(o.polygon) for o in scn.obstacles])
-    tops = np.array([o.top(scn.workspace) for o in scn.obstacles])
-    # The ends themselves, for segments too short for shapely to intersect.
-    for end in (cam[None], targets):
-        inside = shapely.contains_xy(polygons[None, :], end[:, 0:1], end[:, 1:2]) & (end[:, 2:3] <= tops)
-        blocked |= inside.any(axis=1)
-    lines = shapely.linestrings(
-        np.stack([np.broadcast_to(cam[:2], targets[:, :2].shape), targets[:, :2]], axis=1)
-    )
-    pieces = shapely.intersection(lines[:, None], polygons[None, :]).ravel()
-    # A point of contact is a graze, or a target on the prism's wall (a tag on it): only
-    # a stretch of positive length inside a footprint can hide anything.
-    pieces[shapely.length(pieces) <= 1e-12] = None
-    coords, flat = shapely.get_coordinates(pieces, return_index=True)
-    if len(coords) == 0:
-        return blocked
-    target, obstacle = np.divmod(flat, len(polygons))
-    length = np.linalg.norm(targets[target, :2] - cam[:2], axis=1)
-    fraction = np.linalg.norm(coords - cam[:2], axis=1) / np.maximum(length, 1e-12)
-    z = cam[2] + fraction * (targets[target, 2] - cam[2])
-    under = z <= tops[obstacle] + 1e-9
-    blocked[np.unique(target[under])] = True
-    return blocked
-
-
-def lens_fold_radius(distortion) -> float:
-    """Normalised radius ``r = |(xc, yc)| / zc`` where the radial distortion stops growing.
-
-    The smallest positive root of ``d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)]``; ``inf`` when
-    it keeps growing. Beyond it the plumb-bob model maps points back towards the centre.
-    """
-    k1, k2, _, _, k3 = distortion
-    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if any((k1, k2, k3)) else []
-    r2 = [z.real for z in np.atleast_1d(roots) if abs(z.imag) < 1e-12 and z.real > 0.0]
-    return math.sqrt(min(r2)) if r2 else math.inf
-
-
-def expected_tag_views(scn, y, poi_ids, pinhole: Pinhole, mounts=None) -> list[dict]:
-    """What geometry says the detector must see of each watched tag from state ``y``.
-
-    Per PoI a dict with ``expect`` and its ``reason``:
-
-    * ``"visible"``: the lines of sight to a 5 x 5 grid over the black square, its corners
-      included, are clear; every corner is :data:`TAG_MARGIN_PX` inside the image; the tag
-      is at least :data:`TAG_MIN_WIDTH_PX` across both ways (between opposite sides);
-    * ``"hidden"``: the PoI itself, the tag's centre, is occluded (``"occluded"``), a
-      corner is behind the camera (``"behind"``), or the centre is outside the image
-      (``"outside"``);
-    * ``"marginal"`` otherwise: partly outside the image (``"cut"``; OpenCV may still
-      decode it, with the image border for an edge), within the margin (``"border"``),
-      too small (``"small"``) or occluded in part (``"partly occluded"``): OpenCV
-      still finds a tag with a sliver of one column missing, and not one with a corner
-      cell covered, so between the two the answer is the detector's tolerance, not a fact
-      of geometry.
-
-    Also ``corners_px``, the projected corners ``(4, 2)`` in ArUco's order (``None`` when
-    behind), and ``width_px``. ``mounts``: :func:`tag_mounts` of ``scn``, if already known.
-    """
-    y = np.asarray(y, dtype=float)
-    out = []
-    grid = np.linspace(0.0, 1.0, 5)
-    a, b = (g.ravel()[:, None] for g in np.meshgrid(grid, grid))
-    size = np.array([pinhole.width - 1, pinhole.height - 1])
-    mounts = dict(zip(scn.poi_ids, tag_mounts(scn) if mounts is None else mounts))
-    for poi_id in poi_ids:
-        poi = scn.poi(poi_id)
-        mount = mounts[poi_id]
-        corners = tag_corners(poi.position, y[:3], poi.tag_size, mount)
-        samples = corners[0] + a * (corners[1] - corners[0]) + b * (corners[3] - corners[0])
-        blocked = sight_blocked(scn, y[:3], np.concatenate([[poi.position], samples]))
-        p_cam = poi_in_camera(corners, y)
-        entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
-        out.append(entry)
-        if np.all(np.isfinite(mount)) and (y[:2] - poi.position[:2]) @ mount <= 0.0:
-            entry.update(expect="hidden", reason="back of a wall tag")
-            continue
-        if (p_cam[:, 2] <= 1e-6).any():
-            entry.update(expect="hidden", reason="behind")
-            continue
-        px = pinhole.project(p_cam)
-        # Past the radius where the lens polynomial turns back, project() folds points
-        # from far outside the view into the image; such a corner is simply out of view.
-        radius = np.hypot(p_cam[:, 0], p_cam[:, 1]) / p_cam[:, 2]
-        px[radius > lens_fold_radius(pinhole.distortion)] = np.inf
-        with np.errstate(invalid="ignore"):
-            # The distance across the tag between opposite sides, the smaller way: foreshortening
-            # shrinks the cells one way only, and the shorter side's cells decide the decode.
-            side = np.linalg.norm(np.roll(px, -1, axis=0) - px, axis=1)
-            area = 0.5 * abs(float(np.dot(px[:, 0], np.roll(px[:, 1], -1)) - np.dot(px[:, 1], np.roll(px[:, 0], -1))))
-            width = min(2.0 * area / (side[0] + side[2]), 2.0 * area / (side[1] + side[3]))
-        entry.update(corners_px=px, width_px=float(width))
-        centre = px.mean(axis=0)
-        if blocked[0]:
-            entry.update(expect="hidden", reason="occluded")
-        elif ((centre < -0.5) | (centre > size + 0.5)).any():
-            entry.update(expect="hidden", reason="outside")
-        elif ((px < -0.5) | (px > size + 0.5)).any():
-            entry.update(expect="marginal", reason="cut")
-        elif not ((px >= TAG_MARGIN_PX) & (px <= size - TAG_MARGIN_PX)).all():
-            entry.update(expect="marginal", reason="border")
-        elif width < TAG_MIN_WIDTH_PX:
-            entry.update(expect="marginal", reason="small")
-        elif blocked.any():
-            entry.update(expect="marginal", reason="partly occluded")
-        else:
-            entry.update(expect="visible", reason="visible")
-    return out
-
-
-def crosscheck_states(
-    scn, states, watched, *, distortion=None, blur: float = 0.0, noise: float = 0.0, rng=None,
-    detector: cv2.aruco.ArucoDetector | None = None,
-) -> dict:
-    """Detect the tags in the rendered view of each state and compare with geometry.
-
-    ``states``: ``(N, 4)``; ``watched``: per state, the PoI ids to check. Returns counts
-    per expectation (``visible``, ``hidden``, ``marginal``) and how often the detector
-    found the tag there, the agreement rates ``visible_rate`` (found when visible) and
-    ``hidden_rate`` (not found when hidden), the largest corner error of a found visible
-    tag [px],
-    and the disagreements ``(index, poi, expected, found)``.
-    """
-    renderer = Renderer(scn, distortion=distortion)
-    pinhole = renderer.pinhole
-    detector = tag_detector() if detector is None else detector
-    mounts = tag_mounts(scn)
-    counts = {kind: 0 for kind in ("visible", "hidden", "marginal")}
-    found = dict(counts)
-    reasons: dict[str, list[int]] = {}
-    corner_error = 0.0
-    disagreements = []
-    for index, (y, poi_ids) in enumerate(zip(np.asarray(states, dtype=float), watched)):
-        if not poi_ids:
-            continue
-        image = renderer.render(y, blur=blur, noise=noise, rng=rng)
-        corners, ids, _ = detector.detectMarkers(image)
-        detected = {} if ids is None else {int(i): c.reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
-        for entry in expected_tag_views(scn, y, poi_ids, pinhole, mounts):
-            tag_id = scn.poi(entry["poi"]).tag_id
-            kind = entry["expect"]
-            hit = tag_id in detected
-            counts[kind] += 1
-            found[kind] += hit
-            tally = reasons.setdefault(entry["reason"], [0, 0])
-            tally[0] += 1
-            tally[1] += hit
-            if hit and kind == "visible":
-                corner_error = max(corner_error, float(np.abs(detected[tag_id] - entry["corners_px"]).max()))
-            if (kind == "visible" and not hit) or (kind == "hidden" and hit):
-                disagreements.append((index, entry["poi"], kind, hit))
-    return {
-        "frames": len(states),
-        **{f"{kind}": counts[kind] for kind in counts},
-        **{f"found_when_{kind}": found[kind] for kind in found},
-        "visible_rate": found["visible"] / counts["visible"] if counts["visible"] else 1.0,
-        "hidden_rate": 1.0 - found["hidden"] / counts["hidden"] if counts["hidden"] else 1.0,
-        "max_corner_error_px": corner_error,
-        "by_reason": {reason: {"frames": n, "found": k} for reason, (n, k) in sorted(reasons.items())},
-        "disagreements": disagreements,
-    }
-
-
-def sample_times(t: np.ndarray, rate_hz: float) -> np.ndarray:
-    """Indices of the states nearest the frame times ``0, 1/rate_hz, ...`` of a run."""
-    t = np.asarray(t, dtype=float)
-    frames = np.arange(t[0], t[-1] + 1e-9, 1.0 / rate_hz)
-    index = np.clip(np.searchsorted(t, frames), 0, len(t) - 1)
-    before = np.clip(index - 1, 0, len(t) - 1)
-    return np.where(np.abs(t[before] - frames) < np.abs(t[index] - frames), before, index)
-
-
-def crosscheck(scn, traj, rate_hz: float = 8.0, **options) -> dict:
-    """:func:`crosscheck_states` along a trajectory, sampled at the camera's frame rate."""
-    index = sample_times(traj.t, rate_hz)
-    return crosscheck_states(scn, traj.state[index], [traj.active_pois[i] for i in index], **options)

@@ -8,7 +8,7 @@ each piece becomes one prism mesh.
 Names, for a simulator or a test to find things by: body ``obstacle:<id>`` with geoms
 ``obstacle:<id>:<k>``; body ``tag:<id>`` (its z axis the tag's outward normal, x the marker's
 image x) with geom ``tag:<id>``, the printed face carrying the AprilTag 36h11 marker drawn by
-:func:`visplan.render.tag_image` (``tag_size`` its black square, with the one-cell white quiet
+:func:`visplan.tags.tag_image` (``tag_size`` its black square, with the one-cell white quiet
 zone around it), a fraction of a millimetre proud of the white card ``tag:<id>:back`` behind
 it, so that from behind a tag shows blank card, never a mirrored marker. A tag within
 :data:`MOUNT_DISTANCE_M` of an obstacle's face or a workspace wall is mounted on it: the card
@@ -45,7 +45,7 @@ from visplan.atomic import write_atomic
 from visplan.export.flatness import R_world_body, quat_xyzw
 from visplan.export.poly import PiecewisePoly
 from visplan.geometry import convex_partition
-from visplan.render import QUIET_CELLS, TAG_CELLS, tag_image
+from visplan.tags import QUIET_CELLS, TAG_CELLS, tag_image
 from visplan.scenario import Scenario
 
 TAG_THICKNESS_M = 0.004
