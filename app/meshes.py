@@ -1,7 +1,9 @@
 """Geometry the playground draws: prisms, the Crazyflie model, AprilTag textures, quaternions.
 
 Everything here is built from the scenario's numbers or from trimesh primitives; nothing is
-loaded from disc. Lengths in metres, angles in radians, frames named as in ``visplan.camera``.
+loaded from disc. Lengths in metres, angles in radians. The frames and the body-to-camera
+rotation are the core's (``visplan.camera``), the tag is the core's (``visplan.tags``), and the
+quaternions are viser's own ``viser.transforms.SO3``, in the ``(w, x, y, z)`` order viser takes.
 """
 
 from __future__ import annotations
@@ -9,10 +11,14 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import cv2
 import numpy as np
 import shapely
 import trimesh
+from viser.transforms import SO3
+
+# Re-exported: the layers turn the camera frustum with it, beside the quaternions made here.
+from visplan.camera import R_body_cam as R_body_cam
+from visplan.tags import QUIET_CELLS, TAG_CELLS, printed_side_m, tag_image
 
 # Crazyflie 2.1 dimensions (m): 92 mm motor to motor, so each motor sits 46 mm from the centre
 # on a diagonal; 45 mm propellers; a 32 x 32 mm body with the AI-deck camera at the front.
@@ -28,9 +34,9 @@ _CAMERA_RGB = (230, 120, 20)
 
 
 def quat_z(yaw_rad: float) -> tuple[float, float, float, float]:
-    """Unit quaternion ``(w, x, y, z)`` of a rotation by ``yaw_rad`` about world z."""
-    half = 0.5 * yaw_rad
-    return (math.cos(half), 0.0, 0.0, math.sin(half))
+    """Unit quaternion ``(w, x, y, z)`` of a rotation by ``yaw_rad`` about world z: the body's
+    orientation at heading ``yaw_rad``."""
+    return _wxyz(SO3.from_z_radians(yaw_rad))
 
 
 def yaw_of_quat(wxyz: Sequence[float]) -> float:
@@ -38,35 +44,18 @@ def yaw_of_quat(wxyz: Sequence[float]) -> float:
 
     Gizmos can be tilted by a stray drag on a ring; only the heading is a state variable.
     """
-    w, x, y, z = (float(v) for v in wxyz)
-    x_axis_x = 1.0 - 2.0 * (y * y + z * z)
-    x_axis_y = 2.0 * (x * y + w * z)
-    return math.atan2(x_axis_y, x_axis_x)
+    x_axis = SO3(np.asarray(wxyz, dtype=float)).as_matrix()[:, 0]
+    return math.atan2(float(x_axis[1]), float(x_axis[0]))
 
 
 def quat_from_matrix(R: np.ndarray) -> tuple[float, float, float, float]:
     """Unit quaternion ``(w, x, y, z)`` of a proper rotation matrix (3, 3)."""
-    R = np.asarray(R, dtype=float)
-    trace = R[0, 0] + R[1, 1] + R[2, 2]
-    if trace > 0.0:
-        s = 2.0 * math.sqrt(1.0 + trace)
-        q = (0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s)
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = ((R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s)
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = ((R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = ((R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s)
-    norm = math.sqrt(sum(v * v for v in q))
-    return tuple(v / norm for v in q)  # type: ignore[return-value]
+    return _wxyz(SO3.from_matrix(np.asarray(R, dtype=float)).normalize())
 
 
-def R_body_cam() -> np.ndarray:
-    """Rotation taking camera-frame vectors to the body frame (camera looks along body x)."""
-    return np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+def _wxyz(rotation: SO3) -> tuple[float, float, float, float]:
+    w, x, y, z = (float(v) for v in rotation.wxyz)
+    return w, x, y, z
 
 
 def prism_mesh(polygon_xy: Sequence[Sequence[float]], height_m: float) -> trimesh.Trimesh:
@@ -163,21 +152,18 @@ def heading_arrow(length_m: float) -> np.ndarray:
 
 
 def apriltag_image(tag_id: int, side_px: int = 200) -> np.ndarray:
-    """RGB texture (side_px, side_px, 3) of an AprilTag 36h11 with a one-cell white quiet zone.
+    """RGB texture (about side_px square, 3) of the tag the camera sees (:func:`visplan.tags.tag_image`).
 
-    The marker proper (8 of the 10 cells across) is the tag's ``tag_size``; the quiet zone is
-    what a printed tag carries so that it reads against a dark background.
+    The marker proper (``TAG_CELLS`` of the cells across) is the tag's ``tag_size``; the quiet
+    zone is what a printed tag carries so that it reads against a dark background.
     """
-    dictionary = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11)
-    cell_px = max(1, side_px // 10)
-    marker = cv2.aruco.generateImageMarker(dictionary, int(tag_id), 8 * cell_px, borderBits=1)
-    padded = cv2.copyMakeBorder(marker, cell_px, cell_px, cell_px, cell_px, cv2.BORDER_CONSTANT, value=255)
-    return np.repeat(padded[:, :, None], 3, axis=2)
+    cell_px = max(1, side_px // (TAG_CELLS + 2 * QUIET_CELLS))
+    return np.repeat(tag_image(tag_id, cell_px)[:, :, None], 3, axis=2)
 
 
 def tag_render_size(tag_size_m: float) -> float:
     """Side (m) of the textured square of :func:`apriltag_image` for a tag of ``tag_size_m``."""
-    return tag_size_m * 10.0 / 8.0
+    return printed_side_m(tag_size_m)
 
 
 def facing_quat(direction_xy: Sequence[float]) -> tuple[float, float, float, float]:

@@ -25,8 +25,7 @@ from visplan import multi
 from visplan.baselines import CONTROLLERS
 from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError, SceneGeometry
-from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
-from visplan.fields.vertical import height_band_batch
+from visplan.fields.horizontal import wrap_angle_batch
 from visplan.geometry import occlusion_free_region
 from visplan.metrics import trajectory_margins
 from visplan.scenario import Scenario, ScenarioError, scenario_from_dict
@@ -314,11 +313,9 @@ def vector_field(plan: Plan, y_drone: np.ndarray, segment: int, spacing_m: float
     xi = 0.5 if not math.isfinite(xi) else min(max(xi, 0.0), 1.0)
     # The window depends on position only; unwrapping it around yaw 0 is as good as any.
     planar = np.column_stack([xy, np.zeros((len(xy), 2))])
-    f_lo, f_hi, _, _ = yaw_window_batch(planar, p_pois[:, :2], scn.camera.half_fov_h)
+    f_lo, f_hi, _, _ = planner.window_batch(planar)
     planar[:, 3] = wrap_angle_batch(f_lo + xi * (f_hi - f_lo))
-    z_lo, z_hi, _, _ = height_band_batch(
-        planar, p_pois, math.tan(scn.camera.half_fov_v), scn.workspace.min[2], scn.workspace.max[2]
-    )
+    z_lo, z_hi, _, _ = planner.height_band_batch(planar)
     ok = seen & (f_hi > f_lo) & (z_hi > z_lo)
     # Where the drone's height lies outside a point's band, sample at the nearest admissible
     # height: the field is defined only inside the band, and the arrow is still drawn level.

@@ -18,10 +18,18 @@ AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
 """Plumb-bob coefficients ``(k1, k2, p1, p2, k3)`` measured for the AI-deck camera."""
 
 
+def R_body_cam() -> np.ndarray:
+    """Rotation taking camera-frame vectors to the body frame: the camera looks along body x,
+    its x (right) is body -y and its y (down) is body -z. ``R_world_cam(yaw)`` is the body's
+    yaw rotation times this."""
+    return np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
 def R_world_cam(yaw: float | np.ndarray) -> np.ndarray:
     """Rotation taking camera-frame vectors to the world frame, ``(..., 3, 3)``.
 
-    Columns are the camera's x (right), y (down) and z (forward) axes in world coordinates.
+    Columns are the camera's x (right), y (down) and z (forward) axes in world coordinates
+    (:func:`R_body_cam` turned by the heading ``yaw``).
     """
     c = np.cos(yaw)
     s = np.sin(yaw)

@@ -45,7 +45,7 @@ from visplan.atomic import write_atomic
 from visplan.export.flatness import R_world_body, quat_xyzw
 from visplan.export.poly import PiecewisePoly
 from visplan.geometry import convex_partition
-from visplan.tags import QUIET_CELLS, TAG_CELLS, tag_image
+from visplan.tags import printed_side_m, tag_image
 from visplan.scenario import Scenario
 
 TAG_THICKNESS_M = 0.004
@@ -189,14 +189,13 @@ def scene_mjcf(
             ET.SubElement(asset, "mesh", name=mesh_name, vertex=_fmt(np.vstack([bottom, upper])))
             ET.SubElement(body, "geom", name=mesh_name, type="mesh", mesh=mesh_name, material="obstacle")
 
-    plate_side = (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS
     for poi in scn.pois:
         mount = mounts[poi.id]
         n_xy = np.asarray(mount.normal_xy, dtype=float)
         right = np.array([-n_xy[1], n_xy[0], 0.0])  # up x normal: the tag's image x axis
         body = ET.SubElement(world, "body", name=f"tag:{poi.id}", pos=_fmt(mount.back_xyz),
                              xyaxes=_fmt(np.concatenate([right, [0.0, 0.0, 1.0]])))
-        half_side = 0.5 * plate_side * poi.tag_size
+        half_side = 0.5 * printed_side_m(poi.tag_size)
         material = f"tag:{poi.id}" if texture_files and poi.id in texture_files else "tag"
         ET.SubElement(body, "geom", name=f"tag:{poi.id}:back", type="box", material="tag",
                       pos=_fmt([0.0, 0.0, 0.5 * TAG_THICKNESS_M]),

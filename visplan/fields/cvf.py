@@ -469,6 +469,22 @@ class Planner:
             return horizontal.joint_window(x, y, psi, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
         return f_lo, f_hi, g_lo, g_hi
 
+    def window_batch(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`window` at states ``(N, 4)``, each unwrapped around its own yaw; an empty
+        window has ``f_hi <= f_lo``."""
+        Y = np.asarray(Y, dtype=float).reshape(-1, 4)
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
+        if self.vertical_pairs:
+            return horizontal.joint_window_batch(Y, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
+        return f_lo, f_hi, g_lo, g_hi
+
+    def height_band_batch(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The band of heights ``[z_lo, z_hi]`` [m] that keeps every watched PoI in the vertical
+        field of view at states ``(N, 4)``, inside the planner's box, and its gradients; an
+        empty band has ``z_hi <= z_lo``."""
+        Y = np.asarray(Y, dtype=float).reshape(-1, 4)
+        return vertical.height_band_batch(Y, self._pois_xyz_np, self.tan_v, self.ws_min[2], self.ws_max[2])
+
     def _xi_at(self, y) -> float:
         f_lo, f_hi, _, _ = self.window(y[0], y[1], y[3])
         return (y[3] - f_lo) / (f_hi - f_lo) if f_hi > f_lo else math.nan
@@ -667,9 +683,7 @@ class Planner:
         k = float(self.params.gain)
         mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
-        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
-        if self.vertical_pairs:
-            f_lo, f_hi, g_lo, g_hi = horizontal.joint_window_batch(Y, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
+        f_lo, f_hi, g_lo, g_hi = self.window_batch(Y)
         width = f_hi - f_lo
         ok = width > 0.0
         safe_width = np.where(ok, width, 1.0)
@@ -682,9 +696,7 @@ class Planner:
         gy = (1.0 - xi) * g_lo[:, 1] + xi * g_hi[:, 1]
         yaw_rate = safe_width * xi_rate + (gx * fx + gy * fy)
 
-        z_lo, z_hi, gz_lo, gz_hi = vertical.height_band_batch(
-            Y, self._pois_xyz_np, self.tan_v, self.ws_min[2], self.ws_max[2]
-        )
+        z_lo, z_hi, gz_lo, gz_hi = self.height_band_batch(Y)
         rate_lo = gz_lo[:, 0] * fx + gz_lo[:, 1] * fy + gz_lo[:, 2] * yaw_rate
         rate_hi = gz_hi[:, 0] * fx + gz_hi[:, 1] * fy + gz_hi[:, 2] * yaw_rate
         z_rate = vertical.height_rate_batch(
