@@ -15,6 +15,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 import viser
@@ -22,11 +23,9 @@ import viser
 from visplan.tags import tag_mounts
 from visplan_app import meshes
 from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document
-from visplan_app.state import LAYER_DEFAULTS, ObstacleFrame
-from visplan_app.teaching import Teaching
-
-#: Layer frames; the field is drawn per browser under its frame, the others are shared.
-LAYER_NAMES = tuple(LAYER_DEFAULTS)
+from visplan_app.plan import vector_field
+from visplan_app.state import ObstacleFrame
+from visplan_app.teaching import Teaching, teaching_view
 
 #: The drone is drawn this many times life size: a 92 mm quadrotor is a speck in a room.
 DRONE_SCALE = 3.0
@@ -113,9 +112,9 @@ class BrowserScene:
     editable: bool = True
 
     def __post_init__(self) -> None:
-        for name in LAYER_NAMES:
-            self.layer_frames[name] = self.client.scene.add_frame(
-                f"/layers/{name}", show_axes=False, visible=LAYER_DEFAULTS[name]
+        for layer in LAYERS:
+            self.layer_frames[layer.name] = self.client.scene.add_frame(
+                f"/layers/{layer.name}", show_axes=False, visible=layer.default
             )
 
     def draw_workspace(self, doc: dict) -> None:
@@ -247,7 +246,15 @@ class BrowserScene:
         )
 
     def draw_plan(self, plan: Plan) -> None:
-        """Every layer of a room's plan; call inside ``client.atomic()``."""
+        """Every room layer of a room's plan (:data:`LAYERS`); call inside ``client.atomic()``."""
+        for layer in LAYERS:
+            if layer.scope == "room":
+                layer.draw(self, plan)
+        for name in [n for n in self.segment_frames if int(n.rsplit("seg", 1)[1]) >= len(plan.region_watched)]:
+            self.segment_frames.pop(name).remove()
+
+    def draw_regions(self, plan: Plan) -> None:
+        """Each PoI's occlusion-free region outlined, and each segment's watched region filled."""
         scene = self.client.scene
         outlines = [
             scene.add_line_segments(
@@ -261,23 +268,45 @@ class BrowserScene:
         for stale in self.region_outlines[len(outlines):]:
             stale.remove()
         self.region_outlines = outlines
-        for k, (region, virtual) in enumerate(zip(plan.region_watched, plan.virtual)):
-            self._draw_segment_areas(k, region, virtual)
-        for name in [n for n in self.segment_frames if int(n.rsplit("seg", 1)[1]) >= len(plan.region_watched)]:
-            self.segment_frames.pop(name).remove()
+        for k, region in enumerate(plan.region_watched):
+            self._segment_frame("regions", k)
+            self._fill(f"/layers/regions/seg{k}/watched", region, 0.004, _WATCHED_FILL_RGB, 0.3)
+
+    def draw_virtual(self, plan: Plan) -> None:
+        """Each segment's virtual obstacles: no yaw, no height, or not both together."""
+        scene = self.client.scene
+        for k, virtual in enumerate(plan.virtual):
+            self._segment_frame("virtual", k)
+            for index, (name, geometry, rgb) in enumerate(
+                (
+                    ("horizontal", virtual.horizontal, _VIRTUAL_H_RGB),
+                    ("vertical", virtual.vertical, _VIRTUAL_V_RGB),
+                    ("joint", virtual.joint, _VIRTUAL_J_RGB),
+                )
+            ):
+                z_m = 0.006 + 0.002 * index
+                self._fill(f"/layers/virtual/seg{k}/{name}", geometry, z_m, rgb, 0.35)
+                scene.add_line_segments(
+                    f"/layers/virtual/seg{k}/{name}_outline", meshes.polygon_outline(geometry, z_m + 0.006), rgb,
+                    thickness=0.02,
+                )
+
+    def draw_trajectory(self, plan: Plan) -> None:
+        """The planned flight, and its shadow on the floor."""
+        scene = self.client.scene
         p_world = plan.state[:, :3]
-        if len(p_world) >= 2:
-            scene.add_line_segments(
-                "/layers/trajectory/path", np.stack([p_world[:-1], p_world[1:]], axis=1), _TRAJECTORY_RGB, thickness=0.02
-            )
-            # Its shadow on the floor, where the regions and virtual obstacles are drawn: in
-            # perspective the path in the air seems to cross areas it only passes over.
-            track = p_world.copy()
-            track[:, 2] = plan.scenario.workspace.min[2] + 0.015
-            scene.add_line_segments(
-                "/layers/trajectory/ground_track", np.stack([track[:-1], track[1:]], axis=1), _TRACK_RGB, thickness=0.012
-            )
-        self.draw_baseline(plan)
+        if len(p_world) < 2:
+            return
+        scene.add_line_segments(
+            "/layers/trajectory/path", np.stack([p_world[:-1], p_world[1:]], axis=1), _TRAJECTORY_RGB, thickness=0.02
+        )
+        # Its shadow on the floor, where the regions and virtual obstacles are drawn: in
+        # perspective the path in the air seems to cross areas it only passes over.
+        track = p_world.copy()
+        track[:, 2] = plan.scenario.workspace.min[2] + 0.015
+        scene.add_line_segments(
+            "/layers/trajectory/ground_track", np.stack([track[:-1], track[1:]], axis=1), _TRACK_RGB, thickness=0.012
+        )
 
     def _fill(self, name: str, geometry, z_m: float, rgb, opacity: float) -> None:
         vertices, faces = meshes.polygon_fill(geometry, z_m)
@@ -291,28 +320,14 @@ class BrowserScene:
             visible=bool(len(faces)),
         )
 
-    def _draw_segment_areas(self, k: int, region, virtual) -> None:
-        """Segment ``k``'s watched region and virtual obstacles, each under a per-segment frame
-        that every browser shows only while its timeline is in that segment."""
-        scene = self.client.scene
-        for layer in ("regions", "virtual"):
-            name = f"/layers/{layer}/seg{k}"
-            self.segment_frames[name] = scene.add_frame(name, show_axes=False, visible=k == self.segment_shown)
-        self._fill(f"/layers/regions/seg{k}/watched", region, 0.004, _WATCHED_FILL_RGB, 0.3)
-        for index, (name, geometry, rgb) in enumerate(
-            (
-                ("horizontal", virtual.horizontal, _VIRTUAL_H_RGB),
-                ("vertical", virtual.vertical, _VIRTUAL_V_RGB),
-                ("joint", virtual.joint, _VIRTUAL_J_RGB),
-            )
-        ):
-            z_m = 0.006 + 0.002 * index
-            self._fill(f"/layers/virtual/seg{k}/{name}", geometry, z_m, rgb, 0.35)
-            scene.add_line_segments(
-                f"/layers/virtual/seg{k}/{name}_outline", meshes.polygon_outline(geometry, z_m + 0.006), rgb, thickness=0.02
-            )
+    def _segment_frame(self, layer: str, k: int) -> None:
+        """The frame of segment ``k``'s part of ``layer``, which every browser shows only while
+        its timeline is in that segment."""
+        name = f"/layers/{layer}/seg{k}"
+        self.segment_frames[name] = self.client.scene.add_frame(name, show_axes=False, visible=k == self.segment_shown)
 
     def draw_baseline(self, plan: Plan) -> None:
+        """The baseline chosen under Compare, red where it breaks a constraint."""
         # Drawn afresh each time (never recoloured in place), removed when there is none.
         if self.baseline_path is not None:
             self.baseline_path.remove()
@@ -403,3 +418,82 @@ class BrowserScene:
             "/layers/teaching/band", band, teaching.band_colors if len(teaching.band) else (0, 0, 0),
             thickness=0.05, visible=bool(len(teaching.band)),
         )
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One layer of the playground: its toggle, and how it is drawn.
+
+    ``scope`` ``"room"``: drawn from the room's plan into every browser of the room when it is
+    re-planned, ``draw(scene, plan)``; ``"browser"``: drawn for one browser at its timeline's
+    step ``k`` by the view thread, ``draw(scene, compute(plan, k))`` (``compute`` runs outside the
+    browser's lock). A new layer is one record in :data:`LAYERS`.
+    """
+
+    name: str
+    """Its scene frame ``/layers/<name>`` and its key in a browser's layer switches."""
+    title: str
+    help: str
+    """Shown beside its toggle."""
+    default: bool
+    """Whether it is on for a new browser."""
+    scope: Literal["room", "browser"]
+    draw: Callable[[BrowserScene, Any], None]
+    compute: Callable[[Plan, int], Any] | None = None
+
+
+def _field_at(plan: Plan, k: int) -> Field:
+    return vector_field(plan, plan.state[k], plan.segment_at(k))
+
+
+LAYERS: tuple[Layer, ...] = (
+    Layer(
+        "field", "Vector field",
+        "Arrows: the planner's planar velocity on a grid at the drone's height, coloured by yaw "
+        "rate (red counter-clockwise, blue clockwise). Each arrow's yaw sits at the same place in "
+        "its own FoV window (the yaws that keep every watched PoI in view) as the drone's does now. "
+        "Grey dot: no yaw and height there sees every watched PoI.",
+        default=True, scope="browser", draw=BrowserScene.draw_field, compute=_field_at,
+    ),
+    Layer(
+        "regions", "Occlusion-free regions",
+        "Coloured outline per PoI: where an obstacle does not hide it (outside lies its occluded "
+        "region, the obstacles' shadows). Green fill: the intersection over the watched PoIs.",
+        default=True, scope="room", draw=BrowserScene.draw_regions,
+    ),
+    Layer(
+        "virtual", "Virtual obstacles",
+        "With several PoIs: where no yaw and height keeps them all in view, although no real "
+        "obstacle is there; the planner avoids these like walls. Purple: their bearings span more "
+        "than the FoV (no yaw); orange: two PoIs' height bands never meet (no height); pink: "
+        "each test passes alone but not together.",
+        default=True, scope="room", draw=BrowserScene.draw_virtual,
+    ),
+    Layer(
+        "trajectory", "Planned trajectory",
+        "Blue: the CVF run from start to goal, re-planned on every edit; pale blue: its shadow on "
+        "the floor, to read it against the regions drawn there.",
+        default=True, scope="room", draw=BrowserScene.draw_trajectory,
+    ),
+    Layer(
+        "baseline", "Baseline overlay",
+        "The baseline chosen under Compare, grey where it keeps every constraint, red where it "
+        "breaks one (FoV, in front, line of sight, collision).",
+        default=True, scope="room", draw=BrowserScene.draw_baseline,
+    ),
+    Layer(
+        "teaching", "Teaching views",
+        "At the timeline's time: the camera's field of view as a yellow wedge on the floor; the yaw "
+        "window (the headings that keep every watched PoI in view) as an arc around the drone, "
+        "green where the barrier leaves the yaw alone, orange where it pushes back (xi below mu), "
+        "red beyond its pole (xi below chi), black the heading now; the green vertical band at the "
+        "drone: the heights that keep every watched PoI in the vertical field of view. The "
+        "Timeline folder says which constraint is closest to active.",
+        default=True, scope="browser", draw=BrowserScene.draw_teaching, compute=teaching_view,
+    ),
+)
+"""The playground's layers, in the order of their toggles."""
+
+LAYER_NAMES = tuple(layer.name for layer in LAYERS)
+LAYER_DEFAULTS = {layer.name: layer.default for layer in LAYERS}
+"""Layer name -> whether it is on for a new browser."""

@@ -21,49 +21,12 @@ import viser
 import viser.uplot
 
 from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
-from visplan_app.state import LAYER_DEFAULTS, half_fovs
+from visplan_app.layers import LAYER_DEFAULTS, LAYERS
+from visplan_app.state import half_fovs
 
-#: What each layer means, shown beside its toggle.
-LAYER_HELP = {
-    "field": (
-        "Vector field",
-        "Arrows: the planner's planar velocity on a grid at the drone's height, coloured by yaw "
-        "rate (red counter-clockwise, blue clockwise). Each arrow's yaw sits at the same place in "
-        "its own FoV window (the yaws that keep every watched PoI in view) as the drone's does now. "
-        "Grey dot: no yaw and height there sees every watched PoI.",
-    ),
-    "regions": (
-        "Occlusion-free regions",
-        "Coloured outline per PoI: where an obstacle does not hide it (outside lies its occluded "
-        "region, the obstacles' shadows). Green fill: the intersection over the watched PoIs.",
-    ),
-    "virtual": (
-        "Virtual obstacles",
-        "With several PoIs: where no yaw and height keeps them all in view, although no real "
-        "obstacle is there; the planner avoids these like walls. Purple: their bearings span more "
-        "than the FoV (no yaw); orange: two PoIs' height bands never meet (no height); pink: "
-        "each test passes alone but not together.",
-    ),
-    "trajectory": (
-        "Planned trajectory",
-        "Blue: the CVF run from start to goal, re-planned on every edit; pale blue: its shadow on "
-        "the floor, to read it against the regions drawn there.",
-    ),
-    "baseline": (
-        "Baseline overlay",
-        "The baseline chosen under Compare, grey where it keeps every constraint, red where it "
-        "breaks one (FoV, in front, line of sight, collision).",
-    ),
-    "teaching": (
-        "Teaching views",
-        "At the timeline's time: the camera's field of view as a yellow wedge on the floor; the yaw "
-        "window (the headings that keep every watched PoI in view) as an arc around the drone, "
-        "green where the barrier leaves the yaw alone, orange where it pushes back (xi below mu), "
-        "red beyond its pole (xi below chi), black the heading now; the green vertical band at the "
-        "drone: the heights that keep every watched PoI in the vertical field of view. The "
-        "Timeline folder says which constraint is closest to active.",
-    ),
-}
+#: Title and help of each layer's toggle, by name (from :data:`visplan_app.layers.LAYERS`).
+LAYER_HELP = {layer.name: (layer.title, layer.help) for layer in LAYERS}
+
 
 PLANNER_SLIDERS = (
     # name, label, min, max, step

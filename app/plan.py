@@ -1,6 +1,6 @@
 """What the playground shows, computed from the edited scenario by the core (no viser here).
 
-``compute_plan`` turns a scenario document (the JSON shape of FORMATS.md) into a frozen
+``compute_plan`` turns a scenario document (the JSON shape of docs/formats.md) into a frozen
 :class:`Plan`: the CVF trajectory, its constraint margins, the occlusion-free regions and the
 virtual obstacles (with ``horizon_s``, a drag preview: the same geometry and only the first
 seconds of the flight); ``run_baseline`` adds a baseline's run with the steps where it breaks a
@@ -27,11 +27,8 @@ from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError, SceneGeometry
 from visplan.fields.horizontal import wrap_angle_batch
 from visplan.geometry import occlusion_free_region
-from visplan.metrics import trajectory_margins
+from visplan.metrics import VIOLATION_TOL, trajectory_margins
 from visplan.scenario import Scenario, ScenarioError, scenario_from_dict
-
-#: Margins above this count as violated (FORMATS.md: "zero violations" means <= 1e-9).
-VIOLATION_TOL_M = 1e-9
 
 #: The margins a trajectory is judged by, in the order the charts list them.
 MARGIN_KEYS = ("fov_h", "fov_v", "front", "occlusion", "collision")
@@ -150,7 +147,7 @@ def parse_document(doc: dict) -> Scenario:
 
 def _violated_steps(margins: dict[str, np.ndarray]) -> np.ndarray:
     stacked = np.stack([np.asarray(margins[name], dtype=float) for name in MARGIN_KEYS if name in margins])
-    return np.any(stacked > VIOLATION_TOL_M, axis=0)
+    return np.any(stacked > VIOLATION_TOL, axis=0)
 
 
 def run_baseline(scn: Scenario, planner: str) -> BaselineRun:

@@ -41,7 +41,7 @@ from visplan.scenario import (
     scenario_to_dict,
 )
 from visplan_app import meshes
-from visplan_app.layers import BrowserScene
+from visplan_app.layers import LAYERS, BrowserScene
 from visplan_app.panels import (
     FOV_RANGE_DEG,
     ClientGui,
@@ -56,7 +56,7 @@ from visplan_app.panels import (
     status_text,
     sync_room_gui,
 )
-from visplan_app.plan import InvalidEdit, ObjectRef, baseline_names, compute_plan, parse_document, vector_field
+from visplan_app.plan import InvalidEdit, ObjectRef, baseline_names, compute_plan, parse_document
 from visplan_app.rooms import DEFAULT_ROOM, Room, RoomLimit, RoomLimits, Rooms, room_name
 from visplan_app.state import (
     AddObstacle,
@@ -75,7 +75,6 @@ from visplan_app.state import (
     scenario_file,
     write_json,
 )
-from visplan_app.teaching import teaching_view
 from visplan_app.views import ClientView, Views
 from visplan_app.worker import PLAN_TIME_LIMIT_S, PlannerPool, Update
 
@@ -703,8 +702,11 @@ class Playground:
         k = plan.step_at(t_s)
         y = plan.state[k]
         image = self._camera_image(room, plan, y)
-        field_layer = vector_field(plan, y, plan.segment_at(k)) if view.layers.get("field", True) else None
-        teaching = teaching_view(plan, k) if view.layers.get("teaching", True) else None
+        drawn = {
+            layer.name: (layer, layer.compute(plan, k))
+            for layer in LAYERS
+            if layer.scope == "browser" and layer.compute is not None and view.layers.get(layer.name, True)
+        }
         with panel.lock, panel.client.atomic():
             if panel.room is not room:
                 return
@@ -718,11 +720,10 @@ class Playground:
             gui.time.value = float(t_s)
             gui.camera.image = image
             scene.draw_drone(plan, y, image)
-            if field_layer is not None:
-                scene.draw_field(field_layer)
-            if teaching is not None:
-                scene.draw_teaching(teaching)
-                gui.why.content = teaching.why
+            for layer, data in drawn.values():
+                layer.draw(scene, data)
+            if "teaching" in drawn:
+                gui.why.content = drawn["teaching"][1].why
             gui.inputs_chart.data = input_chart_data(plan, t_s)
             gui.margins_chart.data = margin_chart_data(plan, t_s)
             panel.view_plan = plan

@@ -6,7 +6,7 @@ document with the pure functions below, and plans once per burst. Each browser's
 timeline, layers) is not here but in :mod:`visplan_app.views`: nothing a browser does alone
 waits for a planner.
 
-The document is the scenario in its JSON shape (FORMATS.md), so an edit that makes it invalid
+The document is the scenario in its JSON shape (docs/formats.md), so an edit that makes it invalid
 can still be held, shown and fixed; it is parsed into a ``Scenario`` only for planning.
 Obstacles are moved as rigid bodies: each keeps its polygon in a local frame at its centroid
 (:class:`ObstacleFrame`), and a gizmo pose ``(x, y, yaw)`` places that frame in the world.
@@ -229,7 +229,7 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
     if isinstance(edit, SetHalfFov):
         camera = doc.setdefault("camera", {})
         # Half-angles given next to intrinsics override the pinhole's own, so the slider keeps
-        # the image model and changes only the constraint (FORMATS.md, camera).
+        # the image model and changes only the constraint (docs/formats.md, camera).
         camera["half_fov_h"], camera["half_fov_v"] = half_fovs(camera)
         camera["half_fov_" + edit.axis] = float(edit.value_rad)
         return doc, False

@@ -1,7 +1,7 @@
 """An independent recomputation of every constraint of a run, for the tests.
 
 It shares no code with ``visplan`` beyond the scenario loader: the camera frame, the
-margins and the occluded region are rebuilt here from METHOD.md and FORMATS.md with numpy
+margins and the occluded region are rebuilt here from docs/method.md and docs/formats.md with numpy
 and shapely, so that a planner bug cannot hide behind the same bug in its own metrics.
 
 Margins are signed, in metres (``input`` in m/s or rad/s), positive = violated; "zero

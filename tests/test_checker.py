@@ -178,7 +178,7 @@ def test_workspace_and_standoff() -> None:
 
 
 def run_of(scn: Scenario, inputs: np.ndarray, dt: float = 0.1) -> tuple[np.ndarray, ...]:
-    """States integrated exactly as FORMATS.md says, from ``scn.start``."""
+    """States integrated exactly as docs/formats.md says, from ``scn.start``."""
     states = [np.array(scn.start)]
     for w in inputs:
         y = states[-1] + w * dt

@@ -1,4 +1,4 @@
-"""The simulator and the trajectory file of FORMATS.md."""
+"""The simulator and the trajectory file of docs/formats.md."""
 
 from __future__ import annotations
 

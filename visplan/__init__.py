@@ -1,6 +1,6 @@
 """visplan: visibility-aware planning for a micro aerial vehicle with a forward camera.
 
-The public API (FORMATS.md)::
+The public API (docs/formats.md)::
 
     scn = visplan.load_scenario("assets/scenarios/default.json")
     planner = visplan.Planner(scn)
@@ -10,6 +10,7 @@ The public API (FORMATS.md)::
     img = visplan.camera_view(scn, y)
 """
 
+from visplan.errors import VisplanError
 from visplan.fields.cvf import CvfController, Planner, PlanningError
 from visplan.scenario import Scenario, ScenarioError, load_scenario, save_scenario
 from visplan.simulate import Trajectory, load_trajectory, save_trajectory, simulate
@@ -30,6 +31,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "Trajectory",
+    "VisplanError",
     "camera_view",
     "load_scenario",
     "load_trajectory",

@@ -59,7 +59,7 @@ def poi_in_camera(p_world_poi: np.ndarray, y: np.ndarray) -> np.ndarray:
 def fov_margins(
     p_world_poi: np.ndarray, y: np.ndarray, half_fov_h: float, half_fov_v: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Signed FoV margins (m, positive = violated) of FORMATS.md: ``(fov_h, fov_v, front)``.
+    """Signed FoV margins (m, positive = violated) of docs/formats.md: ``(fov_h, fov_v, front)``.
 
     Multiplied out (``|xc| - tan(ah) zc`` rather than ``|xc / zc| - tan(ah)``) so that a point
     behind the camera reads as violated and nothing divides by zero.

@@ -3,7 +3,7 @@
 This module owns argument parsing and the handling of bad input: a scenario or trajectory
 that cannot be used, a bad option or an unwritable output ends with one line on stderr
 that names the file and the field, and exit code 2, never a traceback. Exit codes
-(FORMATS.md): 0 done; 1 ran, but the goal was not reached or a constraint was violated
+(docs/formats.md): 0 done; 1 ran, but the goal was not reached or a constraint was violated
 (``check``: a state is not admissible); 2 bad input.
 
 The subcommands' work lives elsewhere and is imported only when that subcommand runs, so
@@ -32,7 +32,6 @@ from visplan.scenario import Scenario, ScenarioError, load_scenario
 PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
-TOL = VIOLATION_TOL
 OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "dask": "sweep",
                      "pyarrow": "sweep"}
 """Packages only some commands need -> the extra that installs them."""
@@ -112,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``visplan`` argument parser with all subcommands."""
     parser = _Parser(
         prog="visplan",
-        description="Visibility-aware planning for a camera drone (FORMATS.md).",
+        description="Visibility-aware planning for a camera drone (docs/formats.md).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -250,7 +249,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     all_ok = True
     for name, y, pois in _checkpoints(scn):
         margins = _margins(scn, y, pois)
-        bad = {k: v for k, v in margins.items() if v > TOL}
+        bad = {k: v for k, v in margins.items() if v > VIOLATION_TOL}
         if bad:
             all_ok = False
             print(f"{name} ({_watching(pois)}): NOT admissible: {_listing(bad)}")
@@ -272,7 +271,7 @@ def _writable_target(path: Path, option: str) -> None:
 
 def _summary(traj: Any, out: Path | None) -> tuple[str, bool]:
     maxima = {k: v for k, v in traj.metrics.get("max_violation", {}).items() if v is not None}
-    violated = {k: v for k, v in maxima.items() if v > TOL}
+    violated = {k: v for k, v in maxima.items() if v > VIOLATION_TOL}
     steps = len(traj.t) - 1
     if traj.reached:
         head = f"{traj.planner}: reached the goal in {traj.time_to_goal:.2f} s ({steps} steps)"
@@ -291,7 +290,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.out is not None:
         _writable_target(args.out, "--out")
     for name, y, pois in _checkpoints(scn):
-        bad = {k: v for k, v in _margins(scn, y, pois).items() if v > TOL}
+        bad = {k: v for k, v in _margins(scn, y, pois).items() if v > VIOLATION_TOL}
         if bad:
             raise BadInput(
                 f"{args.scenario}: {name}: not admissible ({_watching(pois)}): {_listing(bad)}"

@@ -5,7 +5,7 @@
 from them come
 
 * ``DIR/table.md`` and ``DIR/table.json``: reached, time to goal, path length, the largest
-  margin of every constraint (positive = violated, FORMATS.md), the share of states with a
+  margin of every constraint (positive = violated, docs/formats.md), the share of states with a
   watched PoI out of sight, the largest ``|input| / bound`` per axis, the update time;
 * ``DIR/top_view.png``: obstacles, occluded region (of any PoI), virtual obstacles (of the
   segments that watch several PoIs) and every planner's path (Fig. 11a, Fig. 13);
@@ -31,12 +31,11 @@ import shapely
 
 from visplan import geometry, metrics, multi
 from visplan.atomic import save_figure, write_atomic
-from visplan.baselines import CONTROLLERS
+from visplan.baselines import CONTROLLERS, planner_colour
 from visplan.scenario import Scenario, load_scenario
 from visplan.simulate import Trajectory, save_trajectory, simulate
 
-TOL = metrics.VIOLATION_TOL
-"""Margins at or below this count as satisfied (FORMATS.md: "zero violations")."""
+"""Margins at or below this count as satisfied (docs/formats.md: "zero violations")."""
 
 VIOLATIONS = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace", "input")
 """The constraints of the table, in its column order."""
@@ -48,11 +47,6 @@ AXES = ("vx", "vy", "vz", "wyaw")
 
 FIGURES = ("top_view.png", "velocity.png", "margins.png", "height.png")
 """The figure files that :func:`compare` writes."""
-
-COLOURS = {"cvf": "tab:blue", "gvg": "tab:red", "occmpc": "tab:purple", "naive": "tab:green",
-           "straight": "tab:orange"}
-"""The paper's colours where it has them (Fig. 11: proposed blue, GVG red, OccMPC purple)."""
-
 
 @dataclass(frozen=True)
 class Row:
@@ -112,7 +106,7 @@ def row_of(traj: Trajectory, trajectory_file: str) -> Row:
     margins = step_margins(traj)
     lost = np.zeros(len(traj.state), dtype=bool)
     for name in VISIBILITY:
-        lost |= margins[name] > TOL
+        lost |= margins[name] > metrics.VIOLATION_TOL
     bounds = np.asarray(traj.scenario.input_bounds, dtype=float)
     peak = np.max(np.abs(traj.input), axis=0) / bounds if len(traj.input) else np.zeros(4)
     return Row(
@@ -144,7 +138,7 @@ def format_number(value: float | None, digits: int = 3) -> str:
 def _violation(value: float | None) -> str:
     """A margin, in bold when violated; a violation too small for three decimals is shown in
     scientific notation, so that it does not read as zero."""
-    if value is None or value <= TOL:
+    if value is None or value <= metrics.VIOLATION_TOL:
         return format_number(value)
     return f"**{value:.3f}**" if value >= 5e-4 else f"**{value:.1e}**"
 
@@ -230,7 +224,7 @@ def plot_top_view(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pa
         ax.plot(*poi.position[:2], marker="*", ms=14, color="gold", mec="black", ls="none")
         ax.add_patch(_circle(poi.position[:2], scn.standoff))
     for name, traj in trajs.items():
-        (line,) = ax.plot(traj.state[:, 0], traj.state[:, 1], color=COLOURS.get(name), lw=1.8,
+        (line,) = ax.plot(traj.state[:, 0], traj.state[:, 1], color=planner_colour(name), lw=1.8,
                           label=name)
         colour = line.get_color()
         ax.plot(*traj.state[0, :2], marker="o", ms=4, color=colour, ls="none")
@@ -269,7 +263,7 @@ def plot_velocity(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pa
     for i, ax in enumerate(axes):
         bound = scn.input_bounds[i]
         for name, traj in trajs.items():
-            ax.plot(traj.t[:-1], traj.input[:, i], color=COLOURS.get(name), lw=1.2, label=name)
+            ax.plot(traj.t[:-1], traj.input[:, i], color=planner_colour(name), lw=1.2, label=name)
         ax.axhline(bound, color="black", ls="--", lw=0.8)
         ax.axhline(-bound, color="black", ls="--", lw=0.8)
         ax.set_ylabel(labels[i])
@@ -292,7 +286,7 @@ def plot_margins(scn: Scenario, trajs: dict[str, Trajectory], path: Path) -> Pat
         for name, traj in trajs.items():
             values = per_run[name][margin]
             values = np.where(np.isfinite(values), values, np.nan)
-            ax.plot(traj.t, values, color=COLOURS.get(name), lw=1.2, label=name)
+            ax.plot(traj.t, values, color=planner_colour(name), lw=1.2, label=name)
         ax.axhline(0.0, color="black", lw=0.8)
         ax.set_ylabel(f"{margin} [m]")
     axes[0].legend(loc="lower right", fontsize=8, ncol=len(trajs))
@@ -377,7 +371,7 @@ def write_tables(scenario_name: str, rows: Sequence[Row], out: Path) -> tuple[Pa
     md = out / "table.md"
     write_atomic(md, table_markdown(scenario_name, rows))
     js = out / "table.json"
-    write_atomic(js, json.dumps({"scenario": scenario_name, "tolerance": TOL,
+    write_atomic(js, json.dumps({"scenario": scenario_name, "tolerance": metrics.VIOLATION_TOL,
                                  "rows": [r.to_json() for r in rows]}, indent=2) + "\n")
     return md, js
 

@@ -41,6 +41,7 @@ from typing import TextIO
 
 import numpy as np
 
+from visplan.fields.horizontal import wrap_angle_batch
 from visplan.export import FitOptions, fit_trajectory, format_report, load_flight
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
 from visplan.export.flight import FlightFit
@@ -136,7 +137,7 @@ class FlownFlight:
 
     @property
     def yaw_error_rad(self) -> np.ndarray:
-        return np.abs(np.angle(np.exp(1j * (self.state[:, 3] - self.setpoint[:, 3]))))
+        return np.abs(wrap_angle_batch(self.state[:, 3] - self.setpoint[:, 3]))
 
     @property
     def tracking(self) -> dict[str, float]:
@@ -306,7 +307,7 @@ def _gust(n_steps: int, dt: float, disturbance: Disturbance, rng: np.random.Gene
 def camera_margins(
     scn: Scenario, position: np.ndarray, quat: np.ndarray, active_pois: Sequence[Sequence[str]]
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """FoV margins (m, FORMATS.md's definitions) with the camera fixed to a tilted body, and
+    """FoV margins (m, docs/formats.md's definitions) with the camera fixed to a tilted body, and
     the PoIs' camera bearings ``(N, P, 2)`` (rad; NaN where not watched).
 
     ``position`` ``(N, 3)``; ``quat`` ``(N, 4)`` xyzw, body x forward. The camera looks along
@@ -386,7 +387,7 @@ def fly_plan(
     flown_yaw = np.arctan2(2 * (quat[:, 3] * quat[:, 2] + quat[:, 0] * quat[:, 1]),
                            1 - 2 * (quat[:, 1] ** 2 + quat[:, 2] ** 2))
     setpoint = np.column_stack([flight[:, 0:3], fit.poly.evaluate(np.minimum(t_flight, fit.poly.duration_s))[:, 3]])
-    flown_yaw = setpoint[:, 3] + np.angle(np.exp(1j * (flown_yaw - setpoint[:, 3])))
+    flown_yaw = setpoint[:, 3] + wrap_angle_batch(flown_yaw - setpoint[:, 3])
     state = np.column_stack([position, flown_yaw])
 
     plan = PlanSamples.from_arrays(t_s, states)

@@ -10,7 +10,7 @@ projection), so occlusion is decided in the floor plane. Two sets are built here
   its boundary distance along every ray from the PoI, exactly, and serves membership tests.
 * the **modulation set**: a smaller star-shaped set whose obstacles are grown with round corners and
   whose shadow edges are turned outward by a small angle, so that the PoI lies strictly inside its
-  kernel and the distance to its boundary varies continuously (METHOD.md, "Occlusion").
+  kernel and the distance to its boundary varies continuously (docs/method.md, "Occlusion").
   :class:`BoundaryFeatures` answers nearest-boundary queries on it in metres.
 
 Units: metres and radians; frames: world x/y.

@@ -1,4 +1,4 @@
-"""Constraint margins of states and trajectories (FORMATS.md), through the one camera model.
+"""Constraint margins of states and trajectories (docs/formats.md), through the one camera model.
 
 Every margin is signed in the constraint's own unit (m, or m/s and rad/s for inputs), positive
 when violated: ``fov_h = |xc| - tan(ah) zc``, ``fov_v = |yc| - tan(av) zc``, ``front = -zc``,

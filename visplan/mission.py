@@ -258,6 +258,9 @@ class MissionController:
     ``(step, from_set, to_set)`` for every change of it.
     """
 
+    solve_times_s: list[float] | None = None
+    """The CVF solves no optimisation: no solve times."""
+
     def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True):
         self.scn = scn
         self.guarded = guarded
@@ -392,6 +395,9 @@ class SegmentSequence:
     """A per-segment controller (a baseline) run over a mission: the next segment starts when
     the current goal is within tolerance; the watched set is the segment's, with no switch logic
     (a baseline that loses sight of the new set shows it)."""
+
+    guard_interventions: int | None = None
+    """The baselines fly without a guard: nothing to count."""
 
     def __init__(self, scn, factory):
         self.scn = scn

@@ -1,6 +1,6 @@
 """Several PoIs: the yaws that see them all, and the virtual obstacles where there are none.
 
-METHOD.md, "Several PoIs" (the paper's Extension section, Remarks 1 and 2). At a planar position
+docs/method.md, "Several PoIs" (the paper's Extension section, Remarks 1 and 2). At a planar position
 ``p`` the robot sees every PoI ``q_i`` for some yaw ``psi`` and height ``z`` exactly when ``psi``
 lies in the intersection of
 

@@ -26,9 +26,10 @@ import casadi
 import numpy as np
 
 from visplan import metrics
+from visplan.metrics import VIOLATION_TOL
 from visplan.atomic import write_atomic
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-from visplan.compare import (FIGURES, TOL, VIOLATIONS, VISIBILITY, Row, format_number,
+from visplan.compare import (FIGURES, VIOLATIONS, VISIBILITY, Row, format_number,
                              plot_top_view, row_of, run_comparison, run_planners)
 from visplan.fields.cvf import Planner
 from visplan.random_scenarios import KINDS, random_scenario
@@ -70,7 +71,7 @@ def _margin(row: Row, kind: str) -> float:
 
 
 def _violated(row: Row, kinds: Sequence[str]) -> dict[str, float]:
-    return {k: _margin(row, k) for k in kinds if _margin(row, k) > TOL}
+    return {k: _margin(row, k) for k in kinds if _margin(row, k) > VIOLATION_TOL}
 
 
 def _final_gap_m(traj: Trajectory) -> float:
@@ -123,7 +124,7 @@ def exceeds_yaw_rate(planner: str) -> Callable:
 
     def test(rows: Rows, runs: Runs) -> tuple[bool, str]:
         ratio = rows[planner].input_ratio["wyaw"]
-        return ratio > 1.0 + TOL, f"{planner}: largest yaw rate = {ratio:.2f} x its bound"
+        return ratio > 1.0 + VIOLATION_TOL, f"{planner}: largest yaw rate = {ratio:.2f} x its bound"
 
     return test
 
@@ -136,11 +137,11 @@ def enters_occluded_region(planner: str) -> Callable:
         occ = _margin(row, "occlusion")
         evidence = (f"{planner}: largest occlusion margin {occ:+.3f} m; {planner} "
                     f"{_outcome(row, runs)}")
-        if occ <= TOL and row.error is None and not row.reached:
+        if occ <= VIOLATION_TOL and row.error is None and not row.reached:
             evidence += (f"; so it never entered the occluded region (its line of sight kept "
                          f"{-occ:.3f} m from the obstacles) but did not converge either, a "
                          "failure of a different kind")
-        return occ > TOL, evidence
+        return occ > VIOLATION_TOL, evidence
 
     return test
 
@@ -498,7 +499,7 @@ def _closed_loop_summary(scn: Scenario, params: OccMpcParams) -> tuple[bool, flo
     margins = metrics.trajectory_margins(scn, states, [segment.pois] * len(states))
     lost = np.zeros(len(states), dtype=bool)
     for kind in VISIBILITY:
-        lost |= margins[kind] > TOL
+        lost |= margins[kind] > VIOLATION_TOL
     gap = np.linalg.norm(states[-1, :3] - np.asarray(segment.goal[:3]))
     return (bool(gap <= scn.planner.goal_tolerance[0]), float(np.max(margins["occlusion"])),
             float(np.max(margins["fov_h"])), float(lost.mean()))
@@ -519,7 +520,7 @@ straight line to the goal as reference (horizon 20 x 0.1 s, re-solved at 10 Hz,
 warm-started; weights in `visplan/baselines/occmpc.py`). The baselines run without the CVF's
 guard, so their violations show.
 
-Margins are signed, in metres (`input` in m/s or rad/s), positive = violated, as FORMATS.md
+Margins are signed, in metres (`input` in m/s or rad/s), positive = violated, as [formats.md](formats.md)
 defines them; "PoI lost" is the share of states with a watched PoI outside the FoV or
 occluded. Update times are per controller call, so OccMPC's median is that of a held input;
 its solve time per control step is in the last section.

@@ -3,7 +3,7 @@
 A scenario is everything a run needs: the workspace box, the camera, the input bounds,
 the obstacle prisms, the points of interest (PoIs), start and goal states
 ``[x, y, z, yaw]`` (m, m, m, rad) and the planner parameters. The file format is the
-``visplan-scenario`` version 1 of FORMATS.md; this module is its only reader and writer.
+``visplan-scenario`` version 1 of docs/formats.md; this module is its only reader and writer.
 
 Loading checks that a file is well formed and physically meaningful and names the field
 of the first problem it finds (``ScenarioError("obstacles[2].polygon", "not simple")``).
@@ -40,7 +40,7 @@ VERSION = 1
 AI_DECK_RESOLUTION = (324, 324)
 """Width and height of the AI-deck's front camera image [px]."""
 AI_DECK_INTRINSICS = (181.9, 182.6, 162.5, 160.8)
-"""fx, fy, cx, cy of the AI-deck's front camera [px] (FORMATS.md)."""
+"""fx, fy, cx, cy of the AI-deck's front camera [px] (docs/formats.md)."""
 
 APRILTAG_36H11_IDS = 587
 """Number of markers in the AprilTag 36h11 family; valid ``tag_id`` are below it."""
@@ -292,7 +292,7 @@ def _param(default: Any, *, lower: float | None = 0.0, inclusive: bool = False) 
 
 @dataclass(frozen=True)
 class PlannerParams:
-    """Parameters of the control vector field (METHOD.md's symbols)."""
+    """Parameters of the control vector field (docs/method.md's symbols)."""
 
     gain: float = _param(1.0)
     """``k``, the gain of the attraction field [1/s]."""

@@ -1,4 +1,4 @@
-"""Single-integrator simulation of a whole mission, and the trajectory file (FORMATS.md).
+"""Single-integrator simulation of a whole mission, and the trajectory file (docs/formats.md).
 
 ``y[k+1] = y[k] + w[k] dt`` with the yaw wrapped to (-pi, pi]; the step ``dt`` is fixed. Each
 mission segment runs until its goal is within the goal tolerance, then the next one starts from
@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -37,6 +38,11 @@ from visplan.scenario import (
     scenario_from_dict,
     scenario_to_dict,
 )
+
+if TYPE_CHECKING:
+    from visplan.fields.cvf import SceneGeometry
+    from visplan.mission import MissionController, SegmentSequence
+
 
 class Cancelled(Exception):
     """A run given up because its caller's stop check (:func:`stop_when`) asked for it; not an
@@ -105,7 +111,7 @@ class Trajectory:
         """Read a trajectory dict; raises :class:`ScenarioError` naming the bad field.
 
         Checks what every reader relies on: the scenario; ``t`` evenly spaced by ``dt`` from 0
-        (FORMATS.md: the step is fixed) and at most ``MAX_STEPS`` steps; one state of four
+        (docs/formats.md: the step is fixed) and at most ``MAX_STEPS`` steps; one state of four
         finite numbers per time, near the workspace, the yaw wrapped to [-pi, pi]; one input
         fewer (or none); one ``active_pois`` entry per state naming the scenario's PoIs.
         """
@@ -273,7 +279,9 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
         raise err.with_path(source) from None
 
 
-def mission_controller(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = True):
+def mission_controller(
+    scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True
+) -> MissionController | SegmentSequence:
     """The controller that runs a whole mission with the named planner (``scene``: a shared
     :class:`visplan.fields.cvf.SceneGeometry` of ``scn`` for the CVF; ``guarded=False``: the
     CVF without its discrete guard)."""
@@ -286,7 +294,7 @@ def mission_controller(scn: Scenario, planner: str = "cvf", scene=None, guarded:
     return SegmentSequence(scn, CONTROLLERS[planner])
 
 
-def simulate(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = True) -> Trajectory:
+def simulate(scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True) -> Trajectory:
     """Run the whole mission with the named controller (``visplan.baselines.CONTROLLERS``).
 
     ``scene``: the scenario's :class:`visplan.fields.cvf.SceneGeometry` when the caller has one
@@ -326,10 +334,10 @@ def simulate(scn: Scenario, planner: str = "cvf", scene=None, guarded: bool = Tr
     times_arr = np.array(times)
     per_step = metrics.trajectory_margins(scn, state_arr, active)
     run_metrics = metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr, per_step)
-    interventions = getattr(controller, "guard_interventions", None)
+    interventions = controller.guard_interventions
     if interventions is not None:
         run_metrics["guard_interventions"] = int(interventions)
-    solves = getattr(controller, "solve_times_s", None)
+    solves = controller.solve_times_s
     if solves:
         # An MPC holds its input between solves: its update time above is mostly the held
         # calls, so the solves are reported on their own.

@@ -13,7 +13,7 @@ The start and the goal join the graph at the nearest graph vertex they reach on 
 segment, and Dijkstra's algorithm gives the shortest route along it. The robot follows the
 path as fast as the position bounds allow (``ds/dt = min_i wbar_i / |dp_i/ds|``), its height
 moving linearly in the normalised arc length ``tau``, and its yaw follows the fixed-yaw
-policy of the evaluation section (METHOD.md, "Baselines of the evaluation")::
+policy of the evaluation section (docs/method.md, "The baselines")::
 
     psi(tau) = beta(tau) + (1 - tau) * off_s + tau * off_g
 
@@ -34,6 +34,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiPoint, Point, Polygon, box
 
+from visplan.fields.horizontal import wrap_angle
 from visplan import geometry, multi
 from visplan.graphs import shortest_path
 
@@ -296,12 +297,8 @@ def fixed_yaw(tau: np.ndarray, p_world_xy: np.ndarray, p_world_poi_xy: np.ndarra
     # the policy starts exactly at the start yaw.
     beta = beta + 2.0 * np.pi * np.round((yaw_start - beta[0]) / (2.0 * np.pi))
     off_s = yaw_start - beta[0]
-    off_g = _wrap(yaw_goal - beta[-1])
+    off_g = wrap_angle(float(yaw_goal - beta[-1]))
     return beta + (1.0 - tau) * off_s + tau * off_g
-
-
-def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 class GvgController:
@@ -340,7 +337,7 @@ class GvgController:
         self._path = time_path(path_xy, float(y[2]), float(self._goal[2]), scn.input_bounds[:3])
         tau = self._path.tau_knot
         if self._p_world_target_xy is None:
-            yaw_goal = y[3] + _wrap(self._goal[3] - y[3])
+            yaw_goal = y[3] + wrap_angle(self._goal[3] - y[3])
             self._yaw_knot = (1.0 - tau) * y[3] + tau * yaw_goal
         else:
             self._yaw_knot = fixed_yaw(tau, self._path.p_world_knot[:, :2],
@@ -364,7 +361,7 @@ class GvgController:
         dt = self._scn.planner.dt
         target = self.reference(np.array([t_s - self._t0_s + dt]))[0]
         w = (target - y) / dt
-        w[3] = _wrap(target[3] - y[3]) / dt
+        w[3] = wrap_angle(target[3] - y[3]) / dt
         bound = np.asarray(self._scn.input_bounds[:3], dtype=float)
         w[:3] = np.clip(w[:3], -bound, bound)
         return w

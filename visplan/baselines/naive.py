@@ -7,9 +7,10 @@ two differ only in the field.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
+
+from visplan.fields.horizontal import wrap_angle
 
 
 class NaiveController:
@@ -22,6 +23,6 @@ class NaiveController:
 
     def velocity(self, t_s: float, y) -> np.ndarray:
         error = self.goal - np.asarray(y, dtype=float)
-        error[3] = math.remainder(error[3], 2.0 * math.pi)
+        error[3] = wrap_angle(error[3])
         w = self.gain * error
         return w / max(1.0, float(np.max(np.abs(w) / self.bounds)))

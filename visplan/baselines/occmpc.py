@@ -16,7 +16,7 @@ travelled at the fastest speed the bounds allow along it and held at the goal. T
 reference is the goal yaw; nothing else steers the camera but the penalties.
 
 Soft constraints, each ``g_k <= s_k`` with a slack ``s_k >= 0`` per stage (and per watched
-PoI): the FoV margins of FORMATS.md (``|xc| - tan(ah) zc``, ``|yc| - tan(av) zc``, ``-zc``,
+PoI): the FoV margins of docs/formats.md (``|xc| - tan(ah) zc``, ``|yc| - tan(av) zc``, ``-zc``,
 in metres, the camera model of :mod:`visplan.camera`); the line of sight's clearance from
 every obstacle at least ``occlusion_clearance_m``; the vehicle's clearance from every
 obstacle at least ``vehicle_radius``; the stand-off disc around each PoI. The clearances are
@@ -44,6 +44,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Point, Polygon
 
+from visplan.fields.horizontal import wrap_angle
 from visplan.geometry import convex_partition
 
 if TYPE_CHECKING:
@@ -383,18 +384,14 @@ def closed_loop(scn: Scenario, params: OccMpcParams = OccMpcParams(),
     states, inputs = [y], []
     for k in range(n_steps):
         if (np.linalg.norm(y[:3] - goal[:3]) <= tol_m
-                and abs(float(_wrap_angle(y[3] - goal[3]))) <= tol_yaw):
+                and abs(float(wrap_angle(y[3] - goal[3]))) <= tol_yaw):
             break
         w = controller.velocity(k * dt, y)
         y = y + w * dt
-        y[3] = float(_wrap_angle(y[3]))
+        y[3] = float(wrap_angle(y[3]))
         states.append(y)
         inputs.append(w)
     return np.array(states), np.array(inputs).reshape(-1, 4), controller
-
-
-def _wrap_angle(a: float) -> float:
-    return float(np.remainder(a + np.pi, 2.0 * np.pi) - np.pi)
 
 
 def bench_solve_times(scn: Scenario, params: OccMpcParams = OccMpcParams(),

@@ -27,6 +27,7 @@ import numpy as np
 import shapely
 from shapely.ops import nearest_points
 
+from visplan.fields.horizontal import wrap_angle
 from visplan.geometry import obstacle_polygons
 from visplan.graphs import distances
 
@@ -57,7 +58,7 @@ class StraightController:
             np.asarray(scn.poi(segment.pois[0]).position[:2], dtype=float) if segment.pois else None
         )
         self.yaw_offset = (
-            math.remainder(self.goal[3] - self._bearing(self.goal[:2]), 2.0 * math.pi)
+            wrap_angle(self.goal[3] - self._bearing(self.goal[:2]))
             if self.poi_xy is not None
             else 0.0
         )
@@ -124,5 +125,5 @@ class StraightController:
         v[2] = self.gain * (self.goal[2] - y[2])
         v[:3] /= max(1.0, float(np.max(np.abs(v[:3]) / self.bounds[:3])))
         yaw_ref = self.goal[3] if self.poi_xy is None else self._bearing(y[:2]) + self.yaw_offset
-        v[3] = float(np.clip(self.gain * math.remainder(yaw_ref - y[3], 2.0 * math.pi), -self.bounds[3], self.bounds[3]))
+        v[3] = float(np.clip(self.gain * wrap_angle(yaw_ref - y[3]), -self.bounds[3], self.bounds[3]))
         return v

@@ -2,7 +2,7 @@
 
 Per update, for a state ``y = [x, y, z, psi]`` and goal ``y_g``:
 
-1. attraction in ``phi`` coordinates, ``f_a = k (phi(y_g) - phi(y))`` (METHOD.md: eq. (9) as
+1. attraction in ``phi`` coordinates, ``f_a = k (phi(y_g) - phi(y))`` (docs/method.md: eq. (9) as
    printed has the wrong sign), plus the yaw barrier ``f_r = [0, 0, -dP_r/dxi]``;
 2. the planar part modulated: around the occluders inside the PoI's star-shaped modulation set,
    around the stand-off disc of each PoI, and along the workspace walls;
@@ -15,7 +15,7 @@ Per update, for a state ``y = [x, y, z, psi]`` and goal ``y_g``:
    so a discrete run chatters at the goal; the uniform scale keeps the direction, and with it the
    forward invariance of ``xi`` and of the height band, and enforces every bound.
 
-:class:`CvfController` adds the discrete-time guard of METHOD.md: an input whose step would land
+:class:`CvfController` adds the discrete-time guard of docs/method.md: an input whose step would land
 outside the admissible set, or jump across a barrier's pole, is halved (``dt`` stays fixed).
 """
 

@@ -2,7 +2,7 @@
 
 The window of admissible yaws at a planar position is the intersection over the watched PoIs of
 ``[beta_i - ah, beta_i + ah]``, with ``beta_i = atan2(y_i - y, x_i - x)`` the bearing from the
-robot to PoI i (METHOD.md: eq. (8) as printed is off by pi). ``xi = (psi - f_lo) / (f_hi - f_lo)``
+robot to PoI i (docs/method.md: eq. (8) as printed is off by pi). ``xi = (psi - f_lo) / (f_hi - f_lo)``
 places the yaw in that window; ``phi = [x, y, xi]`` has a lower-triangular Jacobian.
 
 Each function has a scalar form (plain floats, for the per-step update) and a ``_batch`` form
@@ -138,7 +138,7 @@ def yaw_window_batch(Y: np.ndarray, pois_xy: np.ndarray, half_fov_h: float):
 
 def vertical_pairs(pois_xyz, half_fov_v: float) -> list[tuple[float, float, float]]:
     """``(m_x, m_y, D)`` for every pair of PoIs at different heights: the midpoint of their
-    floor positions and ``D = |z_i - z_j| / tan(av)`` (METHOD.md, "Several PoIs")."""
+    floor positions and ``D = |z_i - z_j| / tan(av)`` (docs/method.md, "Several PoIs")."""
     tan_v = math.tan(half_fov_v)
     pairs = []
     for i in range(len(pois_xyz)):

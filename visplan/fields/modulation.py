@@ -4,7 +4,7 @@
 ``D = diag(lambda_r, lambda_t)``. For the occlusion set the reference direction points away from
 the PoI, which sits strictly inside the kernel of the modulation set, so that sliding along the
 boundary always leads around an occluder on the PoI's side. The closeness to the boundary is
-measured in metres (METHOD.md), through a weight ``w = (1 - d / range)^2`` that is 1 on the
+measured in metres (docs/method.md), through a weight ``w = (1 - d / range)^2`` that is 1 on the
 boundary and 0 beyond ``range``: ``lambda_r = 1 - w``, ``lambda_t = 1 + w`` (or 1 where no
 tangential speed-up is wanted, at the walls, so that sliding along one wall never pushes into the
 next). The radial part is modulated only while the attraction points toward the boundary.

@@ -1,7 +1,7 @@
 """Vertical FoV: the admissible height band and the hybrid height law (eqs. 14-18).
 
 For a fixed planar pose the heights that keep PoI i in the vertical FoV are
-``z_i - tan(av) zc_i <= z <= z_i + tan(av) zc_i`` (METHOD.md: the paper's "by symmetry" is about
+``z_i - tan(av) zc_i <= z <= z_i + tan(av) zc_i`` (docs/method.md: the paper's "by symmetry" is about
 ``z_i``), with ``zc_i`` the PoI's forward distance; the band is the intersection over the watched
 PoIs and the workspace's floor and ceiling.
 

@@ -4,7 +4,7 @@ Reads every row stored in ``DIR`` (each run once) and writes ``DIR/report.md``, 
 ``DIR/figures/`` and ``DIR/summary.md`` (the table per planner alone, which the evaluation
 report includes). Rates are shares of each group's runs, with a 95 % Wilson interval where
 a rate is the point; a run violates a constraint when its largest margin exceeds the
-tolerance (FORMATS.md: positive margins are violations). The figures are drawn with
+tolerance (docs/formats.md: positive margins are violations). The figures are drawn with
 matplotlib's Agg canvas.
 """
 
@@ -20,8 +20,9 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import shapely
 
-from visplan.baselines import CONTROLLERS
-from visplan.compare import COLOURS, TOL, VIOLATIONS, occluded_geometry
+from visplan.baselines import CONTROLLERS, planner_colour
+from visplan.compare import VIOLATIONS, occluded_geometry
+from visplan.metrics import VIOLATION_TOL
 from visplan.scenario import load_scenario
 from visplan.sweep.engine import MANIFEST
 from visplan.sweep.runs import FAILED
@@ -45,7 +46,7 @@ Z95 = 1.959964
 
 def violated(row: Row, names: Sequence[str] = VIOLATIONS) -> bool:
     """Whether a flown run broke any of ``names``."""
-    return any((row.get(f"max_{name}") or -math.inf) > TOL for name in names)
+    return any((row.get(f"max_{name}") or -math.inf) > VIOLATION_TOL for name in names)
 
 
 def clean(row: Row) -> bool:
@@ -281,9 +282,8 @@ def plot_against(rows: Sequence[Row], key: str, path: Path, bins: np.ndarray | N
             members = [[r for r, i in zip(group, index) if i == k] for k in range(len(centres))]
         kept = [(c, m) for c, m in zip(centres, members) if m]
         xs = [c for c, _ in kept]
-        colour = COLOURS.get(planner)
         (line,) = ax.plot(xs, [_count(m, clean) / len(m) for _, m in kept], marker="o",
-                          color=colour, label=planner)
+                          color=planner_colour(planner), label=planner)
         ax.plot(xs, [_count(m, lambda r: _flown(r) and r["reached"]) / len(m) for _, m in kept],
                 ls="--", color=line.get_color())
     ax.set_xlabel(label or key)
@@ -399,7 +399,7 @@ def write_report(sweep_dir: str | os.PathLike) -> Path:
              f"scenarios, each run stopped after {manifest.get('time_limit_s', '?'):g} s of wall "
              "time at most. Rates are shares of each planner's runs (a refused or failed run "
              "counts as not reaching the goal); a constraint is violated when its largest "
-             f"margin exceeds {TOL:g} (m, or m/s and rad/s for the input bound).")
+             f"margin exceeds {VIOLATION_TOL:g} (m, or m/s and rad/s for the input bound).")
     summary = [f"Sweep `{name}`: {intro}", "", *planner_table(rows)]
     parts = [f"# Sweep `{name}`", "",
              f"Written by `visplan sweep-report` from the table in this folder "

@@ -21,8 +21,9 @@ import numpy as np
 
 import visplan
 from visplan import metrics
-from visplan.baselines import CONTROLLERS
-from visplan.compare import TOL, VIOLATIONS, VISIBILITY, path_length_m
+from visplan.metrics import VIOLATION_TOL
+from visplan.baselines import CONTROLLERS, Planner
+from visplan.compare import VIOLATIONS, VISIBILITY, path_length_m
 from visplan.fields.cvf import PlanningError
 from visplan.random_scenarios import random_multi_scenario, random_scenario
 from visplan.scenario import Scenario, ScenarioError
@@ -123,7 +124,7 @@ def execute_run(run: RunSpec, cache: OrderedDict | None = None) -> dict[str, Any
     try:
         if run.planner not in CONTROLLERS:
             # A module:function planner joins the registry of the process that flies it.
-            CONTROLLERS[run.planner] = custom_planner(run.planner)
+            CONTROLLERS[run.planner] = Planner(custom_planner(run.planner))
         traj = visplan.simulate(scn, planner=run.planner)
     except (PlanningError, ScenarioError) as err:
         return {**failed_row(run, "refused", str(err)), **facts}
@@ -144,7 +145,7 @@ def scenario_facts(scn: Scenario) -> dict[str, Any]:
 
 def trajectory_columns(traj) -> dict[str, Any]:
     """The result columns of a simulated run: outcome, worst margin and number of violating
-    steps per constraint (FORMATS.md margins, positive = violated), timings."""
+    steps per constraint (docs/formats.md margins, positive = violated), timings."""
     margins = dict(traj.margins) or metrics.trajectory_margins(traj.scenario, traj.state,
                                                                traj.active_pois)
     margins["input"] = metrics.input_margins(traj.scenario, traj.input)
@@ -154,9 +155,9 @@ def trajectory_columns(traj) -> dict[str, Any]:
         values = np.asarray(margins[name], dtype=float)
         finite = values[np.isfinite(values)]
         out[f"max_{name}"] = float(finite.max()) if finite.size else None
-        out[f"steps_{name}"] = int(np.count_nonzero(values > TOL))
+        out[f"steps_{name}"] = int(np.count_nonzero(values > VIOLATION_TOL))
         if name in VISIBILITY:
-            lost |= values > TOL
+            lost |= values > VIOLATION_TOL
     goal = np.asarray(traj.scenario.segments()[-1].goal[:3], dtype=float)
     update = traj.metrics.get("update_time_us", {})
     solve = traj.metrics.get("solve_time_us") or {}

@@ -17,6 +17,8 @@ from typing import Any, Sequence
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from visplan.atomic import atomic_path
+
 ROW_FILES = "rows-*.parquet"
 
 ARROW_TYPES = {"str": pa.string(), "int": pa.int64(), "float": pa.float64(), "bool": pa.bool_()}
@@ -92,6 +94,5 @@ class RowStore:
             path.unlink()
 
     def _write(self, table: pa.Table, name: str) -> None:
-        tmp = self.out_dir / f".{name}.tmp"
-        pq.write_table(table, tmp)
-        os.replace(tmp, self.out_dir / name)
+        with atomic_path(self.out_dir / name) as tmp:
+            pq.write_table(table, tmp)
