@@ -7,11 +7,12 @@ on the same machine, so that a slower or faster machine moves both. Timings are 
 
 from __future__ import annotations
 
+import argparse
 import math
 import statistics
 import time
-from collections.abc import Callable
-from dataclasses import replace
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from importlib.metadata import entry_points
 
 import numpy as np
@@ -24,6 +25,7 @@ from visplan import geometry
 from visplan.baselines.naive import NaiveController
 from visplan.camera import AI_DECK_DISTORTION
 from visplan.crosscheck import tag_detector
+from visplan.errors import VisplanError
 from visplan.fields.cvf import Planner
 from visplan.random_scenarios import random_scenario
 from visplan.render import Renderer
@@ -320,32 +322,52 @@ def _figures(title: str, figures: dict[str, float]) -> str:
     return f"{title}: " + ", ".join(f"{k} {v:.4g}" for k, v in figures.items())
 
 
-def report(include_optional: bool = True) -> list[str]:
-    """The benchmark report as lines of text."""
+@dataclass(frozen=True)
+class Sizes:
+    """How much each figure of the report measures."""
+
+    scalar_repeats: int = 3
+    batch_states: int = 100_000
+    batch_repeats: int = 5
+    region_obstacles: tuple[int, ...] = (5, 20, 100)
+    region_repeats: int = 30
+    planner_repeats: int = 20
+    poi_counts: tuple[int, ...] = (1, 2, 4, 8)
+    virtual_repeats: int = 3
+
+
+QUICK = Sizes(scalar_repeats=1, batch_states=10_000, batch_repeats=1, region_obstacles=(5, 20), region_repeats=3,
+              planner_repeats=3, poi_counts=(1, 2), virtual_repeats=1)
+"""``visplan bench --quick``: every core figure once, in seconds; a smoke run, too short to compare."""
+
+
+def report(include_optional: bool = True, sizes: Sizes = Sizes()) -> list[str]:
+    """The benchmark report as lines of text (``include_optional``: also the figures of the
+    optional modules and of the packages registered under ``visplan.bench``)."""
     lines = []
-    s = scalar_update()
+    s = scalar_update(repeats=sizes.scalar_repeats)
     lines.append(
         f"Scalar update, 1 PoI, {s['obstacles']} obstacles ({s['calls']} calls): median {s['median_us']:.2f} us, "
         f"p95 {s['p95_us']:.2f} us (goal: median <= 10 us); naive field on the same states: "
         f"median {s['naive_median_us']:.2f} us ({s['median_us'] / s['naive_median_us']:.1f}x); timer overhead "
         f"{s['timer_overhead_us']:.3f} us per call"
     )
-    b = batch_update()
+    b = batch_update(sizes.batch_states, sizes.batch_repeats)
     lines.append(
         f"velocity_batch over {b['states']:,} states: {b['states_per_s'] / 1e6:.2f} million states/s "
         f"(goal: >= 2 million); scalar path: {b['scalar_states_per_s'] / 1e3:.0f} thousand states/s "
         f"({b['states_per_s'] / b['scalar_states_per_s']:.0f}x)"
     )
-    for row in region_build():
+    for row in region_build(sizes.region_obstacles, sizes.region_repeats):
         lines.append(
             f"Occlusion-free region, {row['obstacles']:>3} obstacles: exact median {row['exact_median_ms']:.2f} ms "
             f"(p95 {row['exact_p95_ms']:.2f} ms; goal for 20: <= 1 ms); modulation set median "
             f"{row['modulation_median_ms']:.2f} ms"
         )
-    p = planner_build()
+    p = planner_build(sizes.planner_repeats)
     lines.append(f"Planner build, default scenario: median {p['median_ms']:.2f} ms, p95 {p['p95_ms']:.2f} ms")
     base = None
-    for row in multi_poi_update():
+    for row in multi_poi_update(sizes.poi_counts):
         base = base or row["median_us"]
         lines.append(
             f"Scalar update with {row['n_pois']} PoIs: median {row['median_us']:.2f} us ({row['median_us'] / base:.2f}x one PoI), "
@@ -353,7 +375,7 @@ def report(include_optional: bool = True) -> list[str]:
         )
     from visplan import multi
 
-    for row in multi.bench_table():
+    for row in multi.bench_table(sizes.poi_counts, repeats=sizes.virtual_repeats):
         lines.append(
             f"Virtual obstacles for {row['n_pois']} PoIs ({row['pairs']} pairs): analytic part {row['analytic_ms']:.2f} ms, "
             f"with the contoured joint part at 5 mm {row['total_ms']:.1f} ms"
@@ -363,8 +385,17 @@ def report(include_optional: bool = True) -> list[str]:
     return lines
 
 
-def main(args=None) -> int:
-    """Print the report; exit code 0."""
-    for line in report():
+def main(args: Sequence[str] | None = None) -> int:
+    """``visplan bench [--quick]``: print the report; exit code 0. An argument it does not know
+    raises :class:`visplan.errors.VisplanError` (the command line's exit code 2)."""
+    parser = argparse.ArgumentParser(prog="visplan bench", description="The benchmark report: numbers measured "
+                                     "in this process, each beside the run it is compared with.")
+    parser.add_argument("--quick", action="store_true",
+                        help="the core figures only, each measured briefly: a smoke run, too short to compare")
+    options, unknown = parser.parse_known_args(list(args or []))
+    if unknown:
+        raise VisplanError(f"unrecognized arguments: {' '.join(unknown)} (see visplan bench --help)")
+    lines = report(include_optional=False, sizes=QUICK) if options.quick else report()
+    for line in lines:
         print(line, flush=True)
     return 0
