@@ -79,6 +79,7 @@ def drag_replan_ms(drags: int = 60, scenario: str = "default") -> dict[str, floa
             samples = list(state.published.latency_s)
             errors = state.published.error
             plan = state.published.plan
+            assert plan is not None, "a settled room has a plan"
             simulate_s = []
             for _ in range(5):
                 t0 = time.perf_counter()

@@ -185,7 +185,9 @@ class BrowserScene:
             )
             scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, 0.5 * side + 0.08))
         drone = meshes.crazyflie_mesh(DRONE_SCALE)
-        poses = [(ObjectRef("start"), doc.get("start"), "start", _START_RGB)]
+        poses: list[tuple[ObjectRef, Any, str, tuple[int, int, int]]] = [
+            (ObjectRef("start"), doc.get("start"), "start", _START_RGB)
+        ]
         mission = doc.get("mission") or []
         for index, segment in enumerate(mission[:-1]):
             poses.append((ObjectRef("mission", str(index)), segment.get("goal"), f"waypoint {index + 1}", _GOAL_RGB))
@@ -230,7 +232,7 @@ class BrowserScene:
                 continue
             if target.kind == "obstacle":
                 position = (position[0], position[1], float(node.position[2]))
-            node.position = tuple(float(v) for v in position)
+            node.position = (float(position[0]), float(position[1]), float(position[2]))
             if target.kind != "poi":
                 node.wxyz = meshes.quat_z(yaw_rad)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import numpy as np
 import shapely
@@ -63,7 +64,7 @@ def prism_mesh(polygon_xy: Sequence[Sequence[float]], height_m: float) -> trimes
     return trimesh.creation.extrude_polygon(shapely.Polygon(polygon_xy), height_m)
 
 
-def polygon_fill(polygon: shapely.Polygon | shapely.MultiPolygon, z_m: float) -> tuple[np.ndarray, np.ndarray]:
+def polygon_fill(polygon: shapely.Geometry, z_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Triangulated fill of a (multi)polygon at height ``z_m``: vertices (V, 3), faces (F, 3)."""
     vertices: list[np.ndarray] = []
     faces: list[np.ndarray] = []
@@ -80,7 +81,7 @@ def polygon_fill(polygon: shapely.Polygon | shapely.MultiPolygon, z_m: float) ->
     return np.concatenate(vertices), np.concatenate(faces)
 
 
-def polygon_outline(polygon: shapely.Polygon | shapely.MultiPolygon, z_m: float) -> np.ndarray:
+def polygon_outline(polygon: shapely.Geometry, z_m: float) -> np.ndarray:
     """Boundary edges of a (multi)polygon, holes included, as segments (N, 2, 3) at ``z_m``."""
     segments: list[np.ndarray] = []
     for part in getattr(polygon, "geoms", [polygon]):
@@ -110,7 +111,9 @@ def box_edges(p_min: Sequence[float], p_max: Sequence[float]) -> np.ndarray:
 
 
 def _coloured(mesh: trimesh.Trimesh, rgb: tuple[int, int, int]) -> trimesh.Trimesh:
-    mesh.visual.vertex_colors = np.tile(np.array([*rgb, 255], dtype=np.uint8), (len(mesh.vertices), 1))
+    # A primitive's visual is trimesh's ColorVisuals; its type is the union of every kind of visual.
+    colours = np.tile(np.array([*rgb, 255], dtype=np.uint8), (len(mesh.vertices), 1))
+    mesh.visual.vertex_colors = colours  # pyright: ignore[reportAttributeAccessIssue, reportOptionalMemberAccess]
     return mesh
 
 
@@ -133,7 +136,7 @@ def crazyflie_mesh(scale: float = 1.0) -> trimesh.Trimesh:
     camera = trimesh.creation.box(extents=(0.008, 0.012, 0.010))
     camera.apply_translation((0.5 * _BODY_SIDE_M + 0.004, 0.0, 0.0))
     parts.append(_coloured(camera, _CAMERA_RGB))
-    mesh = trimesh.util.concatenate(parts)
+    mesh = cast(trimesh.Trimesh, trimesh.util.concatenate(parts))
     mesh.apply_scale(scale)
     return mesh
 

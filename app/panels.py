@@ -244,7 +244,7 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
 
     _on_edit(half_fov_h, order, lambda: handlers.set_half_fov(client, "h", math.radians(half_fov_h.value)))
     _on_edit(half_fov_v, order, lambda: handlers.set_half_fov(client, "v", math.radians(half_fov_v.value)))
-    for (index, *_), slider in zip(BOUND_SLIDERS, bounds):
+    for (index, *_limits), slider in zip(BOUND_SLIDERS, bounds):
         _on_edit(
             slider,
             order,

@@ -169,9 +169,9 @@ class VirtualLayer:
     is what they depend on (PoIs, FoV, workspace), so a drag of an obstacle reuses them."""
 
     key: tuple
-    horizontal: object
-    vertical: object
-    joint: object
+    horizontal: shapely.Geometry
+    vertical: shapely.Geometry
+    joint: shapely.Geometry
 
     @classmethod
     def of(cls, scn: Scenario, poi_ids, previous: tuple[VirtualLayer, ...]) -> VirtualLayer:

@@ -148,7 +148,7 @@ def why_line(plan: Plan, k: int) -> str:
         edge = min(xi, 1.0 - xi)
         parts.append(f"The yaw barrier pushes the heading back (xi {edge:.3f} from an edge; acts below mu {mu:g}, pole at chi {chi:g}).")
     working = planner.planner_margins(y)
-    near = min(working, key=working.get)
+    near = min(working, key=working.__getitem__)
     if working[near] < float(params.modulation_range):
         parts.append(f"The modulation steers along {WORKING_SET_NAMES.get(near, near)} ({working[near]:.3f} m away).")
     if k < len(plan.input):

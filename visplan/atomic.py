@@ -33,7 +33,7 @@ class WriteError(VisplanError, OSError):
         super().__init__(f"cannot write {os.fspath(path)}: {reason}", None, path)
         self.strerror = reason
 
-    def __reduce__(self) -> tuple[type[WriteError], tuple[str, str]]:
+    def __reduce__(self) -> tuple[type[WriteError], tuple[str, str | None]]:
         return type(self), (str(self.path), self.strerror)
 
 

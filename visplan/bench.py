@@ -19,7 +19,7 @@ import numpy as np
 import shapely
 from shapely import affinity
 from shapely.affinity import rotate, translate
-from shapely.geometry import box
+from shapely.geometry import Polygon, box
 
 from visplan import geometry
 from visplan.baselines.naive import NaiveController
@@ -104,7 +104,7 @@ def batch_update(n_states: int = 100_000, repeats: int = 5) -> dict:
     }
 
 
-def _obstacle_field(n: int, seed: int = 0) -> list:
+def _obstacle_field(n: int, seed: int = 0) -> tuple[list[Polygon], tuple[float, float]]:
     """``n`` rotated rectangles on a jittered grid in an 8 m square, none touching."""
     rng = np.random.default_rng(seed)
     side = math.ceil(math.sqrt(n + 1))
@@ -248,7 +248,7 @@ def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
     :func:`tag_detector` (``detect_ms_median``, ``detect_ms_p95``).
     """
     scn, states = bench_scene(seed)
-    result = {"width": scn.camera.width, "height": scn.camera.height,
+    result: dict[str, float] = {"width": scn.camera.width, "height": scn.camera.height,
               "obstacles": len(scn.obstacles), "tags": len(scn.pois), "frames": n_frames}
     for key, distortion in (("", None), ("distorted_", AI_DECK_DISTORTION)):
         renderer = Renderer(scn, distortion=distortion)

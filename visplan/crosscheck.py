@@ -8,6 +8,8 @@ many states, and ``visplan film`` outlines what :func:`detect_tags` finds.
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 
@@ -78,15 +80,15 @@ def expected_tag_views(
     grid = np.linspace(0.0, 1.0, 5)
     a, b = (g.ravel()[:, None] for g in np.meshgrid(grid, grid))
     size = np.array([pinhole.width - 1, pinhole.height - 1])
-    mounts = dict(zip(scn.poi_ids, tag_mounts(scn) if mounts is None else mounts))
+    mount_of = dict(zip(scn.poi_ids, tag_mounts(scn) if mounts is None else mounts))
     for poi_id in poi_ids:
         poi = scn.poi(poi_id)
-        mount = mounts[poi_id]
-        corners = tag_corners(poi.position, y[:3], poi.tag_size, mount)
+        mount = mount_of[poi_id]
+        corners = tag_corners(np.asarray(poi.position), y[:3], poi.tag_size, mount)
         samples = corners[0] + a * (corners[1] - corners[0]) + b * (corners[3] - corners[0])
         blocked = sight_blocked(scn, y[:3], np.concatenate([[poi.position], samples]))
         p_cam = poi_in_camera(corners, y)
-        entry = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
+        entry: dict[str, Any] = {"poi": poi_id, "corners_px": None, "width_px": 0.0}
         out.append(entry)
         if np.all(np.isfinite(mount)) and (y[:2] - poi.position[:2]) @ mount <= 0.0:
             entry.update(expect="hidden", reason="back of a wall tag")

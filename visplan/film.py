@@ -199,7 +199,7 @@ def film(traj_path, out_path, *, fps: float | None = None, progress=None) -> Non
 
 
 def _write_mp4(traj, tmp: Path, out_path: Path, fps: float, progress) -> None:
-    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (2 * VIEW_PX, VIEW_PX))
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter.fourcc(*"mp4v"), fps, (2 * VIEW_PX, VIEW_PX))
     if not writer.isOpened():
         raise WriteError(out_path, "OpenCV cannot write an mp4v video here")
     try:

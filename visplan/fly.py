@@ -215,7 +215,7 @@ class CrazyflieSim:
             def one(d, inputs):
                 command, force = inputs
                 d = F.state_control(d, command[None, None, :])
-                d = d.replace(states=d.states.replace(force=force[None, None, :]))
+                d = d.replace(states=d.states.replace(force=force[None, None, :]))  # pyright: ignore[reportAttributeAccessIssue] (flax struct dataclasses)
                 d = step(d, n_steps=substeps)
                 return d, (d.states.pos[0, 0], d.states.quat[0, 0])
 
@@ -244,7 +244,9 @@ class CrazyflieSim:
         commands = np.concatenate([commands, np.repeat(commands[-1:], pad, axis=0)])
         forces_n = np.concatenate([forces_n, np.zeros((pad, 3))])
         data = self._initial
-        data = data.replace(states=data.states.replace(pos=jnp.asarray(start_xyz, dtype=jnp.float32)[None, None, :]))
+        data = data.replace(  # pyright: ignore[reportAttributeAccessIssue] (flax struct dataclasses)
+            states=data.states.replace(pos=jnp.asarray(start_xyz, dtype=jnp.float32)[None, None, :])  # pyright: ignore[reportAttributeAccessIssue]
+        )
         positions, quats = [], []
         for k in range(n_chunks):
             rows = slice(k * self.chunk_steps, (k + 1) * self.chunk_steps)
@@ -392,7 +394,7 @@ def fly_plan(
 
     plan = PlanSamples.from_arrays(t_s, states)
     sigma = fit.retiming.plan_time(np.minimum(t_flight, fit.poly.duration_s))
-    active = tuple(tuple(active_pois[k]) for k in plan.step_index(sigma))
+    active = tuple(tuple(active_pois[int(k)]) for k in plan.step_index(sigma))
     # The planner's model (a level camera at the flown position and yaw), its FoV margins
     # renamed ``*_level``, beside the camera tilted with the body.
     margins = {f"{name}_level" if name in CAMERA_MARGINS else name: values

@@ -21,11 +21,11 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 import shapely
-from shapely.geometry import MultiPolygon, Polygon, box
+from shapely.geometry import GeometryCollection, MultiPolygon, Polygon, box
 
 if TYPE_CHECKING:
     from visplan.scenario import Scenario
@@ -575,10 +575,11 @@ def convex_partition(polygon) -> list[Polygon]:
     stays convex, largest first (Hertel-Mehlhorn style): a convex polygon comes back as itself
     and an L shape as two pieces.
     """
-    polygon = (polygon if isinstance(polygon, Polygon) else Polygon(polygon)).normalize()
+    polygon = cast(Polygon, (polygon if isinstance(polygon, Polygon) else Polygon(polygon)).normalize())
     if _is_convex(polygon):
         return [polygon]
-    pieces = [tri.normalize() for tri in shapely.constrained_delaunay_triangles(polygon).geoms]
+    triangles = cast(GeometryCollection, shapely.constrained_delaunay_triangles(polygon))
+    pieces = [cast(Polygon, tri.normalize()) for tri in triangles.geoms]
     merged = True
     while merged:
         merged = False
@@ -589,7 +590,7 @@ def convex_partition(polygon) -> list[Polygon]:
                     continue
                 union = shapely.union(pieces[i], pieces[j]).normalize()
                 if isinstance(union, Polygon) and _is_convex(union):
-                    pieces[i] = shapely.simplify(union, 1e-12)
+                    pieces[i] = cast(Polygon, shapely.simplify(union, 1e-12))
                     del pieces[j]
                     merged = True
                     break
@@ -688,10 +689,10 @@ def sight_blocked(scn: Scenario, p_world_cam: np.ndarray, p_world_targets: np.nd
     for end in (cam[None], targets):
         inside = shapely.contains_xy(polygons[None, :], end[:, 0:1], end[:, 1:2]) & (end[:, 2:3] <= tops)
         blocked |= inside.any(axis=1)
-    lines = shapely.linestrings(
+    lines = np.asarray(shapely.linestrings(
         np.stack([np.broadcast_to(cam[:2], targets[:, :2].shape), targets[:, :2]], axis=1)
-    )
-    pieces = shapely.intersection(lines[:, None], polygons[None, :]).ravel()
+    ))
+    pieces = np.asarray(shapely.intersection(lines[:, None], polygons[None, :])).ravel()
     # A point of contact is a graze, or a target on the prism's wall (a tag on it): only
     # a stretch of positive length inside a footprint can hide anything.
     pieces[shapely.length(pieces) <= 1e-12] = None

@@ -388,6 +388,7 @@ class MissionController:
         y = tuple(float(v) for v in y)
         self._advance(y)
         self._step += 1
+        assert self._controller is not None, "start() plans the first leg"
         return self._controller.velocity(t_s, y)
 
 
@@ -438,4 +439,5 @@ class SegmentSequence:
             self._earlier_solves_s.extend(getattr(self._controller, "solve_times_s", None) or [])
             self._controller = self.factory(self.scn, self.segments[self.segment_index])
         self._step += 1
+        assert self._controller is not None, "start() builds the first segment's controller"
         return np.asarray(self._controller.velocity(t_s, np.asarray(y)), dtype=float)

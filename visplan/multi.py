@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import shapely
@@ -98,8 +99,8 @@ def pair_region(q_i_xy, q_j_xy, half_fov_h: float, tol_m: float = 1e-4) -> Polyg
     normal = np.array([-chord[1], chord[0]]) / c
     discs = [_circle(mid + s * offset * normal, radius, tol_m) for s in (1.0, -1.0)]
     if theta < 0.5 * math.pi:
-        return shapely.union(*discs)
-    return shapely.intersection(*discs)
+        return cast(Polygon, discs[0].union(discs[1]))
+    return cast(Polygon, discs[0].intersection(discs[1]))
 
 
 def horizontal_virtual_obstacle(pois_xy, half_fov_h: float, tol_m: float = 1e-4):
@@ -453,7 +454,7 @@ def bench_table(ns=(1, 2, 4, 8), seed: int = 0, repeats: int = 3) -> list[dict]:
                 "pairs": int(n * (n - 1) // 2),
                 "analytic_ms": 1e3 * analytic_s,
                 "total_ms": 1e3 * total_s,
-                "union_area_m2": float(vo.union.area),
+                "union_area_m2": float(shapely.area(vo.union)),
             }
         )
     return rows

@@ -172,11 +172,11 @@ def random_multi_scenario(seed: int, n_pois: int = 2, n_obstacles: tuple[int, in
         )
         ids = tuple(p.id for p in pois)
         free = MissionPlanner(base).free_set(ids)
-        parts = [p for p in (free.geoms if hasattr(free, "geoms") else [free]) if p.area > 1.0]
+        parts = [p for p in getattr(free, "geoms", [free]) if p.area > 1.0]
         if not parts:
             continue
         inner = max(parts, key=lambda p: p.area).buffer(-0.05)
-        part = max(inner.geoms, key=lambda p: p.area) if hasattr(inner, "geoms") else inner
+        part = max(getattr(inner, "geoms", [inner]), key=lambda p: p.area)
         if part.is_empty:
             continue
         planner = Planner(base)

@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import heapq
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import cast
 
 import cv2
 import numpy as np
@@ -762,16 +764,17 @@ def _boxes_meet(bbox: np.ndarray, rois: np.ndarray) -> np.ndarray:
     """Whether each face box ``(F, 4)`` meets any pixel box ``(R, 4)`` (``x0, y0, x1, y1``)."""
     if len(rois) == 0:
         return np.zeros(len(bbox), dtype=bool)
-    return (
+    meets = (
         (bbox[:, None, 0] <= rois[None, :, 2] + 1)
         & (bbox[:, None, 2] >= rois[None, :, 0] - 1)
         & (bbox[:, None, 1] <= rois[None, :, 3] + 1)
         & (bbox[:, None, 3] >= rois[None, :, 1] - 1)
-    ).any(axis=1)
+    )
+    return cast(np.ndarray, np.asarray(meets).any(axis=1))
 
 
 def camera_view(
-    scn: Scenario, y: np.ndarray, *, distortion: tuple[float, float, float, float, float] | None = None,
+    scn: Scenario, y: Sequence[float] | np.ndarray, *, distortion: tuple[float, float, float, float, float] | None = None,
     blur: float = 0.0, noise: float = 0.0, rng: np.random.Generator | None = None,
 ) -> np.ndarray:
     """Grey image ``(H, W)`` uint8 of scenario ``scn`` from state ``y = [x, y, z, yaw]``.

@@ -240,7 +240,7 @@ def varied_starts(scn: Scenario, count: int, margin_m: float = 0.05,
         i = int(np.argmax(nearest))
         chosen.append(admissible[i])
         nearest = np.minimum(nearest, np.linalg.norm(admissible[:, :2] - admissible[i, :2], axis=1))
-    return [tuple(float(v) for v in y) for y in chosen]
+    return [(float(y[0]), float(y[1]), float(y[2]), float(y[3])) for y in chosen]
 
 
 def run_starts(scn: Scenario, starts: Sequence[tuple[float, ...]], figure: Path) -> list[tuple]:
@@ -598,7 +598,8 @@ def report(out_dir: str | os.PathLike = "docs") -> int:
     parts.append(_flown_markdown())
     parts.append(sweep_markdown(out))
     parts.append(_cost_markdown(all_cases))
+    casadi_version = casadi.__version__  # pyright: ignore[reportAttributeAccessIssue] (set at import, not typed)
     parts.append(f"Measured on {platform.machine()} with {os.cpu_count()} cores, Python "
-                 f"{platform.python_version()}, CasADi {casadi.__version__}.\n")
+                 f"{platform.python_version()}, CasADi {casadi_version}.\n")
     write_atomic(out / "evaluation.md", "\n".join(parts))
     return 0

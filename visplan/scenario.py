@@ -26,8 +26,9 @@ import typing
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import shapely
 
@@ -503,6 +504,22 @@ def _array(value: Any, where: str, length: int | None = None) -> Sequence[Any]:
     return value
 
 
+@typing.overload
+def _vector(value: Any, where: str, length: Literal[2]) -> tuple[float, float]: ...
+
+
+@typing.overload
+def _vector(value: Any, where: str, length: Literal[3]) -> tuple[float, float, float]: ...
+
+
+@typing.overload
+def _vector(value: Any, where: str, length: Literal[4]) -> tuple[float, float, float, float]: ...
+
+
+@typing.overload
+def _vector(value: Any, where: str, length: int | None) -> tuple[float, ...]: ...
+
+
 def _vector(value: Any, where: str, length: int | None) -> tuple[float, ...]:
     return tuple(
         _number(v, f"{where}[{i}]") for i, v in enumerate(_array(value, where, length))
@@ -520,12 +537,12 @@ def _read_workspace(value: Any) -> Workspace:
 def _read_camera(value: Any) -> Camera:
     d = _mapping(value, "camera")
     _check_keys(d, "camera", (), ("half_fov_h", "half_fov_v", "resolution", "intrinsics"))
-    resolution = AI_DECK_RESOLUTION
+    resolution: tuple[int, int] = AI_DECK_RESOLUTION
     if "resolution" in d:
         raw = _array(d["resolution"], "camera.resolution", 2)
-        resolution = tuple(_integer(v, f"camera.resolution[{i}]") for i, v in enumerate(raw))
+        resolution = (_integer(raw[0], "camera.resolution[0]"), _integer(raw[1], "camera.resolution[1]"))
         _check_resolution(resolution)
-    intrinsics = None
+    intrinsics: tuple[float, float, float, float] | None = None
     if "intrinsics" in d:
         intrinsics = _vector(d["intrinsics"], "camera.intrinsics", 4)
     given = [k for k in ("half_fov_h", "half_fov_v") if k in d]
@@ -742,7 +759,7 @@ def _check_resolution(resolution: Sequence[int]) -> None:
         if not 0 < v <= MAX_RESOLUTION_PX:
             raise ScenarioError(
                 f"camera.resolution[{i}]",
-                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v if abs(v) < 10**9 else 'about 10^%d' % (len(str(abs(v))) - 1)}",
+                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v if abs(v) < 10**9 else f'about 10^{len(str(abs(v))) - 1}'}",
             )
 
 
@@ -1036,7 +1053,7 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
     return parse_scenario_text(read_text_file(path, MAX_FILE_BYTES), os.fspath(path))
 
 
-def _bundled_dir() -> resources.abc.Traversable:
+def _bundled_dir() -> Traversable:
     return resources.files("visplan_assets").joinpath("scenarios")
 
 

@@ -64,7 +64,7 @@ def gvg_objects(scn: Scenario, poi_ids: Sequence[str]) -> list[Polygon]:
     the obstacles alone.
     """
     room = box(*scn.workspace.min[:2], *scn.workspace.max[:2])
-    parts = geometry.obstacle_polygons(scn.obstacles)
+    parts: list[shapely.Geometry] = list(geometry.obstacle_polygons(scn.obstacles))
     for poi_id in poi_ids:
         q = scn.poi(poi_id).position
         parts.append(geometry.occluded_region(q[:2], scn.obstacles, scn.workspace))
@@ -127,7 +127,7 @@ def voronoi_graph(objects: Sequence[Polygon], room: Polygon, clearance_m: float,
     normal = np.column_stack([-along[:, 1], along[:, 0]]) / length[:, None]
     mid = ends.mean(axis=1)
     offset = 1e-4 * np.minimum(spacing_m, length)[:, None] * normal
-    tree = shapely.STRtree(shapely.points(p_xy))
+    tree = shapely.STRtree(np.asarray(shapely.points(p_xy)))
     left = tree.query_nearest(shapely.points(mid + offset), all_matches=False)[1]
     right = tree.query_nearest(shapely.points(mid - offset), all_matches=False)[1]
     on_gvg = label[left] != label[right]
@@ -195,7 +195,7 @@ def _entries(graph: VoronoiGraph, label: np.ndarray, p_xy: np.ndarray,
     return found
 
 
-def gvg_path(start_xy: Sequence[float], goal_xy: Sequence[float], objects: Sequence[Polygon],
+def gvg_path(start_xy: Sequence[float] | np.ndarray, goal_xy: Sequence[float] | np.ndarray, objects: Sequence[Polygon],
              room: Polygon, clearance_m: float, spacing_m: float = 0.05) -> np.ndarray:
     """The planar path start -> GVG -> goal as an ``(K, 2)`` polyline [m].
 

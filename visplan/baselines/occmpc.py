@@ -116,7 +116,7 @@ def convex_pieces(polygon_xy: Sequence[Sequence[float]]) -> list[np.ndarray]:
     ]
 
 
-def _smax(terms: Sequence[ca.SX], tau: float) -> ca.SX:
+def _smax(terms: Sequence[ca.SX | float], tau: float) -> ca.SX:
     """Log-sum-exp maximum; exceeds the true maximum by at most ``tau * log(len(terms))``."""
     v = ca.vertcat(*terms)
     m = ca.mmax(v)
@@ -124,7 +124,7 @@ def _smax(terms: Sequence[ca.SX], tau: float) -> ca.SX:
     return m + tau * ca.log(ca.sum1(ca.exp((v - m) / tau)))
 
 
-def _smin(terms: Sequence[ca.SX], tau: float) -> ca.SX:
+def _smin(terms: Sequence[ca.SX | float], tau: float) -> ca.SX:
     return -_smax([-t for t in terms], tau)
 
 

@@ -90,6 +90,7 @@ class StraightController:
         self.to_goal = _shortest_to_goal(weights, goal_index)
 
     def _bearing(self, p_xy) -> float:
+        assert self.poi_xy is not None, "a bearing needs a watched PoI"
         return math.atan2(self.poi_xy[1] - p_xy[1], self.poi_xy[0] - p_xy[0])
 
     def _clear(self, a_xy: np.ndarray, b_xy: np.ndarray) -> np.ndarray:
@@ -97,7 +98,7 @@ class StraightController:
         if self.blocker.is_empty:
             return np.ones(len(a_xy), dtype=bool)
         lines = shapely.linestrings(np.stack([a_xy, b_xy], axis=1))
-        return ~shapely.intersects(self.blocker, lines)
+        return np.asarray(~shapely.intersects(self.blocker, lines))
 
     def route(self, p_xy) -> tuple[np.ndarray, float]:
         """``(next_xy, length_m)``: the first corner of the shortest path from ``p_xy`` to the goal

@@ -48,11 +48,12 @@ def stale_parts(out_path: str | os.PathLike[str], n_parts: int) -> list[Path]:
     pattern = re.compile(re.escape(out_path.stem) + r"_part(\d+)" + re.escape(out_path.suffix))
     if not out_path.parent.is_dir():
         return []
-    return sorted(
-        (path for path in out_path.parent.iterdir()
-         if (match := pattern.fullmatch(path.name)) and int(match.group(1)) > n_parts),
-        key=lambda path: int(pattern.fullmatch(path.name).group(1)),
-    )
+    numbers = {}
+    for path in out_path.parent.iterdir():
+        match = pattern.fullmatch(path.name)
+        if match and int(match.group(1)) > n_parts:
+            numbers[path] = int(match.group(1))
+    return sorted(numbers, key=numbers.__getitem__)
 
 
 def write_csv_parts(

@@ -211,7 +211,7 @@ def check_fit(
     velocity = poly.evaluate(t_s, order=1)
     acceleration = np.linalg.norm(poly.evaluate(t_s, order=2)[:, :3], axis=1)
     jerk = np.linalg.norm(poly.evaluate(t_s, order=3)[:, :3], axis=1)
-    active = [list(active_pois[k]) for k in plan.step_index(sigma_s)]
+    active = [list(active_pois[int(k)]) for k in plan.step_index(sigma_s)]
 
     margins = {name: np.asarray(values, dtype=float) for name, values in margins_fn(states, active).items()}
     margins["input"] = np.max(np.abs(velocity) - np.asarray(input_bounds, dtype=float), axis=1)

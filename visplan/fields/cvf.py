@@ -22,16 +22,19 @@ outside the admissible set, or jump across a barrier's pole, is halved (``dt`` s
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
+from shapely.geometry import Polygon
+from shapely.geometry.base import BaseGeometry
 
 from visplan import geometry
 from visplan.errors import VisplanError
 from visplan.camera import fov_margins_scalar, poi_in_camera
 from visplan.fields import horizontal, modulation, vertical
-from visplan.scenario import MissionSegment
+from visplan.scenario import MissionSegment, Scenario
 
 
 class PlanningError(VisplanError):
@@ -93,7 +96,7 @@ class ModulationGeometry:
     """
 
     reference_xy: tuple[float, float]
-    region: object
+    region: Polygon
     features: geometry.BoundaryFeatures
 
     @classmethod
@@ -175,7 +178,7 @@ class SceneGeometry:
     (:attr:`half_fov_h`, :attr:`half_fov_v`) and the floor and ceiling moved in by ``m``.
     """
 
-    def __init__(self, scn):
+    def __init__(self, scn: Scenario) -> None:
         self.scn = scn
         self.ws_min_xy = tuple(float(v) for v in scn.workspace.min[:2])
         self.ws_max_xy = tuple(float(v) for v in scn.workspace.max[:2])
@@ -209,13 +212,13 @@ class SceneGeometry:
         self.collision_zone = union.buffer(grow, quad_segs=8) if not union.is_empty else shapely.Polygon()
         disc_m = float(scn.standoff) + self.working_margin_m + tracking_m
         self.discs = shapely.union_all([shapely.Point(p.position[:2]).buffer(disc_m, quad_segs=16) for p in scn.pois])
-        self._regions: dict[str, object] = {}
+        self._regions: dict[str, Polygon] = {}
         self._radial: dict[str, geometry.RadialFunction] = {}
-        self._grown: dict[str, object] = {}
-        self._shadows: dict[str, object] = {}
+        self._grown: dict[str, BaseGeometry] = {}
+        self._shadows: dict[str, BaseGeometry] = {}
         self._shadow_features: dict[str, geometry.BoundaryFeatures | None] = {}
-        self._virtual: dict[frozenset, object] = {}
-        self._working: dict[frozenset, object] = {}
+        self._virtual: dict[frozenset, BaseGeometry] = {}
+        self._working: dict[frozenset, BaseGeometry] = {}
         self._planners: dict[tuple, Planner] = {}
 
     def _inner_box(self, margin_m: float):
@@ -297,10 +300,10 @@ class SceneGeometry:
                     max=(*scn.workspace.max[:2], self.z_ceiling_m),
                 )
                 vo = multi.virtual_obstacles(pois, self.half_fov_h, self.half_fov_v, heights, grid_m=0.04)
-                self._virtual[key] = vo.union.buffer(self.margin_m, quad_segs=3)
+                self._virtual[key] = shapely.buffer(vo.union, self.margin_m, quad_segs=3)
         return self._virtual[key]
 
-    def working_parts(self, poi_ids) -> dict[str, object]:
+    def working_parts(self, poi_ids) -> dict[str, BaseGeometry]:
         """What the working set gives up while watching ``poi_ids``, by the constraint it
         serves (see the class docstring)."""
         shadows = [self.shadows(pid) for pid in poi_ids]
@@ -355,7 +358,7 @@ class SceneGeometry:
         """The CVF of a goal and PoI set in this scene, built once and shared (the mission
         planner's legs, the playground's field layer). ``on_poi``: modulate in the PoI's own
         cell (one PoI only) rather than the goal's star cell; default: the PoI's for one PoI."""
-        goal = tuple(float(v) for v in goal)
+        goal = (float(goal[0]), float(goal[1]), float(goal[2]), float(goal[3]))
         poi_ids = tuple(poi_ids)
         on_poi = len(poi_ids) == 1 if on_poi is None else bool(on_poi and len(poi_ids) == 1)
         key = (goal, poi_ids, on_poi)
@@ -385,7 +388,10 @@ class Planner:
     tracking margin (:class:`SceneGeometry`); metrics stay exact.
     """
 
-    def __init__(self, scn, segment=None, reference_xy=None, scene: SceneGeometry | None = None):
+    def __init__(
+        self, scn: Scenario, segment: MissionSegment | None = None,
+        reference_xy: Sequence[float] | None = None, scene: SceneGeometry | None = None,
+    ) -> None:
         self.scn = scn
         self.scene = scene if scene is not None else SceneGeometry(scn)
         _check_tracking_margin(self.scene)
@@ -394,7 +400,7 @@ class Planner:
         self.goal = tuple(float(v) for v in segment.goal)
         self.poi_ids = tuple(segment.pois)
         pois = [scn.poi(pid) for pid in self.poi_ids]
-        self.pois_xyz = [tuple(float(v) for v in p.position) for p in pois]
+        self.pois_xyz = [(float(p.position[0]), float(p.position[1]), float(p.position[2])) for p in pois]
         self.pois_xy = [(p[0], p[1]) for p in self.pois_xyz]
         self.disc_centres_xy = [(float(p.position[0]), float(p.position[1])) for p in scn.pois]
         self._pois_xyz_np = np.array(self.pois_xyz, dtype=float).reshape(-1, 3)
@@ -607,7 +613,7 @@ class Planner:
                 )
 
     # -------------------------------------------------------------- the field
-    def velocity(self, y) -> tuple[float, float, float, float]:
+    def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
         """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y`` (scalar path)."""
         x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
         k = float(self.params.gain)
@@ -733,7 +739,7 @@ class Planner:
             tie = np.where(nearer, float(self.params.tie_break), tie)
         return modulation.modulate_batch(f, dist, n_out, e, self.range_m, True, tie)
 
-    def xi(self, y) -> float:
+    def xi(self, y: Sequence[float] | np.ndarray) -> float:
         """Where the yaw sits in the current FoV window (0 and 1 are its edges)."""
         return self._xi_at(y)
 

@@ -28,7 +28,7 @@ import statistics
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import psutil
 from distributed import Client, LocalCluster
@@ -127,7 +127,7 @@ def measure(seeds: int = 6, repeats: int = 3) -> dict:
                     ("cluster_start_s", two["start_s"]), ("warm_up_s", two["warm_s"]),
                     ("scheduler_ms_per_task", two["noop_s"])):
                 samples.setdefault(key, []).append(value)
-    m = {key: statistics.median(values) for key, values in samples.items()}
+    m: dict[str, Any] = {key: statistics.median(values) for key, values in samples.items()}
     for key in ("serial_ms", "engine_1_ms", "overhead_ms", "serial_cpu_ms", "engine_1_cpu_ms",
                 "overhead_cpu_ms", "per_task_cpu_ms", "scheduler_ms_per_task"):
         m[key] *= 1e3

@@ -28,7 +28,7 @@ import warnings
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, TextIO
+from typing import Any, Iterator, TextIO, cast
 
 from distributed import Client, LocalCluster, WorkerPlugin, as_completed, get_worker
 from distributed.client import FutureCancelledError
@@ -79,7 +79,9 @@ class SandboxPlugin(WorkerPlugin):
 def fly(runs: tuple[RunSpec, ...]) -> list[dict[str, Any]]:
     """The Dask task: ``runs`` flown one after the other in the calling worker thread's
     sandbox, each within its own time limit."""
-    sandbox = get_worker().plugins[PLUGIN_NAME].sandbox()
+    plugin = get_worker().plugins[PLUGIN_NAME]
+    assert isinstance(plugin, SandboxPlugin)
+    sandbox = plugin.sandbox()
     return [sandbox.run(run) for run in runs]
 
 
@@ -131,7 +133,7 @@ class Progress:
 
     def finish(self) -> None:
         self._draw()
-        if self.tty:
+        if self.tty and self.stream is not None:
             self.stream.write("\n")
 
     def line(self) -> str:
@@ -205,6 +207,7 @@ def write_manifest(spec: SweepSpec, out_dir: Path) -> None:
     grids = {g["scenario"]: g for g in manifest.get("start_grids", [])}
     for grid in spec.start_grids:
         file_name = f"start_grid_{grid.source.label}.json"
+        assert grid.source.scenario is not None, "a start grid's scenario is loaded when the spec is read"
         save_scenario(grid.source.scenario, out_dir / file_name)
         grids[grid.source.label] = {"scenario": grid.source.label, "file": file_name,
                                     "spacing_m": grid.spacing_m, "starts": len(grid.starts)}
@@ -261,7 +264,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
                 client = stack.enter_context(connect(workers, scheduler))
             _say(stream, f"sweep {spec.name}: {len(pending)} runs to go of {len(spec.runs)} "
                          f"({outcome.stored_before} stored already), "
-                         f"{sum(client.nthreads().values())} worker threads so far")
+                         f"{_threads(client)} worker threads so far")
             line, outcome.dashboard = dashboard_line(client)
             _say(stream, line)
             client.register_plugin(SandboxPlugin(), name=PLUGIN_NAME)
@@ -286,9 +289,9 @@ def _submit_all(client: Client, runs: list[RunSpec], runs_per_task: int
                 ) -> Iterator[dict[str, Any]]:
     """Rows of ``runs`` as their tasks finish; a few times the cluster's threads are in
     flight at a time, so that the scheduler never holds a whole large sweep."""
-    window = max(64, 4 * sum(client.nthreads().values()))
+    window = max(64, 4 * _threads(client))
     batches = (tuple(runs[i:i + runs_per_task]) for i in range(0, len(runs), runs_per_task))
-    by_key: dict[str, tuple[RunSpec, ...]] = {}
+    by_key: dict[Any, tuple[RunSpec, ...]] = {}
 
     def submit(batch: tuple[RunSpec, ...]):
         future = client.submit(fly, batch, key=f"visplan-runs-{batch[0].run_id}-{len(batch)}")
@@ -308,6 +311,11 @@ def run_serial(spec: SweepSpec) -> list[dict[str, Any]]:
     """Every run of ``spec`` flown in this process, in order, without a time limit."""
     cache: OrderedDict = OrderedDict()
     return [execute_run(run, cache) for run in spec.runs]
+
+
+def _threads(client: Client) -> int:
+    """Worker threads of the cluster now (a synchronous client answers at once)."""
+    return sum(cast(dict[str, int], client.nthreads()).values())
 
 
 def _say(stream: TextIO | None, text: str) -> None:

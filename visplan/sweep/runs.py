@@ -95,6 +95,7 @@ def build_scenario(source: Source, cache: OrderedDict | None = None) -> Scenario
         cache.move_to_end(key)
         return cache[key]
     args = dict(source.generator)
+    assert source.seed is not None, "a generated scenario has its seed"
     if source.kind == "random":
         scn = random_scenario(source.seed, args["kind"], n_obstacles=tuple(args["n_obstacles"]))
     else:

@@ -54,10 +54,12 @@ class Sandbox:
         """The row of ``run``, flown in the child within ``run.time_limit_s``."""
         if self._proc is None:
             self._start()
+        to_child, from_child = self._to_child, self._from_child
+        assert to_child is not None and from_child is not None, "_start connects both ends"
         try:
-            self._to_child.send(run)
-            if self._from_child.poll(run.time_limit_s):
-                return self._from_child.recv()
+            to_child.send(run)
+            if from_child.poll(run.time_limit_s):
+                return from_child.recv()
         except (EOFError, OSError):
             return failed_row(run, "lost", self._death())
         self.close()
@@ -70,7 +72,8 @@ class Sandbox:
         self._proc.kill()
         self._proc.wait()
         for end in (self._to_child, self._from_child, self._stderr):
-            end.close()
+            if end is not None:
+                end.close()
         self._proc = None
 
     def _start(self) -> None:
@@ -95,13 +98,15 @@ class Sandbox:
 
     def _death(self) -> str:
         """Why the child is gone, once it is: its exit status and its last line on stderr."""
+        proc, stderr = self._proc, self._stderr
+        assert proc is not None and stderr is not None, "only a started child dies"
         try:
-            code = self._proc.wait(timeout=EXIT_WAIT_S)
+            code = proc.wait(timeout=EXIT_WAIT_S)
         except subprocess.TimeoutExpired:
-            self._proc.kill()
-            code = self._proc.wait()
-        self._stderr.seek(0)
-        lines = self._stderr.read().decode(errors="replace").strip().splitlines()
+            proc.kill()
+            code = proc.wait()
+        stderr.seek(0)
+        lines = stderr.read().decode(errors="replace").strip().splitlines()
         self.close()
         if code < 0:
             status = f"killed by {signal.Signals(-code).name}"

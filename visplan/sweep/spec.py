@@ -323,7 +323,7 @@ def _start_grid(value: Any, where: str, base_dir: Path) -> StartGrid:
         raise SpecError(f"{where}.scenario", "needs a bundled or file scenario")
     source = dataclasses.replace(sources[0], category="start grid")
     spacing = _positive(args["spacing_m"], f"{where}.spacing_m")
-    starts = grid_starts(source.scenario, spacing)
+    starts = grid_starts(sources[0].scenario, spacing)
     if not starts:
         raise SpecError(where, f"no admissible start on a {spacing:g} m grid")
     return StartGrid(source, starts, spacing)
