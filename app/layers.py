@@ -22,8 +22,7 @@ import viser
 
 from visplan.tags import tag_mounts
 from visplan_app import meshes
-from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document
-from visplan_app.plan import vector_field
+from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document, vector_field
 from visplan_app.state import ObstacleFrame
 from visplan_app.teaching import Teaching, teaching_view
 

@@ -20,8 +20,8 @@ import numpy as np
 import viser
 import viser.uplot
 
-from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
 from visplan_app.layers import LAYER_DEFAULTS, LAYERS
+from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
 from visplan_app.state import half_fovs
 
 #: Title and help of each layer's toggle, by name (from :data:`visplan_app.layers.LAYERS`).

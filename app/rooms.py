@@ -20,9 +20,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from visplan.atomic import WriteError
 from visplan.errors import VisplanError
 from visplan_app.plan import InvalidEdit, parse_document
-from visplan.atomic import WriteError
 from visplan_app.state import History, PlaygroundState, remove_left_temps, slow_mark, write_json
 
 DEFAULT_ROOM = "default"

@@ -54,7 +54,7 @@ class ObstacleFrame:
     origin_xy: tuple[float, float]
 
     @classmethod
-    def of_polygon(cls, polygon_xy) -> "ObstacleFrame":
+    def of_polygon(cls, polygon_xy) -> ObstacleFrame:
         centroid = shapely.Polygon(polygon_xy).centroid
         cx, cy = float(centroid.x), float(centroid.y)
         return cls(tuple((float(x) - cx, float(y) - cy) for x, y in polygon_xy), (cx, cy))
@@ -325,7 +325,7 @@ class History:
         return {"undo": self.undo, "redo": self.redo}
 
     @classmethod
-    def from_json(cls, data) -> "History":
+    def from_json(cls, data) -> History:
         """A history read back from :meth:`to_json`; anything malformed gives an empty one, and
         a document that is not :func:`showable` is left out."""
         if not isinstance(data, dict):

@@ -38,8 +38,8 @@ from tests.browser.support import (  # noqa: E402
     client_of,
     free_port,
     launch,
-    open_session,
     open_page,
+    open_session,
     view_drawn,
     wait_until,
 )

@@ -23,8 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.test_guarantees import Outcome, _mission, _single  # noqa: E402 - the repository root must be on the path first
 from tests.legal_cases import CATEGORIES  # noqa: E402
+from tests.test_guarantees import Outcome, _mission, _single  # noqa: E402 - the repository root must be on the path first
 
 
 def _reason(outcome: Outcome) -> str:

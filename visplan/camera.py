@@ -101,7 +101,7 @@ class Pinhole:
     distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     @classmethod
-    def from_camera(cls, camera, distortion=(0.0, 0.0, 0.0, 0.0, 0.0)) -> "Pinhole":
+    def from_camera(cls, camera, distortion=(0.0, 0.0, 0.0, 0.0, 0.0)) -> Pinhole:
         """Intrinsics of a scenario's ``Camera`` (its ``fx, fy, cx, cy, resolution``)."""
         width, height = camera.resolution
         return cls(camera.fx, camera.fy, camera.cx, camera.cy, int(width), int(height), tuple(distortion))

@@ -41,13 +41,13 @@ from typing import TextIO
 
 import numpy as np
 
-from visplan.fields.horizontal import wrap_angle_batch
+from visplan.errors import VisplanError
 from visplan.export import FitOptions, fit_trajectory, format_report, load_flight
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
 from visplan.export.flight import FlightFit
 from visplan.export.poly import PiecewisePoly, PlanSamples
+from visplan.fields.horizontal import wrap_angle_batch
 from visplan.metrics import VIOLATION_TOL, trajectory_margins
-from visplan.errors import VisplanError
 from visplan.scenario import Scenario
 from visplan.simulate import Trajectory
 
@@ -195,9 +195,9 @@ class CrazyflieSim:
         # detail: none of it concerns this use.
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), _quiet_stderr_fd():
             warnings.simplefilter("ignore")
+            import crazyflow.sim.functional as F
             import jax
             import jax.numpy as jnp
-            import crazyflow.sim.functional as F
             from crazyflow.control import Control
             from crazyflow.drones import Drone
             from crazyflow.sim import Sim

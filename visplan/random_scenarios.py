@@ -19,7 +19,7 @@ from shapely.geometry import Polygon, box
 
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import Planner, PlanningError
-from visplan.scenario import Camera, Obstacle, Poi, PlannerParams, Scenario, Workspace
+from visplan.scenario import Camera, Obstacle, PlannerParams, Poi, Scenario, Workspace
 
 KINDS = ("any", "crossing", "opposite")
 

@@ -18,20 +18,29 @@ import platform
 import shutil
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable, Sequence
 
 import casadi
 import numpy as np
 
 from visplan import metrics
-from visplan.metrics import VIOLATION_TOL
 from visplan.atomic import write_atomic
 from visplan.baselines.occmpc import OccMpcParams, bench_solve_times, closed_loop
-from visplan.compare import (FIGURES, VIOLATIONS, VISIBILITY, Row, format_number,
-                             plot_top_view, row_of, run_comparison, run_planners)
+from visplan.compare import (
+    FIGURES,
+    VIOLATIONS,
+    VISIBILITY,
+    Row,
+    format_number,
+    plot_top_view,
+    row_of,
+    run_comparison,
+    run_planners,
+)
 from visplan.fields.cvf import Planner
+from visplan.metrics import VIOLATION_TOL
 from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario
 from visplan.simulate import Trajectory

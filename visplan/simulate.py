@@ -107,7 +107,7 @@ class Trajectory:
         }
 
     @classmethod
-    def from_json(cls, d: dict) -> "Trajectory":
+    def from_json(cls, d: dict) -> Trajectory:
         """Read a trajectory dict; raises :class:`ScenarioError` naming the bad field.
 
         Checks what every reader relies on: the scenario; ``t`` evenly spaced by ``dt`` from 0

@@ -27,15 +27,16 @@ Units: metres, seconds, radians; ``xy`` arrays are ``(N, 2)``, world frame.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiPoint, Point, Polygon, box
 
-from visplan.fields.horizontal import wrap_angle
 from visplan import geometry, multi
+from visplan.fields.horizontal import wrap_angle
 from visplan.graphs import shortest_path
 
 if TYPE_CHECKING:

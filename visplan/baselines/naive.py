@@ -7,7 +7,6 @@ two differ only in the field.
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from visplan.fields.horizontal import wrap_angle

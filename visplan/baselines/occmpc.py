@@ -36,8 +36,9 @@ Units: metres, seconds, radians.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import casadi as ca
 import numpy as np

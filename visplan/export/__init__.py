@@ -30,13 +30,13 @@ from typing import TextIO
 import numpy as np
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 from visplan.export.crazyswarm import write_csv_parts
 from visplan.export.flight import FIRMWARE_TILT_LIMIT_DEG, FitOptions, FlightFit, fit_flight, tilt_deg
 from visplan.export.mjcf import tag_mounts, write_scene
 from visplan.export.poly import PlanSamples
 from visplan.export.setpoints import MAX_RATE_HZ, format_setpoints_csv, sample_setpoints
 from visplan.metrics import trajectory_margins
-from visplan.errors import VisplanError
 from visplan.scenario import ScenarioError
 from visplan.simulate import Trajectory, load_trajectory
 

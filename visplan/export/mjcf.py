@@ -45,8 +45,8 @@ from visplan.atomic import write_atomic
 from visplan.export.flatness import R_world_body, quat_xyzw
 from visplan.export.poly import PiecewisePoly
 from visplan.geometry import convex_partition
-from visplan.tags import printed_side_m, tag_image
 from visplan.scenario import Scenario
+from visplan.tags import printed_side_m, tag_image
 
 TAG_THICKNESS_M = 0.004
 """Thickness of a tag's card (m)."""

@@ -31,8 +31,8 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from visplan import geometry
-from visplan.errors import VisplanError
 from visplan.camera import fov_margins_scalar, poi_in_camera
+from visplan.errors import VisplanError
 from visplan.fields import horizontal, modulation, vertical
 from visplan.scenario import MissionSegment, Scenario
 
@@ -46,7 +46,7 @@ class PlanningError(VisplanError):
         super().__init__(message, field)
 
 
-def _check_tracking_margin(scene: "SceneGeometry") -> None:
+def _check_tracking_margin(scene: SceneGeometry) -> None:
     """Raise :class:`PlanningError` for a tracking margin that leaves no field of view or no
     room to fly in."""
     scn = scene.scn
@@ -100,7 +100,7 @@ class ModulationGeometry:
     features: geometry.BoundaryFeatures
 
     @classmethod
-    def build(cls, reference_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> "ModulationGeometry":
+    def build(cls, reference_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> ModulationGeometry:
         # Everything outside the cell, out to past the workspace, so that no point the robot can
         # reach lies outside both the cell and its complement.
         excluded = geometry.clip_box(ws_min_xy, ws_max_xy, 4.0).difference(region)
@@ -354,7 +354,7 @@ class SceneGeometry:
             return float(working.boundary.distance(point))
         return -float(working.distance(point))
 
-    def planner(self, goal, poi_ids, on_poi: bool | None = None) -> "Planner":
+    def planner(self, goal, poi_ids, on_poi: bool | None = None) -> Planner:
         """The CVF of a goal and PoI set in this scene, built once and shared (the mission
         planner's legs, the playground's field layer). ``on_poi``: modulate in the PoI's own
         cell (one PoI only) rather than the goal's star cell; default: the PoI's for one PoI."""

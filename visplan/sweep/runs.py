@@ -21,10 +21,10 @@ import numpy as np
 
 import visplan
 from visplan import metrics
-from visplan.metrics import VIOLATION_TOL
 from visplan.baselines import CONTROLLERS, Planner
 from visplan.compare import VIOLATIONS, VISIBILITY, path_length_m
 from visplan.fields.cvf import PlanningError
+from visplan.metrics import VIOLATION_TOL
 from visplan.random_scenarios import random_multi_scenario, random_scenario
 from visplan.scenario import Scenario, ScenarioError
 from visplan.sweep.spec import RunSpec, Source, custom_planner, with_parameters

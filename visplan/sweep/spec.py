@@ -24,17 +24,25 @@ import json
 import math
 import os
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from visplan import metrics
 from visplan.baselines import CONTROLLERS
 from visplan.random_scenarios import KINDS
-from visplan.scenario import (PlannerParams, Scenario, ScenarioError, load_bundled_scenario,
-                              load_scenario, scenario_to_dict, validate_scenario)
+from visplan.scenario import (
+    PlannerParams,
+    Scenario,
+    ScenarioError,
+    load_bundled_scenario,
+    load_scenario,
+    scenario_to_dict,
+    validate_scenario,
+)
 from visplan.start_grid import grid_pose
 
 DEFAULT_TIME_LIMIT_S = 300.0
