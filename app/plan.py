@@ -1,6 +1,6 @@
 """What the playground shows, computed from the edited scenario by the core (no viser here).
 
-``compute_plan`` turns a scenario document (the JSON shape of FORMATS.md) into a frozen
+``compute_plan`` turns a scenario document (the JSON shape of docs/formats.md) into a frozen
 :class:`Plan`: the CVF trajectory, its constraint margins, the occlusion-free regions and the
 virtual obstacles (with ``horizon_s``, a drag preview: the same geometry and only the first
 seconds of the flight); ``run_baseline`` adds a baseline's run with the steps where it breaks a
@@ -23,15 +23,12 @@ import shapely
 import visplan
 from visplan import multi
 from visplan.baselines import CONTROLLERS
+from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError, SceneGeometry
-from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
-from visplan.fields.vertical import height_band_batch
+from visplan.fields.horizontal import wrap_angle_batch
 from visplan.geometry import occlusion_free_region
-from visplan.metrics import trajectory_margins
+from visplan.metrics import VIOLATION_TOL, trajectory_margins
 from visplan.scenario import Scenario, ScenarioError, scenario_from_dict
-
-#: Margins above this count as violated (FORMATS.md: "zero violations" means <= 1e-9).
-VIOLATION_TOL_M = 1e-9
 
 #: The margins a trajectory is judged by, in the order the charts list them.
 MARGIN_KEYS = ("fov_h", "fov_v", "front", "occlusion", "collision")
@@ -51,13 +48,12 @@ class ObjectRef:
     key: str = ""
 
 
-class InvalidEdit(Exception):
+class InvalidEdit(VisplanError):
     """The edited scenario cannot be planned; ``target`` is the object the message is about."""
 
     def __init__(self, target: ObjectRef | None, message: str):
         super().__init__(message)
         self.target = target
-        self.message = message
 
 
 @dataclass(frozen=True)
@@ -151,7 +147,7 @@ def parse_document(doc: dict) -> Scenario:
 
 def _violated_steps(margins: dict[str, np.ndarray]) -> np.ndarray:
     stacked = np.stack([np.asarray(margins[name], dtype=float) for name in MARGIN_KEYS if name in margins])
-    return np.any(stacked > VIOLATION_TOL_M, axis=0)
+    return np.any(stacked > VIOLATION_TOL, axis=0)
 
 
 def run_baseline(scn: Scenario, planner: str) -> BaselineRun:
@@ -173,9 +169,9 @@ class VirtualLayer:
     is what they depend on (PoIs, FoV, workspace), so a drag of an obstacle reuses them."""
 
     key: tuple
-    horizontal: object
-    vertical: object
-    joint: object
+    horizontal: shapely.Geometry
+    vertical: shapely.Geometry
+    joint: shapely.Geometry
 
     @classmethod
     def of(cls, scn: Scenario, poi_ids, previous: tuple[VirtualLayer, ...]) -> VirtualLayer:
@@ -314,11 +310,9 @@ def vector_field(plan: Plan, y_drone: np.ndarray, segment: int, spacing_m: float
     xi = 0.5 if not math.isfinite(xi) else min(max(xi, 0.0), 1.0)
     # The window depends on position only; unwrapping it around yaw 0 is as good as any.
     planar = np.column_stack([xy, np.zeros((len(xy), 2))])
-    f_lo, f_hi, _, _ = yaw_window_batch(planar, p_pois[:, :2], scn.camera.half_fov_h)
+    f_lo, f_hi, _, _ = planner.window_batch(planar)
     planar[:, 3] = wrap_angle_batch(f_lo + xi * (f_hi - f_lo))
-    z_lo, z_hi, _, _ = height_band_batch(
-        planar, p_pois, math.tan(scn.camera.half_fov_v), scn.workspace.min[2], scn.workspace.max[2]
-    )
+    z_lo, z_hi, _, _ = planner.height_band_batch(planar)
     ok = seen & (f_hi > f_lo) & (z_hi > z_lo)
     # Where the drone's height lies outside a point's band, sample at the nearest admissible
     # height: the field is defined only inside the band, and the arrow is still drawn level.

@@ -6,7 +6,7 @@ document with the pure functions below, and plans once per burst. Each browser's
 timeline, layers) is not here but in :mod:`visplan_app.views`: nothing a browser does alone
 waits for a planner.
 
-The document is the scenario in its JSON shape (FORMATS.md), so an edit that makes it invalid
+The document is the scenario in its JSON shape (docs/formats.md), so an edit that makes it invalid
 can still be held, shown and fixed; it is parsed into a ``Scenario`` only for planning.
 Obstacles are moved as rigid bodies: each keeps its polygon in a local frame at its centroid
 (:class:`ObstacleFrame`), and a gizmo pose ``(x, y, yaw)`` places that frame in the world.
@@ -31,6 +31,7 @@ from typing import Any
 import shapely
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, MAX_NAME_CHARS, Camera, id_slug
 from visplan_app.plan import ObjectRef, Plan
 
@@ -53,7 +54,7 @@ class ObstacleFrame:
     origin_xy: tuple[float, float]
 
     @classmethod
-    def of_polygon(cls, polygon_xy) -> "ObstacleFrame":
+    def of_polygon(cls, polygon_xy) -> ObstacleFrame:
         centroid = shapely.Polygon(polygon_xy).centroid
         cx, cy = float(centroid.x), float(centroid.y)
         return cls(tuple((float(x) - cx, float(y) - cy) for x, y in polygon_xy), (cx, cy))
@@ -228,7 +229,7 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
     if isinstance(edit, SetHalfFov):
         camera = doc.setdefault("camera", {})
         # Half-angles given next to intrinsics override the pinhole's own, so the slider keeps
-        # the image model and changes only the constraint (FORMATS.md, camera).
+        # the image model and changes only the constraint (docs/formats.md, camera).
         camera["half_fov_h"], camera["half_fov_v"] = half_fovs(camera)
         camera["half_fov_" + edit.axis] = float(edit.value_rad)
         return doc, False
@@ -324,7 +325,7 @@ class History:
         return {"undo": self.undo, "redo": self.redo}
 
     @classmethod
-    def from_json(cls, data) -> "History":
+    def from_json(cls, data) -> History:
         """A history read back from :meth:`to_json`; anything malformed gives an empty one, and
         a document that is not :func:`showable` is left out."""
         if not isinstance(data, dict):
@@ -335,7 +336,7 @@ class History:
         return cls([d for d in undo if showable(d)], [d for d in redo if showable(d)])
 
 
-class WorkdirError(ValueError):
+class WorkdirError(VisplanError):
     """A file name the browser asked for that is not a scenario file inside the workdir."""
 
 

@@ -1,6 +1,6 @@
 """visplan: visibility-aware planning for a micro aerial vehicle with a forward camera.
 
-The public API (FORMATS.md)::
+The public API (docs/formats.md)::
 
     scn = visplan.load_scenario("assets/scenarios/default.json")
     planner = visplan.Planner(scn)
@@ -10,12 +10,18 @@ The public API (FORMATS.md)::
     img = visplan.camera_view(scn, y)
 """
 
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from visplan.errors import VisplanError
 from visplan.fields.cvf import CvfController, Planner, PlanningError
 from visplan.scenario import Scenario, ScenarioError, load_scenario, save_scenario
 from visplan.simulate import Trajectory, load_trajectory, save_trajectory, simulate
 
 
-def camera_view(scn, y, **options):
+def camera_view(scn: Scenario, y: Sequence[float] | np.ndarray, **options: Any) -> np.ndarray:
     """Synthetic greyscale image ``(H, W) uint8`` seen from state ``y`` (see
     :func:`visplan.render.camera_view`)."""
     from visplan.render import camera_view as render_view
@@ -30,6 +36,7 @@ __all__ = [
     "Scenario",
     "ScenarioError",
     "Trajectory",
+    "VisplanError",
     "camera_view",
     "load_scenario",
     "load_trajectory",

@@ -14,11 +14,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+AI_DECK_DISTORTION = (-0.070, -0.0064, -0.0027, -0.0020, 0.0)
+"""Plumb-bob coefficients ``(k1, k2, p1, p2, k3)`` measured for the AI-deck camera."""
+
+
+def R_body_cam() -> np.ndarray:
+    """Rotation taking camera-frame vectors to the body frame: the camera looks along body x,
+    its x (right) is body -y and its y (down) is body -z. ``R_world_cam(yaw)`` is the body's
+    yaw rotation times this."""
+    return np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
 
 def R_world_cam(yaw: float | np.ndarray) -> np.ndarray:
     """Rotation taking camera-frame vectors to the world frame, ``(..., 3, 3)``.
 
-    Columns are the camera's x (right), y (down) and z (forward) axes in world coordinates.
+    Columns are the camera's x (right), y (down) and z (forward) axes in world coordinates
+    (:func:`R_body_cam` turned by the heading ``yaw``).
     """
     c = np.cos(yaw)
     s = np.sin(yaw)
@@ -48,7 +59,7 @@ def poi_in_camera(p_world_poi: np.ndarray, y: np.ndarray) -> np.ndarray:
 def fov_margins(
     p_world_poi: np.ndarray, y: np.ndarray, half_fov_h: float, half_fov_v: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Signed FoV margins (m, positive = violated) of FORMATS.md: ``(fov_h, fov_v, front)``.
+    """Signed FoV margins (m, positive = violated) of docs/formats.md: ``(fov_h, fov_v, front)``.
 
     Multiplied out (``|xc| - tan(ah) zc`` rather than ``|xc / zc| - tan(ah)``) so that a point
     behind the camera reads as violated and nothing divides by zero.
@@ -90,7 +101,7 @@ class Pinhole:
     distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     @classmethod
-    def from_camera(cls, camera, distortion=(0.0, 0.0, 0.0, 0.0, 0.0)) -> "Pinhole":
+    def from_camera(cls, camera, distortion=(0.0, 0.0, 0.0, 0.0, 0.0)) -> Pinhole:
         """Intrinsics of a scenario's ``Camera`` (its ``fx, fy, cx, cy, resolution``)."""
         width, height = camera.resolution
         return cls(camera.fx, camera.fy, camera.cx, camera.cy, int(width), int(height), tuple(distortion))
@@ -113,3 +124,15 @@ class Pinhole:
             y_d = y_n * radial + p1 * (r2 + 2.0 * y_n * y_n) + 2.0 * p2 * x_n * y_n
             x_n, y_n = x_d, y_d
         return np.stack([self.fx * x_n + self.cx, self.fy * y_n + self.cy], axis=-1)
+
+
+def lens_fold_radius(distortion: tuple[float, float, float, float, float]) -> float:
+    """Normalised radius ``r = |(xc, yc)| / zc`` where the radial distortion stops growing.
+
+    The smallest positive root of ``d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)]``; ``inf`` when
+    it keeps growing. Beyond it the plumb-bob model maps points back towards the centre.
+    """
+    k1, k2, _, _, k3 = distortion
+    roots = np.roots([7.0 * k3, 5.0 * k2, 3.0 * k1, 1.0]) if any((k1, k2, k3)) else []
+    r2 = [z.real for z in np.atleast_1d(roots) if abs(z.imag) < 1e-12 and z.real > 0.0]
+    return math.sqrt(min(r2)) if r2 else math.inf

@@ -3,7 +3,7 @@
 This module owns argument parsing and the handling of bad input: a scenario or trajectory
 that cannot be used, a bad option or an unwritable output ends with one line on stderr
 that names the file and the field, and exit code 2, never a traceback. Exit codes
-(FORMATS.md): 0 done; 1 ran, but the goal was not reached or a constraint was violated
+(docs/formats.md): 0 done; 1 ran, but the goal was not reached or a constraint was violated
 (``check``: a state is not admissible); 2 bad input.
 
 The subcommands' work lives elsewhere and is imported only when that subcommand runs, so
@@ -23,8 +23,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
-from visplan.atomic import WriteError
 from visplan.baselines import CONTROLLERS
+from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError
 from visplan.metrics import VIOLATION_TOL
 from visplan.scenario import Scenario, ScenarioError, load_scenario
@@ -32,14 +32,14 @@ from visplan.scenario import Scenario, ScenarioError, load_scenario
 PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
-TOL = VIOLATION_TOL
 OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "dask": "sweep",
                      "pyarrow": "sweep"}
 """Packages only some commands need -> the extra that installs them."""
 
 
-class BadInput(Exception):
-    """Input the command cannot use; its message is the one line printed on stderr."""
+class BadInput(VisplanError):
+    """An option or an output the command cannot use; its message is the one line printed on
+    stderr (it names the option or the file itself)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The ``visplan`` argument parser with all subcommands."""
     parser = _Parser(
         prog="visplan",
-        description="Visibility-aware planning for a camera drone (FORMATS.md).",
+        description="Visibility-aware planning for a camera drone (docs/formats.md).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -200,13 +200,6 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _load(path: Path) -> Scenario:
-    try:
-        return load_scenario(path)
-    except ScenarioError as err:
-        raise BadInput(err.located()) from None
-
-
 def _fmt_margin(name: str, value: float) -> str:
     unit = "m/s or rad/s" if name == "input" else "m"
     shown = f"{value:+.3f}"
@@ -252,11 +245,11 @@ def _watching(pois: Sequence[str]) -> str:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    scn = _load(args.scenario)
+    scn = load_scenario(args.scenario)
     all_ok = True
     for name, y, pois in _checkpoints(scn):
         margins = _margins(scn, y, pois)
-        bad = {k: v for k, v in margins.items() if v > TOL}
+        bad = {k: v for k, v in margins.items() if v > VIOLATION_TOL}
         if bad:
             all_ok = False
             print(f"{name} ({_watching(pois)}): NOT admissible: {_listing(bad)}")
@@ -278,7 +271,7 @@ def _writable_target(path: Path, option: str) -> None:
 
 def _summary(traj: Any, out: Path | None) -> tuple[str, bool]:
     maxima = {k: v for k, v in traj.metrics.get("max_violation", {}).items() if v is not None}
-    violated = {k: v for k, v in maxima.items() if v > TOL}
+    violated = {k: v for k, v in maxima.items() if v > VIOLATION_TOL}
     steps = len(traj.t) - 1
     if traj.reached:
         head = f"{traj.planner}: reached the goal in {traj.time_to_goal:.2f} s ({steps} steps)"
@@ -293,11 +286,11 @@ def cmd_run(args: argparse.Namespace) -> int:
     from visplan import simulate
     from visplan.simulate import save_trajectory
 
-    scn = _load(args.scenario)
+    scn = load_scenario(args.scenario)
     if args.out is not None:
         _writable_target(args.out, "--out")
     for name, y, pois in _checkpoints(scn):
-        bad = {k: v for k, v in _margins(scn, y, pois).items() if v > TOL}
+        bad = {k: v for k, v in _margins(scn, y, pois).items() if v > VIOLATION_TOL}
         if bad:
             raise BadInput(
                 f"{args.scenario}: {name}: not admissible ({_watching(pois)}): {_listing(bad)}"
@@ -305,7 +298,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         traj = simulate(scn, planner=args.planner)
     except (ScenarioError, PlanningError) as err:
-        raise BadInput(f"{args.scenario}: {err}") from None
+        raise err.with_path(args.scenario) from None
     if args.out is not None:
         save_trajectory(traj, args.out.expanduser())
     line, ok = _summary(traj, args.out)
@@ -315,7 +308,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int | None:
     if args.scenario is not None:
-        _load(args.scenario)  # a bad file is reported here, before any server starts
+        load_scenario(args.scenario)  # a bad file is reported here, before any server starts
     workdir = args.workdir.expanduser()
     try:
         (workdir / "scenarios").mkdir(parents=True, exist_ok=True)
@@ -323,21 +316,18 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
         raise BadInput(f"--workdir {args.workdir}: cannot be used as a folder: {err.strerror or err}") from None
     from visplan_app.server import serve
 
-    try:
-        return serve(
-            None if args.scenario is None else str(args.scenario),
-            host=args.host,
-            port=args.port,
-            workdir=workdir,
-            max_rooms=args.max_rooms,
-            max_browsers=args.max_browsers,
-            idle_unload_s=args.idle_unload,
-            workers=args.workers,
-            allow_origins=tuple(args.allow_origin),
-            time_limit_s=args.time_limit,
-        )
-    except ScenarioError as err:
-        raise BadInput(err.located()) from None
+    return serve(
+        None if args.scenario is None else str(args.scenario),
+        host=args.host,
+        port=args.port,
+        workdir=workdir,
+        max_rooms=args.max_rooms,
+        max_browsers=args.max_browsers,
+        idle_unload_s=args.idle_unload,
+        workers=args.workers,
+        allow_origins=tuple(args.allow_origin),
+        time_limit_s=args.time_limit,
+    )
 
 
 def _folder_target(path: Path, option: str) -> Path:
@@ -352,7 +342,7 @@ def _folder_target(path: Path, option: str) -> Path:
 
 
 def cmd_compare(args: argparse.Namespace) -> int | None:
-    scn = _load(args.scenario)
+    scn = load_scenario(args.scenario)
     out = _folder_target(args.out, "--out")
     from visplan.compare import compare
 
@@ -392,20 +382,14 @@ def cmd_fly(args: argparse.Namespace) -> int | None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int | None:
-    from visplan.sweep.spec import SpecError, load_spec
+    from visplan.sweep.spec import load_spec
 
-    try:
-        spec = load_spec(args.spec)
-    except SpecError as err:
-        raise BadInput(err.located()) from None
+    spec = load_spec(args.spec)
     out = _folder_target(args.out, "--out")
-    from visplan.sweep.engine import SweepError, run_sweep
+    from visplan.sweep.engine import run_sweep
 
-    try:
-        outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
-                            runs_per_task=args.runs_per_task)
-    except SweepError as err:
-        raise BadInput(str(err)) from None
+    outcome = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
+                        runs_per_task=args.runs_per_task)
     print(outcome.summary(out))
     return 0
 
@@ -443,17 +427,17 @@ COMMANDS = {
 }
 
 
-def _one_line(err: Exception) -> str:
-    text = err.located() if isinstance(err, ScenarioError) else str(err)
-    return " ".join(text.split("\n"))
+def _one_line(err: VisplanError) -> str:
+    return " ".join(err.located().split("\n"))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``visplan`` command; returns the exit code.
 
-    The project's errors for bad input (``ScenarioError``, ``PlanningError``) and for a file
-    that cannot be written (``WriteError``) end as one line on stderr and exit code 2; anything
-    else is a bug and keeps its traceback.
+    Bad input, every :class:`visplan.errors.VisplanError` (a scenario, a trajectory or a spec
+    that cannot be used, a start the planner refuses, a bad option, a file that cannot be
+    written), ends as one line on stderr and exit code 2, and so does a command whose optional
+    package is not installed; anything else is a bug and keeps its traceback.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     # Ids and names may hold any printable character; a terminal or a log that cannot show one
@@ -473,7 +457,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.error("choose a command")
         return COMMANDS[args.command](args) or 0
-    except (BadInput, ScenarioError, PlanningError, WriteError) as err:
+    except VisplanError as err:
         print(f"visplan {argv[0]}: {_one_line(err)}", file=sys.stderr)
         return 2
     except ModuleNotFoundError as err:

@@ -41,12 +41,14 @@ from typing import TextIO
 
 import numpy as np
 
+from visplan.errors import VisplanError
 from visplan.export import FitOptions, fit_trajectory, format_report, load_flight
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
 from visplan.export.flight import FlightFit
 from visplan.export.poly import PiecewisePoly, PlanSamples
+from visplan.fields.horizontal import wrap_angle_batch
 from visplan.metrics import VIOLATION_TOL, trajectory_margins
-from visplan.scenario import Scenario, ScenarioError
+from visplan.scenario import Scenario
 from visplan.simulate import Trajectory
 
 CAMERA_MARGINS = ("fov_h", "fov_v", "front")
@@ -135,7 +137,7 @@ class FlownFlight:
 
     @property
     def yaw_error_rad(self) -> np.ndarray:
-        return np.abs(np.angle(np.exp(1j * (self.state[:, 3] - self.setpoint[:, 3]))))
+        return np.abs(wrap_angle_batch(self.state[:, 3] - self.setpoint[:, 3]))
 
     @property
     def tracking(self) -> dict[str, float]:
@@ -193,9 +195,9 @@ class CrazyflieSim:
         # detail: none of it concerns this use.
         with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(), _quiet_stderr_fd():
             warnings.simplefilter("ignore")
+            import crazyflow.sim.functional as F
             import jax
             import jax.numpy as jnp
-            import crazyflow.sim.functional as F
             from crazyflow.control import Control
             from crazyflow.drones import Drone
             from crazyflow.sim import Sim
@@ -213,7 +215,7 @@ class CrazyflieSim:
             def one(d, inputs):
                 command, force = inputs
                 d = F.state_control(d, command[None, None, :])
-                d = d.replace(states=d.states.replace(force=force[None, None, :]))
+                d = d.replace(states=d.states.replace(force=force[None, None, :]))  # pyright: ignore[reportAttributeAccessIssue] (flax struct dataclasses)
                 d = step(d, n_steps=substeps)
                 return d, (d.states.pos[0, 0], d.states.quat[0, 0])
 
@@ -242,7 +244,9 @@ class CrazyflieSim:
         commands = np.concatenate([commands, np.repeat(commands[-1:], pad, axis=0)])
         forces_n = np.concatenate([forces_n, np.zeros((pad, 3))])
         data = self._initial
-        data = data.replace(states=data.states.replace(pos=jnp.asarray(start_xyz, dtype=jnp.float32)[None, None, :]))
+        data = data.replace(  # pyright: ignore[reportAttributeAccessIssue] (flax struct dataclasses)
+            states=data.states.replace(pos=jnp.asarray(start_xyz, dtype=jnp.float32)[None, None, :])  # pyright: ignore[reportAttributeAccessIssue]
+        )
         positions, quats = [], []
         for k in range(n_chunks):
             rows = slice(k * self.chunk_steps, (k + 1) * self.chunk_steps)
@@ -305,7 +309,7 @@ def _gust(n_steps: int, dt: float, disturbance: Disturbance, rng: np.random.Gene
 def camera_margins(
     scn: Scenario, position: np.ndarray, quat: np.ndarray, active_pois: Sequence[Sequence[str]]
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """FoV margins (m, FORMATS.md's definitions) with the camera fixed to a tilted body, and
+    """FoV margins (m, docs/formats.md's definitions) with the camera fixed to a tilted body, and
     the PoIs' camera bearings ``(N, P, 2)`` (rad; NaN where not watched).
 
     ``position`` ``(N, 3)``; ``quat`` ``(N, 4)`` xyzw, body x forward. The camera looks along
@@ -385,12 +389,12 @@ def fly_plan(
     flown_yaw = np.arctan2(2 * (quat[:, 3] * quat[:, 2] + quat[:, 0] * quat[:, 1]),
                            1 - 2 * (quat[:, 1] ** 2 + quat[:, 2] ** 2))
     setpoint = np.column_stack([flight[:, 0:3], fit.poly.evaluate(np.minimum(t_flight, fit.poly.duration_s))[:, 3]])
-    flown_yaw = setpoint[:, 3] + np.angle(np.exp(1j * (flown_yaw - setpoint[:, 3])))
+    flown_yaw = setpoint[:, 3] + wrap_angle_batch(flown_yaw - setpoint[:, 3])
     state = np.column_stack([position, flown_yaw])
 
     plan = PlanSamples.from_arrays(t_s, states)
     sigma = fit.retiming.plan_time(np.minimum(t_flight, fit.poly.duration_s))
-    active = tuple(tuple(active_pois[k]) for k in plan.step_index(sigma))
+    active = tuple(tuple(active_pois[int(k)]) for k in plan.step_index(sigma))
     # The planner's model (a level camera at the flown position and yaw), its FoV margins
     # renamed ``*_level``, beside the camera tilted with the body.
     margins = {f"{name}_level" if name in CAMERA_MARGINS else name: values
@@ -469,11 +473,8 @@ def fly_file(
     try:
         traj = load_flight(traj_path)
         fit = fit_trajectory(traj, options)
-    except ScenarioError as exc:
+    except VisplanError as exc:
         print(exc.with_path(str(traj_path)).located(), file=stderr)
-        return 2
-    except (OSError, ValueError) as exc:
-        print(f"{traj_path}: {exc}", file=stderr)
         return 2
     print(format_report(fit), file=stdout)
     if not fit.ok:

@@ -258,6 +258,9 @@ class MissionController:
     ``(step, from_set, to_set)`` for every change of it.
     """
 
+    solve_times_s: list[float] | None = None
+    """The CVF solves no optimisation: no solve times."""
+
     def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True):
         self.scn = scn
         self.guarded = guarded
@@ -385,6 +388,7 @@ class MissionController:
         y = tuple(float(v) for v in y)
         self._advance(y)
         self._step += 1
+        assert self._controller is not None, "start() plans the first leg"
         return self._controller.velocity(t_s, y)
 
 
@@ -392,6 +396,9 @@ class SegmentSequence:
     """A per-segment controller (a baseline) run over a mission: the next segment starts when
     the current goal is within tolerance; the watched set is the segment's, with no switch logic
     (a baseline that loses sight of the new set shows it)."""
+
+    guard_interventions: int | None = None
+    """The baselines fly without a guard: nothing to count."""
 
     def __init__(self, scn, factory):
         self.scn = scn
@@ -432,4 +439,5 @@ class SegmentSequence:
             self._earlier_solves_s.extend(getattr(self._controller, "solve_times_s", None) or [])
             self._controller = self.factory(self.scn, self.segments[self.segment_index])
         self._step += 1
+        assert self._controller is not None, "start() builds the first segment's controller"
         return np.asarray(self._controller.velocity(t_s, np.asarray(y)), dtype=float)

@@ -3,7 +3,7 @@
 A scenario is everything a run needs: the workspace box, the camera, the input bounds,
 the obstacle prisms, the points of interest (PoIs), start and goal states
 ``[x, y, z, yaw]`` (m, m, m, rad) and the planner parameters. The file format is the
-``visplan-scenario`` version 1 of FORMATS.md; this module is its only reader and writer.
+``visplan-scenario`` version 1 of docs/formats.md; this module is its only reader and writer.
 
 Loading checks that a file is well formed and physically meaningful and names the field
 of the first problem it finds (``ScenarioError("obstacles[2].polygon", "not simple")``).
@@ -26,12 +26,14 @@ import typing
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
+from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import shapely
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 
 FORMAT = "visplan-scenario"
 VERSION = 1
@@ -39,7 +41,7 @@ VERSION = 1
 AI_DECK_RESOLUTION = (324, 324)
 """Width and height of the AI-deck's front camera image [px]."""
 AI_DECK_INTRINSICS = (181.9, 182.6, 162.5, 160.8)
-"""fx, fy, cx, cy of the AI-deck's front camera [px] (FORMATS.md)."""
+"""fx, fy, cx, cy of the AI-deck's front camera [px] (docs/formats.md)."""
 
 APRILTAG_36H11_IDS = 587
 """Number of markers in the AprilTag 36h11 family; valid ``tag_id`` are below it."""
@@ -71,7 +73,7 @@ MAX_RESOLUTION_PX = 4096
 """Widest and tallest camera image [px]."""
 
 
-class ScenarioError(ValueError):
+class ScenarioError(VisplanError):
     """A scenario that cannot be used, with the field that is wrong.
 
     ``field`` is a path into the file (``pois[0].position``, ``planner.dt``) or, for a
@@ -79,24 +81,10 @@ class ScenarioError(ValueError):
     came from, when it came from one. ``str(err)`` is ``"field: message"``.
     """
 
+    field: str
+
     def __init__(self, field: str, message: str, path: str | None = None) -> None:
-        super().__init__(field, message)
-        self.field = field
-        self.message = message
-        self.path = path
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.message}"
-
-    def with_path(self, path: str) -> ScenarioError:
-        """The same error, located in the file ``path``."""
-        return ScenarioError(self.field, self.message, path)
-
-    def located(self) -> str:
-        """One line naming the file (when known) and the field: ``"a.json: start: ..."``."""
-        if self.path is None or self.path == self.field:
-            return str(self)
-        return f"{self.path}: {self}"
+        super().__init__(message, field, path)
 
 
 def _floats(values: Iterable[Any]) -> tuple[float, ...]:
@@ -305,7 +293,7 @@ def _param(default: Any, *, lower: float | None = 0.0, inclusive: bool = False) 
 
 @dataclass(frozen=True)
 class PlannerParams:
-    """Parameters of the control vector field (METHOD.md's symbols)."""
+    """Parameters of the control vector field (docs/method.md's symbols)."""
 
     gain: float = _param(1.0)
     """``k``, the gain of the attraction field [1/s]."""
@@ -516,6 +504,22 @@ def _array(value: Any, where: str, length: int | None = None) -> Sequence[Any]:
     return value
 
 
+@typing.overload
+def _vector(value: Any, where: str, length: Literal[2]) -> tuple[float, float]: ...
+
+
+@typing.overload
+def _vector(value: Any, where: str, length: Literal[3]) -> tuple[float, float, float]: ...
+
+
+@typing.overload
+def _vector(value: Any, where: str, length: Literal[4]) -> tuple[float, float, float, float]: ...
+
+
+@typing.overload
+def _vector(value: Any, where: str, length: int | None) -> tuple[float, ...]: ...
+
+
 def _vector(value: Any, where: str, length: int | None) -> tuple[float, ...]:
     return tuple(
         _number(v, f"{where}[{i}]") for i, v in enumerate(_array(value, where, length))
@@ -533,12 +537,12 @@ def _read_workspace(value: Any) -> Workspace:
 def _read_camera(value: Any) -> Camera:
     d = _mapping(value, "camera")
     _check_keys(d, "camera", (), ("half_fov_h", "half_fov_v", "resolution", "intrinsics"))
-    resolution = AI_DECK_RESOLUTION
+    resolution: tuple[int, int] = AI_DECK_RESOLUTION
     if "resolution" in d:
         raw = _array(d["resolution"], "camera.resolution", 2)
-        resolution = tuple(_integer(v, f"camera.resolution[{i}]") for i, v in enumerate(raw))
+        resolution = (_integer(raw[0], "camera.resolution[0]"), _integer(raw[1], "camera.resolution[1]"))
         _check_resolution(resolution)
-    intrinsics = None
+    intrinsics: tuple[float, float, float, float] | None = None
     if "intrinsics" in d:
         intrinsics = _vector(d["intrinsics"], "camera.intrinsics", 4)
     given = [k for k in ("half_fov_h", "half_fov_v") if k in d]
@@ -755,7 +759,7 @@ def _check_resolution(resolution: Sequence[int]) -> None:
         if not 0 < v <= MAX_RESOLUTION_PX:
             raise ScenarioError(
                 f"camera.resolution[{i}]",
-                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v if abs(v) < 10**9 else 'about 10^%d' % (len(str(abs(v))) - 1)}",
+                f"must be positive and at most {MAX_RESOLUTION_PX} px, got {v if abs(v) < 10**9 else f'about 10^{len(str(abs(v))) - 1}'}",
             )
 
 
@@ -1049,7 +1053,7 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
     return parse_scenario_text(read_text_file(path, MAX_FILE_BYTES), os.fspath(path))
 
 
-def _bundled_dir() -> resources.abc.Traversable:
+def _bundled_dir() -> Traversable:
     return resources.files("visplan_assets").joinpath("scenarios")
 
 

@@ -30,6 +30,7 @@ from typing import TextIO
 import numpy as np
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 from visplan.export.crazyswarm import write_csv_parts
 from visplan.export.flight import FIRMWARE_TILT_LIMIT_DEG, FitOptions, FlightFit, fit_flight, tilt_deg
 from visplan.export.mjcf import tag_mounts, write_scene
@@ -135,11 +136,8 @@ def export(
     try:
         traj = load_flight(traj_path)
         fit = fit_trajectory(traj, options)
-    except ScenarioError as exc:
+    except VisplanError as exc:
         print(exc.with_path(str(traj_path)).located(), file=stderr)
-        return 2
-    except (OSError, ValueError) as exc:
-        print(f"{traj_path}: {exc}", file=stderr)
         return 2
 
     print(format_report(fit), file=stdout)

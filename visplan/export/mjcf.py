@@ -8,7 +8,7 @@ each piece becomes one prism mesh.
 Names, for a simulator or a test to find things by: body ``obstacle:<id>`` with geoms
 ``obstacle:<id>:<k>``; body ``tag:<id>`` (its z axis the tag's outward normal, x the marker's
 image x) with geom ``tag:<id>``, the printed face carrying the AprilTag 36h11 marker drawn by
-:func:`visplan.render.tag_image` (``tag_size`` its black square, with the one-cell white quiet
+:func:`visplan.tags.tag_image` (``tag_size`` its black square, with the one-cell white quiet
 zone around it), a fraction of a millimetre proud of the white card ``tag:<id>:back`` behind
 it, so that from behind a tag shows blank card, never a mirrored marker. A tag within
 :data:`MOUNT_DISTANCE_M` of an obstacle's face or a workspace wall is mounted on it: the card
@@ -45,8 +45,8 @@ from visplan.atomic import write_atomic
 from visplan.export.flatness import R_world_body, quat_xyzw
 from visplan.export.poly import PiecewisePoly
 from visplan.geometry import convex_partition
-from visplan.render import QUIET_CELLS, TAG_CELLS, tag_image
 from visplan.scenario import Scenario
+from visplan.tags import printed_side_m, tag_image
 
 TAG_THICKNESS_M = 0.004
 """Thickness of a tag's card (m)."""
@@ -189,14 +189,13 @@ def scene_mjcf(
             ET.SubElement(asset, "mesh", name=mesh_name, vertex=_fmt(np.vstack([bottom, upper])))
             ET.SubElement(body, "geom", name=mesh_name, type="mesh", mesh=mesh_name, material="obstacle")
 
-    plate_side = (TAG_CELLS + 2 * QUIET_CELLS) / TAG_CELLS
     for poi in scn.pois:
         mount = mounts[poi.id]
         n_xy = np.asarray(mount.normal_xy, dtype=float)
         right = np.array([-n_xy[1], n_xy[0], 0.0])  # up x normal: the tag's image x axis
         body = ET.SubElement(world, "body", name=f"tag:{poi.id}", pos=_fmt(mount.back_xyz),
                              xyaxes=_fmt(np.concatenate([right, [0.0, 0.0, 1.0]])))
-        half_side = 0.5 * plate_side * poi.tag_size
+        half_side = 0.5 * printed_side_m(poi.tag_size)
         material = f"tag:{poi.id}" if texture_files and poi.id in texture_files else "tag"
         ET.SubElement(body, "geom", name=f"tag:{poi.id}:back", type="box", material="tag",
                       pos=_fmt([0.0, 0.0, 0.5 * TAG_THICKNESS_M]),

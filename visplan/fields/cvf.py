@@ -2,7 +2,7 @@
 
 Per update, for a state ``y = [x, y, z, psi]`` and goal ``y_g``:
 
-1. attraction in ``phi`` coordinates, ``f_a = k (phi(y_g) - phi(y))`` (METHOD.md: eq. (9) as
+1. attraction in ``phi`` coordinates, ``f_a = k (phi(y_g) - phi(y))`` (docs/method.md: eq. (9) as
    printed has the wrong sign), plus the yaw barrier ``f_r = [0, 0, -dP_r/dxi]``;
 2. the planar part modulated: around the occluders inside the PoI's star-shaped modulation set,
    around the stand-off disc of each PoI, and along the workspace walls;
@@ -15,38 +15,38 @@ Per update, for a state ``y = [x, y, z, psi]`` and goal ``y_g``:
    so a discrete run chatters at the goal; the uniform scale keeps the direction, and with it the
    forward invariance of ``xi`` and of the height band, and enforces every bound.
 
-:class:`CvfController` adds the discrete-time guard of METHOD.md: an input whose step would land
+:class:`CvfController` adds the discrete-time guard of docs/method.md: an input whose step would land
 outside the admissible set, or jump across a barrier's pole, is halved (``dt`` stays fixed).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
+from shapely.geometry import Polygon
+from shapely.geometry.base import BaseGeometry
 
 from visplan import geometry
 from visplan.camera import fov_margins_scalar, poi_in_camera
+from visplan.errors import VisplanError
 from visplan.fields import horizontal, modulation, vertical
-from visplan.scenario import MissionSegment
+from visplan.scenario import MissionSegment, Scenario
 
 
-class PlanningError(ValueError):
+class PlanningError(VisplanError):
     """A start or goal the planner refuses; ``field`` names it (``start``, ``goal``, ...)."""
 
+    field: str
+
     def __init__(self, field: str, message: str):
-        super().__init__(f"{field}: {message}")
-        self.field = field
-        self.message = message
-
-    def __reduce__(self):
-        # Crosses process boundaries (parallel runs) with its field and message intact.
-        return type(self), (self.field, self.message)
+        super().__init__(message, field)
 
 
-def _check_tracking_margin(scene: "SceneGeometry") -> None:
+def _check_tracking_margin(scene: SceneGeometry) -> None:
     """Raise :class:`PlanningError` for a tracking margin that leaves no field of view or no
     room to fly in."""
     scn = scene.scn
@@ -96,11 +96,11 @@ class ModulationGeometry:
     """
 
     reference_xy: tuple[float, float]
-    region: object
+    region: Polygon
     features: geometry.BoundaryFeatures
 
     @classmethod
-    def build(cls, reference_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> "ModulationGeometry":
+    def build(cls, reference_xy, region, ws_min_xy, ws_max_xy, range_m: float) -> ModulationGeometry:
         # Everything outside the cell, out to past the workspace, so that no point the robot can
         # reach lies outside both the cell and its complement.
         excluded = geometry.clip_box(ws_min_xy, ws_max_xy, 4.0).difference(region)
@@ -178,7 +178,7 @@ class SceneGeometry:
     (:attr:`half_fov_h`, :attr:`half_fov_v`) and the floor and ceiling moved in by ``m``.
     """
 
-    def __init__(self, scn):
+    def __init__(self, scn: Scenario) -> None:
         self.scn = scn
         self.ws_min_xy = tuple(float(v) for v in scn.workspace.min[:2])
         self.ws_max_xy = tuple(float(v) for v in scn.workspace.max[:2])
@@ -212,13 +212,13 @@ class SceneGeometry:
         self.collision_zone = union.buffer(grow, quad_segs=8) if not union.is_empty else shapely.Polygon()
         disc_m = float(scn.standoff) + self.working_margin_m + tracking_m
         self.discs = shapely.union_all([shapely.Point(p.position[:2]).buffer(disc_m, quad_segs=16) for p in scn.pois])
-        self._regions: dict[str, object] = {}
+        self._regions: dict[str, Polygon] = {}
         self._radial: dict[str, geometry.RadialFunction] = {}
-        self._grown: dict[str, object] = {}
-        self._shadows: dict[str, object] = {}
+        self._grown: dict[str, BaseGeometry] = {}
+        self._shadows: dict[str, BaseGeometry] = {}
         self._shadow_features: dict[str, geometry.BoundaryFeatures | None] = {}
-        self._virtual: dict[frozenset, object] = {}
-        self._working: dict[frozenset, object] = {}
+        self._virtual: dict[frozenset, BaseGeometry] = {}
+        self._working: dict[frozenset, BaseGeometry] = {}
         self._planners: dict[tuple, Planner] = {}
 
     def _inner_box(self, margin_m: float):
@@ -300,10 +300,10 @@ class SceneGeometry:
                     max=(*scn.workspace.max[:2], self.z_ceiling_m),
                 )
                 vo = multi.virtual_obstacles(pois, self.half_fov_h, self.half_fov_v, heights, grid_m=0.04)
-                self._virtual[key] = vo.union.buffer(self.margin_m, quad_segs=3)
+                self._virtual[key] = shapely.buffer(vo.union, self.margin_m, quad_segs=3)
         return self._virtual[key]
 
-    def working_parts(self, poi_ids) -> dict[str, object]:
+    def working_parts(self, poi_ids) -> dict[str, BaseGeometry]:
         """What the working set gives up while watching ``poi_ids``, by the constraint it
         serves (see the class docstring)."""
         shadows = [self.shadows(pid) for pid in poi_ids]
@@ -354,11 +354,11 @@ class SceneGeometry:
             return float(working.boundary.distance(point))
         return -float(working.distance(point))
 
-    def planner(self, goal, poi_ids, on_poi: bool | None = None) -> "Planner":
+    def planner(self, goal, poi_ids, on_poi: bool | None = None) -> Planner:
         """The CVF of a goal and PoI set in this scene, built once and shared (the mission
         planner's legs, the playground's field layer). ``on_poi``: modulate in the PoI's own
         cell (one PoI only) rather than the goal's star cell; default: the PoI's for one PoI."""
-        goal = tuple(float(v) for v in goal)
+        goal = (float(goal[0]), float(goal[1]), float(goal[2]), float(goal[3]))
         poi_ids = tuple(poi_ids)
         on_poi = len(poi_ids) == 1 if on_poi is None else bool(on_poi and len(poi_ids) == 1)
         key = (goal, poi_ids, on_poi)
@@ -388,7 +388,10 @@ class Planner:
     tracking margin (:class:`SceneGeometry`); metrics stay exact.
     """
 
-    def __init__(self, scn, segment=None, reference_xy=None, scene: SceneGeometry | None = None):
+    def __init__(
+        self, scn: Scenario, segment: MissionSegment | None = None,
+        reference_xy: Sequence[float] | None = None, scene: SceneGeometry | None = None,
+    ) -> None:
         self.scn = scn
         self.scene = scene if scene is not None else SceneGeometry(scn)
         _check_tracking_margin(self.scene)
@@ -397,7 +400,7 @@ class Planner:
         self.goal = tuple(float(v) for v in segment.goal)
         self.poi_ids = tuple(segment.pois)
         pois = [scn.poi(pid) for pid in self.poi_ids]
-        self.pois_xyz = [tuple(float(v) for v in p.position) for p in pois]
+        self.pois_xyz = [(float(p.position[0]), float(p.position[1]), float(p.position[2])) for p in pois]
         self.pois_xy = [(p[0], p[1]) for p in self.pois_xyz]
         self.disc_centres_xy = [(float(p.position[0]), float(p.position[1])) for p in scn.pois]
         self._pois_xyz_np = np.array(self.pois_xyz, dtype=float).reshape(-1, 3)
@@ -471,6 +474,22 @@ class Planner:
         if self.vertical_pairs:
             return horizontal.joint_window(x, y, psi, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
         return f_lo, f_hi, g_lo, g_hi
+
+    def window_batch(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`window` at states ``(N, 4)``, each unwrapped around its own yaw; an empty
+        window has ``f_hi <= f_lo``."""
+        Y = np.asarray(Y, dtype=float).reshape(-1, 4)
+        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
+        if self.vertical_pairs:
+            return horizontal.joint_window_batch(Y, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
+        return f_lo, f_hi, g_lo, g_hi
+
+    def height_band_batch(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The band of heights ``[z_lo, z_hi]`` [m] that keeps every watched PoI in the vertical
+        field of view at states ``(N, 4)``, inside the planner's box, and its gradients; an
+        empty band has ``z_hi <= z_lo``."""
+        Y = np.asarray(Y, dtype=float).reshape(-1, 4)
+        return vertical.height_band_batch(Y, self._pois_xyz_np, self.tan_v, self.ws_min[2], self.ws_max[2])
 
     def _xi_at(self, y) -> float:
         f_lo, f_hi, _, _ = self.window(y[0], y[1], y[3])
@@ -594,7 +613,7 @@ class Planner:
                 )
 
     # -------------------------------------------------------------- the field
-    def velocity(self, y) -> tuple[float, float, float, float]:
+    def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
         """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y`` (scalar path)."""
         x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
         k = float(self.params.gain)
@@ -670,9 +689,7 @@ class Planner:
         k = float(self.params.gain)
         mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
-        f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window_batch(Y, self._pois_xy_np, self.half_fov_h)
-        if self.vertical_pairs:
-            f_lo, f_hi, g_lo, g_hi = horizontal.joint_window_batch(Y, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
+        f_lo, f_hi, g_lo, g_hi = self.window_batch(Y)
         width = f_hi - f_lo
         ok = width > 0.0
         safe_width = np.where(ok, width, 1.0)
@@ -685,9 +702,7 @@ class Planner:
         gy = (1.0 - xi) * g_lo[:, 1] + xi * g_hi[:, 1]
         yaw_rate = safe_width * xi_rate + (gx * fx + gy * fy)
 
-        z_lo, z_hi, gz_lo, gz_hi = vertical.height_band_batch(
-            Y, self._pois_xyz_np, self.tan_v, self.ws_min[2], self.ws_max[2]
-        )
+        z_lo, z_hi, gz_lo, gz_hi = self.height_band_batch(Y)
         rate_lo = gz_lo[:, 0] * fx + gz_lo[:, 1] * fy + gz_lo[:, 2] * yaw_rate
         rate_hi = gz_hi[:, 0] * fx + gz_hi[:, 1] * fy + gz_hi[:, 2] * yaw_rate
         z_rate = vertical.height_rate_batch(
@@ -724,7 +739,7 @@ class Planner:
             tie = np.where(nearer, float(self.params.tie_break), tie)
         return modulation.modulate_batch(f, dist, n_out, e, self.range_m, True, tie)
 
-    def xi(self, y) -> float:
+    def xi(self, y: Sequence[float] | np.ndarray) -> float:
         """Where the yaw sits in the current FoV window (0 and 1 are its edges)."""
         return self._xi_at(y)
 

@@ -24,17 +24,25 @@ import json
 import math
 import os
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
 from visplan import metrics
 from visplan.baselines import CONTROLLERS
 from visplan.random_scenarios import KINDS
-from visplan.scenario import (PlannerParams, Scenario, ScenarioError, load_bundled_scenario,
-                              load_scenario, scenario_to_dict, validate_scenario)
+from visplan.scenario import (
+    PlannerParams,
+    Scenario,
+    ScenarioError,
+    load_bundled_scenario,
+    load_scenario,
+    scenario_to_dict,
+    validate_scenario,
+)
 from visplan.start_grid import grid_pose
 
 DEFAULT_TIME_LIMIT_S = 300.0
@@ -323,7 +331,7 @@ def _start_grid(value: Any, where: str, base_dir: Path) -> StartGrid:
         raise SpecError(f"{where}.scenario", "needs a bundled or file scenario")
     source = dataclasses.replace(sources[0], category="start grid")
     spacing = _positive(args["spacing_m"], f"{where}.spacing_m")
-    starts = grid_starts(source.scenario, spacing)
+    starts = grid_starts(sources[0].scenario, spacing)
     if not starts:
         raise SpecError(where, f"no admissible start on a {spacing:g} m grid")
     return StartGrid(source, starts, spacing)

@@ -11,11 +11,14 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from visplan.atomic import atomic_path
 
 ROW_FILES = "rows-*.parquet"
 
@@ -92,6 +95,5 @@ class RowStore:
             path.unlink()
 
     def _write(self, table: pa.Table, name: str) -> None:
-        tmp = self.out_dir / f".{name}.tmp"
-        pq.write_table(table, tmp)
-        os.replace(tmp, self.out_dir / name)
+        with atomic_path(self.out_dir / name) as tmp:
+            pq.write_table(table, tmp)
