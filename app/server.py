@@ -25,6 +25,7 @@ import time
 import urllib.parse
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import viser
@@ -453,12 +454,12 @@ class Playground:
         # viser passes on whatever pose the page sends: a non-finite one is dropped, and a
         # position is held inside the workspace (where every object of a scenario must be).
         position = np.asarray(event.target.position, dtype=float)
-        yaw = meshes.yaw_of_quat(np.asarray(event.target.wxyz, dtype=float))
+        yaw = meshes.yaw_of_quat(tuple(np.asarray(event.target.wxyz, dtype=float)))
         box = _workspace_box(panel.room.state.published.doc)
         if box is None or position.shape != (3,) or not (np.all(np.isfinite(position)) and math.isfinite(yaw)):
             return
-        position = tuple(float(v) for v in np.clip(position, box[0], box[1]))
-        self._record(client, MoveObject(target, position, yaw, event.phase == "end", client.client_id))
+        x, y, z = (float(v) for v in np.clip(position, box[0], box[1]))
+        self._record(client, MoveObject(target, (x, y, z), yaw, event.phase == "end", client.client_id))
 
     def preset(self, client: viser.ClientHandle, name: str) -> None:
         # The dropdown's value is whatever the page sends: only a bundled name is looked up.
@@ -474,7 +475,7 @@ class Playground:
 
     def load_file(self, client: viser.ClientHandle, name: str) -> None:
         panel = self.panels.get(client.client_id)
-        if panel is None or self._editable_state(client) is None:
+        if panel is None or panel.room is None or self._editable_state(client) is None:
             return
         try:
             path = scenario_file(panel.room.workdir, name)
@@ -488,7 +489,7 @@ class Playground:
 
     def save_file(self, client: viser.ClientHandle, name: str) -> None:
         panel = self.panels.get(client.client_id)
-        if panel is None or self._editable_state(client) is None:
+        if panel is None or panel.room is None or self._editable_state(client) is None:
             return
         room = panel.room
         doc = room.state.document()
@@ -545,9 +546,9 @@ class Playground:
 
     def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None:
         lo, hi = (math.radians(v) for v in FOV_RANGE_DEG)
-        value_rad = clamped(value_rad, lo, hi)
-        if axis in ("h", "v") and value_rad is not None:
-            self._record(client, SetHalfFov(axis, value_rad))
+        value = clamped(value_rad, lo, hi)
+        if axis in ("h", "v") and value is not None:
+            self._record(client, SetHalfFov(axis, value))
 
     def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None:
         if planner is None or planner in baseline_names():
@@ -599,8 +600,8 @@ class Playground:
 
     def set_time(self, client_id: int, t_s: float) -> None:
         # Held to the plan when drawn; a value that is no number at all starts from the beginning.
-        t_s = clamped(t_s, 0.0, math.inf)
-        self.views.update(client_id, t_s=0.0 if t_s is None else t_s, playing=False)
+        held_s = clamped(t_s, 0.0, math.inf)
+        self.views.update(client_id, t_s=0.0 if held_s is None else held_s, playing=False)
 
     def set_playing(self, client_id: int, playing: bool) -> None:
         view = self.views.get(client_id)
@@ -613,7 +614,9 @@ class Playground:
     def set_layer(self, client_id: int, name: str, on: bool) -> None:
         self.views.update(client_id, layers={name: on})
 
-    def _notify(self, client: viser.ClientHandle | None, title: str, body: str, color: str = "red") -> None:
+    def _notify(
+        self, client: viser.ClientHandle | None, title: str, body: str, color: Literal["red", "green"] = "red"
+    ) -> None:
         if client is not None:
             client.add_notification(title, body, auto_close_seconds=8.0, color=color)
 
@@ -634,6 +637,8 @@ class Playground:
     def _sync(self, panel: Panel) -> None:
         """Draw what a browser lacks of its room's published scene and plan (idempotent)."""
         room = panel.room
+        if room is None:
+            return
         state = room.state
         with state.lock:
             published = state.published
@@ -742,7 +747,7 @@ def _workspace_box(doc: dict) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
-def _framing(doc: dict):
+def _framing(doc: dict) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
     """Camera position and look-at point that show a document's whole workspace from above a
     corner, or ``None`` when its workspace does not read."""
     box = _workspace_box(doc)
@@ -751,8 +756,8 @@ def _framing(doc: dict):
     lo, hi = box
     centre = 0.5 * (lo + hi)
     span = float(np.max(hi - lo))
-    position = tuple(float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
-    return position, (float(centre[0]), float(centre[1]), float(lo[2]))
+    x, y, z = (float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
+    return (x, y, z), (float(centre[0]), float(centre[1]), float(lo[2]))
 
 
 def start_playground(

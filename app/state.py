@@ -35,16 +35,6 @@ from visplan.errors import VisplanError
 from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, MAX_NAME_CHARS, Camera, id_slug
 from visplan_app.plan import ObjectRef, Plan
 
-#: Per-browser layers and whether each is on for a new browser.
-LAYER_DEFAULTS = {
-    "field": True,
-    "regions": True,
-    "virtual": True,
-    "trajectory": True,
-    "baseline": True,
-    "teaching": True,
-}
-
 
 @dataclass(frozen=True)
 class ObstacleFrame:
@@ -455,7 +445,7 @@ def showable(doc) -> bool:
     that do not plan."""
     if not isinstance(doc, dict):
         return False
-    stack = [doc]
+    stack: list[dict | list] = [doc]
     while stack:
         node = stack.pop()
         items = list(node.items()) if isinstance(node, dict) else list(enumerate(node))

@@ -31,9 +31,8 @@ import shapely
 from scipy import ndimage
 from shapely.affinity import rotate, translate
 
-from visplan.scenario import Camera, MissionSegment, Obstacle, Poi, Scenario, Workspace
-
 from tests.checker import occluded_region
+from visplan.scenario import Camera, MissionSegment, Obstacle, Poi, Scenario, Workspace
 
 CATEGORIES = ("near", "shadow_goal", "narrow_fov", "corridor", "clutter")
 COMFORT_M = 0.03

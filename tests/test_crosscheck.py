@@ -19,10 +19,10 @@ from hypothesis import strategies as st
 
 import visplan
 from tests.conftest import bundled_scenario_paths
-from visplan.random_scenarios import KINDS, random_scenario
 from visplan.camera import AI_DECK_DISTORTION, lens_fold_radius
 from visplan.crosscheck import crosscheck, crosscheck_states, sample_times
 from visplan.geometry import sight_blocked
+from visplan.random_scenarios import KINDS, random_scenario
 from visplan.scenario import Obstacle, Poi, Scenario, Workspace
 
 N_RANDOM_RUNS = 20

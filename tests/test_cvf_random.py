@@ -18,9 +18,8 @@ import shapely
 from shapely.geometry import box
 
 import visplan
-from visplan.random_scenarios import KINDS, random_scenario
-
 from tests.checker import check_trajectory, occluded_region
+from visplan.random_scenarios import KINDS, random_scenario
 
 N_CASES = 200
 

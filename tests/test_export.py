@@ -33,9 +33,9 @@ from visplan.export import export
 from visplan.export.crazyswarm import csv_header, part_paths
 from visplan.export.flight import FitOptions, fit_flight
 from visplan.export.mjcf import scene_mjcf, tag_mounts
-from visplan.geometry import convex_partition
 from visplan.export.poly import PlanSamples, Retiming, fit_piecewise
 from visplan.export.setpoints import SETPOINT_COLUMNS
+from visplan.geometry import convex_partition
 from visplan.scenario import bundled_scenarios, scenario_from_dict
 from visplan.simulate import Trajectory, save_trajectory, simulate
 

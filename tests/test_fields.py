@@ -11,12 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import visplan
+from tests.checker import check_trajectory
+from tests.conftest import SCENARIO_DIR
 from visplan.camera import fov_margins
 from visplan.fields import horizontal, vertical
 from visplan.random_scenarios import KINDS, random_scenario
-
-from tests.checker import check_trajectory
-from tests.conftest import SCENARIO_DIR
 
 states = st.tuples(
     st.floats(-4.0, 4.0), st.floats(-4.0, 4.0), st.floats(0.0, 2.5), st.floats(-math.pi, math.pi)

@@ -17,8 +17,8 @@ pytest.importorskip("crazyflow")
 
 from tests.checker import check_states  # noqa: E402
 from tests.test_export import check_flight_files  # noqa: E402
-from visplan.export.crazyswarm import write_csv_parts  # noqa: E402
 from visplan.camera import fov_margins  # noqa: E402
+from visplan.export.crazyswarm import write_csv_parts  # noqa: E402
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw  # noqa: E402
 from visplan.export.flight import FitOptions  # noqa: E402
 from visplan.fly import (  # noqa: E402

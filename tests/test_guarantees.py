@@ -34,11 +34,10 @@ import pytest
 import shapely
 
 import visplan
-from visplan.fields.cvf import PlanningError
-from visplan.scenario import bundled_scenarios, load_bundled_scenario
-
 from tests.checker import check_states, check_trajectory, occluded_region
 from tests.legal_cases import CATEGORIES, legal_case, legal_mission
+from visplan.fields.cvf import PlanningError
+from visplan.scenario import bundled_scenarios, load_bundled_scenario
 
 QUICK_PER_CATEGORY = 8
 SLOW_PER_CATEGORY = 16

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 import visplan
-from visplan.random_scenarios import random_multi_scenario
-
 from tests.checker import check_states, check_trajectory
 from tests.conftest import SCENARIO_DIR
+from visplan.random_scenarios import random_multi_scenario
 
 MISSIONS = ["hw1_waypoints.json", "hw2_heights.json", "fig10_switch.json"]
 N_RANDOM = 60

@@ -21,15 +21,14 @@ from hypothesis import strategies as st
 from PIL import Image
 
 import visplan
-from visplan.camera import Pinhole, R_world_cam, poi_in_camera
-from visplan.film import baseline_views, film
 from visplan.bench import bench_fps, bench_scene
-from visplan.camera import AI_DECK_DISTORTION
+from visplan.camera import AI_DECK_DISTORTION, Pinhole, R_world_cam, poi_in_camera
 from visplan.crosscheck import sample_times
+from visplan.film import baseline_views, film
 from visplan.render import Renderer, camera_view
-from visplan.tags import QUIET_CELLS, TAG_CELLS, tag_corners, tag_mounts
 from visplan.scenario import Camera, Obstacle, Poi, Scenario, Workspace
 from visplan.simulate import save_trajectory
+from visplan.tags import QUIET_CELLS, TAG_CELLS, tag_corners, tag_mounts
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "assets" / "scenarios"
 

@@ -9,12 +9,11 @@ import numpy as np
 import pytest
 
 import visplan
+from tests.checker import check_trajectory_json
+from tests.conftest import SCENARIO_DIR
 from visplan.fields.cvf import PlanningError
 from visplan.scenario import ScenarioError, scenario_to_dict
 from visplan.simulate import Trajectory, load_trajectory, save_trajectory
-
-from tests.checker import check_trajectory_json
-from tests.conftest import SCENARIO_DIR
 
 
 @pytest.fixture(scope="module")

@@ -32,7 +32,6 @@ from visplan.sweep.runs import TIMING_COLUMNS, columns  # noqa: E402
 from visplan.sweep.spec import load_spec, parse_spec  # noqa: E402
 from visplan.sweep.store import read_rows, row_files  # noqa: E402
 
-
 SMALL_SPEC = {
     "name": "small",
     "time_limit_s": 60,

@@ -14,6 +14,7 @@ import pytest
 import shapely
 
 import visplan
+from tests.checker import check_states, check_trajectory, obstacle_union, occluded_region
 from visplan.fields.cvf import Planner, PlanningError, SceneGeometry
 from visplan.random_scenarios import random_scenario
 from visplan.scenario import (
@@ -27,8 +28,6 @@ from visplan.scenario import (
     load_bundled_scenario,
     save_scenario,
 )
-
-from tests.checker import check_states, check_trajectory, obstacle_union, occluded_region
 
 MARGIN = (0.05, math.radians(3.0))
 """A tracking margin for the unit tests: 5 cm and 3 degrees."""

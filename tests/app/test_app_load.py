@@ -84,7 +84,7 @@ def test_24_clients_in_6_rooms_dragging_at_10_hz(app):
     assert result["clients"] == 24
     for r in range(6):
         room = app.room(f"load{r}")
-        assert wait_for(lambda: room.state.settled(), 120.0), room.state.published.error
+        assert wait_for(lambda room=room: room.state.settled(), 120.0), room.state.published.error
         assert result["sent"][f"load{r}"] > 0
         assert room.state.published.faults == 0 and room.state.published.error is None
         # The release of the last drag is in the room's autosave: the crate sits where it was left.

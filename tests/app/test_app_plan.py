@@ -10,10 +10,9 @@ import shapely
 
 from visplan.camera import fov_margins
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.layers import LAYER_NAMES
+from visplan_app.layers import LAYER_DEFAULTS, LAYER_NAMES
 from visplan_app.panels import LAYER_HELP, input_chart_data, margin_chart_data, status_text
 from visplan_app.plan import InvalidEdit, ObjectRef, compute_plan, target_of_field, vector_field, yaw_rate_colors
-from visplan_app.state import LAYER_DEFAULTS
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,14 @@ from visplan.camera import fov_margins
 from visplan.fields.vertical import height_band
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.plan import compute_plan
-from visplan_app.teaching import WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, teaching_view, why_line, window_bands
+from visplan_app.teaching import (
+    WINDOW_BARRIER_RGB,
+    WINDOW_FREE_RGB,
+    WINDOW_POLE_RGB,
+    teaching_view,
+    why_line,
+    window_bands,
+)
 
 
 @pytest.fixture(scope="module")

@@ -26,6 +26,7 @@ import viser
 import websockets.sync.client
 import zstandard
 
+
 def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor) -> list[dict]:
     """The messages of one server frame. ``decompressor``: the reading thread's own (zstandard's
     are not thread-safe: one shared by the reader threads of several clients can crash the process)."""

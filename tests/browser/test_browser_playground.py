@@ -15,13 +15,13 @@ import pytest
 
 from tests.browser.support import (
     canvas_pixels,
-    checkbox,
     changed_fraction,
+    checkbox,
     drag,
     element_pixels,
     free_port,
-    open_session,
     open_page,
+    open_session,
     project,
     scene_canvas,
     set_number,
