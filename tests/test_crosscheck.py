@@ -56,6 +56,7 @@ def pooled(results):
     return {k: sum(r[k] for r in results) for k in keys}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "options",
     [{}, {"distortion": AI_DECK_DISTORTION, "blur": 0.6, "noise": 2.0}],

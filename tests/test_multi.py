@@ -228,6 +228,7 @@ CONFIGS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("n", "ah_deg", "av_deg", "seed"), CONFIGS)
 def test_union_agrees_with_brute_force(n, ah_deg, av_deg, seed):
     rng = np.random.default_rng(seed)

@@ -326,6 +326,7 @@ def test_bench_scene_shows_its_tags():
     assert {-2, -3, -4} & set(np.unique(frame.surface).tolist())
 
 
+@pytest.mark.slow
 def test_film_writes_an_mp4_and_a_gif_with_a_progress_bar(tmp_path):
     scn = visplan.load_scenario(SCENARIOS / "fig6_fov45.json")
     traj = visplan.simulate(scn, planner="cvf")

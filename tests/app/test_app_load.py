@@ -77,6 +77,7 @@ def app(tmp_path):
     playground.stop()
 
 
+@pytest.mark.slow
 def test_24_clients_in_6_rooms_dragging_at_10_hz(app):
     seconds = float(os.environ.get("VISPLAN_LOAD_S", "8"))
     result = run_load(app, rooms=6, per_room=4, seconds=seconds)
@@ -113,6 +114,7 @@ def heavy_document(n_side: tuple[int, int] = (25, 20)) -> dict:
     return doc
 
 
+@pytest.mark.slow
 def test_a_scrub_is_answered_while_another_room_replans_500_obstacles(app):
     heavy = app.rooms.open("heavy", heavy_document())
     assert len(heavy.state.doc["obstacles"]) == 504
