@@ -14,11 +14,13 @@ the namespace viser's public ``client.local_storage`` reads, and the server read
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import json
 import math
 import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -31,6 +33,7 @@ import numpy as np
 import viser
 from viser import _messages as viser_messages
 
+from visplan.errors import VisplanError
 from visplan.render import Renderer
 from visplan.scenario import (
     Scenario,
@@ -140,6 +143,45 @@ def _is_ip_address(name: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def served_url(host: str, port: int) -> str:
+    """The address a browser opens: an IPv6 host in brackets (RFC 3986), as in ``http://[::1]:8080``."""
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` reaches this machine only (``localhost``, ``127.0.0.0/8``, ``::1``)."""
+    if host.lower() in _LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_address(host: str, port: int) -> None:
+    """Refuse an address the playground cannot serve on, before anything starts: viser would
+    silently serve on the next free port, and the user would open the program that holds this
+    one. Raises ``VisplanError`` naming ``--port`` or ``--host``."""
+    try:
+        addresses = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as error:
+        raise VisplanError(f"{host!r} is not an address of this machine ({error.strerror})", field="--host") from None
+    family, kind, proto, _, address = addresses[0]
+    with socket.socket(family, kind, proto) as probe:
+        # As a server sets it, so that connections of a program just stopped (TIME_WAIT) do not count.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as error:
+            if error.errno == errno.EADDRINUSE:
+                raise VisplanError(
+                    f"{port} is in use on {host} (another program, or a playground already running); "
+                    "stop it or choose another port",
+                    field="--port",
+                ) from None
+            raise VisplanError(f"cannot serve on {host} port {port}: {error.strerror or error}", field="--host") from None
 
 
 def initial_document(scenario: str | os.PathLike | Scenario | None, workdir: Path) -> tuple[dict, str]:
@@ -793,10 +835,20 @@ def serve(
     :class:`visplan_app.rooms.RoomLimits`, :class:`OriginPolicy` and
     :mod:`visplan_app.worker` (``time_limit_s``).
 
-    Raises ``ScenarioError`` when a ``scenario`` path does not load.
+    Raises ``ScenarioError`` when a ``scenario`` path does not load, ``VisplanError`` when the
+    address cannot be served on (:func:`check_address`); warns on stderr when ``host`` is not
+    a loopback address.
     """
     limits = RoomLimits(max_rooms, max_browsers, idle_unload_s)
     workdir = Path(workdir).expanduser()
+    check_address(host, port)
+    if not is_loopback(host):
+        print(
+            f"visplan serve: warning: --host {host} serves the playground beyond this machine: anyone who "
+            "reaches it can open, edit and save scenarios in its rooms; use --allow-origin only for pages you trust",
+            file=sys.stderr,
+            flush=True,
+        )
     doc, source = initial_document(scenario, workdir)
     stopping = threading.Event()
 
@@ -817,8 +869,10 @@ def serve(
             time_limit_s=time_limit_s,
         )
         try:
+            if app.port != port:
+                raise VisplanError(f"{port} was taken on {host} while the playground started; choose another port", field="--port")
             print(
-                f"visplan playground on http://{host}:{app.port} ({source}; workdir {workdir}); rooms at "
+                f"visplan playground on {served_url(host, app.port)} ({source}; workdir {workdir}); rooms at "
                 f"/?room=NAME, at most {limits.max_rooms} rooms and {limits.max_browsers} browsers, an empty "
                 f"room unloaded after {limits.idle_unload_s:g} s, plans given up after {time_limit_s:g} s",
                 flush=True,

@@ -69,6 +69,7 @@ while True:
 """
 
 
+@pytest.mark.slow
 def test_sigkill_during_trajectory_writes_leaves_a_whole_file(tmp_path: Path) -> None:
     """A writer killed at a moment of a loop of saves, and a reader reading all the while: the
     file is always a whole trajectory, never empty or cut short."""

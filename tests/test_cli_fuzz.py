@@ -4,9 +4,9 @@ The cases come from ``tests/cli_fuzz.py`` (its docstring lists the classes) and 
 worker process, so that a segfault or a hang is seen as such. Each must end with exit 0, 1 or
 2, nothing from Python or C on stderr that looks like a traceback or a warning, one line on
 stderr for exit 2 that names the file or the option, a write past the file size limit reported
-as a failure, and within the time limit. The quick set runs in the suite (seed 0 under ``CI``,
-a fresh one otherwise, shown on failure); the larger one is marked slow and also sends mutated
-files to ``compare`` and ``fly``.
+as a failure, and within the time limit. The quick set (every class and command, a few cases
+each) runs in the quick loop (seed 0 under ``CI``, a fresh one otherwise, shown on failure);
+the larger one is marked slow and also sends mutated files to ``compare`` and ``fly``.
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ import pytest
 
 from tests import cli_fuzz
 
-QUICK = {"scenario-value": 10, "scenario-text": 6, "scenario-limits": 13, "trajectory-value": 10,
-         "trajectory-text": 6, "options": 20, "ascii-terminal": 2, "disk-full": 4}
+QUICK = {"scenario-value": 3, "scenario-text": 2, "scenario-limits": 13, "trajectory-value": 3,
+         "trajectory-text": 2, "options": 20, "ascii-terminal": 1, "disk-full": 2}
+"""Every class and every stated limit, in a few seconds: the quick loop's share."""
 LARGE = {"scenario-value": 40, "scenario-text": 20, "scenario-limits": 13, "trajectory-value": 40,
          "trajectory-text": 20, "options": 20, "ascii-terminal": 6, "disk-full": 8}
 """About three minutes here; ``benchmarks/fuzz_cli.py --scale N`` runs N times as many."""

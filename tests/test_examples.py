@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import cv2
+import pytest
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 NUMBERED = sorted(EXAMPLES.glob("[0-9][0-9]_*.py"))
@@ -51,6 +52,7 @@ def test_camera_view_saves_views_and_finds_every_visible_tag(tmp_path) -> None:
     assert "geometry says visible" in done.stdout
 
 
+@pytest.mark.slow
 def test_compare_writes_the_table_and_shows_the_baselines_losing_sight(tmp_path) -> None:
     done = run_example("03_compare.py", "--planners", "cvf", "naive", "--out", "compare", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
@@ -67,6 +69,7 @@ def test_export_writes_both_flight_files(tmp_path) -> None:
     assert len(samples) > 50 * 13  # 50 Hz over a flight longer than the plan's 13.8 s
 
 
+@pytest.mark.slow
 def test_sweep_prints_one_row_per_run(tmp_path) -> None:
     done = run_example("05_sweep.py", cwd=tmp_path)
     assert done.returncode == 0, done.stderr

@@ -348,6 +348,7 @@ def test_film_writes_an_mp4_and_a_gif_with_a_progress_bar(tmp_path):
         assert gif.n_frames == len(sample_times(traj.t, 8.0)) and gif.size == (648, 324)
 
 
+@pytest.mark.slow
 def test_baseline_view_shows_a_tag_the_baseline_loses(tmp_path):
     (path,) = baseline_views(tmp_path, cases=(("fig11_one_obstacle", "naive"),))
     image = cv2.imread(str(path))
