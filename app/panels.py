@@ -20,6 +20,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from visplan.metrics import VIOLATION_TOL, step_margins, worst_margins
 from visplan_app.layers import LAYER_DEFAULTS, LAYERS
 from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
 from visplan_app.state import half_fovs
@@ -292,6 +293,25 @@ def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
 
 
 
+def _margin_text(name: str, value: float) -> str:
+    # Inputs mix m/s and rad/s (docs/formats.md); every other margin is a length.
+    unit = "" if name == "input" else " m"
+    return f"{name} {value:+.3f}{unit}"
+
+
+def broken_text(worst: dict[str, float | None]) -> str:
+    """Every broken constraint with its largest margin, worst first; or, with none broken, the
+    one closest to breaking."""
+    known = {name: value for name, value in worst.items() if value is not None}
+    broken = sorted(((v, n) for n, v in known.items() if v > VIOLATION_TOL), reverse=True)
+    if broken:
+        return "breaks " + ", ".join(_margin_text(name, value) for value, name in broken)
+    if not known:
+        return "no constraint applies"
+    name = max(known, key=lambda n: known[n])
+    return f"no constraint broken (closest: {_margin_text(name, known[name])})"
+
+
 def status_text(
     plan: Plan | None,
     error: str | None,
@@ -321,14 +341,14 @@ def status_text(
         outcome = (
             f"reaches the goal in {plan.time_to_goal_s:.1f} s" if plan.reached else "does not reach the goal"
         )
-        worst = max((float(np.max(m)) for m in plan.margins.values() if len(m)), default=float("nan"))
-        lines.append(f"CVF {outcome}; worst margin {worst:+.3f} m; planned in {plan.plan_ms:.0f} ms.")
+        margins = step_margins(plan.scenario, plan.state, plan.input, plan.active, plan.margins)
+        lines.append(f"CVF {outcome}; {broken_text(worst_margins(margins))}; planned in {plan.plan_ms:.0f} ms.")
         if plan.baseline is not None:
             run = plan.baseline
             broken = int(np.sum(run.violated))
             lines.append(
                 f"Baseline {run.planner}: {'reaches' if run.reached else 'misses'} the goal, "
-                f"{broken} of {len(run.violated)} steps break a constraint."
+                f"{broken} of {len(run.violated)} steps break a constraint; {broken_text(run.worst)}."
             )
     elif error is None and planning_s is None:
         lines.append("Planning ...")

@@ -27,7 +27,7 @@ from visplan.errors import VisplanError
 from visplan.fields.cvf import PlanningError, SceneGeometry
 from visplan.fields.horizontal import wrap_angle_batch
 from visplan.geometry import occlusion_free_region
-from visplan.metrics import VIOLATION_TOL, trajectory_margins
+from visplan.metrics import broken_steps, step_margins, worst_margins
 from visplan.scenario import Scenario, ScenarioError, scenario_from_dict
 
 #: The margins a trajectory is judged by, in the order the charts list them.
@@ -58,12 +58,15 @@ class InvalidEdit(VisplanError):
 
 @dataclass(frozen=True)
 class BaselineRun:
-    """A baseline planner's run; ``violated[k]`` is true where step k breaks a constraint."""
+    """A baseline planner's run: ``violated[k]`` is true where step k breaks a constraint and
+    ``worst`` holds each constraint's largest margin, both over every constraint the trajectory
+    metrics count (:func:`visplan.metrics.step_margins`, inputs included)."""
 
     planner: str
     p_world: np.ndarray
     violated: np.ndarray
     reached: bool
+    worst: dict[str, float | None]
 
 
 @dataclass(frozen=True)
@@ -145,17 +148,12 @@ def parse_document(doc: dict) -> Scenario:
         raise InvalidEdit(target_of_field(doc, getattr(error, "field", "")), str(error)) from error
 
 
-def _violated_steps(margins: dict[str, np.ndarray]) -> np.ndarray:
-    stacked = np.stack([np.asarray(margins[name], dtype=float) for name in MARGIN_KEYS if name in margins])
-    return np.any(stacked > VIOLATION_TOL, axis=0)
-
-
 def run_baseline(scn: Scenario, planner: str) -> BaselineRun:
     """Simulate a baseline planner and mark the steps where it breaks a constraint."""
     traj = visplan.simulate(scn, planner=planner)
     states = np.asarray(traj.state, dtype=float)
-    margins = trajectory_margins(scn, states, traj.active_pois)
-    return BaselineRun(planner, states[:, :3].copy(), _violated_steps(margins), bool(traj.reached))
+    margins = step_margins(scn, states, traj.input, traj.active_pois, traj.margins or None)
+    return BaselineRun(planner, states[:, :3].copy(), broken_steps(margins), bool(traj.reached), worst_margins(margins))
 
 
 #: Grid (m) the joint virtual obstacles are contoured on for drawing: 5 cm builds in about

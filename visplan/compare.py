@@ -35,9 +35,7 @@ from visplan.baselines import CONTROLLERS, planner_colour
 from visplan.scenario import Scenario, load_scenario
 from visplan.simulate import Trajectory, save_trajectory, simulate
 
-"""Margins at or below this count as satisfied (docs/formats.md: "zero violations")."""
-
-VIOLATIONS = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace", "input")
+VIOLATIONS = metrics.CONSTRAINTS
 """The constraints of the table, in its column order."""
 
 VISIBILITY = ("fov_h", "fov_v", "front", "occlusion")
@@ -90,15 +88,8 @@ def path_length_m(states: np.ndarray) -> float:
 
 
 def step_margins(traj: Trajectory) -> dict[str, np.ndarray]:
-    """Per-state margins ``(N,)`` of a run, and ``input`` per input ``(N - 1,)``."""
-    out = metrics.trajectory_margins(traj.scenario, traj.state, traj.active_pois)
-    out["input"] = metrics.input_margins(traj.scenario, traj.input)
-    return out
-
-
-def _finite_max(values: np.ndarray) -> float | None:
-    finite = np.asarray(values)[np.isfinite(values)]
-    return float(finite.max()) if finite.size else None
+    """Per-step margins ``(N,)`` of every constraint of a run (:func:`visplan.metrics.step_margins`)."""
+    return metrics.step_margins(traj.scenario, traj.state, traj.input, traj.active_pois, traj.margins or None)
 
 
 def row_of(traj: Trajectory, trajectory_file: str) -> Row:
@@ -114,7 +105,7 @@ def row_of(traj: Trajectory, trajectory_file: str) -> Row:
         reached=bool(traj.reached),
         time_to_goal_s=traj.time_to_goal,
         path_length_m=path_length_m(traj.state),
-        max_violation={name: _finite_max(margins[name]) for name in VIOLATIONS},
+        max_violation=metrics.worst_margins({name: margins[name] for name in VIOLATIONS}),
         poi_lost_share=float(lost.mean()) if len(lost) else 0.0,
         input_ratio={axis: float(v) for axis, v in zip(AXES, peak)},
         update_time_us=dict(traj.metrics.get("update_time_us", {"median": None, "p95": None})),

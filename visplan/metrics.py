@@ -18,6 +18,10 @@ from visplan.camera import fov_margins
 
 STATE_MARGINS = ("fov_h", "fov_v", "front", "occlusion", "collision", "workspace", "standoff")
 
+CONSTRAINTS = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff", "workspace", "input")
+"""Every constraint a run is judged by, in the order tables list them: ``run``'s metrics,
+``compare``, sweeps and the playground's overlay and status all count these."""
+
 VIOLATION_TOL = 1e-9
 """A margin above this is a violation ("zero violations" means every margin <= 1e-9)."""
 
@@ -86,13 +90,35 @@ def input_margins(scn, inputs: np.ndarray) -> np.ndarray:
     return np.max(np.abs(inputs) - np.asarray(scn.input_bounds, dtype=float), axis=1)
 
 
+def step_margins(scn, states, inputs, active_pois, per_step=None) -> dict[str, np.ndarray]:
+    """Per-step margins ``(N,)`` of every one of :data:`CONSTRAINTS` over a run of N states and
+    its N - 1 inputs: the input of step k (the command flown from state k to state k + 1) is
+    charged to state k, and the last state, which no command leaves, gets ``-inf``.
+    ``per_step``: the run's :func:`trajectory_margins` when the caller has them already."""
+    states = np.asarray(states, dtype=float).reshape(-1, 4)
+    out = dict(trajectory_margins(scn, states, active_pois) if per_step is None else per_step)
+    charged = np.full(len(states), -np.inf)
+    inputs = np.asarray(inputs, dtype=float).reshape(-1, 4)[: len(states)]
+    charged[: len(inputs)] = input_margins(scn, inputs)
+    out["input"] = charged
+    return out
+
+
+def broken_steps(margins: dict[str, np.ndarray]) -> np.ndarray:
+    """``(N,)`` whether step k breaks any constraint of ``margins`` (a margin above
+    :data:`VIOLATION_TOL`), as counted by the trajectory metrics."""
+    return np.any(np.stack([np.asarray(values, dtype=float) for values in margins.values()]) > VIOLATION_TOL, axis=0)
+
+
+def worst_margins(margins: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """The largest finite margin of each constraint (``None`` where it never applied)."""
+    return {name: _finite_max(values) for name, values in margins.items()}
+
+
 def trajectory_metrics(scn, states, inputs, active_pois, update_times_s=(), per_step=None) -> dict:
     """The ``metrics`` block of a trajectory file: maxima of every margin and update timings
     (``per_step``: the run's :func:`trajectory_margins` when the caller has them already)."""
-    if per_step is None:
-        per_step = trajectory_margins(scn, states, active_pois)
-    maxima = {name: _finite_max(values) for name, values in per_step.items()}
-    maxima["input"] = _finite_max(input_margins(scn, inputs)) if len(inputs) else None
+    maxima = worst_margins(step_margins(scn, states, inputs, active_pois, per_step))
     times_us = np.asarray(update_times_s, dtype=float) * 1e6
     timing = (
         {"median": float(np.median(times_us)), "p95": float(np.percentile(times_us, 95))}

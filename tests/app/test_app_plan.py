@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -147,3 +148,32 @@ def test_status_names_the_error_and_keeps_the_plan(plan):
     text = status_text(plan, "goal not admissible: occlusion +0.100 m")
     assert "goal not admissible" in text and "last valid plan" in text
     assert math.isfinite(plan.plan_ms)
+
+
+def test_the_baseline_overlay_counts_every_constraint_the_cli_counts_inputs_included():
+    """gvg on the default scenario keeps every state margin but breaks the yaw-rate bound
+    (``visplan run --planner gvg``: input +0.132): the overlay marks those steps and the
+    status names the input bound with its margin."""
+    import visplan
+    from visplan_app.plan import run_baseline
+
+    scn = load_bundled_scenario("default")
+    run = run_baseline(scn, "gvg")
+    traj = visplan.simulate(scn, planner="gvg")
+    # Recomputed from the run's own states and commands, without the shared definition.
+    bounds = np.asarray(scn.input_bounds, dtype=float)
+    over_bound = np.max(np.abs(np.asarray(traj.input)) - bounds, axis=1) > 1e-9
+    state_broken = np.zeros(len(traj.state), dtype=bool)
+    for values in traj.margins.values():
+        state_broken |= np.asarray(values) > 1e-9
+    expected = state_broken.copy()
+    expected[: len(over_bound)] |= over_bound
+    assert over_bound.any() and not state_broken.any()
+    np.testing.assert_array_equal(run.violated, expected)
+    assert run.worst["input"] == pytest.approx(traj.metrics["max_violation"]["input"])
+    assert run.worst == pytest.approx(traj.metrics["max_violation"])
+    plan = compute_plan(scenario_to_dict(scn), 1)
+    text = status_text(dataclasses.replace(plan, baseline=run), None)
+    assert f"{int(expected.sum())} of {len(expected)} steps break a constraint" in text
+    assert f"breaks input +{traj.metrics['max_violation']['input']:.3f}" in text
+    assert "CVF reaches the goal" in text and "no constraint broken (closest:" in text

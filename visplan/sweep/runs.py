@@ -147,9 +147,7 @@ def scenario_facts(scn: Scenario) -> dict[str, Any]:
 def trajectory_columns(traj) -> dict[str, Any]:
     """The result columns of a simulated run: outcome, worst margin and number of violating
     steps per constraint (docs/formats.md margins, positive = violated), timings."""
-    margins = dict(traj.margins) or metrics.trajectory_margins(traj.scenario, traj.state,
-                                                               traj.active_pois)
-    margins["input"] = metrics.input_margins(traj.scenario, traj.input)
+    margins = metrics.step_margins(traj.scenario, traj.state, traj.input, traj.active_pois, traj.margins or None)
     out: dict[str, Any] = {}
     lost = np.zeros(len(traj.state), dtype=bool)
     for name in VIOLATIONS:
