@@ -140,12 +140,41 @@ def target_of_field(doc: dict, field: str) -> ObjectRef | None:
     return None
 
 
+_GROUP_TITLES = {"obstacles": "obstacle", "pois": "PoI"}
+
+
+def named_field(doc: dict, field: str | None) -> str | None:
+    """A field path as a browser shows it, objects by their ids: ``pois[0].position[2]`` ->
+    ``PoI 'tag0' position[2]``, ``mission[1].goal`` -> ``mission leg 2 goal``; other paths as
+    they are."""
+    if not field:
+        return field
+    match = _INDEXED_FIELD.match(field)
+    if match is None:
+        return field
+    group, index = match.group(1), int(match.group(2))
+    rest = field[match.end() :].lstrip(".")
+    if group == "mission":
+        name = f"mission leg {index + 1}"
+    else:
+        target = target_of_field(doc, field)
+        name = f"{_GROUP_TITLES[group]} {target.key!r}" if target is not None else f"{group}[{index}]"
+    return f"{name} {rest}" if rest else name
+
+
+def invalid_edit(doc: dict, error: VisplanError) -> InvalidEdit:
+    """The edit error of a core error: on the object its field belongs to, named by id."""
+    field = getattr(error, "field", None)
+    message = error.message if field is None else f"{named_field(doc, field)}: {error.message}"
+    return InvalidEdit(target_of_field(doc, field or ""), message)
+
+
 def parse_document(doc: dict) -> Scenario:
     """The scenario of a document, or :class:`InvalidEdit` naming the field's object."""
     try:
         return scenario_from_dict(doc)
     except ScenarioError as error:
-        raise InvalidEdit(target_of_field(doc, getattr(error, "field", "")), str(error)) from error
+        raise invalid_edit(doc, error) from error
 
 
 def run_baseline(scn: Scenario, planner: str) -> BaselineRun:
@@ -210,7 +239,7 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None, horizon_
             planner = scene.planner(segment.goal, segment.pois)
             planner.check_goal(name)
         except PlanningError as error:
-            raise InvalidEdit(target, str(error)) from error
+            raise InvalidEdit(target, f"{named_field(doc, error.field)}: {error.message}") from error
         planners.append(planner)
     flown = scn
     if horizon_s is not None and horizon_s < scn.planner.t_max:
@@ -219,7 +248,7 @@ def compute_plan(doc: dict, version: int, previous: Plan | None = None, horizon_
     try:
         traj = visplan.simulate(flown, planner="cvf", scene=scene)
     except PlanningError as error:
-        raise InvalidEdit(target_of_field(doc, error.field), str(error)) from error
+        raise invalid_edit(doc, error) from error
     simulate_ms = 1e3 * (time.perf_counter() - t_sim)
     states = np.asarray(traj.state, dtype=float)
     margins = traj.margins

@@ -39,7 +39,6 @@ from visplan.scenario import (
     Scenario,
     ScenarioError,
     bundled_scenarios,
-    id_slug,
     load_bundled_scenario,
     load_scenario,
     scenario_to_dict,
@@ -77,6 +76,7 @@ from visplan_app.state import (
     WorkdirError,
     saved_scenarios,
     scenario_file,
+    suggested_file_name,
     write_json,
 )
 from visplan_app.views import ClientView, Views
@@ -99,6 +99,9 @@ _VISER_STORAGE_PREFIX = "viser-user:"
 
 #: How often the status of a room that is planning counts up (s).
 STATUS_TICK_S = 0.25
+
+#: A second Save of the same existing file within this long overwrites it (s).
+OVERWRITE_WINDOW_S = 10.0
 
 #: Host names that always mean this machine (a page there is served by this machine).
 _LOOPBACK_NAMES = ("localhost",)
@@ -226,7 +229,9 @@ class Panel:
 
     ``home``: the room the browser edits (where a fork goes); ``room``: the room it shows, its
     home or, while ``following``, the followed one. ``lock`` keeps the room's planner thread and
-    the view thread from drawing into this browser at once.
+    the view thread from drawing into this browser at once. ``named_file``: the scenario name
+    its file name box last followed; ``overwrite``: the existing file a first Save asked about,
+    and until when a second Save overwrites it.
     """
 
     client: viser.ClientHandle
@@ -244,6 +249,8 @@ class Panel:
     framed_workspace: object = None
     view_plan: object = None
     drawn_t_s: float | None = None
+    named_file: object = None
+    overwrite: tuple[str, float] | None = None
 
 
 class Playground:
@@ -538,9 +545,26 @@ class Playground:
         try:
             path = scenario_file(room.workdir, name)
             parse_document(doc)
+            now_s = time.monotonic()
+            confirmed = panel.overwrite is not None and panel.overwrite[0] == path.name and now_s <= panel.overwrite[1]
+            if path.exists() and not confirmed:
+                panel.overwrite = (path.name, now_s + OVERWRITE_WINDOW_S)
+                self._notify(
+                    client,
+                    "Overwrite?",
+                    f"scenarios/{path.name} exists: press Save again within {OVERWRITE_WINDOW_S:g} s to overwrite it, "
+                    "or change the file name",
+                    color="yellow",
+                )
+                return
+            panel.overwrite = None
             write_json(path, doc)
-        except (WorkdirError, OSError) as error:
+        except WorkdirError as error:
             self._notify(client, "Save failed", str(error))
+            return
+        except OSError as error:
+            # The browser's user gets the reason, not the server's folders or temporary names.
+            self._notify(client, "Save failed", f"scenarios/{path.name}: {error.strerror or type(error).__name__}")
             return
         except InvalidEdit as error:
             self._notify(client, "Save failed", f"the scenario is not valid: {error.message}")
@@ -557,8 +581,7 @@ class Playground:
         if panel is None or panel.room is None:
             return
         doc = panel.room.state.document()
-        name = id_slug(str(doc.get("name", "scenario")))[:64]
-        client.send_file_download(f"{name}.json", json.dumps(doc, indent=2).encode("utf-8"), save_immediately=True)
+        client.send_file_download(f"{suggested_file_name(doc)}.json", json.dumps(doc, indent=2).encode("utf-8"), save_immediately=True)
 
     def add_obstacle(self, client: viser.ClientHandle) -> None:
         self._record(client, AddObstacle())
@@ -657,7 +680,11 @@ class Playground:
         self.views.update(client_id, layers={name: on})
 
     def _notify(
-        self, client: viser.ClientHandle | None, title: str, body: str, color: Literal["red", "green"] = "red"
+        self,
+        client: viser.ClientHandle | None,
+        title: str,
+        body: str,
+        color: Literal["red", "green", "yellow"] = "red",
     ) -> None:
         if client is not None:
             client.add_notification(title, body, auto_close_seconds=8.0, color=color)
@@ -711,6 +738,10 @@ class Playground:
             if panel.drawn_doc is not doc:
                 sync_room_gui(panel.gui, doc, saved_scenarios(room.workdir), baseline)
                 panel.drawn_doc = doc
+                if doc.get("name") != panel.named_file:
+                    # A new scenario in the room (a preset, a file, a fork) is offered under its own name.
+                    panel.gui.file_name.value = suggested_file_name(doc)
+                    panel.named_file = doc.get("name")
             if plan is not None and panel.drawn_plan is not plan:
                 scene.draw_plan(plan)
                 panel.drawn_plan = plan

@@ -358,6 +358,13 @@ def scenario_file(workdir: Path, name: str) -> Path:
     return path
 
 
+def suggested_file_name(doc: dict) -> str:
+    """The file name a document is offered to be saved (and downloaded) under: its ``name`` in
+    the characters :data:`SCENARIO_FILE_NAME` allows, ``scenario`` when nothing of it is left."""
+    stem = id_slug(str(doc.get("name") or "")).lstrip("-")[:64].rstrip("_")
+    return stem if SCENARIO_FILE_NAME.fullmatch(stem) else "scenario"
+
+
 def saved_scenarios(workdir: Path) -> list[str]:
     """Names of the scenario files in ``workdir/scenarios`` that a browser may load, sorted."""
     folder = workdir / "scenarios"

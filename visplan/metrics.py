@@ -84,6 +84,48 @@ def violated(scn, y, poi_ids) -> dict[str, float]:
     return {name: value for name, value in state_margins(scn, y, poi_ids).items() if value > VIOLATION_TOL}
 
 
+def broken_constraints(scn, y, poi_ids) -> list[tuple[str, float, str]]:
+    """What a state ``[x, y, z, yaw]`` watching ``poi_ids`` breaks, object by object, worst
+    first: ``(constraint, margin, phrase)`` where the phrase names the PoIs and obstacles by id
+    with the margin, as ``"collision with obstacle 'crate' (0.36 m)"`` or ``"occlusion of PoI
+    'tag0' by obstacle 'crate' (0.332 m)"``. The margins of :func:`trajectory_margins` taken per
+    object (a union of overlapping obstacles can break by more than each one)."""
+    y = np.asarray(y, dtype=float).reshape(4)
+    p_xy = shapely.Point(y[:2])
+    found: list[tuple[str, float, str]] = []
+    footprints = list(zip((o.id for o in scn.obstacles), geometry.obstacle_polygons(scn.obstacles)))
+    for obstacle_id, footprint in footprints:
+        depth = footprint.boundary.distance(p_xy) if footprint.contains(p_xy) else 0.0
+        margin = scn.vehicle_radius - footprint.distance(p_xy) + depth
+        if margin > VIOLATION_TOL:
+            found.append(("collision", margin, f"collision with obstacle {obstacle_id!r} ({margin:.3g} m)"))
+    lo, hi = np.asarray(scn.workspace.min, dtype=float), np.asarray(scn.workspace.max, dtype=float)
+    for axis, name in enumerate("xyz"):
+        for margin, side in ((lo[axis] - y[axis], f"below the workspace's {name} = {lo[axis]:g} m"),
+                             (y[axis] - hi[axis], f"above the workspace's {name} = {hi[axis]:g} m")):
+            if margin > VIOLATION_TOL:
+                found.append(("workspace", margin, f"workspace: {name} {side} ({margin:.3g} m)"))
+    for poi in scn.pois:
+        p_poi = np.asarray(poi.position, dtype=float)
+        margin = scn.standoff - float(np.linalg.norm(y[:2] - p_poi[:2]))
+        if margin > VIOLATION_TOL:
+            found.append(("standoff", margin, f"standoff: within {scn.standoff:g} m of PoI {poi.id!r} ({margin:.3g} m)"))
+        if poi.id not in poi_ids:
+            continue
+        fh, fv, front = (float(v) for v in fov_margins(p_poi, y, scn.camera.half_fov_h, scn.camera.half_fov_v))
+        for name, margin, what in (("front", front, "behind the camera"), ("fov_h", fh, "out of the horizontal FoV"),
+                                   ("fov_v", fv, "out of the vertical FoV")):
+            if margin > VIOLATION_TOL:
+                found.append((name, margin, f"{name}: PoI {poi.id!r} {what} ({margin:.3g} m)"))
+        sight = shapely.LineString([y[:2], p_poi[:2]])
+        for obstacle_id, footprint in footprints:
+            inside_m = shapely.length(shapely.intersection(sight, footprint))
+            margin = inside_m if inside_m > 0.0 else -sight.distance(footprint)
+            if margin > VIOLATION_TOL:
+                found.append(("occlusion", margin, f"occlusion of PoI {poi.id!r} by obstacle {obstacle_id!r} ({margin:.3g} m)"))
+    return sorted(found, key=lambda item: -item[1])
+
+
 def input_margins(scn, inputs: np.ndarray) -> np.ndarray:
     """Per-step ``max_i |w_i| - wbar_i`` over inputs ``(N, 4)``."""
     inputs = np.asarray(inputs, dtype=float).reshape(-1, 4)

@@ -13,7 +13,15 @@ from visplan.camera import fov_margins
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.layers import LAYER_DEFAULTS, LAYER_NAMES
 from visplan_app.panels import LAYER_HELP, input_chart_data, margin_chart_data, status_text
-from visplan_app.plan import InvalidEdit, ObjectRef, compute_plan, target_of_field, vector_field, yaw_rate_colors
+from visplan_app.plan import (
+    InvalidEdit,
+    ObjectRef,
+    compute_plan,
+    named_field,
+    target_of_field,
+    vector_field,
+    yaw_rate_colors,
+)
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +68,29 @@ def test_poi_inside_an_obstacle_is_an_invalid_edit_on_that_poi(doc):
     with pytest.raises(InvalidEdit) as caught:
         compute_plan(bad, 2)
     assert caught.value.target == ObjectRef("poi", "tag0")
-    assert "pois[0]" in caught.value.message
+    assert caught.value.message == "PoI 'tag0' position: inside obstacle 'crate'"
+
+
+@pytest.mark.parametrize(
+    ("field", "shown"),
+    [("pois[0].position[2]", "PoI 'tag0' position[2]"), ("obstacles[0].polygon[3]", "obstacle 'crate' polygon[3]"),
+     ("obstacles[0]", "obstacle 'crate'"), ("obstacles[9].height", "obstacles[9] height"),
+     ("mission[1].goal", "mission leg 2 goal"), ("planner.dt", "planner.dt"), ("start", "start")],
+)
+def test_fields_are_shown_with_the_ids_of_their_objects(doc, field, shown):
+    assert named_field(doc, field) == shown
+
+
+def test_a_crate_dropped_on_the_start_names_every_broken_constraint_and_the_crate(doc):
+    bad = scenario_to_dict(load_bundled_scenario("default"))
+    crate = np.asarray(bad["obstacles"][0]["polygon"], dtype=float)
+    bad["obstacles"][0]["polygon"] = (crate - crate.mean(axis=0) + bad["start"][:2]).tolist()
+    with pytest.raises(InvalidEdit) as caught:
+        compute_plan(bad, 2)
+    assert caught.value.target == ObjectRef("start")
+    message = caught.value.message
+    assert message.startswith("start: not admissible: ")
+    assert "collision with obstacle 'crate' (" in message and "occlusion of PoI 'tag0' by obstacle 'crate' (" in message
 
 
 def test_field_arrows_respect_the_bounds_and_keep_their_poi_in_view(plan):

@@ -10,8 +10,10 @@ import pytest
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
+from visplan_app import server
 from visplan_app.rooms import RoomLimit, RoomLimits
 from visplan_app.server import Playground, page_query, wait_for
+from visplan_app.state import scenario_file, suggested_file_name
 
 
 class Handle:
@@ -33,7 +35,7 @@ class Handle:
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     doc = scenario_to_dict(load_bundled_scenario("default"))
-    playground = Playground(doc, tmp_path_factory.mktemp("workdir"), port=free_port(), limits=RoomLimits(max_rooms=4))
+    playground = Playground(doc, tmp_path_factory.mktemp("workdir"), port=free_port(), limits=RoomLimits(max_rooms=5))
     assert wait_for(lambda: playground.state.settled(), 120.0)
     yield playground
     playground.stop()
@@ -73,6 +75,60 @@ def test_save_and_load_stay_inside_the_scenarios_folder(app, browser):
     assert browser.notes[-1][0] == "Load failed"
     gui = app.panels[browser.client_id].gui
     assert "saved" in gui.saved.label.lower() and "mine.json" in gui.saved.options
+
+
+def test_save_asks_before_it_overwrites_and_a_failed_write_shows_no_server_path(app, browser, monkeypatch):
+    target = app.workdir / "scenarios" / "twice.json"
+    app.save_file(browser, "twice")
+    assert browser.notes[-1][0] == "Saved" and json.loads(target.read_text()) == app.state.document()
+    target.write_text("{}")
+    app.save_file(browser, "twice")
+    title, body = browser.notes[-1]
+    assert title == "Overwrite?" and "scenarios/twice.json exists" in body and "press Save again" in body
+    assert target.read_text() == "{}", "nothing is overwritten on the first Save"
+    app.save_file(browser, "twice")
+    assert browser.notes[-1][0] == "Saved" and json.loads(target.read_text()) == app.state.document()
+    target.write_text("{}")
+    monkeypatch.setattr(server, "OVERWRITE_WINDOW_S", 0.0)
+    app.save_file(browser, "twice")
+    app.save_file(browser, "twice")
+    assert browser.notes[-1][0] == "Overwrite?" and target.read_text() == "{}", "a late second Save asks again"
+    monkeypatch.undo()
+    (app.workdir / "scenarios" / "folder.json").mkdir()
+    app.save_file(browser, "folder")
+    app.save_file(browser, "folder")
+    title, body = browser.notes[-1]
+    assert title == "Save failed" and body.startswith("scenarios/folder.json: ")
+    assert str(app.workdir) not in body and ".tmp" not in body and "Errno" not in body
+
+
+def test_the_file_name_follows_the_loaded_scenario_in_each_browser(app, browser):
+    raw, other = connect(app, "?room=names")
+    try:
+        gui, other_gui = app.panels[browser.client_id].gui, app.panels[other.client_id].gui
+        assert wait_for(lambda: other_gui.file_name.value == "default", 30.0)
+        app.preset(browser, "fig6_fov45")
+        name = scenario_to_dict(load_bundled_scenario("fig6_fov45"))["name"]
+        assert wait_for(lambda: gui.file_name.value == suggested_file_name({"name": name}), 60.0)
+        assert other_gui.file_name.value == "default", "another room's browser keeps its own name"
+        other_gui.file_name.value = "my_copy"
+        app.preset(other, "default")
+        assert wait_for(lambda: app.room("names").state.settled(), 60.0)
+        assert other_gui.file_name.value == "my_copy", "the same scenario name leaves a typed name alone"
+    finally:
+        raw.close()
+        app.preset(browser, "default")
+        assert wait_for(lambda: app.state.document()["name"] == "default" and app.state.settled(), 120.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "stem"),
+    [("default", "default"), ("fig 6: FoV 45°", "fig_6__FoV_45"), ("-lead", "lead"), ("", "scenario"), ("___", "scenario"),
+     ("x" * 200, "x" * 64)],
+)
+def test_suggested_file_names_are_names_the_save_accepts(name, stem, tmp_path):
+    assert suggested_file_name({"name": name}) == stem
+    assert scenario_file(tmp_path, stem).name == f"{stem}.json"
 
 
 def test_load_replaces_the_scenario_of_the_room(app, browser):

@@ -150,7 +150,7 @@ def test_an_invalid_edit_names_its_object_and_keeps_the_last_plan(running, doc):
     state.record(MoveObject(ObjectRef("poi", poi["id"]), (inside[0], inside[1], 1.0), 0.0, True))
     assert wait_for(lambda: state.published.error is not None, 60.0)
     assert state.published.error_target == ObjectRef("poi", poi["id"])
-    assert "pois[0]" in state.published.error
+    assert f"PoI {poi['id']!r} position" in state.published.error
     assert state.published.plan is good
 
 

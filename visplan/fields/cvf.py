@@ -558,12 +558,10 @@ class Planner:
         self._check_state(field, self.goal, goal=True)
 
     def _check_state(self, field: str, y, goal: bool) -> None:
-        from visplan.metrics import state_margins, violated
+        from visplan.metrics import broken_constraints, state_margins, violated
 
-        bad = violated(self.scn, y, self.poi_ids)
-        if bad:
-            detail = ", ".join(f"{k} violated by {v:.3g}" for k, v in sorted(bad.items()))
-            raise PlanningError(field, f"not admissible ({detail})")
+        if violated(self.scn, y, self.poi_ids):
+            raise PlanningError(field, f"not admissible: {'; '.join(p for _, _, p in broken_constraints(self.scn, y, self.poi_ids))}")
         scene = self.scene
         outside = scene.outside_working_set(y[:2], self.poi_ids)
         if outside is not None:
