@@ -293,9 +293,24 @@ def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
 
 
 
+def missed_text(plan: Plan) -> str:
+    """Where a flight that misses its goal ends: when, in which leg, how far from that leg's goal."""
+    last = len(plan.t_s) - 1
+    segments = plan.scenario.segments()
+    leg = plan.segment_at(last)
+    gap_m = float(np.linalg.norm(plan.state[last, :3] - np.asarray(segments[leg].goal[:3], dtype=float)))
+    place = f"in leg {leg + 1} of {len(segments)}, {gap_m:.2f} m from that leg's goal" if len(segments) > 1 else (
+        f"{gap_m:.2f} m from its goal"
+    )
+    return f"does not reach the goal: the flight ends at t_max = {plan.duration_s:.1f} s, {place}"
+
+
 def _margin_text(name: str, value: float) -> str:
     # Inputs mix m/s and rad/s (docs/formats.md); every other margin is a length.
     unit = "" if name == "input" else " m"
+    if abs(value) < 5e-4:
+        # Shown to three decimals, a margin this small would read as "+0.000" or "-0.000".
+        return f"{name} at its limit"
     return f"{name} {value:+.3f}{unit}"
 
 
@@ -338,9 +353,7 @@ def status_text(
             f"{plan.plan_ms:.0f} ms; the whole flight follows when the mouse rests."
         )
     elif plan is not None:
-        outcome = (
-            f"reaches the goal in {plan.time_to_goal_s:.1f} s" if plan.reached else "does not reach the goal"
-        )
+        outcome = f"reaches the goal in {plan.time_to_goal_s:.1f} s" if plan.reached else missed_text(plan)
         margins = step_margins(plan.scenario, plan.state, plan.input, plan.active, plan.margins)
         lines.append(f"CVF {outcome}; {broken_text(worst_margins(margins))}; planned in {plan.plan_ms:.0f} ms.")
         if plan.baseline is not None:

@@ -587,6 +587,16 @@ class Playground:
         self._record(client, AddObstacle())
 
     def add_poi(self, client: viser.ClientHandle) -> None:
+        panel = self.panels.get(client.client_id)
+        room = panel.room if panel is not None and not panel.following else None
+        if room is not None and room.state.document().get("mission"):
+            self._notify(
+                client,
+                "PoI added",
+                "the new PoI is watched by no leg of the mission (its legs keep the PoIs they list); "
+                "the scenario file's mission names the PoIs of each leg",
+                color="yellow",
+            )
         self._record(client, AddPoi())
 
     def delete(self, client: viser.ClientHandle, option: str) -> None:

@@ -240,9 +240,9 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
         new_id = _unused_id("tag", {str(p.get("id")) for p in pois})
         tag_id = 1 + max([int(p.get("tag_id", 0)) for p in pois] or [-1])
         position = [0.5 * (lo[0] + hi[0]), hi[1] - 0.5, 0.5 * (lo[2] + hi[2])]
+        # A mission's legs keep the PoIs they watch: adding the new one to every leg would make
+        # goals chosen for the old PoIs inadmissible all at once.
         pois.append({"id": new_id, "position": position, "tag_id": tag_id, "tag_size": 0.16})
-        for segment in doc.get("mission") or []:
-            segment.setdefault("pois", []).append(new_id)
         return _rebuilt(doc, frames)
     if isinstance(edit, DeleteObject):
         key = edit.target.key

@@ -207,3 +207,16 @@ def test_the_baseline_overlay_counts_every_constraint_the_cli_counts_inputs_incl
     assert f"{int(expected.sum())} of {len(expected)} steps break a constraint" in text
     assert f"breaks input +{traj.metrics['max_violation']['input']:.3f}" in text
     assert "CVF reaches the goal" in text and "no constraint broken (closest:" in text
+
+
+@pytest.mark.parametrize(
+    ("scenario", "where"),
+    [("default", "m from its goal"), ("hw1_waypoints", "in leg 1 of 4, ")],
+)
+def test_a_missed_goal_says_when_and_where_the_flight_ends(scenario, where):
+    doc = scenario_to_dict(load_bundled_scenario(scenario))
+    doc["planner"]["t_max"] = 2.0
+    plan = compute_plan(doc, 1)
+    text = status_text(plan, None)
+    assert not plan.reached and "does not reach the goal: the flight ends at t_max = 2.0 s, " in text
+    assert where in text and "+0.000" not in text and "-0.000" not in text

@@ -132,6 +132,18 @@ def test_add_and_delete_objects_keep_the_document_loadable(doc):
     assert new["pois"] == doc["pois"]
 
 
+def test_a_poi_added_to_a_mission_is_watched_by_no_leg_and_the_mission_still_plans():
+    from visplan_app.plan import compute_plan
+
+    doc = scenario_to_dict(load_bundled_scenario("hw1_waypoints"))
+    new, _ = apply_edit(doc, obstacle_frames(doc), AddPoi())
+    added = new["pois"][-1]["id"]
+    assert [leg["pois"] for leg in new["mission"]] == [leg["pois"] for leg in doc["mission"]]
+    assert all(added not in leg["pois"] for leg in new["mission"])
+    plan = compute_plan(new, 1)
+    assert plan.reached and all(added not in watched for watched in plan.active)
+
+
 def test_half_fov_slider_keeps_the_pinhole_and_the_other_axis(doc):
     assert "intrinsics" in doc["camera"]
     h0, v0 = half_fovs(doc["camera"])
