@@ -17,14 +17,24 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 import viser
 
 from visplan.tags import tag_mounts
 from visplan_app import meshes
-from visplan_app.plan import Field, InvalidEdit, ObjectRef, Plan, parse_document, vector_field
+from visplan_app.plan import (
+    YAW_CCW_RGB,
+    YAW_CW_RGB,
+    Field,
+    InvalidEdit,
+    ObjectRef,
+    Plan,
+    parse_document,
+    vector_field,
+)
 from visplan_app.state import ObstacleFrame
-from visplan_app.teaching import Teaching, teaching_view
+from visplan_app.teaching import WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, Teaching, teaching_view
 
 #: The drone is drawn this many times life size: a 92 mm quadrotor is a speck in a room.
 DRONE_SCALE = 3.0
@@ -37,7 +47,8 @@ _TRACK_RGB = (120, 150, 210)
 _VIRTUAL_H_RGB = (150, 60, 200)
 _VIRTUAL_V_RGB = (230, 130, 20)
 _VIRTUAL_J_RGB = (210, 70, 150)
-_BASELINE_OK_RGB = (120, 120, 120)
+# Near black: on the light grey floor it stands apart from every other layer's colour.
+_BASELINE_OK_RGB = (25, 25, 30)
 _BASELINE_BAD_RGB = (230, 30, 30)
 _BLOCKED_RGB = (150, 150, 150)
 _START_RGB = (30, 150, 60)
@@ -441,6 +452,8 @@ class Layer:
     scope: Literal["room", "browser"]
     draw: Callable[[BrowserScene, Any], None]
     compute: Callable[[Plan, int], Any] | None = None
+    legend: tuple[tuple[tuple[int, int, int], str], ...] = ()
+    """Its colours and what each means, for the legend."""
 
 
 def _field_at(plan: Plan, k: int) -> Field:
@@ -455,12 +468,16 @@ LAYERS: tuple[Layer, ...] = (
         "its own FoV window (the yaws that keep every watched PoI in view) as the drone's does now. "
         "Grey dot: no yaw and height there sees every watched PoI.",
         default=True, scope="browser", draw=BrowserScene.draw_field, compute=_field_at,
+        legend=((YAW_CCW_RGB, "arrow turning left (yaw rate at its bound)"), (YAW_CW_RGB, "arrow turning right"),
+                (_BLOCKED_RGB, "dot: no yaw and height sees every PoI")),
     ),
     Layer(
         "regions", "Occlusion-free regions",
         "Coloured outline per PoI: where an obstacle does not hide it (outside lies its occluded "
         "region, the obstacles' shadows). Green fill: the intersection over the watched PoIs.",
         default=True, scope="room", draw=BrowserScene.draw_regions,
+        legend=((_REGION_RGBS[0], "occlusion-free region of a PoI (one colour each)"),
+                (_WATCHED_FILL_RGB, "fill: seen by every watched PoI")),
     ),
     Layer(
         "virtual", "Virtual obstacles",
@@ -469,18 +486,23 @@ LAYERS: tuple[Layer, ...] = (
         "than the FoV (no yaw); orange: two PoIs' height bands never meet (no height); pink: "
         "each test passes alone but not together.",
         default=True, scope="room", draw=BrowserScene.draw_virtual,
+        legend=((_VIRTUAL_H_RGB, "virtual: bearings wider than the FoV"), (_VIRTUAL_V_RGB, "virtual: height bands apart"),
+                (_VIRTUAL_J_RGB, "virtual: both together")),
     ),
     Layer(
         "trajectory", "Planned trajectory",
         "Blue: the CVF run from start to goal, re-planned on every edit; pale blue: its shadow on "
         "the floor, to read it against the regions drawn there.",
         default=True, scope="room", draw=BrowserScene.draw_trajectory,
+        legend=((_TRAJECTORY_RGB, "CVF flight"), (_TRACK_RGB, "its shadow on the floor")),
     ),
     Layer(
         "baseline", "Baseline overlay",
-        "The baseline chosen under Compare, grey where it keeps every constraint, red where it "
-        "breaks one (FoV, in front, line of sight, collision).",
+        "The baseline chosen under Compare, black where it keeps every constraint, red where it "
+        "breaks one (any the trajectory metrics count: FoV, in front, line of sight, collision, "
+        "stand-off, workspace, input bounds).",
         default=True, scope="room", draw=BrowserScene.draw_baseline,
+        legend=((_BASELINE_OK_RGB, "baseline keeping every constraint"), (_BASELINE_BAD_RGB, "baseline breaking one")),
     ),
     Layer(
         "teaching", "Teaching views",
@@ -491,9 +513,35 @@ LAYERS: tuple[Layer, ...] = (
         "drone: the heights that keep every watched PoI in the vertical field of view. The "
         "Timeline folder says which constraint is closest to active.",
         default=True, scope="browser", draw=BrowserScene.draw_teaching, compute=teaching_view,
+        legend=((_WEDGE_RGB, "camera's FoV on the floor"), (WINDOW_FREE_RGB, "yaw window, barrier idle; height band"),
+                (WINDOW_BARRIER_RGB, "yaw window, barrier pushing back"), (WINDOW_POLE_RGB, "yaw window beyond the pole")),
     ),
 )
 """The playground's layers, in the order of their toggles."""
+
+#: The scene's objects, for the legend beside the layers.
+OBJECT_LEGEND = ((_OBSTACLE_RGB, "obstacle"), (_START_RGB, "start"), (_GOAL_RGB, "goal and waypoints"))
+
+
+def legend_image(layers: tuple[Layer, ...] = LAYERS, width_px: int = 320) -> np.ndarray:
+    """The legend as an RGB image ``(H, width_px, 3)``: a swatch and a line per colour, the
+    objects' first and then each layer's under its title."""
+    rows: list[tuple[tuple[int, int, int] | None, str]] = [(None, "Objects"), *OBJECT_LEGEND]
+    for layer in layers:
+        if layer.legend:
+            rows += [(None, layer.title), *layer.legend]
+    row_px = 18
+    image = np.full((row_px * len(rows) + 6, width_px, 3), 255, dtype=np.uint8)
+    for i, (rgb, text) in enumerate(rows):
+        top = 3 + i * row_px
+        if rgb is None:
+            cv2.putText(image, text, (4, top + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+            continue
+        cv2.rectangle(image, (10, top + 3), (30, top + 14), tuple(int(c) for c in rgb), thickness=-1)
+        cv2.rectangle(image, (10, top + 3), (30, top + 14), (90, 90, 90), thickness=1)
+        cv2.putText(image, text, (38, top + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (40, 40, 40), 1, cv2.LINE_AA)
+    return image
+
 
 LAYER_NAMES = tuple(layer.name for layer in LAYERS)
 LAYER_DEFAULTS = {layer.name: layer.default for layer in LAYERS}

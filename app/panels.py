@@ -21,7 +21,7 @@ import viser
 import viser.uplot
 
 from visplan.metrics import VIOLATION_TOL, step_margins, worst_margins
-from visplan_app.layers import LAYER_DEFAULTS, LAYERS
+from visplan_app.layers import LAYER_DEFAULTS, LAYERS, legend_image
 from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
 from visplan_app.state import half_fovs
 
@@ -409,12 +409,22 @@ def input_chart_data(plan: Plan, t_now: float, max_points: int = 400) -> tuple[n
 
 
 def margin_chart_range(plan: Plan) -> tuple[float, float]:
-    values = np.concatenate([plan.margins[name] for name in MARGIN_KEYS if name in plan.margins] or [np.zeros(1)])
-    values = values[np.isfinite(values)]
-    low = float(np.min(values)) if len(values) else -1.0
-    high = max(float(np.max(values)) if len(values) else 0.0, 0.0)
+    """The chart's y range: the run's closest margin at each step (the largest over the
+    constraints), from its lowest to zero or above. Margins far from their limit (a PoI metres
+    in front of the camera) run off the bottom, so that the ones that bind stay readable."""
+    rows = [np.asarray(plan.margins[name], dtype=float) for name in MARGIN_KEYS if name in plan.margins]
+    closest = np.max(np.where(np.isfinite(rows), rows, -np.inf), axis=0) if rows else np.zeros(1)
+    closest = closest[np.isfinite(closest)]
+    low = float(np.min(closest)) if len(closest) else -1.0
+    high = max(float(np.max(closest)) if len(closest) else 0.0, 0.0)
     pad = 0.05 * max(high - low, 1e-3)
     return low - pad, high + pad
+
+
+def margin_chart_scales(plan: Plan | None) -> dict[str, viser.uplot.Scale]:
+    """The margin chart's axes: time as it comes, margins over :func:`margin_chart_range`."""
+    y = viser.uplot.Scale(auto=True) if plan is None else viser.uplot.Scale(range=margin_chart_range(plan))
+    return {"x": viser.uplot.Scale(time=False, auto=True), "y": y}
 
 
 def margin_chart_data(plan: Plan, t_now: float, max_points: int = 400) -> tuple[np.ndarray, ...]:
@@ -473,7 +483,7 @@ def make_client_gui(
                 _cursor_series(),
             ),
             title="Constraint margins [m] (> 0 violated)",
-            scales={"x": viser.uplot.Scale(time=False, auto=True)},
+            scales=margin_chart_scales(None),
             aspect=1.6,
         )
     layers = {}
@@ -481,6 +491,7 @@ def make_client_gui(
         for name, (label, text) in LAYER_HELP.items():
             layers[name] = gui.add_checkbox(label, LAYER_DEFAULTS[name], hint=text)
             gui.add_markdown(f"<small>{text}</small>")
+        gui.add_image(legend_image(), label="Legend", format="png")
 
     order = threading.Lock()
     _on_edit(time_slider, order, lambda: handlers.set_time(client_id, float(time_slider.value)))

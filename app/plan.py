@@ -296,12 +296,16 @@ class Field:
     blocked: np.ndarray
 
 
+#: The field's arrows at the yaw-rate bound counter-clockwise, still, and clockwise.
+YAW_CCW_RGB = (210, 40, 40)
+YAW_STILL_RGB = (235, 235, 235)
+YAW_CW_RGB = (40, 80, 210)
+
+
 def yaw_rate_colors(w_yaw: np.ndarray, bound: float) -> np.ndarray:
     """Diverging colours (N, 3) uint8: blue turning clockwise, white still, red counter-clockwise."""
     s = np.clip(np.asarray(w_yaw, dtype=float) / max(bound, 1e-12), -1.0, 1.0)[:, None]
-    white = np.array([235.0, 235.0, 235.0])
-    red = np.array([210.0, 40.0, 40.0])
-    blue = np.array([40.0, 80.0, 210.0])
+    white, red, blue = (np.array(rgb, dtype=float) for rgb in (YAW_STILL_RGB, YAW_CCW_RGB, YAW_CW_RGB))
     rgb = np.where(s >= 0.0, white + s * (red - white), white - s * (blue - white))
     return rgb.astype(np.uint8)
 

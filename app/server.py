@@ -53,6 +53,7 @@ from visplan_app.panels import (
     input_chart_data,
     make_client_gui,
     margin_chart_data,
+    margin_chart_scales,
     object_options,
     room_text,
     set_read_only,
@@ -805,6 +806,7 @@ class Playground:
             if replanned:
                 gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)
                 gui.time.step = plan.scenario.planner.dt
+                gui.margins_chart.scales = margin_chart_scales(plan)
             gui.time.value = float(t_s)
             gui.camera.image = image
             scene.draw_drone(plan, y, image)

@@ -220,3 +220,31 @@ def test_a_missed_goal_says_when_and_where_the_flight_ends(scenario, where):
     text = status_text(plan, None)
     assert not plan.reached and "does not reach the goal: the flight ends at t_max = 2.0 s, " in text
     assert where in text and "+0.000" not in text and "-0.000" not in text
+
+
+def test_every_layer_has_a_legend_and_the_baseline_stands_apart_from_every_other_colour():
+    from visplan_app.layers import LAYERS, OBJECT_LEGEND, legend_image
+
+    assert all(layer.legend for layer in LAYERS)
+    rows = sum(1 + len(layer.legend) for layer in LAYERS) + 1 + len(OBJECT_LEGEND)
+    image = legend_image()
+    assert image.shape[0] >= 18 * rows and image.dtype == np.uint8
+    baseline = next(layer for layer in LAYERS if layer.name == "baseline")
+    ok_rgb = np.array(baseline.legend[0][0], dtype=float)
+    others = [rgb for layer in LAYERS if layer is not baseline for rgb, _ in layer.legend] + [rgb for rgb, _ in OBJECT_LEGEND]
+    floor_rgb = (200, 200, 200)
+    assert min(np.linalg.norm(ok_rgb - np.array(rgb, dtype=float)) for rgb in [*others, floor_rgb]) > 80.0
+    for rgb, _ in baseline.legend:
+        # Each swatch is drawn: its colour is in the image.
+        assert np.any(np.all(image == np.array(rgb, dtype=np.uint8), axis=2))
+
+
+def test_the_margin_chart_spans_the_closest_margin_not_the_far_ones(plan):
+    from visplan_app.panels import margin_chart_range
+
+    low, high = margin_chart_range(plan)
+    stacked = np.stack([plan.margins[name] for name in ("fov_h", "fov_v", "front", "occlusion", "collision")])
+    closest = np.max(stacked, axis=0)
+    assert low <= float(np.min(closest)) and high >= max(float(np.max(closest)), 0.0)
+    assert high - low < 1.2 * (max(float(np.max(closest)), 0.0) - float(np.min(closest))) + 1e-3
+    assert low > float(np.min(stacked)) + 1.0, "metres-away margins (a PoI far in front) do not set the scale"
