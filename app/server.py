@@ -101,6 +101,10 @@ _VISER_STORAGE_PREFIX = "viser-user:"
 #: How often the status of a room that is planning counts up (s).
 STATUS_TICK_S = 0.25
 
+#: While a timeline plays, the field, the teaching layer, the frustum's image, the time slider and
+#: the charts are redrawn this often (s); the drone and the camera view at every tick.
+PLAYBACK_DETAIL_S = 0.5
+
 #: A second Save of the same existing file within this long overwrites it (s).
 OVERWRITE_WINDOW_S = 10.0
 
@@ -251,6 +255,7 @@ class Panel:
     view_plan: object = None
     drawn_t_s: float | None = None
     named_file: object = None
+    detail_drawn_s: float = -math.inf
     overwrite: tuple[str, float] | None = None
 
 
@@ -791,31 +796,39 @@ class Playground:
         k = plan.step_at(t_s)
         y = plan.state[k]
         image = self._camera_image(room, plan, y)
+        now_s = time.monotonic()
+        replanned = panel.view_plan is not plan
+        # While playing, a software-rendered page cannot rebuild the field's arrows, the teaching
+        # meshes, the charts and the panel's slider ten times a second and still answer clicks:
+        # those follow at PLAYBACK_DETAIL_S, the drone and its camera image at every tick.
+        detailed = not view.playing or replanned or now_s - panel.detail_drawn_s >= PLAYBACK_DETAIL_S
         drawn = {
             layer.name: (layer, layer.compute(plan, k))
             for layer in LAYERS
-            if layer.scope == "browser" and layer.compute is not None and view.layers.get(layer.name, True)
+            if detailed and layer.scope == "browser" and layer.compute is not None and view.layers.get(layer.name, True)
         }
         with panel.lock, panel.client.atomic():
             if panel.room is not room:
                 return
             scene, gui = panel.scene, panel.gui
-            replanned = panel.view_plan is not plan
             scene.set_layers(view.layers)
             scene.show_segment(plan.segment_at(k))
             if replanned:
                 gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)
                 gui.time.step = plan.scenario.planner.dt
                 gui.margins_chart.scales = margin_chart_scales(plan)
-            gui.time.value = float(t_s)
+            if detailed:
+                gui.time.value = float(t_s)
             gui.camera.image = image
-            scene.draw_drone(plan, y, image)
+            scene.draw_drone(plan, y, image if detailed else None)
             for layer, data in drawn.values():
                 layer.draw(scene, data)
             if "teaching" in drawn:
                 gui.why.content = drawn["teaching"][1].why
-            gui.inputs_chart.data = input_chart_data(plan, t_s)
-            gui.margins_chart.data = margin_chart_data(plan, t_s)
+            if detailed:
+                gui.inputs_chart.data = input_chart_data(plan, t_s)
+                gui.margins_chart.data = margin_chart_data(plan, t_s)
+                panel.detail_drawn_s = now_s
             panel.view_plan = plan
             panel.drawn_t_s = t_s
 

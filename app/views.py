@@ -111,7 +111,9 @@ class Views:
                     if any(view.dirty for view in self.views.values()):
                         break
                     if any(view.playing for view in self.views.values()):
-                        self._changed.wait(self.tick_s)
+                        # Ticks at a fixed rate: waiting a whole tick after drawing would slow
+                        # playback by the drawing time of every browser.
+                        self._changed.wait(max(self._last_tick_s + self.tick_s - time.monotonic(), 0.0))
                         break
                     self._changed.wait()
                 if self._stopping:
