@@ -90,6 +90,17 @@ def _wall_normals(doc: dict) -> dict[str, tuple[float, float]]:
     }
 
 
+#: An error label longer than this would run off the 3-D view beside an object near its edge;
+#: the whole message is in the status.
+ERROR_LABEL_CHARS = 36
+
+
+def error_label_text(message: str) -> str:
+    """The scene label of an invalid edit: its first words, the whole message being in the status."""
+    head = message if len(message) <= ERROR_LABEL_CHARS else message[: ERROR_LABEL_CHARS - 1].rstrip(" :;,") + "…"
+    return f"⚠ {head}" if head == message else f"⚠ {head} (see status)"
+
+
 def node_of(target: ObjectRef) -> str:
     """Scene name of an editable object's gizmo."""
     if target.kind in ("start", "goal"):
@@ -254,7 +265,7 @@ class BrowserScene:
         if message is None or target is None or target not in self.gizmos:
             return
         self.error_label = self.client.scene.add_label(
-            f"{self.gizmos[target].name}/error", f"⚠ {message}", position=(0.0, 0.0, 0.3), anchor="bottom-center"
+            f"{self.gizmos[target].name}/error", error_label_text(message), position=(0.0, 0.0, 0.3), anchor="bottom-center"
         )
 
     def draw_plan(self, plan: Plan) -> None:

@@ -29,6 +29,20 @@ from visplan_app.state import half_fovs
 LAYER_HELP = {layer.name: (layer.title, layer.help) for layer in LAYERS}
 
 
+#: Width of the column of controls docked at the right of the 3-D view (px).
+PANEL_WIDTH_PX = 360
+
+#: Marks the status markdown, so that the style below finds its box.
+STATUS_MARK = '<span class="visplan-status"></span>'
+
+#: Keeps the status at the top of the panel while the folders below it scroll.
+STICKY_STATUS_CSS = (
+    "<style>.mantine-ScrollArea-content div:has(span.visplan-status) {overflow: visible !important;} "
+    "div:has(> p > span.visplan-status) {position: sticky; top: 0; z-index: 5; "
+    "background: var(--mantine-color-body, #fff); border-bottom: 1px solid #ddd;}</style>"
+)
+
+
 PLANNER_SLIDERS = (
     # name, label, min, max, step
     ("gain", "Gain k", 0.1, 3.0, 0.05),
@@ -100,6 +114,7 @@ class Handlers(Protocol):
     def set_time(self, client_id: int, t_s: float) -> None: ...
     def set_playing(self, client_id: int, playing: bool) -> None: ...
     def set_layer(self, client_id: int, name: str, on: bool) -> None: ...
+    def reset_view(self, client: viser.ClientHandle) -> None: ...
 
 
 @dataclass
@@ -365,7 +380,7 @@ def status_text(
             )
     elif error is None and planning_s is None:
         lines.append("Planning ...")
-    return "\n\n".join(lines)
+    return STATUS_MARK + "\n\n".join(lines)
 
 
 
@@ -449,7 +464,13 @@ def make_client_gui(
     scenario's controls (filled in later by :func:`sync_room_gui`)."""
     gui = client.gui
     client_id = client.client_id
-    status = gui.add_markdown("Planning ...", order=0)
+    # The controls sit in a column beside the 3-D view, not over it, and the status in a panel of
+    # its own above them, so that no folder opened below can scroll it out of sight.
+    main = gui.main_panel
+    main.dock_right()
+    main.set_width(PANEL_WIDTH_PX)
+    gui.add_html(STICKY_STATUS_CSS, order=-1)
+    status = gui.add_markdown(STATUS_MARK + "Planning ...", order=0)
     room_status, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers)
     with gui.add_folder("Timeline", order=10):
         time_slider = gui.add_slider("Time [s]", 0.0, 1.0, 0.02, 0.0)
@@ -488,6 +509,7 @@ def make_client_gui(
         )
     layers = {}
     with gui.add_folder("Layers", order=40):
+        reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED, hint="Look at the whole workspace again.")
         for name, (label, text) in LAYER_HELP.items():
             layers[name] = gui.add_checkbox(label, LAYER_DEFAULTS[name], hint=text)
             gui.add_markdown(f"<small>{text}</small>")
@@ -495,6 +517,10 @@ def make_client_gui(
 
     order = threading.Lock()
     _on_edit(time_slider, order, lambda: handlers.set_time(client_id, float(time_slider.value)))
+
+    @reset_view.on_click
+    def _(event) -> None:
+        handlers.reset_view(client)
 
     @play.on_click
     def _(event) -> None:

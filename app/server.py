@@ -47,6 +47,7 @@ from visplan_app import meshes
 from visplan_app.layers import LAYERS, BrowserScene
 from visplan_app.panels import (
     FOV_RANGE_DEG,
+    PANEL_WIDTH_PX,
     ClientGui,
     clamped,
     edit_range,
@@ -252,6 +253,7 @@ class Panel:
     drawn_plan: object = None
     drawn_status: tuple | None = None
     framed_workspace: object = None
+    framed_view: tuple[np.ndarray, float] | None = None
     view_plan: object = None
     drawn_t_s: float | None = None
     named_file: object = None
@@ -369,9 +371,9 @@ class Playground:
                     panel.drawn_status = None
 
     def _initial_camera(self, doc: dict) -> None:
-        framing = _framing(doc)
+        camera = self.server.initial_camera
+        framing = _framing(doc, camera.fov)
         if framing is not None:
-            camera = self.server.initial_camera
             camera.position, camera.look_at = framing
             camera.up = (0.0, 0.0, 1.0)
 
@@ -409,6 +411,7 @@ class Playground:
         gui = make_client_gui(client, self, self.presets, (int(resolution[1]), int(resolution[0])))
         panel = Panel(client, gui, BrowserScene(client, self._moved))
         self.panels[client_id] = panel
+        client.camera.on_update(lambda _camera: _reframe_resized(panel))
         self.views.add(client_id)
         # The GUI is up while the page reports its address; then the browser enters its room.
         home, follow = page_query(self._read_query(client))
@@ -684,6 +687,12 @@ class Playground:
         held_s = clamped(t_s, 0.0, math.inf)
         self.views.update(client_id, t_s=0.0 if held_s is None else held_s, playing=False)
 
+    def reset_view(self, client: viser.ClientHandle) -> None:
+        """Look at the whole workspace of the browser's room again, as a new page does."""
+        panel = self.panels.get(client.client_id)
+        if panel is not None and panel.room is not None:
+            panel.framed_view = _frame(client, panel.room.state.published.doc)
+
     def set_playing(self, client_id: int, playing: bool) -> None:
         view = self.views.get(client_id)
         restart = view is not None and playing and view.t_s >= self._duration_of(client_id) - 1e-9
@@ -739,9 +748,7 @@ class Playground:
             if panel.drawn_objects != objects:
                 workspace = doc.get("workspace")
                 if workspace != panel.framed_workspace:
-                    framing = _framing(doc)
-                    if framing is not None:
-                        panel.client.camera.position, panel.client.camera.look_at = framing
+                    panel.framed_view = _frame(panel.client, doc)
                     panel.framed_workspace = workspace
                 scene.rebuild_objects(doc, frames, editable=not panel.following)
                 panel.drawn_objects = objects
@@ -845,17 +852,81 @@ def _workspace_box(doc: dict) -> tuple[np.ndarray, np.ndarray] | None:
     return lo, hi
 
 
-def _framing(doc: dict) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
-    """Camera position and look-at point that show a document's whole workspace from above a
-    corner, or ``None`` when its workspace does not read."""
-    box = _workspace_box(doc)
-    if box is None:
+#: Where the camera looks at a workspace from: above the corner in front, left of its centre.
+_VIEW_DIRECTION = np.array([-0.35, -0.95, 0.9]) / np.linalg.norm([-0.35, -0.95, 0.9])
+
+#: The 3-D view of the narrowest page supported (1024 x 768, less the docked panel): the
+#: aspect a new page is framed for before it has said its own.
+NARROWEST_VIEW_ASPECT = (1024 - PANEL_WIDTH_PX) / 768
+
+#: The workspace fills at most this share of the view's width and height.
+_FRAME_FILL = 0.9
+
+
+def fit_view(
+    lo: np.ndarray, hi: np.ndarray, fov_v_rad: float, aspect: float
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Camera position and look-at point (the floor's centre) from which the box ``lo``-``hi``
+    fills at most :data:`_FRAME_FILL` of a view of vertical field of view ``fov_v_rad`` and
+    ``aspect`` (width / height): the nearest such distance along :data:`_VIEW_DIRECTION`."""
+    look_at = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), lo[2]])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    forward = -_VIEW_DIRECTION
+    right = np.cross(forward, (0.0, 0.0, 1.0))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    tan_v = _FRAME_FILL * math.tan(0.5 * fov_v_rad)
+    tan_h = tan_v * aspect
+
+    def fits(distance_m: float) -> bool:
+        rel = corners - (look_at + distance_m * _VIEW_DIRECTION)
+        depth = rel @ forward
+        return bool(np.all(depth > 0.0) and np.all(np.abs(rel @ right) <= tan_h * depth)
+                    and np.all(np.abs(rel @ up) <= tan_v * depth))
+
+    near_m, far_m = 0.0, 1.0
+    while not fits(far_m):
+        near_m, far_m = far_m, 2.0 * far_m
+    for _ in range(40):
+        middle_m = 0.5 * (near_m + far_m)
+        near_m, far_m = (near_m, middle_m) if fits(middle_m) else (middle_m, far_m)
+    position = look_at + far_m * _VIEW_DIRECTION
+    return (float(position[0]), float(position[1]), float(position[2])), (float(look_at[0]), float(look_at[1]), float(look_at[2]))
+
+
+def _frame(client: viser.ClientHandle, doc: dict) -> tuple[np.ndarray, float] | None:
+    """Turn a browser's camera to its whole workspace, fitted to the view the page reports:
+    the camera position and aspect framed for, or ``None`` when the workspace does not read."""
+    camera = client.camera
+    aspect = camera.aspect if math.isfinite(camera.aspect) and camera.aspect > 0.0 else NARROWEST_VIEW_ASPECT
+    framing = _framing(doc, camera.fov, aspect)
+    if framing is None:
         return None
-    lo, hi = box
-    centre = 0.5 * (lo + hi)
-    span = float(np.max(hi - lo))
-    x, y, z = (float(v) for v in centre + np.array([-0.35, -0.95, 0.9]) * span)
-    return (x, y, z), (float(centre[0]), float(centre[1]), float(lo[2]))
+    camera.up_direction = (0.0, 0.0, 1.0)
+    camera.position, camera.look_at = framing
+    return np.asarray(framing[0]), aspect
+
+
+def _reframe_resized(panel: Panel) -> None:
+    """Frame the workspace again when the page's view changed shape while the camera still
+    stands where it was framed: a new page reports its full width before the panel docks
+    beside the canvas, and a resized window deserves the same care; a camera the user has
+    moved is left alone."""
+    framed, doc = panel.framed_view, panel.drawn_doc
+    camera = panel.client.camera
+    if framed is None or doc is None or abs(camera.aspect / framed[1] - 1.0) < 0.01:
+        return
+    if np.linalg.norm(np.asarray(camera.position) - framed[0]) < 1e-3:
+        panel.framed_view = _frame(panel.client, doc)
+
+
+def _framing(
+    doc: dict, fov_v_rad: float = math.radians(75.0), aspect: float = NARROWEST_VIEW_ASPECT
+) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+    """Camera position and look-at point that show a document's whole workspace in a view of
+    ``fov_v_rad`` and ``aspect`` (:func:`fit_view`), or ``None`` when its workspace does not read."""
+    box = _workspace_box(doc)
+    return None if box is None else fit_view(box[0], box[1], fov_v_rad, aspect)
 
 
 def start_playground(
