@@ -413,6 +413,7 @@ class BoundaryFeatures:
         seg = self.segments
         e = seg[:, 2:4] - seg[:, 0:2]
         self._columns = (seg[:, 0], seg[:, 1], e[:, 0], e[:, 1], 1.0 / np.maximum(np.sum(e * e, axis=1), 1e-300))
+        self._fill_columns = _segment_columns(seg)
 
     def _fill(self, cells: np.ndarray) -> None:
         """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be
@@ -427,16 +428,36 @@ class BoundaryFeatures:
             self._buckets.update((c, []) for c in missing.tolist())
             return
         i, j = np.divmod(missing, self._shape[1])
-        centres = np.stack([self._origin[0] + (i + 0.5) * self._cell_m, self._origin[1] + (j + 0.5) * self._cell_m], axis=-1)
+        centre_x = self._origin[0] + (i + 0.5) * self._cell_m
+        centre_y = self._origin[1] + (j + 0.5) * self._cell_m
         h = self._half_diag
-        rows = max(1, PAIR_BUDGET // len(self.segments))
+        reach = self.range_m + h
+        # Segments farther than ``reach`` from every centre are in no list (the least distance of
+        # a centre beyond ``reach`` keeps none): bounding the centres by a disc drops most of
+        # them at once (a block of cells sees the few boundaries around it). The slack covers
+        # rounding in the bound.
+        lo_x, hi_x = float(centre_x.min()), float(centre_x.max())
+        lo_y, hi_y = float(centre_y.min()), float(centre_y.max())
+        spread = 0.5 * math.hypot(hi_x - lo_x, hi_y - lo_y)
+        to_disc = _point_segment_distance(0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y), self._fill_columns)
+        near = np.flatnonzero(to_disc <= reach + spread + 1e-9)
+        if not len(near):
+            known.update((c, []) for c in missing.tolist())
+            return
+        columns = tuple(column[near] for column in self._fill_columns)
+        rows = max(1, PAIR_BUDGET // len(near))
         for start in range(0, len(missing), rows):
             block = slice(start, start + rows)
-            dist = _point_segment_distance(centres[block, None, :], self.segments[None, :, :4])
-            keep = (dist <= self.range_m + h) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
-            rows, segs = np.nonzero(keep)
-            per_row = np.split(segs, np.cumsum(np.bincount(rows, minlength=len(keep)))[:-1])
-            known.update(zip(missing[block].tolist(), (s.tolist() for s in per_row)))
+            dist = _point_segment_distance(centre_x[block, None], centre_y[block, None], columns)
+            keep = (dist <= reach) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
+            # Row-major order keeps each list in ascending segment order (nearest() keeps the
+            # first of equally near segments).
+            segs = near[np.nonzero(keep)[1]].tolist()
+            ends = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
+            begin = 0
+            for cell, end in zip(missing[block].tolist(), ends):
+                known[cell] = segs[begin:end]
+                begin = end
 
     def _bucket(self, cell: int) -> list[int]:
         if cell not in self._buckets:
@@ -557,14 +578,25 @@ def _polygons_of(geometry) -> list[Polygon]:
     return []
 
 
-def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Distances between points ``(..., 2)`` and segments ``(..., 4)`` (broadcasting)."""
-    a = seg[..., 0:2]
-    e = seg[..., 2:4] - a
-    rel = p - a
-    t = np.clip(np.sum(rel * e, axis=-1) / np.maximum(np.sum(e * e, axis=-1), 1e-300), 0.0, 1.0)
-    c = a + t[..., None] * e
-    return np.linalg.norm(p - c, axis=-1)
+def _segment_columns(seg: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(ax, ay, ex, ey, |e|^2)`` of segments ``(N, >=4)`` (``e = b - a``; the squared length
+    floored away from zero) for :func:`_point_segment_distance`."""
+    ax, ay = seg[:, 0], seg[:, 1]
+    ex, ey = seg[:, 2] - ax, seg[:, 3] - ay
+    return ax, ay, ex, ey, np.maximum(ex * ex + ey * ey, 1e-300)
+
+
+def _point_segment_distance(px: np.ndarray | float, py: np.ndarray | float, columns: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Distances between points ``(px, py)`` and segments given by :func:`_segment_columns`
+    (broadcasting), one coordinate array at a time: the work of a bucket fill is a few thousand
+    pairs, where stacked ``(..., 2)`` arrays cost more in numpy's overhead than in arithmetic."""
+    ax, ay, ex, ey, e2 = columns
+    rx = px - ax
+    ry = py - ay
+    t = np.clip((rx * ex + ry * ey) / e2, 0.0, 1.0)
+    dx = px - (ax + t * ex)
+    dy = py - (ay + t * ey)
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def convex_partition(polygon) -> list[Polygon]:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 import shapely
@@ -440,14 +441,8 @@ class Planner:
         reference_xy = (float(reference_xy[0]), float(reference_xy[1]))
         self.on_poi = len(self.poi_ids) == 1 and reference_xy == self.pois_xy[0]
         """Whether the modulation cell is the PoI's own (else the goal's star cell)."""
-        lo, hi = scene.ws_min_xy, scene.ws_max_xy
-        if self.on_poi:
-            # A PoI's own grown shadows are radially closed from it: the free set is the cell.
-            blocked = shapely.union_all([scene.grown_shadows(self.poi_ids[0]), scene.cell_walls])
-            cell = geometry.free_piece(reference_xy, blocked, lo, hi)
-        else:
-            cell = geometry.star_cell(reference_xy, scene.blocked(self.poi_ids), lo, hi, float(params.shadow_turn))
-        self.modulation_geometry = ModulationGeometry.build(reference_xy, cell, lo, hi, self.range_m)
+        self.reference_xy = reference_xy
+        """The point whose star-shaped cell the modulation keeps the robot in [m]."""
         self.vertical_pairs = horizontal.vertical_pairs(self.pois_xyz, self.half_fov_v)
         self.xi_goal = self._xi_at(self.goal)
         edge = min(self.xi_goal, 1.0 - self.xi_goal) if math.isfinite(self.xi_goal) else 0.0
@@ -455,6 +450,21 @@ class Planner:
         """The barrier's outer threshold for this goal (the scenario's ``mu`` or less)."""
         self.chi = min(float(params.chi), 0.5 * self.mu)
         """The barrier's pole for this goal (the scenario's ``chi`` or less)."""
+
+    @cached_property
+    def modulation_geometry(self) -> ModulationGeometry:
+        """The modulation cell and its nearest-boundary queries, built on first use: a mission
+        checks many goals with planners whose field it never flies, and the cell is most of a
+        planner's build."""
+        scene = self.scene
+        lo, hi = scene.ws_min_xy, scene.ws_max_xy
+        if self.on_poi:
+            # A PoI's own grown shadows are radially closed from it: the free set is the cell.
+            blocked = shapely.union_all([scene.grown_shadows(self.poi_ids[0]), scene.cell_walls])
+            cell = geometry.free_piece(self.reference_xy, blocked, lo, hi)
+        else:
+            cell = geometry.star_cell(self.reference_xy, scene.blocked(self.poi_ids), lo, hi, float(self.params.shadow_turn))
+        return ModulationGeometry.build(self.reference_xy, cell, lo, hi, self.range_m)
 
     # ----------------------------------------------------------------- regions
     @property
