@@ -58,7 +58,11 @@ def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.nda
             coords = np.stack([p_xy, np.broadcast_to(p_poi[:2], p_xy.shape)], axis=1)
             lines = shapely.linestrings(coords)
             clearance = shapely.distance(lines, union)
-            inside_len = shapely.length(shapely.intersection(lines, union))
+            # Only a line of sight at no distance from the obstacles can run inside them: the
+            # intersection, most of the cost, is taken of those alone.
+            inside_len = np.zeros(n)
+            touching = clearance <= 0.0
+            inside_len[touching] = shapely.length(shapely.intersection(lines[touching], union))
             occlusion = np.where(inside_len > 0.0, inside_len, -clearance)
         else:
             occlusion = np.full(n, -np.inf)
