@@ -20,8 +20,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 import shapely
@@ -348,9 +347,9 @@ def _ray_hit(theta: float, ax: float, ay: float, bx: float, by: float) -> float:
     return (ax * ey - ay * ex) / denom
 
 
-@dataclass(frozen=True)
-class NearestBoundary:
-    """Signed distance (m, positive on the free side) and the outward unit normal there."""
+class NearestBoundary(NamedTuple):
+    """Signed distance (m, positive on the free side) and the outward unit normal there (a
+    named tuple: the field builds one per query, a few per control step)."""
 
     distance_m: float
     normal_out: tuple[float, float]
@@ -398,7 +397,7 @@ class BoundaryFeatures:
         hi = np.asarray(ws_max_xy, dtype=float) + cell_m
         self._origin = lo
         self._cell_m = cell_m
-        self._shape = tuple(np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
+        self._shape = tuple(int(v) for v in np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
         # Candidate lists are built per cell on first use: a run visits a few hundred cells,
         # so building all of them up front would cost most of a re-plan.
         self._buckets: dict[int, list[int]] = {}
@@ -414,6 +413,12 @@ class BoundaryFeatures:
         e = seg[:, 2:4] - seg[:, 0:2]
         self._columns = (seg[:, 0], seg[:, 1], e[:, 0], e[:, 1], 1.0 / np.maximum(np.sum(e * e, axis=1), 1e-300))
         self._fill_columns = _segment_columns(seg)
+        # The scalar query's view, in plain floats: ``(ax, ay, ex, ey, |e|^2)`` per segment and
+        # the grid's corner and last indices.
+        self._spans = [(ax, ay, bx - ax, by - ay, (bx - ax) * (bx - ax) + (by - ay) * (by - ay))
+                       for ax, ay, bx, by in self.segments[:, :4].tolist()]
+        self._origin_x, self._origin_y = float(lo[0]), float(lo[1])
+        self._last_i, self._last_j = self._shape[0] - 1, self._shape[1] - 1
 
     def _fill(self, cells: np.ndarray) -> None:
         """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be
@@ -471,20 +476,21 @@ class BoundaryFeatures:
         return self._buckets[cell]
 
     def _cell(self, x: float, y: float) -> int:
-        i = int((x - self._origin[0]) / self._cell_m)
-        j = int((y - self._origin[1]) / self._cell_m)
-        i = min(max(i, 0), self._shape[0] - 1)
-        j = min(max(j, 0), self._shape[1] - 1)
+        i = int((x - self._origin_x) / self._cell_m)
+        j = int((y - self._origin_y) / self._cell_m)
+        i = 0 if i < 0 else (self._last_i if i > self._last_i else i)
+        j = 0 if j < 0 else (self._last_j if j > self._last_j else j)
         return i * self._shape[1] + j
 
     def nearest(self, x: float, y: float) -> NearestBoundary | None:
         """Nearest boundary within range of the point (x, y), or ``None`` beyond it."""
         best_d2 = math.inf
         best = None
-        for s in self._bucket(self._cell(x, y)):
-            ax, ay, bx, by = self._segment_tuples[s][:4]
-            ex, ey = bx - ax, by - ay
-            t = ((x - ax) * ex + (y - ay) * ey) / (ex * ex + ey * ey)
+        cell = self._cell(x, y)
+        bucket = self._buckets.get(cell)
+        for s in bucket if bucket is not None else self._bucket(cell):
+            ax, ay, ex, ey, len2 = self._spans[s]
+            t = ((x - ax) * ex + (y - ay) * ey) / len2
             t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
             cx, cy = ax + t * ex, ay + t * ey
             d2 = (x - cx) ** 2 + (y - cy) ** 2

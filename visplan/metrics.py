@@ -56,7 +56,7 @@ def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.nda
         fh, fv, front = fov_margins(p_poi, states, scn.camera.half_fov_h, scn.camera.half_fov_v)
         if union is not None:
             coords = np.stack([p_xy, np.broadcast_to(p_poi[:2], p_xy.shape)], axis=1)
-            lines = shapely.linestrings(coords)
+            lines = np.asarray(shapely.linestrings(coords))
             clearance = shapely.distance(lines, union)
             # Only a line of sight at no distance from the obstacles can run inside them: the
             # intersection, most of the cost, is taken of those alone.

@@ -320,9 +320,9 @@ def simulate(scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = 
         if stop is not None and stop():
             raise Cancelled(f"stopped after {len(inputs)} of at most {n_max} steps")
         tic = clock()
-        w = controller.velocity(len(inputs) * dt, np.asarray(y))
+        w = controller.velocity(len(inputs) * dt, y)
         times.append(clock() - tic)
-        w = tuple(float(v) for v in w)
+        w = tuple(w.tolist())
         active.append(list(controller.active_pois))
         inputs.append(w)
         y = (y[0] + w[0] * dt, y[1] + w[1] * dt, y[2] + w[2] * dt, wrap_angle(y[3] + w[3] * dt))

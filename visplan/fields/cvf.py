@@ -548,7 +548,10 @@ class Planner:
 
     def admissible(self, y, margin_m: float = 0.0) -> bool:
         """Whether every constraint the planner keeps holds at a state with ``margin_m`` to spare."""
-        return all(value <= -margin_m for _, value in self._margins(y))
+        for _, value in self._margins(y):
+            if value > -margin_m:
+                return False
+        return True
 
     def planner_margins(self, y) -> dict[str, float]:
         """How far inside the modulation cell a state is (m; negative = outside), and, in the
@@ -795,8 +798,9 @@ class CvfController:
                     xi_now = planner.xi(y) if xi_now is None else xi_now
                     crosses = (xi_now > chi >= xi_next) or (xi_now < 1.0 - chi <= xi_next)
                 if not crosses:
-                    if j:
-                        self.guard_interventions += 1
+                    if not j:
+                        return tuple(w)
+                    self.guard_interventions += 1
                     return tuple(v / (2**j) for v in w)
         self.guard_interventions += 1
         return 0.0, 0.0, 0.0, 0.0
