@@ -310,6 +310,20 @@ class RadialFunction:
         table = np.array(rows, dtype=float).reshape(-1, 6)
         self._starts = table[:, 0].tolist()
         self._rows = [tuple(row) for row in table.tolist()]
+        # What bounds the set of positions the ray test accepts (``r < radius``): the edges the
+        # rays meet, and where the radius jumps between two of them (a wall or an edge the PoI
+        # sits on, an edge along a ray), a piece of the region's own boundary. Spans that overlap
+        # (a region not star-shaped about the PoI) would jump elsewhere: no distance is known then.
+        ring = np.vstack([coords, coords[:1]]) if len(coords) else coords
+        ring_edges = np.column_stack([ring[:-1], ring[1:]]) if len(ring) > 1 else np.zeros((0, 4))
+        span_edges = np.array([(*a, *b) for _, _, a, b in spans], dtype=float).reshape(-1, 4) + np.tile(self.q, 2)
+        segments = np.vstack([ring_edges, span_edges])
+        self._boundary_columns = _segment_columns(segments) if len(segments) else None
+        ordered = sorted((t0, sweep) for t0, sweep, _, _ in spans)
+        self._star = all(
+            nxt[0] + (2.0 * math.pi if k + 1 == len(ordered) else 0.0) >= t0 + sweep - 1e-9
+            for k, ((t0, sweep), nxt) in enumerate(zip(ordered, ordered[1:] + ordered[:1]))
+        )
 
     def edge(self, theta_rad: float) -> tuple[float, float, float, float] | None:
         """The boundary edge ``(ax, ay, bx, by)`` (relative to the PoI) that the ray crosses."""
@@ -326,6 +340,19 @@ class RadialFunction:
         """Boundary distance (m) along the ray at world angle ``theta_rad`` from the PoI."""
         edge = self.edge(theta_rad)
         return 0.0 if edge is None else _ray_hit(theta_rad, *edge)
+
+    def boundary_distance(self, x: float, y: float) -> float:
+        """A lower bound [m] on how far inside the region a point the ray test accepts lies:
+        the distance from (x, y) to the nearest edge a ray meets or piece of the region's
+        boundary (0 where it is not known).
+
+        Why it bounds the ray test: the accepted positions form a set whose boundary lies on
+        those segments, so a point within this distance of an accepted point, the straight way
+        there touching none of them, is accepted too; and its ray meets its edge at least this
+        far beyond it, ``radius - r >= boundary_distance`` (the guard's bound relies on both)."""
+        if self._boundary_columns is None or not self._star:
+            return 0.0
+        return float(_point_segment_distance(x, y, self._boundary_columns).min())
 
     def contains(self, p_world_xy, margin_m: float = 0.0) -> bool:
         """Whether a point lies in the region, at least ``margin_m`` inside along its ray."""
@@ -515,6 +542,13 @@ class BoundaryFeatures:
         if signed >= self.range_m:
             return None
         return NearestBoundary(signed, n_out)
+
+    def boundary_distance(self, x: float, y: float) -> float:
+        """Unsigned distance [m] from (x, y) to the nearest boundary segment :meth:`nearest`
+        knows, at any range (``inf`` without segments): one pass over all of them."""
+        if not len(self.segments):
+            return math.inf
+        return float(_point_segment_distance(x, y, self._fill_columns).min())
 
     def nearest_batch(self, p_world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised :meth:`nearest`: signed distances ``(N,)`` (``range_m`` where none is

@@ -261,9 +261,11 @@ class MissionController:
     solve_times_s: list[float] | None = None
     """The CVF solves no optimisation: no solve times."""
 
-    def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True):
+    def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True, guard_bound: bool = True):
         self.scn = scn
         self.guarded = guarded
+        self.guard_bound = guard_bound
+        """``False``: the guard checks every step in full (:class:`visplan.fields.cvf.CvfController`)."""
         self.mission = MissionPlanner(scn, scene)
         self.scene = self.mission.scene
         self.dt_s = float(scn.planner.dt)
@@ -333,7 +335,7 @@ class MissionController:
         self._leg_index = index
         if self._controller is not None:
             self._past_interventions += self._controller.guard_interventions
-        self._controller = CvfController(self._planners[index], self.dt_s, guarded=self.guarded)
+        self._controller = CvfController(self._planners[index], self.dt_s, guarded=self.guarded, guard_bound=self.guard_bound)
 
     def finished(self, y) -> bool:
         """Whether the last segment's goal is reached."""

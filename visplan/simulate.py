@@ -280,27 +280,34 @@ def load_trajectory(path: str | os.PathLike) -> Trajectory:
 
 
 def mission_controller(
-    scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True
+    scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True,
+    guard_bound: bool = True,
 ) -> MissionController | SegmentSequence:
     """The controller that runs a whole mission with the named planner (``scene``: a shared
     :class:`visplan.fields.cvf.SceneGeometry` of ``scn`` for the CVF; ``guarded=False``: the
-    CVF without its discrete guard)."""
+    CVF without its discrete guard; ``guard_bound=False``: the guard checks every step in full)."""
     from visplan.mission import MissionController, SegmentSequence
 
     if planner not in CONTROLLERS:
         raise ScenarioError("planner", f"unknown planner {planner!r}; choose from {', '.join(CONTROLLERS)}")
     if planner == "cvf":
-        return MissionController(scn, scene, guarded)
+        return MissionController(scn, scene, guarded, guard_bound)
     return SegmentSequence(scn, CONTROLLERS[planner])
 
 
-def simulate(scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True) -> Trajectory:
+def simulate(
+    scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True,
+    guard_bound: bool = True,
+) -> Trajectory:
     """Run the whole mission with the named controller (``visplan.baselines.CONTROLLERS``).
 
     ``scene``: the scenario's :class:`visplan.fields.cvf.SceneGeometry` when the caller has one
     already (the playground shares it with its field layer), so the geometry is built once.
     ``guarded=False`` flies the CVF without its discrete guard (the safety net that shrinks an
     input whose step would leave the admissible set), to show the field keeps it by itself.
+    ``guard_bound=False`` has the guard check every step in full instead of skipping the checks
+    that a bound from the last full one proves (:class:`visplan.fields.cvf.CvfController`): the
+    same flight, slower; the reference the bound is tested against.
 
     Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal,
     :class:`Cancelled` when the stop check of an enclosing :func:`stop_when` says so.
@@ -308,7 +315,7 @@ def simulate(scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = 
     stop = _STOP_CHECK.get()
     dt = float(scn.planner.dt)
     n_max = int(math.ceil(float(scn.planner.t_max) / dt - 1e-9))
-    controller = mission_controller(scn, planner, scene, guarded)
+    controller = mission_controller(scn, planner, scene, guarded, guard_bound)
     y = tuple(float(v) for v in scn.start)
     controller.start(y)
     states = [y]

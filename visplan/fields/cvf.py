@@ -74,6 +74,14 @@ def _fov_slack_rad(scn, y, pois_xyz) -> dict[str, float]:
     }
 
 
+_GUARD_TOL_M = 1e-7
+"""How far inside every constraint the guard keeps each step [m]."""
+
+_BOUND_ROUNDING_M = 1e-9
+"""What :meth:`Planner.planar_clearance` keeps below the guard's tolerance for rounding [m]:
+the margins are sums of a few metre-sized terms, exact to about 1e-15 m."""
+
+
 # Least sine between the reference direction and the boundary it is modulated against.
 _MIN_REFERENCE_SINE = 0.05
 # A goal's yaw keeps at least this far inside its window [rad]: the barrier's band narrows to fit
@@ -429,6 +437,11 @@ class Planner:
         self.range_m = float(params.modulation_range)
         self.margin_m = float(params.modulation_margin)
         self.disc_radius_m = self.standoff_m + self.margin_m
+        # The scalar field's parameters as plain floats, read once rather than per update.
+        self._gain = float(params.gain)
+        self._height_law = (float(params.delta), float(params.eps_z), float(params.restore_rate))
+        self._tie_break = float(params.tie_break)
+        self._last_window: tuple[float, float, float, tuple] = (math.nan, math.nan, math.nan, ())
 
         self.obstacle_polygons = scene.obstacle_polygons
         self.obstacle_features = scene.obstacle_features
@@ -480,10 +493,18 @@ class Planner:
         """The yaw window at (x, y) unwrapped around ``psi``: the horizontal FoV window of every
         watched PoI, narrowed to the yaws at which their height bands meet;
         ``(f_lo, f_hi, grad_lo, grad_hi)``."""
+        # The guard's check of a step and the next update ask for the window at the same state:
+        # the last answer is kept (one tuple, replaced whole, so concurrent readers see a
+        # consistent one).
+        last = self._last_window
+        if last[0] == x and last[1] == y and last[2] == psi:
+            return last[3]
         f_lo, f_hi, g_lo, g_hi = horizontal.yaw_window(x, y, psi, self.pois_xy, self.half_fov_h)
         if self.vertical_pairs:
-            return horizontal.joint_window(x, y, psi, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
-        return f_lo, f_hi, g_lo, g_hi
+            f_lo, f_hi, g_lo, g_hi = horizontal.joint_window(x, y, psi, f_lo, f_hi, g_lo, g_hi, self.vertical_pairs)
+        window = (f_lo, f_hi, g_lo, g_hi)
+        self._last_window = (x, y, psi, window)
+        return window
 
     def window_batch(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`window` at states ``(N, 4)``, each unwrapped around its own yaw; an empty
@@ -506,22 +527,31 @@ class Planner:
         return (y[3] - f_lo) / (f_hi - f_lo) if f_hi > f_lo else math.nan
 
     # ------------------------------------------------------------ admissibility
-    def _margins(self, y):
+    def _margins(self, y) -> list[tuple[str, float]]:
         """``(name, margin)`` of every constraint the planner keeps at a state (positive =
-        violated), each watched PoI in turn, cheap tests first so that a caller can stop early:
-        the exact constraints tightened by the tracking margin (the half-angles, the workspace,
-        the vehicle radius and the stand-off as stated on the planner; line of sight clear from
-        every position within the margin). Without a tracking margin these are the scalar fast
-        path of :func:`visplan.metrics.state_margins`, the one definition."""
+        violated): the exact constraints tightened by the tracking margin (the half-angles, the
+        workspace, the vehicle radius and the stand-off as stated on the planner; line of sight
+        clear from every position within the margin), checking each watched PoI. Without a
+        tracking margin these are the scalar fast path of :func:`visplan.metrics.state_margins`,
+        the one definition."""
+        return self._pose_margins(y) + self._planar_margins(y[0], y[1])
+
+    def _pose_margins(self, y) -> list[tuple[str, float]]:
+        """The margins of :meth:`_margins` that depend on the height and the yaw: the workspace
+        box and each watched PoI's field of view."""
         x, yy, z = y[0], y[1], y[2]
-        yield "workspace", max(
-            self.ws_min[0] - x, x - self.ws_max[0], self.ws_min[1] - yy, yy - self.ws_max[1], self.ws_min[2] - z, z - self.ws_max[2]
-        )
-        for pid, poi in zip(self.poi_ids, self.pois_xyz):
+        lo, hi = self.ws_min, self.ws_max
+        out = [("workspace", max(lo[0] - x, x - hi[0], lo[1] - yy, yy - hi[1], lo[2] - z, z - hi[2]))]
+        for poi in self.pois_xyz:
             fh, fv, front = fov_margins_scalar(poi, y, self.tan_h, self.tan_v)
-            yield "fov_h", fh
-            yield "fov_v", fv
-            yield "front", front
+            out += (("fov_h", fh), ("fov_v", fv), ("front", front))
+        return out
+
+    def _planar_margins(self, x: float, yy: float) -> list[tuple[str, float]]:
+        """The margins of :meth:`_margins` that depend on the planar position alone: line of
+        sight to each watched PoI, the stand-off discs and the obstacles."""
+        out = []
+        for pid, poi in zip(self.poi_ids, self.pois_xyz):
             dx, dy = x - poi[0], yy - poi[1]
             r = math.hypot(dx, dy)
             if r > 0.0:
@@ -530,12 +560,50 @@ class Planner:
                 near = features.nearest(x, yy) if features is not None else None
                 if near is not None:
                     occlusion = max(occlusion, self.tracking_m - near.distance_m)
-                yield "occlusion", occlusion
+                out.append(("occlusion", occlusion))
+        standoff_m = self.standoff_m
         for cx, cy in self.disc_centres_xy:
-            yield "standoff", self.standoff_m - math.hypot(x - cx, yy - cy)
+            out.append(("standoff", standoff_m - math.hypot(x - cx, yy - cy)))
         near = self.obstacle_features.nearest(x, yy)
         if near is not None:
-            yield "collision", self.vehicle_radius_m - near.distance_m
+            out.append(("collision", self.vehicle_radius_m - near.distance_m))
+        return out
+
+    def pose_admissible(self, y, margin_m: float = 0.0) -> bool:
+        """Whether the constraints on the height and the yaw (:meth:`_pose_margins`) hold with
+        ``margin_m`` to spare; :meth:`admissible` is this and the planar ones."""
+        return all(value <= -margin_m for _, value in self._pose_margins(y))
+
+    def planar_clearance(self, x: float, yy: float, margin_m: float = 0.0) -> float | None:
+        """``None`` unless the planar constraints (:meth:`_planar_margins`) hold at (x, yy) with
+        ``margin_m`` to spare; else a distance [m] within which they hold at every position.
+
+        Each planar margin is bounded by a distance that shrinks by at most the distance moved
+        (1-Lipschitz): the stand-off's is a distance itself; the ray test's margin is at most
+        minus :meth:`visplan.geometry.RadialFunction.boundary_distance`, which bounds what it
+        accepts; the collision margin, and with a tracking margin the exact shadows' part of
+        line of sight, use the signed distance to the segments their queries know, positive
+        where the ray test accepts (outside every obstacle and shadow), so at least the
+        unsigned distance to those segments (:meth:`visplan.geometry.BoundaryFeatures.boundary_distance`;
+        a query beyond range reports nothing, which passes). Each may shrink until its margin
+        reaches ``-margin_m`` less :data:`_BOUND_ROUNDING_M`."""
+        if any(value > -margin_m for _, value in self._planar_margins(x, yy)):
+            return None
+        if not self.poi_ids:
+            return 0.0
+        cap = -margin_m - _BOUND_ROUNDING_M
+        clearance_m = math.inf
+        for pid, poi in zip(self.poi_ids, self.pois_xyz):
+            if x == poi[0] and yy == poi[1]:
+                return 0.0
+            clearance_m = min(clearance_m, cap + self.radial[pid].boundary_distance(x, yy))
+            features = self.shadow_features[pid]
+            if features is not None:
+                clearance_m = min(clearance_m, cap - self.tracking_m + features.boundary_distance(x, yy))
+        for cx, cy in self.disc_centres_xy:
+            clearance_m = min(clearance_m, cap - self.standoff_m + math.hypot(x - cx, yy - cy))
+        clearance_m = min(clearance_m, cap - self.vehicle_radius_m + self.obstacle_features.boundary_distance(x, yy))
+        return max(0.0, clearance_m)
 
     def violations(self, y, margin_m: float = 0.0) -> dict[str, float]:
         """The planner's constraints (:meth:`_margins`) at a state: ``{name: margin}`` of those
@@ -629,7 +697,7 @@ class Planner:
     def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
         """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y`` (scalar path)."""
         x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
-        k = float(self.params.gain)
+        k = self._gain
         mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
 
@@ -660,9 +728,7 @@ class Planner:
             z_hi,
             rate_lo,
             rate_hi,
-            float(self.params.delta),
-            float(self.params.eps_z),
-            float(self.params.restore_rate),
+            *self._height_law,
         )
         b = self.bounds
         scale = max(1.0, abs(fx) / b[0], abs(fy) / b[1], abs(z_rate) / b[2], abs(yaw_rate) / b[3])
@@ -690,7 +756,7 @@ class Planner:
                 disc = (dx / r, dy / r)
         if disc is not None:
             return modulation.modulate(
-                fx, fy, best, (-disc[0], -disc[1]), disc, self.range_m, True, float(self.params.tie_break)
+                fx, fy, best, (-disc[0], -disc[1]), disc, self.range_m, True, self._tie_break
             )
         if hit is not None:
             return modulation.modulate(fx, fy, hit[0], hit[1], hit[2], self.range_m, True)
@@ -763,15 +829,28 @@ class CvfController:
     The guard halves an input (never the step ``dt``) whose step would leave the planner's
     admissible set (the exact one tightened by the tracking margin, with a tolerance of ``1e-7`` m) or jump across the yaw barrier's pole at ``chi`` (below
     which eq. (10) is zero again); after ``max_halvings`` it holds still, which is admissible.
+
+    The constraints on height and yaw are checked at every step; those on the planar position
+    alone (line of sight, stand-off, obstacles) only where a step leaves the disc around the
+    last position they were checked at within which they are known to hold
+    (:meth:`Planner.planar_clearance`; ``guard_bound=True``): the guard decides the same either
+    way.
     """
 
-    def __init__(self, planner: Planner, dt_s: float, max_halvings: int = 12, guarded: bool = True):
+    def __init__(
+        self, planner: Planner, dt_s: float, max_halvings: int = 12, guarded: bool = True, guard_bound: bool = True
+    ):
         self.planner = planner
         self.dt_s = float(dt_s)
         self.max_halvings = max_halvings
         self.guarded = guarded
         """``False`` flies the field alone (to show that it keeps every constraint by itself)."""
+        self.guard_bound = guard_bound
+        """``False`` runs the full admissibility check at every step (the reference the bound is
+        tested against; the flight is the same)."""
         self.guard_interventions = 0
+        self._clear_disc = (math.nan, math.nan, 0.0)
+        """``(x, y, radius)`` [m]: a disc where the planar constraints hold (none at first)."""
 
     def velocity(self, t_s: float, y) -> np.ndarray:
         w = self.planner.velocity(y)
@@ -790,7 +869,7 @@ class CvfController:
                 y[2] + w[2] * s,
                 horizontal.wrap_angle(y[3] + w[3] * s),
             )
-            if planner.admissible(y_next, margin_m=1e-7):
+            if self._admissible(y_next):
                 xi_next = planner.xi(y_next)
                 crosses = False
                 if not chi < xi_next < 1.0 - chi:
@@ -804,3 +883,18 @@ class CvfController:
                     return tuple(v / (2**j) for v in w)
         self.guard_interventions += 1
         return 0.0, 0.0, 0.0, 0.0
+
+    def _admissible(self, y) -> bool:
+        planner = self.planner
+        if not self.guard_bound:
+            return planner.admissible(y, margin_m=_GUARD_TOL_M)
+        if not planner.pose_admissible(y, margin_m=_GUARD_TOL_M):
+            return False
+        x_a, y_a, clearance_m = self._clear_disc
+        if math.hypot(y[0] - x_a, y[1] - y_a) <= clearance_m:
+            return True
+        clearance = planner.planar_clearance(y[0], y[1], margin_m=_GUARD_TOL_M)
+        if clearance is None:
+            return False
+        self._clear_disc = (y[0], y[1], clearance)
+        return True
