@@ -161,6 +161,34 @@ def planner_build(repeats: int = 20) -> dict:
     return {"median_ms": 1e3 * statistics.median(times), "p95_ms": 1e3 * float(np.percentile(times, 95))}
 
 
+def flight_times(repeats: int = 5) -> list[dict]:
+    """The whole closed-loop CVF flight of every bundled scenario, ``simulate`` from the
+    scenario to the trajectory with its metrics, setup included (ms); the same flight with the
+    guard checking every step in full (``guard_bound=False``) as the baseline, the two runs
+    alternating so that a change in the machine's load touches both."""
+    from visplan.scenario import bundled_scenarios, load_bundled_scenario
+
+    rows = []
+    for name in bundled_scenarios():
+        scn = load_bundled_scenario(name)
+        steps = len(simulate(scn).input)
+        fast, full = [], []
+        for _ in range(repeats):
+            for guard_bound, times in ((True, fast), (False, full)):
+                t0 = time.perf_counter()
+                simulate(scn, guard_bound=guard_bound)
+                times.append(time.perf_counter() - t0)
+        rows.append(
+            {
+                "scenario": name,
+                "steps": steps,
+                "median_ms": 1e3 * statistics.median(fast),
+                "full_check_median_ms": 1e3 * statistics.median(full),
+            }
+        )
+    return rows
+
+
 def multi_poi_update(ns=(1, 2, 4, 8), n_states: int = 2000) -> list[dict]:
     """Scalar update time with ``n`` watched PoIs (Remark 2), on states facing them.
 
@@ -334,10 +362,11 @@ class Sizes:
     planner_repeats: int = 20
     poi_counts: tuple[int, ...] = (1, 2, 4, 8)
     virtual_repeats: int = 3
+    flight_repeats: int = 5
 
 
 QUICK = Sizes(scalar_repeats=1, batch_states=10_000, batch_repeats=1, region_obstacles=(5, 20), region_repeats=3,
-              planner_repeats=3, poi_counts=(1, 2), virtual_repeats=1)
+              planner_repeats=3, poi_counts=(1, 2), virtual_repeats=1, flight_repeats=1)
 """``visplan bench --quick``: every core figure once, in seconds; a smoke run, too short to compare."""
 
 
@@ -366,6 +395,13 @@ def report(include_optional: bool = True, sizes: Sizes = Sizes()) -> list[str]:
         )
     p = planner_build(sizes.planner_repeats)
     lines.append(f"Planner build, default scenario: median {p['median_ms']:.2f} ms, p95 {p['p95_ms']:.2f} ms")
+    for row in flight_times(sizes.flight_repeats):
+        goal = "; goal: <= 15 ms" if row["scenario"] == "default" else ""
+        lines.append(
+            f"Whole flight, {row['scenario']} ({row['steps']} steps; setup and metrics included): median "
+            f"{row['median_ms']:.2f} ms{goal}; guard checking every step in full: {row['full_check_median_ms']:.2f} ms "
+            f"({row['full_check_median_ms'] / row['median_ms']:.2f}x)"
+        )
     base = None
     for row in multi_poi_update(sizes.poi_counts):
         base = base or row["median_us"]

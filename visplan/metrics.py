@@ -54,18 +54,19 @@ def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.nda
         if not watched.any():
             continue
         fh, fv, front = fov_margins(p_poi, states, scn.camera.half_fov_h, scn.camera.half_fov_v)
+        occlusion = np.full(n, -np.inf)
         if union is not None:
-            coords = np.stack([p_xy, np.broadcast_to(p_poi[:2], p_xy.shape)], axis=1)
+            # Lines of sight of the steps that watch this PoI alone (the others' are not kept);
+            # only one at no distance from the obstacles can run inside them, so the
+            # intersection, most of the cost, is taken of those alone.
+            rows = np.flatnonzero(watched)
+            coords = np.stack([p_xy[rows], np.broadcast_to(p_poi[:2], (len(rows), 2))], axis=1)
             lines = np.asarray(shapely.linestrings(coords))
             clearance = shapely.distance(lines, union)
-            # Only a line of sight at no distance from the obstacles can run inside them: the
-            # intersection, most of the cost, is taken of those alone.
-            inside_len = np.zeros(n)
+            inside_len = np.zeros(len(rows))
             touching = clearance <= 0.0
             inside_len[touching] = shapely.length(shapely.intersection(lines[touching], union))
-            occlusion = np.where(inside_len > 0.0, inside_len, -clearance)
-        else:
-            occlusion = np.full(n, -np.inf)
+            occlusion[rows] = np.where(inside_len > 0.0, inside_len, -clearance)
         for name, value in (("fov_h", fh), ("fov_v", fv), ("front", front), ("occlusion", occlusion)):
             out[name] = np.where(watched, np.maximum(out[name], value), out[name])
     return out
