@@ -45,9 +45,9 @@ def _far_distance(ws_min_xy, ws_max_xy) -> float:
     return 4.0 * math.hypot(ws_max_xy[0] - ws_min_xy[0], ws_max_xy[1] - ws_min_xy[1]) + 10.0
 
 
-def _rotate(u: np.ndarray, angle_rad: float) -> np.ndarray:
+def _rotate(u: tuple[float, float], angle_rad: float) -> tuple[float, float]:
     c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+    return c * u[0] - s * u[1], s * u[0] + c * u[1]
 
 
 def shadow_pieces(
@@ -65,39 +65,55 @@ def shadow_pieces(
     pieces = [polygon]
     if polygon.exterior.distance(shapely.Point(q)) <= 1e-12:
         pieces.append(_inward_wedge(q, np.asarray(polygon.exterior.coords)[:-1], far_m))
+    qx, qy = float(q[0]), float(q[1])
     # Oriented rings (exterior counter-clockwise, holes clockwise) keep the blocked side on the
     # left of every edge; an edge faces the viewpoint when the viewpoint is on its right.
+    facing = []
     for ring in [polygon.exterior, *polygon.interiors]:
         coords = np.asarray(ring.coords)
-        for a, b in zip(coords[:-1], coords[1:]):
-            edge = b - a
-            if min(np.linalg.norm(a - q), np.linalg.norm(b - q)) <= 1e-12:
-                continue
-            facing = (q - a) @ np.array([edge[1], -edge[0]])
-            if facing <= 1e-12 * (np.linalg.norm(edge) + 1.0):
-                continue
-            ua = (a - q) / np.linalg.norm(a - q)
-            ub = (b - q) / np.linalg.norm(b - q)
-            along = edge / np.linalg.norm(edge)
-            # A side turned by more than its angle to the edge's own line would swing round to
-            # the viewpoint's side of the edge (a viewpoint just beside a long edge sees it under
-            # nearly 180 degrees): each side turns by at most half that angle.
-            turn_a = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(-ua @ along)))))
-            turn_b = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(ub @ along)))))
-            # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
-            # end), so turning outward means +turn at a and -turn at b.
-            ub_far = _rotate(ub, -turn_b)
-            ua_far = _rotate(ua, turn_a)
-            # The far side follows an arc about the viewpoint: a straight chord between the two
-            # far corners would cut into the shadow of an edge seen under a wide angle.
-            t_b = math.atan2(ub_far[1], ub_far[0])
-            sweep = (math.atan2(ua_far[1], ua_far[0]) - t_b) % (2.0 * math.pi)
-            reach = far_m + max(np.linalg.norm(a - q), np.linalg.norm(b - q))
-            steps = int(math.ceil(sweep / (math.pi / 8.0)))
-            arc = [q + reach * np.array([math.cos(t_b + sweep * k / steps), math.sin(t_b + sweep * k / steps)]) for k in range(1, steps)]
-            piece = Polygon([a, b, b + far_m * ub_far, *arc, a + far_m * ua_far])
-            pieces.append(piece if piece.is_valid and piece.area > 0.0 else piece.buffer(0))
+        facing += _facing_edges(q, coords[:-1], coords[1:])
+    for row in facing:
+        ax, ay, bx, by, uax, uay, ubx, uby, cos_a, cos_b, to_a, to_b = row
+        # A side turned by more than its angle to the edge's own line would swing round to
+        # the viewpoint's side of the edge (a viewpoint just beside a long edge sees it under
+        # nearly 180 degrees): each side turns by at most half that angle.
+        turn_a = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, cos_a))))
+        turn_b = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, cos_b))))
+        # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
+        # end), so turning outward means +turn at a and -turn at b.
+        ubx_far, uby_far = _rotate((ubx, uby), -turn_b)
+        uax_far, uay_far = _rotate((uax, uay), turn_a)
+        # The far side follows an arc about the viewpoint: a straight chord between the two
+        # far corners would cut into the shadow of an edge seen under a wide angle.
+        t_b = math.atan2(uby_far, ubx_far)
+        sweep = (math.atan2(uay_far, uax_far) - t_b) % (2.0 * math.pi)
+        reach = far_m + max(to_a, to_b)
+        steps = int(math.ceil(sweep / (math.pi / 8.0)))
+        arc = [(qx + reach * math.cos(t_b + sweep * k / steps), qy + reach * math.sin(t_b + sweep * k / steps)) for k in range(1, steps)]
+        piece = Polygon([(ax, ay), (bx, by), (bx + far_m * ubx_far, by + far_m * uby_far), *arc,
+                         (ax + far_m * uax_far, ay + far_m * uay_far)])
+        pieces.append(piece if piece.is_valid and piece.area > 0.0 else piece.buffer(0))
     return pieces
+
+
+def _facing_edges(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> list[list[float]]:
+    """Per edge ``a -> b`` (``(N, 2)`` each) that faces the viewpoint ``q`` and
+    does not touch it: ``[ax, ay, bx, by, ua (2), ub (2), cos_a, cos_b, |a - q|, |b - q|]``, the
+    unit directions from ``q`` to its ends and the cosines of their angles to the edge's line.
+
+    Lengths and products go through ``np.vecdot``, which rounds as the one-vector dot of
+    ``np.linalg.norm`` does: the pieces come out bit for bit as when built edge by edge."""
+    edge = b - a
+    to_a = np.sqrt(np.vecdot(a - q, a - q))
+    to_b = np.sqrt(np.vecdot(b - q, b - q))
+    length = np.sqrt(np.vecdot(edge, edge))
+    facing = np.vecdot(q - a, np.stack([edge[:, 1], -edge[:, 0]], axis=1))
+    keep = (np.minimum(to_a, to_b) > 1e-12) & (facing > 1e-12 * (length + 1.0))
+    a, b, edge, to_a, to_b, length = a[keep], b[keep], edge[keep], to_a[keep], to_b[keep], length[keep]
+    ua = (a - q) / to_a[:, None]
+    ub = (b - q) / to_b[:, None]
+    along = edge / length[:, None]
+    return np.column_stack([a, b, ua, ub, np.vecdot(-ua, along), np.vecdot(ub, along), to_a, to_b]).tolist()
 
 
 def _inward_wedge(q: np.ndarray, ring: np.ndarray, far_m: float) -> Polygon:

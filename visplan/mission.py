@@ -238,9 +238,15 @@ def _visibility_path(free, clear, inner, start_xy, goal_xy):
     pts = np.asarray(nodes, dtype=float)
     n = len(pts)
     i, j = np.triu_indices(n, k=1)
-    lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
+    lines = np.asarray(shapely.linestrings(np.stack([pts[i], pts[j]], axis=1)))
     at_ends = (i <= 1) | (j <= 1)
-    ok = np.where(at_ends, shapely.covers(free, lines), shapely.covers(clear, lines))
+    # Each edge is tested against its own set only; prepared, the sets answer the many tests
+    # of one query without re-indexing their edges for each.
+    shapely.prepare(free)
+    shapely.prepare(clear)
+    ok = np.empty(len(lines), dtype=bool)
+    ok[at_ends] = shapely.covers(free, lines[at_ends])
+    ok[~at_ends] = shapely.covers(clear, lines[~at_ends])
     route = shortest_path(n, np.stack([i[ok], j[ok]], axis=1), np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1), 0, 1)
     return None if route is None else [tuple(pts[k]) for k in route]
 
