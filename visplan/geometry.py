@@ -467,9 +467,8 @@ class BoundaryFeatures:
         """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be
         the nearest one within range for some point of the cell, i.e. those whose distance from
         the centre is within a cell diagonal of the least one (triangle inequality)."""
-        cells = np.unique(cells)
         known = self._buckets
-        missing = cells[[c not in known for c in cells.tolist()]]
+        missing = np.array(sorted(set(np.asarray(cells).ravel().tolist()).difference(known)), dtype=int)
         if not len(missing):
             return
         if not len(self.segments):
@@ -512,10 +511,8 @@ class BoundaryFeatures:
             # A run moves on to neighbouring cells: fill the aligned 8 x 8 block at once.
             i, j = divmod(cell, self._shape[1])
             i0, j0 = 8 * (i // 8), 8 * (j // 8)
-            ii, jj = np.meshgrid(
-                np.arange(i0, min(i0 + 8, self._shape[0])), np.arange(j0, min(j0 + 8, self._shape[1])), indexing="ij"
-            )
-            self._fill((ii * self._shape[1] + jj).ravel())
+            rows = np.arange(i0, min(i0 + 8, self._shape[0]))[:, None]
+            self._fill((rows * self._shape[1] + np.arange(j0, min(j0 + 8, self._shape[1]))).ravel())
         return self._buckets[cell]
 
     def _cell(self, x: float, y: float) -> int:

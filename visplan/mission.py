@@ -393,7 +393,7 @@ class MissionController:
 
     def velocity(self, t_s: float, y) -> np.ndarray:
         """The guarded CVF input for the current leg."""
-        y = tuple(float(v) for v in y)
+        y = tuple(map(float, y))
         self._advance(y)
         self._step += 1
         assert self._controller is not None, "start() plans the first leg"

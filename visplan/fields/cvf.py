@@ -572,7 +572,10 @@ class Planner:
     def pose_admissible(self, y, margin_m: float = 0.0) -> bool:
         """Whether the constraints on the height and the yaw (:meth:`_pose_margins`) hold with
         ``margin_m`` to spare; :meth:`admissible` is this and the planar ones."""
-        return all(value <= -margin_m for _, value in self._pose_margins(y))
+        for _, value in self._pose_margins(y):
+            if value > -margin_m:
+                return False
+        return True
 
     def planar_clearance(self, x: float, yy: float, margin_m: float = 0.0) -> float | None:
         """``None`` unless the planar constraints (:meth:`_planar_margins`) hold at (x, yy) with
