@@ -20,8 +20,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 import shapely
@@ -46,9 +45,9 @@ def _far_distance(ws_min_xy, ws_max_xy) -> float:
     return 4.0 * math.hypot(ws_max_xy[0] - ws_min_xy[0], ws_max_xy[1] - ws_min_xy[1]) + 10.0
 
 
-def _rotate(u: np.ndarray, angle_rad: float) -> np.ndarray:
+def _rotate(u: tuple[float, float], angle_rad: float) -> tuple[float, float]:
     c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([c * u[0] - s * u[1], s * u[0] + c * u[1]])
+    return c * u[0] - s * u[1], s * u[0] + c * u[1]
 
 
 def shadow_pieces(
@@ -66,39 +65,55 @@ def shadow_pieces(
     pieces = [polygon]
     if polygon.exterior.distance(shapely.Point(q)) <= 1e-12:
         pieces.append(_inward_wedge(q, np.asarray(polygon.exterior.coords)[:-1], far_m))
+    qx, qy = float(q[0]), float(q[1])
     # Oriented rings (exterior counter-clockwise, holes clockwise) keep the blocked side on the
     # left of every edge; an edge faces the viewpoint when the viewpoint is on its right.
+    facing = []
     for ring in [polygon.exterior, *polygon.interiors]:
         coords = np.asarray(ring.coords)
-        for a, b in zip(coords[:-1], coords[1:]):
-            edge = b - a
-            if min(np.linalg.norm(a - q), np.linalg.norm(b - q)) <= 1e-12:
-                continue
-            facing = (q - a) @ np.array([edge[1], -edge[0]])
-            if facing <= 1e-12 * (np.linalg.norm(edge) + 1.0):
-                continue
-            ua = (a - q) / np.linalg.norm(a - q)
-            ub = (b - q) / np.linalg.norm(b - q)
-            along = edge / np.linalg.norm(edge)
-            # A side turned by more than its angle to the edge's own line would swing round to
-            # the viewpoint's side of the edge (a viewpoint just beside a long edge sees it under
-            # nearly 180 degrees): each side turns by at most half that angle.
-            turn_a = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(-ua @ along)))))
-            turn_b = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, float(ub @ along)))))
-            # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
-            # end), so turning outward means +turn at a and -turn at b.
-            ub_far = _rotate(ub, -turn_b)
-            ua_far = _rotate(ua, turn_a)
-            # The far side follows an arc about the viewpoint: a straight chord between the two
-            # far corners would cut into the shadow of an edge seen under a wide angle.
-            t_b = math.atan2(ub_far[1], ub_far[0])
-            sweep = (math.atan2(ua_far[1], ua_far[0]) - t_b) % (2.0 * math.pi)
-            reach = far_m + max(np.linalg.norm(a - q), np.linalg.norm(b - q))
-            steps = int(math.ceil(sweep / (math.pi / 8.0)))
-            arc = [q + reach * np.array([math.cos(t_b + sweep * k / steps), math.sin(t_b + sweep * k / steps)]) for k in range(1, steps)]
-            piece = Polygon([a, b, b + far_m * ub_far, *arc, a + far_m * ua_far])
-            pieces.append(piece if piece.is_valid and piece.area > 0.0 else piece.buffer(0))
+        facing += _facing_edges(q, coords[:-1], coords[1:])
+    for row in facing:
+        ax, ay, bx, by, uax, uay, ubx, uby, cos_a, cos_b, to_a, to_b = row
+        # A side turned by more than its angle to the edge's own line would swing round to
+        # the viewpoint's side of the edge (a viewpoint just beside a long edge sees it under
+        # nearly 180 degrees): each side turns by at most half that angle.
+        turn_a = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, cos_a))))
+        turn_b = min(turn_rad, 0.5 * math.acos(min(1.0, max(-1.0, cos_b))))
+        # Seen from the viewpoint a facing edge runs clockwise (a is the angularly larger
+        # end), so turning outward means +turn at a and -turn at b.
+        ubx_far, uby_far = _rotate((ubx, uby), -turn_b)
+        uax_far, uay_far = _rotate((uax, uay), turn_a)
+        # The far side follows an arc about the viewpoint: a straight chord between the two
+        # far corners would cut into the shadow of an edge seen under a wide angle.
+        t_b = math.atan2(uby_far, ubx_far)
+        sweep = (math.atan2(uay_far, uax_far) - t_b) % (2.0 * math.pi)
+        reach = far_m + max(to_a, to_b)
+        steps = int(math.ceil(sweep / (math.pi / 8.0)))
+        arc = [(qx + reach * math.cos(t_b + sweep * k / steps), qy + reach * math.sin(t_b + sweep * k / steps)) for k in range(1, steps)]
+        piece = Polygon([(ax, ay), (bx, by), (bx + far_m * ubx_far, by + far_m * uby_far), *arc,
+                         (ax + far_m * uax_far, ay + far_m * uay_far)])
+        pieces.append(piece if piece.is_valid and piece.area > 0.0 else piece.buffer(0))
     return pieces
+
+
+def _facing_edges(q: np.ndarray, a: np.ndarray, b: np.ndarray) -> list[list[float]]:
+    """Per edge ``a -> b`` (``(N, 2)`` each) that faces the viewpoint ``q`` and
+    does not touch it: ``[ax, ay, bx, by, ua (2), ub (2), cos_a, cos_b, |a - q|, |b - q|]``, the
+    unit directions from ``q`` to its ends and the cosines of their angles to the edge's line.
+
+    Lengths and products go through ``np.vecdot``, which rounds as the one-vector dot of
+    ``np.linalg.norm`` does: the pieces come out bit for bit as when built edge by edge."""
+    edge = b - a
+    to_a = np.sqrt(np.vecdot(a - q, a - q))
+    to_b = np.sqrt(np.vecdot(b - q, b - q))
+    length = np.sqrt(np.vecdot(edge, edge))
+    facing = np.vecdot(q - a, np.stack([edge[:, 1], -edge[:, 0]], axis=1))
+    keep = (np.minimum(to_a, to_b) > 1e-12) & (facing > 1e-12 * (length + 1.0))
+    a, b, edge, to_a, to_b, length = a[keep], b[keep], edge[keep], to_a[keep], to_b[keep], length[keep]
+    ua = (a - q) / to_a[:, None]
+    ub = (b - q) / to_b[:, None]
+    along = edge / length[:, None]
+    return np.column_stack([a, b, ua, ub, np.vecdot(-ua, along), np.vecdot(ub, along), to_a, to_b]).tolist()
 
 
 def _inward_wedge(q: np.ndarray, ring: np.ndarray, far_m: float) -> Polygon:
@@ -311,6 +326,20 @@ class RadialFunction:
         table = np.array(rows, dtype=float).reshape(-1, 6)
         self._starts = table[:, 0].tolist()
         self._rows = [tuple(row) for row in table.tolist()]
+        # What bounds the set of positions the ray test accepts (``r < radius``): the edges the
+        # rays meet, and where the radius jumps between two of them (a wall or an edge the PoI
+        # sits on, an edge along a ray), a piece of the region's own boundary. Spans that overlap
+        # (a region not star-shaped about the PoI) would jump elsewhere: no distance is known then.
+        ring = np.vstack([coords, coords[:1]]) if len(coords) else coords
+        ring_edges = np.column_stack([ring[:-1], ring[1:]]) if len(ring) > 1 else np.zeros((0, 4))
+        span_edges = np.array([(*a, *b) for _, _, a, b in spans], dtype=float).reshape(-1, 4) + np.tile(self.q, 2)
+        segments = np.vstack([ring_edges, span_edges])
+        self._boundary_columns = _segment_columns(segments) if len(segments) else None
+        ordered = sorted((t0, sweep) for t0, sweep, _, _ in spans)
+        self._star = all(
+            nxt[0] + (2.0 * math.pi if k + 1 == len(ordered) else 0.0) >= t0 + sweep - 1e-9
+            for k, ((t0, sweep), nxt) in enumerate(zip(ordered, ordered[1:] + ordered[:1]))
+        )
 
     def edge(self, theta_rad: float) -> tuple[float, float, float, float] | None:
         """The boundary edge ``(ax, ay, bx, by)`` (relative to the PoI) that the ray crosses."""
@@ -327,6 +356,19 @@ class RadialFunction:
         """Boundary distance (m) along the ray at world angle ``theta_rad`` from the PoI."""
         edge = self.edge(theta_rad)
         return 0.0 if edge is None else _ray_hit(theta_rad, *edge)
+
+    def boundary_distance(self, x: float, y: float) -> float:
+        """A lower bound [m] on how far inside the region a point the ray test accepts lies:
+        the distance from (x, y) to the nearest edge a ray meets or piece of the region's
+        boundary (0 where it is not known).
+
+        Why it bounds the ray test: the accepted positions form a set whose boundary lies on
+        those segments, so a point within this distance of an accepted point, the straight way
+        there touching none of them, is accepted too; and its ray meets its edge at least this
+        far beyond it, ``radius - r >= boundary_distance`` (the guard's bound relies on both)."""
+        if self._boundary_columns is None or not self._star:
+            return 0.0
+        return float(_point_segment_distance(x, y, self._boundary_columns).min())
 
     def contains(self, p_world_xy, margin_m: float = 0.0) -> bool:
         """Whether a point lies in the region, at least ``margin_m`` inside along its ray."""
@@ -348,9 +390,9 @@ def _ray_hit(theta: float, ax: float, ay: float, bx: float, by: float) -> float:
     return (ax * ey - ay * ex) / denom
 
 
-@dataclass(frozen=True)
-class NearestBoundary:
-    """Signed distance (m, positive on the free side) and the outward unit normal there."""
+class NearestBoundary(NamedTuple):
+    """Signed distance (m, positive on the free side) and the outward unit normal there (a
+    named tuple: the field builds one per query, a few per control step)."""
 
     distance_m: float
     normal_out: tuple[float, float]
@@ -398,7 +440,7 @@ class BoundaryFeatures:
         hi = np.asarray(ws_max_xy, dtype=float) + cell_m
         self._origin = lo
         self._cell_m = cell_m
-        self._shape = tuple(np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
+        self._shape = tuple(int(v) for v in np.maximum(1, np.ceil((hi - lo) / cell_m).astype(int)))
         # Candidate lists are built per cell on first use: a run visits a few hundred cells,
         # so building all of them up front would cost most of a re-plan.
         self._buckets: dict[int, list[int]] = {}
@@ -413,57 +455,82 @@ class BoundaryFeatures:
         seg = self.segments
         e = seg[:, 2:4] - seg[:, 0:2]
         self._columns = (seg[:, 0], seg[:, 1], e[:, 0], e[:, 1], 1.0 / np.maximum(np.sum(e * e, axis=1), 1e-300))
+        self._fill_columns = _segment_columns(seg)
+        # The scalar query's view, in plain floats: ``(ax, ay, ex, ey, |e|^2)`` per segment and
+        # the grid's corner and last indices.
+        self._spans = [(ax, ay, bx - ax, by - ay, (bx - ax) * (bx - ax) + (by - ay) * (by - ay))
+                       for ax, ay, bx, by in self.segments[:, :4].tolist()]
+        self._origin_x, self._origin_y = float(lo[0]), float(lo[1])
+        self._last_i, self._last_j = self._shape[0] - 1, self._shape[1] - 1
 
     def _fill(self, cells: np.ndarray) -> None:
         """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be
         the nearest one within range for some point of the cell, i.e. those whose distance from
         the centre is within a cell diagonal of the least one (triangle inequality)."""
-        cells = np.unique(cells)
         known = self._buckets
-        missing = cells[[c not in known for c in cells.tolist()]]
+        missing = np.array(sorted(set(np.asarray(cells).ravel().tolist()).difference(known)), dtype=int)
         if not len(missing):
             return
         if not len(self.segments):
             self._buckets.update((c, []) for c in missing.tolist())
             return
         i, j = np.divmod(missing, self._shape[1])
-        centres = np.stack([self._origin[0] + (i + 0.5) * self._cell_m, self._origin[1] + (j + 0.5) * self._cell_m], axis=-1)
+        centre_x = self._origin[0] + (i + 0.5) * self._cell_m
+        centre_y = self._origin[1] + (j + 0.5) * self._cell_m
         h = self._half_diag
-        rows = max(1, PAIR_BUDGET // len(self.segments))
+        reach = self.range_m + h
+        # Segments farther than ``reach`` from every centre are in no list (the least distance of
+        # a centre beyond ``reach`` keeps none): bounding the centres by a disc drops most of
+        # them at once (a block of cells sees the few boundaries around it). The slack covers
+        # rounding in the bound.
+        lo_x, hi_x = float(centre_x.min()), float(centre_x.max())
+        lo_y, hi_y = float(centre_y.min()), float(centre_y.max())
+        spread = 0.5 * math.hypot(hi_x - lo_x, hi_y - lo_y)
+        to_disc = _point_segment_distance(0.5 * (lo_x + hi_x), 0.5 * (lo_y + hi_y), self._fill_columns)
+        near = np.flatnonzero(to_disc <= reach + spread + 1e-9)
+        if not len(near):
+            known.update((c, []) for c in missing.tolist())
+            return
+        columns = tuple(column[near] for column in self._fill_columns)
+        rows = max(1, PAIR_BUDGET // len(near))
         for start in range(0, len(missing), rows):
             block = slice(start, start + rows)
-            dist = _point_segment_distance(centres[block, None, :], self.segments[None, :, :4])
-            keep = (dist <= self.range_m + h) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
-            rows, segs = np.nonzero(keep)
-            per_row = np.split(segs, np.cumsum(np.bincount(rows, minlength=len(keep)))[:-1])
-            known.update(zip(missing[block].tolist(), (s.tolist() for s in per_row)))
+            dist = _point_segment_distance(centre_x[block, None], centre_y[block, None], columns)
+            keep = (dist <= reach) & (dist <= dist.min(axis=1, keepdims=True) + 2.0 * h)
+            # Row-major order keeps each list in ascending segment order (nearest() keeps the
+            # first of equally near segments).
+            segs = near[np.nonzero(keep)[1]].tolist()
+            ends = np.cumsum(np.count_nonzero(keep, axis=1)).tolist()
+            begin = 0
+            for cell, end in zip(missing[block].tolist(), ends):
+                known[cell] = segs[begin:end]
+                begin = end
 
     def _bucket(self, cell: int) -> list[int]:
         if cell not in self._buckets:
             # A run moves on to neighbouring cells: fill the aligned 8 x 8 block at once.
             i, j = divmod(cell, self._shape[1])
             i0, j0 = 8 * (i // 8), 8 * (j // 8)
-            ii, jj = np.meshgrid(
-                np.arange(i0, min(i0 + 8, self._shape[0])), np.arange(j0, min(j0 + 8, self._shape[1])), indexing="ij"
-            )
-            self._fill((ii * self._shape[1] + jj).ravel())
+            rows = np.arange(i0, min(i0 + 8, self._shape[0]))[:, None]
+            self._fill((rows * self._shape[1] + np.arange(j0, min(j0 + 8, self._shape[1]))).ravel())
         return self._buckets[cell]
 
     def _cell(self, x: float, y: float) -> int:
-        i = int((x - self._origin[0]) / self._cell_m)
-        j = int((y - self._origin[1]) / self._cell_m)
-        i = min(max(i, 0), self._shape[0] - 1)
-        j = min(max(j, 0), self._shape[1] - 1)
+        i = int((x - self._origin_x) / self._cell_m)
+        j = int((y - self._origin_y) / self._cell_m)
+        i = 0 if i < 0 else (self._last_i if i > self._last_i else i)
+        j = 0 if j < 0 else (self._last_j if j > self._last_j else j)
         return i * self._shape[1] + j
 
     def nearest(self, x: float, y: float) -> NearestBoundary | None:
         """Nearest boundary within range of the point (x, y), or ``None`` beyond it."""
         best_d2 = math.inf
         best = None
-        for s in self._bucket(self._cell(x, y)):
-            ax, ay, bx, by = self._segment_tuples[s][:4]
-            ex, ey = bx - ax, by - ay
-            t = ((x - ax) * ex + (y - ay) * ey) / (ex * ex + ey * ey)
+        cell = self._cell(x, y)
+        bucket = self._buckets.get(cell)
+        for s in bucket if bucket is not None else self._bucket(cell):
+            ax, ay, ex, ey, len2 = self._spans[s]
+            t = ((x - ax) * ex + (y - ay) * ey) / len2
             t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
             cx, cy = ax + t * ex, ay + t * ey
             d2 = (x - cx) ** 2 + (y - cy) ** 2
@@ -488,6 +555,13 @@ class BoundaryFeatures:
         if signed >= self.range_m:
             return None
         return NearestBoundary(signed, n_out)
+
+    def boundary_distance(self, x: float, y: float) -> float:
+        """Unsigned distance [m] from (x, y) to the nearest boundary segment :meth:`nearest`
+        knows, at any range (``inf`` without segments): one pass over all of them."""
+        if not len(self.segments):
+            return math.inf
+        return float(_point_segment_distance(x, y, self._fill_columns).min())
 
     def nearest_batch(self, p_world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Vectorised :meth:`nearest`: signed distances ``(N,)`` (``range_m`` where none is
@@ -557,14 +631,25 @@ def _polygons_of(geometry) -> list[Polygon]:
     return []
 
 
-def _point_segment_distance(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Distances between points ``(..., 2)`` and segments ``(..., 4)`` (broadcasting)."""
-    a = seg[..., 0:2]
-    e = seg[..., 2:4] - a
-    rel = p - a
-    t = np.clip(np.sum(rel * e, axis=-1) / np.maximum(np.sum(e * e, axis=-1), 1e-300), 0.0, 1.0)
-    c = a + t[..., None] * e
-    return np.linalg.norm(p - c, axis=-1)
+def _segment_columns(seg: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(ax, ay, ex, ey, |e|^2)`` of segments ``(N, >=4)`` (``e = b - a``; the squared length
+    floored away from zero) for :func:`_point_segment_distance`."""
+    ax, ay = seg[:, 0], seg[:, 1]
+    ex, ey = seg[:, 2] - ax, seg[:, 3] - ay
+    return ax, ay, ex, ey, np.maximum(ex * ex + ey * ey, 1e-300)
+
+
+def _point_segment_distance(px: np.ndarray | float, py: np.ndarray | float, columns: tuple[np.ndarray, ...]) -> np.ndarray:
+    """Distances between points ``(px, py)`` and segments given by :func:`_segment_columns`
+    (broadcasting), one coordinate array at a time: the work of a bucket fill is a few thousand
+    pairs, where stacked ``(..., 2)`` arrays cost more in numpy's overhead than in arithmetic."""
+    ax, ay, ex, ey, e2 = columns
+    rx = px - ax
+    ry = py - ay
+    t = np.clip((rx * ex + ry * ey) / e2, 0.0, 1.0)
+    dx = px - (ax + t * ex)
+    dy = py - (ay + t * ey)
+    return np.sqrt(dx * dx + dy * dy)
 
 
 def convex_partition(polygon) -> list[Polygon]:

@@ -238,9 +238,15 @@ def _visibility_path(free, clear, inner, start_xy, goal_xy):
     pts = np.asarray(nodes, dtype=float)
     n = len(pts)
     i, j = np.triu_indices(n, k=1)
-    lines = shapely.linestrings(np.stack([pts[i], pts[j]], axis=1))
+    lines = np.asarray(shapely.linestrings(np.stack([pts[i], pts[j]], axis=1)))
     at_ends = (i <= 1) | (j <= 1)
-    ok = np.where(at_ends, shapely.covers(free, lines), shapely.covers(clear, lines))
+    # Each edge is tested against its own set only; prepared, the sets answer the many tests
+    # of one query without re-indexing their edges for each.
+    shapely.prepare(free)
+    shapely.prepare(clear)
+    ok = np.empty(len(lines), dtype=bool)
+    ok[at_ends] = shapely.covers(free, lines[at_ends])
+    ok[~at_ends] = shapely.covers(clear, lines[~at_ends])
     route = shortest_path(n, np.stack([i[ok], j[ok]], axis=1), np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1), 0, 1)
     return None if route is None else [tuple(pts[k]) for k in route]
 
@@ -261,9 +267,11 @@ class MissionController:
     solve_times_s: list[float] | None = None
     """The CVF solves no optimisation: no solve times."""
 
-    def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True):
+    def __init__(self, scn, scene: SceneGeometry | None = None, guarded: bool = True, guard_bound: bool = True):
         self.scn = scn
         self.guarded = guarded
+        self.guard_bound = guard_bound
+        """``False``: the guard checks every step in full (:class:`visplan.fields.cvf.CvfController`)."""
         self.mission = MissionPlanner(scn, scene)
         self.scene = self.mission.scene
         self.dt_s = float(scn.planner.dt)
@@ -333,7 +341,7 @@ class MissionController:
         self._leg_index = index
         if self._controller is not None:
             self._past_interventions += self._controller.guard_interventions
-        self._controller = CvfController(self._planners[index], self.dt_s, guarded=self.guarded)
+        self._controller = CvfController(self._planners[index], self.dt_s, guarded=self.guarded, guard_bound=self.guard_bound)
 
     def finished(self, y) -> bool:
         """Whether the last segment's goal is reached."""
@@ -385,7 +393,7 @@ class MissionController:
 
     def velocity(self, t_s: float, y) -> np.ndarray:
         """The guarded CVF input for the current leg."""
-        y = tuple(float(v) for v in y)
+        y = tuple(map(float, y))
         self._advance(y)
         self._step += 1
         assert self._controller is not None, "start() plans the first leg"
