@@ -204,6 +204,9 @@ def test_matches_ray_casting_for_any_layout(case):
     if union.buffer(0.05).contains(shapely.Point(y[:2])):
         # Next to or inside a prism the near plane cuts it; admissible states never are.
         return
+    if any(np.linalg.norm(np.subtract(poi.position, y[:3])) < 0.05 for poi in scn.pois):
+        # A tag closer than that is cut by the near plane too; the stand-off keeps a flight away.
+        return
     assert_matches_reference(scn, y, min_comparable=0.3)
 
 

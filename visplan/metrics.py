@@ -43,10 +43,14 @@ def trajectory_margins(scn, states: np.ndarray, active_pois) -> dict[str, np.nda
     hi = np.asarray(scn.workspace.max, dtype=float)
     out["workspace"] = np.max(np.concatenate([lo - states[:, :3], states[:, :3] - hi], axis=1), axis=1)
     if union is not None:
-        points = shapely.points(p_xy)
+        points = np.asarray(shapely.points(p_xy))
         dist = shapely.distance(points, union)
-        inside = shapely.contains(union, points)
-        depth = np.where(inside, shapely.distance(points, union.boundary), 0.0)
+        # Only a position at no distance from the obstacles can lie inside one: the depth is
+        # taken of those alone.
+        depth = np.zeros(n)
+        touching = np.flatnonzero(dist <= 0.0)
+        inside = touching[shapely.contains(union, points[touching])]
+        depth[inside] = shapely.distance(points[inside], union.boundary)
         out["collision"] = scn.vehicle_radius - dist + depth
     else:
         out["collision"] = np.full(n, -np.inf)

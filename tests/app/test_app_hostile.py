@@ -25,7 +25,7 @@ from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.cli import main as cli_main
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS, status_text
+from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS, STATUS_MARK, status_text
 from visplan_app.plan import compute_plan
 from visplan_app.rooms import RoomLimits, Rooms
 from visplan_app.server import OriginPolicy, Playground, wait_for
@@ -70,8 +70,8 @@ def default_doc() -> dict:
 
 
 def endless_doc() -> dict:
-    """A scenario whose plan runs to the step limit (200,000 steps, tens of seconds here): the
-    drone crawls at a millimetre per second towards a goal metres away."""
+    """A scenario whose plan runs to the step limit (200,000 steps, about 4 s here): the drone
+    crawls at a millimetre per second towards a goal metres away."""
     doc = default_doc()
     doc["name"] = "endless"
     doc["input_bounds"] = [0.001, 0.001, 0.001, 0.001]
@@ -290,7 +290,7 @@ def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp
 
 
 def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(tmp_path):
-    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=3.0)
+    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=1.0)
     try:
         app.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
@@ -300,7 +300,7 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
         print(f"\nscrub answered in {1e3 * answered_s:.0f} ms during the plan")
         published = app.state.published
         assert compute.outcomes[-1] == ("endless", "Cancelled")
-        assert "time limit of 3 s" in published.error and published.plan.scenario.name == "default"
+        assert "time limit of 1 s" in published.error and published.plan.scenario.name == "default"
         assert wait_for(lambda: "time limit" in panel.gui.status.content and "planning..." not in panel.gui.status.content, 30.0)
         assert (tmp_path / SLOW_MARK).is_file()
         assert json.loads((tmp_path / "autosave.json").read_text())["name"] == "endless"
@@ -311,7 +311,7 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
 
     compute = RecordedCompute()
     doc = json.loads((tmp_path / "autosave.json").read_text())
-    again = Playground(doc, tmp_path, port=free_port(), compute=compute, time_limit_s=3.0)
+    again = Playground(doc, tmp_path, port=free_port(), compute=compute, time_limit_s=1.0)
     try:
         assert wait_for(lambda: again.state.settled(), 60.0)
         assert compute.outcomes == [], "the document that ran past the limit is not planned at start"
@@ -398,7 +398,7 @@ def test_a_failed_autosave_stays_on_screen_until_one_succeeds_and_leaves_no_temp
         assert wait_for(lambda: state.settled() and state.doc["planner"]["gain"] == 1.2, 120.0)
         assert state.published.error is None and state.published.autosave_error is not None, "a new plan does not hide it"
         text = status_text(state.published.plan, state.published.error, autosave_error=state.published.autosave_error)
-        assert text.startswith("**⚠ autosave failed")
+        assert text.removeprefix(STATUS_MARK).startswith("**⚠ autosave failed"), "first in the status"
         blocker.rmdir()
         state.record(SetValue(("planner", "gain"), 1.3))
         assert wait_for(lambda: state.settled() and state.published.autosave_error is None, 120.0)
