@@ -298,16 +298,20 @@ def status_text(
     planning_s: float | None = None,
     time_limit_s: float | None = None,
     autosave_error: str | None = None,
+    baseline_s: tuple[str, float] | None = None,
 ) -> str:
     """The status line: a failed autosave (until one succeeds), the time a plan in progress has
-    taken (``planning_s``, against ``time_limit_s``), then the plan's outcome or why the last
-    edit was not planned."""
+    taken (``planning_s``) and a baseline run in progress (``baseline_s``: its planner and
+    seconds), each against ``time_limit_s``, then the plan's outcome or why the last edit was
+    not planned."""
     lines = []
     if autosave_error is not None:
         lines.append(f"**⚠ {autosave_error}** (the edits since are not on disc)")
+    limit = f" (given up at {time_limit_s:g} s)" if time_limit_s is not None else ""
     if planning_s is not None:
-        limit = f" (given up at {time_limit_s:g} s)" if time_limit_s is not None else ""
         lines.append(f"**planning... {planning_s:.1f} s**{limit}")
+    if baseline_s is not None:
+        lines.append(f"**computing baseline {baseline_s[0]}... {baseline_s[1]:.1f} s**{limit}")
     if error is not None:
         lines.append(f"**⚠ {error}**")
         if plan is not None:

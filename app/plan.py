@@ -16,6 +16,7 @@ import math
 import re
 import time
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import shapely
@@ -189,10 +190,19 @@ class VirtualLayer:
         return cls(key, vo.horizontal, vo.vertical, vo.joint)
 
 
-def compute_plan(doc: dict, version: int, previous: Plan | None = None, horizon_s: float | None = None) -> Plan:
+class Reusable(Protocol):
+    """What :func:`compute_plan` reuses of the last plan: a :class:`Plan`, or just these parts of
+    it (all a planner process is sent, :mod:`visplan_app.processes`)."""
+
+    @property
+    def virtual(self) -> tuple[VirtualLayer, ...]: ...
+
+
+def compute_plan(doc: dict, version: int, previous: Reusable | None = None, horizon_s: float | None = None) -> Plan:
     """Plan the whole mission of ``doc``; raises :class:`InvalidEdit` for an unplannable edit.
 
-    ``previous``: the last plan, whose parts that the edit cannot have changed are reused.
+    ``previous``: the last plan (:class:`Reusable`), whose parts that the edit cannot have
+    changed are reused.
     ``horizon_s``: simulate only the first seconds of the flight (a preview while dragging);
     the core's ``simulate`` stops at the scenario's ``t_max``, so the preview runs a copy of the
     scenario with ``t_max`` cut to the horizon.

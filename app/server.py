@@ -57,7 +57,7 @@ from visplan_app.panels import (
     status_text,
     sync_room_gui,
 )
-from visplan_app.plan import InvalidEdit, ObjectRef, baseline_names, compute_plan, parse_document
+from visplan_app.plan import InvalidEdit, ObjectRef, baseline_names, parse_document
 from visplan_app.rooms import DEFAULT_ROOM, Room, RoomLimit, RoomLimits, Rooms, room_name
 from visplan_app.state import (
     AddObstacle,
@@ -213,7 +213,7 @@ class Playground:
         workdir: Path,
         host: str = "127.0.0.1",
         port: int = 8080,
-        compute=compute_plan,
+        compute=None,
         limits: RoomLimits = RoomLimits(),
         workers: int = 2,
         allow_origins: tuple[str, ...] = (),
@@ -303,12 +303,20 @@ class Playground:
             with room.state.lock:
                 published = room.state.published
                 since_s, plan, error, saving = published.planning_since_s, published.plan, published.error, published.autosave_error
-            if since_s is None or now_s - since_s < STATUS_TICK_S:
+                baseline = published.baseline_running
+            planning_s = None if since_s is None else now_s - since_s
+            baseline_s = None if baseline is None else (baseline[0], now_s - baseline[1])
+            if max(planning_s or 0.0, baseline_s[1] if baseline_s else 0.0) < STATUS_TICK_S:
                 continue
             with panel.lock:
                 if panel.room is room:
                     panel.gui.status.content = status_text(
-                        plan, error, planning_s=now_s - since_s, time_limit_s=self.pool.time_limit_s, autosave_error=saving
+                        plan,
+                        error,
+                        planning_s=planning_s,
+                        time_limit_s=self.pool.time_limit_s,
+                        autosave_error=saving,
+                        baseline_s=baseline_s,
                     )
                     # The plan's outcome replaces the count when it is published.
                     panel.drawn_status = None
@@ -765,7 +773,7 @@ def start_playground(
     host: str,
     port: int,
     workdir: Path,
-    compute=compute_plan,
+    compute=None,
     limits: RoomLimits = RoomLimits(),
     workers: int = 2,
     **options,

@@ -475,8 +475,9 @@ class Published:
     document version of the plan last drawn, ``final_version`` the last document version planned
     to the end or refused (so nothing more is coming for it), ``latency_s`` recent (kind, seconds) from an edit's
     arrival to the plan drawn for it, kind ``"preview"`` or ``"final"``. ``planning_since_s``
-    (``time.monotonic``) while a plan is in progress; ``autosave_error`` the last failure to
-    write the room's files, until a write succeeds.
+    (``time.monotonic``) while a plan is in progress, ``baseline_running`` (planner, since) while
+    a baseline runs; ``autosave_error`` the last failure to write the room's files, until a
+    write succeeds.
     """
 
     doc: dict = field(default_factory=dict)
@@ -493,6 +494,7 @@ class Published:
     faults: int = 0
     latency_s: deque = field(default_factory=lambda: deque(maxlen=4096))
     planning_since_s: float | None = None
+    baseline_running: tuple[str, float] | None = None
     autosave_error: str | None = None
 
 

@@ -7,21 +7,32 @@ publishes, and puts the room back at the tail if more edits came meanwhile. So a
 plans are slow delays only itself: the other rooms keep taking turns on the other threads, and
 no browser's own view (timeline, camera, layers) ever waits here (:mod:`visplan_app.views`).
 
+The planning itself runs in child processes (:mod:`visplan_app.processes`): a thread hands
+its room's document to an idle child and waits for the plan, so the server's interpreter stays
+free for the browsers however long a plan takes. (A ``compute`` passed in, as tests do, runs in
+the thread itself; it may hand its work to :class:`~visplan_app.processes.PlanProcesses` too.)
+
 While a drag is in progress (edits with ``final=False``) a room gets a *preview*: the field,
 the regions and the first seconds of the flight, as many as fit in ``preview_budget_s`` going
 by the room's last full plan. Once the mouse has rested for ``rest_s`` (no newer edit) the
 plan is *refined* to the whole flight; a released drag or any other edit is planned in full at
-once. A baseline overlay, which can take seconds for the MPC, is added after a full plan when
-no newer edit waits. A re-plan that fails for any reason is reported through the room's
-published state; the pool goes on.
+once. A re-plan that fails for any reason, its child process dying included, is reported
+through the room's published state; the pool goes on.
 
-No plan holds a thread for long: a run (the CVF's or a baseline's) is given up between two
-steps once a newer edit of its room waits and the run has gone on for ``cancel_grace_s`` (the
-newest document is planned instead), or once the plan has taken ``time_limit_s`` (the room
-says so and keeps its last plan;
-the document is noted in the room's folder, so that a restart opens it with planning paused,
-``visplan_app.state.mark_slow``). The geometry built before the run is bounded by the loader's
-limits and is not interrupted.
+A baseline overlay (the MPC's takes over a minute on the default scenario) is computed after a
+full plan on a lane of its own, one thread and its child: a room's next plan never waits for
+it, a newer edit of the room (or another baseline chosen) gives it up at once, and the room's
+``Published.baseline_running`` says which one runs since when.
+
+No plan holds a thread for long: a plan is given up once a newer edit of its room waits and its
+run has gone on for ``cancel_grace_s`` since its first simulation step (the newest document is
+planned instead; the geometry built before that step is not thrown away for an edit, so that a
+drag over a heavy scenario still shows its previews), and any run, the geometry build
+included, once it has taken ``time_limit_s``: its child is killed, the room says so and keeps
+its last plan, and the document is noted in the room's folder, so that a restart opens it with
+planning paused (``visplan_app.state.mark_slow``). A ``compute`` run in the thread stops only
+between two simulation steps; :meth:`PlannerPool.note_overdue` notes its document when it
+runs past the limit before its first step.
 """
 
 from __future__ import annotations
@@ -37,8 +48,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from visplan.simulate import Cancelled, stop_when
-from visplan_app.plan import InvalidEdit, Plan, compute_plan, parse_document, run_baseline
+from visplan.simulate import Cancelled
+from visplan_app.plan import BaselineRun, InvalidEdit, Plan, parse_document
+from visplan_app.processes import ChildDied, ChildFailed, PlanProcesses, bounded
 from visplan_app.state import (
     MoveObject,
     PlaygroundState,
@@ -177,17 +189,80 @@ def preview_horizon_s(plan: Plan | None, budget_s: float) -> float | None:
     return max(steps, MIN_PREVIEW_STEPS) * plan.scenario.planner.dt
 
 
-class PlannerPool:
-    """``workers`` threads re-planning the rooms attached to it; see the module docstring.
+class _PlanBound:
+    """When a plan is given up (module docstring): the pool stops, the time limit has passed, or
+    a newer edit waits and the run has gone on for the grace since its first step."""
 
-    ``compute(doc, version, previous_plan, horizon_s=None)`` plans a document (the core's CVF by
-    default); its runs are bounded by ``time_limit_s`` and ``cancel_grace_s`` (module docstring).
+    def __init__(self, pool: PlannerPool, state: PlaygroundState, started_s: float):
+        self.pool = pool
+        self.state = state
+        self.started_s = started_s
+        self.stepping_s: float | None = None
+
+    def stepping(self) -> None:
+        if self.stepping_s is None:
+            self.stepping_s = time.monotonic()
+
+    def expired(self) -> bool:
+        now_s = time.monotonic()
+        # Read without the room's lock: a list's truth is read whole, and a check that misses
+        # an edit by one look sees it at the next.
+        newer = (
+            self.stepping_s is not None
+            and bool(self.state.pending)
+            and now_s - self.stepping_s >= self.pool.cancel_grace_s
+        )
+        return self.pool.stopping or newer or now_s - self.started_s >= self.pool.time_limit_s
+
+
+class _BaselineBound:
+    """When a baseline run is given up: the pool stops, the time limit has passed, or its room
+    moved on (a newer document or another baseline chosen), which makes its result useless."""
+
+    def __init__(self, pool: PlannerPool, state: PlaygroundState, job: _BaselineJob, started_s: float):
+        self.pool = pool
+        self.state = state
+        self.job = job
+        self.started_s = started_s
+
+    def stepping(self) -> None:
+        pass
+
+    def expired(self) -> bool:
+        # Read without the room's lock, as _PlanBound does: an int and a name are read whole.
+        return (
+            self.pool.stopping
+            or not self.job.current(self.state)
+            or time.monotonic() - self.started_s >= self.pool.time_limit_s
+        )
+
+
+@dataclass(frozen=True)
+class _BaselineJob:
+    """A baseline to run against a room's full plan."""
+
+    plan: Plan
+    planner: str
+
+    def current(self, state: PlaygroundState) -> bool:
+        """Whether the room still wants it: the same document and the same baseline chosen."""
+        return state.doc_version == self.plan.version and state.baseline == self.planner
+
+
+class PlannerPool:
+    """``workers`` threads re-planning the rooms attached to it and one thread running their
+    baselines; see the module docstring.
+
+    ``compute(doc, version, previous_plan, horizon_s=None)`` plans a document in the planner
+    thread; by default (``None``) the CVF's plan is computed by ``processes``, planner processes
+    started with the pool (one per thread). Baselines always run in those processes. Runs are
+    bounded by ``time_limit_s`` and ``cancel_grace_s`` (module docstring).
     """
 
     def __init__(
         self,
         view: View,
-        compute: Callable[..., Plan] = compute_plan,
+        compute: Callable[..., Plan] | None = None,
         workers: int = 2,
         preview_budget_s: float = PREVIEW_BUDGET_S,
         rest_s: float = REST_S,
@@ -199,7 +274,11 @@ class PlannerPool:
         if not time_limit_s > 0.0:
             raise ValueError(f"time_limit_s: must be positive, got {time_limit_s}")
         self.view = view
-        self.compute = compute
+        self.processes = PlanProcesses(workers + 1)
+        # Children are started ahead only for the default; a compute of its own needs one only
+        # once a baseline is chosen.
+        self._warm = compute is None
+        self.compute = self.processes.compute_plan if compute is None else compute
         self.preview_budget_s = preview_budget_s
         self.rest_s = rest_s
         self.time_limit_s = time_limit_s
@@ -212,27 +291,43 @@ class PlannerPool:
         self._queue: deque[PlaygroundState] = deque()
         self._running: set[PlaygroundState] = set()
         self._unrefined: dict[PlaygroundState, tuple[int, float]] = {}
+        # The baseline lane: at most one job per room, in the order they came (a dict keeps it).
+        self._baseline_cond = threading.Condition()
+        self._baseline_jobs: dict[PlaygroundState, _BaselineJob] = {}
+        self._baseline_room: PlaygroundState | None = None
         self._stopping = False
         self._threads = [
             threading.Thread(target=self._run, name=f"visplan-planner-{i}", daemon=True) for i in range(workers)
         ]
+        self._baseline_thread = threading.Thread(target=self._run_baselines, name="visplan-baseline", daemon=True)
+
+    @property
+    def stopping(self) -> bool:
+        return self._stopping
 
     def start(self) -> None:
+        if self._warm:
+            self.processes.start()
         for thread in self._threads:
             thread.start()
+        self._baseline_thread.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
-        """Stop the threads; a plan in progress is given up at its next step."""
+        """Stop the threads and the planner processes; a run in progress is given up."""
         with self._cond:
             self._stopping = True
             self._cond.notify_all()
-        for thread in self._threads:
-            thread.join(timeout_s)
+        with self._baseline_cond:
+            self._baseline_cond.notify_all()
+        for thread in (*self._threads, self._baseline_thread):
+            if thread.is_alive():
+                thread.join(timeout_s)
+        self.processes.stop()
 
     def note_overdue(self) -> None:
         """Note the document of every plan in progress past the time limit (called now and then:
-        a plan cannot be stopped while it builds its geometry, and a server killed then would
-        otherwise plan the same document again at its restart)."""
+        a ``compute`` run in the thread cannot be stopped while it builds its geometry, and a
+        server killed then would otherwise plan the same document again at its restart)."""
         now_s = time.monotonic()
         with self._cond:
             overdue = [(state, entry) for state, entry in self._in_progress.items() if not entry[2] and now_s - entry[0] >= self.time_limit_s]
@@ -251,7 +346,7 @@ class PlannerPool:
             take_batch(state)
 
     def is_alive(self) -> bool:
-        return all(thread.is_alive() for thread in self._threads)
+        return all(thread.is_alive() for thread in (*self._threads, self._baseline_thread))
 
     def attach(self, state: PlaygroundState) -> None:
         """Plan this room from now on (its first plan is queued at once)."""
@@ -266,9 +361,12 @@ class PlannerPool:
                 self._cond.notify()
 
     def busy(self, state: PlaygroundState) -> bool:
-        """Whether the room has planning queued, running or waiting for the mouse to rest."""
+        """Whether the room has planning queued, running or waiting for the mouse to rest, or a
+        baseline queued or running."""
         with self._cond:
             queued = state in self._running or state in self._queue or state in self._unrefined
+        with self._baseline_cond:
+            queued = queued or state in self._baseline_jobs or state is self._baseline_room
         with state.lock:
             return queued or bool(state.pending)
 
@@ -353,25 +451,6 @@ class PlannerPool:
             plan = state.published.plan
         return plan if plan is not None and plan.final else None
 
-    def _bounded(self, state: PlaygroundState, started_s: float):
-        """The stop check of a plan for ``state`` started at ``started_s``: the pool stops, the
-        time limit has passed, or a newer edit waits and the run has gone on for the grace (its
-        first check is its first step: the geometry built before it is never thrown away for an
-        edit, so that a drag over a heavy scenario still shows its previews)."""
-        run_started_s = None
-
-        def check() -> bool:
-            nonlocal run_started_s
-            now_s = time.monotonic()
-            if run_started_s is None:
-                run_started_s = now_s
-            # Read without the room's lock: a list's truth is read whole, and a check that
-            # misses an edit by one step sees it at the next.
-            newer = bool(state.pending) and now_s - run_started_s >= self.cancel_grace_s
-            return self._stopping or newer or now_s - started_s >= self.time_limit_s
-
-        return check
-
     def _plan(self, state, doc, version: int, horizon_s, arrivals_s, kind: str) -> Plan | None:
         published = state.published
         started_s = time.monotonic()
@@ -381,7 +460,7 @@ class PlannerPool:
         with self._cond:
             self._in_progress[state] = [started_s, doc, False]
         try:
-            with stop_when(self._bounded(state, started_s)):
+            with bounded(_PlanBound(self, state, started_s)):
                 plan = self.compute(doc, version, previous, horizon_s=horizon_s)
         except Cancelled:
             self._given_up(state, doc, version, time.monotonic() - started_s)
@@ -390,10 +469,10 @@ class PlannerPool:
             self._set_result(state, version, error=error.message, target=error.target)
             return None
         except Exception as error:  # noqa: BLE001 - a broken re-plan is shown, never fatal
-            traceback.print_exc(file=sys.stderr)
+            _report(error)
             with state.lock:
                 published.faults += 1
-            self._set_result(state, version, error=f"re-plan failed ({type(error).__name__}): {error}", target=None)
+            self._set_result(state, version, error=f"re-plan failed ({_kind(error)}): {error}", target=None)
             return None
         finally:
             with state.lock:
@@ -455,34 +534,76 @@ class PlannerPool:
             state.published.final_version = max(state.published.final_version, version)
         self.view.publish(state, Update(scene=False, plan=True))
 
+    # ------------------------------------------------------------ the baseline lane
     def _add_baseline(self, state: PlaygroundState, baseline: str | None) -> None:
-        """Second phase of a full plan: the baseline overlay, unless newer edits wait."""
+        """Second phase of a full plan: queue its baseline overlay on the baseline lane (or take
+        the overlay off), unless newer edits wait."""
         with state.lock:
             plan = state.published.plan
             if state.pending or plan is None or not plan.final:
                 return
-        if baseline is None and plan.baseline is None:
-            return
-        run = None
         if baseline is not None:
-            started_s = time.monotonic()
-            try:
-                with stop_when(self._bounded(state, started_s)):
-                    run = run_baseline(plan.scenario, baseline)
-            except Cancelled:
-                if time.monotonic() - started_s >= self.time_limit_s:
-                    with state.lock:
-                        state.published.error = f"baseline {baseline} stopped at the time limit of {self.time_limit_s:g} s"
-                    self.view.publish(state, Update(scene=False, plan=True))
-                return
-            except Exception as error:  # noqa: BLE001 - a baseline that fails is shown, never fatal
-                traceback.print_exc(file=sys.stderr)
-                with state.lock:
-                    state.published.error = f"baseline {baseline} failed ({type(error).__name__}): {error}"
+            with self._baseline_cond:
+                self._baseline_jobs[state] = _BaselineJob(plan, baseline)
+                self._baseline_cond.notify()
+            return
+        with self._baseline_cond:
+            self._baseline_jobs.pop(state, None)
+        if plan.baseline is None:
+            return
         with state.lock:
-            if state.pending or state.published.plan is not plan:
+            if state.published.plan is not plan:
                 return
-            state.published.plan = dataclasses.replace(plan, baseline=run)
+            state.published.plan = dataclasses.replace(plan, baseline=None)
+        self.view.publish(state, Update(scene=False, plan=True))
+
+    def _run_baselines(self) -> None:
+        while True:
+            with self._baseline_cond:
+                while not self._stopping and not self._baseline_jobs:
+                    self._baseline_cond.wait()
+                if self._stopping:
+                    return
+                state = next(iter(self._baseline_jobs))
+                job = self._baseline_jobs.pop(state)
+                self._baseline_room = state
+            try:
+                self._baseline(state, job)
+            except Exception:  # noqa: BLE001 - the server must outlive any failure of a publish
+                traceback.print_exc(file=sys.stderr)
+            finally:
+                with self._baseline_cond:
+                    self._baseline_room = None
+
+    def _baseline(self, state: PlaygroundState, job: _BaselineJob) -> None:
+        """Run one baseline and add it to its plan, if the room still shows that plan."""
+        published = state.published
+        started_s = time.monotonic()
+        with state.lock:
+            if not job.current(state) or published.plan is not job.plan:
+                return
+            published.baseline_running = (job.planner, started_s)
+        run: BaselineRun | None = None
+        error = None
+        try:
+            with bounded(_BaselineBound(self, state, job, started_s)):
+                run = self.processes.run_baseline(job.plan.scenario, job.planner)
+        except Cancelled:
+            if time.monotonic() - started_s >= self.time_limit_s:
+                error = f"baseline {job.planner} stopped at the time limit of {self.time_limit_s:g} s"
+        except Exception as failure:  # noqa: BLE001 - a baseline that fails is shown, never fatal
+            _report(failure)
+            error = f"baseline {job.planner} failed ({_kind(failure)}): {failure}"
+        finally:
+            with state.lock:
+                published.baseline_running = None
+        with state.lock:
+            if job.current(state) and published.plan is job.plan and not self._stopping:
+                if run is not None:
+                    published.plan = dataclasses.replace(job.plan, baseline=run)
+                if error is not None:
+                    published.error = error
+        # Published in any case: the status line stops counting the run.
         self.view.publish(state, Update(scene=False, plan=True))
 
     def _autosave(self, state: PlaygroundState, doc: dict) -> None:
@@ -502,3 +623,18 @@ class PlannerPool:
             state.published.autosave_error = failure
         if changed:
             self.view.publish(state, Update(scene=False, plan=True))
+
+
+def _kind(error: Exception) -> str:
+    """The name a failure is shown by: a child's failure by the exception it raised there."""
+    return error.kind if isinstance(error, ChildFailed) else type(error).__name__
+
+
+def _report(error: Exception) -> None:
+    """A failure on stderr: the traceback, unless its child printed it already."""
+    if isinstance(error, ChildFailed):
+        return
+    if isinstance(error, ChildDied):
+        print(f"visplan serve: {error}; a new one takes its place", file=sys.stderr)
+        return
+    traceback.print_exception(error, file=sys.stderr)
