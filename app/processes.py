@@ -227,10 +227,11 @@ class PlanProcesses:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def pids(self) -> list[int]:
-        """The process ids of the children (busy ones first)."""
+    def pids(self) -> tuple[list[int], list[int]]:
+        """The process ids of the children: (working, idle)."""
         with self._lock:
-            return [child.process.pid for child in (*self._busy, *self._idle) if child.process.pid is not None]
+            working, idle = list(self._busy), list(self._idle)
+        return [c.process.pid for c in working if c.process.pid], [c.process.pid for c in idle if c.process.pid]
 
     def compute_plan(self, doc: dict, version: int, previous: Plan | None = None, horizon_s: float | None = None) -> Plan:
         reused = Reused(previous.virtual) if previous is not None else None
