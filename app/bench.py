@@ -6,7 +6,7 @@ browsers: raw websocket clients and headless chromium). Drags move the crate's g
 from the edit's arrival to the plan drawn for it, as the planner pool records it: a drag step
 to its *preview* (the field, the regions and the first seconds of the flight), a release to its
 *final* plan (the whole flight); when the mouse rests mid-drag the preview is *refined* after
-``REST_S``. The core's ``simulate`` of the whole default flight is timed alone too (the part
+``REST_S``. The plans are computed in planner processes, as the playground's are. The core's ``simulate`` of the whole default flight is timed alone too (the part
 the playground does not cut). Goals (issue: the playground): preview p95 <= 30 ms, final p95
 <= 50 ms.
 """
@@ -24,7 +24,8 @@ import numpy as np
 
 import visplan
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.plan import ObjectRef, compute_plan
+from visplan_app.plan import ObjectRef
+from visplan_app.processes import PlanProcesses
 from visplan_app.server import Playground, wait_for
 from visplan_app.state import MoveObject, obstacle_frames
 
@@ -48,14 +49,16 @@ def drag_replan_ms(drags: int = 60, scenario: str = "default") -> dict[str, floa
     """Drag-to-preview and release-to-final latencies (p50, p95 ms), server side."""
     doc = scenario_to_dict(load_bundled_scenario(scenario))
     computed: list[tuple[bool, float, float]] = []
+    # The planner processes the playground plans in, as it does by default, seen from here.
+    processes = PlanProcesses(2)
 
     def compute(d, version, previous=None, horizon_s=None):
-        plan = compute_plan(d, version, previous, horizon_s=horizon_s)
+        plan = processes.compute_plan(d, version, previous, horizon_s=horizon_s)
         computed.append((plan.final, plan.plan_ms, plan.cpu_ms))
         return plan
 
     # viser prints a banner on start and a line on stop; the report has its own lines.
-    with tempfile.TemporaryDirectory() as workdir, contextlib.redirect_stdout(io.StringIO()):
+    with tempfile.TemporaryDirectory() as workdir, processes, contextlib.redirect_stdout(io.StringIO()):
         app = Playground(doc, Path(workdir), host="127.0.0.1", port=_free_port(), compute=compute)
         try:
             state = app.state

@@ -24,15 +24,16 @@ full plan on a lane of its own, one thread and its child: a room's next plan nev
 it, a newer edit of the room (or another baseline chosen) gives it up at once, and the room's
 ``Published.baseline_running`` says which one runs since when.
 
-No plan holds a thread for long: a plan is given up once a newer edit of its room waits and its
-run has gone on for ``cancel_grace_s`` since its first simulation step (the newest document is
-planned instead; the geometry built before that step is not thrown away for an edit, so that a
-drag over a heavy scenario still shows its previews), and any run, the geometry build
-included, once it has taken ``time_limit_s``: its child is killed, the room says so and keeps
-its last plan, and the document is noted in the room's folder, so that a restart opens it with
-planning paused (``visplan_app.state.mark_slow``). A ``compute`` run in the thread stops only
-between two simulation steps; :meth:`PlannerPool.note_overdue` notes its document when it
-runs past the limit before its first step.
+No plan holds a thread for long: a plan is given up once a newer edit of its room waits and the
+plan has gone on for ``cancel_grace_s`` (the newest document is planned instead). For a drag's
+moves the grace counts from the run's first simulation step: the geometry built before it is
+not thrown away for them, so that a drag over a heavy scenario still shows its previews; any
+other edit (a release, an undo, a value) stops the geometry build too. Any run, the geometry
+build included, is given up once it has taken ``time_limit_s``: its child is killed, the room
+says so and keeps its last plan, and the document is noted in the room's folder, so that a
+restart opens it with planning paused (``visplan_app.state.mark_slow``). A ``compute`` run in
+the thread stops only between two simulation steps; :meth:`PlannerPool.note_overdue` notes
+its document when it runs past the limit before its first step.
 """
 
 from __future__ import annotations
@@ -114,6 +115,11 @@ class View(Protocol):
     def publish(self, state: PlaygroundState, update: Update) -> None: ...
 
 
+def _final(edit) -> bool:
+    """Whether an edit ends what it does (anything but a gizmo's move mid-drag)."""
+    return not (isinstance(edit, MoveObject) and not edit.final)
+
+
 def take_batch(state: PlaygroundState) -> Batch | None:
     """Apply a room's queued edits to its document (its lock held by the caller); ``None`` when
     nothing was queued. Updates the room's history and its published scene snapshot."""
@@ -147,7 +153,7 @@ def take_batch(state: PlaygroundState) -> Batch | None:
             arrivals.append(arrived_s)
         state.doc = doc
         rebuild |= changed_objects
-        final |= not (isinstance(edit, MoveObject) and not edit.final)
+        final |= _final(edit)
         if isinstance(edit, MoveObject):
             moved[edit.target] = (edit.position, edit.yaw_rad, edit.source)
         if isinstance(edit, SetBaseline) and edit.planner != state.baseline:
@@ -191,7 +197,8 @@ def preview_horizon_s(plan: Plan | None, budget_s: float) -> float | None:
 
 class _PlanBound:
     """When a plan is given up (module docstring): the pool stops, the time limit has passed, or
-    a newer edit waits and the run has gone on for the grace since its first step."""
+    a newer edit waits and the run has gone on for the grace, counted from its first step unless
+    that edit is final (then from the start: only a drag's moves wait for the geometry)."""
 
     def __init__(self, pool: PlannerPool, state: PlaygroundState, started_s: float):
         self.pool = pool
@@ -207,11 +214,13 @@ class _PlanBound:
         now_s = time.monotonic()
         # Read without the room's lock: a list's truth is read whole, and a check that misses
         # an edit by one look sees it at the next.
-        newer = (
-            self.stepping_s is not None
-            and bool(self.state.pending)
-            and now_s - self.stepping_s >= self.pool.cancel_grace_s
-        )
+        pending = self.state.pending
+        if not pending:
+            newer = False
+        elif self.stepping_s is not None:
+            newer = now_s - self.stepping_s >= self.pool.cancel_grace_s
+        else:
+            newer = now_s - self.started_s >= self.pool.cancel_grace_s and any(_final(edit) for edit, _ in pending)
         return self.pool.stopping or newer or now_s - self.started_s >= self.pool.time_limit_s
 
 
@@ -469,6 +478,8 @@ class PlannerPool:
             self._set_result(state, version, error=error.message, target=error.target)
             return None
         except Exception as error:  # noqa: BLE001 - a broken re-plan is shown, never fatal
+            if self._stopping:
+                return None
             _report(error)
             with state.lock:
                 published.faults += 1

@@ -72,6 +72,11 @@ def scrub_while(app: Playground, handle: Handle, planning: PlaygroundState, coun
     return answered
 
 
+class Quiet:
+    def publish(self, state, update) -> None:
+        pass
+
+
 def planning_for(state: PlaygroundState, seconds: float) -> bool:
     since = state.published.planning_since_s
     return since is not None and time.monotonic() - since > seconds
@@ -147,6 +152,26 @@ def test_a_geometry_build_past_the_time_limit_is_stopped_and_the_server_answers(
 
 
 @pytest.mark.slow
+def test_a_final_edit_gives_up_a_geometry_build_at_once(tmp_path):
+    state = PlaygroundState(default_doc(), tmp_path)
+    pool = PlannerPool(Quiet(), workers=1, time_limit_s=600.0)
+    pool.start()
+    pool.attach(state)
+    try:
+        assert wait_for(state.settled, 120.0)
+        state.record(ReplaceDocument(star_doc(), "test"))
+        assert wait_for(lambda: planning_for(state, 0.5), 60.0)
+        (working,), _ = pool.processes.pids()
+        state.record(SetValue(("planner", "gain"), 1.2))
+        # Had the build gone on, its process would have been given back, not killed.
+        assert wait_for(lambda: working not in sum(pool.processes.pids(), []), 60.0), "the build was given up"
+        assert wait_for(lambda: planning_for(state, 0.0), 30.0), "the newest document is planned"
+        assert state.doc["planner"]["gain"] == 1.2 and not (tmp_path / SLOW_MARK).exists()
+    finally:
+        pool.stop()
+
+
+@pytest.mark.slow
 def test_a_baseline_never_holds_up_the_next_plan_and_a_newer_edit_gives_it_up(tmp_path):
     app = Playground(default_doc(), tmp_path, port=free_port())
     client = None
@@ -179,11 +204,6 @@ def test_a_baseline_never_holds_up_the_next_plan_and_a_newer_edit_gives_it_up(tm
         if client is not None:
             client.close()
         app.stop()
-
-
-class Quiet:
-    def publish(self, state, update) -> None:
-        pass
 
 
 @pytest.mark.slow
