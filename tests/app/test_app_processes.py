@@ -6,9 +6,11 @@ reported and replaced."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -75,6 +77,21 @@ def scrub_while(app: Playground, handle: Handle, planning: PlaygroundState, coun
 class Quiet:
     def publish(self, state, update) -> None:
         pass
+
+
+@contextlib.contextmanager
+def planned_room(tmp_path, **options) -> Iterator[tuple[PlaygroundState, PlannerPool]]:
+    """A room of the default scenario planned by a pool of its own (in planner processes), its
+    first plan done."""
+    state = PlaygroundState(default_doc(), tmp_path)
+    pool = PlannerPool(Quiet(), workers=1, **options)
+    pool.start()
+    pool.attach(state)
+    try:
+        assert wait_for(state.settled, 120.0)
+        yield state, pool
+    finally:
+        pool.stop()
 
 
 def planning_for(state: PlaygroundState, seconds: float) -> bool:
@@ -153,12 +170,7 @@ def test_a_geometry_build_past_the_time_limit_is_stopped_and_the_server_answers(
 
 @pytest.mark.slow
 def test_a_final_edit_gives_up_a_geometry_build_at_once(tmp_path):
-    state = PlaygroundState(default_doc(), tmp_path)
-    pool = PlannerPool(Quiet(), workers=1, time_limit_s=600.0)
-    pool.start()
-    pool.attach(state)
-    try:
-        assert wait_for(state.settled, 120.0)
+    with planned_room(tmp_path, time_limit_s=600.0) as (state, pool):
         state.record(ReplaceDocument(star_doc(), "test"))
         assert wait_for(lambda: planning_for(state, 0.5), 60.0)
         (working,), _ = pool.processes.pids()
@@ -167,8 +179,6 @@ def test_a_final_edit_gives_up_a_geometry_build_at_once(tmp_path):
         assert wait_for(lambda: working not in sum(pool.processes.pids(), []), 60.0), "the build was given up"
         assert wait_for(lambda: planning_for(state, 0.0), 30.0), "the newest document is planned"
         assert state.doc["planner"]["gain"] == 1.2 and not (tmp_path / SLOW_MARK).exists()
-    finally:
-        pool.stop()
 
 
 @pytest.mark.slow
@@ -208,12 +218,7 @@ def test_a_baseline_never_holds_up_the_next_plan_and_a_newer_edit_gives_it_up(tm
 
 @pytest.mark.slow
 def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path):
-    state = PlaygroundState(default_doc(), tmp_path)
-    pool = PlannerPool(Quiet(), workers=1)
-    pool.start()
-    pool.attach(state)
-    try:
-        assert wait_for(state.settled, 120.0)
+    with planned_room(tmp_path) as (state, pool):
         state.record(ReplaceDocument(endless_doc(), "test"))
         assert wait_for(lambda: planning_for(state, 0.3), 60.0)
         (working,), idle = pool.processes.pids()
@@ -228,8 +233,6 @@ def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path
         assert wait_for(lambda: state.settled() and state.published.error is None, 60.0)
         assert state.published.plan.scenario.planner.gain == 1.2
         assert pool.is_alive()
-    finally:
-        pool.stop()
 
 
 def test_a_failure_in_a_planner_process_names_its_exception_and_an_invalid_edit_its_object():
