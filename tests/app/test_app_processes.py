@@ -229,7 +229,9 @@ def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path
         assert state.published.plan.scenario.name == "default", "the last valid plan stays"
         assert wait_for(lambda: len(pool.processes.pids()[1]) == pool.processes.size, 30.0), "it was replaced"
         assert working not in pool.processes.pids()[1] and set(idle) <= set(pool.processes.pids()[1])
-        state.record(SetValue(("planner", "gain"), 1.2))
+        edited = default_doc()
+        edited["planner"]["gain"] = 1.2
+        state.record(ReplaceDocument(edited, "test"))
         assert wait_for(lambda: state.settled() and state.published.error is None, 60.0)
         assert state.published.plan.scenario.planner.gain == 1.2
         assert pool.is_alive()
