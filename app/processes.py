@@ -39,9 +39,10 @@ from contextvars import ContextVar
 from dataclasses import dataclass
 from typing import Protocol
 
+from visplan.errors import VisplanError
 from visplan.scenario import Scenario
 from visplan.simulate import Cancelled, stop_when
-from visplan_app.plan import BaselineRun, InvalidEdit, Plan, VirtualLayer, compute_plan, run_baseline
+from visplan_app.plan import BaselineRun, Plan, VirtualLayer, compute_plan, run_baseline
 
 #: How often a thread waiting on a child looks at its stop check (s): a tenth of the shortest
 #: grace a run is given before it yields, and cheap (a poll of a pipe).
@@ -59,8 +60,9 @@ class ChildDied(RuntimeError):
 
 
 class ChildFailed(RuntimeError):
-    """A job raised in its child; ``kind`` is the exception's type name (the traceback went to
-    the child's stderr, which is the server's)."""
+    """A job raised something other than a ``VisplanError`` (which is raised again as it was) in
+    its child; ``kind`` is the exception's type name (the traceback went to the child's stderr,
+    which is the server's). A result that cannot be pickled is one such failure."""
 
     def __init__(self, kind: str, message: str):
         super().__init__(message)
@@ -127,13 +129,14 @@ def _serve(conn: multiprocessing.connection.Connection) -> None:
 
         try:
             with stop_when(told):
-                outcome = ("done", function(*args))
-        except InvalidEdit as error:
-            outcome = ("invalid", (error.target, str(error)))
+                result = function(*args)
+            conn.send(("done", result))
+        except VisplanError as error:
+            # The user's error (an unplannable edit, say) crosses whole: it pickles intact.
+            conn.send(("raised", error))
         except Exception as error:  # noqa: BLE001 - every failure goes back to the server
             traceback.print_exc(file=sys.stderr)
-            outcome = ("failed", (type(error).__name__, str(error)))
-        conn.send(outcome)
+            conn.send(("failed", (type(error).__name__, str(error))))
 
 
 class _Child:
@@ -163,9 +166,8 @@ class _Child:
         except (EOFError, OSError) as error:
             self.kill()
             raise ChildDied(f"the planner process died ({self.exit_text()})") from error
-        if kind == "invalid":
-            target, message = value
-            raise InvalidEdit(target, message)
+        if kind == "raised":
+            raise value
         if kind == "failed":
             raise ChildFailed(*value)
         return value
@@ -243,14 +245,9 @@ class PlanProcesses:
     def _run(self, function: Callable, args: tuple):
         child = self._take()
         try:
-            result = child.run(function, args, _BOUND.get())
-        except (Cancelled, ChildDied):
-            with self._lock:
-                self._busy.discard(child)
-            self._replace()
-            raise
-        self._give_back(child)
-        return result
+            return child.run(function, args, _BOUND.get())
+        finally:
+            self._give_back(child)
 
     def _take(self) -> _Child:
         with self._lock:
@@ -266,13 +263,17 @@ class PlanProcesses:
         return child
 
     def _give_back(self, child: _Child) -> None:
+        """Back to the idle ones after its job, or, killed or dead, replaced by a fresh one."""
+        alive = child.process.is_alive()
         with self._lock:
             self._busy.discard(child)
-            keep = not self._stopped and len(self._idle) < self.size
+            keep = alive and not self._stopped and len(self._idle) < self.size
             if keep:
                 self._idle.append(child)
         if not keep:
             child.kill()
+        if not alive:
+            self._replace()
 
     def _replace(self) -> None:
         """A fresh child for one killed or dead, so that the next job finds one started."""

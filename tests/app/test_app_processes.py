@@ -17,6 +17,7 @@ import pytest
 
 from tests.app.test_app_hostile import Handle, connect, default_doc, endless_doc
 from tests.browser.support import free_port
+from visplan.scenario import ScenarioError
 from visplan_app.panels import status_text
 from visplan_app.plan import InvalidEdit, ObjectRef, parse_document
 from visplan_app.processes import ChildFailed, PlanProcesses
@@ -244,9 +245,12 @@ def test_a_failure_in_a_planner_process_names_its_exception_and_an_invalid_edit_
         with pytest.raises(InvalidEdit) as invalid:
             processes.compute_plan(doc, 1)
         assert invalid.value.target == ObjectRef("poi", "tag0") and "pois[0]" in str(invalid.value)
-        with pytest.raises(ChildFailed) as failed:
+        with pytest.raises(ScenarioError, match="unknown planner"):
             processes.run_baseline(parse_document(default_doc()), "no-such-planner")
-        assert failed.value.kind == "ScenarioError" and "unknown planner" in str(failed.value)
+        with pytest.raises(ChildFailed) as failed:
+            processes.run_baseline(None, "naive")  # type: ignore[arg-type] - a bug, not an input
+        assert failed.value.kind == "AttributeError" and "planner" in str(failed.value)
+        assert len(sum(processes.pids(), [])) == 1, "a failure leaves the process serving"
         plan = processes.compute_plan(default_doc(), 2)
         assert plan.final and plan.version == 2
 
