@@ -4,8 +4,9 @@ A plan holds the interpreter it runs in, and Python lets one thread run at a tim
 server keeps its own interpreter for the browsers (a timeline scrub, a camera move) and hands
 every plan and baseline run to a child process. The children are few and persistent: started
 when the pool starts, from a fork server that has imported the planner once (``forkserver``
-with those modules preloaded; a plain ``fork`` is not safe in a process with threads), so that
-a new child is ready in milliseconds rather than the seconds an import takes.
+with those modules preloaded; a plain ``fork`` is not safe in a process with threads): a new
+child answers in about 5 ms here, where a spawned one takes 0.2 s and half a second more for
+its first plan, importing what the fork server had imported.
 
 A thread that wants a result takes an idle child (starting one if none is idle), sends it the
 job and waits, looking at the stop check of its :func:`bounded` block every ``POLL_S``. When
