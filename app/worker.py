@@ -21,7 +21,8 @@ through the room's published state; the pool goes on.
 
 A baseline overlay (the MPC's takes over a minute on the default scenario) is computed after a
 full plan on a lane of its own, one thread and its child: a room's next plan never waits for
-it, a newer edit of the room (or another baseline chosen) gives it up at once, and the room's
+it, a newer edit of the room (or another baseline chosen) gives it up at once, so does its own
+time limit ``baseline_time_limit_s`` (longer than a plan's, for the MPC), and the room's
 ``Published.baseline_running`` says which one runs since when.
 
 No plan holds a thread for long: a plan is given up once a newer edit of its room waits and the
@@ -77,8 +78,13 @@ DRAW_ALLOWANCE_S = 0.004
 #: A preview flies at least this many steps, however slow the room's last plan was.
 MIN_PREVIEW_STEPS = 25
 
-#: A plan (or baseline run) is given up after this long (s); the status counts up to it.
+#: A plan is given up after this long (s); the status counts up to it.
 PLAN_TIME_LIMIT_S = 10.0
+
+#: A baseline run is given up after this long (s): it has a lane of its own, so it may take what
+#: the MPC baselines need (``occmpc`` about 90 s on the default scenario here) without holding
+#: up any plan.
+BASELINE_TIME_LIMIT_S = 300.0
 
 #: A run in progress yields to a newer edit of its room once it has gone on this long (s): a
 #: run quicker than this is cheaper to finish than to start again.
@@ -242,7 +248,7 @@ class _BaselineBound:
         return (
             self.pool.stopping
             or not self.job.current(self.state)
-            or time.monotonic() - self.started_s >= self.pool.time_limit_s
+            or time.monotonic() - self.started_s >= self.pool.baseline_time_limit_s
         )
 
 
@@ -265,7 +271,8 @@ class PlannerPool:
     ``compute(doc, version, previous_plan, horizon_s=None)`` plans a document in the planner
     thread; by default (``None``) the CVF's plan is computed by ``processes``, planner processes
     started with the pool (one per thread). Baselines always run in those processes. Runs are
-    bounded by ``time_limit_s`` and ``cancel_grace_s`` (module docstring).
+    bounded by ``time_limit_s`` and ``cancel_grace_s``, baselines by ``baseline_time_limit_s``
+    (module docstring).
     """
 
     def __init__(
@@ -277,11 +284,14 @@ class PlannerPool:
         rest_s: float = REST_S,
         time_limit_s: float = PLAN_TIME_LIMIT_S,
         cancel_grace_s: float = CANCEL_GRACE_S,
+        baseline_time_limit_s: float = BASELINE_TIME_LIMIT_S,
     ):
         if workers < 1:
             raise ValueError(f"workers: need at least 1, got {workers}")
         if not time_limit_s > 0.0:
             raise ValueError(f"time_limit_s: must be positive, got {time_limit_s}")
+        if not baseline_time_limit_s > 0.0:
+            raise ValueError(f"baseline_time_limit_s: must be positive, got {baseline_time_limit_s}")
         self.view = view
         self.processes = PlanProcesses(workers + 1)
         # Children are started ahead only for the default; a compute of its own needs one only
@@ -291,6 +301,7 @@ class PlannerPool:
         self.preview_budget_s = preview_budget_s
         self.rest_s = rest_s
         self.time_limit_s = time_limit_s
+        self.baseline_time_limit_s = baseline_time_limit_s
         self.cancel_grace_s = cancel_grace_s
         # Rooms whose plan yielded to a newer edit: planned again even if that edit changed nothing.
         self._interrupted: set[PlaygroundState] = set()
@@ -600,8 +611,8 @@ class PlannerPool:
             with bounded(_BaselineBound(self, state, job, started_s)):
                 run = self.processes.run_baseline(job.plan.scenario, job.planner)
         except Cancelled:
-            if time.monotonic() - started_s >= self.time_limit_s:
-                error = f"baseline {job.planner} stopped at the time limit of {self.time_limit_s:g} s"
+            if time.monotonic() - started_s >= self.baseline_time_limit_s:
+                error = f"baseline {job.planner} stopped at its time limit of {self.baseline_time_limit_s:g} s"
         except Exception as failure:  # noqa: BLE001 - a baseline that fails is shown, never fatal
             _report(failure)
             error = f"baseline {job.planner} failed ({_kind(failure)}): {failure}"

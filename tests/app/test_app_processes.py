@@ -102,7 +102,7 @@ def planning_for(state: PlaygroundState, seconds: float) -> bool:
 
 @pytest.mark.slow
 def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_room_scrubs(tmp_path):
-    app = Playground(default_doc(), tmp_path, port=free_port(), time_limit_s=3.0)
+    app = Playground(default_doc(), tmp_path, port=free_port(), time_limit_s=1.5)
     editor = watcher = None
     try:
         editor, _ = connect(app)
@@ -125,7 +125,7 @@ def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_r
         assert wait_for(lambda: planning_for(room_a, 0.3), 60.0)
         scrubs += scrub_while(app, watcher_handle, room_a, 10)
         assert wait_for(lambda: room_a.settled(), 60.0)
-        assert "time limit of 3 s" in room_a.published.error and room_a.published.plan.scenario.name == "default"
+        assert "time limit of 1.5 s" in room_a.published.error and room_a.published.plan.scenario.name == "default"
         assert (tmp_path / SLOW_MARK).is_file()
 
         ms = 1e3 * np.array(scrubs)
@@ -244,7 +244,7 @@ def test_a_failure_in_a_planner_process_names_its_exception_and_an_invalid_edit_
         doc["pois"][0]["position"] = [0.0, 0.6, 1.0]  # inside the crate
         with pytest.raises(InvalidEdit) as invalid:
             processes.compute_plan(doc, 1)
-        assert invalid.value.target == ObjectRef("poi", "tag0") and "pois[0]" in str(invalid.value)
+        assert invalid.value.target == ObjectRef("poi", "tag0") and "PoI 'tag0'" in str(invalid.value)
         with pytest.raises(ScenarioError, match="unknown planner"):
             processes.run_baseline(parse_document(default_doc()), "no-such-planner")
         with pytest.raises(ChildFailed) as failed:
