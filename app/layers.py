@@ -55,7 +55,25 @@ _START_RGB = (30, 150, 60)
 _GOAL_RGB = (200, 60, 30)
 _WEDGE_RGB = (250, 200, 60)
 
-MoveCallback = Callable[[ObjectRef, viser.TransformControlsEvent], None]
+#: ``(target, client, position_world_m, yaw_rad, final)``: a browser moved an object's handle;
+#: the pose is the object's own (a pose handle's lift taken off).
+MoveCallback = Callable[[ObjectRef, viser.ClientHandle, tuple[float, float, float], float, bool], None]
+
+#: Size of every gizmo on the screen (px; drei's fixed scale): its arrows stay as easy to grab
+#: when the camera moves away as when it comes close.
+GIZMO_PX = 80.0
+
+#: A pose's yaw ring is drawn wider than its arrows, so that a drag meant to move the pose does
+#: not turn it.
+YAW_RING_PX = 130.0
+
+#: A pose's handle floats this high above its drone model (m), clear of the model, its heading
+#: arrow, its name and the camera frustum, which would otherwise take the mouse.
+HANDLE_LIFT_M = 0.4
+
+#: Pose handles nearer than this to one placed before (m) are lifted this much higher again:
+#: a start and goal that coincide get two handles.
+HANDLE_APART_M = 0.3
 
 
 def _slug(text: str) -> str:
@@ -101,6 +119,15 @@ def error_label_text(message: str) -> str:
     return f"⚠ {head}" if head == message else f"⚠ {head} (see status)"
 
 
+def handle_lift_m(p_world: np.ndarray, placed: list[np.ndarray]) -> float:
+    """How high above ``p_world`` a pose's handle goes (m): :data:`HANDLE_LIFT_M`, and
+    :data:`HANDLE_APART_M` more for as long as a handle ``placed`` before is that near."""
+    lift_m = HANDLE_LIFT_M
+    while any(np.linalg.norm(p_world + (0.0, 0.0, lift_m) - other) < HANDLE_APART_M for other in placed):
+        lift_m += HANDLE_APART_M
+    return lift_m
+
+
 def node_of(target: ObjectRef) -> str:
     """Scene name of an editable object's gizmo."""
     if target.kind in ("start", "goal"):
@@ -121,6 +148,8 @@ class BrowserScene:
     client: viser.ClientHandle
     on_move: MoveCallback
     gizmos: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
+    yaw_rings: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
+    lifts: dict[ObjectRef, float] = field(default_factory=dict)
     error_label: viser.LabelHandle | None = None
     region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
     baseline_path: viser.LineSegmentsHandle | None = None
@@ -162,6 +191,8 @@ class BrowserScene:
         for handle in self.gizmos.values():
             handle.remove()
         self.gizmos.clear()
+        self.yaw_rings.clear()
+        self.lifts.clear()
         self.error_label = None
         self.draw_workspace(doc)
         ceiling = _float3(doc.get("workspace", {}).get("max"), (4.0, 4.0, 2.5))[2]
@@ -173,7 +204,7 @@ class BrowserScene:
             height = obstacle.get("height")
             top = float(height) if isinstance(height, (int, float)) else ceiling
             target = ObjectRef("obstacle", key)
-            gizmo = self._gizmo(target, (*frame.origin_xy, top), 0.0, scale=0.6, active_axes=(True, True, False))
+            gizmo = self._gizmo(target, (*frame.origin_xy, top), 0.0, active_axes=(True, True, False))
             mesh = meshes.prism_mesh(frame.local_xy, top)
             scene.add_mesh_simple(
                 f"{gizmo.name}/prism",
@@ -191,7 +222,7 @@ class BrowserScene:
             key = str(poi.get("id"))
             p_world = _float3(poi.get("position"))
             target = ObjectRef("poi", key)
-            gizmo = self._gizmo(target, p_world, 0.0, scale=0.4, disable_rotations=True)
+            gizmo = self._gizmo(target, p_world, 0.0, disable_rotations=True)
             size = float(poi.get("tag_size", 0.16)) if isinstance(poi.get("tag_size", 0.16), (int, float)) else 0.16
             side = meshes.tag_render_size(size)
             # A tag on a wall lies flat on it, as the camera view draws it; a free one faces the
@@ -213,16 +244,23 @@ class BrowserScene:
         for index, segment in enumerate(mission[:-1]):
             poses.append((ObjectRef("mission", str(index)), segment.get("goal"), f"waypoint {index + 1}", _GOAL_RGB))
         poses.append((ObjectRef("goal"), doc.get("goal"), "goal", _GOAL_RGB))
+        handles: list[np.ndarray] = []
         for target, values, title, rgb in poses:
             pose = _pose4(values)
             if pose is None:
                 continue
-            gizmo = self._gizmo(
-                target, pose[0], pose[1], scale=0.45, rotation_limits=((0.0, 0.0), (0.0, 0.0), (-1000.0, 1000.0))
+            lift_m = handle_lift_m(np.asarray(pose[0]), handles)
+            handles.append(np.asarray(pose[0]) + (0.0, 0.0, lift_m))
+            self.lifts[target] = lift_m
+            gizmo = self._gizmo(target, tuple(handles[-1]), 0.0, disable_rotations=True)
+            ring = self._yaw_ring(target, gizmo, pose[1])
+            scene.add_mesh_simple(f"{ring.name}/drone", drone.vertices, drone.faces, color=rgb, position=(0.0, 0.0, -lift_m))
+            scene.add_line_segments(
+                f"{ring.name}/heading", meshes.heading_arrow(0.35), rgb, thickness=0.02, position=(0.0, 0.0, -lift_m)
             )
-            scene.add_mesh_simple(f"{gizmo.name}/drone", drone.vertices, drone.faces, color=rgb)
-            scene.add_line_segments(f"{gizmo.name}/heading", meshes.heading_arrow(0.35), rgb, thickness=0.02)
-            scene.add_label(f"{gizmo.name}/name", title, position=(0.0, 0.0, 0.12))
+            # A stem from the handle down to its drone says whose handle it is.
+            scene.add_line_segments(f"{gizmo.name}/stem", np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, -lift_m]]]), rgb, thickness=0.01)
+            scene.add_label(f"{gizmo.name}/name", title, position=(0.0, 0.0, 0.12 - lift_m))
 
     def _gizmo(self, target: ObjectRef, position, yaw: float, **options):
         """The object's node: a transform gizmo to drag, or a plain frame for a follower."""
@@ -231,15 +269,49 @@ class BrowserScene:
             self.gizmos[target] = node
             return node
         gizmo = self.client.scene.add_transform_controls(
-            node_of(target), position=position, wxyz=meshes.quat_z(yaw), depth_test=False, **options
+            node_of(target), position=position, wxyz=meshes.quat_z(yaw), depth_test=False, fixed=True, scale=GIZMO_PX,
+            **options,
         )
 
         def moved(event: viser.TransformControlsEvent) -> None:
-            self.on_move(target, event)
+            self._report_move(target, event)
 
         gizmo.on_update(moved)
         self.gizmos[target] = gizmo
         return gizmo
+
+    def _yaw_ring(self, target: ObjectRef, gizmo, yaw_rad: float):
+        """A pose's heading: a ring about the vertical alone, under its handle, turning the drone
+        model hung below it (a plain frame for a follower)."""
+        name, wxyz = f"{gizmo.name}/yaw", meshes.quat_z(yaw_rad)
+        if not self.editable:
+            ring = self.client.scene.add_frame(name, show_axes=False, wxyz=wxyz)
+        else:
+            ring = self.client.scene.add_transform_controls(
+                name, wxyz=wxyz, depth_test=False, fixed=True, scale=YAW_RING_PX,
+                active_axes=(True, True, False), disable_axes=True, disable_sliders=True,
+            )
+
+            def turned(event: viser.TransformControlsEvent) -> None:
+                self._report_move(target, event)
+
+            ring.on_update(turned)
+        self.yaw_rings[target] = ring
+        return ring
+
+    def object_pose(self, target: ObjectRef) -> tuple[tuple[float, float, float], float] | None:
+        """Where an object's handles put it: its position (m; an obstacle's at its top) and yaw."""
+        node = self.gizmos.get(target)
+        if node is None:
+            return None
+        x, y, z = (float(v) for v in node.position)
+        turned = self.yaw_rings.get(target, node)
+        return (x, y, z - self.lifts.get(target, 0.0)), meshes.yaw_of_quat(tuple(float(v) for v in turned.wxyz))
+
+    def _report_move(self, target: ObjectRef, event: viser.TransformControlsEvent) -> None:
+        pose = self.object_pose(target)
+        if event.client is not None and pose is not None:
+            self.on_move(target, event.client, pose[0], pose[1], event.phase == "end")
 
     def move_objects(self, poses: dict) -> None:
         """Put the objects another browser of the room moved where it left them.
@@ -251,11 +323,10 @@ class BrowserScene:
             node = self.gizmos.get(target)
             if node is None or source == self.client.client_id:
                 continue
-            if target.kind == "obstacle":
-                position = (position[0], position[1], float(node.position[2]))
-            node.position = (float(position[0]), float(position[1]), float(position[2]))
+            z = float(node.position[2]) if target.kind == "obstacle" else float(position[2]) + self.lifts.get(target, 0.0)
+            node.position = (float(position[0]), float(position[1]), z)
             if target.kind != "poi":
-                node.wxyz = meshes.quat_z(yaw_rad)
+                self.yaw_rings.get(target, node).wxyz = meshes.quat_z(yaw_rad)
 
     def show_error(self, target: ObjectRef | None, message: str | None) -> None:
         """Put the message of an invalid edit next to its object (or remove the old one)."""

@@ -102,6 +102,8 @@ class Handlers(Protocol):
     def add_obstacle(self, client: viser.ClientHandle) -> None: ...
     def add_poi(self, client: viser.ClientHandle) -> None: ...
     def delete(self, client: viser.ClientHandle, option: str) -> None: ...
+    def select(self, client: viser.ClientHandle, option: str) -> None: ...
+    def place(self, client: viser.ClientHandle, option: str, pose: tuple[float, float, float, float]) -> None: ...
     def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None: ...
     def set_half_fov(self, client: viser.ClientHandle, axis: str, value_rad: float) -> None: ...
     def set_baseline(self, client: viser.ClientHandle, planner: str | None) -> None: ...
@@ -138,6 +140,7 @@ class ClientGui:
     file_name: viser.GuiTextHandle
     saved: viser.GuiDropdownHandle
     object_choice: viser.GuiDropdownHandle
+    pose: tuple[viser.GuiNumberHandle, ...]
     half_fov_h: viser.GuiSliderHandle
     half_fov_v: viser.GuiSliderHandle
     bounds: tuple[viser.GuiSliderHandle, ...]
@@ -238,8 +241,10 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
     with gui.add_folder("Objects", order=60, expand_by_default=False):
         add_obstacle = gui.add_button("Add obstacle")
         add_poi = gui.add_button("Add PoI")
-        object_choice = gui.add_dropdown("Object", [NOTHING_TO_DELETE])
-        delete = gui.add_button("Delete object")
+        object_choice = gui.add_dropdown("Object", [NO_OBJECT], hint="Dragging a handle chooses its object too.")
+        pose = tuple(gui.add_number(label, 0.0, step=step) for label, step in POSE_FIELDS)
+        place = gui.add_button("Apply pose", hint="Put the object at the pose typed above.")
+        delete = gui.add_button("Delete object", hint="Obstacles and PoIs; the start and goals stay.")
 
     @add_obstacle.on_click
     def _(event) -> None:
@@ -252,6 +257,13 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
     @delete.on_click
     def _(event) -> None:
         handlers.delete(client, object_choice.value)
+
+    _on_edit(object_choice, order, lambda: handlers.select(client, object_choice.value))
+
+    @place.on_click
+    def _(event) -> None:
+        x, y, z, yaw_deg = (float(field.value) for field in pose)
+        handlers.place(client, object_choice.value, (x, y, z, yaw_deg))
 
     with gui.add_folder("Camera and bounds", order=70, expand_by_default=False):
         half_fov_h = gui.add_slider("Half FoV h [deg]", *FOV_RANGE_DEG, 0.5, 45.0)
@@ -282,16 +294,24 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
         baseline, order, lambda: handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
     )
 
-    editing = (load_preset, load_saved, save, add_obstacle, add_poi, delete, half_fov_h, half_fov_v, *bounds, *planner.values(), baseline)
-    return preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing
+    editing = (load_preset, load_saved, save, add_obstacle, add_poi, place, delete, half_fov_h, half_fov_v, *bounds, *planner.values(), baseline)
+    return preset, file_name, saved, object_choice, pose, half_fov_h, half_fov_v, bounds, planner, baseline, editing
 
 
-NOTHING_TO_DELETE = "(nothing to delete)"
+NO_OBJECT = "(no object)"
+
+#: The exact pose of the chosen object: label and step of each number field (x, y, z in m, yaw
+#: in degrees).
+POSE_FIELDS = (("x [m]", 0.01), ("y [m]", 0.01), ("z [m]", 0.01), ("yaw [deg]", 1.0))
 
 
 def object_options(doc: dict) -> dict[ObjectRef, str]:
-    """The deletable objects of a document and how the Object dropdown names each."""
-    options = {}
+    """Every object of a document a handle moves and how the Object dropdown names it."""
+    options = {ObjectRef("start"): "start"}
+    mission = doc.get("mission") or []
+    for index in range(len(mission) - 1):
+        options[ObjectRef("mission", str(index))] = f"waypoint {index + 1}"
+    options[ObjectRef("goal")] = "goal"
     for kind, group in (("obstacle", "obstacles"), ("poi", "pois")):
         for item in doc.get(group, []):
             if isinstance(item, dict) and "id" in item:
@@ -536,7 +556,7 @@ def make_client_gui(
 
     for name, checkbox in layers.items():
         _on_edit(checkbox, order, lambda n=name, c=checkbox: handlers.set_layer(client_id, n, bool(c.value)))
-    preset, file_name, saved, object_choice, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
+    preset, file_name, saved, object_choice, pose, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
         _scenario_folders(client, handlers, presets, order)
     )
     return ClientGui(
@@ -557,6 +577,7 @@ def make_client_gui(
         file_name=file_name,
         saved=saved,
         object_choice=object_choice,
+        pose=pose,
         half_fov_h=half_fov_h,
         half_fov_v=half_fov_v,
         bounds=bounds,
@@ -580,7 +601,7 @@ def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: s
                 _set_slider(slider, float(doc["planner"][name]))
     except (KeyError, IndexError, TypeError, ValueError):
         pass
-    options = list(object_options(doc).values()) or [NOTHING_TO_DELETE]
+    options = list(object_options(doc).values()) or [NO_OBJECT]
     if tuple(options) != tuple(gui.object_choice.options):
         gui.object_choice.options = options
     saved = saved_files or ["(none)"]
@@ -589,6 +610,20 @@ def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: s
     shown = baseline or NO_BASELINE
     if gui.baseline.value != shown:
         gui.baseline.value = shown
+
+
+def show_pose(gui: ClientGui, option: str, target: ObjectRef, pose: tuple[tuple[float, float, float], float]) -> None:
+    """Show an object's pose in the pose fields (values set from Python): an obstacle's height
+    is not moved by its handle, a PoI has no yaw, so those fields are greyed."""
+    if gui.object_choice.value != option and option in gui.object_choice.options:
+        gui.object_choice.value = option
+    (x, y, z), yaw_rad = pose
+    for field, value in zip(gui.pose, (x, y, z, math.degrees(yaw_rad))):
+        shown = round(value, 3)
+        if field.value != shown:
+            field.value = shown
+    gui.pose[2].disabled = target.kind == "obstacle"
+    gui.pose[3].disabled = target.kind == "poi"
 
 
 def set_read_only(gui: ClientGui, read_only: bool) -> None:

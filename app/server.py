@@ -43,7 +43,6 @@ from visplan.scenario import (
     load_scenario,
     scenario_to_dict,
 )
-from visplan_app import meshes
 from visplan_app.layers import LAYERS, BrowserScene
 from visplan_app.panels import (
     FOV_RANGE_DEG,
@@ -58,6 +57,7 @@ from visplan_app.panels import (
     object_options,
     room_text,
     set_read_only,
+    show_pose,
     status_text,
     sync_room_gui,
 )
@@ -254,6 +254,7 @@ class Panel:
     drawn_status: tuple | None = None
     framed_workspace: object = None
     framed_view: tuple[np.ndarray, float] | None = None
+    selected: ObjectRef | None = None
     view_plan: object = None
     drawn_t_s: float | None = None
     named_file: object = None
@@ -510,22 +511,30 @@ class Playground:
         if state is not None:
             state.record(edit)
 
-    def _moved(self, target: ObjectRef, event: viser.TransformControlsEvent) -> None:
-        client = event.client
-        if client is None:
-            return
+    def _moved(
+        self,
+        target: ObjectRef,
+        client: viser.ClientHandle,
+        position_m: tuple[float, float, float],
+        yaw_rad: float,
+        final: bool,
+        typed: bool = False,
+    ) -> None:
+        """A browser moved an object's handle, or ``typed`` its pose (then its own handle is
+        moved too, not only the other browsers'): record the move."""
         panel = self.panels.get(client.client_id)
         if panel is None or panel.room is None:
             return
+        panel.selected = target
         # viser passes on whatever pose the page sends: a non-finite one is dropped, and a
         # position is held inside the workspace (where every object of a scenario must be).
-        position = np.asarray(event.target.position, dtype=float)
-        yaw = meshes.yaw_of_quat(tuple(np.asarray(event.target.wxyz, dtype=float)))
+        position = np.asarray(position_m, dtype=float)
         box = _workspace_box(panel.room.state.published.doc)
-        if box is None or position.shape != (3,) or not (np.all(np.isfinite(position)) and math.isfinite(yaw)):
+        if box is None or position.shape != (3,) or not (np.all(np.isfinite(position)) and math.isfinite(yaw_rad)):
             return
         x, y, z = (float(v) for v in np.clip(position, box[0], box[1]))
-        self._record(client, MoveObject(target, (x, y, z), yaw, event.phase == "end", client.client_id))
+        mover = None if typed else client.client_id
+        self._record(client, MoveObject(target, (x, y, z), float(yaw_rad), final, mover))
 
     def preset(self, client: viser.ClientHandle, name: str) -> None:
         # The dropdown's value is whatever the page sends: only a bundled name is looked up.
@@ -616,17 +625,57 @@ class Playground:
             )
         self._record(client, AddPoi())
 
+    def _chosen(self, panel: Panel, option: str) -> ObjectRef | None:
+        """The room's object the Object dropdown names, if it is one of them now."""
+        assert panel.room is not None
+        choices = object_options(panel.room.state.document())
+        return next((ref for ref, text in choices.items() if text == option), None)
+
     def delete(self, client: viser.ClientHandle, option: str) -> None:
-        """Delete the object the Object dropdown names (``"obstacle: ID"``), if it is one of the
-        room's objects now."""
+        """Delete the obstacle or PoI the Object dropdown names (``"obstacle: ID"``), if it is
+        one of the room's objects now; the start and the goals are not deleted."""
         panel = self.panels.get(client.client_id)
         if panel is None or panel.room is None:
             return
-        choices = object_options(panel.room.state.document())
-        if option not in choices.values():
+        target = self._chosen(panel, option)
+        if target is None:
             return
-        target = next(ref for ref, text in choices.items() if text == option)
+        if target.kind not in ("obstacle", "poi"):
+            self._notify(client, "Delete", f"the {option} is not deleted: move it instead")
+            return
         self._record(client, DeleteObject(target))
+
+    def select(self, client: viser.ClientHandle, option: str) -> None:
+        """Show the pose of the object the Object dropdown names in the pose fields."""
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None:
+            return
+        target = self._chosen(panel, option)
+        if target is not None:
+            with panel.lock:
+                panel.selected = target
+                self._show_selected(panel)
+
+    def place(self, client: viser.ClientHandle, option: str, pose: tuple[float, float, float, float]) -> None:
+        """Put the object the Object dropdown names at a typed pose (``x, y, z`` in m, yaw in
+        degrees), as a released drag would; this browser's handle moves there too."""
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is None or self._editable_state(client) is None:
+            return
+        target = self._chosen(panel, option)
+        if target is None:
+            self._notify(client, "Apply pose", "choose an object first")
+            return
+        x, y, z, yaw_deg = pose
+        self._moved(target, client, (x, y, z), math.radians(yaw_deg), True, typed=True)
+
+    def _show_selected(self, panel: Panel) -> None:
+        """Fill the pose fields from the chosen object's handles (the browser's lock held)."""
+        target = panel.selected
+        pose = None if target is None else panel.scene.object_pose(target)
+        option = None if panel.room is None or target is None else object_options(panel.drawn_doc or {}).get(target)
+        if target is not None and pose is not None and option is not None:
+            show_pose(panel.gui, option, target, pose)
 
     def set_value(self, client: viser.ClientHandle, path: tuple, value) -> None:
         """Set a field that a slider edits, held to the slider's range (a page may send any
@@ -769,6 +818,7 @@ class Playground:
             if panel.drawn_doc is not doc:
                 sync_room_gui(panel.gui, doc, saved_scenarios(room.workdir), baseline)
                 panel.drawn_doc = doc
+                self._show_selected(panel)
                 if doc.get("name") != panel.named_file:
                     # A new scenario in the room (a preset, a file, a fork) is offered under its own name.
                     panel.gui.file_name.value = suggested_file_name(doc)

@@ -38,10 +38,17 @@ def launch(playwright):
     return playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
 
 
+def _is_error(message) -> bool:
+    """A console error, except a failed load of an image's blob URL: viser's panel, mounted again
+    while a page joins a busy room, revokes the blob of the image it replaces before the old
+    element has loaded it; the new element shows the image."""
+    return message.type == "error" and not str(message.location.get("url", "")).startswith("blob:")
+
+
 def open_page(browser, url: str, errors: list[str]):
     """A page on ``url`` that appends every console error and page error to ``errors``."""
     page = browser.new_page(viewport=VIEWPORT)
-    page.on("console", lambda message: errors.append(message.text) if message.type == "error" else None)
+    page.on("console", lambda message: errors.append(message.text) if _is_error(message) else None)
     page.on("pageerror", lambda error: errors.append(str(error)))
     page.goto(url)
     return page

@@ -27,7 +27,7 @@ from tests.browser.support import (
     set_number,
     wait_until,
 )
-from visplan_app.layers import node_of
+from visplan_app.layers import error_label_text, node_of
 from visplan_app.plan import ObjectRef, compute_plan
 from visplan_app.server import start_playground, wait_for
 from visplan_app.state import DeleteObject
@@ -175,9 +175,11 @@ def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
     assert app.state.published.plan is good
     shown = message.split(" (")[0]
     assert wait_until(page, lambda: page.get_by_text(shown).count() >= 1, 20.0), "the panel shows it"
-    # Next to the object: a scene label under the gizmo of the object the message names.
+    # Next to the object: a scene label under the gizmo of the object the message names, its
+    # first words (the whole of it is in the status).
     label = app.panels[client.client_id].scene.error_label
-    assert label is not None and label.name.startswith(node_of(target) + "/") and message in label.text
+    assert label is not None and label.name.startswith(node_of(target) + "/")
+    assert label.text == error_label_text(message)
     set_number(page, "Half FoV h [deg]", original)
     assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
     assert wait_until(page, lambda: page.get_by_text(shown).count() == 0, 20.0)
