@@ -362,6 +362,10 @@ def broken_text(worst: dict[str, float | None]) -> str:
     return f"no constraint broken (closest: {_margin_text(name, known[name])})"
 
 
+def _given_up_at(limit_s: float | None) -> str:
+    return f" (given up at {limit_s:g} s)" if limit_s is not None else ""
+
+
 def status_text(
     plan: Plan | None,
     error: str | None,
@@ -369,19 +373,19 @@ def status_text(
     time_limit_s: float | None = None,
     autosave_error: str | None = None,
     baseline_s: tuple[str, float] | None = None,
+    baseline_limit_s: float | None = None,
 ) -> str:
     """The status line: a failed autosave (until one succeeds), the time a plan in progress has
-    taken (``planning_s``) and a baseline run in progress (``baseline_s``: its planner and
-    seconds), each against ``time_limit_s``, then the plan's outcome or why the last edit was
-    not planned."""
+    taken (``planning_s``, against ``time_limit_s``) and a baseline run in progress
+    (``baseline_s``: its planner and seconds, against ``baseline_limit_s``), then the plan's
+    outcome or why the last edit was not planned."""
     lines = []
     if autosave_error is not None:
         lines.append(f"**⚠ {autosave_error}** (the edits since are not on disc)")
-    limit = f" (given up at {time_limit_s:g} s)" if time_limit_s is not None else ""
     if planning_s is not None:
-        lines.append(f"**planning... {planning_s:.1f} s**{limit}")
+        lines.append(f"**planning... {planning_s:.1f} s**{_given_up_at(time_limit_s)}")
     if baseline_s is not None:
-        lines.append(f"**computing baseline {baseline_s[0]}... {baseline_s[1]:.1f} s**{limit}")
+        lines.append(f"**computing baseline {baseline_s[0]}... {baseline_s[1]:.1f} s**{_given_up_at(baseline_limit_s)}")
     if error is not None:
         lines.append(f"**⚠ {error}**")
         if plan is not None:

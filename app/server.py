@@ -375,6 +375,7 @@ class Playground:
                         time_limit_s=self.pool.time_limit_s,
                         autosave_error=saving,
                         baseline_s=baseline_s,
+                        baseline_limit_s=self.pool.baseline_time_limit_s,
                     )
                     # The plan's outcome replaces the count when it is published.
                     panel.drawn_status = None
@@ -965,6 +966,11 @@ def _frame(client: viser.ClientHandle, doc: dict) -> tuple[np.ndarray, float] | 
     return np.asarray(framing[0]), aspect
 
 
+#: A view whose aspect changed by more than this share is framed again (a panel docking beside
+#: it changes it by a third; a scroll bar, by a percent, is not worth moving the camera for).
+RESHAPED = 0.05
+
+
 def _reframe_resized(panel: Panel) -> None:
     """Frame the workspace again when the page's view changed shape while the camera still
     stands where it was framed: a new page reports its full width before the panel docks
@@ -972,7 +978,7 @@ def _reframe_resized(panel: Panel) -> None:
     moved is left alone."""
     framed, doc = panel.framed_view, panel.drawn_doc
     camera = panel.client.camera
-    if framed is None or doc is None or abs(camera.aspect / framed[1] - 1.0) < 0.01:
+    if framed is None or doc is None or abs(camera.aspect / framed[1] - 1.0) < RESHAPED:
         return
     if np.linalg.norm(np.asarray(camera.position) - framed[0]) < 1e-3:
         panel.framed_view = _frame(panel.client, doc)

@@ -255,8 +255,8 @@ def test_a_failure_in_a_planner_process_names_its_exception_and_an_invalid_edit_
         assert plan.final and plan.version == 2
 
 
-def test_the_status_counts_a_baseline_run_against_the_limit():
-    text = status_text(None, None, time_limit_s=10.0, baseline_s=("occmpc", 3.25))
-    assert "computing baseline occmpc... 3.2 s" in text and "10 s" in text and "planning..." not in text
-    both = status_text(None, None, planning_s=0.5, time_limit_s=10.0, baseline_s=("naive", 1.0))
-    assert "planning... 0.5 s" in both and "computing baseline naive... 1.0 s" in both
+def test_the_status_counts_a_baseline_run_against_its_own_limit():
+    text = status_text(None, None, time_limit_s=10.0, baseline_s=("occmpc", 3.25), baseline_limit_s=300.0)
+    assert "computing baseline occmpc... 3.2 s** (given up at 300 s)" in text and "planning..." not in text
+    both = status_text(None, None, planning_s=0.5, time_limit_s=10.0, baseline_s=("naive", 1.0), baseline_limit_s=300.0)
+    assert "planning... 0.5 s** (given up at 10 s)" in both and "computing baseline naive... 1.0 s" in both

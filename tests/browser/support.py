@@ -45,9 +45,10 @@ def _is_error(message) -> bool:
     return message.type == "error" and not str(message.location.get("url", "")).startswith("blob:")
 
 
-def open_page(browser, url: str, errors: list[str]):
-    """A page on ``url`` that appends every console error and page error to ``errors``."""
-    page = browser.new_page(viewport=VIEWPORT)
+def open_page(browser, url: str, errors: list[str], viewport: dict | None = None):
+    """A page on ``url`` (``viewport``: its size, :data:`VIEWPORT` by default) that appends
+    every console error and page error to ``errors``."""
+    page = browser.new_page(viewport=viewport or VIEWPORT)
     page.on("console", lambda message: errors.append(message.text) if _is_error(message) else None)
     page.on("pageerror", lambda error: errors.append(str(error)))
     page.goto(url)
@@ -71,20 +72,14 @@ def _page_pixels(page, box) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(page.screenshot(clip=clip))).convert("RGB"))
 
 
-#: Share of the canvas width left of the GUI panel (which floats over the canvas's right side).
-SCENE_WIDTH_SHARE = 0.6
-
-
 def scene_canvas(page):
     """The 3-D canvas (three.js marks it with ``data-engine``; the page has other canvases)."""
     return page.locator("canvas[data-engine]").first
 
 
 def canvas_pixels(page) -> np.ndarray:
-    """The part of the 3-D canvas that the GUI panel does not cover, as RGB (H, W, 3)."""
-    box = dict(scene_canvas(page).bounding_box())
-    box["width"] = SCENE_WIDTH_SHARE * box["width"]
-    return _page_pixels(page, box)
+    """The 3-D canvas (the GUI panel is docked beside it), as RGB (H, W, 3)."""
+    return _page_pixels(page, scene_canvas(page).bounding_box())
 
 
 def element_pixels(page, locator) -> np.ndarray:
@@ -141,6 +136,13 @@ def checkbox(page, label: str):
     return row.locator("input[type=checkbox]").first
 
 
+def choose(page, label: str, option: str) -> None:
+    """Pick ``option`` in the dropdown beside ``label``, by mouse."""
+    row = page.get_by_text(label, exact=True).locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")
+    row.locator("input").first.click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
 def set_number(page, label: str, value: float) -> None:
     box = number_input(page, label)
     box.click()
@@ -161,11 +163,12 @@ def view_drawn(app, client) -> bool:
     return panel is not None and panel.view_plan is not None
 
 
-def open_session(app, browser, errors: list[str], settle_ms: int = 2500, query: str = ""):
-    """A new page on the playground (``query``: e.g. ``?room=a``), once its viser client has
-    drawn its own view: ``(page, client)``; console errors land in ``errors``."""
+def open_session(app, browser, errors: list[str], settle_ms: int = 2500, query: str = "", viewport: dict | None = None):
+    """A new page on the playground (``query``: e.g. ``?room=a``; ``viewport`` as for
+    :func:`open_page`), once its viser client has drawn its own view: ``(page, client)``;
+    console errors land in ``errors``."""
     known = set(app.server.get_clients())
-    page = open_page(browser, f"http://127.0.0.1:{app.port}/{query}", errors)
+    page = open_page(browser, f"http://127.0.0.1:{app.port}/{query}", errors, viewport)
     assert wait_until(page, lambda: client_of(app, known) is not None, 30.0)
     client = client_of(app, known)
     assert wait_until(page, lambda: view_drawn(app, client), 60.0)
