@@ -255,6 +255,7 @@ class Panel:
     framed_workspace: object = None
     framed_view: tuple[np.ndarray, float] | None = None
     selected: ObjectRef | None = None
+    camera_seen: bool = False
     view_plan: object = None
     drawn_t_s: float | None = None
     named_file: object = None
@@ -421,7 +422,7 @@ class Playground:
         gui = make_client_gui(client, self, self.presets, (int(resolution[1]), int(resolution[0])))
         panel = Panel(client, gui, BrowserScene(client, self._moved))
         self.panels[client_id] = panel
-        client.camera.on_update(lambda _camera: _reframe_resized(panel))
+        client.camera.on_update(lambda _camera: _camera_reported(panel))
         self.views.add(client_id)
         # The GUI is up while the page reports its address; then the browser enters its room.
         home, follow = page_query(self._read_query(client))
@@ -806,7 +807,8 @@ class Playground:
             if panel.drawn_objects != objects:
                 workspace = doc.get("workspace")
                 if workspace != panel.framed_workspace:
-                    panel.framed_view = _frame(panel.client, doc)
+                    # A page yet to report its camera is framed when it does (_camera_reported).
+                    panel.framed_view = _frame(panel.client, doc) if panel.camera_seen else None
                     panel.framed_workspace = workspace
                 scene.rebuild_objects(doc, frames, editable=not panel.following)
                 panel.drawn_objects = objects
@@ -954,10 +956,12 @@ def fit_view(
 
 
 def _frame(client: viser.ClientHandle, doc: dict) -> tuple[np.ndarray, float] | None:
-    """Turn a browser's camera to its whole workspace, fitted to the view the page reports:
-    the camera position and aspect framed for, or ``None`` when the workspace does not read."""
+    """Turn a browser's camera to its whole workspace, fitted to the view the page reports (it
+    must have reported its camera once: viser asserts before): the camera position and aspect
+    framed for, or ``None`` when the workspace does not read."""
     camera = client.camera
-    aspect = camera.aspect if math.isfinite(camera.aspect) and camera.aspect > 0.0 else NARROWEST_VIEW_ASPECT
+    aspect = camera.aspect if camera.image_height > 0 else NARROWEST_VIEW_ASPECT
+    aspect = aspect if math.isfinite(aspect) and aspect > 0.0 else NARROWEST_VIEW_ASPECT
     framing = _framing(doc, camera.fov, aspect)
     if framing is None:
         return None
@@ -971,17 +975,21 @@ def _frame(client: viser.ClientHandle, doc: dict) -> tuple[np.ndarray, float] | 
 RESHAPED = 0.05
 
 
-def _reframe_resized(panel: Panel) -> None:
-    """Frame the workspace again when the page's view changed shape while the camera still
-    stands where it was framed: a new page reports its full width before the panel docks
-    beside the canvas, and a resized window deserves the same care; a camera the user has
-    moved is left alone."""
-    framed, doc = panel.framed_view, panel.drawn_doc
-    camera = panel.client.camera
-    if framed is None or doc is None or abs(camera.aspect / framed[1] - 1.0) < RESHAPED:
-        return
-    if np.linalg.norm(np.asarray(camera.position) - framed[0]) < 1e-3:
-        panel.framed_view = _frame(panel.client, doc)
+def _camera_reported(panel: Panel) -> None:
+    """A page reported its camera: frame its workspace if that waited for the camera, or again
+    when the view changed shape while the camera still stands where it was framed (a new page
+    reports its full width before the panel docks beside the canvas, and a resized window
+    deserves the same care); a camera the user has moved is left alone."""
+    with panel.lock:
+        panel.camera_seen = True
+        framed, doc = panel.framed_view, panel.drawn_doc
+        if doc is None:
+            return
+        camera = panel.client.camera
+        if framed is None:
+            panel.framed_view = _frame(panel.client, doc)
+        elif abs(camera.aspect / framed[1] - 1.0) >= RESHAPED and np.linalg.norm(np.asarray(camera.position) - framed[0]) < 1e-3:
+            panel.framed_view = _frame(panel.client, doc)
 
 
 def _framing(

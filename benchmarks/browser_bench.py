@@ -20,12 +20,14 @@ the playground.
 from __future__ import annotations
 
 import argparse
+import base64
 import statistics
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,10 +38,12 @@ from tests.browser.support import (  # noqa: E402
     canvas_pixels,
     changed_fraction,
     client_of,
+    drag_handle,
     free_port,
     launch,
     open_page,
     open_session,
+    scene_canvas,
     view_drawn,
     wait_until,
 )
@@ -124,6 +128,71 @@ def measure_updates(app, page, updates: int) -> dict[str, float]:
         "p95_ms": 1e3 * float(np.percentile(samples, 95)),
         "screenshot_ms": 1e3 * statistics.median(shot_s),
     }
+
+
+class Screencast:
+    """The page's frames as the compositor hands them over (DevTools ``Page.startScreencast``),
+    each with its own timestamp: what the user saw when, not when a screenshot got taken."""
+
+    def __init__(self, page):
+        self.page = page
+        self.frames: list[tuple[float, bytes]] = []
+        self.cdp = page.context.new_cdp_session(page)
+        self.cdp.on("Page.screencastFrame", self._frame)
+        self.cdp.send("Page.startScreencast", {"format": "jpeg", "quality": 80, "everyNthFrame": 1})
+
+    def _frame(self, params: dict) -> None:
+        self.frames.append((float(params["metadata"]["timestamp"]), base64.b64decode(params["data"])))
+        self.cdp.send("Page.screencastFrameAck", {"sessionId": params["sessionId"]})
+
+    def stop(self) -> None:
+        self.cdp.send("Page.stopScreencast")
+
+    def first_change_after(self, t_s: float, box: dict, timeout_s: float = 30.0) -> float:
+        """Seconds from ``t_s`` (``time.time()``) to the first frame whose 3-D view (``box``, in
+        page px) differs from the last frame before ``t_s``."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            before = [frame for frame in self.frames if frame[0] <= t_s]
+            after = [frame for frame in self.frames if frame[0] > t_s]
+            if before:
+                reference = _view_of(before[-1][1], box)
+                for stamp_s, data in after:
+                    if changed_fraction(reference, _view_of(data, box)) > 0.001:
+                        return stamp_s - t_s
+            self.page.wait_for_timeout(50)
+        raise RuntimeError(f"the 3-D view did not change within {timeout_s:g} s")
+
+
+def _view_of(jpeg: bytes, box: dict) -> np.ndarray:
+    image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    x, y = int(box["x"]), int(box["y"])
+    return image[y : y + int(box["height"]), x : x + int(box["width"])]
+
+
+def measure_mouse_drags(app, page, client, samples: int) -> dict[str, dict[str, float]]:
+    """Mouse-up to changed pixels of the 3-D view, for a real mouse drag of each kind of handle
+    (``samples`` drags each, back and forth along its x arrow), by screencast frame timestamps."""
+    cast = Screencast(page)
+    box = scene_canvas(page).bounding_box()
+    state = app.panels[client.client_id].room.state
+    out = {}
+    try:
+        for target in (ObjectRef("start"), ObjectRef("goal"), ObjectRef("poi", "tag0"), ObjectRef("obstacle", "crate")):
+            latencies = []
+            for i in range(samples):
+                assert wait_until(page, lambda: state.settled(), 60.0)
+                page.wait_for_timeout(800)
+                version = state.doc_version
+                released_s = drag_handle(page, app, client, target, distance_px=12.0 if i % 2 == 0 else -12.0)
+                if not wait_until(page, lambda v=version: state.doc_version > v, 10.0):
+                    raise RuntimeError(f"a mouse drag of the {target.kind}'s handle did not move it")
+                latencies.append(cast.first_change_after(released_s, box))
+            ms = 1e3 * np.asarray(latencies)
+            out[target.kind] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95))}
+    finally:
+        cast.stop()
+    return out
 
 
 def _expand(page, folder: str) -> None:
@@ -211,6 +280,7 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=12, help="samples (default %(default)s)")
+    parser.add_argument("--drags", type=int, default=6, help="mouse drags of each kind of handle (default %(default)s)")
     parser.add_argument("--screenshots", type=Path, default=None, help="also write PNGs into this folder")
     parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
     parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run, 0 for none (default %(default)s)")
@@ -243,6 +313,13 @@ def main(argv=None) -> int:
             assert wait_for(lambda: app.state.published.plans_done >= 1, 120.0)
             errors: list[str] = []
             page, client = open_session(app, browser, errors, settle_ms=2000)
+            drags = measure_mouse_drags(app, page, client, args.drags)
+            print(
+                f"Mouse-up to changed pixels of the 3-D view ({args.drags} real mouse drags each, screencast "
+                "frame timestamps): "
+                + "; ".join(f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms" for kind, d in drags.items()),
+                flush=True,
+            )
             result = measure_updates(app, page, args.updates)
             view = measure_view_updates(app, page, client, args.updates)
             page.close()

@@ -124,6 +124,32 @@ def drag(page, start_px, end_px, steps: int = 12, step_ms: int = 60) -> None:
     page.mouse.up()
 
 
+def page_pixel(page, client, p_world) -> np.ndarray:
+    """Page coordinates (px) of a world point in a browser's 3-D view."""
+    box = scene_canvas(page).bounding_box()
+    u, v = project(client, p_world, box["width"], box["height"])
+    return np.array([box["x"] + u, box["y"] + v])
+
+
+def drag_handle(page, app, client, target, distance_px: float = 60.0, grab_px: float = 44.0) -> float:
+    """Press on an object's handle ``grab_px`` out along its +x arrow (a handle smaller than
+    that cannot be taken there), pull ``distance_px`` along the arrow in steps, release; the
+    ``time.time()`` just before the release (the clock of screencast frames)."""
+    handle = np.asarray(app.panels[client.client_id].scene.gizmos[target].position, dtype=float)
+    centre = page_pixel(page, client, handle)
+    along = page_pixel(page, client, handle + (0.05, 0.0, 0.0)) - centre
+    along /= np.linalg.norm(along)
+    grab = centre + grab_px * along
+    page.mouse.move(*grab)
+    page.mouse.down()
+    for step in range(1, 13):
+        page.mouse.move(*(grab + step / 12 * distance_px * along))
+        page.wait_for_timeout(50)
+    released_s = time.time()
+    page.mouse.up()
+    return released_s
+
+
 def number_input(page, label: str):
     """The number box beside a labelled slider or number control."""
     row = page.get_by_text(label, exact=True).locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")

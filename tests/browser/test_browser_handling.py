@@ -15,7 +15,7 @@ import time
 import numpy as np
 import pytest
 
-from tests.browser.support import choose, free_port, open_session, project, scene_canvas, wait_until
+from tests.browser.support import choose, drag_handle, free_port, open_session, page_pixel, scene_canvas, wait_until
 from visplan_app.layers import GIZMO_PX
 from visplan_app.panels import NO_BASELINE, PANEL_WIDTH_PX
 from visplan_app.plan import ObjectRef
@@ -53,28 +53,6 @@ def _position(doc: dict, target: ObjectRef) -> np.ndarray:
     return np.append(np.mean(np.asarray(outline, dtype=float), axis=0), 0.0)
 
 
-def _pixel(page, client, p_world) -> np.ndarray:
-    box = scene_canvas(page).bounding_box()
-    u, v = project(client, p_world, box["width"], box["height"])
-    return np.array([box["x"] + u, box["y"] + v])
-
-
-def _drag_x_arrow(page, app, client, target: ObjectRef, distance_px: float = 60.0) -> None:
-    """Press on the handle's +x arrow well out from its centre, pull along it, release."""
-    handle = np.asarray(app.panels[client.client_id].scene.gizmos[target].position, dtype=float)
-    centre = _pixel(page, client, handle)
-    along = _pixel(page, client, handle + (0.05, 0.0, 0.0)) - centre
-    along /= np.linalg.norm(along)
-    # 44 px out: a handle smaller than the 40 px asked of it could not be taken there.
-    grab = centre + 0.55 * GIZMO_PX * along
-    page.mouse.move(*grab)
-    page.mouse.down()
-    for step in range(1, 13):
-        page.mouse.move(*(grab + step / 12 * distance_px * along))
-        page.wait_for_timeout(50)
-    page.mouse.up()
-
-
 def _session(app, browser, size: dict, room: str):
     errors: list[str] = []
     page, client = open_session(app, browser, errors, query=f"?room={room}", viewport=size)
@@ -94,7 +72,7 @@ def test_the_workspace_and_the_goal_are_in_the_free_part_of_the_window(app, brow
         points = [np.array([x, y, z]) for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
         points.append(np.asarray(doc["goal"][:3], dtype=float))
         for p in points:
-            u, v = _pixel(page, client, p)
+            u, v = page_pixel(page, client, p)
             assert box["x"] <= u <= box["x"] + box["width"] and box["y"] <= v <= box["y"] + box["height"], p
         assert errors == []
     finally:
@@ -109,7 +87,7 @@ def test_each_handle_dragged_by_mouse_moves_its_object_not_the_camera(app, brows
         for target in HANDLED:
             before = _position(state.document(), target)
             camera_m = np.array(client.camera.position)
-            _drag_x_arrow(page, app, client, target)
+            drag_handle(page, app, client, target, grab_px=0.55 * GIZMO_PX)
             assert wait_until(page, lambda t=target, b=before: _position(state.document(), t)[0] > b[0] + 0.1, 10.0), target
             moved = _position(state.document(), target) - before
             assert abs(moved[1]) < 1e-6 and abs(moved[2]) < 1e-6, f"{target} moved along its x arrow only: {moved}"
@@ -132,7 +110,7 @@ def test_a_crate_dragged_while_occmpc_computes_is_planned_before_the_baseline_en
         crate = ObjectRef("obstacle", "crate")
         before = _position(state.document(), crate)
         # A short pull (about 0.3 m here): the crate still hides no PoI from the start or the goal.
-        _drag_x_arrow(page, app, client, crate, distance_px=15.0)
+        drag_handle(page, app, client, crate, distance_px=15.0)
         assert wait_until(page, lambda: _position(state.document(), crate)[0] > before[0] + 0.05, 10.0)
         assert wait_until(
             page, lambda: state.published.plan.final and state.published.plan.version == state.doc_version, 30.0
