@@ -113,6 +113,43 @@ def drone_pose(y: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, 
     return (float(y[0]), float(y[1]), float(y[2])), meshes.quat_z(float(y[3]))
 
 
+#: The drawn flight keeps a point every this far along it (m): the plan's steps lie a couple of
+#: centimetres apart, and each segment of a line costs a software-rendered page as much to draw
+#: as a long one.
+PATH_SPACING_M = 0.05
+
+
+def thinned_path(p_world: np.ndarray, spacing_m: float = PATH_SPACING_M) -> np.ndarray:
+    """The points of a path ``(N, 3)``, one per ``spacing_m`` of its length, and both ends."""
+    if len(p_world) < 3:
+        return p_world
+    length_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p_world, axis=0), axis=1))])
+    _, first = np.unique(np.floor(length_m / spacing_m), return_index=True)
+    keep = np.union1d(first, [len(p_world) - 1])
+    return p_world[keep]
+
+
+#: A field arrow's line width (px), its barbs' length along it and half spread across it (m).
+_FIELD_LINE_PX = 3.0
+_FIELD_BARB_LENGTH_M = 0.08
+_FIELD_BARB_SPREAD_M = 0.045
+
+
+def field_arrow_segments(arrows: np.ndarray) -> np.ndarray:
+    """Level arrows ``(N, 2, 3)`` as line segments ``(3N, 2, 3)``: each one's shaft and two barbs
+    (shorter on an arrow shorter than a barb)."""
+    start, end = arrows[:, 0], arrows[:, 1]
+    delta = end - start
+    length_m = np.linalg.norm(delta, axis=1, keepdims=True)
+    along = delta / np.maximum(length_m, 1e-12)
+    across = np.column_stack([-along[:, 1], along[:, 0], np.zeros(len(arrows))])
+    shrink = np.minimum(1.0, length_m / _FIELD_BARB_LENGTH_M)
+    back = end - shrink * _FIELD_BARB_LENGTH_M * along
+    spread = shrink * _FIELD_BARB_SPREAD_M * across
+    return np.stack([np.stack([start, end], axis=1), np.stack([back + spread, end], axis=1),
+                     np.stack([back - spread, end], axis=1)], axis=1).reshape(-1, 2, 3)
+
+
 @dataclass
 class BrowserScene:
     """One browser's scene: workspace, the room's objects (with gizmos where it may edit them),
@@ -133,6 +170,10 @@ class BrowserScene:
     editable: bool = True
 
     def __post_init__(self) -> None:
+        # The default light's shadows would lie on the floor beside the occluded regions the
+        # layers draw, and they are most of the cost of a frame in a software-rendered page
+        # (three cascades of shadow maps rendered anew each frame).
+        self.client.scene.configure_default_lights(cast_shadow=False)
         for layer in LAYERS:
             self.layer_frames[layer.name] = self.client.scene.add_frame(
                 f"/layers/{layer.name}", show_axes=False, visible=layer.default
@@ -317,7 +358,7 @@ class BrowserScene:
     def draw_trajectory(self, plan: Plan) -> None:
         """The planned flight, and its shadow on the floor."""
         scene = self.client.scene
-        p_world = plan.state[:, :3]
+        p_world = thinned_path(plan.state[:, :3])
         if len(p_world) < 2:
             return
         scene.add_line_segments(
@@ -408,17 +449,17 @@ class BrowserScene:
 
     def draw_field(self, vector_field: Field) -> None:
         scene = self.client.scene
-        if len(vector_field.arrows):
-            scene.add_arrows(
-                "/layers/field/arrows",
-                vector_field.arrows,
-                vector_field.colors,
-                shaft_radius=0.018,
-                head_radius=0.045,
-                head_length=0.08,
-            )
-        else:
-            scene.add_arrows("/layers/field/arrows", np.zeros((0, 2, 3)), (0, 0, 0))
+        # Each arrow a shaft and two barbs of one line node: a few hundred arrows as round
+        # shafts and cones would give a software-rendered page some 25 000 triangles to draw
+        # each frame.
+        scene.add_line_segments(
+            "/layers/field/arrows",
+            field_arrow_segments(vector_field.arrows) if len(vector_field.arrows) else np.zeros((1, 2, 3)),
+            np.repeat(vector_field.colors, 3, axis=0)[:, None, :].repeat(2, axis=1) if len(vector_field.arrows) else (0, 0, 0),
+            thickness=_FIELD_LINE_PX,
+            thickness_units="screen",
+            visible=bool(len(vector_field.arrows)),
+        )
         scene.add_point_cloud(
             "/layers/field/blocked",
             vector_field.blocked if len(vector_field.blocked) else np.zeros((0, 3)),

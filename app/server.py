@@ -102,8 +102,8 @@ _VISER_STORAGE_PREFIX = "viser-user:"
 #: How often the status of a room that is planning counts up (s).
 STATUS_TICK_S = 0.25
 
-#: While a timeline plays, the field, the teaching layer, the frustum's image, the time slider and
-#: the charts are redrawn this often (s); the drone and the camera view at every tick.
+#: While a timeline plays, the 3-D scene (the drone, the field, the teaching layer, the frustum's
+#: image), the time slider and the charts are redrawn this often (s); the camera view at every tick.
 PLAYBACK_DETAIL_S = 0.5
 
 #: A second Save of the same existing file within this long overwrites it (s).
@@ -258,6 +258,7 @@ class Panel:
     drawn_t_s: float | None = None
     named_file: object = None
     detail_drawn_s: float = -math.inf
+    drawn_image: tuple[object, int] | None = None
     overwrite: tuple[str, float] | None = None
 
 
@@ -805,36 +806,46 @@ class Playground:
         image = self._camera_image(room, plan, y)
         now_s = time.monotonic()
         replanned = panel.view_plan is not plan
-        # While playing, a software-rendered page cannot rebuild the field's arrows, the teaching
-        # meshes, the charts and the panel's slider ten times a second and still answer clicks:
-        # those follow at PLAYBACK_DETAIL_S, the drone and its camera image at every tick.
+        # While playing, a software-rendered page cannot draw the 3-D scene ten times a second and
+        # still answer clicks: each change to it costs the page a quarter of a second of frames
+        # (viser draws on for that long after every change). The scene, the charts and the slider
+        # follow at PLAYBACK_DETAIL_S, the camera view, a GUI image, at every tick.
         detailed = not view.playing or replanned or now_s - panel.detail_drawn_s >= PLAYBACK_DETAIL_S
         drawn = {
             layer.name: (layer, layer.compute(plan, k))
             for layer in LAYERS
             if detailed and layer.scope == "browser" and layer.compute is not None and view.layers.get(layer.name, True)
         }
-        with panel.lock, panel.client.atomic():
+        with panel.lock:
             if panel.room is not room:
                 return
             scene, gui = panel.scene, panel.gui
-            scene.set_layers(view.layers)
-            scene.show_segment(plan.segment_at(k))
-            if replanned:
-                gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)
-                gui.time.step = plan.scenario.planner.dt
-                gui.margins_chart.scales = margin_chart_scales(plan)
+            # The panel's updates go out as a batch of their own, ahead of the scene's: the page
+            # applies a batch of GUI updates alone as it arrives, but one that touches the 3-D
+            # scene at its next frame, which a software-rendered page draws a few times a second.
+            with panel.client.atomic():
+                if replanned:
+                    gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)
+                    gui.time.step = plan.scenario.planner.dt
+                    gui.margins_chart.scales = margin_chart_scales(plan)
+                if detailed:
+                    gui.time.value = float(t_s)
+                    gui.inputs_chart.data = input_chart_data(plan, t_s)
+                    gui.margins_chart.data = margin_chart_data(plan, t_s)
+                # Sent only when it shows another step: the page swaps a GUI image's address as it
+                # applies it, and one applied right after another can cut the first one's load short.
+                if panel.drawn_image is None or panel.drawn_image[0] is not plan or panel.drawn_image[1] != k:
+                    gui.camera.image = image
+                    panel.drawn_image = (plan, k)
+                if "teaching" in drawn:
+                    gui.why.content = drawn["teaching"][1].why
             if detailed:
-                gui.time.value = float(t_s)
-            gui.camera.image = image
-            scene.draw_drone(plan, y, image if detailed else None)
-            for layer, data in drawn.values():
-                layer.draw(scene, data)
-            if "teaching" in drawn:
-                gui.why.content = drawn["teaching"][1].why
-            if detailed:
-                gui.inputs_chart.data = input_chart_data(plan, t_s)
-                gui.margins_chart.data = margin_chart_data(plan, t_s)
+                with panel.client.atomic():
+                    scene.set_layers(view.layers)
+                    scene.show_segment(plan.segment_at(k))
+                    scene.draw_drone(plan, y, image)
+                    for layer, data in drawn.values():
+                        layer.draw(scene, data)
                 panel.detail_drawn_s = now_s
             panel.view_plan = plan
             panel.drawn_t_s = t_s

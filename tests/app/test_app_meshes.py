@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from visplan.camera import R_world_cam
 from visplan_app import meshes
+from visplan_app.layers import field_arrow_segments, thinned_path
 
 
 def _matrix(wxyz) -> np.ndarray:
@@ -91,3 +92,29 @@ def test_prism_and_polygon_helpers():
     assert area == pytest.approx(15.0) and np.allclose(vertices[:, 2], 0.1)
     assert meshes.polygon_outline(ring, 0.0).shape == (8, 2, 3)
     assert meshes.box_edges((0, 0, 0), (1, 2, 3)).shape == (12, 2, 3)
+
+
+def test_a_thinned_path_keeps_its_ends_and_a_point_per_spacing():
+    s = np.linspace(0.0, 2.0, 1001)
+    path = np.column_stack([np.cos(s), np.sin(s), 0.5 + 0.1 * s])
+    thinned = thinned_path(path, spacing_m=0.05)
+    np.testing.assert_array_equal(thinned[0], path[0])
+    np.testing.assert_array_equal(thinned[-1], path[-1])
+    steps_m = np.linalg.norm(np.diff(thinned, axis=0), axis=1)
+    assert len(thinned) < 60 and np.all(steps_m <= 0.05 + 0.01)
+
+
+def test_a_field_arrow_is_its_shaft_and_two_barbs_meeting_at_its_tip():
+    arrows = np.array([[[0.0, 0.0, 1.0], [0.3, 0.0, 1.0]], [[1.0, 1.0, 1.0], [1.0, 1.02, 1.0]]])
+    segments = field_arrow_segments(arrows)
+    assert segments.shape == (6, 2, 3)
+    for i, (start, tip) in enumerate(arrows):
+        shaft, left, right = segments[3 * i : 3 * i + 3]
+        np.testing.assert_allclose(shaft, [start, tip])
+        np.testing.assert_allclose(left[1], tip)
+        np.testing.assert_allclose(right[1], tip)
+        # The barbs point back along the arrow, no longer than the arrow itself, and stay level.
+        for barb in (left, right):
+            assert np.dot(barb[0] - tip, tip - start) < 0.0
+            assert np.linalg.norm(barb[0] - tip) <= max(np.linalg.norm(tip - start), 1e-9) * 1.5
+            assert barb[0][2] == pytest.approx(1.0)
