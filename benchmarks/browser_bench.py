@@ -37,6 +37,7 @@ from tests.app.test_app_load import run_load  # noqa: E402 - the repository root
 from tests.browser.support import (  # noqa: E402
     canvas_pixels,
     changed_fraction,
+    click_latency_s,
     client_of,
     drag_handle,
     free_port,
@@ -148,20 +149,25 @@ class Screencast:
     def stop(self) -> None:
         self.cdp.send("Page.stopScreencast")
 
-    def first_change_after(self, t_s: float, box: dict, timeout_s: float = 30.0) -> float:
+    def first_change_after(self, t_s: float, box: dict, timeout_s: float = 5.0) -> float | None:
         """Seconds from ``t_s`` (``time.time()``) to the first frame whose 3-D view (``box``, in
-        page px) differs from the last frame before ``t_s``."""
+        page px) differs from the last frame before ``t_s``; ``None`` when none does within
+        ``timeout_s`` (the previews of a drag had shown all its release changes)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            before = [frame for frame in self.frames if frame[0] <= t_s]
-            after = [frame for frame in self.frames if frame[0] > t_s]
-            if before:
-                reference = _view_of(before[-1][1], box)
-                for stamp_s, data in after:
-                    if changed_fraction(reference, _view_of(data, box)) > 0.001:
-                        return stamp_s - t_s
             self.page.wait_for_timeout(50)
-        raise RuntimeError(f"the 3-D view did not change within {timeout_s:g} s")
+        before = [frame for frame in self.frames if frame[0] <= t_s]
+        if not before:
+            return None
+        reference = _view_of(before[-1][1], box)
+        for stamp_s, data in self.frames:
+            if stamp_s > t_s and changed_fraction(reference, _view_of(data, box)) > CHANGED_SHARE:
+                return stamp_s - t_s
+        return None
+
+
+#: A frame "changed" where this share of the 3-D view's pixels did (about 80 px of 916 x 860).
+CHANGED_SHARE = 1e-4
 
 
 def _view_of(jpeg: bytes, box: dict) -> np.ndarray:
@@ -179,7 +185,7 @@ def measure_mouse_drags(app, page, client, samples: int) -> dict[str, dict[str, 
     out = {}
     try:
         for target in (ObjectRef("start"), ObjectRef("goal"), ObjectRef("poi", "tag0"), ObjectRef("obstacle", "crate")):
-            latencies = []
+            latencies, unchanged = [], 0
             for i in range(samples):
                 assert wait_until(page, lambda: state.settled(), 60.0)
                 page.wait_for_timeout(800)
@@ -187,12 +193,87 @@ def measure_mouse_drags(app, page, client, samples: int) -> dict[str, dict[str, 
                 released_s = drag_handle(page, app, client, target, distance_px=12.0 if i % 2 == 0 else -12.0)
                 if not wait_until(page, lambda v=version: state.doc_version > v, 10.0):
                     raise RuntimeError(f"a mouse drag of the {target.kind}'s handle did not move it")
-                latencies.append(cast.first_change_after(released_s, box))
-            ms = 1e3 * np.asarray(latencies)
-            out[target.kind] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95))}
+                latency_s = cast.first_change_after(released_s, box)
+                if latency_s is None:
+                    unchanged += 1
+                else:
+                    latencies.append(latency_s)
+            ms = 1e3 * np.asarray(latencies) if latencies else np.array([np.nan])
+            out[target.kind] = {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)), "unchanged": unchanged}
     finally:
         cast.stop()
     return out
+
+
+#: Counts, at every animation frame, whether the onboard camera's image shows a new picture.
+_COUNT_CAMERA_FRAMES = r"""
+() => {
+  const seen = { shown: [], frames: [] };
+  window.__visplanCamera = seen;
+  const image = () => document.evaluate("//*[text()='Onboard camera']/following::img[1]", document, null,
+                                        XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;
+  let last = null;
+  const tick = () => {
+    const now = (performance.timeOrigin + performance.now()) / 1000;
+    const img = image();
+    const src = img ? img.src : null;
+    seen.frames.push(now);
+    if (src !== last) { seen.shown.push(now); last = src; }
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+}
+"""
+
+_CAMERA_JPEG_BYTES = r"""
+async () => {
+  const img = document.evaluate("//*[text()='Onboard camera']/following::img[1]", document, null,
+                                XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;
+  for (let i = 0; i < 20; i++) {
+    try { return (await (await fetch(img.src)).blob()).size; } catch (e) {}
+  }
+  return -1;
+}
+"""
+
+
+def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, float]:
+    """``browsers`` pages, each playing the flight of its own view: camera pictures shown a
+    second per page (median over pages), animation frames a second, the JPEG's size, and the
+    time from a mouse click on Pause (the page's own pointer-down timestamp) to the server's view
+    stopping."""
+    pages = []
+    try:
+        for _ in range(browsers):
+            errors: list[str] = []
+            pages.append(open_session(app, browser, errors, settle_ms=500, query="?room=playback"))
+        for page, _client in pages:
+            page.evaluate(_COUNT_CAMERA_FRAMES)
+        for page, client in pages:
+            page.get_by_role("button", name="Play", exact=True).click()
+            assert wait_until(page, lambda c=client: app.views.get(c.client_id).playing, 30.0)
+        t0 = time.time()
+        pages[0][0].wait_for_timeout(1e3 * seconds)
+        t1 = time.time()
+        shown, frames = [], []
+        for page, _client in pages:
+            seen = page.evaluate("window.__visplanCamera")
+            shown.append(sum(t0 <= t <= t1 for t in seen["shown"]) / (t1 - t0))
+            frames.append(sum(t0 <= t <= t1 for t in seen["frames"]) / (t1 - t0))
+        jpeg_bytes = pages[0][0].evaluate(_CAMERA_JPEG_BYTES)
+        page, client = pages[0]
+        pause = page.get_by_role("button", name="Pause", exact=True)
+        pause_s = click_latency_s(page, pause, lambda: not app.views.get(client.client_id).playing, 30.0)
+    finally:
+        for page, _client in pages:
+            page.close()
+    return {
+        "shown_per_s": float(np.median(shown)),
+        "shown_min_per_s": float(np.min(shown)),
+        "frames_per_s": float(np.median(frames)),
+        "jpeg_kb": jpeg_bytes / 1e3,
+        "pause_ms": 1e3 * pause_s,
+    }
 
 
 def _expand(page, folder: str) -> None:
@@ -281,6 +362,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=12, help="samples (default %(default)s)")
     parser.add_argument("--drags", type=int, default=6, help="mouse drags of each kind of handle (default %(default)s)")
+    parser.add_argument("--play-seconds", type=float, default=8.0, help="playback measured (default %(default)s)")
     parser.add_argument("--screenshots", type=Path, default=None, help="also write PNGs into this folder")
     parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
     parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run, 0 for none (default %(default)s)")
@@ -317,9 +399,24 @@ def main(argv=None) -> int:
             print(
                 f"Mouse-up to changed pixels of the 3-D view ({args.drags} real mouse drags each, screencast "
                 "frame timestamps): "
-                + "; ".join(f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms" for kind, d in drags.items()),
+                + "; ".join(
+                    f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms"
+                    + (f" ({d['unchanged']} releases changed nothing the previews had not shown)" if d["unchanged"] else "")
+                    for kind, d in drags.items()
+                ),
                 flush=True,
             )
+            page.close()
+            for browsers in (1, 6):
+                play = measure_playback(app, browser, browsers, args.play_seconds)
+                print(
+                    f"Playback with {browsers} browser(s), {args.play_seconds:g} s: camera pictures shown "
+                    f"{play['shown_per_s']:.1f}/s per browser (median; slowest {play['shown_min_per_s']:.1f}/s; "
+                    f"goal >= 8), animation frames {play['frames_per_s']:.1f}/s, JPEG {play['jpeg_kb']:.1f} kB "
+                    f"(goal <= 60); Pause click to playback stopped {play['pause_ms']:.0f} ms (goal <= 200)",
+                    flush=True,
+                )
+            page, client = open_session(app, browser, errors, settle_ms=2000)
             result = measure_updates(app, page, args.updates)
             view = measure_view_updates(app, page, client, args.updates)
             page.close()

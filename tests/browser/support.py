@@ -150,6 +150,31 @@ def drag_handle(page, app, client, target, distance_px: float = 60.0, grab_px: f
     return released_s
 
 
+_RECORD_POINTER_DOWN = r"""
+() => {
+  window.__visplanPressedAt = null;
+  window.addEventListener("pointerdown", (e) => { window.__visplanPressedAt = (performance.timeOrigin + e.timeStamp) / 1000; },
+                          { capture: true, once: true });
+}
+"""
+
+
+def click_latency_s(page, locator, done, timeout_s: float = 10.0) -> float:
+    """Click the middle of ``locator`` with the mouse and return the seconds from the page's
+    pointer-down event (its own timestamp, taken when the browser got the click, so any wait
+    behind a long frame is counted) until ``done()`` holds, polled from here every 5 ms."""
+    box = locator.bounding_box()
+    page.evaluate(_RECORD_POINTER_DOWN)
+    page.mouse.click(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
+    deadline = time.monotonic() + timeout_s
+    while not done() and time.monotonic() < deadline:
+        time.sleep(0.005)
+    answered_s = time.time()
+    if not done():
+        raise TimeoutError(f"no answer within {timeout_s:g} s of the click")
+    return answered_s - float(page.evaluate("window.__visplanPressedAt"))
+
+
 def number_input(page, label: str):
     """The number box beside a labelled slider or number control."""
     row = page.get_by_text(label, exact=True).locator("xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]")

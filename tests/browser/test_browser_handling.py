@@ -10,12 +10,20 @@ another left behind.
 from __future__ import annotations
 
 import os
-import time
 
 import numpy as np
 import pytest
 
-from tests.browser.support import choose, drag_handle, free_port, open_session, page_pixel, scene_canvas, wait_until
+from tests.browser.support import (
+    choose,
+    click_latency_s,
+    drag_handle,
+    free_port,
+    open_session,
+    page_pixel,
+    scene_canvas,
+    wait_until,
+)
 from visplan_app.layers import GIZMO_PX
 from visplan_app.panels import NO_BASELINE, PANEL_WIDTH_PX
 from visplan_app.plan import ObjectRef
@@ -133,12 +141,13 @@ def test_pause_during_playback_stops_within_half_a_second(app, browser):
         page.get_by_role("button", name="Play", exact=True).click()
         assert wait_until(page, lambda: app.views.get(client.client_id).playing, 10.0)
         page.wait_for_timeout(1500)
-        started = time.monotonic()
-        page.get_by_role("button", name="Pause", exact=True).click()
-        assert wait_until(page, lambda: not app.views.get(client.client_id).playing, 5.0, poll_ms=10)
-        latency_s = time.monotonic() - started
+        pause = page.get_by_role("button", name="Pause", exact=True)
+        latency_s = click_latency_s(page, pause, lambda: not app.views.get(client.client_id).playing)
         print(f"\nPause stopped the playback {1e3 * latency_s:.0f} ms after the click")
         assert latency_s <= 0.5
+        t_s = app.views.get(client.client_id).t_s
+        page.wait_for_timeout(500)
+        assert app.views.get(client.client_id).t_s == t_s, "and it stays stopped"
         assert errors == []
     finally:
         page.close()
