@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
+
 from visplan import bench
 from visplan.scenario import bundled_scenarios
 
 
+@pytest.mark.slow
 def test_the_flight_figures_cover_every_bundled_scenario():
     rows = bench.flight_times(repeats=1)
     assert [row["scenario"] for row in rows] == list(bundled_scenarios())

@@ -75,6 +75,7 @@ def test_film_refuses_a_missing_file_and_an_unwritable_folder(capsys, tmp_path, 
     assert code == 2 and "does not exist" in one_line(err)
 
 
+@pytest.mark.slow
 def test_bench_quick_prints_every_core_figure(capsys) -> None:
     code, out, _ = run(capsys, "bench", "--quick")
     assert code == 0

@@ -276,6 +276,7 @@ def test_joint_part_is_infeasible_where_each_test_alone_passes(pois):
                 assert _height_search(pair, p[None], yaw, av, WORKSPACE.floor, WORKSPACE.ceiling)[0]
 
 
+@pytest.mark.slow
 def test_union_matches_the_exact_test_to_a_millimetre():
     rng = np.random.default_rng(21)
     for n, ah_deg in ((2, 41.6), (3, 55.0), (4, 41.6)):

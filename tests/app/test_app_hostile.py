@@ -289,6 +289,7 @@ def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp
         app.stop()
 
 
+@pytest.mark.slow
 def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(tmp_path):
     app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=1.0)
     try:
@@ -340,6 +341,7 @@ def read_until(stream, marker: str, timeout_s: float) -> list[str]:
     return lines
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signal_number", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_after_an_edit_burst_loses_no_edit(tmp_path, signal_number):
     port = free_port()
