@@ -187,6 +187,7 @@ class BrowserScene:
     gizmos: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
     yaw_rings: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
     lifts: dict[ObjectRef, float] = field(default_factory=dict)
+    dragging: set[ObjectRef] = field(default_factory=set)
     error_label: viser.LabelHandle | None = None
     region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
     baseline_path: viser.LineSegmentsHandle | None = None
@@ -234,6 +235,7 @@ class BrowserScene:
         self.gizmos.clear()
         self.yaw_rings.clear()
         self.lifts.clear()
+        self.dragging.clear()
         self.error_label = None
         self.draw_workspace(doc)
         ceiling = _float3(doc.get("workspace", {}).get("max"), (4.0, 4.0, 2.5))[2]
@@ -345,14 +347,30 @@ class BrowserScene:
         node = self.gizmos.get(target)
         if node is None:
             return None
-        x, y, z = (float(v) for v in node.position)
-        turned = self.yaw_rings.get(target, node)
+        return self._pose_from(target, node, self.yaw_rings.get(target, node))
+
+    def _pose_from(self, target: ObjectRef, moved, turned) -> tuple[tuple[float, float, float], float]:
+        x, y, z = (float(v) for v in moved.position)
         return (x, y, z - self.lifts.get(target, 0.0)), meshes.yaw_of_quat(tuple(float(v) for v in turned.wxyz))
 
     def _report_move(self, target: ObjectRef, event: viser.TransformControlsEvent) -> None:
-        pose = self.object_pose(target)
-        if event.client is not None and pose is not None:
-            self.on_move(target, event.client, pose[0], pose[1], event.phase == "end")
+        # The pose is read from the handle the page moved (the event's), which a redraw of the
+        # room's objects may since have replaced by a new one at the old pose.
+        if event.client is None:
+            return
+        handle = event.target
+        if handle.name.endswith("/yaw"):
+            pose = self._pose_from(target, self.gizmos.get(target, handle), handle)
+        else:
+            pose = self._pose_from(target, handle, self.yaw_rings.get(target, handle))
+        # While this browser drags a handle, moves the room makes (another browser's drag of the
+        # same object) leave it alone: written between the page's pose and this callback, they
+        # would be taken for where the page put it.
+        if event.phase == "end":
+            self.dragging.discard(target)
+        else:
+            self.dragging.add(target)
+        self.on_move(target, event.client, pose[0], pose[1], event.phase == "end")
 
     def move_objects(self, poses: dict) -> None:
         """Put the objects another browser of the room moved where it left them.
@@ -362,7 +380,7 @@ class BrowserScene:
         """
         for target, (position, yaw_rad, source) in poses.items():
             node = self.gizmos.get(target)
-            if node is None or source == self.client.client_id:
+            if node is None or source == self.client.client_id or target in self.dragging:
                 continue
             z = float(node.position[2]) if target.kind == "obstacle" else float(position[2]) + self.lifts.get(target, 0.0)
             node.position = (float(position[0]), float(position[1]), z)
