@@ -178,8 +178,9 @@ def test_a_final_edit_gives_up_a_geometry_build_at_once(tmp_path):
         state.record(SetValue(("planner", "gain"), 1.2))
         # Had the build gone on, its process would have been given back, not killed.
         assert wait_for(lambda: working not in sum(pool.processes.pids(), []), 60.0), "the build was given up"
-        assert wait_for(lambda: planning_for(state, 0.0), 30.0), "the newest document is planned"
-        assert state.doc["planner"]["gain"] == 1.2 and not (tmp_path / SLOW_MARK).exists()
+        # The newest document is planned: the edit is taken once the killed run has handed back.
+        assert wait_for(lambda: state.doc["planner"]["gain"] == 1.2 and planning_for(state, 0.0), 30.0)
+        assert not (tmp_path / SLOW_MARK).exists()
 
 
 @pytest.mark.slow
