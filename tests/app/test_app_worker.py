@@ -259,7 +259,9 @@ def test_an_edit_of_a_vanished_object_is_dropped_and_the_worker_goes_on(running)
 def test_a_drag_is_previewed_then_refined_to_the_same_flight_when_the_mouse_rests(running, doc):
     state, view, compute, worker = running
     full_before = state.published.plan
-    assert preview_horizon_s(full_before, worker.preview_budget_s) is not None, "the default flight needs a preview"
+    # A budget no whole flight fits in, however quickly this machine plans the default one.
+    worker.preview_budget_s = 1e-3
+    assert preview_horizon_s(full_before, worker.preview_budget_s) is not None, "the flight needs a preview"
     move = _crate_moves(doc, 1, final_last=False)[0]
     state.record(move)
     assert wait_for(lambda: state.published.plan.version > full_before.version, 60.0)
