@@ -317,7 +317,7 @@ class BrowserScene:
         )
 
         def moved(event: viser.TransformControlsEvent) -> None:
-            self._report_move(target, event)
+            self._report_move(target, event, turned=False)
 
         gizmo.on_update(moved)
         self.gizmos[target] = gizmo
@@ -336,7 +336,7 @@ class BrowserScene:
             )
 
             def turned(event: viser.TransformControlsEvent) -> None:
-                self._report_move(target, event)
+                self._report_move(target, event, turned=True)
 
             ring.on_update(turned)
         self.yaw_rings[target] = ring
@@ -353,13 +353,14 @@ class BrowserScene:
         x, y, z = (float(v) for v in moved.position)
         return (x, y, z - self.lifts.get(target, 0.0)), meshes.yaw_of_quat(tuple(float(v) for v in turned.wxyz))
 
-    def _report_move(self, target: ObjectRef, event: viser.TransformControlsEvent) -> None:
+    def _report_move(self, target: ObjectRef, event: viser.TransformControlsEvent, turned: bool) -> None:
+        """A page moved a handle of ``target``: its position gizmo, or its yaw ring if ``turned``."""
         # The pose is read from the handle the page moved (the event's), which a redraw of the
         # room's objects may since have replaced by a new one at the old pose.
         if event.client is None:
             return
         handle = event.target
-        if handle.name.endswith("/yaw"):
+        if turned:
             pose = self._pose_from(target, self.gizmos.get(target, handle), handle)
         else:
             pose = self._pose_from(target, handle, self.yaw_rings.get(target, handle))

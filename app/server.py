@@ -971,8 +971,7 @@ def _frame(client: viser.ClientHandle, doc: dict) -> tuple[np.ndarray, float] | 
     must have reported its camera once: viser asserts before): the camera position and aspect
     framed for, or ``None`` when the workspace does not read."""
     camera = client.camera
-    aspect = camera.aspect if camera.image_height > 0 else NARROWEST_VIEW_ASPECT
-    aspect = aspect if math.isfinite(aspect) and aspect > 0.0 else NARROWEST_VIEW_ASPECT
+    aspect = camera.aspect if camera.image_height > 0 and camera.image_width > 0 else NARROWEST_VIEW_ASPECT
     framing = _framing(doc, camera.fov, aspect)
     if framing is None:
         return None

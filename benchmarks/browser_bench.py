@@ -153,16 +153,19 @@ class Screencast:
         """Seconds from ``t_s`` (``time.time()``) to the first frame whose 3-D view (``box``, in
         page px) differs from the last frame before ``t_s``; ``None`` when none does within
         ``timeout_s`` (the previews of a drag had shown all its release changes)."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            self.page.wait_for_timeout(50)
         before = [frame for frame in self.frames if frame[0] <= t_s]
         if not before:
             return None
         reference = _view_of(before[-1][1], box)
-        for stamp_s, data in self.frames:
-            if stamp_s > t_s and changed_fraction(reference, _view_of(data, box)) > CHANGED_SHARE:
-                return stamp_s - t_s
+        seen = len(before)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            # Frames arrive while Playwright waits; each is looked at once.
+            for stamp_s, data in self.frames[seen:]:
+                seen += 1
+                if stamp_s > t_s and changed_fraction(reference, _view_of(data, box)) > CHANGED_SHARE:
+                    return stamp_s - t_s
+            self.page.wait_for_timeout(50)
         return None
 
 
@@ -205,13 +208,16 @@ def measure_mouse_drags(app, page, client, samples: int) -> dict[str, dict[str, 
     return out
 
 
+#: The onboard camera's image element, for ``document.evaluate`` in the page.
+_CAMERA_IMAGE = r"""const image = () => document.evaluate("//*[text()='Onboard camera']/following::img[1]", document,
+  null, XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;"""
+
 #: Counts, at every animation frame, whether the onboard camera's image shows a new picture.
 _COUNT_CAMERA_FRAMES = r"""
 () => {
   const seen = { shown: [], frames: [] };
   window.__visplanCamera = seen;
-  const image = () => document.evaluate("//*[text()='Onboard camera']/following::img[1]", document, null,
-                                        XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;
+  """ + _CAMERA_IMAGE + r"""
   let last = null;
   const tick = () => {
     const now = (performance.timeOrigin + performance.now()) / 1000;
@@ -227,8 +233,8 @@ _COUNT_CAMERA_FRAMES = r"""
 
 _CAMERA_JPEG_BYTES = r"""
 async () => {
-  const img = document.evaluate("//*[text()='Onboard camera']/following::img[1]", document, null,
-                                XPathResult.FIRST_ORDERED_NODE_TYPE, null).singleNodeValue;
+  """ + _CAMERA_IMAGE + r"""
+  const img = image();
   for (let i = 0; i < 20; i++) {
     try { return (await (await fetch(img.src)).blob()).size; } catch (e) {}
   }

@@ -8,13 +8,21 @@ from __future__ import annotations
 
 import io
 import math
+import os
 import socket
 import time
 
 import numpy as np
+import pytest
 from PIL import Image
 
 CHROMIUM = "/usr/bin/chromium"
+
+#: The marks of every browser test module (``pytestmark = BROWSER_TESTS``).
+BROWSER_TESTS = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium (apt-get install chromium)"),
+]
 CHROMIUM_ARGS = [
     "--headless=new",
     "--no-sandbox",
@@ -113,15 +121,18 @@ def project(client, p_world, width_px: float, height_px: float) -> tuple[float, 
     return 0.5 * width_px + focal * p_cam[0] / p_cam[2], 0.5 * height_px + focal * p_cam[1] / p_cam[2]
 
 
-def drag(page, start_px, end_px, steps: int = 12, step_ms: int = 60) -> None:
-    """Press at ``start_px``, move in steps to ``end_px``, release (page coordinates)."""
+def drag(page, start_px, end_px, steps: int = 12, step_ms: int = 60) -> float:
+    """Press at ``start_px``, move in steps to ``end_px``, release (page coordinates); the
+    ``time.time()`` just before the release (the clock of screencast frames)."""
     page.mouse.move(*start_px)
     page.mouse.down()
     for i in range(1, steps + 1):
         s = i / steps
         page.mouse.move(start_px[0] + s * (end_px[0] - start_px[0]), start_px[1] + s * (end_px[1] - start_px[1]))
         page.wait_for_timeout(step_ms)
+    released_s = time.time()
     page.mouse.up()
+    return released_s
 
 
 def page_pixel(page, client, p_world) -> np.ndarray:
@@ -133,21 +144,13 @@ def page_pixel(page, client, p_world) -> np.ndarray:
 
 def drag_handle(page, app, client, target, distance_px: float = 60.0, grab_px: float = 44.0) -> float:
     """Press on an object's handle ``grab_px`` out along its +x arrow (a handle smaller than
-    that cannot be taken there), pull ``distance_px`` along the arrow in steps, release; the
-    ``time.time()`` just before the release (the clock of screencast frames)."""
+    that cannot be taken there), pull ``distance_px`` along the arrow, release: :func:`drag`."""
     handle = np.asarray(app.panels[client.client_id].scene.gizmos[target].position, dtype=float)
     centre = page_pixel(page, client, handle)
     along = page_pixel(page, client, handle + (0.05, 0.0, 0.0)) - centre
     along /= np.linalg.norm(along)
     grab = centre + grab_px * along
-    page.mouse.move(*grab)
-    page.mouse.down()
-    for step in range(1, 13):
-        page.mouse.move(*(grab + step / 12 * distance_px * along))
-        page.wait_for_timeout(50)
-    released_s = time.time()
-    page.mouse.up()
-    return released_s
+    return drag(page, tuple(grab), tuple(grab + distance_px * along), step_ms=50)
 
 
 _RECORD_POINTER_DOWN = r"""

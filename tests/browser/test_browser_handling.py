@@ -9,12 +9,11 @@ another left behind.
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
 from tests.browser.support import (
+    BROWSER_TESTS,
     choose,
     click_latency_s,
     drag_handle,
@@ -29,10 +28,7 @@ from visplan_app.panels import NO_BASELINE, PANEL_WIDTH_PX
 from visplan_app.plan import ObjectRef
 from visplan_app.server import start_playground, wait_for
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"), reason="needs Debian's chromium (apt-get install chromium)"),
-]
+pytestmark = BROWSER_TESTS
 
 SIZES = [{"width": 1280, "height": 800}, {"width": 1024, "height": 768}]
 
@@ -59,6 +55,12 @@ def _position(doc: dict, target: ObjectRef) -> np.ndarray:
         return np.asarray(next(p["position"] for p in doc["pois"] if p["id"] == target.key), dtype=float)
     outline = next(o["polygon"] for o in doc["obstacles"] if o["id"] == target.key)
     return np.append(np.mean(np.asarray(outline, dtype=float), axis=0), 0.0)
+
+
+def _choose_baseline(page, planner: str) -> None:
+    """Open the Compare folder and pick a baseline by mouse."""
+    page.get_by_text("Compare", exact=True).first.click()
+    choose(page, "Baseline", planner)
 
 
 def _session(app, browser, size: dict, room: str):
@@ -111,8 +113,7 @@ def test_a_crate_dragged_while_occmpc_computes_is_planned_before_the_baseline_en
     page, client, errors = _session(app, browser, SIZES[0], "mpc")
     state = _room(app, client).state
     try:
-        page.get_by_text("Compare", exact=True).first.click()
-        choose(page, "Baseline", "occmpc")
+        _choose_baseline(page, "occmpc")
         assert wait_until(page, lambda: state.published.baseline_running is not None, 60.0)
         assert wait_until(page, lambda: page.get_by_text("computing baseline occmpc...").count() >= 1, 20.0)
         crate = ObjectRef("obstacle", "crate")
@@ -157,8 +158,7 @@ def test_the_gvg_overlay_counts_its_input_bound_breaks(app, browser):
     page, client, errors = _session(app, browser, SIZES[0], "gvg")
     state = _room(app, client).state
     try:
-        page.get_by_text("Compare", exact=True).first.click()
-        choose(page, "Baseline", "gvg")
+        _choose_baseline(page, "gvg")
         assert wait_until(page, lambda: state.published.plan.baseline is not None, 120.0)
         run = state.published.plan.baseline
         assert run.worst["input"] > 0.0, "gvg breaks the yaw-rate bound on the default scenario"

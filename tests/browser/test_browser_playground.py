@@ -7,13 +7,13 @@ as they found it, except that the fault test comes last.
 
 from __future__ import annotations
 
-import os
 import threading
 
 import numpy as np
 import pytest
 
 from tests.browser.support import (
+    BROWSER_TESTS,
     canvas_pixels,
     changed_fraction,
     checkbox,
@@ -32,10 +32,7 @@ from visplan_app.plan import ObjectRef, compute_plan
 from visplan_app.server import start_playground, wait_for
 from visplan_app.state import DeleteObject
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"), reason="needs Debian's chromium (apt-get install chromium)"),
-]
+pytestmark = BROWSER_TESTS
 
 
 class SwitchableFault:

@@ -7,19 +7,14 @@ Tests run in file order: the follower watches, then forks, then the teacher undo
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
 
-from tests.browser.support import canvas_pixels, changed_fraction, free_port, open_session, wait_until
+from tests.browser.support import BROWSER_TESTS, canvas_pixels, changed_fraction, free_port, open_session, wait_until
 from visplan_app.plan import ObjectRef
 from visplan_app.server import start_playground, wait_for
 
-pytestmark = [
-    pytest.mark.browser,
-    pytest.mark.skipif(not os.path.exists("/usr/bin/chromium"), reason="needs Debian's chromium (apt-get install chromium)"),
-]
+pytestmark = BROWSER_TESTS
 
 
 @pytest.fixture(scope="module")
