@@ -361,6 +361,17 @@ def test_every_source_package_is_packaged() -> None:
     assert set(setuptools["packages"]) == expected
 
 
+def test_the_core_never_imports_the_playground() -> None:
+    """Imports point one way: the playground reaches `visplan serve` and `visplan bench` through
+    entry points, so no module of the core names it (a core installed alone still imports)."""
+    naming = [str(path.relative_to(ROOT)) for path in (ROOT / "visplan").rglob("*.py")
+              if "visplan_app" in path.read_text(encoding="utf-8")]
+    assert naming == []
+    groups = _pyproject()["project"]["entry-points"]
+    assert groups["visplan.serve"] == {"playground": "visplan_app.server:serve"}
+    assert set(groups["visplan.bench"].values()) == {"visplan_app.bench:drag_replan_ms"}
+
+
 def test_console_script_and_extras() -> None:
     project = _pyproject()["project"]
     assert project["scripts"] == {"visplan": "visplan.cli:main"}

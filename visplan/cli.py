@@ -19,7 +19,8 @@ import math
 import os
 import sys
 import urllib.parse
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -306,6 +307,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0 if ok else 1
 
 
+def _playground() -> Callable[..., int | None]:
+    """The server registered under the entry point group ``visplan.serve``: the playground
+    installs itself there, so the core never imports it."""
+    servers = list(entry_points(group="visplan.serve"))
+    if not servers:
+        raise BadInput("no playground is installed (pip install visplan with its app)", field="serve")
+    return servers[0].load()
+
+
 def cmd_serve(args: argparse.Namespace) -> int | None:
     if args.scenario is not None:
         load_scenario(args.scenario)  # a bad file is reported here, before any server starts
@@ -314,9 +324,7 @@ def cmd_serve(args: argparse.Namespace) -> int | None:
         (workdir / "scenarios").mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise BadInput(f"--workdir {args.workdir}: cannot be used as a folder: {err.strerror or err}") from None
-    from visplan_app.server import serve
-
-    return serve(
+    return _playground()(
         None if args.scenario is None else str(args.scenario),
         host=args.host,
         port=args.port,
