@@ -162,6 +162,19 @@ _FIELD_BARB_LENGTH_M = 0.08
 _FIELD_BARB_SPREAD_M = 0.045
 
 
+def _virtual_parts(virtual) -> list[tuple[str, tuple[float, float, float], tuple[np.ndarray, np.ndarray], np.ndarray]]:
+    """A segment's virtual obstacles as drawn: (name, colour, filled mesh, outline segments) each,
+    stacked a little apart in height so that overlapping ones stay visible."""
+    parts = []
+    for index, (name, geometry, rgb) in enumerate(
+        (("horizontal", virtual.horizontal, _VIRTUAL_H_RGB), ("vertical", virtual.vertical, _VIRTUAL_V_RGB),
+         ("joint", virtual.joint, _VIRTUAL_J_RGB))
+    ):
+        z_m = 0.006 + 0.002 * index
+        parts.append((name, rgb, meshes.polygon_fill(geometry, z_m), meshes.polygon_outline(geometry, z_m + 0.006)))
+    return parts
+
+
 def field_arrow_segments(arrows: np.ndarray) -> np.ndarray:
     """Level arrows ``(N, 2, 3)`` as line segments ``(3N, 2, 3)``: each one's shaft and two barbs
     (shorter on an arrow shorter than a barb)."""
@@ -410,45 +423,36 @@ class BrowserScene:
     def draw_regions(self, plan: Plan) -> None:
         """Each PoI's occlusion-free region outlined, and each segment's watched region filled."""
         scene = self.client.scene
+        lines, fills = plan.drawing.get("regions", lambda: (
+            [meshes.polygon_outline(region, 0.01 + 0.004 * index) for index, (_, region) in enumerate(plan.regions)],
+            [meshes.polygon_fill(region, 0.004) for region in plan.region_watched],
+        ))
         outlines = [
             scene.add_line_segments(
-                f"/layers/regions/poi_{index}",
-                meshes.polygon_outline(region, 0.01 + 0.004 * index),
-                _REGION_RGBS[index % len(_REGION_RGBS)],
-                thickness=0.025,
+                f"/layers/regions/poi_{index}", segments, _REGION_RGBS[index % len(_REGION_RGBS)], thickness=0.025
             )
-            for index, (_, region) in enumerate(plan.regions)
+            for index, segments in enumerate(lines)
         ]
         for stale in self.region_outlines[len(outlines):]:
             stale.remove()
         self.region_outlines = outlines
-        for k, region in enumerate(plan.region_watched):
+        for k, fill in enumerate(fills):
             self._segment_frame("regions", k)
-            self._fill(f"/layers/regions/seg{k}/watched", region, 0.004, _WATCHED_FILL_RGB, 0.3)
+            self._fill(f"/layers/regions/seg{k}/watched", fill, _WATCHED_FILL_RGB, 0.3)
 
     def draw_virtual(self, plan: Plan) -> None:
         """Each segment's virtual obstacles: no yaw, no height, or not both together."""
         scene = self.client.scene
-        for k, virtual in enumerate(plan.virtual):
+        for k, parts in enumerate(plan.drawing.get("virtual", lambda: [_virtual_parts(v) for v in plan.virtual])):
             self._segment_frame("virtual", k)
-            for index, (name, geometry, rgb) in enumerate(
-                (
-                    ("horizontal", virtual.horizontal, _VIRTUAL_H_RGB),
-                    ("vertical", virtual.vertical, _VIRTUAL_V_RGB),
-                    ("joint", virtual.joint, _VIRTUAL_J_RGB),
-                )
-            ):
-                z_m = 0.006 + 0.002 * index
-                self._fill(f"/layers/virtual/seg{k}/{name}", geometry, z_m, rgb, 0.35)
-                scene.add_line_segments(
-                    f"/layers/virtual/seg{k}/{name}_outline", meshes.polygon_outline(geometry, z_m + 0.006), rgb,
-                    thickness=0.02,
-                )
+            for name, rgb, fill, outline in parts:
+                self._fill(f"/layers/virtual/seg{k}/{name}", fill, rgb, 0.35)
+                scene.add_line_segments(f"/layers/virtual/seg{k}/{name}_outline", outline, rgb, thickness=0.02)
 
     def draw_trajectory(self, plan: Plan) -> None:
         """The planned flight, and its shadow on the floor."""
         scene = self.client.scene
-        p_world = thinned_path(plan.state[:, :3])
+        p_world = plan.drawing.get("path", lambda: thinned_path(plan.state[:, :3]))
         if len(p_world) < 2:
             return
         scene.add_line_segments(
@@ -462,8 +466,8 @@ class BrowserScene:
             "/layers/trajectory/ground_track", np.stack([track[:-1], track[1:]], axis=1), _TRACK_RGB, thickness=0.012
         )
 
-    def _fill(self, name: str, geometry, z_m: float, rgb, opacity: float) -> None:
-        vertices, faces = meshes.polygon_fill(geometry, z_m)
+    def _fill(self, name: str, mesh: tuple[np.ndarray, np.ndarray], rgb, opacity: float) -> None:
+        vertices, faces = mesh
         self.client.scene.add_mesh_simple(
             name,
             vertices if len(faces) else np.zeros((3, 3)),

@@ -14,9 +14,12 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import threading
 import time
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import shapely
@@ -70,6 +73,38 @@ class BaselineRun:
     worst: dict[str, float | None]
 
 
+class DrawingMemo:
+    """What the browsers of a room draw from one plan, computed once for all of them: the same
+    plan is drawn for every browser of its room, often at the same step (a class watching one
+    flight), and the geometry, the field and the camera picture cost far more than sending them.
+
+    Holds the ``capacity`` latest values; a plan sent between processes arrives without them.
+    """
+
+    def __init__(self, capacity: int = 16) -> None:
+        self.capacity = capacity
+        self._values: OrderedDict[Hashable, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return DrawingMemo, (self.capacity,)
+
+    def get(self, key: Hashable, compute: Callable[[], Any]) -> Any:
+        """``compute()``, or what it gave the last time ``key`` was asked for."""
+        with self._lock:
+            if key in self._values:
+                self._values.move_to_end(key)
+                return self._values[key]
+        # Computed outside the lock: two browsers asking at once may both compute (the same
+        # value), but neither waits on the other's drawing.
+        value = compute()
+        with self._lock:
+            self._values[key] = value
+            while len(self._values) > self.capacity:
+                self._values.popitem(last=False)
+        return value
+
+
 @dataclass(frozen=True)
 class Plan:
     """Everything drawn from one valid scenario. Arrays are per step of the CVF run.
@@ -81,7 +116,7 @@ class Plan:
     virtual obstacles (empty for one PoI),
     ``planners`` the CVF of each segment (for the field layer). ``final``: the flight was
     simulated to its end (a preview stops at its horizon); ``plan_ms`` the whole computation, of
-    which ``simulate_ms`` the core's simulation.
+    which ``simulate_ms`` the core's simulation. ``drawing`` keeps what its browsers draw of it.
     """
 
     scenario: Scenario
@@ -102,6 +137,7 @@ class Plan:
     simulate_ms: float = 0.0
     cpu_ms: float = 0.0
     final: bool = True
+    drawing: DrawingMemo = dataclasses.field(default_factory=DrawingMemo, init=False, compare=False, repr=False)
 
     @property
     def duration_s(self) -> float:

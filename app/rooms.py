@@ -23,7 +23,7 @@ from pathlib import Path
 from visplan.atomic import WriteError
 from visplan.errors import VisplanError
 from visplan_app.plan import InvalidEdit, parse_document
-from visplan_app.state import History, PlaygroundState, remove_left_temps, slow_mark, write_json
+from visplan_app.state import History, PlaygroundState, remove_left_temps, saved_scenarios, slow_mark, write_json
 
 DEFAULT_ROOM = "default"
 
@@ -69,10 +69,24 @@ class Room:
     editors: set[int] = field(default_factory=set)
     followers: set[int] = field(default_factory=set)
     empty_since: float | None = None
+    _listing: tuple[int, list[str]] | None = field(default=None, repr=False)
 
     @property
     def browsers(self) -> set[int]:
         return self.editors | self.followers
+
+    def saved(self, fresh: bool = False) -> list[str]:
+        """The room's saved scenarios (:func:`saved_scenarios`), listed again only when its
+        folder changed or when ``fresh`` (after a save: a folder's time may not move between
+        two writes close together): every edit redraws each browser's panel, and a class of
+        browsers would otherwise read the folder at every step of every drag."""
+        try:
+            changed_ns = (self.workdir / "scenarios").stat().st_mtime_ns
+        except OSError:
+            return []
+        if fresh or self._listing is None or self._listing[0] != changed_ns:
+            self._listing = (changed_ns, saved_scenarios(self.workdir))
+        return list(self._listing[1])
 
     def save(self) -> None:
         """Write the document (when it loads) and the undo history to the room's folder.

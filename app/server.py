@@ -26,6 +26,7 @@ import threading
 import time
 import urllib.parse
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -598,7 +599,7 @@ class Playground:
         except InvalidEdit as error:
             self._notify(client, "Save failed", f"the scenario is not valid: {error.message}")
             return
-        saved = saved_scenarios(room.workdir)
+        saved = room.saved(fresh=True)
         for client_id in room.browsers:
             other = self.panels.get(client_id)
             if other is not None:
@@ -820,7 +821,7 @@ class Playground:
                 scene.move_objects(moved)
                 panel.drawn_poses.update(moved)
             if panel.drawn_doc is not doc:
-                sync_room_gui(panel.gui, doc, saved_scenarios(room.workdir), baseline)
+                sync_room_gui(panel.gui, doc, room.saved(), baseline)
                 panel.drawn_doc = doc
                 self._show_selected(panel)
                 if doc.get("name") != panel.named_file:
@@ -864,7 +865,7 @@ class Playground:
         t_s = min(max(view.t_s, 0.0), plan.duration_s)
         k = plan.step_at(t_s)
         y = plan.state[k]
-        image = self._camera_image(room, plan, y)
+        image = plan.drawing.get(("camera", k), partial(self._camera_image, room, plan, y))
         now_s = time.monotonic()
         replanned = panel.view_plan is not plan
         # While playing, a software-rendered page cannot draw the 3-D scene ten times a second and
@@ -873,7 +874,7 @@ class Playground:
         # follow at PLAYBACK_DETAIL_S, the camera view, a GUI image, at every tick.
         detailed = not view.playing or replanned or now_s - panel.detail_drawn_s >= PLAYBACK_DETAIL_S
         drawn = {
-            layer.name: (layer, layer.compute(plan, k))
+            layer.name: (layer, plan.drawing.get((layer.name, k), partial(layer.compute, plan, k)))
             for layer in LAYERS
             if detailed and layer.scope == "browser" and layer.compute is not None and view.layers.get(layer.name, True)
         }

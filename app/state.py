@@ -525,6 +525,8 @@ class PlaygroundState:
         self.published = Published(doc=copy.deepcopy(doc), frames=dict(self.frames))
         self.paused = paused
         self.wake: Callable[[], None] = lambda: None
+        # A document handed to the autosave writer and not yet on disc (or refused by it).
+        self.autosave_due = False
 
     def record(self, edit: Edit) -> None:
         """Queue an edit for a planner (callbacks call only this)."""
@@ -538,6 +540,6 @@ class PlaygroundState:
             return copy.deepcopy(self.doc)
 
     def settled(self) -> bool:
-        """Nothing queued and the current document planned to the end (or refused)."""
+        """Nothing queued, the current document planned to the end (or refused) and autosaved."""
         with self.lock:
-            return not self.pending and self.published.final_version == self.doc_version
+            return not self.pending and self.published.final_version == self.doc_version and not self.autosave_due

@@ -264,6 +264,60 @@ class _BaselineJob:
         return state.doc_version == self.plan.version and state.baseline == self.planner
 
 
+class Autosaver:
+    """Writes the rooms' autosaves on a thread of its own, the newest document of each room only,
+    so that a plan never waits on a write and its flush to the disc (a drag gives a document
+    every tenth of a second, and a class of rooms many at once).
+
+    ``write(state, doc)`` is called on that thread; ``stop`` writes what is still due first.
+    """
+
+    def __init__(self, write: Callable[[PlaygroundState, dict], None]):
+        self._write = write
+        self._cond = threading.Condition()
+        self._due: dict[PlaygroundState, dict] = {}
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name="visplan-autosave", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        with self._cond:
+            self._stopping = True
+            self._cond.notify()
+        if self._thread.is_alive():
+            self._thread.join(timeout_s)
+
+    def is_alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def put(self, state: PlaygroundState, doc: dict) -> None:
+        """Save ``doc`` as the room's autosave soon, in place of any older one still due."""
+        with state.lock:
+            state.autosave_due = True
+        with self._cond:
+            self._due[state] = doc
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._due and not self._stopping:
+                    self._cond.wait()
+                if not self._due:
+                    return
+                state = next(iter(self._due))
+                doc = self._due.pop(state)
+            try:
+                self._write(state, doc)
+            except Exception:  # noqa: BLE001 - the writer must outlive any failure of a publish
+                traceback.print_exc(file=sys.stderr)
+            with self._cond, state.lock:
+                # Still due when a newer document came while this one was written.
+                state.autosave_due = state in self._due
+
+
 class PlannerPool:
     """``workers`` threads re-planning the rooms attached to it and one thread running their
     baselines; see the module docstring.
@@ -320,6 +374,7 @@ class PlannerPool:
             threading.Thread(target=self._run, name=f"visplan-planner-{i}", daemon=True) for i in range(workers)
         ]
         self._baseline_thread = threading.Thread(target=self._run_baselines, name="visplan-baseline", daemon=True)
+        self._autosaver = Autosaver(self._autosave)
 
     @property
     def stopping(self) -> bool:
@@ -331,6 +386,7 @@ class PlannerPool:
         for thread in self._threads:
             thread.start()
         self._baseline_thread.start()
+        self._autosaver.start()
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop the threads and the planner processes; a run in progress is given up."""
@@ -342,6 +398,7 @@ class PlannerPool:
         for thread in (*self._threads, self._baseline_thread):
             if thread.is_alive():
                 thread.join(timeout_s)
+        self._autosaver.stop(timeout_s)
         self.processes.stop()
 
     def note_overdue(self) -> None:
@@ -366,7 +423,7 @@ class PlannerPool:
             take_batch(state)
 
     def is_alive(self) -> bool:
-        return all(thread.is_alive() for thread in (*self._threads, self._baseline_thread))
+        return all(thread.is_alive() for thread in (*self._threads, self._baseline_thread)) and self._autosaver.is_alive()
 
     def attach(self, state: PlaygroundState) -> None:
         """Plan this room from now on (its first plan is queued at once)."""
@@ -388,7 +445,7 @@ class PlannerPool:
         with self._baseline_cond:
             queued = queued or state in self._baseline_jobs or state is self._baseline_room
         with state.lock:
-            return queued or bool(state.pending)
+            return queued or bool(state.pending) or state.autosave_due
 
     # ------------------------------------------------------------ the threads
     def _next(self) -> PlaygroundState | None:
@@ -436,7 +493,7 @@ class PlannerPool:
                 paused, state.paused = state.paused, None
             if batch.doc_changed:
                 self.view.publish(state, Update(scene=True, plan=False))
-                self._autosave(state, batch.doc)
+                self._autosaver.put(state, batch.doc)
             if paused is not None:
                 self._set_result(state, batch.version, error=paused, target=None)
                 return

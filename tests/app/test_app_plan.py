@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.layers import LAYER_DEFAULTS, LAYER_NAMES
 from visplan_app.panels import LAYER_HELP, input_chart_data, margin_chart_data, status_text
 from visplan_app.plan import (
+    DrawingMemo,
     InvalidEdit,
     ObjectRef,
     compute_plan,
@@ -248,3 +250,18 @@ def test_the_margin_chart_spans_the_closest_margin_not_the_far_ones(plan):
     assert low <= float(np.min(closest)) and high >= max(float(np.max(closest)), 0.0)
     assert high - low < 1.2 * (max(float(np.max(closest)), 0.0) - float(np.min(closest))) + 1e-3
     assert low > float(np.min(stacked)) + 1.0, "metres-away margins (a PoI far in front) do not set the scale"
+
+
+def test_what_browsers_draw_of_a_plan_is_computed_once_and_never_crosses_processes(plan):
+    calls: list[str] = []
+
+    def computed(key: str):
+        return lambda: calls.append(key) or key
+
+    memo = DrawingMemo(capacity=2)
+    assert [memo.get(k, computed(k)) for k in ("a", "a", "b", "a", "c", "b")] == ["a", "a", "b", "a", "c", "b"]
+    assert calls == ["a", "b", "c", "b"], "the two latest are kept: b made way for c, a was asked again"
+    assert plan.drawing.get("path", lambda: plan.state[::10]) is plan.drawing.get("path", lambda: None)
+    sent = pickle.loads(pickle.dumps(plan))
+    assert sent.drawing.get("path", lambda: "computed again") == "computed again"
+    assert dataclasses.replace(plan, baseline=None).drawing is not plan.drawing, "another plan, other drawings"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -81,3 +82,20 @@ def test_a_room_with_a_browser_or_with_work_stays(tmp_path, doc):
     room = rooms.open("b")
     rooms.enter(room, 1, follower=True)
     assert rooms.unload_idle() == []
+
+
+def test_the_saved_listing_follows_the_folder_and_a_save(tmp_path, doc):
+    room = rooms_of(tmp_path, doc).open("alpha")
+    folder = room.workdir / "scenarios"
+    assert room.saved() == []
+    (folder / "one.json").write_text("{}")
+    # A folder's time may not move between two writes close together: a save lists afresh.
+    assert room.saved(fresh=True) == ["one.json"]
+    (folder / "two.json").write_text("{}")
+    changed_ns = folder.stat().st_mtime_ns + 1_000_000_000
+    os.utime(folder, ns=(changed_ns, changed_ns))
+    assert room.saved() == ["one.json", "two.json"]
+    (folder / "two.json").unlink()
+    os.utime(folder, ns=(changed_ns, changed_ns))
+    assert room.saved() == ["one.json", "two.json"], "listed again only when the folder changed"
+    assert room.saved(fresh=True) == ["one.json"]

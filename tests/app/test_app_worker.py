@@ -16,7 +16,7 @@ from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.plan import ObjectRef, compute_plan
 from visplan_app.server import initial_document, wait_for
 from visplan_app.state import MoveObject, PlaygroundState, Redo, SetBaseline, SetValue, Undo, obstacle_frames
-from visplan_app.worker import PlannerPool, Update, preview_horizon_s
+from visplan_app.worker import Autosaver, PlannerPool, Update, preview_horizon_s
 
 
 class RecordingView:
@@ -344,3 +344,35 @@ def test_preview_horizon_follows_the_last_full_plan(running):
     assert preview_horizon_s(plan, 1e3 * plan.plan_ms) is None, "a budget the whole flight fits in needs no preview"
     short = preview_horizon_s(plan, 0.0)
     assert short is not None and short == pytest.approx(25 * plan.scenario.planner.dt)
+
+
+def test_the_autosave_writer_keeps_only_the_newest_document_and_the_room_settles_after_it(doc, tmp_path):
+    """A write is slow (a disc flush): documents that came meanwhile are written as the newest
+    alone, and the room counts as settled only once that one is on disc."""
+    state = PlaygroundState(doc, tmp_path)
+    state.pending.clear()
+    state.published.final_version = state.doc_version
+    written: list[float] = []
+    entered, release = threading.Event(), threading.Event()
+
+    def write(room: PlaygroundState, document: dict) -> None:
+        entered.set()
+        release.wait(30.0)
+        written.append(document["planner"]["gain"])
+
+    writer = Autosaver(write)
+    writer.start()
+    try:
+        writer.put(state, {**doc, "planner": {**doc["planner"], "gain": 0.1}})
+        assert entered.wait(30.0)
+        for gain in (0.2, 0.3, 0.4):
+            writer.put(state, {**doc, "planner": {**doc["planner"], "gain": gain}})
+        assert not state.settled()
+        release.set()
+        assert wait_for(state.settled, 30.0)
+        assert written == [0.1, 0.4]
+        writer.put(state, {**doc, "planner": {**doc["planner"], "gain": 0.5}})
+    finally:
+        writer.stop()
+    assert written[-1] == 0.5, "stop writes what is still due"
+    assert state.settled()
