@@ -24,6 +24,7 @@ import base64
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -244,10 +245,10 @@ async () => {
 
 
 def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, float]:
-    """``browsers`` pages, each playing the flight of its own view: camera pictures shown a
-    second per page (median over pages), animation frames a second, the JPEG's size, and the
-    time from a mouse click on Pause (the page's own pointer-down timestamp) to the server's view
-    stopping."""
+    """``browsers`` pages, each playing the flight of its own view: camera pictures the server
+    sent and pictures the page showed a second per page (median over pages), animation frames a
+    second, the JPEG's size, and the time from a mouse click on Pause (the page's own
+    pointer-down timestamp) to the server's view stopping."""
     pages = []
     try:
         for _ in range(browsers):
@@ -258,14 +259,35 @@ def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, f
         for page, client in pages:
             page.get_by_role("button", name="Play", exact=True).click()
             assert wait_until(page, lambda c=client: app.views.get(c.client_id).playing, 30.0)
+        # Each timeline from a time of its own (half a second apart, well ahead of the flight's
+        # end): the pages started playing one after another, and the first may have flown to the end.
+        for index, (_page, client) in enumerate(pages):
+            app.views.update(client.client_id, t_s=0.5 * index)
+        # What the server sends each page, a picture whenever its view shows another step, read
+        # on a thread of its own: Playwright calls at that rate would cost the pages frames.
+        sent_steps: list[set] = [set() for _ in pages]
+        done = threading.Event()
+
+        def count_sent() -> None:
+            while not done.wait(0.01):
+                for steps, (_page, client) in zip(sent_steps, pages):
+                    drawn = app.panels[client.client_id].drawn_image
+                    if drawn is not None:
+                        steps.add(drawn[1])
+
+        counter = threading.Thread(target=count_sent, daemon=True)
         t0 = time.time()
+        counter.start()
         pages[0][0].wait_for_timeout(1e3 * seconds)
+        done.set()
+        counter.join()
         t1 = time.time()
         shown, frames = [], []
         for page, _client in pages:
             seen = page.evaluate("window.__visplanCamera")
             shown.append(sum(t0 <= t <= t1 for t in seen["shown"]) / (t1 - t0))
             frames.append(sum(t0 <= t <= t1 for t in seen["frames"]) / (t1 - t0))
+        sent = [len(steps) / (t1 - t0) for steps in sent_steps]
         jpeg_bytes = pages[0][0].evaluate(_CAMERA_JPEG_BYTES)
         page, client = pages[0]
         pause = page.get_by_role("button", name="Pause", exact=True)
@@ -274,6 +296,8 @@ def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, f
         for page, _client in pages:
             page.close()
     return {
+        "sent_per_s": float(np.median(sent)),
+        "sent_min_per_s": float(np.min(sent)),
         "shown_per_s": float(np.median(shown)),
         "shown_min_per_s": float(np.min(shown)),
         "frames_per_s": float(np.median(frames)),
@@ -416,7 +440,8 @@ def main(argv=None) -> int:
             for browsers in (1, 6):
                 play = measure_playback(app, browser, browsers, args.play_seconds)
                 print(
-                    f"Playback with {browsers} browser(s), {args.play_seconds:g} s: camera pictures shown "
+                    f"Playback with {browsers} browser(s), {args.play_seconds:g} s: camera pictures sent "
+                    f"{play['sent_per_s']:.1f}/s per browser (slowest {play['sent_min_per_s']:.1f}/s), shown "
                     f"{play['shown_per_s']:.1f}/s per browser (median; slowest {play['shown_min_per_s']:.1f}/s; "
                     f"goal >= 8), animation frames {play['frames_per_s']:.1f}/s, JPEG {play['jpeg_kb']:.1f} kB "
                     f"(goal <= 60); Pause click to playback stopped {play['pause_ms']:.0f} ms (goal <= 200)",
