@@ -66,8 +66,11 @@ from visplan_app.state import (
     write_json,
 )
 
-#: A drag preview should be on screen within one frame of a 30 fps page (s).
-PREVIEW_BUDGET_S = 0.030
+#: What a drag preview may take to plan (s). It should be on screen within one frame of a
+#: 30 fps page, and its way there (the planner process's pipe, the drawing) and a drag's wait
+#: for the plan before it take about a third of that: planned within 30 ms, previews reached
+#: the page's scene p50 34 ms after their drag step here, within 20 ms p50 25 ms.
+PREVIEW_BUDGET_S = 0.020
 
 #: The mouse has rested once no edit came for this long (s); then the preview is refined.
 REST_S = 0.15
