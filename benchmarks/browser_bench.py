@@ -260,9 +260,10 @@ def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, f
             page.get_by_role("button", name="Play", exact=True).click()
             assert wait_until(page, lambda c=client: app.views.get(c.client_id).playing, 30.0)
         # Each timeline from a time of its own (half a second apart, well ahead of the flight's
-        # end): the pages started playing one after another, and the first may have flown to the end.
+        # end), playing: the pages started one after another (a software-rendered page takes
+        # seconds to load), and the first may have flown to the end meanwhile.
         for index, (_page, client) in enumerate(pages):
-            app.views.update(client.client_id, t_s=0.5 * index)
+            app.views.update(client.client_id, t_s=0.5 * index, playing=True)
         # What the server sends each page, a picture whenever its view shows another step, read
         # on a thread of its own: Playwright calls at that rate would cost the pages frames.
         sent_steps: list[set] = [set() for _ in pages]

@@ -160,3 +160,60 @@ def test_the_guard_shrinks_an_input_that_would_break_a_constraint():
     result = check_trajectory(scn, t_s, np.array(states), np.array(inputs), watched, scn.planner.dt)
     assert result.ok, result.violations()
     assert guard.guard_interventions > 0
+
+
+_anything = st.one_of(
+    st.none(),
+    st.text(max_size=6),
+    st.lists(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=2), st.none()), max_size=6),
+    st.lists(st.floats(-4.0, 4.0), min_size=0, max_size=8).map(np.array),
+    st.integers(1, 5).flatmap(lambda n: st.lists(st.floats(-4.0, 4.0), min_size=n * 4, max_size=n * 4).map(
+        lambda v: np.array(v).reshape(n, 4) if n > 1 else np.array(v).reshape(4, 1))),
+)
+
+
+@settings(max_examples=300)
+@given(st.integers(0, 5), _anything)
+def test_a_bad_state_is_refused_with_the_one_error_naming_it(planners, index, y):
+    """Whatever is passed, velocity returns four bounded finite numbers or raises PlanningError
+    (a VisplanError) naming ``y``; nothing else escapes."""
+    planner = planners[index]
+    try:
+        w = planner.velocity(y)
+    except visplan.PlanningError as error:
+        assert isinstance(error, visplan.VisplanError) and error.field == "y"
+        return
+    assert len(w) == 4 and all(math.isfinite(wi) and abs(wi) <= bi * (1 + 1e-12) for wi, bi in zip(w, planner.bounds))
+
+
+def test_the_batch_path_refuses_other_shapes_and_names_the_first_bad_state(planners):
+    planner = planners[0]
+    for shape in [(4, 3), (2, 6), (3,), (2, 2, 4), (0,)]:
+        with pytest.raises(visplan.PlanningError, match=r"shape \(N, 4\)") as caught:
+            planner.velocity_batch(np.zeros(shape))
+        assert caught.value.field == "Y"
+    Y = np.tile([1.0, 1.0, 1.0, 0.0], (5, 1))
+    Y[3, 3] = np.nan
+    with pytest.raises(visplan.PlanningError, match="finite") as caught:
+        planner.velocity_batch(Y)
+    assert caught.value.field == "Y[3]"
+    poi = planner.pois_xyz[0]
+    with pytest.raises(visplan.PlanningError, match="bearing") as caught:
+        planner.velocity_batch([[1.0, 1.0, 1.0, 0.0], [poi[0], poi[1], 0.5, 0.0]])
+    assert caught.value.field == "Y[1]"
+    assert planner.velocity_batch(np.array([1.0, 1.0, 1.0, 0.0])).shape == (1, 4)
+
+
+def test_the_batch_path_works_in_chunks_with_the_same_values(planners):
+    """Past a chunk's worth of states the batch path works chunk by chunk: its values are the
+    scalar path's on either side of a chunk boundary."""
+    from visplan.fields.cvf import BATCH_STATES
+
+    planner = planners[1]
+    rng = np.random.default_rng(5)
+    n = BATCH_STATES + 7
+    Y = np.column_stack([rng.uniform(-4, 4, (n, 2)), rng.uniform(0, 2.5, n), rng.uniform(-math.pi, math.pi, n)])
+    W = planner.velocity_batch(Y)
+    assert W.shape == (n, 4)
+    edge = list(range(BATCH_STATES - 3, BATCH_STATES + 3))
+    assert np.allclose(W[edge], [planner.velocity(Y[i]) for i in edge], rtol=0, atol=1e-9)

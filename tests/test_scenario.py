@@ -221,6 +221,24 @@ def test_camera_form_survives_a_round_trip(minimal_scenario_dict, camera) -> Non
     assert scenario_from_dict(scenario_to_dict(scn)) == scn
 
 
+@pytest.mark.parametrize(
+    ("camera", "field"),
+    [
+        ({"half_fov_h": 0.6, "half_fov_v": 1e-300, "resolution": [324, 324]}, "camera.half_fov_v"),
+        ({"half_fov_h": 9e-4, "half_fov_v": 0.4, "resolution": [324, 324]}, "camera.half_fov_h"),
+        ({"resolution": [324, 324], "intrinsics": [1e300, 182.0, 162.0, 162.0]}, "camera.intrinsics[0]"),
+        ({"resolution": [324, 324], "intrinsics": [182.0, 2e5, 162.0, 162.0]}, "camera.intrinsics[1]"),
+    ],
+)
+def test_a_camera_narrower_than_a_milliradian_is_refused_naming_its_field(minimal_scenario_dict, camera, field) -> None:
+    """Its focal length in pixels would overflow the renderer's raster (a fuzzed film ended in a
+    warning of invalid values cast)."""
+    minimal_scenario_dict["camera"] = camera
+    with pytest.raises(ScenarioError, match=r"\[0.001, pi/2\) rad") as caught:
+        scenario_from_dict(minimal_scenario_dict)
+    assert caught.value.field == field
+
+
 def test_intrinsics_only_gives_conservative_half_angles(minimal_scenario_dict) -> None:
     minimal_scenario_dict["camera"] = {"resolution": [640, 480],
                                        "intrinsics": [500.0, 510.0, 300.0, 250.0]}

@@ -71,6 +71,9 @@ MAX_STEPS = 200_000
 """Most integration steps of a run, ``t_max / dt`` (40 min of flight at the default 0.02 s)."""
 MAX_RESOLUTION_PX = 4096
 """Widest and tallest camera image [px]."""
+MIN_HALF_FOV_RAD = 1e-3
+"""Narrowest camera half-angle [rad] (0.057 deg, a 30 cm tag seen 300 m away fills it): below,
+the focal length in pixels overflows what the renderer and the detector can hold."""
 
 
 class ScenarioError(VisplanError):
@@ -769,9 +772,13 @@ def _validate_camera(cam: Camera) -> None:
         _check_intrinsics(cam.intrinsics, cam.resolution)
     for name in ("half_fov_h", "half_fov_v"):
         v = getattr(cam, name)
-        if not 0.0 < v < 0.5 * math.pi:
+        if not MIN_HALF_FOV_RAD <= v < 0.5 * math.pi:
+            axis = 0 if name == "half_fov_h" else 1
+            field = f"camera.{name}" if cam.intrinsics is None else f"camera.intrinsics[{axis}]"
+            given = "" if cam.intrinsics is None else f"{'fy' if axis else 'fx'} gives a half-angle that "
             raise ScenarioError(
-                f"camera.{name}", f"must lie in (0, pi/2) rad, got {v} ({math.degrees(v):g} deg)"
+                field,
+                f"{given}must lie in [{MIN_HALF_FOV_RAD:g}, pi/2) rad, got {v} ({math.degrees(v):g} deg) (docs/limits.md)",
             )
 
 

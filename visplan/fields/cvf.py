@@ -37,6 +37,10 @@ from visplan.errors import VisplanError
 from visplan.fields import horizontal, modulation, vertical
 from visplan.scenario import MissionSegment, Scenario
 
+#: States :meth:`Planner.velocity_batch` works on at once: its temporaries are a few dozen
+#: arrays of this many states, whatever the number asked for.
+BATCH_STATES = 65_536
+
 
 class PlanningError(VisplanError):
     """A start or goal the planner refuses; ``field`` names it (``start``, ``goal``, ...)."""
@@ -696,8 +700,30 @@ class Planner:
 
     # -------------------------------------------------------------- the field
     def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
-        """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y`` (scalar path)."""
-        x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
+        """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y = [x, y, z, yaw]`` (m, rad;
+        scalar path). Raises :class:`PlanningError` (field ``y``) for anything but four finite
+        numbers, or a position straight above or below a watched PoI (no bearing to it)."""
+        return self._velocity(*self._state(y))
+
+    def _state(self, y, field: str = "y") -> tuple[float, float, float, float]:
+        """``y`` as four floats, checked as :meth:`velocity` says (errors name ``field``)."""
+        if isinstance(y, np.ndarray) and y.shape != (4,):
+            raise PlanningError(field, f"expected a state [x, y, z, yaw] of shape (4,), got an array of shape {y.shape}")
+        try:
+            if len(y) != 4:
+                raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {len(y)}")
+            x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
+        except (TypeError, ValueError):
+            raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {y!r:.80}") from None
+        if not (math.isfinite(x) and math.isfinite(yy) and math.isfinite(z) and math.isfinite(psi)):
+            raise PlanningError(field, f"expected finite numbers, got [{x}, {yy}, {z}, {psi}]")
+        for poi_id, (px, py) in zip(self.poi_ids, self.pois_xy):
+            if x == px and yy == py:
+                raise PlanningError(field, f"straight above or below PoI {poi_id!r}: the bearing to it is undefined")
+        return x, yy, z, psi
+
+    def _velocity(self, x: float, yy: float, z: float, psi: float) -> tuple[float, float, float, float]:
+        """:meth:`velocity` at a state already checked (the simulation's own, every step)."""
         k = self._gain
         mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
@@ -764,8 +790,31 @@ class Planner:
         return fx, fy
 
     def velocity_batch(self, Y: np.ndarray) -> np.ndarray:
-        """:meth:`velocity` over states ``(N, 4)``, vectorised; returns ``(N, 4)``."""
-        Y = np.asarray(Y, dtype=float).reshape(-1, 4)
+        """:meth:`velocity` over states ``(N, 4)`` (or one ``(4,)``), vectorised; returns ``(N, 4)``.
+
+        Works through :data:`BATCH_STATES` states at a time, so that its memory beyond the
+        result does not grow with ``N``. Raises :class:`PlanningError` (field ``Y`` or ``Y[i]``)
+        as :meth:`velocity` does, for another shape or the first bad state."""
+        try:
+            Y = np.asarray(Y, dtype=float)
+        except (TypeError, ValueError):
+            raise PlanningError("Y", "expected states (N, 4) of numbers") from None
+        if Y.shape == (4,):
+            Y = Y[None, :]
+        if Y.ndim != 2 or Y.shape[1] != 4:
+            raise PlanningError("Y", f"expected states of shape (N, 4) [x, y, z, yaw], got shape {Y.shape}")
+        bad = ~np.isfinite(Y).all(axis=1)
+        for px, py in self.pois_xy:
+            bad |= (Y[:, 0] == px) & (Y[:, 1] == py)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            self._state(Y[i], f"Y[{i}]")  # raises, naming what is wrong with it
+        W = np.empty_like(Y)
+        for start in range(0, len(Y), BATCH_STATES):
+            W[start : start + BATCH_STATES] = self._velocity_batch(Y[start : start + BATCH_STATES])
+        return W
+
+    def _velocity_batch(self, Y: np.ndarray) -> np.ndarray:
         k = float(self.params.gain)
         mu, chi = self.mu, self.chi
         xg, yg, zg, _ = self.goal
@@ -854,7 +903,7 @@ class CvfController:
         """``(x, y, radius)`` [m]: a disc where the planar constraints hold (none at first)."""
 
     def velocity(self, t_s: float, y) -> np.ndarray:
-        w = self.planner.velocity(y)
+        w = self.planner._velocity(float(y[0]), float(y[1]), float(y[2]), float(y[3]))
         return np.array(self.guard(y, w) if self.guarded else w)
 
     def guard(self, y, w) -> tuple[float, float, float, float]:
