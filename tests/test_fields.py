@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 import visplan
@@ -174,6 +174,7 @@ _anything = st.one_of(
 
 @settings(max_examples=300)
 @given(st.integers(0, 5), _anything)
+@example(0, [1.3407807929942597e154, 0.0, 0.0, 0.0])  # far outside: its squares overflowed
 def test_a_bad_state_is_refused_with_the_one_error_naming_it(planners, index, y):
     """Whatever is passed, velocity returns four bounded finite numbers or raises PlanningError
     (a VisplanError) naming ``y``; nothing else escapes."""

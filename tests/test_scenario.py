@@ -19,6 +19,7 @@ from tests.checker import check_states, comfort_margins, occluded_region, wrap_a
 from tests.conftest import SCENARIO_DIR, bundled_scenario_paths
 from visplan.scenario import (
     AI_DECK_INTRINSICS,
+    MIN_HALF_FOV_RAD,
     Camera,
     MissionSegment,
     Obstacle,
@@ -330,9 +331,9 @@ BAD = [
     ("poi-below-floor", _set("pois.0.position", [3.0, 0.0, -0.1]), "pois[0].position",
      "outside"),
     ("fov-zero", _set("camera", {"half_fov_h": 0.0, "half_fov_v": 0.5}),
-     "camera.half_fov_h", "(0, pi/2)"),
+     "camera.half_fov_h", "[0.001, pi/2)"),
     ("fov-90", _set("camera", {"half_fov_h": 0.5, "half_fov_v": math.pi / 2}),
-     "camera.half_fov_v", "(0, pi/2)"),
+     "camera.half_fov_v", "[0.001, pi/2)"),
     ("fov-negative", _set("camera", {"half_fov_h": -0.5, "half_fov_v": 0.5}),
      "camera.half_fov_h", ""),
     ("one-half-angle", _set("camera", {"half_fov_h": 0.5}), "camera.half_fov_v", "missing"),
@@ -617,6 +618,11 @@ def scenario_dicts(draw: st.DrawFn) -> dict[str, Any]:
         camera["intrinsics"] = [draw(st.floats(1.0, 3000.0)), draw(st.floats(1.0, 3000.0)),
                                 draw(st.floats(0.5, width - 0.5)),
                                 draw(st.floats(0.5, height - 0.5))]
+        if camera_form == "intrinsics":
+            # The half-angles they give must be legal too: at least MIN_HALF_FOV_RAD.
+            fx, fy, cx, cy = camera["intrinsics"]
+            assume(min(cx, width - cx) / fx >= math.tan(MIN_HALF_FOV_RAD))
+            assume(min(cy, height - cy) / fy >= math.tan(MIN_HALF_FOV_RAD))
     d: dict[str, Any] = {
         "format": "visplan-scenario", "version": 1, "name": draw(PRINTABLE_TEXT),
         "workspace": {"min": [-3.0, -3.0, 0.0], "max": [3.0, 3.0, 2.5]},

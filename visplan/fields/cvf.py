@@ -35,7 +35,7 @@ from visplan import geometry
 from visplan.camera import fov_margins_scalar, poi_in_camera
 from visplan.errors import VisplanError
 from visplan.fields import horizontal, modulation, vertical
-from visplan.scenario import MissionSegment, Scenario
+from visplan.scenario import MAX_WORKSPACE_SIDE_M, MissionSegment, Scenario
 
 #: States :meth:`Planner.velocity_batch` works on at once: its temporaries are a few dozen
 #: arrays of this many states, whatever the number asked for.
@@ -702,7 +702,8 @@ class Planner:
     def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
         """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y = [x, y, z, yaw]`` (m, rad;
         scalar path). Raises :class:`PlanningError` (field ``y``) for anything but four finite
-        numbers, or a position straight above or below a watched PoI (no bearing to it)."""
+        numbers, a position more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one
+        straight above or below a watched PoI (no bearing to it)."""
         return self._velocity(*self._state(y))
 
     def _state(self, y, field: str = "y") -> tuple[float, float, float, float]:
@@ -717,6 +718,12 @@ class Planner:
             raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {y!r:.80}") from None
         if not (math.isfinite(x) and math.isfinite(yy) and math.isfinite(z) and math.isfinite(psi)):
             raise PlanningError(field, f"expected finite numbers, got [{x}, {yy}, {z}, {psi}]")
+        lo, hi = self.scn.workspace.min, self.scn.workspace.max
+        outside_m = max(lo[0] - x, x - hi[0], lo[1] - yy, yy - hi[1], lo[2] - z, z - hi[2])
+        if outside_m > MAX_WORKSPACE_SIDE_M:
+            raise PlanningError(
+                field, f"({x:g}, {yy:g}, {z:g}) lies {outside_m:g} m outside the workspace; at most {MAX_WORKSPACE_SIDE_M:g} m"
+            )
         for poi_id, (px, py) in zip(self.poi_ids, self.pois_xy):
             if x == px and yy == py:
                 raise PlanningError(field, f"straight above or below PoI {poi_id!r}: the bearing to it is undefined")
@@ -804,6 +811,9 @@ class Planner:
         if Y.ndim != 2 or Y.shape[1] != 4:
             raise PlanningError("Y", f"expected states of shape (N, 4) [x, y, z, yaw], got shape {Y.shape}")
         bad = ~np.isfinite(Y).all(axis=1)
+        with np.errstate(invalid="ignore"):
+            outside_m = np.maximum(np.asarray(self.scn.workspace.min) - Y[:, :3], Y[:, :3] - np.asarray(self.scn.workspace.max))
+            bad |= ~(outside_m.max(axis=1) <= MAX_WORKSPACE_SIDE_M)
         for px, py in self.pois_xy:
             bad |= (Y[:, 0] == px) & (Y[:, 1] == py)
         if bad.any():
