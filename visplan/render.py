@@ -29,6 +29,7 @@ finds in these images with what the geometry predicts.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
 from collections.abc import Sequence
@@ -313,6 +314,17 @@ def _back_to_front(s: np.ndarray, w: np.ndarray, s_view: tuple[float, float]) ->
                 heapq.heappush(ready, (int(rank[f]), f))
     return order
 
+@functools.lru_cache(maxsize=8)
+def _pixel_grid(width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pixel's column and row, ``(height, width)`` floats each, read-only: shared by the
+    renderers of one canvas size (the playground builds one for every edit of a scene)."""
+    v, u = np.mgrid[0:height, 0:width]
+    u, v = u.astype(np.float64), v.astype(np.float64)
+    u.setflags(write=False)
+    v.setflags(write=False)
+    return u, v
+
+
 class Renderer:
     """The camera view of one scenario; build once, then :meth:`render` many states.
 
@@ -376,9 +388,7 @@ class Renderer:
             )
         width, height = self._canvas_size
         self._s_view = ((-0.5 - self._cx) / self._fx, (width - 0.5 - self._cx) / self._fx)
-        v, u = np.mgrid[0:height, 0:width]
-        self._pixel_u = u.astype(np.float64)
-        self._pixel_v = v.astype(np.float64)
+        self._pixel_u, self._pixel_v = _pixel_grid(width, height)
 
     @staticmethod
     def _tag_pyramid(tag_id: int, max_cell_px: int) -> list[np.ndarray]:
