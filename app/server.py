@@ -14,6 +14,7 @@ the namespace viser's public ``client.local_storage`` reads, and the server read
 
 from __future__ import annotations
 
+import asyncio
 import errno
 import ipaddress
 import json
@@ -333,6 +334,15 @@ class Playground:
         self._janitor.join(5.0)
         self.views.stop()
         self.pool.stop()
+        # A message read before the stop waits as a task of viser's event loop until that loop
+        # comes round to it, and a loop stopped first drops it: one more round through the loop
+        # hands every message read so far to its callback.
+        loop = self.server.get_event_loop()
+        if loop.is_running():
+            try:
+                asyncio.run_coroutine_threadsafe(asyncio.sleep(0), loop).result(5.0)
+            except TimeoutError:
+                print("visplan serve: the server's event loop did not answer; stopping it anyway", file=sys.stderr)
         self.server.stop()
         # viser runs GUI callbacks on its thread pool and stop() does not wait for them; each
         # only records an edit, so waiting for those already queued is short.
