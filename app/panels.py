@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -147,6 +147,8 @@ class ClientGui:
     planner: dict[str, viser.GuiSliderHandle]
     baseline: viser.GuiDropdownHandle
     editing: tuple = ()
+    # The document's value each scenario slider was last set to (by label).
+    synced: dict[str, float] = field(default_factory=dict)
 
 
 def _user(event) -> bool:
@@ -321,9 +323,17 @@ def object_options(doc: dict) -> dict[ObjectRef, str]:
 
 
 
-def _set_slider(slider: viser.GuiSliderHandle, value: float) -> None:
-    if math.isfinite(value):
-        slider.value = float(min(max(value, slider.min), slider.max))
+def _sync_slider(gui: ClientGui, slider: viser.GuiSliderHandle, value: float) -> None:
+    """Show the document's ``value`` on ``slider`` where the document changed it. A slider whose
+    value the document has not changed since it was last set is left alone: the browser may
+    have moved it, and the edit that records that waits on viser's thread pool, which reads the
+    slider then (setting it here meanwhile would lose the edit)."""
+    if not math.isfinite(value):
+        return
+    if gui.synced.get(slider.label) == value and slider.min <= slider.value <= slider.max:
+        return
+    gui.synced[slider.label] = value
+    slider.value = float(min(max(value, slider.min), slider.max))
 
 
 
@@ -595,14 +605,14 @@ def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: s
     """Show a room's document in the browser's scenario controls (values set from Python)."""
     try:
         h, v = half_fovs(doc.get("camera", {}))
-        _set_slider(gui.half_fov_h, math.degrees(h))
-        _set_slider(gui.half_fov_v, math.degrees(v))
+        _sync_slider(gui, gui.half_fov_h, math.degrees(h))
+        _sync_slider(gui, gui.half_fov_v, math.degrees(v))
         for (index, *_), slider in zip(BOUND_SLIDERS, gui.bounds):
             value = float(doc["input_bounds"][index])
-            _set_slider(slider, math.degrees(value) if index == 3 else value)
+            _sync_slider(gui, slider, math.degrees(value) if index == 3 else value)
         for name, slider in gui.planner.items():
             if name in doc.get("planner", {}):
-                _set_slider(slider, float(doc["planner"][name]))
+                _sync_slider(gui, slider, float(doc["planner"][name]))
     except (KeyError, IndexError, TypeError, ValueError):
         pass
     options = list(object_options(doc).values()) or [NO_OBJECT]
@@ -622,10 +632,10 @@ def show_pose(gui: ClientGui, option: str, target: ObjectRef, pose: tuple[tuple[
     if gui.object_choice.value != option and option in gui.object_choice.options:
         gui.object_choice.value = option
     (x, y, z), yaw_rad = pose
-    for field, value in zip(gui.pose, (x, y, z, math.degrees(yaw_rad))):
+    for number, value in zip(gui.pose, (x, y, z, math.degrees(yaw_rad))):
         shown = round(value, 3)
-        if field.value != shown:
-            field.value = shown
+        if number.value != shown:
+            number.value = shown
     gui.pose[2].disabled = target.kind == "obstacle"
     gui.pose[3].disabled = target.kind == "poi"
 

@@ -265,3 +265,28 @@ def test_what_browsers_draw_of_a_plan_is_computed_once_and_never_crosses_process
     sent = pickle.loads(pickle.dumps(plan))
     assert sent.drawing.get("path", lambda: "computed again") == "computed again"
     assert dataclasses.replace(plan, baseline=None).drawing is not plan.drawing, "another plan, other drawings"
+
+
+def test_a_slider_the_browser_moved_is_not_set_back_before_its_edit_is_recorded():
+    """The document's values reach a browser's sliders only where the document changed them:
+    a slider the page has just moved keeps its value until viser's thread pool records the edit
+    (the playground once set it back meanwhile, and the edit was lost)."""
+    from types import SimpleNamespace
+
+    from visplan_app.panels import _sync_slider
+
+    gui = SimpleNamespace(synced={})
+    slider = SimpleNamespace(label="Gain k", min=0.1, max=3.0, value=1.0)
+    _sync_slider(gui, slider, 1.0)
+    slider.value = 2.5  # the page moved it; its edit is not recorded yet
+    _sync_slider(gui, slider, 1.0)  # another field of the document changed meanwhile
+    assert slider.value == 2.5
+    _sync_slider(gui, slider, 2.5)  # the edit recorded
+    assert slider.value == 2.5
+    _sync_slider(gui, slider, 0.7)  # undone, or another browser moved it
+    assert slider.value == 0.7
+    slider.value = 1e9  # a page that sends what no slider holds
+    _sync_slider(gui, slider, 0.7)
+    assert slider.value == 0.7
+    _sync_slider(gui, slider, float("nan"))
+    assert slider.value == 0.7
