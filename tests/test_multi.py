@@ -246,6 +246,7 @@ def test_union_agrees_with_brute_force(n, ah_deg, av_deg, seed):
     assert 0.05 < blocked.mean() < 0.95
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "pois",
     [

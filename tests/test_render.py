@@ -196,6 +196,7 @@ def layouts(draw):
     return make_scenario(obstacles, pois), cam
 
 
+@pytest.mark.slow
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(layouts())
 def test_matches_ray_casting_for_any_layout(case):
