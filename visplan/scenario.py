@@ -30,6 +30,7 @@ from importlib.resources.abc import Traversable
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import shapely
 
 from visplan.atomic import write_atomic
@@ -106,6 +107,14 @@ class Workspace:
     def __post_init__(self) -> None:
         object.__setattr__(self, "min", _floats(self.min))
         object.__setattr__(self, "max", _floats(self.max))
+
+    def beyond_reach(self, p_world) -> np.ndarray:
+        """Which positions ``(..., 3)`` [m] lie more than :data:`MAX_WORKSPACE_SIDE_M` outside
+        this box (or are not numbers): no state of a run of this scenario is there."""
+        p = np.asarray(p_world, dtype=float)
+        lo = np.asarray(self.min) - MAX_WORKSPACE_SIDE_M
+        hi = np.asarray(self.max) + MAX_WORKSPACE_SIDE_M
+        return ~np.all((p >= lo) & (p <= hi), axis=-1)
 
     @property
     def min_xy(self) -> tuple[float, float]:

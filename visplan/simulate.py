@@ -228,9 +228,7 @@ def _number_rows(value, where: str, width: int | None) -> np.ndarray:
 def _check_states(state: np.ndarray, scn: Scenario) -> None:
     """States near the workspace (a run that left it by more than the loader's reach of
     ``MAX_WORKSPACE_SIDE_M`` is not a run of this scenario) with the yaw wrapped."""
-    lo = np.asarray(scn.workspace.min) - MAX_WORKSPACE_SIDE_M
-    hi = np.asarray(scn.workspace.max) + MAX_WORKSPACE_SIDE_M
-    far = np.any((state[:, :3] < lo) | (state[:, :3] > hi), axis=1)
+    far = scn.workspace.beyond_reach(state[:, :3])
     if np.any(far):
         k = int(np.argmax(far))
         raise ScenarioError(f"state[{k}]", f"position more than {MAX_WORKSPACE_SIDE_M:g} m outside the workspace "

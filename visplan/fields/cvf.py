@@ -718,12 +718,8 @@ class Planner:
             raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {y!r:.80}") from None
         if not (math.isfinite(x) and math.isfinite(yy) and math.isfinite(z) and math.isfinite(psi)):
             raise PlanningError(field, f"expected finite numbers, got [{x}, {yy}, {z}, {psi}]")
-        lo, hi = self.scn.workspace.min, self.scn.workspace.max
-        outside_m = max(lo[0] - x, x - hi[0], lo[1] - yy, yy - hi[1], lo[2] - z, z - hi[2])
-        if outside_m > MAX_WORKSPACE_SIDE_M:
-            raise PlanningError(
-                field, f"({x:g}, {yy:g}, {z:g}) lies {outside_m:g} m outside the workspace; at most {MAX_WORKSPACE_SIDE_M:g} m"
-            )
+        if self.scn.workspace.beyond_reach((x, yy, z)):
+            raise PlanningError(field, f"({x:g}, {yy:g}, {z:g}) lies more than {MAX_WORKSPACE_SIDE_M:g} m outside the workspace")
         for poi_id, (px, py) in zip(self.poi_ids, self.pois_xy):
             if x == px and yy == py:
                 raise PlanningError(field, f"straight above or below PoI {poi_id!r}: the bearing to it is undefined")
@@ -810,10 +806,7 @@ class Planner:
             Y = Y[None, :]
         if Y.ndim != 2 or Y.shape[1] != 4:
             raise PlanningError("Y", f"expected states of shape (N, 4) [x, y, z, yaw], got shape {Y.shape}")
-        bad = ~np.isfinite(Y).all(axis=1)
-        with np.errstate(invalid="ignore"):
-            outside_m = np.maximum(np.asarray(self.scn.workspace.min) - Y[:, :3], Y[:, :3] - np.asarray(self.scn.workspace.max))
-            bad |= ~(outside_m.max(axis=1) <= MAX_WORKSPACE_SIDE_M)
+        bad = ~np.isfinite(Y).all(axis=1) | self.scn.workspace.beyond_reach(Y[:, :3])
         for px, py in self.pois_xy:
             bad |= (Y[:, 0] == px) & (Y[:, 1] == py)
         if bad.any():
