@@ -154,8 +154,11 @@ def test_a_run_that_kills_its_worker_is_a_row_and_the_sweep_ends(repo_on_path,
         "scenarios": [{"bundled": "fig6_fov45"}],
         "planners": ["naive", "tests.sweep_planners:worker_killing_planner"]}]}, ROOT)
     # Dask gives up on a task at the first worker that dies running it (by default it tries
-    # three more workers, and this run would kill each of them).
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), \
+    # three more workers, and this run would kill each of them). One task a thread on the
+    # worker at a time: by default Dask hands a one-thread worker two, and the other run, queued
+    # behind the killing one, died with it now and then.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0,
+                          "distributed.scheduler.worker-saturation": 1.0}), \
             LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
                          dashboard_address=":0") as cluster, Client(cluster) as own:
         outcome = run_sweep(spec, tmp_path, client=own, stream=None)
