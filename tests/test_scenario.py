@@ -151,10 +151,12 @@ def test_lookup_by_id(default_scenario) -> None:
     scn = default_scenario
     assert scn.poi("tag0").id == "tag0"
     assert scn.obstacle(scn.obstacles[0].id) is scn.obstacles[0]
-    with pytest.raises(KeyError, match="tag9"):
+    with pytest.raises(ScenarioError, match="tag9") as err:
         scn.poi("tag9")
-    with pytest.raises(KeyError, match="nothing"):
+    assert err.value.field == "poi_id"
+    with pytest.raises(ScenarioError, match="nothing") as err:
         scn.obstacle("nothing")
+    assert err.value.field == "obstacle_id"
 
 
 def test_workspace_helpers() -> None:
@@ -408,7 +410,10 @@ BAD = [
     ("vertex-far-outside", _set("obstacles.0.polygon", [[1e308, 1e308], [-1e308, 1e308], [0.0, -1e308]]),
      "obstacles[0].polygon[0]", "outside the workspace"),
     ("dt-too-small", _set("planner", {"dt": 1e-5}), "planner.dt", "at least 0.0001 s"),
-    ("too-many-steps", _set("planner", {"t_max": 1e5}), "planner.t_max", "at most 200000"),
+    ("too-many-steps", _set("planner", {"t_max": 1e3, "dt": 1e-3}), "planner.t_max", "at most 200000"),
+    ("flight-too-long", _set("planner", {"t_max": 5e3, "dt": 1.0}), "planner.t_max", "at most 4000 s"),
+    ("mission-leg-without-pois", _set("mission", [{"goal": [2.0, 2.5, 1.2, -0.6], "pois": []}]),
+     "mission[0].pois", "at least one PoI"),
     ("resolution-too-large", _set("camera", {"half_fov_h": 0.5, "half_fov_v": 0.5, "resolution": [10**400, 324]}),
      "camera.resolution[0]", "at most 4096 px"),
 ]
@@ -636,7 +641,7 @@ def scenario_dicts(draw: st.DrawFn) -> dict[str, Any]:
     if draw(st.booleans()):
         ids = [p["id"] for p in pois]
         d["mission"] = [{"goal": draw(state), "pois": draw(st.lists(st.sampled_from(ids),
-                                                                      unique=True))}
+                                                                      min_size=1, unique=True))}
                         for _ in range(draw(st.integers(1, 3)))]
     params = scenario_to_dict(scenario_from_dict(d))["planner"]
     params["dt"] = draw(st.floats(0.001, 0.1))

@@ -12,6 +12,20 @@ import copy
 import os
 from typing import Any, Self
 
+MAX_ECHO_CHARS = 80
+"""Longest piece of an input an error message repeats [characters] (docs/limits.md): a
+megabyte-long id is shown by its start and its length, so that an error stays one short line."""
+
+
+def echo(value: Any) -> str:
+    """``value`` as an error message shows it: its ``repr`` (which escapes control characters),
+    cut to :data:`MAX_ECHO_CHARS` characters with the full length said when it is longer."""
+    text = repr(value)
+    if len(text) <= MAX_ECHO_CHARS:
+        return text
+    whole = len(value) if isinstance(value, (str, bytes)) else len(text)
+    return f"{text[:MAX_ECHO_CHARS]}... ({whole} characters)"
+
 
 def _restore(cls: type[BaseException], args: tuple[Any, ...]) -> BaseException:
     error = cls.__new__(cls)

@@ -34,7 +34,7 @@ import numpy as np
 import shapely
 
 from visplan.atomic import write_atomic
-from visplan.errors import VisplanError
+from visplan.errors import VisplanError, echo
 
 FORMAT = "visplan-scenario"
 VERSION = 1
@@ -70,6 +70,9 @@ MIN_DT_S = 1e-4
 """Shortest integration step [s] (10 kHz, ten times the Crazyflie's control loop)."""
 MAX_STEPS = 200_000
 """Most integration steps of a run, ``t_max / dt`` (40 min of flight at the default 0.02 s)."""
+MAX_FLIGHT_S = 4000.0
+"""Longest flight a scenario plans (``t_max``) or a trajectory holds [s]: ``MAX_STEPS`` steps at
+the default 0.02 s. What films, exports and flights of a run cost grows with its duration."""
 MAX_RESOLUTION_PX = 4096
 """Widest and tallest camera image [px]."""
 MIN_HALF_FOV_RAD = 1e-3
@@ -414,19 +417,20 @@ class Scenario:
         return tuple(p.id for p in self.pois)
 
     def poi(self, poi_id: str) -> Poi:
-        """The PoI with id ``poi_id``; ``KeyError`` naming the known ids otherwise."""
+        """The PoI with id ``poi_id``; ``ScenarioError`` naming ``poi_id`` and the known ids
+        otherwise."""
         for p in self.pois:
             if p.id == poi_id:
                 return p
-        raise KeyError(f"no PoI {poi_id!r}; known: {', '.join(self.poi_ids) or 'none'}")
+        raise _unknown_id("poi_id", poi_id, self.poi_ids)
 
     def obstacle(self, obstacle_id: str) -> Obstacle:
-        """The obstacle with id ``obstacle_id``; ``KeyError`` otherwise."""
+        """The obstacle with id ``obstacle_id``; ``ScenarioError`` naming ``obstacle_id``
+        otherwise."""
         for o in self.obstacles:
             if o.id == obstacle_id:
                 return o
-        known = ", ".join(o.id for o in self.obstacles) or "none"
-        raise KeyError(f"no obstacle {obstacle_id!r}; known: {known}")
+        raise _unknown_id("obstacle_id", obstacle_id, tuple(o.id for o in self.obstacles))
 
     def with_poi(self, poi: Poi) -> Scenario:
         """A copy with the PoI of ``poi.id`` replaced by ``poi``, or ``poi`` appended."""
@@ -435,6 +439,12 @@ class Scenario:
     def with_obstacle(self, obstacle: Obstacle) -> Scenario:
         """A copy with the obstacle of ``obstacle.id`` replaced, or ``obstacle`` appended."""
         return dataclasses.replace(self, obstacles=_replace_by_id(self.obstacles, obstacle))
+
+
+def _unknown_id(argument: str, value: Any, known: Sequence[str]) -> ScenarioError:
+    shown = ", ".join(echo(k) for k in known[:MAX_POIS]) or "none"
+    more = f" and {len(known) - MAX_POIS} more" if len(known) > MAX_POIS else ""
+    return ScenarioError(argument, f"no such id {echo(value)}; known: {shown}{more}")
 
 
 def _replace_by_id(items: tuple[Any, ...], new: Any) -> tuple[Any, ...]:
@@ -479,7 +489,8 @@ def _check_keys(
     for key in d:
         if key not in allowed:
             raise ScenarioError(
-                f"{prefix}{key}", f"unknown key (allowed here: {', '.join(allowed)})"
+                f"{prefix}{key if len(key) <= MAX_ID_CHARS else echo(key)}",
+                f"unknown key (allowed here: {', '.join(allowed)})",
             )
     for key in required:
         if key not in d:
@@ -627,14 +638,20 @@ def scenario_from_dict(d: Mapping[str, Any]) -> Scenario:
     """The scenario a parsed JSON object describes; ``ScenarioError`` on the first problem."""
     d = _mapping(d, "scenario")
     if "format" in d and d["format"] != FORMAT:
-        raise ScenarioError("format", f"expected {FORMAT!r}, got {d['format']!r}")
+        raise ScenarioError("format", f"expected {FORMAT!r}, got {echo(d['format'])}")
     if "version" in d and (isinstance(d["version"], bool) or d["version"] != VERSION):
-        raise ScenarioError("version", f"unsupported {d['version']!r} (this reads {VERSION})")
+        raise ScenarioError("version", f"unsupported {echo(d['version'])} (this reads {VERSION})")
     _check_keys(d, "", _TOP_REQUIRED, _TOP_OPTIONAL)
     obstacles = _array(d.get("obstacles", []), "obstacles")
     pois = _array(d["pois"], "pois")
     if "mission" in d and not _array(d["mission"], "mission"):
         raise ScenarioError("mission", "empty; leave it out for one leg start -> goal")
+    # Counted before anything is built: a file far past the limits is refused at once.
+    _check_counts(
+        {"obstacles": len(obstacles), "pois": len(pois), "mission": len(d.get("mission", []))},
+        (len(o["polygon"]) if isinstance(o, Mapping) and isinstance(o.get("polygon"), list) else 0
+         for o in obstacles),
+    )
     scn = Scenario(
         name=_string(d.get("name", "unnamed"), "name"),
         workspace=_read_workspace(d["workspace"]),
@@ -703,40 +720,45 @@ def _unique_ids(items: Sequence[Obstacle] | Sequence[Poi], where: str) -> None:
             raise ScenarioError(f"{where}[{i}].id", "empty")
         check_text(item.id, f"{where}[{i}].id", MAX_ID_CHARS)
         if item.id in seen:
-            raise ScenarioError(f"{where}[{i}].id", f"duplicate id {item.id!r}")
+            raise ScenarioError(f"{where}[{i}].id", f"duplicate id {echo(item.id)}")
         slug = id_slug(item.id)
         if slug in slugs:
             other = items[slugs[slug]].id
             raise ScenarioError(
                 f"{where}[{i}].id",
-                f"{item.id!r} and {where}[{slugs[slug]}].id {other!r} are both {slug!r} as scene "
+                f"{echo(item.id)} and {where}[{slugs[slug]}].id {echo(other)} are both {echo(slug)} as scene "
                 "names (only ASCII letters, digits, _ and - tell ids apart there)",
             )
         seen.add(item.id)
         slugs[slug] = i
 
 
-def _check_counts(scn: Scenario) -> None:
-    """The counts and sizes of docs/limits.md."""
-    for name, items, most in (("obstacles", scn.obstacles, MAX_OBSTACLES), ("pois", scn.pois, MAX_POIS),
-                              ("mission", scn.mission, MAX_MISSION_LEGS)):
-        if len(items) > most:
-            raise ScenarioError(name, f"{len(items)} entries; at most {most} (docs/limits.md)")
+_MOST_ENTRIES = {"obstacles": MAX_OBSTACLES, "pois": MAX_POIS, "mission": MAX_MISSION_LEGS}
+
+
+def _check_counts(entries: Mapping[str, int], polygon_vertices: Iterable[int]) -> None:
+    """The counts of docs/limits.md: ``entries`` of ``obstacles``, ``pois`` and ``mission``,
+    the vertices of each obstacle's outline in turn."""
+    for name, count in entries.items():
+        if count > _MOST_ENTRIES[name]:
+            raise ScenarioError(name, f"{count} entries; at most {_MOST_ENTRIES[name]} (docs/limits.md)")
     total = 0
-    for i, obs in enumerate(scn.obstacles):
-        if len(obs.polygon) > MAX_POLYGON_VERTICES:
+    for i, count in enumerate(polygon_vertices):
+        if count > MAX_POLYGON_VERTICES:
             raise ScenarioError(
                 f"obstacles[{i}].polygon",
-                f"{len(obs.polygon)} vertices; at most {MAX_POLYGON_VERTICES} (docs/limits.md)",
+                f"{count} vertices; at most {MAX_POLYGON_VERTICES} (docs/limits.md)",
             )
-        total += len(obs.polygon)
+        total += count
         if total > MAX_TOTAL_VERTICES:
             raise ScenarioError(
                 f"obstacles[{i}].polygon",
                 f"{total} vertices in obstacles[0..{i}]; at most {MAX_TOTAL_VERTICES} in all "
                 "(docs/limits.md)",
             )
-    ws = scn.workspace
+
+
+def _check_workspace_size(ws: Workspace) -> None:
     for i, most in ((0, MAX_WORKSPACE_SIDE_M), (1, MAX_WORKSPACE_SIDE_M), (2, MAX_WORKSPACE_HEIGHT_M)):
         if ws.max[i] - ws.min[i] > most:
             raise ScenarioError(
@@ -841,6 +863,10 @@ def _validate_planner(params: PlannerParams) -> None:
         raise ScenarioError(
             "planner.eps_z", f"must be below delta ({params.delta}), got {params.eps_z}"
         )
+    if not params.t_max <= MAX_FLIGHT_S:
+        raise ScenarioError(
+            "planner.t_max", f"at most {MAX_FLIGHT_S:g} s (docs/limits.md), got {params.t_max:g}"
+        )
     if not params.dt < params.t_max:
         raise ScenarioError("planner.dt", f"must be below t_max ({params.t_max}), got {params.dt}")
     if not params.dt >= MIN_DT_S:
@@ -869,7 +895,11 @@ def validate_scenario(scn: Scenario) -> None:
             raise ScenarioError(
                 f"workspace.max[{i}]", f"must exceed workspace.min[{i}] ({lo} >= {hi})"
             )
-    _check_counts(scn)
+    _check_workspace_size(ws)
+    _check_counts(
+        {"obstacles": len(scn.obstacles), "pois": len(scn.pois), "mission": len(scn.mission)},
+        (len(obs.polygon) for obs in scn.obstacles),
+    )
     _validate_camera(scn.camera)
     _finite(scn.input_bounds, "input_bounds")
     _positive(scn.input_bounds, "input_bounds")
@@ -911,11 +941,13 @@ def validate_scenario(scn: Scenario) -> None:
         where = f"mission[{k}]"
         _finite(segment.goal, f"{where}.goal")
         _inside(ws, segment.goal, f"{where}.goal")
+        if not segment.pois:
+            raise ScenarioError(f"{where}.pois", "empty; a leg of a mission watches at least one PoI")
         for j, poi_id in enumerate(segment.pois):
             if poi_id not in known:
-                raise ScenarioError(f"{where}.pois[{j}]", f"unknown PoI {poi_id!r}")
+                raise ScenarioError(f"{where}.pois[{j}]", f"unknown PoI {echo(poi_id)}")
             if poi_id in segment.pois[:j]:
-                raise ScenarioError(f"{where}.pois[{j}]", f"PoI {poi_id!r} named twice")
+                raise ScenarioError(f"{where}.pois[{j}]", f"PoI {echo(poi_id)} named twice")
     _validate_planner(scn.planner)
 
 
@@ -1017,7 +1049,7 @@ def _reject_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     d: dict[str, Any] = {}
     for key, value in pairs:
         if key in d:
-            raise ValueError(f"duplicate key {key!r}")
+            raise ValueError(f"duplicate key {echo(key)}")
         d[key] = value
     return d
 
@@ -1047,13 +1079,20 @@ def parse_scenario_text(text: str, source: str) -> Scenario:
 
 
 def read_text_file(path: str | os.PathLike[str], max_bytes: int) -> str:
-    """The UTF-8 text of a file at most ``max_bytes`` long; ``ScenarioError`` naming the file."""
-    source = os.fspath(path)
+    """The UTF-8 text of a file at most ``max_bytes`` long; ``ScenarioError`` naming the file
+    (or the argument ``path``, when it is no file name)."""
+    # open() takes an int as a file descriptor (0: stdin) and bytes as a name: only text names.
+    source = os.fspath(path) if isinstance(path, (str, os.PathLike)) else None
+    if not isinstance(source, str):
+        raise ScenarioError("path", f"expected a file name (str or os.PathLike), got {type(path).__name__}")
+    shown = source if len(source) <= MAX_NAME_CHARS and source.isprintable() else echo(source)
     try:
-        with open(path, "rb") as f:
+        with open(source, "rb") as f:
             data = f.read(max_bytes + 1)
     except OSError as err:
-        raise ScenarioError(source, f"cannot read: {err.strerror or err}", source) from None
+        raise ScenarioError(shown, f"cannot read: {err.strerror or err}", shown) from None
+    except ValueError as err:  # a NUL character in the name
+        raise ScenarioError(shown, f"cannot read: {err}", shown) from None
     if len(data) > max_bytes:
         raise ScenarioError(
             source, f"larger than {max_bytes / 1e6:g} MB (docs/limits.md)", source
