@@ -51,7 +51,7 @@ def test_help_exits_zero(capsys, command) -> None:
 
 def test_every_documented_command_is_there() -> None:
     assert set(COMMANDS) | {"bench"} == {
-        "serve", "run", "check", "compare", "report", "film", "export", "fly", "sweep",
+        "serve", "run", "check", "compare", "report", "film", "export", "fly", "review", "sweep",
         "sweep-report", "bench"
     }
     assert PLANNERS == ("cvf", "naive", "gvg", "occmpc", "straight")

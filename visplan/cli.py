@@ -1,4 +1,4 @@
-"""The ``visplan`` command: run, check, serve, compare, report, film, export, fly, sweep, bench.
+"""The ``visplan`` command: run, check, serve, compare, report, film, export, fly, review, sweep, bench.
 
 This module owns argument parsing and the handling of bad input: a scenario or trajectory
 that cannot be used, a bad option or an unwritable output ends with one line on stderr
@@ -34,7 +34,7 @@ PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "dask": "sweep",
-                     "pyarrow": "sweep"}
+                     "pyarrow": "sweep", "rosbags": "review"}
 """Packages only some commands need -> the extra that installs them."""
 
 
@@ -177,6 +177,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gust", type=_non_negative, default=0.0, metavar="N",
                    help="peak force of one horizontal gust in N (default %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise and the gust (default %(default)s)")
+
+    p = sub.add_parser("review", help="re-check a flown flight's log against its scenario and plan (docs/review.md)")
+    p.add_argument("log", type=Path, metavar="LOG", help="a rosbag2 (its folder, sqlite3 or MCAP) or a CSV of time and pose")
+    p.add_argument("--scenario", type=Path, required=True, metavar="S")
+    p.add_argument("--plan", type=Path, metavar="TRAJ", help="the trajectory file exported and flown")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="folder of review.md, review.json, figures")
+    p.add_argument("--topic", help="the bag's pose topic (default: the one PoseStamped, Odometry, ... topic found)")
+    p.add_argument("--child-frame", metavar="FRAME", help="with --topic /tf: the body's frame")
+    p.add_argument("--log-frame", default="world", metavar="FRAME",
+                   help="the world frame the bag's poses must be in (default %(default)s)")
+    p.add_argument("--offset", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                   help="the log's origin in the scenario's frame in m (default 0 0 0)")
+    p.add_argument("--yaw", type=float, default=0.0, metavar="DEG",
+                   help="the log's x axis in the scenario's frame in deg (default %(default)s)")
+    p.add_argument("--time-zero", type=_non_negative, metavar="S",
+                   help="time zero in s after the log's first sample (default: the take-off)")
+    p.add_argument("--plan-start", type=float, metavar="S",
+                   help="the plan's start in s from time zero (default: least squares)")
+    p.add_argument("--hold", type=_non_negative, default=2.0, metavar="S",
+                   help="seconds after the plan's end still checked (default %(default)s)")
+    p.add_argument("--window", type=float, nargs=2, metavar=("FROM", "TO"), help="check these seconds instead")
+    p.add_argument("--columns", default="plain", metavar="MAP",
+                   help="a CSV's columns: a preset (plain, cflib) and/or key=column pairs (default %(default)s)")
+    p.add_argument("--frames", type=Path, metavar="DIR", help="onboard camera frames named by their time")
 
     from visplan.sweep.example import EXAMPLE
 
@@ -389,6 +413,37 @@ def cmd_fly(args: argparse.Namespace) -> int | None:
     return fly_file(args.trajectory, Disturbance(args.noise, args.gust, seed=args.seed))
 
 
+def cmd_review(args: argparse.Namespace) -> int:
+    from visplan.export import load_flight
+    from visplan.review import (
+        LogError,
+        LogFrame,
+        ReviewOptions,
+        format_summary,
+        load_log,
+        parse_column_map,
+        review,
+        write_review,
+    )
+
+    scn = load_scenario(args.scenario)
+    plan = None if args.plan is None else load_flight(args.plan)
+    if args.plan_start is not None and plan is None:
+        raise BadInput("--plan-start: needs --plan")
+    out = _folder_target(args.out, "--out")
+    try:
+        frame = LogFrame(tuple(args.offset), math.radians(args.yaw), args.log_frame, args.time_zero)
+        options = ReviewOptions(args.plan_start, args.hold, None if args.window is None else tuple(args.window))
+        log = load_log(args.log, args.topic, args.child_frame, args.log_frame, parse_column_map(args.columns),
+                       args.frames)
+        result = review(log, scn, plan, frame, options)
+    except LogError as err:
+        raise (err.with_path(args.log) if err.path is None and err.field is None else err) from None
+    path = write_review(result, out)
+    print(f"{format_summary(result)}; wrote {path}")
+    return 0 if result.in_view else 1
+
+
 def cmd_sweep(args: argparse.Namespace) -> int | None:
     from visplan.sweep.spec import load_spec
 
@@ -430,6 +485,7 @@ COMMANDS = {
     "film": cmd_film,
     "export": cmd_export,
     "fly": cmd_fly,
+    "review": cmd_review,
     "sweep": cmd_sweep,
     "sweep-report": cmd_sweep_report,
 }

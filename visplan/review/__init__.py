@@ -40,13 +40,14 @@ from visplan.review.logs import (
     read_camera_frames,
     read_csv,
 )
-from visplan.review.report import review_json, write_review
+from visplan.review.report import format_summary, review_json, write_review
 from visplan.scenario import Scenario
 from visplan.simulate import Trajectory
 
 __all__ = [
     "COLUMN_PRESETS", "SAFETY", "VISIBILITY", "Alignment", "Breach", "CameraFrame", "ColumnMap", "FlightLog",
-    "FlightReview", "Flown", "LogError", "LogFrame", "ReviewOptions", "align_plan", "breaches", "load_log",
+    "FlightReview", "Flown", "LogError", "LogFrame", "ReviewOptions", "align_plan", "breaches", "format_summary",
+    "load_log",
     "parse_column_map", "read_bag", "read_camera_frames", "read_csv", "review", "review_flight", "review_json",
     "to_scenario", "write_review",
 ]

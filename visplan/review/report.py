@@ -246,3 +246,19 @@ def write_review(review: FlightReview, out_dir: str | os.PathLike[str]) -> Path:
         figures.append(tracking)
     write_atomic(out / "review.json", json.dumps(review_json(review), indent=1) + "\n")
     return write_atomic(out / "review.md", review_markdown(review, out, figures))
+
+
+def format_summary(review: FlightReview) -> str:
+    """What ``visplan review`` prints: the verdict, one line per loss, the tracking error."""
+    lines = []
+    for b in review.losses:
+        lines.append(f"lost {b.poi} at {b.start_s:.3f} s for {b.length_s:.2f} s{' (to the end)' if b.ongoing else ''}: "
+                     f"{b.constraint} ({CONSTRAINT_WORDS[b.constraint]}), worst {b.worst_margin_m:+.3f} m")
+    for b in review.violations:
+        lines.append(f"broke {b.constraint} at {b.start_s:.3f} s for {b.length_s:.2f} s: worst {b.worst_margin_m:+.3f} m")
+    if review.tracking:
+        tr = review.tracking
+        lines.append(f"tracking error against the plan: max {100 * tr['max_m']:.1f} cm, rms {100 * tr['rms_m']:.1f} cm")
+    lines.append("every watched PoI stayed in view" if review.in_view
+                 else f"{len(review.losses)} visibility loss(es) on {len(review.t_s)} states checked")
+    return "\n".join(lines)
