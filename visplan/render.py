@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 import heapq
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import cast
@@ -41,8 +42,9 @@ import numpy as np
 import shapely
 
 from visplan.camera import Pinhole, R_world_cam
+from visplan.errors import VisplanError, echo
 from visplan.geometry import convex_partition
-from visplan.scenario import Scenario
+from visplan.scenario import MAX_WORKSPACE_SIDE_M, Scenario, validate_scenario
 from visplan.tags import printed_side_m, tag_image, tag_mounts
 
 _SHIFT = 4
@@ -378,6 +380,7 @@ class Renderer:
                 distorted, ph.K, np.array(ph.distortion), R=np.eye(3), P=ph.K,
                 criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10),
             ).reshape(ph.height, ph.width, 2)
+            self._check_canvas(undistorted)
             lo = np.floor(undistorted.reshape(-1, 2).min(axis=0)) - 2
             hi = np.ceil(undistorted.reshape(-1, 2).max(axis=0)) + 2
             self._canvas_size = (int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1)
@@ -389,6 +392,17 @@ class Renderer:
         width, height = self._canvas_size
         self._s_view = ((-0.5 - self._cx) / self._fx, (width - 0.5 - self._cx) / self._fx)
         self._pixel_u, self._pixel_v = _pixel_grid(width, height)
+
+    def _check_canvas(self, undistorted: np.ndarray) -> None:
+        """A lens model the canvas can undo: every pixel's ray found, within a canvas of at most
+        :data:`MAX_CANVAS_SCALE` times the image's sides (a wild model would ask for gigabytes)."""
+        ph = self.pinhole
+        span = np.ptp(undistorted.reshape(-1, 2), axis=0) if np.isfinite(undistorted).all() else None
+        if span is None or span[0] > MAX_CANVAS_SCALE * ph.width or span[1] > MAX_CANVAS_SCALE * ph.height:
+            raise VisplanError(
+                f"{echo(tuple(ph.distortion))} cannot be undone over the image: it maps its pixels "
+                f"{'nowhere' if span is None else f'over {span[0]:.3g} x {span[1]:.3g} px'}; at most "
+                f"{MAX_CANVAS_SCALE:g} times the image's sides (docs/limits.md)", "distortion")
 
     @staticmethod
     def _tag_pyramid(tag_id: int, max_cell_px: int) -> list[np.ndarray]:
@@ -783,6 +797,48 @@ def _boxes_meet(bbox: np.ndarray, rois: np.ndarray) -> np.ndarray:
     return cast(np.ndarray, np.asarray(meets).any(axis=1))
 
 
+MAX_CANVAS_SCALE = 4.0
+"""Widest undistorted canvas a lens model may ask for, in image sides (the AI-deck's: 1.4)."""
+MAX_BLUR_PX = 100.0
+"""Largest blur sigma of :func:`camera_view` [px]: a third of the AI-deck image."""
+MAX_NOISE_GREY = 1000.0
+"""Largest noise sigma of :func:`camera_view` [grey levels]: already four times the range."""
+
+
+def _real(value: object) -> float | None:
+    """``value`` as a float when it is a finite real number (not a boolean), else ``None``."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        return None
+    try:
+        number = float(value)
+    except (OverflowError, TypeError, ValueError):
+        return None
+    return number if math.isfinite(number) else None
+
+
+def _numbers(values: object, field: str, count: int, what: str) -> tuple[float, ...]:
+    """Exactly ``count`` finite real numbers, from a sequence or a 1-d array; a
+    :class:`VisplanError` naming ``field`` otherwise."""
+    if isinstance(values, np.ndarray) and values.shape != (count,):
+        raise VisplanError(f"expected {what} of shape ({count},), got an array of shape {values.shape}", field)
+    if isinstance(values, str | bytes | bytearray) or not isinstance(values, Sequence | np.ndarray):
+        raise VisplanError(f"expected {what}, got {type(values).__name__}", field)
+    if len(values) != count:
+        raise VisplanError(f"expected {what}, got {len(values)} values", field)
+    parsed = [_real(v) for v in values]
+    for i, v in enumerate(parsed):
+        if v is None:
+            raise VisplanError(f"expected a finite real number, got {echo(values[i])}", f"{field}[{i}]")
+    return tuple(cast(list[float], parsed))
+
+
+def _bounded(value: object, field: str, most: float) -> float:
+    number = _real(value)
+    if number is None or not 0.0 <= number <= most:
+        raise VisplanError(f"expected a number in [0, {most:g}] (docs/limits.md), got {echo(value)}", field)
+    return number
+
+
 def camera_view(
     scn: Scenario, y: Sequence[float] | np.ndarray, *, distortion: tuple[float, float, float, float, float] | None = None,
     blur: float = 0.0, noise: float = 0.0, rng: np.random.Generator | None = None,
@@ -790,5 +846,25 @@ def camera_view(
     """Grey image ``(H, W)`` uint8 of scenario ``scn`` from state ``y = [x, y, z, yaw]``.
 
     One-off convenience over :class:`Renderer`; build a ``Renderer`` to render many frames.
+    Every argument is checked: ``y`` four finite numbers at most ``MAX_WORKSPACE_SIDE_M``
+    outside the workspace; ``distortion`` ``None`` or five finite numbers the canvas can undo;
+    ``blur`` and ``noise`` within :data:`MAX_BLUR_PX` and :data:`MAX_NOISE_GREY`; ``rng`` a
+    ``numpy.random.Generator`` or ``None``. Anything else raises :class:`VisplanError` naming
+    the argument.
     """
-    return Renderer(scn, distortion=distortion).render(y, blur=blur, noise=noise, rng=rng)
+    if not isinstance(scn, Scenario):
+        raise VisplanError(f"expected a visplan.Scenario, got {type(scn).__name__}", "scn")
+    validate_scenario(scn)
+    state = _numbers(y, "y", 4, "a state [x, y, z, yaw] of 4 numbers")
+    if scn.workspace.beyond_reach(state[:3]):
+        raise VisplanError(
+            f"({state[0]:g}, {state[1]:g}, {state[2]:g}) lies more than {MAX_WORKSPACE_SIDE_M:g} m outside the "
+            "workspace", "y")
+    lens = None if distortion is None else cast(
+        tuple[float, float, float, float, float],
+        _numbers(distortion, "distortion", 5, "plumb-bob coefficients (k1, k2, p1, p2, k3)"))
+    blur_px = _bounded(blur, "blur", MAX_BLUR_PX)
+    noise_grey = _bounded(noise, "noise", MAX_NOISE_GREY)
+    if rng is not None and not isinstance(rng, np.random.Generator):
+        raise VisplanError(f"expected a numpy.random.Generator or None, got {type(rng).__name__}", "rng")
+    return Renderer(scn, distortion=lens).render(np.asarray(state), blur=blur_px, noise=noise_grey, rng=rng)
