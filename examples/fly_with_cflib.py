@@ -8,8 +8,9 @@
 Put the Crazyflie on the floor under the flight's first point (the script refuses to fly from
 more than ``--max-start-distance`` away, since the way there is not checked against the
 scenario's obstacles). The script resets the position estimator and waits until it has
-settled, takes off straight up to the first point, hovers, runs the trajectory and lands, and
-lands on any error or Ctrl-C on the way. The CSV holds absolute positions in the scenario's
+settled, takes off straight up to the first point, hovers, runs the trajectory and lands at its
+current yaw, and lands on any error or Ctrl-C on the way; any failure (no radio, no Crazyflie,
+a lost link, a failed upload) ends in one line on stderr after landing, exit code 1. The CSV holds absolute positions in the scenario's
 frame, so it is started with ``relative_position=False``: the Crazyflie needs a position
 estimate (motion capture, Lighthouse or Loco) in that frame.
 
@@ -180,8 +181,8 @@ def fly(link, parts: Sequence[np.ndarray], max_start_distance_m: float = 0.3, ta
         hand_over_s: float = 0.3, sleep: Callable[[float], None] = time.sleep) -> None:
     """Check the estimate and the start, take off, run the parts back to back, land.
 
-    Lands (and stops the motors) on any exception once the motors may be running, then
-    re-raises it.
+    Lands at the current yaw (and stops the motors) on any exception once the motors may be
+    running, then re-raises it; a landing that fails too raises a ``FlightError`` naming both.
     """
     link.reset_estimator()
     x, y, z, yaw = start_state(parts[0])
@@ -214,14 +215,31 @@ def fly(link, parts: Sequence[np.ndarray], max_start_distance_m: float = 0.3, ta
                 trajectory_id = load(k + 1)
             # The part ends at rest: waiting past its end only lengthens the hover at the joint.
             sleep(max(0.0, float(np.sum(part[:, 0])) + hand_over_s - (time.monotonic() - started)))
-    except BaseException:
-        commander.land(0.0, takeoff_s)
-        sleep(takeoff_s + 0.5)
-        commander.stop()
+    except BaseException as exc:
+        try:
+            land(commander, takeoff_s, sleep)
+        except Exception as landing:
+            # The first failure is the one to report; a landing lost with it is worth its words.
+            raise FlightError(f"{describe(exc)}; landing failed too: {describe(landing)}") from exc
         raise
-    commander.land(0.0, takeoff_s)
-    sleep(takeoff_s + 0.5)
+    land(commander, takeoff_s, sleep)
+
+
+def land(commander, duration_s: float, sleep: Callable[[float], None]) -> None:
+    """Land straight down at the current yaw (``yaw=None``: a target yaw of 0 would turn the
+    Crazyflie on the way down) and stop the motors."""
+    commander.land(0.0, duration_s, yaw=None)
+    sleep(duration_s + 0.5)
     commander.stop()
+
+
+def describe(exc: BaseException) -> str:
+    """One line for any failure: the message alone for a ``FlightError``, with the kind of
+    error otherwise (cflib reports a missing radio or a lost link as a bare ``Exception``)."""
+    if isinstance(exc, KeyboardInterrupt):
+        return "interrupted"
+    text = " ".join(str(exc).split()) or "no message"
+    return text if isinstance(exc, FlightError) else f"{type(exc).__name__}: {text}"
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -250,12 +268,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from cflib.crazyflie import Crazyflie
     from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 
-    cflib.crtp.init_drivers()
+    # Whatever goes wrong (no radio, no Crazyflie at the URI, a lost link, a failed upload,
+    # Ctrl-C), fly() has landed by the time it arrives here: one line says what it was.
     try:
+        cflib.crtp.init_drivers()
         with SyncCrazyflie(args.uri, cf=Crazyflie(rw_cache="./cache")) as scf:
             fly(CrazyflieLink(scf), parts, args.max_start_distance, hand_over_s=args.hand_over)
-    except FlightError as exc:
-        print(exc, file=sys.stderr)
+    except (Exception, KeyboardInterrupt) as exc:
+        print(f"{args.uri}: flight failed: {describe(exc)}", file=sys.stderr)
         return 1
     return 0
 

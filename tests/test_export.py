@@ -8,6 +8,7 @@ tests' independent checker.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import io
 import json
@@ -523,7 +524,7 @@ def test_retiming_is_monotone_and_rests_at_every_stop(legs_s, slowdown, ramp_s):
         assert np.all(np.abs(clock.plan_time(around) - clock.plan_time(np.array([t_stop]))) <= 1e-9)
     np.testing.assert_allclose(clock.plan_time(clock.flight_time(sigma[::40])), sigma[::40], atol=1e-9)
     lengths = np.diff(stops)
-    assert clock.duration_s == pytest.approx(np.sum(slowdown * lengths + np.minimum(ramp_s, slowdown * lengths)))
+    assert clock.duration_s == pytest.approx(np.sum(slowdown * lengths + ramp_s))
 
 
 def test_a_mission_waypoint_becomes_a_stop(tmp_path):
@@ -847,21 +848,23 @@ def test_mjcf_onboard_camera_finds_the_mounted_tags_from_the_plan_and_none_from_
 
 
 class _FakeCommander:
-    def __init__(self, log, fail_on=None):
-        self.log, self.fail_on = log, fail_on
+    def __init__(self, log, fail_on=()):
+        self.log, self.fail_on, self.calls = log, fail_on, []
+        self.error: BaseException = RuntimeError("radio link lost")
 
     def __getattr__(self, name):
         def call(*args, **kwargs):
             self.log.append(name)
-            if name == self.fail_on:
-                raise RuntimeError("radio link lost")
+            self.calls.append((name, args, kwargs))
+            if name in self.fail_on:
+                raise self.error
         return call
 
 
 class _FakeLink:
     """Stands in for a connected Crazyflie: memory acked, commands logged, a fixed estimate."""
 
-    def __init__(self, position, fail_on=None):
+    def __init__(self, position, fail_on=()):
         from cflib.crazyflie.mem import MemoryElement, TrajectoryMemory
 
         self.log = []
@@ -894,10 +897,59 @@ def test_example_checks_the_start_and_lands_on_any_error(zigzag_csv):
     assert near.log[:2] == ["reset_estimator", "define_trajectory"]
     assert near.log.count("start_trajectory") == len(parts) and near.log[-2:] == ["land", "stop"]
 
-    failing = _FakeLink([x, y, 0.0], fail_on="start_trajectory")
+    failing = _FakeLink([x, y, 0.0], fail_on=("start_trajectory",))
     with pytest.raises(RuntimeError, match="radio link lost"):
         fly.fly(failing, parts, sleep=lambda s: None)
     assert failing.log[-2:] == ["land", "stop"]
+    # Every landing keeps the yaw the Crazyflie has (cflib: yaw=None), none turns to yaw 0.
+    for link in (near, failing):
+        landings = [call for call in link.commander.calls if call[0] == "land"]
+        assert landings and all(kwargs.get("yaw", 0.0) is None for _, _, kwargs in landings)
+    lost = _FakeLink([x, y, 0.0], fail_on=("start_trajectory", "land"))
+    with pytest.raises(fly.FlightError, match="radio link lost; landing failed too"):
+        fly.fly(lost, parts, sleep=lambda s: None)
+
+
+@pytest.mark.parametrize("failure", ["no radio", "upload", "interrupt"])
+def test_example_turns_every_failure_into_one_line_after_landing(zigzag_csv, capsys, monkeypatch, failure):
+    pytest.importorskip("cflib")
+    import cflib.crazyflie.syncCrazyflie as sync
+    import cflib.crtp
+
+    fly = _load_example()
+    _, out, _ = zigzag_csv
+    x, y, _, _ = fly.start_state(fly.read_pieces(out))
+    link = _FakeLink([x, y, 0.0])
+
+    class _Connection:
+        def __init__(self, uri, cf=None):
+            if failure == "no radio":
+                raise Exception("Cannot find a Crazyradio Dongle")  # what cflib raises
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(cflib.crtp, "init_drivers", lambda: None)
+    monkeypatch.setattr(sync, "SyncCrazyflie", _Connection)
+    monkeypatch.setattr(fly, "CrazyflieLink", lambda scf: link)
+    monkeypatch.setattr(fly, "fly", functools.partial(fly.fly, sleep=lambda s: None))
+    if failure == "upload":
+        # The second part's upload fails while the first one flies.
+        uploads = iter([True, False])
+        monkeypatch.setattr(type(link.trajectory_mem), "write_data_sync", lambda self, start_addr=0: next(uploads))
+    if failure == "interrupt":
+        link.commander.fail_on, link.commander.error = ("start_trajectory",), KeyboardInterrupt()
+    assert fly.main([str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    expected = {"no radio": "Cannot find a Crazyradio Dongle", "upload": "trajectory upload failed",
+                "interrupt": "interrupted"}[failure]
+    assert expected in err[0] and "flight failed" in err[0]
+    if failure != "no radio":
+        assert link.log[-2:] == ["land", "stop"], "the line comes after the landing"
 
 
 def test_example_names_a_missing_or_mismatched_file_in_one_line(zigzag_csv, tmp_path, capsys):

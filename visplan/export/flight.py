@@ -79,8 +79,9 @@ class FitOptions:
     10 m/s^3 is at most 1.3 rad/s (73 deg/s) of roll or pitch rate fed forward."""
     max_pieces_per_upload: int = TRAJECTORY_MEMORY_BYTES // PIECE_BYTES
     """Pieces one upload may hold (31 fill the Crazyflie's memory; smaller for a coarser budget)."""
-    max_uploads: int = 4
-    """Consecutive uploads a flight may use; more than one splits it into double-buffered parts."""
+    max_uploads: int = 16
+    """Consecutive uploads a flight may use; more than one splits it into double-buffered parts
+    (16 parts of 15 pieces: several minutes of flight)."""
     slowdowns: tuple[float, ...] = (1.0, 1.05, 1.1, 1.2, 1.35, 1.5, 2.0)
     """Clock slowdowns tried in turn on a leg that is too fast for the bounds or the limits."""
     ramp_s: float = 1.0
@@ -90,9 +91,15 @@ class FitOptions:
     the axes, as at a mission's waypoint) becomes a stop: the flight comes to rest there, so the
     fit turns the plan's corner exactly instead of rounding it."""
     min_leg_s: float = 0.2
-    """Plan time (s) kept between stops; a sharp turn closer to the previous one is rounded."""
+    """Plan time (s) kept between the plan's sharp turns taken as stops; a sharp turn closer to
+    the previous one is rounded, unless a further stop is needed there."""
+    min_stop_gap_s: float = 0.02
+    """Plan time (s) kept between a further stop (or a joint between uploads) and any other
+    stop: one step of a plan at 50 Hz, so that a tight turn can be flown as straight moves
+    from rest to rest, one plan step each."""
     max_stops: int = 24
-    """Stops (rests between the start and the end) a flight may make."""
+    """Further stops the re-timing may add to cure acceleration and jerk peaks; a mission's
+    waypoints, the plan's sharp turns and the joints between uploads come on top."""
     initial_piece_s: float = 2.0
     """Piece duration of the first, coarsest fit (s)."""
     min_piece_s: float = 0.1
@@ -254,12 +261,18 @@ class _Schedule:
     def retiming(self, options: FitOptions) -> Retiming:
         return Retiming.make(self.stops, [options.slowdowns[k] for k in self.levels], options.ramp_s)
 
-    def add_stop(self, sigma: float, options: FitOptions) -> bool:
-        """Make the plan time ``sigma`` a stop, if it keeps ``min_leg_s`` from the others."""
-        if len(self.stops) - 2 >= options.max_stops:
+    further: int = 0
+    """Stops added to cure acceleration and jerk peaks (what ``FitOptions.max_stops`` counts)."""
+
+    def add_stop(self, sigma: float, options: FitOptions, further: bool = True) -> bool:
+        """Make the plan time ``sigma`` a stop, if it keeps ``min_stop_gap_s`` from the others
+        and, for a ``further`` stop (not a joint between uploads), the budget has room."""
+        if further and self.further >= options.max_stops:
             return False
-        if min(abs(sigma - s) for s in self.stops) < options.min_leg_s:
+        # A plan step's own length off by round-off still counts as one step.
+        if min(abs(sigma - s) for s in self.stops) < options.min_stop_gap_s - 1e-9:
             return False
+        self.further += further
         # The stop becomes a break: the nearest break moves onto it when that keeps the pieces
         # long enough, so the piece count does not grow.
         breaks = self.sigma_breaks.copy()
@@ -293,14 +306,13 @@ def _initial_breaks(stops: Sequence[float], retiming: Retiming, options: FitOpti
     return sigma_breaks
 
 
-def _sharpest_turn(plan: PlanSamples, sigma: float, input_bounds: np.ndarray, window_s: float) -> float:
-    """The plan time within ``window_s`` of ``sigma`` where the plan's velocity turns most."""
+def _turns_near(plan: PlanSamples, sigma: float, input_bounds: np.ndarray, window_s: float) -> list[float]:
+    """The plan times within ``window_s`` of ``sigma`` where the plan's velocity turns, the
+    sharpest first, then ``sigma`` itself."""
     velocity = np.diff(plan.states, axis=0) / np.diff(plan.t_s)[:, None]
     jump = np.max(np.abs(np.diff(velocity, axis=0)) / input_bounds, axis=1)
-    near = np.flatnonzero(np.abs(plan.t_s[1:-1] - sigma) <= window_s)
-    if near.size == 0:
-        return sigma
-    return float(plan.t_s[1 + near[np.argmax(jump[near])]])
+    near = np.flatnonzero((np.abs(plan.t_s[1:-1] - sigma) <= window_s) & (jump > 0.0))
+    return [float(plan.t_s[1 + k]) for k in near[np.argsort(-jump[near], kind="stable")]] + [sigma]
 
 
 def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: PlanSamples,
@@ -321,16 +333,21 @@ def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: P
                 cruise = name != "input" and not bool(retiming.in_ramp(np.array([t]))[0])
                 faulty_legs[leg] = (float(values[k]), t, cruise)
     changed = False
-    # Stops first, from the last leg back, so that the legs' indices stay valid while inserting.
+    # From the last leg back, so that the legs' indices stay valid while inserting stops. A
+    # peak while cruising asks for a stop first; one in a ramp (or a speed) for a slower clock
+    # first, and for a stop once the leg's clock is the slowest allowed: the shorter legs on
+    # either side of it never reach full speed.
     for leg in sorted(faulty_legs, reverse=True):
         _, t_worst, cruise = faulty_legs[leg]
-        if cruise:
-            sigma = float(retiming.plan_time(np.array([t_worst]))[0])
-            turn = _sharpest_turn(plan, sigma, input_bounds, options.min_leg_s)
-            if schedule.add_stop(turn, options) or schedule.add_stop(sigma, options):
-                changed = True
-                continue
-        if schedule.levels[leg] + 1 < len(options.slowdowns):
+        slower = schedule.levels[leg] + 1 < len(options.slowdowns)
+        if not cruise and slower:
+            schedule.levels[leg] += 1
+            changed = True
+            continue
+        sigma = float(retiming.plan_time(np.array([t_worst]))[0])
+        if any(schedule.add_stop(turn, options) for turn in _turns_near(plan, sigma, input_bounds, options.min_leg_s)):
+            changed = True
+        elif slower:
             schedule.levels[leg] += 1
             changed = True
     return changed
@@ -355,7 +372,8 @@ def _fix_parts(parts: list[tuple[int, int]], schedule: _Schedule, options: FitOp
     changed = False
     for a, b in reversed(parts):
         if b - a > options.pieces_per_part:
-            changed |= schedule.add_stop(float(schedule.sigma_breaks[a + options.pieces_per_part]), options)
+            changed |= schedule.add_stop(float(schedule.sigma_breaks[a + options.pieces_per_part]), options,
+                                         further=False)
     return changed
 
 
@@ -383,8 +401,7 @@ def fit_flight(
     speed_ratio = float(np.max(np.abs(plan_velocity) / input_bounds))
     first_level = next((k for k, s in enumerate(options.slowdowns) if s >= speed_ratio - 1e-9),
                        len(options.slowdowns) - 1)
-    turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s,
-                             max_turns=min(options.max_stops, options.max_pieces - 1))
+    turns = plan.sharp_turns(input_bounds, options.stop_jump, options.min_leg_s, max_turns=options.max_pieces - 1)
     stops = [0.0, *(float(t) for t in turns), plan.duration_s]
     levels = [first_level] * (len(stops) - 1)
     schedule = _Schedule(stops, levels, _initial_breaks(stops, Retiming.make(stops, options.slowdowns[first_level],
@@ -452,11 +469,18 @@ def _fit_and_check(
     margins_fn: MarginsFn,
     options: FitOptions,
 ) -> tuple[PiecewisePoly, FlightCheck]:
-    """The fit with the schedule's breaks (the stops among them), and its check."""
-    sigma_breaks = schedule.sigma_breaks
-    t_breaks = retiming.flight_time(sigma_breaks)
-    rest_breaks = np.searchsorted(sigma_breaks, schedule.stops)
-    t_breaks[rest_breaks] = retiming.flight_stops_s
+    """The fit with the schedule's breaks (the stops among them), and its check.
+
+    A break that is not a stop and lies within ``min_piece_s`` of flight time of a stop is
+    dropped from the schedule (a stop added next to it would make a piece too short to hold).
+    """
+    t_breaks = retiming.flight_time(schedule.sigma_breaks)
+    t_breaks[np.searchsorted(schedule.sigma_breaks, schedule.stops)] = retiming.flight_stops_s
+    is_stop = np.isin(schedule.sigma_breaks, schedule.stops)
+    gap_to_stop = np.min(np.abs(t_breaks[:, None] - retiming.flight_stops_s[None, :]), axis=1)
+    keep = is_stop | (gap_to_stop >= options.min_piece_s)
+    schedule.sigma_breaks, t_breaks = schedule.sigma_breaks[keep], t_breaks[keep]
+    rest_breaks = np.searchsorted(schedule.sigma_breaks, schedule.stops)
 
     def target(t_s: np.ndarray) -> np.ndarray:
         return plan.at(retiming.plan_time(t_s))
@@ -482,7 +506,7 @@ def _refusal(
     ) or f"the upload budget ({len(parts)} parts of {', '.join(str(b - a) for a, b in parts)} pieces)"
     text = (
         f"no fit within the budget ({options.max_pieces} pieces in up to {options.max_uploads} uploads, "
-        f"{options.max_stops} stops, slowdown up to {options.slowdowns[-1]:g}) keeps every constraint and "
+        f"{options.max_stops} further stops, slowdown up to {options.slowdowns[-1]:g}) keeps every constraint and "
         f"limit; the last one tried ({poly.n_pieces} pieces, {len(retiming.stops_s) - 2} stops, slowdown up to "
         f"{retiming.slowdown:g}) breaks {broken}"
     )

@@ -193,8 +193,8 @@ class Retiming:
     ``d sigma / dt`` rises from 0 to ``1 / slowdown`` along a quintic smootherstep over
     ``ramp_s`` (so the rate's first two derivatives vanish at rest too), stays there, and falls
     back to 0 over the last ``ramp_s``. A ramp costs ``ramp_s / 2`` of extra time: a leg of plan
-    length ``L`` lasts ``slowdown * L + ramp_s`` (a short leg gets shorter ramps, ``slowdown * L``
-    each). Following the plan on this clock keeps its path and its yaw along the path, slows
+    length ``L`` lasts ``slowdown * L + ramp_s``; one too short to cruise (``slowdown * L <
+    ramp_s``) ramps up over half of that and down over the other half. Following the plan on this clock keeps its path and its yaw along the path, slows
     every speed of a leg by at least its slowdown (accelerations by its square), and turns a
     sharp turn of the plan, where a single integrator's velocity jumps, into a smooth stop and
     start.
@@ -230,11 +230,18 @@ class Retiming:
 
     @property
     def _legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per leg: plan length, slowdown, ramp and flight duration (s)."""
+        """Per leg: plan length, clock rate while cruising, ramp and flight duration (s).
+
+        A leg lasts ``slowdown * L + ramp_s`` whatever its length. One shorter than its ramps
+        (``slowdown * L < ramp_s``) never cruises: its clock speeds up over half of it and slows
+        down over the other half, to a peak rate below ``1 / slowdown`` that still covers ``L``.
+        """
         length = np.diff(self.stops_s)
         slowdown = np.asarray(self.slowdowns)
-        ramp = np.minimum(self.ramp_s, slowdown * length)
-        return length, slowdown, ramp, slowdown * length + ramp
+        duration = slowdown * length + self.ramp_s
+        ramp = np.minimum(self.ramp_s, 0.5 * duration)
+        # A ramp covers half of what cruising would over its time: L = rate (duration - ramp).
+        return length, length / (duration - ramp), ramp, duration
 
     @property
     def flight_stops_s(self) -> np.ndarray:
@@ -258,12 +265,12 @@ class Retiming:
 
     def plan_time(self, t_s: np.ndarray) -> np.ndarray:
         """``sigma(t)`` (s of plan time) at flight times ``t_s`` ``(N,)``, clipped to the flight."""
-        _, slowdown_all, ramp_all, duration_all = self._legs
+        _, rate_all, ramp_all, duration_all = self._legs
         flight_stops = self.flight_stops_s
         t_s = np.clip(np.asarray(t_s, dtype=float), 0.0, flight_stops[-1])
         leg = self.leg_of(t_s)
         tau, ramp, duration = t_s - flight_stops[leg], ramp_all[leg], duration_all[leg]
-        rate = 1.0 / slowdown_all[leg]
+        rate = rate_all[leg]
         head = rate * ramp * _smootherstep_integral(np.clip(tau / ramp, 0.0, 1.0))
         middle = rate * np.clip(tau - ramp, 0.0, duration - 2.0 * ramp)
         tail = rate * ramp * (0.5 - _smootherstep_integral(np.clip((duration - tau) / ramp, 0.0, 1.0)))
