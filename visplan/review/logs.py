@@ -183,29 +183,34 @@ def _messages(reader: Any, connections: Sequence[Any]) -> Iterator[tuple[Any, in
         yield connection, received_ns, reader.deserialize(raw, connection.msgtype)
 
 
-def _candidates(reader: Any, world_frame: str) -> list[_Candidate]:
-    found = []
+def _candidates(reader: Any, world_frame: str) -> tuple[list[_Candidate], set[str]]:
+    """The topics (and ``/tf`` frames moved relative to ``world_frame``) that hold poses, best
+    first, and the parent frames of the ``/tf`` frames that are not."""
+    found, other_parents = [], set()
     for connection in reader.connections:
         if connection.msgcount == 0:
             continue
         if connection.msgtype == TF_MESSAGE:
-            # A frame moved relative to the world frame comes first; one moved relative to
-            # another frame is found too, so that a bag in the wrong frame is refused as such.
-            links = {(t.child_frame_id, t.header.frame_id.lstrip("/") == world_frame.lstrip("/"))
-                     for _, _, msg in _messages(reader, [connection]) for t in msg.transforms}
-            found += [_Candidate(connection.topic, TF_MESSAGE, child, 3 if in_world else 4)
-                      for child, in_world in links]
+            links = {(t.child_frame_id, t.header.frame_id) for _, _, msg in _messages(reader, [connection])
+                     for t in msg.transforms}
+            found += [_Candidate(connection.topic, TF_MESSAGE, child, 3) for child, parent in links
+                      if parent.lstrip("/") == world_frame.lstrip("/")]
+            other_parents |= {parent for _, parent in links if parent.lstrip("/") != world_frame.lstrip("/")}
             continue
         _, _, first = next(_messages(reader, [connection]))
         if _pose_fields(first) is not None:
             rank = {POSE_STAMPED: 0, ODOMETRY: 1}.get(connection.msgtype, 2)
             found.append(_Candidate(connection.topic, connection.msgtype, None, rank))
-    return sorted(set(found), key=lambda c: (c.rank, c.topic, c.child_frame or ""))
+    return sorted(set(found), key=lambda c: (c.rank, c.topic, c.child_frame or "")), other_parents
 
 
 def _read_pose_topic(reader: Any, topic: str | None, child_frame: str | None, world_frame: str) -> FlightLog:
     if topic is None:
-        found = _candidates(reader, world_frame)
+        found, other_parents = _candidates(reader, world_frame)
+        if not found and other_parents:
+            raise LogError(f"no pose topic, and /tf moves no frame relative to the world frame {world_frame!r} "
+                           f"(only relative to {', '.join(map(repr, sorted(other_parents)))}; --log-frame names "
+                           "the log's world frame)", "--topic")
         if not found:
             raise LogError(f"no pose topic in the bag (none of its topics, {_topics(reader)}, holds a pose "
                            "or a transform)", "--topic")
