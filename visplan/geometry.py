@@ -341,6 +341,16 @@ class RadialFunction:
             for k, ((t0, sweep), nxt) in enumerate(zip(ordered, ordered[1:] + ordered[:1]))
         )
 
+    @property
+    def table(self) -> tuple[np.ndarray, np.ndarray, bool]:
+        """What the C kernel packs: the rows ``(start, end, ax, ay, bx, by)`` sorted by start,
+        the boundary segments ``(ax, ay, ex, ey)`` that bound the ray test, and whether the
+        region is star-shaped about the PoI (else :meth:`boundary_distance` is 0)."""
+        rows = np.array(self._rows, dtype=float).reshape(-1, 6)
+        columns = self._boundary_columns
+        segments = np.column_stack(columns[:4]) if columns is not None else np.zeros((0, 4))
+        return rows, segments, self._star
+
     def edge(self, theta_rad: float) -> tuple[float, float, float, float] | None:
         """The boundary edge ``(ax, ay, bx, by)`` (relative to the PoI) that the ray crosses."""
         theta = math.atan2(math.sin(theta_rad), math.cos(theta_rad))
@@ -462,6 +472,12 @@ class BoundaryFeatures:
                        for ax, ay, bx, by in self.segments[:, :4].tolist()]
         self._origin_x, self._origin_y = float(lo[0]), float(lo[1])
         self._last_i, self._last_j = self._shape[0] - 1, self._shape[1] - 1
+
+    @property
+    def grid(self) -> tuple[float, float, float, int, int]:
+        """The bucket grid: its corner ``(x, y)`` [m], cell side [m] and cell counts along x
+        and y (cell ``(i, j)`` is the flat index ``i * nj + j``)."""
+        return self._origin_x, self._origin_y, self._cell_m, self._shape[0], self._shape[1]
 
     def _fill(self, cells: np.ndarray) -> None:
         """Candidate lists of ``cells`` (flat indices) not built yet: the segments that can be

@@ -349,6 +349,10 @@ class MissionController:
         return last and self._pending_switch is None and goal_reached(self.scn, y, self.segments[-1].goal)
 
     def _advance(self, y) -> None:
+        self._advance_leg(y)
+        self._advance_segment(y)
+
+    def _advance_leg(self, y) -> None:
         nxt = self._leg_index + 1
         if nxt < len(self._planners):
             # Move on once inside the next leg's cell, and only then: the straight way to a
@@ -356,6 +360,10 @@ class MissionController:
             # cell (MissionPlanner.legs), and the robot converges to it, so it gets there.
             if min(self._planners[nxt].planner_margins(y).values()) > self._advance_depth_m[self._leg_index]:
                 self._use_leg(nxt)
+
+    def _advance_segment(self, y) -> None:
+        """The step's decision on the mission's segments: a pending switch, or the next segment
+        once this one's goal is reached (the C kernel flies the steps between them)."""
         if self._pending_switch is not None:
             if self._can_start_segment(y):
                 self._switch(self._pending_switch, y)

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from visplan import kernel as kernel_module
 from visplan import metrics
 from visplan.atomic import write_atomic
 from visplan.baselines import CONTROLLERS
@@ -295,7 +296,7 @@ def mission_controller(
 
 def simulate(
     scn: Scenario, planner: str = "cvf", scene: SceneGeometry | None = None, guarded: bool = True,
-    guard_bound: bool = True,
+    guard_bound: bool = True, kernel: str | None = None,
 ) -> Trajectory:
     """Run the whole mission with the named controller (``visplan.baselines.CONTROLLERS``).
 
@@ -306,6 +307,9 @@ def simulate(
     ``guard_bound=False`` has the guard check every step in full instead of skipping the checks
     that a bound from the last full one proves (:class:`visplan.fields.cvf.CvfController`): the
     same flight, slower; the reference the bound is tested against.
+    ``kernel``: ``c`` flies the CVF's steps in the C kernel, ``python`` in the Python reference
+    (default: ``$VISPLAN_KERNEL``, else ``c``; :mod:`visplan.kernel`). With the C kernel a stop
+    check is called every :data:`visplan.kernel.STOP_CHECK_STEPS` steps.
 
     Raises ``PlanningError`` (a ``ValueError`` with ``field``) when the CVF refuses a start or goal,
     :class:`Cancelled` when the stop check of an enclosing :func:`stop_when` says so.
@@ -316,6 +320,15 @@ def simulate(
     controller = mission_controller(scn, planner, scene, guarded, guard_bound)
     y = tuple(float(v) for v in scn.start)
     controller.start(y)
+    module = kernel_module.extension(kernel) if planner == "cvf" else None
+    if module is not None:
+        from visplan.mission import MissionController
+
+        assert isinstance(controller, MissionController), "the CVF's controller"
+        flight = kernel_module.fly(controller, y, n_max, stop, module)
+        reached = controller.finished(tuple(flight.states[-1]))
+        return _trajectory(scn, planner, dt, flight.states, flight.inputs, flight.active_pois, reached,
+                           flight.step_s, flight.guard_interventions, None)
     states = [y]
     inputs = []
     active = []
@@ -334,15 +347,18 @@ def simulate(
         states.append(y)
     reached = controller.finished(y)
     active.append(list(controller.active_pois))
-    state_arr = np.array(states, dtype=float)
-    input_arr = np.array(inputs, dtype=float).reshape(-1, 4)
-    times_arr = np.array(times)
+    return _trajectory(scn, planner, dt, np.array(states, dtype=float), np.array(inputs, dtype=float).reshape(-1, 4),
+                       active, reached, np.array(times), controller.guard_interventions, controller.solve_times_s)
+
+
+def _trajectory(scn: Scenario, planner: str, dt: float, state_arr: np.ndarray, input_arr: np.ndarray,
+                active: list[list[str]], reached: bool, times_arr: np.ndarray, interventions: int | None,
+                solves: list[float] | None) -> Trajectory:
+    """A flown run with its per-step margins and metrics."""
     per_step = metrics.trajectory_margins(scn, state_arr, active)
     run_metrics = metrics.trajectory_metrics(scn, state_arr, input_arr, active, times_arr, per_step)
-    interventions = controller.guard_interventions
     if interventions is not None:
         run_metrics["guard_interventions"] = int(interventions)
-    solves = controller.solve_times_s
     if solves:
         # An MPC holds its input between solves: its update time above is mostly the held
         # calls, so the solves are reported on their own.
@@ -352,12 +368,12 @@ def simulate(
         scenario=scn,
         planner=planner,
         dt=dt,
-        t=np.arange(len(states)) * dt,
+        t=np.arange(len(state_arr)) * dt,
         state=state_arr,
         input=input_arr,
         active_pois=active,
         reached=reached,
-        time_to_goal=len(inputs) * dt if reached else None,
+        time_to_goal=len(input_arr) * dt if reached else None,
         metrics=run_metrics,
         update_times_s=times_arr,
         margins=per_step,

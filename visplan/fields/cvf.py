@@ -32,6 +32,7 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from visplan import geometry
+from visplan import kernel as kernel_module
 from visplan.camera import fov_margins_scalar, poi_in_camera
 from visplan.errors import VisplanError
 from visplan.fields import horizontal, modulation, vertical
@@ -233,6 +234,8 @@ class SceneGeometry:
         self._virtual: dict[frozenset, BaseGeometry] = {}
         self._working: dict[frozenset, BaseGeometry] = {}
         self._planners: dict[tuple, Planner] = {}
+        self.kernel_cache = kernel_module.PackCache()
+        """What the C kernel's packing of this scene's planners shares (:mod:`visplan.kernel`)."""
 
     def _inner_box(self, margin_m: float):
         lo, hi = self.ws_min_xy, self.ws_max_xy
@@ -404,8 +407,14 @@ class Planner:
     def __init__(
         self, scn: Scenario, segment: MissionSegment | None = None,
         reference_xy: Sequence[float] | None = None, scene: SceneGeometry | None = None,
+        kernel: str | None = None,
     ) -> None:
         self.scn = scn
+        self.kernel_choice = kernel
+        """``c``, ``python`` or ``None`` (``$VISPLAN_KERNEL``, else ``c``): who computes
+        :meth:`velocity` and :meth:`velocity_batch` (:mod:`visplan.kernel`)."""
+        self._kernel: kernel_module.KernelPlanner | None = None
+        self._chosen_kernel: tuple[kernel_module.KernelPlanner | None] | None = None
         self.scene = scene if scene is not None else SceneGeometry(scn)
         _check_tracking_margin(self.scene)
         segment = segment if segment is not None else scn.segments()[0]
@@ -467,6 +476,19 @@ class Planner:
         """The barrier's outer threshold for this goal (the scenario's ``mu`` or less)."""
         self.chi = min(float(params.chi), 0.5 * self.mu)
         """The barrier's pole for this goal (the scenario's ``chi`` or less)."""
+
+    def kernel(self, module) -> kernel_module.KernelPlanner:
+        """This planner opened in the C kernel ``module`` (packed on first use)."""
+        if self._kernel is None:
+            self._kernel = kernel_module.KernelPlanner(self, module)
+        return self._kernel
+
+    def _c_kernel(self) -> kernel_module.KernelPlanner | None:
+        """The planner in the C kernel when that is selected and built, else ``None``."""
+        if self._chosen_kernel is None:
+            module = kernel_module.extension(self.kernel_choice)
+            self._chosen_kernel = (None if module is None else self.kernel(module),)
+        return self._chosen_kernel[0]
 
     @cached_property
     def modulation_geometry(self) -> ModulationGeometry:
@@ -704,7 +726,9 @@ class Planner:
         scalar path). Raises :class:`PlanningError` (field ``y``) for anything but four finite
         numbers, a position more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one
         straight above or below a watched PoI (no bearing to it)."""
-        return self._velocity(*self._state(y))
+        state = self._state(y)
+        c_kernel = self._c_kernel()
+        return c_kernel.velocity(*state) if c_kernel is not None else self._velocity(*state)
 
     def _state(self, y, field: str = "y") -> tuple[float, float, float, float]:
         """``y`` as four floats, checked as :meth:`velocity` says (errors name ``field``)."""
@@ -812,6 +836,9 @@ class Planner:
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             self._state(Y[i], f"Y[{i}]")  # raises, naming what is wrong with it
+        c_kernel = self._c_kernel()
+        if c_kernel is not None:
+            return c_kernel.velocity_batch(Y)
         W = np.empty_like(Y)
         for start in range(0, len(Y), BATCH_STATES):
             W[start : start + BATCH_STATES] = self._velocity_batch(Y[start : start + BATCH_STATES])
