@@ -449,10 +449,12 @@ def test_mjcf_start_view_sees_each_tag_where_the_camera_model_puts_it(cvf_run, t
     scn = traj.scenario
     assert set(found) == {poi.tag_id for poi in scn.pois}
     assert scn.camera.resolution == (324, 324)
-    focal_px = 648.0 / math.tan(scn.camera.half_fov_v)
+    # The planner's camera in both axes: its half-angles span half the image each way.
+    focal_px = 648.0 / np.tan([scn.camera.half_fov_h, scn.camera.half_fov_v])
+    assert scn.camera.half_fov_h != scn.camera.half_fov_v
     for poi in scn.pois:
         xc, yc, zc = poi_in_camera(np.asarray(poi.position), np.asarray(scn.start))
-        predicted = np.array([648.0 + focal_px * xc / zc, 648.0 + focal_px * yc / zc])
+        predicted = 648.0 + focal_px * np.array([xc, yc]) / zc
         assert np.linalg.norm(np.asarray(found[poi.tag_id]) - predicted) <= 3.0
 
 

@@ -13,12 +13,13 @@ zone around it), a fraction of a millimetre proud of the white card ``tag:<id>:b
 it, so that from behind a tag shows blank card, never a mirrored marker. A tag within
 :data:`MOUNT_DISTANCE_M` of an obstacle's face or a workspace wall is mounted on it: the card
 lies flush on that face, facing out of it; a free-standing tag faces the mean position the plan
-watches it from. Sites ``workspace`` (the flight box, visual only), ``start`` and ``goal``;
+watches it from, unless that card would reach into an obstacle or through a wall
+(:func:`tag_mounts`). Sites ``workspace`` (the flight box, visual only), ``start`` and ``goal``;
 camera ``start_view``, the onboard camera at the start state.
 
 The drone: mocap body ``drone`` (a Crazyflie-sized box, visual only, so that it never
 collides in a replay) with the onboard camera ``onboard`` looking along the body's x axis, with
-the scenario's vertical field of view. With a flight, one keyframe per ``1 / replay_hz`` s of
+the scenario's field of view in both axes at its resolution (:func:`camera_intrinsics`). With a flight, one keyframe per ``1 / replay_hz`` s of
 it (``time`` in s of flight, ``mpos`` the position, ``mquat`` the attitude that its
 acceleration asks for, :mod:`visplan.export.flatness`) replays it: ``mj_resetDataKeyframe(model,
 data, k)`` then ``mj_forward`` puts the drone, and its camera, where the flight is at key
@@ -57,12 +58,17 @@ MARKER_THICKNESS_M = 0.0002
 MOUNT_DISTANCE_M = 0.05
 """A PoI this close to a face (m) is a tag mounted on that face."""
 
+GEOMETRY_TOL_M = 1e-6
+"""Lengths that differ by less (m) are the same: a micrometre, far above the rounding of a
+scenario's coordinates and far below anything a card's placement shows."""
+
 DRONE_HALF_SIZE_M = (0.046, 0.046, 0.015)
 """Half extents of the drone's box (m): a Crazyflie 2.1 is about 92 mm motor to motor."""
 
 
 def _fmt(values: Sequence[float] | np.ndarray) -> str:
-    return " ".join(f"{float(v):.6g}" for v in np.ravel(values))
+    # 10 significant digits: a flush card stays flush (6 would move a vertex 4 m out by up to 5 um).
+    return " ".join(f"{float(v):.10g}" for v in np.ravel(values))
 
 
 @dataclass(frozen=True)
@@ -98,39 +104,107 @@ def _faces(scn: Scenario) -> list[tuple[str, np.ndarray, np.ndarray]]:
 def tag_mounts(
     scn: Scenario, states: np.ndarray | None, active_pois: Sequence[Sequence[str]] | None
 ) -> dict[str, TagMount]:
-    """Each tag's card: on the nearest face within :data:`MOUNT_DISTANCE_M`, else free-standing
-    and facing the mean position of the plan's states that watch it (the start without a plan,
-    or if it is never watched)."""
+    """Each tag's card, placed from the scene's geometry.
+
+    A tag within :data:`MOUNT_DISTANCE_M` of a face (an obstacle's or a workspace wall; the
+    distance compared to :data:`GEOMETRY_TOL_M`, so a tag placed exactly that far is mounted
+    whatever the rounding of its coordinates) is mounted on the nearest one: the card's back
+    flush on that face, facing out of it, slid along it where it would overhang the face's end. Any other stands free just behind the PoI, facing the
+    mean position of the plan's states that watch it (the start without a plan, or if it is
+    never watched). A free card that would reach into an obstacle or through a wall is turned
+    to face out of the nearest face it enters, and where even that card would not be clear
+    (at a corner), mounted on that face.
+    """
     faces = _faces(scn)
     mounts = {}
     for poi in scn.pois:
         p = np.asarray(poi.position, dtype=float)
-        best = None
-        for name, a, b in faces:
-            edge = b - a
-            u = float(np.clip(np.dot(p[:2] - a, edge) / np.dot(edge, edge), 0.0, 1.0))
-            foot = a + u * edge
-            distance = float(np.linalg.norm(p[:2] - foot))
-            if distance <= MOUNT_DISTANCE_M and (best is None or distance < best[0]):
-                # The outside of a -> b is on its right: normal (e_y, -e_x).
-                normal = np.array([edge[1], -edge[0]]) / np.linalg.norm(edge)
-                plane_foot = p[:2] - np.dot(p[:2] - a, normal) * normal
-                best = (distance, name, normal, plane_foot)
-        if best is not None:
-            _, name, normal, foot = best
-            mounts[poi.id] = TagMount(normal, np.array([foot[0], foot[1], p[2]]), name)
+        half_side = 0.5 * printed_side_m(poi.tag_size)
+        placed = sorted(((_face_distance(p[:2], a, b), name, a, b) for name, a, b in faces), key=lambda f: f[0])
+        distance, name, a, b = placed[0]
+        if distance <= MOUNT_DISTANCE_M + GEOMETRY_TOL_M:
+            mounts[poi.id] = _mounted(p, name, a, b, half_side)
             continue
-        viewpoints = np.asarray(scn.start[:2])[None, :]
-        if states is not None and active_pois is not None:
-            watching = np.array([poi.id in active for active in active_pois], dtype=bool)
-            if watching.any():
-                viewpoints = np.asarray(states)[watching, :2]
-        direction = viewpoints.mean(axis=0) - p[:2]
-        norm = float(np.hypot(*direction))
-        normal = direction / norm if norm > 1e-9 else np.array([-1.0, 0.0])
-        # The card stands just behind the PoI, so its printed face is the visible point.
-        mounts[poi.id] = TagMount(normal, p - TAG_THICKNESS_M * np.array([normal[0], normal[1], 0.0]), "")
+        facing = _free_card(p, _viewpoint_direction(scn, poi.id, p, states, active_pois))
+        entered = [(name, a, b) for _, name, a, b in placed if _card_enters(scn, name, facing, half_side)]
+        if entered:
+            name, a, b = entered[0]
+            turned = _free_card(p, _outward_normal(a, b))
+            clear = not any(_card_enters(scn, other, turned, half_side) for _, other, _, _ in placed)
+            facing = turned if clear else _mounted(p, name, a, b, half_side)
+        mounts[poi.id] = facing
     return mounts
+
+
+def _face_distance(p_xy: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance (m) in the floor plan from ``p_xy`` to the face ``a -> b``."""
+    edge = b - a
+    u = float(np.clip(np.dot(p_xy - a, edge) / np.dot(edge, edge), 0.0, 1.0))
+    return float(np.linalg.norm(p_xy - (a + u * edge)))
+
+
+def _outward_normal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The free side of ``a -> b`` is on its right: normal ``(e_y, -e_x)``."""
+    edge = b - a
+    return np.array([edge[1], -edge[0]]) / np.linalg.norm(edge)
+
+
+def _mounted(p: np.ndarray, name: str, a: np.ndarray, b: np.ndarray, half_side_m: float) -> TagMount:
+    """The card flush on the face ``a -> b``, its centre level with the PoI at the PoI's foot on
+    the face, slid along the face as far as it takes to lie within it (centred on a face
+    narrower than the card)."""
+    normal = _outward_normal(a, b)
+    length = float(np.linalg.norm(b - a))
+    along = (b - a) / length
+    u = float(np.dot(p[:2] - a, along))
+    u = float(np.clip(u, half_side_m, length - half_side_m)) if length >= 2.0 * half_side_m else 0.5 * length
+    foot = a + u * along
+    return TagMount(normal, np.array([foot[0], foot[1], p[2]]), name)
+
+
+def _free_card(p: np.ndarray, normal_xy: np.ndarray) -> TagMount:
+    """A free card facing ``normal_xy``, standing just behind the PoI, so that its printed face
+    is the visible point."""
+    return TagMount(normal_xy, p - TAG_THICKNESS_M * np.array([normal_xy[0], normal_xy[1], 0.0]), "")
+
+
+def _viewpoint_direction(scn: Scenario, poi_id: str, p: np.ndarray, states: np.ndarray | None,
+                         active_pois: Sequence[Sequence[str]] | None) -> np.ndarray:
+    """Unit floor-plan direction from the PoI to the mean position it is watched from."""
+    viewpoints = np.asarray(scn.start[:2])[None, :]
+    if states is not None and active_pois is not None:
+        watching = np.array([poi_id in active for active in active_pois], dtype=bool)
+        if watching.any():
+            viewpoints = np.asarray(states)[watching, :2]
+    direction = viewpoints.mean(axis=0) - p[:2]
+    norm = float(np.hypot(*direction))
+    return direction / norm if norm > 1e-9 else np.array([-1.0, 0.0])
+
+
+def card_footprint(mount: TagMount, half_side_m: float) -> shapely.Polygon:
+    """The floor plan of a tag's card and its printed face: ``2 half_side_m`` wide, from the
+    card's back to the face's front."""
+    n = np.asarray(mount.normal_xy, dtype=float)
+    right = np.array([-n[1], n[0]])
+    back = np.asarray(mount.back_xyz, dtype=float)[:2]
+    depth = TAG_THICKNESS_M + 0.5 * MARKER_THICKNESS_M
+    return shapely.Polygon([back - half_side_m * right, back + half_side_m * right,
+                            back + half_side_m * right + depth * n, back - half_side_m * right + depth * n])
+
+
+def _card_enters(scn: Scenario, support: str, mount: TagMount, half_side_m: float) -> bool:
+    """Whether the card reaches into the obstacle ``obstacle:<id>`` (within its height) or
+    through the wall ``wall:<side>`` by more than :data:`GEOMETRY_TOL_M`."""
+    card = card_footprint(mount, half_side_m)
+    kind, _, name = support.partition(":")
+    if kind == "wall":
+        inside = shapely.box(*scn.workspace.min_xy, *scn.workspace.max_xy).buffer(GEOMETRY_TOL_M, join_style="mitre")
+        return not inside.covers(card)
+    obstacle = next(o for o in scn.obstacles if o.id == name)
+    z = float(mount.back_xyz[2])
+    if z - half_side_m >= obstacle.top(scn.workspace) or z + half_side_m <= scn.workspace.floor:
+        return False
+    return shapely.Polygon(obstacle.polygon).buffer(-GEOMETRY_TOL_M, join_style="mitre").intersects(card)
 
 
 def scene_mjcf(
@@ -210,17 +284,17 @@ def scene_mjcf(
                       quat=_fmt([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]), rgba=rgba)
 
     x, y, z, yaw = scn.start
+    lens = camera_intrinsics(scn)
     # MuJoCo cameras look along their -z with +y up: x right = (sin, -cos, 0) gives -z forward.
-    fovy = f"{math.degrees(2.0 * scn.camera.half_fov_v):.6g}"
     ET.SubElement(world, "camera", name="start_view", pos=_fmt([x, y, z]),
-                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]), fovy=fovy)
+                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]), **lens)
 
     drone = ET.SubElement(world, "body", name="drone", mocap="true", pos=_fmt([x, y, z]),
                           quat=_fmt([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]))
     ET.SubElement(drone, "geom", name="drone", type="box", size=_fmt(DRONE_HALF_SIZE_M), rgba="0.15 0.15 0.15 1",
                   contype="0", conaffinity="0")
     # Body x forward: camera x right = body -y, camera y up = body z.
-    ET.SubElement(drone, "camera", name="onboard", pos="0 0 0", xyaxes="0 -1 0 0 0 1", fovy=fovy)
+    ET.SubElement(drone, "camera", name="onboard", pos="0 0 0", xyaxes="0 -1 0 0 0 1", **lens)
     if flight is not None:
         keyframe = ET.SubElement(root, "keyframe")
         for t, position, quat in zip(*replay_poses(flight, replay_hz)):
@@ -229,6 +303,20 @@ def scene_mjcf(
 
     ET.indent(root)
     return ET.tostring(root, encoding="unicode") + "\n"
+
+
+def camera_intrinsics(scn: Scenario) -> dict[str, str]:
+    """MJCF attributes of a pinhole camera with the planner's field of view in both axes.
+
+    A sensor ``2 tan(half_fov_h)`` by ``2 tan(half_fov_v)`` at a focal length of 1 sees
+    exactly ``2 half_fov_h`` across and ``2 half_fov_v`` up and down; ``resolution`` is the
+    scenario camera's, so that a render at that resolution (or any multiple of it) has the
+    planner's image, pixel for pixel. (``fovy`` alone would give the horizontal FoV that the
+    render's aspect makes of it.)
+    """
+    cam = scn.camera
+    return {"resolution": _fmt(cam.resolution), "focal": "1 1",
+            "sensorsize": _fmt([2.0 * math.tan(cam.half_fov_h), 2.0 * math.tan(cam.half_fov_v)])}
 
 
 def replay_poses(flight: PiecewisePoly, rate_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
