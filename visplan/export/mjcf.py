@@ -286,15 +286,15 @@ def scene_mjcf(
     x, y, z, yaw = scn.start
     lens = camera_intrinsics(scn)
     # MuJoCo cameras look along their -z with +y up: x right = (sin, -cos, 0) gives -z forward.
-    ET.SubElement(world, "camera", name="start_view", pos=_fmt([x, y, z]),
-                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]), **lens)
+    ET.SubElement(world, "camera", lens, name="start_view", pos=_fmt([x, y, z]),
+                  xyaxes=_fmt([math.sin(yaw), -math.cos(yaw), 0.0, 0.0, 0.0, 1.0]))
 
     drone = ET.SubElement(world, "body", name="drone", mocap="true", pos=_fmt([x, y, z]),
                           quat=_fmt([math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw)]))
     ET.SubElement(drone, "geom", name="drone", type="box", size=_fmt(DRONE_HALF_SIZE_M), rgba="0.15 0.15 0.15 1",
                   contype="0", conaffinity="0")
     # Body x forward: camera x right = body -y, camera y up = body z.
-    ET.SubElement(drone, "camera", name="onboard", pos="0 0 0", xyaxes="0 -1 0 0 0 1", **lens)
+    ET.SubElement(drone, "camera", lens, name="onboard", pos="0 0 0", xyaxes="0 -1 0 0 0 1")
     if flight is not None:
         keyframe = ET.SubElement(root, "keyframe")
         for t, position, quat in zip(*replay_poses(flight, replay_hz)):
