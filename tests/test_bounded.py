@@ -208,3 +208,60 @@ def test_load_scenario_takes_any_value_raising_only_the_one_error(path) -> None:
 def test_any_json_like_document_raises_only_the_one_error(doc) -> None:
     with pytest.raises(ScenarioError):
         scenario_from_dict(doc)
+
+
+# ------------------------------------------------------------- a run's duration
+
+
+def _sparse_trajectory(tmp_path: Path, dt_s: float, states: int) -> Path:
+    """A valid run of the bundled default, its first ``states`` states stretched to ``dt_s``."""
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("default")
+    d = visplan.simulate(dataclasses.replace(scn, planner=dataclasses.replace(scn.planner, t_max=3.0)),
+                         planner="naive").to_json()
+    d["dt"] = dt_s
+    d["t"] = [k * dt_s for k in range(states)]
+    for name, count in (("state", states), ("active_pois", states), ("input", states - 1)):
+        d[name] = d[name][:count]
+    return _write(tmp_path / f"dt{dt_s:g}.json", d)
+
+
+@pytest.mark.parametrize("command", ["film", "export", "fly"])
+def test_a_run_longer_than_the_flight_limit_is_refused_before_any_work(command, tmp_path) -> None:
+    path = _sparse_trajectory(tmp_path, 100.0, 60)
+    extra = {"film": ["--out", "f.mp4"], "export": ["--format", "setpoints-csv", "--out", "f.csv"]}
+    done = run_visplan(command, path.name, *extra.get(command, []), cwd=tmp_path)
+    assert done.returncode == 2
+    assert done.stderr == (f"visplan {command}: {path.name}: t: 59 steps of dt = 100 s last 5900 s; "
+                           "at most 4000 s (docs/limits.md)\n")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+def test_a_film_draws_each_state_once_however_many_frames_show_it(tmp_path, monkeypatch) -> None:
+    from visplan import film as film_module
+    from visplan.simulate import load_trajectory
+
+    traj = load_trajectory(_sparse_trajectory(tmp_path, 2.0, 6))
+    drawn: list[int] = []
+    original = film_module._state_frame
+    monkeypatch.setattr(film_module, "_state_frame", lambda t, k, *a: drawn.append(k) or original(t, k, *a))
+    frames = [(n, total) for n, total, _ in film_module.film_frames(traj, 15.0)]
+    assert len(frames) == frames[0][1] == 10 * 15 + 1
+    assert drawn == list(range(6))
+
+
+@pytest.mark.parametrize("fps", [0, -1.0, float("nan"), 1e9, "15", True])
+def test_a_film_refuses_a_frame_rate_it_cannot_hold(fps, tmp_path) -> None:
+    from visplan.film import film
+
+    with pytest.raises(VisplanError) as err:
+        film(tmp_path / "none.json", tmp_path / "f.mp4", fps=fps)
+    assert err.value.field == "fps"
+
+
+def test_fly_refuses_a_negative_seed(tmp_path) -> None:
+    path = _sparse_trajectory(tmp_path, 0.02, 10)
+    done = run_visplan("fly", path.name, "--seed", "-5", cwd=tmp_path)
+    assert done.returncode == 2 and len(done.stderr.splitlines()) == 1
+    assert "--seed: must be a whole number >= 0, got -5" in done.stderr

@@ -305,8 +305,17 @@ def test_compare_report_film_export_bench_dispatch(capsys, monkeypatch, tmp_path
     assert run_cli(capsys, "film", "t.json", "--out", tmp_path / "f.gif")[0] == 1
     assert film.calls == [((Path("t.json"), tmp_path / "f.gif"), {"progress": sys.stderr})]
 
-    assert run_cli(capsys, "export", "t.json", "--format", "mjcf", "--out", "s.xml")[0] == 2
-    assert export.calls == [((Path("t.json"), "mjcf", Path("s.xml")),
+    # The command line loads the trajectory first to check its duration: a real file.
+    import dataclasses
+
+    from visplan import simulate
+    from visplan.scenario import load_bundled_scenario
+
+    scn = load_bundled_scenario("fig6_fov45")
+    traj = _write(tmp_path, "t.json", simulate(dataclasses.replace(
+        scn, planner=dataclasses.replace(scn.planner, t_max=0.5))).to_json())
+    assert run_cli(capsys, "export", traj, "--format", "mjcf", "--out", "s.xml")[0] == 2
+    assert export.calls == [((traj, "mjcf", Path("s.xml")),
                              {"force": False, "rate_hz": 50.0})]
 
     assert run_cli(capsys, "bench", "--quick", "-n", "3")[0] == 0

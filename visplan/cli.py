@@ -98,6 +98,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {value}")
+    return value
+
+
 def _non_negative(text: str) -> float:
     try:
         value = float(text)
@@ -176,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="standard deviation of the position estimate's noise in m (default %(default)s)")
     p.add_argument("--gust", type=_non_negative, default=0.0, metavar="N",
                    help="peak force of one horizontal gust in N (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the noise and the gust (default %(default)s)")
+    p.add_argument("--seed", type=_seed, default=0, help="seed of the noise and the gust, a whole number >= 0 "
+                   "(default %(default)s)")
 
     p = sub.add_parser("review", help="re-check a flown flight's log against its scenario and plan (docs/review.md)")
     p.add_argument("log", type=Path, metavar="LOG", help="a rosbag2 (its folder, sqlite3 or MCAP) or a CSV of time and pose")
@@ -399,9 +410,23 @@ def cmd_film(args: argparse.Namespace) -> int | None:
     return film(args.trajectory, args.out.expanduser(), progress=sys.stderr)
 
 
+def _flight_time_checked(path: Path) -> None:
+    """Refuse a trajectory file whose run lasts past ``MAX_FLIGHT_S`` before its export or
+    flight does work in proportion to that duration."""
+    from visplan.scenario import check_flight_time
+    from visplan.simulate import load_trajectory
+
+    traj = load_trajectory(path)
+    try:
+        check_flight_time(traj.dt, len(traj.t) - 1)
+    except ScenarioError as err:
+        raise err.with_path(path) from None
+
+
 def cmd_export(args: argparse.Namespace) -> int | None:
     from visplan.export import export
 
+    _flight_time_checked(args.trajectory)
     return export(
         args.trajectory, args.fmt, args.out.expanduser(), force=args.force, rate_hz=args.rate
     )
@@ -410,6 +435,7 @@ def cmd_export(args: argparse.Namespace) -> int | None:
 def cmd_fly(args: argparse.Namespace) -> int | None:
     from visplan.fly import Disturbance, fly_file
 
+    _flight_time_checked(args.trajectory)
     return fly_file(args.trajectory, Disturbance(args.noise, args.gust, seed=args.seed))
 
 

@@ -21,7 +21,9 @@ import numpy as np
 
 from visplan.atomic import WriteError, atomic_path
 from visplan.crosscheck import detect_tags, expected_tag_views, sample_times, tag_detector
+from visplan.errors import VisplanError, echo
 from visplan.render import Renderer
+from visplan.scenario import ScenarioError, check_flight_time
 
 VIEW_PX = 324
 """Side of each panel of a film frame [px] (the AI-deck's image size)."""
@@ -151,19 +153,30 @@ def film_frames(traj, fps: float):
     background = top.background(scn)
     top.path(background, traj.state, (215, 215, 215), 1)
     index = sample_times(traj.t, fps)
+    frame = np.zeros((0,))
     for n, k in enumerate(index):
-        y = traj.state[k]
-        watched = traj.active_pois[min(k, len(traj.active_pois) - 1)]
-        view, found = annotated_view(renderer, detector, scn, y, watched, f"{traj.planner}  t = {traj.t[k]:5.1f} s")
-        lost = [poi_id for poi_id, ok in found.items() if not ok]
-        if lost:
-            _caption(view, "not found: " + ", ".join(lost), row=VIEW_PX - 10)
-        plan = background.copy()
-        top.path(plan, traj.state[: k + 1], _BLUE)
-        top.pose(plan, scn, y, watched, _RED if lost else _GREEN)
-        yield n, len(index), np.hstack([view, plan])
+        # Frames between two states of a run with a long step show the same state: drawn once.
+        if n == 0 or k != index[n - 1]:
+            frame = _state_frame(traj, k, renderer, detector, top, background)
+        yield n, len(index), frame
 
 
+def _state_frame(traj, k: int, renderer: Renderer, detector, top: TopView, background: np.ndarray) -> np.ndarray:
+    scn = traj.scenario
+    y = traj.state[k]
+    watched = traj.active_pois[min(k, len(traj.active_pois) - 1)]
+    view, found = annotated_view(renderer, detector, scn, y, watched, f"{traj.planner}  t = {traj.t[k]:5.1f} s")
+    lost = [poi_id for poi_id, ok in found.items() if not ok]
+    if lost:
+        _caption(view, "not found: " + ", ".join(lost), row=VIEW_PX - 10)
+    plan = background.copy()
+    top.path(plan, traj.state[: k + 1], _BLUE)
+    top.pose(plan, scn, y, watched, _RED if lost else _GREEN)
+    return np.hstack([view, plan])
+
+
+MAX_FPS = 60.0
+"""Highest frame rate of a film [frames per second of flight]."""
 MAX_GIF_FRAMES = 1200
 """Longest GIF film [frames] (150 s of flight at 8 fps): a GIF is held whole in memory until it
 is written, about 0.2 MB a frame; longer runs are filmed as MP4, which is streamed."""
@@ -172,8 +185,10 @@ is written, about 0.2 MB a frame; longer runs are filmed as MP4, which is stream
 def film(traj_path, out_path, *, fps: float | None = None, progress=None) -> None:
     """Write the film of the trajectory file ``traj_path`` to ``out_path`` (``.mp4``/``.gif``).
 
-    ``fps``: frames per second of simulated time (and of the film: it plays in real time);
-    default 15 for MP4 and 8 for GIF (the AI-deck's own rate), which keeps GIFs small.
+    ``fps``: frames per second of simulated time (and of the film: it plays in real time), at
+    most :data:`MAX_FPS`; default 15 for MP4 and 8 for GIF (the AI-deck's own rate), which keeps
+    GIFs small. A run may last :data:`visplan.scenario.MAX_FLIGHT_S` (an MP4 of 60,000 frames at
+    15 fps); each state is drawn once however many frames show it.
     A progress bar goes to the stream ``progress`` (none by default).
 
     The film is written next to ``out_path`` and renamed over it once complete and read back
@@ -183,9 +198,15 @@ def film(traj_path, out_path, *, fps: float | None = None, progress=None) -> Non
     """
     from visplan.simulate import load_trajectory
 
-    traj = load_trajectory(traj_path)
     out_path = Path(out_path)
     gif = out_path.suffix.lower() == ".gif"
+    if fps is not None and (isinstance(fps, bool) or not isinstance(fps, int | float) or not 0.0 < fps <= MAX_FPS):
+        raise VisplanError(f"expected a number of frames per second in (0, {MAX_FPS:g}], got {echo(fps)}", "fps")
+    traj = load_trajectory(traj_path)
+    try:
+        check_flight_time(traj.dt, len(traj.t) - 1)
+    except ScenarioError as err:
+        raise err.with_path(traj_path) from None
     fps = float(fps if fps is not None else (8.0 if gif else 15.0))
     if gif and len(sample_times(traj.t, fps)) > MAX_GIF_FRAMES:
         n_frames = len(sample_times(traj.t, fps))

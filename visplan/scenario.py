@@ -881,6 +881,15 @@ def _validate_planner(params: PlannerParams) -> None:
         )
 
 
+def check_flight_time(dt_s: float, steps: int) -> None:
+    """A run of ``steps`` steps of ``dt_s`` seconds lasts at most :data:`MAX_FLIGHT_S`: what
+    its film, export or flight costs grows with that duration. ``ScenarioError`` naming ``t``."""
+    if steps * dt_s > MAX_FLIGHT_S:
+        raise ScenarioError(
+            "t", f"{steps} steps of dt = {dt_s:g} s last {steps * dt_s:g} s; at most {MAX_FLIGHT_S:g} s (docs/limits.md)"
+        )
+
+
 def validate_scenario(scn: Scenario) -> None:
     """Raise ``ScenarioError`` for the first problem in ``scn`` (one built by ``replace``, say).
 
