@@ -212,7 +212,9 @@ def test_every_message_kind_and_storage_reads_the_same_poses(synthetic, tmp_path
     quat = level_quat(state[:, 3])
     log = load_log(write_bag(tmp_path / "bag", t_log, state[:, :3], quat, storage=storage, kind=kind),
                    child_frame="cf231" if kind == "tf" else None)
-    np.testing.assert_allclose(log.t_s, t_log, atol=1e-6)
+    # Times from the first stamp, kept to the nanosecond.
+    assert log.t_s[0] == 0.0 and log.origin_s == pytest.approx(t_log[0], abs=1e-6)
+    np.testing.assert_allclose(log.t_s, t_log - t_log[0], atol=1e-6)
     np.testing.assert_allclose(log.p_log, state[:, :3], atol=1e-12)
     np.testing.assert_allclose(np.cos(log.yaw_rad - state[:, 3]), 1.0, atol=1e-12)
     assert log.frame_id == "world" and log.quat_xyzw is not None

@@ -109,5 +109,5 @@ def to_scenario(log: FlightLog, scn: Scenario, frame: LogFrame = LogFrame()) -> 
         if zero > log.t_s[-1]:
             raise LogError(f"{frame.time_zero_s:g} s is beyond the log's end "
                            f"({log.t_s[-1] - log.t_s[0]:.2f} s after its first sample)", "--time-zero")
-    return Flown(log.t_s - zero, np.column_stack([p_scn, yaw]), quat, log, frame, zero, how)
+    return Flown(log.t_s - zero, np.column_stack([p_scn, yaw]), quat, log, frame, log.origin_s + zero, how)
 

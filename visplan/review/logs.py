@@ -49,7 +49,8 @@ class CameraFrame:
 class FlightLog:
     """Poses of one flight as logged.
 
-    ``t_s`` ``(N,)`` strictly increasing seconds on the log's clock (a bag's header stamps);
+    ``t_s`` ``(N,)`` strictly increasing seconds on the log's clock, less ``origin_s`` (a bag's
+    header stamps, less the first: seconds since 1970 would keep only 0.2 us in a float);
     ``p_log`` ``(N, 3)`` positions [m] and ``yaw_rad`` ``(N,)`` yaw about z (unwrapped) in the
     log's world frame; ``quat_xyzw`` ``(N, 4)`` the attitude where the log holds one (``None``
     for a log of yaw alone: only the level camera can be checked).
@@ -65,6 +66,8 @@ class FlightLog:
     """The world frame the poses are stated in (a bag's ``header.frame_id``); ``None`` when the
     log does not say (a CSV)."""
     camera_frames: tuple[CameraFrame, ...] = ()
+    origin_s: float = 0.0
+    """The log's clock at ``t_s = 0`` [s]."""
 
     @property
     def sample_s(self) -> float:
@@ -79,7 +82,7 @@ def yaw_of(quat_xyzw: np.ndarray) -> np.ndarray:
 
 
 def _from_samples(t_s: np.ndarray, p_log: np.ndarray, quat: np.ndarray | None, yaw: np.ndarray | None,
-                  source: str, frame_id: str | None) -> FlightLog:
+                  source: str, frame_id: str | None, origin_s: float = 0.0) -> FlightLog:
     """A log of raw samples: sorted by time, repeated stamps dropped, unit quaternions, yaw
     unwrapped; refuses fewer than two samples and non-finite values."""
     if len(t_s) < 2:
@@ -105,7 +108,7 @@ def _from_samples(t_s: np.ndarray, p_log: np.ndarray, quat: np.ndarray | None, y
         raise LogError(f"{source}: sample {bad}: time and pose must be finite numbers")
     if len(t_s) < 2:
         raise LogError(f"{source}: every sample has the same time stamp")
-    return FlightLog(t_s, p_log, np.unwrap(yaw), quat, source, frame_id)
+    return FlightLog(t_s, p_log, np.unwrap(yaw), quat, source, frame_id, origin_s=origin_s)
 
 
 # rosbag2 ---------------------------------------------------------------------------------------
@@ -127,12 +130,19 @@ def _pose_fields(msg: Any) -> tuple[Any, Any] | None:
     return None
 
 
-def _stamp_s(msg: Any, received_ns: int) -> float:
-    """The header's stamp [s], or the time the bag received the message when it has none."""
+def _stamp_ns(msg: Any, received_ns: int) -> int:
+    """The header's stamp [ns], or the time the bag received the message when it has none."""
     stamp = getattr(getattr(msg, "header", None), "stamp", None)
     if stamp is None or (stamp.sec == 0 and stamp.nanosec == 0):
-        return received_ns * 1e-9
-    return stamp.sec + stamp.nanosec * 1e-9
+        return int(received_ns)
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def _bag_samples(stamps_ns: list[int], p: list, q: list, source: str, frame_id: str | None) -> FlightLog:
+    origin_ns = min(stamps_ns, default=0)
+    t_s = (np.array(stamps_ns, dtype=np.int64) - origin_ns) * 1e-9
+    return _from_samples(t_s, np.array(p, dtype=float).reshape(-1, 3), np.array(q, dtype=float).reshape(-1, 4), None,
+                         source, frame_id, origin_ns * 1e-9)
 
 
 @dataclass(frozen=True)
@@ -230,13 +240,13 @@ def _read_pose_topic(reader: Any, topic: str | None, child_frame: str | None, wo
         if pose is None:
             raise LogError(f"{topic} ({connection.msgtype}) holds no pose", "--topic")
         position, orientation = pose
-        t.append(_stamp_s(msg, received_ns))
+        t.append(_stamp_ns(msg, received_ns))
         p.append((position.x, position.y, position.z))
         q.append((orientation.x, orientation.y, orientation.z, orientation.w))
         frame_ids.add(getattr(getattr(msg, "header", None), "frame_id", ""))
     source = f"{topic} ({connections[0].msgtype})"
     frame_id = _one_frame(frame_ids, source)
-    return _from_samples(np.array(t), np.array(p, dtype=float), np.array(q, dtype=float), None, source, frame_id)
+    return _bag_samples(t, p, q, source, frame_id)
 
 
 def _read_tf(reader: Any, connections: Sequence[Any], topic: str, child_frame: str | None,
@@ -249,7 +259,7 @@ def _read_tf(reader: Any, connections: Sequence[Any], topic: str, child_frame: s
             if transform.child_frame_id.lstrip("/") != child_frame.lstrip("/"):
                 continue
             parents.add(transform.header.frame_id)
-            t.append(_stamp_s(transform, received_ns))
+            t.append(_stamp_ns(transform, received_ns))
             tr, rot = transform.transform.translation, transform.transform.rotation
             p.append((tr.x, tr.y, tr.z))
             q.append((rot.x, rot.y, rot.z, rot.w))
@@ -257,7 +267,7 @@ def _read_tf(reader: Any, connections: Sequence[Any], topic: str, child_frame: s
     if not t:
         raise LogError(f"{topic} never moves the frame {child_frame!r}", "--child-frame")
     frame_id = _one_frame(parents, source)
-    return _from_samples(np.array(t), np.array(p, dtype=float), np.array(q, dtype=float), None, source, frame_id)
+    return _bag_samples(t, p, q, source, frame_id)
 
 
 def _one_frame(frame_ids: set[str], source: str) -> str | None:
