@@ -264,4 +264,4 @@ def test_fly_refuses_a_negative_seed(tmp_path) -> None:
     path = _sparse_trajectory(tmp_path, 0.02, 10)
     done = run_visplan("fly", path.name, "--seed", "-5", cwd=tmp_path)
     assert done.returncode == 2 and len(done.stderr.splitlines()) == 1
-    assert "--seed: must be a whole number >= 0, got -5" in done.stderr
+    assert "--seed: must be at least 0, got -5" in done.stderr

@@ -88,24 +88,19 @@ def _positive_number(unit: str):
     return parse
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+def _whole_number(least: int) -> Callable[[str], int]:
+    """An argument type: a whole number of at least ``least``."""
 
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        if value < least:
+            raise argparse.ArgumentTypeError(f"must be at least {least}, got {value}")
+        return value
 
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0, got {value}")
-    return value
+    return parse
 
 
 def _non_negative(text: str) -> float:
@@ -134,13 +129,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", type=Path, default=Path("~/.visplan"),
                    help="the only folder the browser reads and writes; autosaves go here, other "
                         "rooms' in rooms/NAME/ (default %(default)s)")
-    p.add_argument("--max-rooms", type=_positive_int, default=12,
+    p.add_argument("--max-rooms", type=_whole_number(1), default=12,
                    help="rooms loaded at once (default %(default)s)")
-    p.add_argument("--max-browsers", type=_positive_int, default=48,
+    p.add_argument("--max-browsers", type=_whole_number(1), default=48,
                    help="browsers connected at once (default %(default)s)")
     p.add_argument("--idle-unload", type=_positive_number("seconds"), default=300.0, metavar="S",
                    help="seconds an empty room stays loaded before it is saved and unloaded (default %(default)s)")
-    p.add_argument("--workers", type=_positive_int, default=2,
+    p.add_argument("--workers", type=_whole_number(1), default=2,
                    help="planner threads shared by the rooms (default %(default)s)")
     p.add_argument("--allow-origin", type=_origin, action="append", default=[], metavar="ORIGIN",
                    help="a page origin (scheme://host[:port]) allowed to open the playground besides "
@@ -186,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="standard deviation of the position estimate's noise in m (default %(default)s)")
     p.add_argument("--gust", type=_non_negative, default=0.0, metavar="N",
                    help="peak force of one horizontal gust in N (default %(default)s)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of the noise and the gust, a whole number >= 0 "
+    p.add_argument("--seed", type=_whole_number(0), default=0, help="seed of the noise and the gust, a whole number >= 0 "
                    "(default %(default)s)")
 
     p = sub.add_parser("review", help="re-check a flown flight's log against its scenario and plan (docs/review.md)")
@@ -221,10 +216,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
                    help="folder of the table (Parquet); a sweep started again skips what is there")
     where = p.add_mutually_exclusive_group()
-    where.add_argument("--workers", type=_positive_int, metavar="N",
+    where.add_argument("--workers", type=_whole_number(1), metavar="N",
                        help="a LocalCluster of N single-threaded workers (default: one per core)")
     where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="an existing Dask cluster")
-    p.add_argument("--runs-per-task", type=_positive_int, default=1, metavar="K",
+    p.add_argument("--runs-per-task", type=_whole_number(1), default=1, metavar="K",
                    help="runs per Dask task: more relieve a large cluster's scheduler "
                         "(default %(default)s)")
 
