@@ -210,14 +210,20 @@ def test_a_clean_flight_stays_in_view_and_the_cli_says_so(plan, synthetic, tmp_p
 def test_every_message_kind_and_storage_reads_the_same_poses(synthetic, tmp_path, kind, storage):
     t_log, state, _ = synthetic
     quat = level_quat(state[:, 3])
+    child = "cf231" if kind == "tf" else None
     log = load_log(write_bag(tmp_path / "bag", t_log, state[:, :3], quat, storage=storage, kind=kind),
-                   child_frame="cf231" if kind == "tf" else None)
+                   child_frame=child)
     # Times from the first stamp, kept to the nanosecond.
     assert log.t_s[0] == 0.0 and log.origin_s == pytest.approx(t_log[0], abs=1e-6)
     np.testing.assert_allclose(log.t_s, t_log - t_log[0], atol=1e-6)
     np.testing.assert_allclose(log.p_log, state[:, :3], atol=1e-12)
     np.testing.assert_allclose(np.cos(log.yaw_rad - state[:, 3]), 1.0, atol=1e-12)
     assert log.frame_id == "world" and log.quat_xyzw is not None
+    if storage == "mcap":
+        # An MCAP file alone (an upload) reads as its bag.
+        alone = tmp_path / "alone.mcap"
+        alone.write_bytes(next((tmp_path / "bag").glob("*.mcap")).read_bytes())
+        np.testing.assert_array_equal(load_log(alone, child_frame=child).p_log, log.p_log)
 
 
 def test_the_default_topic_is_found_and_ambiguity_refused(synthetic, tmp_path):
@@ -315,9 +321,11 @@ def test_csv_mistakes_are_named(tmp_path):
     path.write_text("time,x,y,z,yaw\n0,0,0,1,0\n")
     with pytest.raises(LogError, match=r"no column t='t' .*map them with --columns"):
         load_log(path)
-    path.write_text("t,x,y,z,yaw\n0,0,0,1,0\n0.1,0,zero,1,0\n")
-    with pytest.raises(LogError, match=r"row 3, column 'y': not a number: 'zero'"):
+    path.write_text("t,x,y,z,yaw\n0,0,0,1,0\n\n0.1,0,zero,1,0\n")
+    with pytest.raises(LogError, match=r"row 4, column 'y': not a number: 'zero'"):
         load_log(path)
+    path.write_text("t,x,y,z,yaw\n0,0,0,1,0\n0.1,0,0.1,1,0\n\n")
+    assert len(load_log(path).t_s) == 2
     with pytest.raises(LogError, match="unknown preset 'px4'"):
         parse_column_map("px4")
     with pytest.raises(LogError, match="expected key=column"):

@@ -158,15 +158,20 @@ class _Candidate:
             f"{self.topic} child frame {self.child_frame!r} ({self.msgtype})"
 
 
-def _bag_folder(path: Path) -> Path:
-    if path.is_file() and path.suffix in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
+def _bag_path(path: Path) -> Path | None:
+    """What ``rosbags`` opens for ``path``: a bag's folder (the one of a ``.db3`` or ``.mcap``
+    file inside it), or an ``.mcap`` file alone; ``None`` when ``path`` is no bag."""
+    if path.is_dir():
+        return path if (path / "metadata.yaml").is_file() else None
+    if path.suffix in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
         return path.parent
-    return path
+    return path if path.suffix == ".mcap" else None
 
 
 def read_bag(path: str | os.PathLike[str], topic: str | None = None, child_frame: str | None = None,
              world_frame: str = "world") -> FlightLog:
-    """Poses of one topic of a rosbag2 (a folder with ``metadata.yaml``, sqlite3 or MCAP).
+    """Poses of one topic of a rosbag2 (a folder with ``metadata.yaml``, sqlite3 or MCAP, or an
+    MCAP file alone).
 
     ``topic``: a topic whose messages hold a pose (``PoseStamped``, ``Odometry``,
     ``PoseWithCovarianceStamped``, a type the bag defines with a ``pose``), or ``/tf`` with
@@ -180,9 +185,11 @@ def read_bag(path: str | os.PathLike[str], topic: str | None = None, child_frame
     from rosbags.serde import SerdeError
     from rosbags.typesys import Stores, TypesysError, get_typestore
 
-    folder = _bag_folder(Path(path))
+    bag = _bag_path(Path(path))
+    if bag is None:
+        raise LogError("not a rosbag2 (a folder with metadata.yaml, or an .mcap file)")
     try:
-        with AnyReader([folder], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
             return _read_pose_topic(reader, topic, child_frame, world_frame)
     except (AnyReaderError, ReaderError, SerdeError, TypesysError) as err:
         raise LogError(f"not a readable rosbag2: {err}") from None
@@ -368,14 +375,16 @@ def read_csv(path: str | os.PathLike[str], columns: ColumnMap = ColumnMap()) -> 
         raise LogError(f"no column {', '.join(missing)} (the header holds {', '.join(header)}); "
                        "map them with --columns", "--columns")
     index = [header.index(getattr(columns, k)) for k in wanted]
-    data = np.empty((len(rows) - 1, len(wanted)))
-    for r, row in enumerate(rows[1:]):
+    # Blank lines (a file's trailing newlines) hold no sample.
+    numbered = [(r + 2, row) for r, row in enumerate(rows[1:]) if any(cell.strip() for cell in row)]
+    data = np.empty((len(numbered), len(wanted)))
+    for r, (line, row) in enumerate(numbered):
         for c, (key, i) in enumerate(zip(wanted, index)):
             cell = row[i].strip() if i < len(row) else ""
             try:
                 data[r, c] = float(cell)
             except ValueError:
-                raise LogError(f"row {r + 2}, column {getattr(columns, key)!r}: not a number: {cell!r}") from None
+                raise LogError(f"row {line}, column {getattr(columns, key)!r}: not a number: {cell!r}") from None
     t_s = data[:, 0] * TIME_UNITS[columns.time_unit]
     source = "CSV columns " + ", ".join(getattr(columns, k) for k in wanted)
     if quaternion:
@@ -412,18 +421,18 @@ def read_camera_frames(folder: str | os.PathLike[str]) -> tuple[CameraFrame, ...
 def load_log(path: str | os.PathLike[str], topic: str | None = None, child_frame: str | None = None,
              world_frame: str = "world", columns: ColumnMap = ColumnMap(),
              frames_dir: str | os.PathLike[str] | None = None) -> FlightLog:
-    """A flight log by its kind: a CSV file (``.csv``), else a rosbag2 (its folder, or the
-    ``.db3`` / ``.mcap`` file inside it); ``frames_dir`` a folder of camera frames."""
+    """A flight log by its kind: a CSV file (``.csv``), else a rosbag2 (its folder, the ``.db3`` /
+    ``.mcap`` file inside it, or an ``.mcap`` file alone); ``frames_dir`` a folder of camera frames."""
     path = Path(path)
     try:
         if not path.exists():
             raise LogError("no such file or folder")
         if path.is_file() and path.suffix.lower() == ".csv":
             log = read_csv(path, columns)
-        elif (_bag_folder(path) / "metadata.yaml").is_file():
+        elif _bag_path(path) is not None:
             log = read_bag(path, topic, child_frame, world_frame)
         else:
-            raise LogError("neither a CSV file (.csv) nor a rosbag2 (a folder with metadata.yaml)")
+            raise LogError("neither a CSV file (.csv) nor a rosbag2 (a folder with metadata.yaml, or an .mcap file)")
     except LogError as err:
         raise err.with_path(path) from None
     if frames_dir is not None:
