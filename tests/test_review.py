@@ -231,6 +231,8 @@ def test_the_default_topic_is_found_and_ambiguity_refused(synthetic, tmp_path):
     quat = level_quat(state[:, 3])
     tf = load_log(write_bag(tmp_path / "tf", t_log, state[:, :3], quat, kind="tf"))
     assert tf.source.startswith("/tf child frame 'cf231'")
+    with pytest.raises(LogError, match="/tf moves no frame 'cf7'"):
+        load_log(tmp_path / "tf", child_frame="cf7")
     two = tmp_path / "two"
     ts = typestore()
     T = ts.types

@@ -231,7 +231,11 @@ def _read_pose_topic(reader: Any, topic: str | None, child_frame: str | None, wo
         if not found:
             raise LogError(f"no pose topic in the bag (none of its topics, {_topics(reader)}, holds a pose "
                            "or a transform)", "--topic")
-        best = [c for c in found if c.rank == found[0].rank and (child_frame is None or c.child_frame == child_frame)]
+        if child_frame is not None:
+            found = [c for c in found if c.child_frame == child_frame]
+            if not found:
+                raise LogError(f"/tf moves no frame {child_frame!r} relative to {world_frame!r}", "--child-frame")
+        best = [c for c in found if c.rank == found[0].rank]
         if len(best) != 1:
             raise LogError(f"several pose topics: {', '.join(c.name for c in best)}; pick one with --topic "
                            "(and --child-frame for /tf)", "--topic")
