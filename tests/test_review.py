@@ -9,6 +9,7 @@ reviews flights flown by crazyflow.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore  # noqa: E
 
 from tests.checker import TOL, check_states  # noqa: E402
 from visplan.cli import main  # noqa: E402
-from visplan.export import fit_trajectory  # noqa: E402
+from visplan.export import FitOptions, fit_trajectory  # noqa: E402
 from visplan.review import (  # noqa: E402
     VISIBILITY,
     ColumnMap,
@@ -192,7 +193,7 @@ def test_a_clean_flight_stays_in_view_and_the_cli_says_so(plan, synthetic, tmp_p
     bag = write_bag(tmp_path / "bag", t_log, clean[:, :3], level_quat(clean[:, 3]), storage="mcap")
     plan_path = save_trajectory(plan, tmp_path / "plan.json")
     scn_path = tmp_path / "scn.json"
-    scn_path.write_text(__import__("json").dumps(plan.to_json()["scenario"]))
+    scn_path.write_text(json.dumps(plan.to_json()["scenario"]))
     code = main(["review", str(bag), "--scenario", str(scn_path), "--plan", str(plan_path), "--out",
                  str(tmp_path / "out")])
     out = capsys.readouterr().out
@@ -258,7 +259,7 @@ def _run_cli(capsys, *argv) -> tuple[int, str]:
 def test_a_bag_in_the_wrong_frame_or_without_a_pose_is_refused_in_one_line(plan, synthetic, tmp_path, capsys):
     t_log, state, _ = synthetic
     scn = tmp_path / "scn.json"
-    scn.write_text(__import__("json").dumps(plan.to_json()["scenario"]))
+    scn.write_text(json.dumps(plan.to_json()["scenario"]))
     quat = level_quat(state[:, 3])
     odom = write_bag(tmp_path / "odom", t_log, state[:, :3], quat, frame_id="odom")
     code, err = _run_cli(capsys, odom, "--scenario", scn, "--out", tmp_path / "o1")
@@ -376,6 +377,28 @@ def test_without_a_plan_the_scenario_gives_the_window(plan, synthetic):
     with_plan = review(log, plan.scenario, plan)
     assert [(b.poi, b.constraint, b.start_s) for b in alone.losses] == \
         [(b.poi, b.constraint, b.start_s) for b in with_plan.losses]
+
+
+def test_without_a_plan_a_missions_legs_are_watched_in_turn():
+    plan = simulate(load_bundled_scenario("hw1_waypoints"))
+    fit = fit_trajectory(plan)
+    t_s = np.arange(0.0, fit.poly.duration_s + 2.0, 1.0 / RATE_HZ)
+    state = fit.poly.evaluate(np.clip(t_s, 0.0, fit.poly.duration_s))
+    log = FlightLog(t_s, state[:, :3], state[:, 3], None, "test", None)
+    alone, planned = review(log, plan.scenario), review(log, plan.scenario, plan)
+    legs = [tuple(seg.pois) for seg in plan.scenario.mission]
+
+    def switches(active) -> list[tuple[str, ...]]:
+        return [a for k, a in enumerate(active) if k == 0 or a != active[k - 1]]
+
+    assert switches(alone.active_pois) == legs
+    assert switches(planned.active_pois) == legs
+    # Each leg ends when the flight comes within the goal tolerance of its goal: during the fit's
+    # last ramp to rest before the plan's own switch, so within one ramp of it.
+    changed_alone = [alone.t_s[k] for k in range(1, len(alone.t_s)) if alone.active_pois[k] != alone.active_pois[k - 1]]
+    changed_plan = [planned.t_s[k] for k in range(1, len(planned.t_s))
+                    if planned.active_pois[k] != planned.active_pois[k - 1]]
+    assert np.all(np.abs(np.array(changed_alone) - changed_plan) <= FitOptions().ramp_s)
 
 
 def test_camera_frames_are_matched_to_each_loss_with_the_tags_found(plan, synthetic, tmp_path):
