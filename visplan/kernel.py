@@ -207,7 +207,7 @@ def _params(planner: Planner) -> list[float]:
     return values
 
 
-def planner_blob(planner: Planner, module: Any, real_dtype=np.float64) -> np.ndarray:
+def planner_blob(planner: Planner, module: Any, real_dtype: Any = np.float64) -> np.ndarray:
     """The planner packed for the kernel: everything its step reads (``real_dtype`` float64
     for the host, float32 for the vehicle's single-precision build)."""
     if len(planner.poi_ids) > MAX_POIS:
