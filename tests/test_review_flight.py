@@ -164,3 +164,48 @@ def test_a_csv_of_the_same_flight_gives_the_same_report(flights, capsys):
 
     assert body(from_bag[2]) == body(from_csv[2])
     assert "## Visibility losses" in from_csv[2]
+
+
+def _with_take_off_and_landing(flown, floor_z: float, on_floor_s: float = 3.0, climb_s: float = 2.0,
+                               settle_s: float = 2.0):
+    """The flight's log with what a real one holds around it: ``on_floor_s`` at rest on the floor
+    under the first point, a climb to it over ``climb_s``, a hover of ``settle_s``, the flight, and
+    a descent to the floor. Returns the log and the log time of the flight's start."""
+    t_s, p, q = _log(flown)
+    dt = t_s[1] - t_s[0]
+    lead_s = on_floor_s + climb_s + settle_s
+    before = np.arange(-lead_s, 0.0, dt)
+    rise = np.clip((before + climb_s + settle_s) / climb_s, 0.0, 1.0)
+    smooth = rise**3 * (10.0 - 15.0 * rise + 6.0 * rise**2)
+    p_before = np.column_stack([np.repeat(p[:1, :2], len(before), axis=0), floor_z + smooth * (p[0, 2] - floor_z)])
+    after = np.arange(1, round(climb_s / dt) + 1) * dt
+    p_after = np.column_stack([np.repeat(p[-1:, :2], len(after), axis=0),
+                               p[-1, 2] + (floor_z - p[-1, 2]) * after / climb_s])
+    yaw = 2.0 * np.arctan2(q[0, 2], q[0, 3]), 2.0 * np.arctan2(q[-1, 2], q[-1, 3])
+    q_before = np.repeat([[0.0, 0.0, math.sin(0.5 * yaw[0]), math.cos(0.5 * yaw[0])]], len(before), axis=0)
+    q_after = np.repeat([[0.0, 0.0, math.sin(0.5 * yaw[1]), math.cos(0.5 * yaw[1])]], len(after), axis=0)
+    log = (np.concatenate([t_s[0] + before, t_s, t_s[-1] + after]), np.concatenate([p_before, p, p_after]),
+           np.concatenate([q_before, q, q_after]))
+    return log, t_s[0]
+
+
+def test_time_zero_at_the_take_off_and_the_plan_found_after_it(flights, capsys):
+    folder, scn, scn_path, plan_path, flown = flights
+    floor_z = scn.workspace.floor
+    for label, flight in flown.items():
+        (t_s, p, q), flight_start = _with_take_off_and_landing(flight, floor_z)
+        take_off = t_s[np.flatnonzero(p[:, 2] - floor_z > 0.1)[0]]
+        bag = write_bag(folder / f"{label}_take_off", t_s, p, q, storage="mcap")
+        code, report, text = _review(capsys, bag, scn_path, plan_path, folder / f"review_{label}_take_off")
+        assert report["time_zero"]["how"].startswith("the take-off")
+        assert report["time_zero"]["log_s"] == pytest.approx(take_off, abs=1e-6)
+        shift = flight_start - take_off
+        sample_s = t_s[1] - t_s[0]
+        assert shift <= report["alignment"]["plan_start_s"] <= shift + 2 * sample_s
+        # The floor, the climb and the descent are not checked: a loss there is no loss of the flight.
+        truth = truth_runs(scn, flight)
+        assert code == (1 if truth else 0)
+        found = [(b["poi"], b["constraint"], b["start_s"]) for b in report["losses"]]
+        assert len(found) == len(truth)
+        for poi, name, start_s in truth:
+            assert min(abs(s - (start_s + shift)) for p_, n, s in found if (p_, n) == (poi, name)) <= sample_s + 1e-6
