@@ -222,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs-per-task", type=_whole_number(1), default=1, metavar="K",
                    help="runs per Dask task: more relieve a large cluster's scheduler "
                         "(default %(default)s)")
+    p.add_argument("--yes", action="store_true",
+                   help="start a sweep of more than 10,000 runs (docs/sweeps.md)")
 
     p = sub.add_parser("sweep-report", help="a sweep's tables and figures as markdown")
     p.add_argument("dir", type=Path, metavar="DIR", help="the folder `visplan sweep` wrote")
@@ -468,7 +470,7 @@ def cmd_review(args: argparse.Namespace) -> int:
 def cmd_sweep(args: argparse.Namespace) -> int | None:
     from visplan.sweep.spec import load_spec
 
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, confirmed=args.yes)
     out = _folder_target(args.out, "--out")
     from visplan.sweep.engine import run_sweep
 

@@ -21,9 +21,12 @@ import json
 import logging
 import math
 import os
+import socket
+import struct
 import sys
 import threading
 import time
+import urllib.parse
 import warnings
 from collections import Counter, OrderedDict
 from collections.abc import Iterator
@@ -35,7 +38,7 @@ from distributed import Client, LocalCluster, WorkerPlugin, as_completed, get_wo
 from distributed.client import FutureCancelledError
 from distributed.scheduler import KilledWorker
 
-from visplan.errors import VisplanError
+from visplan.errors import VisplanError, echo
 from visplan.scenario import save_scenario
 from visplan.sweep.runs import FAILED, columns, exception_text, execute_run, failed_row
 from visplan.sweep.sandbox import Sandbox
@@ -49,6 +52,13 @@ MANIFEST = "sweep.json"
 
 CONNECT_TIMEOUT_S = 20.0
 """Longest wait for an existing scheduler to answer [s]."""
+
+HANDSHAKE_TIMEOUT_S = 10.0
+"""Longest wait for the first message of Dask's handshake from a ``tcp://`` scheduler [s]."""
+
+MAX_HANDSHAKE_BYTES = 1_000_000
+"""Largest first message taken for Dask's handshake (a scheduler's is a few hundred bytes);
+the 8 bytes a service of another protocol sends first read as a length far beyond it."""
 
 
 class SweepError(VisplanError):
@@ -167,6 +177,7 @@ def connect(workers: int | None = None, scheduler: str | None = None) -> Iterato
     """A Dask client: on a new LocalCluster of ``workers`` single-threaded processes (default:
     one per core), or on the cluster whose scheduler is at ``scheduler``."""
     if scheduler is not None:
+        check_handshake(scheduler)
         try:
             client = Client(scheduler, timeout=CONNECT_TIMEOUT_S)
         except (OSError, TimeoutError, ValueError) as err:
@@ -182,6 +193,52 @@ def connect(workers: int | None = None, scheduler: str | None = None) -> Iterato
                                silence_logs=logging.CRITICAL)
     with cluster, Client(cluster) as client:
         yield client
+
+
+def check_handshake(scheduler: str, timeout_s: float = HANDSHAKE_TIMEOUT_S) -> None:
+    """Refuse a ``tcp://`` address where no Dask scheduler answers: a Dask server sends its
+    handshake, one message framed by its 8-byte length, as soon as a connection opens. A
+    listener that sends nothing within ``timeout_s``, or a length no handshake has (another
+    protocol's first bytes), raises :class:`SweepError` before Dask's client is let near it
+    (it waits its own timeout several times over, or tries to allocate exabytes)."""
+    parts = urllib.parse.urlsplit(scheduler if "://" in scheduler else f"tcp://{scheduler}")
+    if parts.scheme != "tcp":
+        return
+    try:
+        host, port = parts.hostname, parts.port
+    except ValueError as err:
+        raise SweepError(f"--scheduler {scheduler}: {err}") from None
+    if host is None or port is None:
+        raise SweepError(f"--scheduler {scheduler}: expected tcp://HOST:PORT")
+    deadline = time.monotonic() + timeout_s
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s) as sock:
+            header = _receive(sock, 8, deadline)
+            (length,) = struct.unpack("<Q", header)
+            if length > MAX_HANDSHAKE_BYTES:
+                raise SweepError(f"--scheduler {scheduler}: the service there does not speak Dask's protocol "
+                                 f"(its first bytes are {header!r})")
+            _receive(sock, length, deadline)
+    except TimeoutError:
+        raise SweepError(f"--scheduler {scheduler}: no Dask handshake within {timeout_s:g} s "
+                         "(is a scheduler listening there?)") from None
+    except OSError as err:
+        raise SweepError(f"--scheduler {scheduler}: cannot connect: {err.strerror or err}") from None
+
+
+def _receive(sock: socket.socket, size: int, deadline: float) -> bytes:
+    """Exactly ``size`` bytes from ``sock`` before ``deadline`` (``TimeoutError`` otherwise)."""
+    data = bytearray()
+    while len(data) < size:
+        left = deadline - time.monotonic()
+        if left <= 0.0:
+            raise TimeoutError
+        sock.settimeout(left)
+        chunk = sock.recv(min(size - len(data), 65536))
+        if not chunk:
+            raise ConnectionResetError("the connection closed during the handshake")
+        data += chunk
+    return bytes(data)
 
 
 def _has_bokeh() -> bool:
@@ -216,6 +273,22 @@ def write_manifest(spec: SweepSpec, out_dir: Path) -> None:
                      "runs": len(spec.runs), "parameters": list(spec.parameters),
                      "start_grids": list(grids.values()), "spec": spec.text})
     path.write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+
+
+def _refuse_foreign_rows(stored: set[str], spec: SweepSpec, out_dir: Path) -> None:
+    """A folder whose table holds runs this spec does not have belongs to another sweep: the
+    tables would mix and the report count the other's runs under this name."""
+    foreign = stored - {run.run_id for run in spec.runs}
+    if not foreign:
+        return
+    path = out_dir / MANIFEST
+    try:
+        owner = json.loads(path.read_text(encoding="utf-8")).get("name") if path.is_file() else None
+    except (OSError, ValueError, AttributeError):
+        owner = None
+    of = f"of the sweep {echo(owner)}" if isinstance(owner, str) else "of another spec"
+    raise SweepError(f"--out {out_dir}: holds {len(foreign)} runs {of} that {echo(spec.name)} does not have; "
+                     "choose another folder (a sweep started again in its own folder skips what is there)")
 
 
 def _rows_of(future, runs: tuple[RunSpec, ...]) -> list[dict[str, Any]]:
@@ -255,6 +328,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, *, workers: int | None = None,
     out_dir.mkdir(parents=True, exist_ok=True)
     store = RowStore(out_dir, columns(spec.parameters), flush_s)
     done = stored_ids(out_dir)
+    _refuse_foreign_rows(done, spec, out_dir)
     pending = [run for run in spec.runs if run.run_id not in done]
     outcome = SweepOutcome(total=len(spec.runs), stored_before=len(spec.runs) - len(pending))
     write_manifest(spec, out_dir)

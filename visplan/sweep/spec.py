@@ -48,6 +48,14 @@ from visplan.start_grid import grid_pose
 DEFAULT_TIME_LIMIT_S = 300.0
 """Wall time after which a run is stopped, unless the spec says otherwise [s]."""
 
+MAX_RUNS = 200_000
+"""Most runs a spec may ask for (docs/sweeps.md): counted from the spec before any is built."""
+CONFIRM_RUNS = 10_000
+"""Most runs a sweep starts without ``--yes`` (``confirmed``): a day's work on a small cluster."""
+MAX_START_GRID_CELLS = 10_000
+"""Most cells of a start grid (``spacing_m`` 0.08 m over 8 m x 8 m): each is checked for an
+admissible start when the spec is read."""
+
 SCENE_PARAMETERS = ("camera.half_fov_h", "camera.half_fov_v", "standoff", "vehicle_radius")
 """Grid keys outside ``planner.*``: the camera's half-angles [rad] and two distances [m]."""
 
@@ -153,8 +161,9 @@ def custom_planner(name: str):
     return getattr(importlib.import_module(module), attribute)
 
 
-def load_spec(path: str | os.PathLike) -> SweepSpec:
-    """Read, check and expand the spec file at ``path`` (``.toml``, else JSON)."""
+def load_spec(path: str | os.PathLike, *, confirmed: bool = True) -> SweepSpec:
+    """Read, check and expand the spec file at ``path`` (``.toml``, else JSON); ``confirmed``
+    as in :func:`parse_spec`."""
     source = os.fspath(path)
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -170,15 +179,19 @@ def load_spec(path: str | os.PathLike) -> SweepSpec:
         kind = "TOML" if Path(path).suffix.lower() == ".toml" else "JSON"
         raise SpecError(source, f"not valid {kind}: {err}") from None
     try:
-        return parse_spec(raw, Path(path).resolve().parent, text, Path(path).stem)
+        return parse_spec(raw, Path(path).resolve().parent, text, Path(path).stem, confirmed=confirmed)
     except SpecError as err:
         raise SpecError(err.field, err.message, source) from None
 
 
 def parse_spec(raw: Any, base_dir: Path | None = None, text: str = "",
-               default_name: str = "sweep") -> SweepSpec:
+               default_name: str = "sweep", *, confirmed: bool = True) -> SweepSpec:
     """Check and expand a spec already read into ``raw``; scenario files are found from
-    ``base_dir`` (default: the current folder)."""
+    ``base_dir`` (default: the current folder).
+
+    The runs are counted before any is built: a spec of more than :data:`MAX_RUNS` runs is
+    refused, and one of more than :data:`CONFIRM_RUNS` unless ``confirmed`` (the command
+    line's ``--yes``)."""
     base_dir = Path.cwd() if base_dir is None else base_dir
     top = _mapping(raw, "spec")
     _keys(top, "spec", required=("blocks",), optional=("name", "time_limit_s"))
@@ -188,6 +201,14 @@ def parse_spec(raw: Any, base_dir: Path | None = None, text: str = "",
     runs: dict[str, RunSpec] = {}
     parameters: dict[str, None] = {}
     grids = []
+    sizes = [_block_size(_mapping(block, f"blocks[{b}]"), f"blocks[{b}]", base_dir) for b, block in enumerate(blocks)]
+    if sum(sizes) > MAX_RUNS or (sum(sizes) > CONFIRM_RUNS and not confirmed):
+        big = max(range(len(sizes)), key=sizes.__getitem__)
+        need = (f"at most {MAX_RUNS}" if sum(sizes) > MAX_RUNS else
+                f"more than {CONFIRM_RUNS} start only with --yes")
+        raise SpecError("blocks" if len(sizes) > 1 else "blocks[0]",
+                        f"{sum(sizes)} runs ({f'blocks[{big}]: {sizes[big]}; ' if len(sizes) > 1 else ''}"
+                        f"scenarios and starts x parameter combinations x planners); {need} (docs/sweeps.md)")
     for b, block in enumerate(blocks):
         where = f"blocks[{b}]"
         block_runs, keys, grid = _block(_mapping(block, where), where, base_dir, limit)
@@ -197,6 +218,49 @@ def parse_spec(raw: Any, base_dir: Path | None = None, text: str = "",
         if grid is not None:
             grids.append(grid)
     return SweepSpec(name, limit, tuple(runs.values()), tuple(parameters), tuple(grids), text)
+
+
+def _block_size(block: Mapping[str, Any], where: str, base_dir: Path) -> int:
+    """How many runs a block asks for, from its counts alone (nothing loaded or built): its
+    scenarios and start-grid cells times its parameter combinations times its planners."""
+    _keys(block, where, required=("planners",), optional=("scenarios", "grid", "start_grid"))
+    places = 0
+    for i, entry in enumerate(_list(block["scenarios"], f"{where}.scenarios") if "scenarios" in block else []):
+        places += _source_count(entry, f"{where}.scenarios[{i}]")
+    if "start_grid" in block:
+        places += _start_grid_cells(_mapping(block["start_grid"], f"{where}.start_grid"), f"{where}.start_grid",
+                                    base_dir)[2]
+    combos = math.prod(len(values) if isinstance(values, list) else 1
+                       for values in _mapping(block.get("grid", {}), f"{where}.grid").values())
+    return places * combos * len(_list(block["planners"], f"{where}.planners"))
+
+
+def _source_count(value: Any, where: str) -> int:
+    """The scenarios one entry of ``scenarios`` names (``count`` of each kind of a generator)."""
+    entry = _mapping(value, where)
+    args = next(iter(entry.values())) if len(entry) == 1 else None
+    if not isinstance(args, dict) or next(iter(entry)) not in ("random", "random_multi"):
+        return 1
+    count = _integer(args.get("count", 1), f"{where}.{next(iter(entry))}.count", lower=1)
+    kinds = args.get("kinds", list(KINDS)) if next(iter(entry)) == "random" else [None]
+    return count * (len(kinds) if isinstance(kinds, list) else 1)
+
+
+def _start_grid_cells(args: Mapping[str, Any], where: str, base_dir: Path) -> tuple[Source, float, int]:
+    """A start grid's scenario, spacing and cells, refused past :data:`MAX_START_GRID_CELLS`
+    before any cell is checked."""
+    _keys(args, where, required=("scenario", "spacing_m"))
+    sources = _sources(args["scenario"], f"{where}.scenario", base_dir)
+    scn = sources[0].scenario
+    if scn is None:
+        raise SpecError(f"{where}.scenario", "needs a bundled or file scenario")
+    spacing = _positive(args["spacing_m"], f"{where}.spacing_m")
+    (x0, y0, _), (x1, y1, _) = scn.workspace.min, scn.workspace.max
+    cells = math.ceil((x1 - x0) / spacing) * math.ceil((y1 - y0) / spacing)
+    if cells > MAX_START_GRID_CELLS:
+        raise SpecError(f"{where}.spacing_m", f"a {spacing:g} m grid over the {x1 - x0:g} m x {y1 - y0:g} m "
+                        f"workspace has {cells} cells; at most {MAX_START_GRID_CELLS} (docs/sweeps.md)")
+    return sources[0], spacing, cells
 
 
 def _block(block: Mapping[str, Any], where: str, base_dir: Path, limit: float):
@@ -215,16 +279,18 @@ def _block(block: Mapping[str, Any], where: str, base_dir: Path, limit: float):
         placed += [(start_grid.source, start, i) for i, start in enumerate(start_grid.starts)]
     keys = tuple(key for key, _ in grid)
     combos = list(itertools.product(*(values for _, values in grid)))
-    reference = load_bundled_scenario("default")
+    # The grid sets the camera, the distances and the planner: the obstacles play no part.
+    reference = dataclasses.replace(load_bundled_scenario("default"), obstacles=())
     for combo in combos:
         try:
             with_parameters(reference, tuple(zip(keys, combo)))
         except ScenarioError as err:
             raise SpecError(f"{where}.grid", f"{err} (with {_combo_text(keys, combo)})") from None
     runs = []
+    source_keys = {id(source): source.key() for source, _, _ in placed}
     for (source, start, index), combo, planner in itertools.product(placed, combos, planners):
         params = tuple(zip(keys, (float(v) for v in combo)))
-        identity = json.dumps([source.key(), start, planner, params], sort_keys=True)
+        identity = json.dumps([source_keys[id(source)], start, planner, params], sort_keys=True)
         run_id = hashlib.sha1(identity.encode()).hexdigest()[:16]
         runs.append(RunSpec(run_id, source, planner, params, limit, start, index))
     return runs, keys, start_grid
@@ -324,14 +390,10 @@ def _sources(value: Any, where: str, base_dir: Path) -> list[Source]:
 
 
 def _start_grid(value: Any, where: str, base_dir: Path) -> StartGrid:
-    args = _mapping(value, where)
-    _keys(args, where, required=("scenario", "spacing_m"))
-    sources = _sources(args["scenario"], f"{where}.scenario", base_dir)
-    if sources[0].scenario is None:
-        raise SpecError(f"{where}.scenario", "needs a bundled or file scenario")
-    source = dataclasses.replace(sources[0], category="start grid")
-    spacing = _positive(args["spacing_m"], f"{where}.spacing_m")
-    starts = grid_starts(sources[0].scenario, spacing)
+    loaded, spacing, _ = _start_grid_cells(_mapping(value, where), where, base_dir)
+    assert loaded.scenario is not None, "a start grid's scenario is loaded"
+    source = dataclasses.replace(loaded, category="start grid")
+    starts = grid_starts(loaded.scenario, spacing)
     if not starts:
         raise SpecError(where, f"no admissible start on a {spacing:g} m grid")
     return StartGrid(source, starts, spacing)
