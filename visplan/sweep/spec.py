@@ -51,7 +51,7 @@ DEFAULT_TIME_LIMIT_S = 300.0
 MAX_RUNS = 200_000
 """Most runs a spec may ask for (docs/sweeps.md): counted from the spec before any is built."""
 CONFIRM_RUNS = 10_000
-"""Most runs a sweep starts without ``--yes`` (``confirmed``): a day's work on a small cluster."""
+"""Most runs a sweep starts without ``--yes`` (``confirmed``): hours of work for a small cluster."""
 MAX_START_GRID_CELLS = 10_000
 """Most cells of a start grid (``spacing_m`` 0.08 m over 8 m x 8 m): each is checked for an
 admissible start when the spec is read."""
