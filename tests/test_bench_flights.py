@@ -14,4 +14,5 @@ def test_the_flight_figures_cover_every_bundled_scenario():
     assert [row["scenario"] for row in rows] == list(bundled_scenarios())
     for row in rows:
         assert row["steps"] > 0
-        assert row["median_ms"] > 0.0 and row["full_check_median_ms"] > 0.0
+        assert row["median_ms"] > 0.0 and row["python_median_ms"] > 0.0
+        assert 0.0 < row["steps_median_ms"] < row["median_ms"]

@@ -53,53 +53,66 @@ def _timer_overhead_us(n: int = 20000) -> float:
 
 
 def scalar_update(n_obstacles: int = 5, repeats: int = 3) -> dict:
-    """One ``Planner.velocity`` call, 1 PoI and ``n_obstacles`` obstacles, on the states of a
-    CVF run of that scenario; the naive field's update on the same states as the baseline."""
+    """One update of the field, 1 PoI and ``n_obstacles`` obstacles, on the states of a CVF run
+    of that scenario: the C kernel's step in a loop in C, ``Planner.velocity`` (the public API,
+    on the C kernel) and the Python reference's ``Planner.velocity``; the naive field's update
+    on the same states as the baseline."""
     scn = next(
         s for s in (random_scenario(seed, "crossing", n_obstacles=(n_obstacles, n_obstacles)) for seed in range(50))
         if len(s.obstacles) == n_obstacles
     )
     traj = simulate(scn)
     planner = Planner(scn)
+    reference = Planner(scn, kernel="python")
     naive = NaiveController(scn, scn.segments()[0])
     states = [tuple(y) for y in traj.state] * repeats
+    c_kernel = planner._c_kernel()
+    loop_us = 1e6 * c_kernel.step_seconds(traj.state, 20 * repeats) if c_kernel is not None else math.nan
     cvf_us = _per_call_us(planner.velocity, states)
+    python_us = _per_call_us(reference.velocity, states)
     naive_us = _per_call_us(lambda y: naive.velocity(0.0, y), states)
     return {
         "obstacles": len(scn.obstacles),
         "calls": len(states),
+        "kernel": "c" if c_kernel is not None else "python",
+        "c_loop_us": loop_us,
         "median_us": float(np.median(cvf_us)),
         "p95_us": float(np.percentile(cvf_us, 95)),
+        "python_median_us": float(np.median(python_us)),
         "naive_median_us": float(np.median(naive_us)),
         "timer_overhead_us": _timer_overhead_us(),
     }
 
 
 def batch_update(n_states: int = 100_000, repeats: int = 5) -> dict:
-    """``Planner.velocity_batch`` over ``n_states`` random states; the scalar path on a sample
-    of them as the baseline."""
+    """``Planner.velocity_batch`` over ``n_states`` random states (the C kernel, on both cores);
+    the Python reference's vectorised batch and the scalar API on a sample of them as the
+    baselines."""
     scn = random_scenario(1, "crossing", n_obstacles=(5, 5))
     planner = Planner(scn)
+    reference = Planner(scn, kernel="python")
     rng = np.random.default_rng(0)
     Y = np.column_stack(
         [rng.uniform(-4, 4, (n_states, 2)), rng.uniform(0, 2.5, n_states), rng.uniform(-math.pi, math.pi, n_states)]
     )
     planner.velocity_batch(Y[:1000])
-    times = []
+    reference.velocity_batch(Y[:1000])
+    times, python_times = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        planner.velocity_batch(Y)
-        times.append(time.perf_counter() - t0)
+        for who, into in ((planner, times), (reference, python_times)):
+            t0 = time.perf_counter()
+            who.velocity_batch(Y)
+            into.append(time.perf_counter() - t0)
     sample = [tuple(y) for y in Y[:5000]]
     t0 = time.perf_counter()
     for y in sample:
         planner.velocity(y)
     scalar_rate = len(sample) / (time.perf_counter() - t0)
-    best = min(times)
     return {
         "states": n_states,
-        "states_per_s": n_states / best,
+        "states_per_s": n_states / min(times),
         "median_s": statistics.median(times),
+        "python_states_per_s": n_states / min(python_times),
         "scalar_states_per_s": scalar_rate,
     }
 
@@ -163,30 +176,76 @@ def planner_build(repeats: int = 20) -> dict:
 
 def flight_times(repeats: int = 5) -> list[dict]:
     """The whole closed-loop CVF flight of every bundled scenario, ``simulate`` from the
-    scenario to the trajectory with its metrics, setup included (ms); the same flight with the
-    guard checking every step in full (``guard_bound=False``) as the baseline, the two runs
-    alternating so that a change in the machine's load touches both."""
+    scenario to the trajectory with its metrics, setup included (ms), its steps in the C kernel;
+    the steps alone (the kernel's own clock, summed); the same flight by the Python reference as
+    the baseline, the two alternating so that a change in the machine's load touches both."""
     from visplan.scenario import bundled_scenarios, load_bundled_scenario
 
     rows = []
     for name in bundled_scenarios():
         scn = load_bundled_scenario(name)
         steps = len(simulate(scn).input)
-        fast, full = [], []
+        fast, reference, steps_s = [], [], []
         for _ in range(repeats):
-            for guard_bound, times in ((True, fast), (False, full)):
+            for kernel, times in (("c", fast), ("python", reference)):
                 t0 = time.perf_counter()
-                simulate(scn, guard_bound=guard_bound)
+                traj = simulate(scn, kernel=kernel)
                 times.append(time.perf_counter() - t0)
+                if kernel == "c":
+                    steps_s.append(float(np.sum(traj.update_times_s)))
         rows.append(
             {
                 "scenario": name,
                 "steps": steps,
                 "median_ms": 1e3 * statistics.median(fast),
-                "full_check_median_ms": 1e3 * statistics.median(full),
+                "steps_median_ms": 1e3 * statistics.median(steps_s),
+                "python_median_ms": 1e3 * statistics.median(reference),
             }
         )
     return rows
+
+
+def sweep_row_cpu(seeds: int = 12) -> dict:
+    """CPU time of a sweep run's own work, the CVF flight of a random scenario with its
+    metrics (what each row of a sweep costs its run process), with the C kernel and with the
+    Python reference, on the same seeded scenarios."""
+    scenarios = [random_scenario(seed, kind) for seed in range(seeds) for kind in ("crossing", "opposite")]
+    out = {}
+    for kernel in ("c", "python"):
+        cpu = []
+        for scn in scenarios:
+            t0 = time.process_time()
+            try:
+                simulate(scn, kernel=kernel)
+            except VisplanError:
+                continue
+            cpu.append(time.process_time() - t0)
+        out[kernel] = 1e3 * statistics.median(cpu)
+    return {"runs": len(scenarios), "c_cpu_ms": out["c"], "python_cpu_ms": out["python"]}
+
+
+def onboard_figures() -> dict | str:
+    """The kernel on the Crazyflie's processor, in QEMU (:mod:`visplan.onboard`), or why not."""
+    from visplan import onboard
+
+    why = onboard.available()
+    if why is not None:
+        return why
+    result = onboard.check("default", 1000)
+    figures = result.qemu.figures
+    return {
+        "text_bytes": result.build.text_bytes,
+        "data_bytes": result.build.data_bytes,
+        "stack_bytes": figures["stack_bytes"],
+        "frames_bytes": result.build.worst_frame_chain_bytes,
+        "blob_bytes": result.blob_bytes,
+        "field_insns_mean": figures["field_instructions_mean"],
+        "field_insns_max": figures["field_instructions_max"],
+        "guard_insns_mean": figures["guard_instructions_mean"],
+        "guard_insns_max": figures["guard_instructions_max"],
+        "vs_host_float": result.worst(result.qemu.field, result.host_float.field),
+        "vs_double": result.worst(result.qemu.field, result.double),
+    }
 
 
 def multi_poi_update(ns=(1, 2, 4, 8), n_states: int = 2000) -> list[dict]:
@@ -303,7 +362,7 @@ def bench_fps(n_frames: int = 600, seed: int = 0) -> dict:
     return result
 
 
-def _optional_sections(cvf_median_us: float) -> list[str]:
+def _optional_sections(scalar: dict) -> list[str]:
     """Figures of the parts that live in optional modules: printed when those are installed."""
     lines = []
     try:
@@ -313,10 +372,12 @@ def _optional_sections(cvf_median_us: float) -> list[str]:
         lines.append(f"OccMPC solve time: not measured ({err})")
     else:
         mpc = bench_solve_times(load_bundled_scenario("fig11_one_obstacle"))
-        ratio = 1e3 * mpc["median_ms"] / cvf_median_us
+        solve_us = 1e3 * mpc["median_ms"]
         lines.append(
-            f"OccMPC solve per control step: median {mpc['median_ms']:.2f} ms, p95 {mpc['p95_ms']:.2f} ms; "
-            f"CVF update is {ratio:,.0f}x faster (goal: 1000x)"
+            f"OccMPC solve per control step: median {mpc['median_ms']:.2f} ms, p95 {mpc['p95_ms']:.2f} ms; the C "
+            f"kernel's step is {solve_us / scalar['c_loop_us']:,.0f}x faster (goal: >= 5000x), Planner.velocity "
+            f"{solve_us / scalar['median_us']:,.0f}x (goal: >= 2000x), the Python reference "
+            f"{solve_us / scalar['python_median_us']:,.0f}x"
         )
     try:
         from visplan.fly import bench_lines
@@ -363,10 +424,11 @@ class Sizes:
     poi_counts: tuple[int, ...] = (1, 2, 4, 8)
     virtual_repeats: int = 3
     flight_repeats: int = 5
+    sweep_seeds: int = 12
 
 
 QUICK = Sizes(scalar_repeats=1, batch_states=10_000, batch_repeats=1, region_obstacles=(5, 20), region_repeats=3,
-              planner_repeats=3, poi_counts=(1, 2), virtual_repeats=1, flight_repeats=1)
+              planner_repeats=3, poi_counts=(1, 2), virtual_repeats=1, flight_repeats=1, sweep_seeds=2)
 """``visplan bench --quick``: every core figure once, in seconds; a smoke run, too short to compare."""
 
 
@@ -376,16 +438,18 @@ def report(include_optional: bool = True, sizes: Sizes = Sizes()) -> list[str]:
     lines = []
     s = scalar_update(repeats=sizes.scalar_repeats)
     lines.append(
-        f"Scalar update, 1 PoI, {s['obstacles']} obstacles ({s['calls']} calls): median {s['median_us']:.2f} us, "
-        f"p95 {s['p95_us']:.2f} us (goal: median <= 10 us); naive field on the same states: "
-        f"median {s['naive_median_us']:.2f} us ({s['median_us'] / s['naive_median_us']:.1f}x); timer overhead "
-        f"{s['timer_overhead_us']:.3f} us per call"
+        f"Scalar update, 1 PoI, {s['obstacles']} obstacles ({s['calls']} calls): the C kernel's step in a C loop "
+        f"{s['c_loop_us']:.3f} us; Planner.velocity ({s['kernel']} kernel) median {s['median_us']:.2f} us, p95 "
+        f"{s['p95_us']:.2f} us (goal: median <= 10 us); Python reference median {s['python_median_us']:.2f} us "
+        f"({s['python_median_us'] / s['median_us']:.1f}x); naive field on the same states: median "
+        f"{s['naive_median_us']:.2f} us; timer overhead {s['timer_overhead_us']:.3f} us per call"
     )
     b = batch_update(sizes.batch_states, sizes.batch_repeats)
     lines.append(
         f"velocity_batch over {b['states']:,} states: {b['states_per_s'] / 1e6:.2f} million states/s "
-        f"(goal: >= 2 million); scalar path: {b['scalar_states_per_s'] / 1e3:.0f} thousand states/s "
-        f"({b['states_per_s'] / b['scalar_states_per_s']:.0f}x)"
+        f"(goal: >= 2 million); Python reference's batch {b['python_states_per_s'] / 1e6:.2f} million states/s "
+        f"({b['states_per_s'] / b['python_states_per_s']:.1f}x); scalar API {b['scalar_states_per_s'] / 1e3:.0f} "
+        f"thousand states/s"
     )
     for row in region_build(sizes.region_obstacles, sizes.region_repeats):
         lines.append(
@@ -396,11 +460,11 @@ def report(include_optional: bool = True, sizes: Sizes = Sizes()) -> list[str]:
     p = planner_build(sizes.planner_repeats)
     lines.append(f"Planner build, default scenario: median {p['median_ms']:.2f} ms, p95 {p['p95_ms']:.2f} ms")
     for row in flight_times(sizes.flight_repeats):
-        goal = "; goal: <= 15 ms" if row["scenario"] == "default" else ""
+        goal = "; goal: <= 10 ms, steps <= 1 ms" if row["scenario"] == "default" else ""
         lines.append(
             f"Whole flight, {row['scenario']} ({row['steps']} steps; setup and metrics included): median "
-            f"{row['median_ms']:.2f} ms{goal}; guard checking every step in full: {row['full_check_median_ms']:.2f} ms "
-            f"({row['full_check_median_ms'] / row['median_ms']:.2f}x)"
+            f"{row['median_ms']:.2f} ms, its steps {row['steps_median_ms']:.3f} ms{goal}; Python reference "
+            f"{row['python_median_ms']:.2f} ms ({row['python_median_ms'] / row['median_ms']:.1f}x)"
         )
     base = None
     for row in multi_poi_update(sizes.poi_counts):
@@ -416,8 +480,28 @@ def report(include_optional: bool = True, sizes: Sizes = Sizes()) -> list[str]:
             f"Virtual obstacles for {row['n_pois']} PoIs ({row['pairs']} pairs): analytic part {row['analytic_ms']:.2f} ms, "
             f"with the contoured joint part at 5 mm {row['total_ms']:.1f} ms"
         )
+    row = sweep_row_cpu(sizes.sweep_seeds)
+    lines.append(
+        f"Sweep row (a CVF flight of a random scenario with its metrics, {row['runs']} runs): CPU median "
+        f"{row['c_cpu_ms']:.2f} ms with the C kernel, {row['python_cpu_ms']:.2f} ms with the Python reference "
+        f"({row['python_cpu_ms'] / row['c_cpu_ms']:.1f}x)"
+    )
+    onboard = onboard_figures()
+    if isinstance(onboard, str):
+        lines.append(f"Onboard (Cortex-M4F in QEMU): not measured ({onboard})")
+    else:
+        lines.append(
+            f"Onboard (STM32F405 build, float, -Os; QEMU mps2-an386, instructions counted through -icount): kernel "
+            f"code {onboard['text_bytes']:,} bytes, static data {onboard['data_bytes']} bytes, the default plan's "
+            f"blob {onboard['blob_bytes']:,} bytes; stack {onboard['stack_bytes']:.0f} bytes measured "
+            f"(frames of the deepest chain {onboard['frames_bytes']} bytes); field step {onboard['field_insns_mean']:.0f} "
+            f"instructions mean, {onboard['field_insns_max']:.0f} max; guard {onboard['guard_insns_mean']:.0f} mean, "
+            f"{onboard['guard_insns_max']:.0f} max (at one instruction a cycle, a field step takes "
+            f"{onboard['field_insns_mean'] / 168:.1f} us at 168 MHz: a lower bound); against the host's float build "
+            f"{onboard['vs_host_float']:.1e}, the double build {onboard['vs_double']:.1e} of the input bounds"
+        )
     if include_optional:
-        lines.extend(_optional_sections(s["median_us"]))
+        lines.extend(_optional_sections(s))
     return lines
 
 

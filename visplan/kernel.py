@@ -248,14 +248,16 @@ class KernelPlanner:
         code = lib.vp_open(ffi.from_buffer(self.blob), len(self.blob), self.view)
         if code != 0:
             raise VisplanError(f"the C kernel refused the packed planner (code {code})")
+        # Looked up once: the scalar path is a few hundred nanoseconds of C beside them.
+        self._new, self._unpack, self._velocity = ffi.new, ffi.unpack, lib.vp_velocity
 
     def velocity(self, x: float, y: float, z: float, psi: float) -> tuple[float, float, float, float]:
         """The field at a state already checked (:meth:`visplan.fields.cvf.Planner._velocity`);
-        safe from several threads (each call has its own buffers)."""
-        ffi = self.module.ffi
-        w = ffi.new("double[4]")
-        self.module.lib.vp_velocity(self.view, ffi.new("double[4]", (x, y, z, psi)), w)
-        return w[0], w[1], w[2], w[3]
+        safe from several threads (each call has its own buffers: cffi passes the list as a
+        temporary array)."""
+        w = self._new("double[4]")
+        self._velocity(self.view, [x, y, z, psi], w)
+        return tuple(self._unpack(w, 4))
 
     def velocity_batch(self, Y: np.ndarray) -> np.ndarray:
         """The field at states ``(N, 4)`` already checked; large batches on two threads."""

@@ -439,6 +439,12 @@ class Planner:
         self.tan_h = math.tan(self.half_fov_h)
         self.tan_v = math.tan(self.half_fov_v)
         self.bounds = tuple(float(b) for b in scn.input_bounds)
+        self._reach_box = (
+            tuple(float(v) - MAX_WORKSPACE_SIDE_M for v in scn.workspace.min),
+            tuple(float(v) + MAX_WORKSPACE_SIDE_M for v in scn.workspace.max),
+        )
+        """:meth:`visplan.scenario.Workspace.beyond_reach` for one state, in plain floats: the
+        scalar API checks every call against it."""
         self.ws_min = tuple(float(v) + tracking_m for v in scn.workspace.min)
         """Lower corner of the box the planner keeps to (the workspace's, moved in by the
         tracking margin) [m]."""
@@ -742,7 +748,8 @@ class Planner:
             raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {y!r:.80}") from None
         if not (math.isfinite(x) and math.isfinite(yy) and math.isfinite(z) and math.isfinite(psi)):
             raise PlanningError(field, f"expected finite numbers, got [{x}, {yy}, {z}, {psi}]")
-        if self.scn.workspace.beyond_reach((x, yy, z)):
+        lo, hi = self._reach_box
+        if not (lo[0] <= x <= hi[0] and lo[1] <= yy <= hi[1] and lo[2] <= z <= hi[2]):
             raise PlanningError(field, f"({x:g}, {yy:g}, {z:g}) lies more than {MAX_WORKSPACE_SIDE_M:g} m outside the workspace")
         for poi_id, (px, py) in zip(self.poi_ids, self.pois_xy):
             if x == px and yy == py:
