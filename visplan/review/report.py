@@ -2,8 +2,8 @@
 
 Figures (matplotlib's Agg canvas, no window): ``top_view.png`` the planned and flown paths from
 above, the flown one coloured by its worst visibility margin; ``margins.png`` the visibility
-margins over time, losses shaded; ``tracking.png`` the distance and yaw error from the plan
-(with a plan only).
+margins over time, losses shaded; ``tracking.png`` the distance and yaw error from the plan,
+losses shaded (with a plan only).
 """
 
 from __future__ import annotations
@@ -167,7 +167,10 @@ def _plot_tracking(review: FlightReview, path: Path) -> Path | None:
     bottom.plot(review.t_s, np.degrees(yaw), color="tab:purple", lw=1.1)
     bottom.set_ylabel("yaw error [deg]")
     bottom.set_xlabel("t [s] from time zero")
-    top.set_title(f"{review.scenario.name}: flown against the plan's fitted flight (time-aligned)")
+    for b in review.losses:
+        for ax in (top, bottom):
+            ax.axvspan(b.start_s, max(b.end_s, b.start_s + review.flown.log.sample_s), color="tab:red", alpha=0.15)
+    top.set_title(f"{review.scenario.name}: flown against the plan's fitted flight (time-aligned; shaded: losses)")
     save_figure(fig, path)
     return path
 
