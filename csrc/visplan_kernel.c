@@ -760,7 +760,7 @@ int vp_open(const void *blob, size_t n_bytes, vp_planner *out) {
     const int32_t *r = b.ints + rec;
     memset(out, 0, sizeof *out);
     out->n_pois = r[0];
-    if (r[0] < 1 || r[0] > VP_MAX_POIS || !reals_ok(&b, r[1], 3 * (int64_t)r[0]) || !ints_ok(&b, r[2], r[0]) ||
+    if (r[0] < 0 || r[0] > VP_MAX_POIS || !reals_ok(&b, r[1], 3 * (int64_t)r[0]) || !ints_ok(&b, r[2], r[0]) ||
         !ints_ok(&b, r[3], r[0]) || !reals_ok(&b, r[5], 3 * (int64_t)r[4]) || !reals_ok(&b, r[7], 2 * (int64_t)r[6]) ||
         !ints_ok(&b, r[11], 2 * (int64_t)r[10]) || !reals_ok(&b, r[13], VP_N_PARAMS))
         return VP_ERR_BLOB;
