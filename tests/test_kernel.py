@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 
 import visplan
 from tests.legal_cases import CATEGORIES, legal_case, legal_mission
-from visplan import kernel
+from visplan import kernel, mission
 from visplan.errors import VisplanError
 from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
 from visplan.scenario import bundled_scenarios, load_bundled_scenario
@@ -208,9 +208,11 @@ def test_flights_agree_without_the_guard_and_with_the_full_check(module, flights
         _assert_same_flight(visplan.simulate(scn, kernel="python", **options), visplan.simulate(scn, kernel="c", **options))
 
 
-def test_a_guard_that_acts_acts_the_same_in_c(module):
-    """Coarse steps (gain 1, dt 2.5 s: each step outruns the field) make the guard act on the
-    hard layouts; both kernels fly the same flights with the same interventions."""
+def test_a_guard_that_acts_acts_the_same_in_c(module, monkeypatch):
+    """Coarse steps (gain 1, dt 2.5 s: each step outruns the field; refused by the flight, flown
+    here anyway) make the guard act on the hard layouts; both kernels fly the same flights with
+    the same interventions."""
+    monkeypatch.setattr(mission, "check_step", lambda scn: None)
     acted = 0
     for seed in range(4):
         case = legal_case(seed, "near")

@@ -23,7 +23,7 @@ import shapely
 from shapely.geometry import Point
 
 from visplan.fields import horizontal, vertical
-from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry
+from visplan.fields.cvf import CvfController, Planner, PlanningError, SceneGeometry, check_step
 from visplan.graphs import shortest_path
 
 _ADVANCE_DEPTH_M = 1e-4
@@ -299,7 +299,9 @@ class MissionController:
         return self._controller.planner if self._controller is not None else None
 
     def start(self, y) -> None:
-        """Plan from the start state; raises :class:`PlanningError` for a refused start or goal."""
+        """Plan from the start state; raises :class:`PlanningError` for a refused start or goal,
+        or a step the discrete flight cannot follow the field with (:func:`visplan.fields.cvf.check_step`)."""
+        check_step(self.scn)
         y = tuple(float(v) for v in y)
         fields = ["goal"] if len(self.segments) == 1 else [f"mission[{k}].goal" for k in range(len(self.segments))]
         for field, segment in zip(fields, self.segments):

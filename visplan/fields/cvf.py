@@ -67,6 +67,40 @@ def _check_tracking_margin(scene: SceneGeometry) -> None:
     )
 
 
+def check_step(scn: Scenario) -> None:
+    """Raise :class:`PlanningError` (field ``planner.dt``) for a step the discrete flight cannot
+    follow the field with (docs/method.md, "The discrete step"):
+
+    * ``gain * dt <= 1`` and ``restore_rate * dt <= 1``: an Euler step of the attraction (and of
+      the height law's restoring term) shrinks the error by ``1 - k dt``, which for ``k dt > 1``
+      overshoots and past 2 grows (chatter about the goal);
+    * ``|(wbar_x, wbar_y)| dt <= modulation_range / 2``: a step from distance ``d`` of a modulated
+      boundary moves toward it by at most ``(1 - (1 - d/R)^2) v dt ~ 2 d v dt / R``, which stays
+      below ``d`` only while the planar step is under half the modulation range ``R``;
+    * ``wbar_z dt <= delta``: a height step no longer than the height law's slide zone, so that no
+      step jumps from outside the zone past the band's bound.
+    """
+    params = scn.planner
+    dt = float(params.dt)
+    bx, by, bz, _ = (float(b) for b in scn.input_bounds)
+    planar = math.hypot(bx, by)
+    # (rate, the longest step it allows [s], why); a rate of 0 bounds nothing.
+    limits = [
+        (float(params.gain), 1.0 / max(float(params.gain), 1e-300), "planner.gain x dt <= 1 (an Euler step of the "
+         "attraction overshoots the goal past it)"),
+        (float(params.restore_rate), 1.0 / max(float(params.restore_rate), 1e-300), "planner.restore_rate x dt <= 1 "
+         "(the height law's restoring step overshoots past it)"),
+        (planar, 0.5 * float(params.modulation_range) / max(planar, 1e-300), "the planar step (input bound x dt) at "
+         "most half planner.modulation_range (a step past it can cross a modulated boundary)"),
+        (bz, float(params.delta) / max(bz, 1e-300), "the height step (input bound x dt) at most planner.delta (a "
+         "step past it can jump the height law's slide zone)"),
+    ]
+    for rate, most_s, why in limits:
+        if rate > 0.0 and dt > most_s * (1.0 + 1e-12):
+            raise PlanningError("planner.dt", f"{dt:g} s is too coarse for the field: {why}; at most {most_s:.4g} s "
+                                "with these settings (docs/method.md)")
+
+
 def _fov_slack_rad(scn, y, pois_xyz) -> dict[str, float]:
     """How far inside the camera's exact horizontal and vertical edges the nearest watched PoI
     lies, as an angle [rad] (``fov_h``, ``fov_v``)."""
