@@ -195,7 +195,7 @@ def test_fit_stays_within_tolerance_of_the_plan_on_its_clock(cvf_run):
     assert np.linalg.norm(flown[:, :3] - reference[:, :3], axis=1).max() <= 0.02
     assert np.abs(flown[:, 3] - reference[:, 3]).max() <= math.radians(2.0)
     assert fit.retiming.stops_s == (0.0, plan.duration_s), "the CVF's velocity has no jump to stop at"
-    assert fit.poly.duration_s == pytest.approx(fit.retiming.slowdown * plan.duration_s + fit.retiming.ramp_s)
+    assert fit.poly.duration_s == pytest.approx(fit.retiming.slowdown * plan.duration_s + fit.retiming.ramps_s[0])
 
 
 def _corner_scenario():
@@ -590,12 +590,22 @@ def check_flight_files(paths):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", bundled_scenarios())
 def test_every_bundled_flight_fits_within_the_limits_and_reads_back(name, tmp_path):
+    from visplan.fly import RECOMMENDED_TRACKING_MARGIN, with_tracking_margin
     from visplan.scenario import load_bundled_scenario
 
-    traj = simulate(load_bundled_scenario(name))
+    traj = simulate(with_tracking_margin(load_bundled_scenario(name), RECOMMENDED_TRACKING_MARGIN))
     save_trajectory(traj, tmp_path / "t.json")
-    assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=io.StringIO()) == 0
+    stdout = io.StringIO()
+    assert export(tmp_path / "t.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=stdout) == 0
+    assert "tracking margin this flight needs" in stdout.getvalue()
     check_flight_files([p for p in part_paths(tmp_path / "f.csv", 10) if p.exists()])
+    # Planned without a margin, the flight is written only where its PoIs stay far enough
+    # inside the tilted camera for the tracking; a refusal says what margin to plan with.
+    bare = simulate(load_bundled_scenario(name))
+    save_trajectory(bare, tmp_path / "bare.json")
+    stderr = io.StringIO()
+    code = export(tmp_path / "bare.json", "crazyswarm-csv", tmp_path / "bare.csv", stdout=io.StringIO(), stderr=stderr)
+    assert code == 0 or ("view" in stderr.getvalue() and "plan with planner.tracking_margin" in stderr.getvalue())
 
 
 def _fast_turn_run(turn_deg=75.0, turn_s=0.2, speed=0.5, dt=0.02):
@@ -732,9 +742,10 @@ def test_bad_rate_and_unwritable_outputs_exit_2(cvf_run, tmp_path):
 
 @pytest.mark.slow
 def test_mjcf_tags_sit_flush_on_their_faces_facing_out(tmp_path):
+    from visplan.fly import RECOMMENDED_TRACKING_MARGIN, with_tracking_margin
     from visplan.scenario import load_bundled_scenario
 
-    scn = load_bundled_scenario("hw2_heights")
+    scn = with_tracking_margin(load_bundled_scenario("hw2_heights"), RECOMMENDED_TRACKING_MARGIN)
     traj = simulate(scn)
     save_trajectory(traj, tmp_path / "t.json")
     assert export(tmp_path / "t.json", "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0
@@ -815,9 +826,10 @@ def _render_onboard(scene, poses):
 
 @pytest.mark.slow
 def test_mjcf_onboard_camera_finds_the_mounted_tags_from_the_plan_and_none_from_behind(tmp_path):
+    from visplan.fly import RECOMMENDED_TRACKING_MARGIN, with_tracking_margin
     from visplan.scenario import load_bundled_scenario
 
-    scn = load_bundled_scenario("hw2_heights")
+    scn = with_tracking_margin(load_bundled_scenario("hw2_heights"), RECOMMENDED_TRACKING_MARGIN)
     traj = simulate(scn)
     save_trajectory(traj, tmp_path / "t.json")
     assert export(tmp_path / "t.json", "mjcf", tmp_path / "scene.xml", stdout=io.StringIO()) == 0

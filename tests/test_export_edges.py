@@ -63,13 +63,14 @@ def test_a_hairpin_is_refused_only_once_its_stops_and_slowdowns_are_spent(tmp_pa
     traj = _hairpin_run(180.0, 0.1, 1.5)
     save_trajectory(traj, tmp_path / "hairpin.json")
     stderr = io.StringIO()
-    spent = FitOptions(max_stops=1)
+    spent = FitOptions(max_stops=1, ramp_scales=(1.0,))
     assert export(tmp_path / "hairpin.json", "crazyswarm-csv", tmp_path / "f.csv", options=spent,
                   stdout=io.StringIO(), stderr=stderr) == 1
     fit = fit_trajectory(traj, spent)
     for name in fit.check.failures:
         leg = int(fit.retiming.leg_of(np.array([fit.check.worst_time_s(name)]))[0])
-        assert fit.retiming.slowdowns[leg] == spent.slowdowns[-1], "the faulty leg is at the slowest clock"
+        clock = (fit.retiming.slowdowns[leg], fit.retiming.ramps_s[leg])
+        assert clock == spent.clocks[-1], "the faulty leg is at the slowest clock"
     assert "refused" in stderr.getvalue() and "1 further stops" in stderr.getvalue()
 
 
@@ -92,7 +93,8 @@ def test_a_short_plan_is_timed_as_documented_and_exported(tmp_path, n_states):
     fit = fit_trajectory(traj)
     clock, options = fit.retiming, FitOptions()
     legs = np.diff(clock.stops_s)
-    expected = np.sum(np.asarray(clock.slowdowns) * legs + options.ramp_s)
+    assert set(clock.ramps_s) <= {c[1] for c in options.clocks}
+    expected = np.sum(np.asarray(clock.slowdowns) * legs + np.asarray(clock.ramps_s))
     assert fit.poly.duration_s == pytest.approx(expected, rel=1e-12)
     assert fit.poly.duration_s >= options.ramp_s
 

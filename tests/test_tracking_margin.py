@@ -12,6 +12,9 @@ import re
 import numpy as np
 import pytest
 import shapely
+from hypothesis import assume, given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 import visplan
 from tests.checker import check_states, check_trajectory, obstacle_union, occluded_region
@@ -225,3 +228,127 @@ def test_scalar_and_batch_paths_agree_with_the_margin_on():
         Y = np.column_stack([rng.uniform(-4, 4, (3000, 2)), rng.uniform(0, 2.5, 3000), rng.uniform(-math.pi, math.pi, 3000)])
         scalar = np.array([planner.velocity(y) for y in Y])
         np.testing.assert_allclose(planner.velocity_batch(Y), scalar, rtol=0, atol=1e-9)
+
+
+# The tracking margin a flight needs (visplan.export.tracking): the view check of the export.
+
+
+@given(values=arrays(np.float64, st.integers(1, 60), elements=st.floats(0.0, 10.0)),
+       window_s=st.floats(0.0, 0.4), dt=st.floats(0.005, 0.05))
+def test_the_demand_is_the_largest_value_within_the_window(values, window_s, dt):
+    from visplan.export.tracking import TrackingModel
+
+    t = np.arange(values.size) * dt
+    model = TrackingModel(window_s=window_s)
+    demand = model.demand(t, values, 2.0 * values, values[::-1].copy())
+    for k in range(values.size):
+        near = np.abs(t - t[k]) <= window_s + 1e-12
+        assert demand[k, 0] == values[near].max()
+        assert demand[k, 1] == 2.0 * values[near].max()
+        assert demand[k, 2] == values[::-1][near].max()
+
+
+@given(direction=arrays(np.float64, 3, elements=st.floats(-1.0, 1.0)), axis=arrays(np.float64, 3, elements=st.floats(-1.0, 1.0)),
+       delta=st.floats(0.0, 0.3), half_h=st.floats(0.2, 1.2), half_v=st.floats(0.2, 1.2))
+def test_inside_angles_agree_with_the_fov_margins_and_move_no_more_than_the_camera(direction, axis, delta, half_h, half_v):
+    from scipy.spatial.transform import Rotation
+
+    from visplan.export.tracking import inside_angles
+
+    assume(np.linalg.norm(direction) > 0.1 and np.linalg.norm(axis) > 0.1)
+    angle = float(inside_angles(direction[None], half_h, half_v)[0])
+    x, y, z = direction
+    tan_margin = max(abs(x) - math.tan(half_h) * z, abs(y) - math.tan(half_v) * z)
+    if abs(angle) > 1e-9:
+        assert (angle > 0) == (tan_margin < 0)
+    turned = Rotation.from_rotvec(axis / np.linalg.norm(axis) * delta).apply(direction)
+    assert abs(float(inside_angles(turned[None], half_h, half_v)[0]) - angle) <= delta + 1e-9
+
+
+def _hover_view(poi, yaw=0.0, acceleration=(0.0, 0.0, 0.0)):
+    from visplan.export.tracking import ViewCheck, view_margins
+
+    check = ViewCheck({"tag0": poi}, 0.7, 0.5)
+    n = 5
+    t = np.arange(n) * 0.01
+    states = np.tile([0.0, 0.0, 1.0, yaw], (n, 1))
+    acc = np.tile([*acceleration, 0.0], (n, 1))
+    return view_margins(check, t, states, np.zeros((n, 4)), acc, np.zeros((n, 4)), [["tag0"]] * n)
+
+
+def test_the_view_check_holds_the_allowance_inside_the_commanded_tilted_camera():
+    from visplan.export.tracking import CRAZYFLIE_TRACKING
+
+    distance = 2.0
+    allowance = math.radians(CRAZYFLIE_TRACKING.bearing_deg[0] + CRAZYFLIE_TRACKING.bearing_deg_m / distance)
+    # Level, at rest: a PoI ``x`` below the top edge of the image.
+    for inside in (allowance - 0.01, allowance + 0.01):
+        elevation = 0.5 - inside
+        poi = (distance * math.cos(elevation), 0.0, 1.0 + distance * math.sin(elevation))
+        margins, report = _hover_view(poi)
+        assert margins["view"][0] == pytest.approx(allowance - inside, abs=1e-9)
+        np.testing.assert_allclose(margins["view"], margins["view_rest"])
+        assert report.tilt_deg == 0.0 and report.needed_deg == pytest.approx(math.degrees(allowance))
+    # Accelerating forward pitches the camera down by the thrust's tilt: the PoI, 12 degrees
+    # below the top edge when level, is that much closer to it.
+    elevation = 0.5 - math.radians(12.0)
+    poi = (distance * math.cos(elevation), 0.0, 1.0 + distance * math.sin(elevation))
+    level, _ = _hover_view(poi)
+    tilted, report = _hover_view(poi, acceleration=(1.5, 0.0, 0.0))
+    tilt = math.atan2(1.5, 9.81)
+    assert report.tilt_deg == pytest.approx(math.degrees(tilt))
+    # The allowance grows with the acceleration demanded; the rest of the change is the tilt.
+    grown = math.radians(CRAZYFLIE_TRACKING.bearing_deg[2] * 1.5)
+    assert tilted["view"][0] - level["view"][0] == pytest.approx(tilt + grown, abs=1e-9)
+    np.testing.assert_allclose(tilted["view_rest"], level["view_rest"])
+    # Backwards, nose up: the PoI drops away from the top edge.
+    backwards, _ = _hover_view(poi, acceleration=(-1.5, 0.0, 0.0))
+    assert backwards["view"][0] < level["view"][0]
+
+
+def _hover_plan(inside_deg, tracking_margin=(0.0, 0.0)):
+    """A plan hovering 2 m in front of a PoI that sits ``inside_deg`` below the top of the image."""
+    from visplan.scenario import scenario_from_dict
+    from visplan.simulate import Trajectory
+
+    half_v = 0.5
+    elevation = half_v - math.radians(inside_deg)
+    poi = [2.0 * math.cos(elevation), 0.0, 1.0 + 2.0 * math.sin(elevation)]
+    scn = scenario_from_dict({
+        "format": "visplan-scenario", "version": 1, "name": "hover",
+        "workspace": {"min": [-4.0, -4.0, 0.0], "max": [4.0, 4.0, 2.5]},
+        "camera": {"half_fov_h": 0.7, "half_fov_v": half_v}, "input_bounds": [0.5, 0.5, 0.2, 0.3],
+        "standoff": 0.3, "pois": [{"id": "tag0", "position": poi, "tag_id": 0}],
+        "start": [0.0, 0.0, 1.0, 0.0], "goal": [0.1, 0.0, 1.0, 0.0],
+        "planner": {"tracking_margin": list(tracking_margin)},
+    })
+    n = 11
+    state = np.column_stack([np.linspace(0.0, 0.1, n), np.zeros(n), np.ones(n), np.zeros(n)])
+    return Trajectory(scenario=scn, planner="hover", dt=0.02, t=np.arange(n) * 0.02, state=state,
+                      input=np.diff(state, axis=0) / 0.02, active_pois=[["tag0"]] * n, reached=True,
+                      time_to_goal=0.2)
+
+
+def test_the_export_states_the_margin_and_refuses_a_poi_too_near_the_edge_for_the_tracking(tmp_path):
+    import io
+
+    from visplan.export import export
+    from visplan.simulate import save_trajectory
+
+    save_trajectory(_hover_plan(2.0), tmp_path / "edge.json")
+    stdout, stderr = io.StringIO(), io.StringIO()
+    assert export(tmp_path / "edge.json", "crazyswarm-csv", tmp_path / "f.csv", stdout=stdout, stderr=stderr) == 1
+    assert "tracking margin this flight needs" in stdout.getvalue()
+    assert "view_rest" in stderr.getvalue() and "plan with planner.tracking_margin" in stderr.getvalue()
+    assert not (tmp_path / "f.csv").exists()
+    # Written anyway with --force, with a warning; written as it is 14 degrees inside.
+    assert export(tmp_path / "edge.json", "crazyswarm-csv", tmp_path / "f.csv", force=True, stdout=io.StringIO(),
+                  stderr=io.StringIO()) == 0
+    save_trajectory(_hover_plan(14.0, (0.06, 0.14)), tmp_path / "clear.json")
+    stdout = io.StringIO()
+    assert export(tmp_path / "clear.json", "crazyswarm-csv", tmp_path / "g.csv", stdout=stdout) == 0
+    report = stdout.getvalue()
+    needed = re.search(r"tracking margin this flight needs \(.*\): ([0-9.]+) cm and its PoIs ([0-9.]+) deg", report)
+    assert needed, report
+    assert "the plan keeps planner.tracking_margin [0.06, 0.14]" in report
+    assert 5.0 <= float(needed.group(1)) <= 15.0 and 5.0 <= float(needed.group(2)) <= 14.0

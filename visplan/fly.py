@@ -46,6 +46,7 @@ from visplan.export import FitOptions, fit_trajectory, format_report, load_fligh
 from visplan.export.flatness import R_world_body, body_rates, quat_xyzw
 from visplan.export.flight import FlightFit
 from visplan.export.poly import PiecewisePoly, PlanSamples
+from visplan.export.tracking import CRAZYFLIE_TRACKING, TrackingModel
 from visplan.fields.horizontal import wrap_angle_batch
 from visplan.metrics import VIOLATION_TOL, trajectory_margins
 from visplan.scenario import Scenario
@@ -352,17 +353,19 @@ def fly_plan(
     options: FitOptions = FitOptions(),
     disturbance: Disturbance = Disturbance(),
     plan_time_to_goal_s: float | None = None,
+    tracking: TrackingModel | None = CRAZYFLIE_TRACKING,
 ) -> FlownFlight:
     """Fit the plan ``t_s (M,)``, ``states (M, 4)`` (``active_pois[k]`` watched at step ``k``),
     fly the fit on ``sim`` and re-check it on the flown states.
 
     Raises ``ValueError`` when the fit is refused (its reason): what the export would not write
-    is not flown.
+    is not flown. ``tracking`` is the export's view check (:func:`visplan.export.fit_trajectory`);
+    None leaves it out, to measure what a flight the export would refuse does.
     """
     traj = Trajectory(scenario=scn, planner="", dt=float(np.mean(np.diff(t_s))), t=np.asarray(t_s, dtype=float),
                       state=np.asarray(states, dtype=float), input=np.zeros((0, 4)),
                       active_pois=[list(a) for a in active_pois], reached=True, time_to_goal=plan_time_to_goal_s)
-    fit = fit_trajectory(traj, options)
+    fit = fit_trajectory(traj, options, tracking)
     if not fit.ok:
         raise ValueError(f"refused: {fit.reason}")
     model = sim.model
@@ -419,10 +422,11 @@ def fly_plan(
 
 
 def fly_trajectory(traj: Trajectory, sim: CrazyflieSim, options: FitOptions = FitOptions(),
-                   disturbance: Disturbance = Disturbance()) -> FlownFlight:
+                   disturbance: Disturbance = Disturbance(),
+                   tracking: TrackingModel | None = CRAZYFLIE_TRACKING) -> FlownFlight:
     """:func:`fly_plan` of a trajectory (``visplan run``'s file)."""
     return fly_plan(traj.scenario, traj.t, traj.state, traj.active_pois, sim, options, disturbance,
-                    traj.time_to_goal)
+                    traj.time_to_goal, tracking)
 
 
 def format_flight(flown: FlownFlight, model: FlightModel) -> str:
@@ -476,7 +480,7 @@ def fly_file(
     except VisplanError as exc:
         print(exc.with_path(str(traj_path)).located(), file=stderr)
         return 2
-    print(format_report(fit), file=stdout)
+    print(format_report(fit, traj.scenario.planner.tracking_margin), file=stdout)
     if not fit.ok:
         print(f"{traj_path}: refused: {fit.reason}", file=stderr)
         return 1
@@ -504,7 +508,11 @@ def with_tracking_margin(scn: Scenario, margin: tuple[float, float]) -> Scenario
 def tracking_rows(sim: CrazyflieSim | None = None, disturbances: Sequence[Disturbance] = (Disturbance(), BENCH_DISTURBANCE),
                   margins: Sequence[tuple[float, float]] = ((0.0, 0.0), RECOMMENDED_TRACKING_MARGIN)) -> list[dict]:
     """Every bundled scenario's CVF plan, planned with each tracking margin and flown under each
-    disturbance: tracking, worst margins on the flown states, and the speed of the simulation."""
+    disturbance: tracking, worst margins on the flown states, and the speed of the simulation.
+
+    A plan that the export refuses (``exported`` False: its PoIs too close to the camera's edge
+    for the flight's tracking) is flown without the export's view check, to show what it would
+    have done."""
     from visplan.scenario import bundled_scenarios, load_bundled_scenario
     from visplan.simulate import simulate
 
@@ -512,14 +520,15 @@ def tracking_rows(sim: CrazyflieSim | None = None, disturbances: Sequence[Distur
     rows = []
     for name, margin in itertools.product(bundled_scenarios(), margins):
         traj = simulate(with_tracking_margin(load_bundled_scenario(name), margin))
+        exported = fit_trajectory(traj).ok
         for disturbance in disturbances:
-            flown = fly_trajectory(traj, sim, disturbance=disturbance)
+            flown = fly_trajectory(traj, sim, disturbance=disturbance, tracking=CRAZYFLIE_TRACKING if exported else None)
             worst = flown.max_margins
             level = {k: v for k, v in worst.items() if k not in CAMERA_MARGINS and math.isfinite(v)}
             tilted = {k: worst[k] for k in CAMERA_MARGINS if math.isfinite(worst[k])}
             rows.append({
                 "scenario": name, "tracking_margin": tuple(margin), "disturbed": disturbance != Disturbance(),
-                "flight_s": flown.flight_s,
+                "exported": exported, "flight_s": flown.flight_s,
                 **flown.tracking, "worst_level": max(level.items(), key=lambda kv: kv[1]),
                 "worst_tilted": max(tilted.items(), key=lambda kv: kv[1]) if tilted else ("-", -math.inf),
                 "violations": flown.violations(), "time_to_goal_s": flown.time_to_goal_s,
@@ -547,15 +556,18 @@ def tracking_markdown(rows: Sequence[dict]) -> str:
              "the tracking error measured here: docs/export.md). Margins on the flown states in m (positive = "
              "violated): the worst of the planner's level-camera model at the flown position and yaw, and the worst "
              "FoV margin with the camera tilted with the body; the more negative, the more tracking error the "
-             "flight could still absorb.", "",
-             "| scenario | tracking margin | disturbed | flight [s] | tracking max / p95 [cm] | yaw max [deg] | "
-             "PoI bearing max across / up-down [deg] | worst margin, level camera | worst FoV, tilted camera | "
-             "time to goal [s] | flown s per wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "flight could still absorb. `visplan export` writes a flight only where its PoIs stay in the tilted "
+             "camera through the tracking it needs (docs/export.md); a plan it refuses is flown here without that "
+             "check, to show what it would have done.", "",
+             "| scenario | tracking margin | exported | disturbed | flight [s] | tracking max / p95 [cm] | "
+             "yaw max [deg] | PoI bearing max across / up-down [deg] | worst margin, level camera | "
+             "worst FoV, tilted camera | time to goal [s] | flown s per wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ttg = "-" if r["time_to_goal_s"] is None else f"{r['time_to_goal_s']:.1f}"
         lines.append(
-            f"| `{r['scenario']}` | {_margin_text(r['tracking_margin'])} | {'yes' if r['disturbed'] else 'no'} | "
+            f"| `{r['scenario']}` | {_margin_text(r['tracking_margin'])} | {'yes' if r['exported'] else 'refused'} | "
+            f"{'yes' if r['disturbed'] else 'no'} | "
             f"{r['flight_s']:.1f} | "
             f"{100 * r['max_m']:.1f} / {100 * r['p95_m']:.1f} | {r['yaw_max_deg']:.2f} | "
             f"{r['bearing_h_max_deg']:.1f} / {r['bearing_v_max_deg']:.1f} | {_worst(r['worst_level'])} | "
@@ -564,8 +576,10 @@ def tracking_markdown(rows: Sequence[dict]) -> str:
     for margin in dict.fromkeys(r["tracking_margin"] for r in rows):
         same = [r for r in rows if r["tracking_margin"] == margin]
         clean = sum(not r["violations"] for r in same)
+        written = [r for r in same if r["exported"]]
         lines.append(f"Tracking margin {_margin_text(margin)}: {clean} of {len(same)} flights keep every PoI in view "
-                     "and every constraint on the flown states.")
+                     f"and every constraint on the flown states; {len(written)} of them exported, of which "
+                     f"{sum(not r['violations'] for r in written)} keep them.")
     lines.append("")
     return "\n".join(lines)
 

@@ -36,6 +36,7 @@ from visplan.export.flight import FIRMWARE_TILT_LIMIT_DEG, FitOptions, FlightFit
 from visplan.export.mjcf import tag_mounts, write_scene
 from visplan.export.poly import PlanSamples
 from visplan.export.setpoints import MAX_RATE_HZ, format_setpoints_csv, sample_setpoints
+from visplan.export.tracking import CRAZYFLIE_TRACKING, TrackingModel, ViewCheck
 from visplan.metrics import trajectory_margins
 from visplan.scenario import ScenarioError
 from visplan.simulate import Trajectory, load_trajectory
@@ -60,31 +61,42 @@ def load_flight(path: str | os.PathLike[str]) -> Trajectory:
     return traj
 
 
-def fit_trajectory(traj: Trajectory, options: FitOptions = FitOptions()) -> FlightFit:
-    """The re-checked flight fit of a planned run (``ValueError`` if it has nothing to fly)."""
+def fit_trajectory(traj: Trajectory, options: FitOptions = FitOptions(),
+                   tracking: TrackingModel | None = CRAZYFLIE_TRACKING) -> FlightFit:
+    """The re-checked flight fit of a planned run (``ValueError`` if it has nothing to fly).
+
+    ``tracking``: the model whose tracking the watched PoIs must stay in view through, in the
+    camera tilted as the flight commands (:mod:`visplan.export.tracking`); None checks the
+    planner's level camera alone.
+    """
     scn = traj.scenario
     plan = PlanSamples.from_arrays(traj.t, traj.state)
 
     def margins(states: np.ndarray, active: list[list[str]]) -> dict[str, np.ndarray]:
         return trajectory_margins(scn, states, active)
 
-    return fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins, options)
+    view = None if tracking is None else ViewCheck(
+        {poi.id: poi.position for poi in scn.pois}, scn.camera.half_fov_h, scn.camera.half_fov_v, tracking)
+    return fit_flight(plan, traj.active_pois, np.asarray(scn.input_bounds), margins, options, view)
 
 
-def format_report(fit: FlightFit) -> str:
+def format_report(fit: FlightFit, plan_tracking_margin: tuple[float, float] = (0.0, 0.0)) -> str:
     """What ``visplan export`` prints: the fit's size and clock, its distance from the plan, its
-    peak acceleration and jerk, and every margin of the dense re-check next to the plan's own
-    (maxima; positive = violated)."""
+    peak acceleration and jerk, the tracking margin it needs (next to the one the plan was
+    planned with, ``plan_tracking_margin``) and every margin of the dense re-check next to the
+    plan's own (maxima; positive = violated)."""
     check, clock, options = fit.check, fit.retiming, fit.check.options
     n_turns = len(clock.stops_s) - 2
     slowdowns = sorted(set(clock.slowdowns))
     slowdown = f"slowdown {slowdowns[0]:g}" if len(slowdowns) == 1 else \
         f"slowdowns {slowdowns[0]:g}-{slowdowns[-1]:g} by leg"
+    ramps = sorted(set(clock.ramps_s))
+    ramp = f"{ramps[0]:g} s ramps" if len(ramps) == 1 else f"{ramps[0]:g}-{ramps[-1]:g} s ramps by leg"
     lines = [
         f"fit: {fit.poly.n_pieces} pieces in {len(fit.uploads)} upload(s) "
         f"({' + '.join(str(p.n_pieces) for p in fit.uploads)}), {fit.attempts} fit(s) tried",
         f"clock: {fit.poly.duration_s:.2f} s of flight for {clock.plan_duration_s:.2f} s of plan "
-        f"({slowdown}, {clock.ramp_s:g} s ramps, at rest at the ends"
+        f"({slowdown}, {ramp}, at rest at the ends"
         + (f" and at {n_turns} stop(s))" if n_turns else ")"),
         f"distance from the plan: {check.position_error_m * 100:.2f} cm and "
         f"{math.degrees(check.yaw_error_rad):.3f} deg of yaw (allowed "
@@ -93,10 +105,18 @@ def format_report(fit: FlightFit) -> str:
         f"tilt {tilt_deg(check.peak_acceleration_m_s2):.1f} deg, at most {options.max_tilt_deg:.1f}; the firmware "
         f"caps {FIRMWARE_TILT_LIMIT_DEG:g}), peak jerk {check.peak_jerk_m_s3:.2f} m/s^3 (limit "
         f"{options.max_jerk_m_s3:g})",
-        f"margins over {check.t_s.size} samples      fit       plan",
     ]
+    if check.view is not None:
+        view = check.view
+        lines.append(
+            f"tracking margin this flight needs ({view.model}): {100 * view.position_error_m:.1f} cm and its "
+            f"PoIs {view.needed_deg:.1f} deg inside the level camera's edges (tilt up to {view.tilt_deg:.1f} deg, "
+            f"tracking up to {view.tracking_deg:.1f} deg); the plan keeps planner.tracking_margin "
+            f"[{plan_tracking_margin[0]:g}, {plan_tracking_margin[1]:.4g}], the tightest PoI "
+            f"{view.spare_deg:+.1f} deg beyond the tracking in the tilted camera")
+    lines.append(f"margins over {check.t_s.size} samples      fit       plan")
     for name, value in check.max_margins.items():
-        if name in ("position_error", "yaw_error", "acceleration", "jerk") or not math.isfinite(value):
+        if name in ("position_error", "yaw_error", "acceleration", "jerk", "view", "view_rest") or not math.isfinite(value):
             continue  # reported above; -inf: nothing watched or no obstacle
         plan_value = fit.plan_max_margins.get(name, math.nan)
         unit = "m/s, rad/s" if name == "input" else "m"
@@ -140,7 +160,7 @@ def export(
         print(exc.with_path(str(traj_path)).located(), file=stderr)
         return 2
 
-    print(format_report(fit), file=stdout)
+    print(format_report(fit, traj.scenario.planner.tracking_margin), file=stdout)
     if not fit.ok and not force:
         print(f"{traj_path}: refused: {fit.reason}", file=stderr)
         return 1

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from visplan.export.poly import PiecewisePoly, PlanSamples, Retiming, fit_piecewise
+from visplan.export.tracking import ViewCheck, ViewReport, view_margins
 from visplan.metrics import VIOLATION_TOL
 
 MarginsFn = Callable[[np.ndarray, list[list[str]]], dict[str, np.ndarray]]
@@ -46,8 +47,11 @@ PIECE_BYTES = 132
 
 GRAVITY_M_S2 = 9.81
 
-DYNAMIC_FAULTS = ("input", "acceleration", "jerk")
+DYNAMIC_FAULTS = ("input", "acceleration", "jerk", "view")
 """Faults that a slower clock or a further stop cures; every other one needs finer pieces."""
+
+PLAN_FAULTS = ("view_rest",)
+"""Faults of the plan itself that no fit cures: the fit is refused at once."""
 
 FIRMWARE_TILT_LIMIT_DEG = 20.0
 """Roll and pitch cap of the Crazyflie firmware's default (PID) position controller."""
@@ -86,6 +90,9 @@ class FitOptions:
     """Clock slowdowns tried in turn on a leg that is too fast for the bounds or the limits."""
     ramp_s: float = 1.0
     """Duration of the rest-to-speed ramps at the start, the end and every stop (s)."""
+    ramp_scales: tuple[float, ...] = (1.0, 2.0, 3.0)
+    """Ramps tried in turn, in ``ramp_s``, on a leg at the slowest clock whose ramps are still too
+    sharp (a speed-up that tilts the camera too far for a PoI near its edge, say)."""
     stop_jump: float = 0.5
     """A jump of the plan's velocity above this fraction of the input bounds (the largest over
     the axes, as at a mission's waypoint) becomes a stop: the flight comes to rest there, so the
@@ -119,6 +126,8 @@ class FitOptions:
             raise ValueError("double-buffered uploads need at least 4 pieces per upload (2 per part)")
         if not self.slowdowns or min(self.slowdowns) < 1.0 or list(self.slowdowns) != sorted(self.slowdowns):
             raise ValueError(f"slowdowns must be increasing and >= 1, got {self.slowdowns}")
+        if not self.ramp_scales or self.ramp_scales[0] != 1.0 or list(self.ramp_scales) != sorted(self.ramp_scales):
+            raise ValueError(f"ramp_scales must increase from 1, got {self.ramp_scales}")
         if self.continuity not in (2, 3):
             raise ValueError(f"continuity must be 2 (acceleration) or 3 (jerk), got {self.continuity}")
         for name in ("max_acceleration_m_s2", "max_jerk_m_s3"):
@@ -138,6 +147,13 @@ class FitOptions:
     def max_pieces(self) -> int:
         """All the pieces the budget allows: one full upload, or the double-buffered parts."""
         return max(self.max_pieces_per_upload, self.pieces_per_part * self.max_uploads)
+
+    @property
+    def clocks(self) -> tuple[tuple[float, float], ...]:
+        """A leg's clocks, tried in turn: ``(slowdown, ramp in s)``, every slowdown with the
+        shortest ramp, then the slowest with longer ramps."""
+        return tuple((s, self.ramp_s) for s in self.slowdowns) + tuple(
+            (self.slowdowns[-1], k * self.ramp_s) for k in self.ramp_scales[1:])
 
     @property
     def max_tilt_deg(self) -> float:
@@ -162,6 +178,8 @@ class FlightCheck:
     peak_acceleration_m_s2: float
     peak_jerk_m_s3: float
     options: FitOptions
+    view: ViewReport | None = None
+    """The tracking margin the flight needs and keeps, when the view was checked."""
 
     @property
     def max_margins(self) -> dict[str, float]:
@@ -209,18 +227,25 @@ def check_fit(
     input_bounds: np.ndarray,
     margins_fn: MarginsFn,
     options: FitOptions,
+    view: ViewCheck | None = None,
 ) -> FlightCheck:
-    """Sample ``poly`` at ``options.check_rate_hz`` (and at its joints) and measure every margin."""
+    """Sample ``poly`` at ``options.check_rate_hz`` (and at its joints) and measure every margin
+    (with ``view``, the tilted camera's too: :func:`visplan.export.tracking.view_margins`)."""
     n_samples = math.ceil(poly.duration_s * options.check_rate_hz) + 1
     t_s = np.union1d(np.linspace(0.0, poly.duration_s, n_samples), poly.t_breaks_s)
     sigma_s = retiming.plan_time(t_s)
     states = poly.evaluate(t_s)
     velocity = poly.evaluate(t_s, order=1)
-    acceleration = np.linalg.norm(poly.evaluate(t_s, order=2)[:, :3], axis=1)
-    jerk = np.linalg.norm(poly.evaluate(t_s, order=3)[:, :3], axis=1)
+    acceleration_xyz, jerk_xyz = poly.evaluate(t_s, order=2), poly.evaluate(t_s, order=3)
+    acceleration = np.linalg.norm(acceleration_xyz[:, :3], axis=1)
+    jerk = np.linalg.norm(jerk_xyz[:, :3], axis=1)
     active = [list(active_pois[int(k)]) for k in plan.step_index(sigma_s)]
 
     margins = {name: np.asarray(values, dtype=float) for name, values in margins_fn(states, active).items()}
+    report = None
+    if view is not None:
+        view_values, report = view_margins(view, t_s, states, velocity, acceleration_xyz, jerk_xyz, active)
+        margins.update(view_values)
     margins["input"] = np.max(np.abs(velocity) - np.asarray(input_bounds, dtype=float), axis=1)
     margins["acceleration"] = acceleration - options.max_acceleration_m_s2
     margins["jerk"] = jerk - options.max_jerk_m_s3
@@ -231,7 +256,7 @@ def check_fit(
     margins["yaw_error"] = yaw_error - options.max_yaw_error_rad
     return FlightCheck(
         t_s, margins, float(position_error.max()), float(yaw_error.max()),
-        float(acceleration.max()), float(jerk.max()), options,
+        float(acceleration.max()), float(jerk.max()), options, report,
     )
 
 
@@ -254,12 +279,13 @@ class _Schedule:
 
     stops: list[float]
     levels: list[int]
-    """Index into ``FitOptions.slowdowns`` per leg."""
+    """Index into ``FitOptions.clocks`` per leg."""
     sigma_breaks: np.ndarray
     """Piece breaks on the plan's clock; the stops among them."""
 
     def retiming(self, options: FitOptions) -> Retiming:
-        return Retiming.make(self.stops, [options.slowdowns[k] for k in self.levels], options.ramp_s)
+        clocks = [options.clocks[k] for k in self.levels]
+        return Retiming.make(self.stops, [c[0] for c in clocks], [c[1] for c in clocks])
 
     further: int = 0
     """Stops added to cure acceleration and jerk peaks (what ``FitOptions.max_stops`` counts)."""
@@ -325,6 +351,8 @@ def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: P
     # Per faulty leg: its worst dynamic fault (value, flight time, whether it lies in cruise).
     faulty_legs: dict[int, tuple[float, float, bool]] = {}
     for name in DYNAMIC_FAULTS:
+        if name not in check.margins:
+            continue  # the view, when it was not checked
         values = check.margins[name]
         for k in np.flatnonzero(values > options.margin_tolerance):
             t = float(check.t_s[k])
@@ -339,7 +367,7 @@ def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: P
     # either side of it never reach full speed.
     for leg in sorted(faulty_legs, reverse=True):
         _, t_worst, cruise = faulty_legs[leg]
-        slower = schedule.levels[leg] + 1 < len(options.slowdowns)
+        slower = schedule.levels[leg] + 1 < len(options.clocks)
         if not cruise and slower:
             schedule.levels[leg] += 1
             changed = True
@@ -383,11 +411,13 @@ def fit_flight(
     input_bounds: np.ndarray,
     margins_fn: MarginsFn,
     options: FitOptions = FitOptions(),
+    view: ViewCheck | None = None,
 ) -> FlightFit:
     """The coarsest fit of ``plan`` that passes the re-check, or the finest tried and the reason.
 
     ``active_pois[k]`` are the PoIs watched at plan step ``k``; ``input_bounds`` ``(4,)`` the
-    plan's ``wbar`` (m/s, m/s, m/s, rad/s).
+    plan's ``wbar`` (m/s, m/s, m/s, rad/s); ``view``: the PoIs and camera to hold in the tilted
+    camera with the tracking model's allowance (none: the view is not checked).
     """
     input_bounds = np.asarray(input_bounds, dtype=float)
     plan_max_margins = {
@@ -416,12 +446,15 @@ def fit_flight(
     for cap in caps:
         while schedule.sigma_breaks.size - 1 <= options.max_pieces:
             retiming = schedule.retiming(options)
-            poly, check = _fit_and_check(plan, schedule, retiming, active_pois, input_bounds, margins_fn, options)
+            poly, check = _fit_and_check(plan, schedule, retiming, active_pois, input_bounds, margins_fn, options,
+                                         view)
             attempts += 1
             parts = _parts(poly, retiming, options)
             if check.ok and _parts_fit(parts, options):
                 uploads = tuple(poly.part(a, b) for a, b in parts)
                 return FlightFit(poly, retiming, check, attempts, "", uploads, plan_max_margins)
+            if any(name in PLAN_FAULTS for name in check.failures):
+                break
             # Geometric faults need finer pieces. Dynamic ones are re-timed: finer pieces would
             # follow the plan's corners and its velocity steps more closely, sharpening them.
             geometric = [name for name in check.failures if name not in DYNAMIC_FAULTS]
@@ -435,6 +468,8 @@ def fit_flight(
                 continue
             if not _fix_parts(parts, schedule, options):
                 break
+        if any(name in PLAN_FAULTS for name in check.failures):
+            break
     uploads = tuple(poly.part(a, b) for a, b in parts)
     reason = _refusal(check, poly, retiming, options, plan_failures, parts)
     return FlightFit(poly, retiming, check, attempts, reason, uploads, plan_max_margins)
@@ -468,6 +503,7 @@ def _fit_and_check(
     input_bounds: np.ndarray,
     margins_fn: MarginsFn,
     options: FitOptions,
+    view: ViewCheck | None,
 ) -> tuple[PiecewisePoly, FlightCheck]:
     """The fit with the schedule's breaks (the stops among them), and its check.
 
@@ -486,7 +522,7 @@ def _fit_and_check(
         return plan.at(retiming.plan_time(t_s))
 
     poly = fit_piecewise(target, t_breaks, continuity=options.continuity, rest_breaks=rest_breaks[1:-1])
-    return poly, check_fit(poly, retiming, plan, active_pois, input_bounds, margins_fn, options)
+    return poly, check_fit(poly, retiming, plan, active_pois, input_bounds, margins_fn, options, view)
 
 
 def _refusal(
@@ -499,17 +535,23 @@ def _refusal(
 ) -> str:
     """One sentence: the budget, and what the last fit tried still breaks, by how much and when."""
     worst = check.max_margins
-    units = {"input": " m/s or rad/s", "yaw_error": " rad", "acceleration": " m/s^2", "jerk": " m/s^3"}
+    units = {"input": " m/s or rad/s", "yaw_error": " rad", "acceleration": " m/s^2", "jerk": " m/s^3",
+             "view": " rad", "view_rest": " rad"}
     broken = ", ".join(
         f"{name} by {worst[name]:.4g}{units.get(name, ' m')} at t = {check.worst_time_s(name):.2f} s"
         for name in check.failures
     ) or f"the upload budget ({len(parts)} parts of {', '.join(str(b - a) for a, b in parts)} pieces)"
     text = (
         f"no fit within the budget ({options.max_pieces} pieces in up to {options.max_uploads} uploads, "
-        f"{options.max_stops} further stops, slowdown up to {options.slowdowns[-1]:g}) keeps every constraint and "
+        f"{options.max_stops} further stops, slowdown up to {options.slowdowns[-1]:g}, ramps up to "
+        f"{options.clocks[-1][1]:g} s) keeps every constraint and "
         f"limit; the last one tried ({poly.n_pieces} pieces, {len(retiming.stops_s) - 2} stops, slowdown up to "
         f"{retiming.slowdown:g}) breaks {broken}"
     )
     if plan_failures:
         text += f" (the plan itself breaks {', '.join(plan_failures)})"
+    if check.view is not None and ("view" in check.failures or "view_rest" in check.failures):
+        text += (f"; the flight's tracking needs its PoIs {check.view.needed_deg:.1f} deg inside the level camera's "
+                 f"edges and {100 * check.view.position_error_m:.1f} cm: plan with planner.tracking_margin "
+                 f"[{check.view.position_error_m:.3f}, {math.radians(check.view.needed_deg):.4f}] or more")
     return text

@@ -191,10 +191,10 @@ class Retiming:
     The plan is cut at ``stops_s`` (plan times: 0, the plan's sharp turns, its end) into legs,
     each flown ``slowdowns[k]`` times slower than planned. On each leg the plan's clock rate
     ``d sigma / dt`` rises from 0 to ``1 / slowdown`` along a quintic smootherstep over
-    ``ramp_s`` (so the rate's first two derivatives vanish at rest too), stays there, and falls
-    back to 0 over the last ``ramp_s``. A ramp costs ``ramp_s / 2`` of extra time: a leg of plan
-    length ``L`` lasts ``slowdown * L + ramp_s``; one too short to cruise (``slowdown * L <
-    ramp_s``) ramps up over half of that and down over the other half. Following the plan on this clock keeps its path and its yaw along the path, slows
+    its ramp (``ramps_s[k]``; so the rate's first two derivatives vanish at rest too), stays
+    there, and falls back to 0 over the last ramp. A ramp costs half its duration of extra time:
+    a leg of plan length ``L`` lasts ``slowdown * L + ramp``; one too short to cruise
+    (``slowdown * L < ramp``) ramps up over half of that and down over the other half. Following the plan on this clock keeps its path and its yaw along the path, slows
     every speed of a leg by at least its slowdown (accelerations by its square), and turns a
     sharp turn of the plan, where a single integrator's velocity jumps, into a smooth stop and
     start.
@@ -203,21 +203,24 @@ class Retiming:
     stops_s: tuple[float, ...]
     slowdowns: tuple[float, ...]
     """One slowdown (>= 1) per leg."""
-    ramp_s: float
+    ramps_s: tuple[float, ...]
+    """One ramp duration (s) per leg."""
 
     @classmethod
     def make(
-        cls, stops_s: Sequence[float] | np.ndarray, slowdown: float | Sequence[float], ramp_s: float
+        cls, stops_s: Sequence[float] | np.ndarray, slowdown: float | Sequence[float],
+        ramp_s: float | Sequence[float],
     ) -> Retiming:
         """The retiming through the plan times ``stops_s`` (first 0, last the plan's duration);
-        ``slowdown``: one for every leg, or one per leg."""
+        ``slowdown`` and ``ramp_s``: one for every leg, or one per leg."""
         stops = tuple(float(v) for v in stops_s)
         if len(stops) < 2 or stops[0] != 0.0 or not all(b > a for a, b in zip(stops, stops[1:])):
             raise ValueError(f"stops must increase from 0, got {stops}")
         per_leg = np.broadcast_to(np.asarray(slowdown, dtype=float), (len(stops) - 1,))
-        if np.any(per_leg < 1.0) or ramp_s <= 0.0:
-            raise ValueError("need a positive ramp and slowdowns >= 1")
-        return cls(stops, tuple(float(v) for v in per_leg), float(ramp_s))
+        ramps = np.broadcast_to(np.asarray(ramp_s, dtype=float), (len(stops) - 1,))
+        if np.any(per_leg < 1.0) or np.any(ramps <= 0.0):
+            raise ValueError("need positive ramps and slowdowns >= 1")
+        return cls(stops, tuple(float(v) for v in per_leg), tuple(float(v) for v in ramps))
 
     @property
     def slowdown(self) -> float:
@@ -232,14 +235,14 @@ class Retiming:
     def _legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per leg: plan length, clock rate while cruising, ramp and flight duration (s).
 
-        A leg lasts ``slowdown * L + ramp_s`` whatever its length. One shorter than its ramps
-        (``slowdown * L < ramp_s``) never cruises: its clock speeds up over half of it and slows
+        A leg lasts ``slowdown * L + ramp`` whatever its length. One shorter than its ramps
+        (``slowdown * L < ramp``) never cruises: its clock speeds up over half of it and slows
         down over the other half, to a peak rate below ``1 / slowdown`` that still covers ``L``.
         """
         length = np.diff(self.stops_s)
         slowdown = np.asarray(self.slowdowns)
-        duration = slowdown * length + self.ramp_s
-        ramp = np.minimum(self.ramp_s, 0.5 * duration)
+        duration = slowdown * length + np.asarray(self.ramps_s)
+        ramp = np.minimum(self.ramps_s, 0.5 * duration)
         # A ramp covers half of what cruising would over its time: L = rate (duration - ramp).
         return length, length / (duration - ramp), ramp, duration
 
