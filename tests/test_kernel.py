@@ -282,3 +282,32 @@ def test_a_corrupt_blob_is_refused_or_read_without_harm(module, data):
     if code == 0:
         w = ffi.new("double[4]")
         lib.vp_velocity(view, ffi.new("double[4]", tuple(planner.goal)), w)
+
+
+_VALUES = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-(2**1100), 2**1100), st.booleans(), st.none(),
+    st.complex_numbers(), st.text(max_size=4), st.binary(max_size=4),
+)
+_ARGUMENTS = st.one_of(
+    _VALUES, st.lists(_VALUES, max_size=6), st.tuples(_VALUES, _VALUES, _VALUES, _VALUES),
+    st.dictionaries(st.integers(0, 3), _VALUES, max_size=4),
+    st.lists(st.lists(_VALUES, min_size=4, max_size=4), max_size=3),
+    st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(0, 3), st.floats(-4, 4)).map(list),
+)
+
+
+@pytest.fixture(scope="module")
+def api_planners():
+    scn = load_bundled_scenario("default")
+    return {kernel_name: Planner(scn, kernel=kernel_name) for kernel_name in kernel.KERNELS}
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(value=_ARGUMENTS, which=st.sampled_from(kernel.KERNELS))
+def test_the_field_takes_any_python_value_and_raises_only_its_own_error(api_planners, value, which):
+    for call in (api_planners[which].velocity, api_planners[which].velocity_batch):
+        try:
+            out = np.asarray(call(value))
+        except VisplanError:
+            continue
+        assert np.all(np.isfinite(out))

@@ -22,6 +22,7 @@ outside the admissible set, or jump across a barrier's pole, is halved (``dt`` s
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -37,6 +38,10 @@ from visplan.camera import fov_margins_scalar, poi_in_camera
 from visplan.errors import VisplanError
 from visplan.fields import horizontal, modulation, vertical
 from visplan.scenario import MAX_WORKSPACE_SIDE_M, MissionSegment, Scenario
+
+MIN_BEARING_DISTANCE_M = 1e-9
+"""Closer than this to straight above or below a watched PoI (along x and y) a state has no
+bearing to it: the API refuses it (the field's gradients there would divide by zero)."""
 
 #: States :meth:`Planner.velocity_batch` works on at once: its temporaries are a few dozen
 #: arrays of this many states, whatever the number asked for.
@@ -764,30 +769,39 @@ class Planner:
     def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
         """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y = [x, y, z, yaw]`` (m, rad;
         scalar path). Raises :class:`PlanningError` (field ``y``) for anything but four finite
-        numbers, a position more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one
-        straight above or below a watched PoI (no bearing to it)."""
+        numbers, a position more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one within
+        :data:`MIN_BEARING_DISTANCE_M` of straight above or below a watched PoI (no bearing to it)."""
         state = self._state(y)
         c_kernel = self._c_kernel()
         return c_kernel.velocity(*state) if c_kernel is not None else self._velocity(*state)
 
     def _state(self, y, field: str = "y") -> tuple[float, float, float, float]:
         """``y`` as four floats, checked as :meth:`velocity` says (errors name ``field``)."""
-        if isinstance(y, np.ndarray) and y.shape != (4,):
-            raise PlanningError(field, f"expected a state [x, y, z, yaw] of shape (4,), got an array of shape {y.shape}")
+        expected = "expected a state [x, y, z, yaw] of 4 real numbers"
+        if isinstance(y, np.ndarray):
+            if y.shape != (4,):
+                raise PlanningError(field, f"{expected}, got an array of shape {y.shape}")
+            if y.dtype.kind not in "iuf":
+                raise PlanningError(field, f"{expected}, got an array of {y.dtype}")
+        elif isinstance(y, (str, bytes, bytearray)) or not isinstance(y, Sequence):
+            raise PlanningError(field, f"{expected}, got {type(y).__name__}")
+        elif len(y) != 4:
+            raise PlanningError(field, f"{expected}, got {len(y)} values")
+        elif not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in y):
+            raise PlanningError(field, f"{expected}, got {y!r:.80}")
         try:
-            if len(y) != 4:
-                raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {len(y)}")
             x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
-        except (TypeError, ValueError):
-            raise PlanningError(field, f"expected a state [x, y, z, yaw] of 4 numbers, got {y!r:.80}") from None
+        except OverflowError:
+            raise PlanningError(field, f"{expected}, got a number too large for a float: {y!r:.80}") from None
         if not (math.isfinite(x) and math.isfinite(yy) and math.isfinite(z) and math.isfinite(psi)):
             raise PlanningError(field, f"expected finite numbers, got [{x}, {yy}, {z}, {psi}]")
         lo, hi = self._reach_box
         if not (lo[0] <= x <= hi[0] and lo[1] <= yy <= hi[1] and lo[2] <= z <= hi[2]):
             raise PlanningError(field, f"({x:g}, {yy:g}, {z:g}) lies more than {MAX_WORKSPACE_SIDE_M:g} m outside the workspace")
         for poi_id, (px, py) in zip(self.poi_ids, self.pois_xy):
-            if x == px and yy == py:
-                raise PlanningError(field, f"straight above or below PoI {poi_id!r}: the bearing to it is undefined")
+            if abs(x - px) < MIN_BEARING_DISTANCE_M and abs(yy - py) < MIN_BEARING_DISTANCE_M:
+                raise PlanningError(field, f"within {MIN_BEARING_DISTANCE_M:g} m of straight above or below PoI {poi_id!r}: "
+                                    "the bearing to it is undefined")
         return x, yy, z, psi
 
     def _velocity(self, x: float, yy: float, z: float, psi: float) -> tuple[float, float, float, float]:
@@ -864,16 +878,19 @@ class Planner:
         result does not grow with ``N``. Raises :class:`PlanningError` (field ``Y`` or ``Y[i]``)
         as :meth:`velocity` does, for another shape or the first bad state."""
         try:
-            Y = np.asarray(Y, dtype=float)
-        except (TypeError, ValueError):
-            raise PlanningError("Y", "expected states (N, 4) of numbers") from None
+            Y = np.asarray(Y)
+        except (TypeError, ValueError, OverflowError):
+            raise PlanningError("Y", "expected states (N, 4) of real numbers") from None
+        if Y.dtype.kind not in "iuf":
+            raise PlanningError("Y", f"expected states (N, 4) of real numbers, got an array of {Y.dtype}")
+        Y = Y.astype(float, copy=False)
         if Y.shape == (4,):
             Y = Y[None, :]
         if Y.ndim != 2 or Y.shape[1] != 4:
             raise PlanningError("Y", f"expected states of shape (N, 4) [x, y, z, yaw], got shape {Y.shape}")
         bad = ~np.isfinite(Y).all(axis=1) | self.scn.workspace.beyond_reach(Y[:, :3])
         for px, py in self.pois_xy:
-            bad |= (Y[:, 0] == px) & (Y[:, 1] == py)
+            bad |= (np.abs(Y[:, 0] - px) < MIN_BEARING_DISTANCE_M) & (np.abs(Y[:, 1] - py) < MIN_BEARING_DISTANCE_M)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             self._state(Y[i], f"Y[{i}]")  # raises, naming what is wrong with it
