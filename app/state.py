@@ -180,12 +180,45 @@ def _rebuilt(doc: dict, frames: dict[str, ObstacleFrame]) -> tuple[dict, bool]:
     return doc, True
 
 
+def _copied_along(doc: dict, path: tuple[Any, ...]) -> dict:
+    """A copy of ``doc`` in which the containers on ``path`` are copies too (a missing key
+    of an object becomes an empty object, as a set value creates it) and all else is shared."""
+    top = dict(doc)
+    node: Any = top
+    for part in path:
+        child = node.get(part, {}) if isinstance(part, str) else node[part]
+        child = dict(child) if isinstance(child, dict) else list(child)
+        node[part] = child
+        node = child
+    return top
+
+
 def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple[dict, bool]:
     """The document after ``edit`` and whether the set of drawn objects changed.
 
     When it changed, ``frames`` is re-derived in place from the new document: the redrawn
     gizmos sit at the obstacles' centroids with yaw 0 again.
+
+    Documents are never changed in place once made (the history and the published snapshot
+    hold them), so a value set copies only the objects on its path and shares the rest: a
+    whole copy per value made 3,000 values queued behind the plan of a 9,000-vertex scene take
+    45 s to apply (a server told to stop applies them all before it saves).
     """
+    if isinstance(edit, SetValue):
+        doc = _copied_along(doc, edit.path[:-1])
+        node = doc
+        for part in edit.path[:-1]:
+            node = node[part]
+        node[edit.path[-1]] = edit.value
+        return doc, False
+    if isinstance(edit, SetHalfFov):
+        doc = _copied_along(doc, ("camera",))
+        camera = doc["camera"]
+        # Half-angles given next to intrinsics override the pinhole's own, so the slider keeps
+        # the image model and changes only the constraint (docs/formats.md, camera).
+        camera["half_fov_h"], camera["half_fov_v"] = half_fovs(camera)
+        camera["half_fov_" + edit.axis] = float(edit.value_rad)
+        return doc, False
     doc = copy.deepcopy(doc)
     if isinstance(edit, MoveObject):
         kind, key = edit.target.kind, edit.target.key
@@ -209,19 +242,6 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
             # A waypoint that another browser has just removed is no longer there to move.
             if 0 <= index < len(mission):
                 _set_pose4(mission[index], "goal", edit.position, edit.yaw_rad)
-        return doc, False
-    if isinstance(edit, SetValue):
-        node = doc
-        for part in edit.path[:-1]:
-            node = node.setdefault(part, {}) if isinstance(part, str) else node[part]
-        node[edit.path[-1]] = edit.value
-        return doc, False
-    if isinstance(edit, SetHalfFov):
-        camera = doc.setdefault("camera", {})
-        # Half-angles given next to intrinsics override the pinhole's own, so the slider keeps
-        # the image model and changes only the constraint (docs/formats.md, camera).
-        camera["half_fov_h"], camera["half_fov_v"] = half_fovs(camera)
-        camera["half_fov_" + edit.axis] = float(edit.value_rad)
         return doc, False
     if isinstance(edit, ReplaceDocument):
         return _rebuilt(copy.deepcopy(edit.doc), frames)
