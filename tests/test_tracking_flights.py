@@ -136,3 +136,25 @@ def test_an_accepted_export_keeps_every_poi_in_the_tilted_camera_when_flown(sim,
         level = check_states(scn, flown.state, [list(a) for a in flown.active_pois])
         assert level.ok, (scn.name, kind, disturbance, level.maxima)
         assert flown.time_to_goal_s is not None
+
+
+@pytest.mark.slow
+def test_the_shipped_tracking_model_covers_what_the_study_flies(sim):
+    """``visplan.fly.tracking_study`` flown again: every coefficient of the shipped model at least
+    the tightest envelope of the flights (and within the 10 % headroom and rounding of it)."""
+    from visplan.export.tracking import CRAZYFLIE_TRACKING
+    from visplan.fly import identify_tracking, tracking_study
+
+    samples, disturbed, identified = tracking_study(sim)
+    assert len(samples) == 180 and sum(disturbed) == 135
+    tight = identify_tracking(samples, headroom=1.0)
+    shipped = (*CRAZYFLIE_TRACKING.position_m, *CRAZYFLIE_TRACKING.bearing_deg, CRAZYFLIE_TRACKING.bearing_deg_m)
+    envelope = (*tight.position_m, *tight.bearing_deg, tight.bearing_deg_m)
+    with_headroom = (*identified.position_m, *identified.bearing_deg, identified.bearing_deg_m)
+    for mine, low, high in zip(shipped, envelope, with_headroom, strict=True):
+        assert low <= mine <= 1.02 * high + 1e-3
+    # The envelope is one: every sample lies under it.
+    for flight in samples:
+        assert np.all(tight.position_error_m(flight["demand"]) >= flight["position_error_m"] - 1e-9)
+        allowance = np.degrees(tight.bearing_allowance_rad(flight["demand"], flight["distance_m"][:, None])[:, 0])
+        assert np.all(allowance >= flight["tracking_bearing_deg"] - 1e-6)

@@ -318,12 +318,7 @@ def camera_margins(
     when the body is level).
     """
     q = np.asarray(quat, dtype=float)
-    x, y, z, w = q.T
-    R = np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
-    ], axis=1)
+    R = R_world_body_from_quat(q)
     margins = {name: np.full(len(q), -np.inf) for name in CAMERA_MARGINS}
     bearings = np.full((len(q), len(scn.pois), 2), np.nan)
     tan_h, tan_v = math.tan(scn.camera.half_fov_h), math.tan(scn.camera.half_fov_v)
@@ -599,3 +594,188 @@ def bench_lines() -> list[str]:
             f"worst {_worst(r['worst_level'])} m (level), {_worst(r['worst_tilted'])} m (tilted camera); "
             f"{r['flown_s_per_wall_s']:.0f} flown s per wall s")
     return lines
+
+
+def demand_samples(scn: Scenario, flown: FlownFlight, model: TrackingModel = CRAZYFLIE_TRACKING) -> dict[str, np.ndarray]:
+    """What the tracking model is identified from: one row per control step and watched PoI.
+
+    ``demand`` ``(R, 3)``: the windowed speed, acceleration and jerk the flight commanded
+    (:meth:`TrackingModel.demand`); ``position_error_m`` ``(R,)``; ``distance_m`` ``(R,)`` from
+    the setpoint to the PoI; ``tracking_bearing_deg`` ``(R,)``: the angle between the PoI's
+    direction in the flown camera and in the commanded (tilted) camera at the setpoint, what
+    the view check allows for; ``level_bearing_deg`` ``(R, 2)``: how far its bearing across and
+    up or down moves from the level camera at the setpoint's (the commanded tilt included).
+    """
+    poly = flown.fit.poly
+    t = np.minimum(flown.t_s, poly.duration_s)
+    velocity, acceleration, jerk = (poly.evaluate(t, order)[:, :3] for order in (1, 2, 3))
+    demand = model.demand(flown.t_s, *(np.linalg.norm(v, axis=1) for v in (velocity, acceleration, jerk)))
+    commanded = quat_xyzw(R_world_body(acceleration, flown.setpoint[:, 3]))
+    _, flown_bearing = camera_margins(scn, flown.state[:, :3], flown.quat_xyzw, flown.active_pois)
+    rows: dict[str, list[np.ndarray]] = {k: [] for k in ("demand", "position_error_m", "distance_m",
+                                                         "tracking_bearing_deg", "level_bearing_deg")}
+    _, level = camera_margins(scn, flown.setpoint[:, :3], _level_quat(flown.setpoint[:, 3]), flown.active_pois)
+    for j, poi in enumerate(scn.pois):
+        watched = np.array([poi.id in ids for ids in flown.active_pois], dtype=bool)
+        if not watched.any():
+            continue
+        directions = []
+        for position, quat in ((flown.state[:, :3], flown.quat_xyzw), (flown.setpoint[:, :3], commanded)):
+            d_world = np.asarray(poi.position) - position
+            R = R_world_body_from_quat(quat)
+            d_body = np.einsum("nji,nj->ni", R, d_world)
+            directions.append(d_body / np.linalg.norm(d_body, axis=1, keepdims=True))
+        angle = np.degrees(np.arccos(np.clip(np.sum(directions[0] * directions[1], axis=1), -1.0, 1.0)))
+        rows["demand"].append(demand[watched])
+        rows["position_error_m"].append(flown.tracking_error_m[watched])
+        rows["distance_m"].append(np.linalg.norm(np.asarray(poi.position) - flown.setpoint[:, :3], axis=1)[watched])
+        rows["tracking_bearing_deg"].append(angle[watched])
+        rows["level_bearing_deg"].append(np.degrees(np.abs(flown_bearing[watched, j] - level[watched, j])))
+    if not rows["demand"]:
+        return {"demand": np.zeros((0, 3)), "position_error_m": np.zeros(0), "distance_m": np.zeros(0),
+                "tracking_bearing_deg": np.zeros(0), "level_bearing_deg": np.zeros((0, 2))}
+    return {k: np.concatenate(v) for k, v in rows.items()}
+
+
+def R_world_body_from_quat(quat_xyzw_: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotations (columns: the body axes in the world) of quaternions xyzw."""
+    x, y, z, w = np.asarray(quat_xyzw_, dtype=float).T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1),
+    ], axis=1)
+
+
+def identify_tracking(samples: Sequence[dict[str, np.ndarray]], headroom: float = 1.1,
+                      window_s: float = CRAZYFLIE_TRACKING.window_s, source: str = "") -> TrackingModel:
+    """The tightest linear envelopes of :func:`demand_samples` rows (a linear programme: the
+    least mean bound above every row, coefficients >= 0), times ``headroom``."""
+    from scipy.optimize import linprog
+
+    rows = {k: np.concatenate([s[k] for s in samples]) for k in samples[0]}
+    features = np.column_stack([np.ones(len(rows["distance_m"])), rows["demand"]])
+
+    def envelope(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        result = linprog(x.mean(axis=0), A_ub=-x, b_ub=-y, bounds=[(0.0, None)] * x.shape[1])
+        if not result.success:
+            raise RuntimeError(f"no envelope: {result.message}")
+        return headroom * result.x
+
+    position = envelope(features, rows["position_error_m"])
+    bearing = envelope(np.column_stack([features, 1.0 / rows["distance_m"]]), rows["tracking_bearing_deg"])
+    return TrackingModel(position_m=tuple(float(v) for v in position),  # pyright: ignore[reportArgumentType]
+                         bearing_deg=tuple(float(v) for v in bearing[:4]),  # pyright: ignore[reportArgumentType]
+                         bearing_deg_m=float(bearing[4]), window_s=window_s,
+                         source=source or CRAZYFLIE_TRACKING.source)
+
+
+def study_scenarios() -> list[Scenario]:
+    """The plans the tracking model is identified on: every bundled scenario, and 12 random ones
+    at their 0.5 m/s bounds, at 1 m/s and at 1.5 m/s, planned with the recommended margin."""
+    from visplan.random_scenarios import KINDS, random_scenario
+    from visplan.scenario import PlannerParams, bundled_scenarios, load_bundled_scenario
+
+    params = PlannerParams(tracking_margin=RECOMMENDED_TRACKING_MARGIN)
+    scenarios = [load_bundled_scenario(name) for name in bundled_scenarios()]
+    for seed in range(12):
+        base = random_scenario(seed, KINDS[seed % len(KINDS)], planner=params)
+        scenarios += [base, replace(base, input_bounds=(1.0, 1.0, 0.4, 0.6), name=f"{base.name}-1.0"),
+                      replace(base, input_bounds=(1.5, 1.5, 0.5, 1.0), name=f"{base.name}-1.5")]
+    return scenarios
+
+
+STUDY_DISTURBANCES = (Disturbance(), BENCH_DISTURBANCE, replace(BENCH_DISTURBANCE, seed=1),
+                      replace(BENCH_DISTURBANCE, seed=2))
+"""The flights of the study: calm, and the benchmark's disturbance drawn from three seeds."""
+
+
+def tracking_study(sim: CrazyflieSim | None = None) -> tuple[list[dict[str, np.ndarray]], list[bool], TrackingModel]:
+    """Fly :func:`study_scenarios` under :data:`STUDY_DISTURBANCES` (without the export's view
+    check: the model is what it is identified from) and identify the model: the samples of
+    each flight, whether it was disturbed, and the model."""
+    from visplan.simulate import simulate
+
+    sim = sim or CrazyflieSim()
+    samples, disturbed = [], []
+    for scn in study_scenarios():
+        traj = simulate(scn)
+        for disturbance in STUDY_DISTURBANCES:
+            flown = fly_trajectory(traj, sim, disturbance=disturbance, tracking=None)
+            samples.append(demand_samples(scn, flown))
+            disturbed.append(disturbance != Disturbance())
+    return samples, disturbed, identify_tracking(samples)
+
+
+def tracking_figure(samples: Sequence[dict[str, np.ndarray]], disturbed: Sequence[bool], model: TrackingModel,
+                    path: str | os.PathLike[str]) -> None:
+    """Tracking error and PoI bearing excursion against the demanded speed and acceleration,
+    with the model's envelopes at the study's median distance: ``docs/figures/tracking.png``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8), constrained_layout=True)
+    calm = [s for s, d in zip(samples, disturbed) if not d]
+    rough = [s for s, d in zip(samples, disturbed) if d]
+    distance = float(np.median(np.concatenate([s["distance_m"] for s in samples])))
+    for col, (k, label) in enumerate(((0, "demanded speed [m/s]"), (1, "demanded acceleration [m/s^2]"))):
+        for row, key in enumerate(("position_error_m", "bearing")):
+            ax = axes[row, col]
+            # Calm flights drawn over the disturbed ones, which outnumber them three to one.
+            for group, colour, name in ((rough, "tab:red", "5 mm noise, 0.02 N gust"), (calm, "tab:blue", "calm")):
+                x = np.concatenate([s["demand"][::7, k] for s in group])
+                if key == "position_error_m":
+                    y = 100 * np.concatenate([s["position_error_m"][::7] for s in group])
+                else:
+                    y = np.concatenate([s["level_bearing_deg"][::7].max(axis=1) for s in group])
+                ax.scatter(x, y, s=2, alpha=0.25, color=colour, label=name, rasterized=True)
+            xs = np.linspace(0.0, max(float(s["demand"][:, k].max()) for s in samples), 50)
+            demand = np.zeros((50, 3))
+            demand[:, k] = xs
+            if key == "position_error_m":
+                ax.plot(xs, 100 * model.position_error_m(demand), "k-", label="model, the rest of the demand 0")
+                ax.set_ylabel("tracking error [cm]")
+            else:
+                allowance = np.degrees(model.bearing_allowance_rad(demand, np.full((50, 1), distance))[:, 0])
+                ax.plot(xs, allowance, "k-", label=f"model allowance beyond the tilt (at {distance:.1f} m)")
+                if k == 1:
+                    ax.plot(xs, np.degrees(np.arctan(xs / 9.81)) + allowance, "k--", label="+ the tilt it needs")
+                ax.set_ylabel("PoI bearing off the level camera [deg]")
+            ax.set_xlabel(label)
+            ax.legend(loc="upper left", fontsize=8, markerscale=4)
+    fig.suptitle("crazyflow cf2x_L250 under Mellinger: every 7th control step of each flight")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def margin_rows(margins: Sequence[tuple[float, float]] = ((0.0, 0.0), RECOMMENDED_TRACKING_MARGIN)) -> list[dict]:
+    """Per bundled scenario and planner tracking margin: the margin its flight needs and whether
+    the export writes it (:class:`visplan.export.tracking.ViewReport`)."""
+    from visplan.scenario import bundled_scenarios, load_bundled_scenario
+    from visplan.simulate import simulate
+
+    rows = []
+    for name, margin in itertools.product(bundled_scenarios(), margins):
+        fit = fit_trajectory(simulate(with_tracking_margin(load_bundled_scenario(name), margin)))
+        view = fit.check.view
+        assert view is not None  # fit_trajectory checks the view with its default model
+        rows.append({"scenario": name, "tracking_margin": tuple(margin), "exported": fit.ok,
+                     "flight_s": fit.poly.duration_s, "position_error_m": view.position_error_m,
+                     "tilt_deg": view.tilt_deg, "tracking_deg": view.tracking_deg,
+                     "needed_deg": view.needed_deg, "spare_deg": view.spare_deg})
+    return rows
+
+
+def margin_markdown(rows: Sequence[dict]) -> str:
+    """The per-plan margin table of ``docs/export.md``."""
+    lines = ["| scenario | planned with | exported | flight [s] | position [cm] | tilt [deg] | tracking [deg] | "
+             "needed inside the level camera [deg] | spare in the tilted camera [deg] |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| `{r['scenario']}` | {_margin_text(r['tracking_margin'])} | "
+                     f"{'yes' if r['exported'] else 'refused'} | {r['flight_s']:.1f} | "
+                     f"{100 * r['position_error_m']:.1f} | {r['tilt_deg']:.1f} | {r['tracking_deg']:.1f} | "
+                     f"{r['needed_deg']:.1f} | {r['spare_deg']:+.1f} |")
+    return "\n".join(lines) + "\n"

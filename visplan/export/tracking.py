@@ -35,14 +35,15 @@ class TrackingModel:
     The demand at time ``t`` is the largest speed ``v`` (m/s), acceleration ``a`` (m/s^2) and
     jerk ``j`` (m/s^3) the flight commands within ``window_s`` of ``t`` (the controller lags its
     setpoint, so what it was asked a little earlier, or is about to be asked, counts too).
-    Coefficients: upper envelopes (a linear programme over every control step) of 126 flights
-    of 42 plans (the bundled ones, 12 random ones at their 0.5 m/s bounds and at 1 and 1.5
-    m/s), calm and under three seeds of the benchmark's disturbance, rounded up by about 10 %.
+    Coefficients: ``visplan.fly.tracking_study``, the upper envelopes (a linear programme over
+    every control step) of 180 flights of 45 plans (the 9 bundled ones, 12 random ones at their
+    0.5 m/s bounds, at 1 and at 1.5 m/s), calm and under three seeds of the benchmark's
+    disturbance, with 10 % of headroom, rounded up.
     """
 
-    position_m: tuple[float, float, float, float] = (0.06, 0.037, 0.0076, 0.0042)
+    position_m: tuple[float, float, float, float] = (0.06, 0.037, 0.0074, 0.0042)
     """``(c0, c_v, c_a, c_j)``: position error ``c0 + c_v v + c_a a + c_j j`` (m)."""
-    bearing_deg: tuple[float, float, float, float] = (5.1, 1.82, 0.41, 0.0)
+    bearing_deg: tuple[float, float, float, float] = (5.1, 1.83, 0.40, 0.0)
     """``(b0, b_v, b_a, b_j)``: a watched PoI's bearing off the commanded camera's (deg),
     ``b0 + b_v v + b_a a + b_j j + b_d / d`` at a distance ``d`` (m) from it."""
     bearing_deg_m: float = 1.35
