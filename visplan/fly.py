@@ -488,11 +488,10 @@ BENCH_DISTURBANCE = Disturbance(position_noise_m=0.005, gust_force_n=0.02, gust_
 """The disturbed flights of the benchmark: 5 mm estimate noise and a 0.02 N gust (0.6 m/s^2)."""
 
 RECOMMENDED_TRACKING_MARGIN = (0.06, math.radians(8.0))
-"""``planner.tracking_margin`` ``(m, rad)`` for a plan flown on this model, from the tracking
-error of the bundled plans flown with and without it (docs/export.md): within 4.2 cm undisturbed
-and 5.6 cm under ``BENCH_DISTURBANCE``; the PoIs' bearings in the tilted camera move by up to
-3.4 degrees across and 7.9 up or down (mostly the camera pitching with the acceleration), and
-one angle serves both axes."""
+"""``planner.tracking_margin`` ``(m, rad)`` to plan with for this model: with it every bundled
+plan plans, reaches its goal and is written by the export, whose view check then holds each
+flight to the margin its own demand needs (:mod:`visplan.export.tracking`, docs/export.md: the
+flights track within 6 cm calm and 11 cm under ``BENCH_DISTURBANCE``)."""
 
 
 def with_tracking_margin(scn: Scenario, margin: tuple[float, float]) -> Scenario:

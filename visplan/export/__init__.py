@@ -13,9 +13,11 @@ under the same name (``F_partN.ext`` beyond the last one written) are removed, s
 script that flies every part it finds flies this flight only.
 
 Every format is fitted and re-checked (``docs/export.md``); each refuses (exit 1, the reason on
-stderr, no file written) when no fit within the trajectory memory's budget keeps every
-constraint the plan is held to and the acceleration and jerk limits; ``force`` writes the best
-fit found anyway, with a warning, and exits 0.
+stderr, no file written) when no fit within the budget (of uploads, further stops and clocks)
+keeps every constraint the plan is held to, the acceleration and jerk limits, and every
+watched PoI in the tilted camera through the tracking the flight needs
+(:mod:`visplan.export.tracking`); ``force`` writes the best fit found anyway, with a warning,
+and exits 0.
 """
 
 from __future__ import annotations

@@ -14,11 +14,14 @@ multi-upload budget. Dynamic faults (speed, acceleration, jerk) are re-timed: an
 or jerk peak while the flight cruises (the plan turning fast at full speed) becomes a further
 stop, at the plan's sharpest turn near it, so that the corner is flown slowly and exactly;
 one in a speed-up or slow-down ramp, or a speed above the bounds, slows that leg's clock to the
-next of ``FitOptions.slowdowns``. The fit is refused (``FlightFit.reason``) only when the budget
-of pieces, of stops and the slowest allowed clock are exhausted.
+next of ``FitOptions.clocks`` (slower, then with longer ramps), and becomes a further stop once
+the leg's clock is the slowest. The view through the tracking (:mod:`visplan.export.tracking`)
+is a dynamic fault too; a PoI too near the camera's edge even at rest is refused at once. The
+fit is refused (``FlightFit.reason``) only when the budget of pieces, of further stops and the
+slowest allowed clock are exhausted.
 
 Budget: one upload holds 31 pieces (4 KiB, 132 bytes a piece). A flight that needs more is
-split into parts of at most 15 pieces, so that two consecutive parts fit in the memory at once
+split into parts of at most 15 pieces (up to ``FitOptions.max_uploads`` = 16 of them), so that two consecutive parts fit in the memory at once
 and the next one can be uploaded while the current one flies (``examples/fly_with_cflib.py``).
 Every part ends at rest (a stop), so that the hand-over does not depend on the host's timing,
 and holds at least two pieces (Crazyswarm2's CSV reader cannot read a one-row file).
