@@ -41,8 +41,8 @@ def _written(out) -> list:
     return [p for p in part_paths(out, 40) if p.exists()]
 
 
-@pytest.mark.parametrize("turn_deg, turn_s, speed_m_s", [(180.0, 0.1, 1.5), (170.0, 0.1, 2.0), (150.0, 0.3, 2.0),
-                                                         (180.0, 0.3, 2.0)])
+@pytest.mark.parametrize("turn_deg, turn_s, speed_m_s", [
+    (180.0, 0.1, 1.5), (170.0, 0.1, 2.0), pytest.param(150.0, 0.3, 2.0, marks=pytest.mark.slow), (180.0, 0.3, 2.0)])
 def test_a_fast_hairpin_is_exported_with_the_stops_it_needs(tmp_path, turn_deg, turn_s, speed_m_s):
     traj = _hairpin_run(turn_deg, turn_s, speed_m_s)
     save_trajectory(traj, tmp_path / "hairpin.json")
@@ -108,6 +108,7 @@ def _mission_run(n_legs: int = 12, speed_m_s: float = 0.25):
     return _polyline_trajectory(scn, np.column_stack([xs, ys, np.full_like(xs, 1.0)]), speed_m_s)
 
 
+@pytest.mark.slow
 def test_a_twelve_leg_mission_is_split_into_the_uploads_it_needs_with_or_without_force(tmp_path):
     save_trajectory(_mission_run(), tmp_path / "mission.json")
     outputs = {}

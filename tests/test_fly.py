@@ -223,3 +223,20 @@ def test_fly_command_rejects_bad_numbers_in_one_line(capsys, tmp_path, args, opt
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and option in err
+
+
+def test_the_flown_tracking_table_says_which_plans_the_export_writes():
+    from visplan.fly import tracking_markdown
+
+    def row(scenario, margin, exported, violations):
+        return {"scenario": scenario, "tracking_margin": margin, "exported": exported, "disturbed": False,
+                "flight_s": 10.0, "max_m": 0.05, "p95_m": 0.04, "yaw_max_deg": 0.5, "bearing_h_max_deg": 1.0,
+                "bearing_v_max_deg": 5.0, "worst_level": ("fov_h", -0.1), "worst_tilted": ("fov_v", 0.01),
+                "violations": violations, "time_to_goal_s": 9.0, "flown_s_per_wall_s": 50.0}
+
+    rows = [row("a", (0.0, 0.0), False, {"fov_v": 0.01}), row("b", (0.0, 0.0), True, {}),
+            row("a", RECOMMENDED_TRACKING_MARGIN, True, {})]
+    text = tracking_markdown(rows)
+    assert "| `a` | none | refused | no |" in text and "| `b` | none | yes | no |" in text
+    assert "Tracking margin none: 1 of 2 flights keep every PoI in view" in text
+    assert "1 of them exported, of which 1 keep them" in text
