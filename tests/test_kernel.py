@@ -311,3 +311,18 @@ def test_the_field_takes_any_python_value_and_raises_only_its_own_error(api_plan
         except VisplanError:
             continue
         assert np.all(np.isfinite(out))
+
+
+def test_a_planner_and_its_scene_cross_to_another_process(module):
+    """The playground's planner processes send planners and scenes back: the copy opens the
+    kernel again and computes the same field."""
+    import pickle
+
+    scn = load_bundled_scenario("default")
+    scene = SceneGeometry(scn)
+    traj = visplan.simulate(scn, scene=scene)
+    planner = next(iter(scene._planners.values()))
+    assert planner._c_kernel() is not None
+    copy = pickle.loads(pickle.dumps(planner))
+    assert np.array_equal(copy.velocity_batch(traj.state), planner.velocity_batch(traj.state))
+    assert pickle.loads(pickle.dumps(scene)).kernel_cache is not None

@@ -168,6 +168,10 @@ class PackCache:
     def __init__(self) -> None:
         self._buckets: dict[int, tuple[BoundaryFeatures, _Buckets]] = {}
 
+    def __getstate__(self) -> dict:
+        # Keyed by the ids of this process's objects: a copy starts empty.
+        return {"_buckets": {}}
+
     def buckets(self, lib: Any, ffi: Any, features: BoundaryFeatures) -> _Buckets:
         key = id(features)
         if key not in self._buckets:

@@ -522,6 +522,14 @@ class Planner:
         self.chi = min(float(params.chi), 0.5 * self.mu)
         """The barrier's pole for this goal (the scenario's ``chi`` or less)."""
 
+    def __getstate__(self) -> dict:
+        # The kernel's view points into C memory of this process: a copy (a planner process's
+        # result) opens the planner again where it is used.
+        state = self.__dict__.copy()
+        state["_kernel"] = None
+        state["_chosen_kernel"] = None
+        return state
+
     def kernel(self, module) -> kernel_module.KernelPlanner:
         """This planner opened in the C kernel ``module`` (packed on first use)."""
         if self._kernel is None:
