@@ -29,7 +29,7 @@ import urllib.parse
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import viser
@@ -146,6 +146,48 @@ class OriginPolicy:
         if parts.netloc != host_header.strip().lower() or parts.hostname is None:
             return False
         return parts.hostname in (*_LOOPBACK_NAMES, self.host) or _is_ip_address(parts.hostname)
+
+
+def _fits(current: Any, value: Any) -> bool:
+    """Whether viser can take ``value`` for a control property holding ``current``: it casts
+    a value to the current one's type (a tuple element by element) and lets the error out."""
+    try:
+        if isinstance(current, tuple):
+            if not isinstance(value, list | tuple) or len(value) != len(current):
+                return False
+            for old, new in zip(current, value, strict=True):
+                type(old)(new)
+        elif isinstance(current, bool | int | float | str):
+            if isinstance(value, dict | list | tuple) or value is None:
+                return False
+            type(current)(value)
+        else:
+            return isinstance(value, type(current))
+    except (TypeError, ValueError, OverflowError):
+        return False
+    return True
+
+
+def guard_gui_updates(interface) -> None:
+    """Let through to viser only GUI updates it can take: a page (or any program on the
+    websocket) may send a control a value of any type or a property it does not have, and
+    viser's handler raises on it, a traceback in the log per message. Idempotent."""
+    handlers = interface._incoming_handlers.get(viser_messages.GuiUpdateMessage, [])
+    for i, handler in enumerate(handlers):
+        gui: Any = getattr(handler, "__self__", None)
+        if getattr(handler, "guarded", False) or not hasattr(gui, "_gui_input_handle_from_uuid"):
+            continue
+
+        async def checked(client_id, message, handler=handler, gui=gui) -> None:
+            control = gui._gui_input_handle_from_uuid.get(message.uuid)
+            fits = control is None or all(
+                isinstance(name, str) and hasattr(control._impl, name) and _fits(getattr(control._impl, name), value)
+                for name, value in message.updates.items())
+            if fits:
+                await handler(client_id, message)
+
+        checked.guarded = True  # type: ignore[attr-defined]
+        handlers[i] = checked
 
 
 def _is_ip_address(name: str) -> bool:
@@ -291,6 +333,7 @@ class Playground:
         # (and ``_connect`` ignores it, should a message it sent at once still be read).
         self.server._websock_server.on_client_connect(self._check_origin)
         self.server._websock_server.on_client_disconnect(self._forget_refusal)
+        guard_gui_updates(self.server._websock_server)
         self.server.gui.configure_theme(control_width="large", show_share_button=False)
         self._initial_camera(doc)
         self.presets = list(bundled_scenarios())
@@ -407,11 +450,15 @@ class Playground:
         if raw is None or raw.request is None:
             return
         headers = raw.request.headers
-        if self.origins.allows(headers.get("Origin"), headers.get("Host")):
+        origins, hosts = headers.get_all("Origin"), headers.get_all("Host")
+        # A header given twice names no one origin or host: refused, like a foreign one.
+        single = len(origins) <= 1 and len(hosts) <= 1
+        if single and self.origins.allows(next(iter(origins), None), next(iter(hosts), None)):
             return
         self.refused.add(connection.client_id)
-        shown = (headers.get("Origin") or "")[:100].encode("ascii", "backslashreplace").decode("ascii")
-        print(f"visplan serve: refused a websocket from origin {shown!r} (see --allow-origin)", file=sys.stderr)
+        shown = ", ".join(origins)[:100].encode("ascii", "backslashreplace").decode("ascii")
+        why = "origin" if single else f"{len(origins)} Origin and {len(hosts)} Host headers, origin"
+        print(f"visplan serve: refused a websocket from {why} {shown!r} (see --allow-origin)", file=sys.stderr)
         await raw.close(_POLICY_VIOLATION, "origin not allowed")
 
     async def _forget_refusal(self, connection) -> None:
@@ -419,6 +466,7 @@ class Playground:
 
     def _connect(self, client: viser.ClientHandle) -> None:
         client_id = client.client_id
+        guard_gui_updates(client._websock_connection)
         # A refused page is removed from viser's live connections before its disconnect
         # callback forgets the refusal, so one of the two tests catches it.
         if client_id in self.refused or client_id not in self.server._websock_server._live_connections:

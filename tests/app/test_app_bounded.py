@@ -3,20 +3,25 @@ queued behind it exits within 5 s with every edit saved; a value set copies only
 
 from __future__ import annotations
 
+import base64
 import json
 import math
+import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
 
 import pytest
+import viser
+from viser import _messages as viser_messages
 
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_from_dict, scenario_to_dict
-from visplan_app.server import wait_for
+from visplan_app.server import Playground, guard_gui_updates, wait_for
 from visplan_app.state import SetHalfFov, SetValue, apply_edit, obstacle_frames
 
 STOP_BOUND_S = 5.0
@@ -114,3 +119,73 @@ def test_a_value_set_changes_its_path_and_leaves_the_document_before_it_as_it_wa
     assert after == expected
     # What the edit did not touch is shared, not copied: the stars' vertices among it.
     assert id(after["obstacles"][-1]["polygon"]) in _ids(before, set())
+
+
+# ------------------------------------------------------------------ hostile handshakes and values
+
+
+def _handshake(port: int, hosts: list[str], origin: str) -> bytes:
+    """What the server answers a websocket handshake naming ``hosts`` (one Host header each)."""
+    key = base64.b64encode(os.urandom(16)).decode()
+    request = ("GET / HTTP/1.1\r\n" + "".join(f"Host: {h}\r\n" for h in hosts)
+               + f"Upgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+               f"Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: viser-v{viser.__version__}\r\n"
+               f"Origin: {origin}\r\n\r\n")
+    answer = b""
+    with socket.create_connection(("127.0.0.1", port), timeout=10.0) as conn:
+        conn.sendall(request.encode())
+        while b"\r\n\r\n" not in answer or len(answer.partition(b"\r\n\r\n")[2]) < 4:
+            chunk = conn.recv(65536)
+            if not chunk:
+                break
+            answer += chunk
+    return answer.partition(b"\r\n\r\n")[2]
+
+
+@pytest.fixture
+def playground(tmp_path):
+    app = Playground(scenario_to_dict(load_bundled_scenario("default")), tmp_path, port=free_port())
+    try:
+        yield app
+    finally:
+        app.stop()
+
+
+def test_a_duplicated_host_header_is_refused_with_1008_and_one_line(playground, capfd) -> None:
+    port = playground.port
+    own = f"127.0.0.1:{port}"
+    first = _handshake(port, [own, "evil.example"], f"http://{own}")
+    # A close frame (0x88) carrying code 1008, the policy violation.
+    assert first[:1] == b"\x88" and int.from_bytes(first[2:4], "big") == 1008
+    err = capfd.readouterr().err
+    assert "refused a websocket from 1 Origin and 2 Host headers" in err
+    assert "Traceback" not in err and "MultipleValuesError" not in err
+    assert _handshake(port, [own], f"http://{own}")[:1] != b"\x88", "one Host header of its own is let in"
+
+
+def test_gui_values_of_the_wrong_type_are_dropped_without_a_traceback(playground, capfd) -> None:
+    raw = RawClient(playground.port)
+    try:
+        assert wait_for(lambda: {"Gain k", "File name", "Load preset"} <= set(raw.controls), 120.0)
+        assert wait_for(lambda: playground.state.settled(), 120.0)
+        for label in ("Gain k", "Barrier mu", "File name", "Load preset", "Max vx [m/s]", "Time [s]"):
+            for value in ("abc", [1, 2], {"a": 1}, None, [[]]):
+                raw.set_control(label, value)
+        with raw.lock:
+            gain = raw.controls["Gain k"]
+        raw.send("GuiUpdateMessage", uuid=gain, updates={"no_such_property": 1, "value": 1.5})
+        raw.set_control("Gain k", 1.25)
+        assert raw.socket.ping().wait(30.0)
+        assert wait_for(lambda: playground.state.settled() and playground.state.document()["planner"]["gain"] == 1.25,
+                        120.0)
+    finally:
+        raw.close()
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "Error" not in err, err[-2000:]
+
+
+def test_the_gui_update_guard_wraps_each_handler_once(playground) -> None:
+    handlers = playground.server._websock_server._incoming_handlers[viser_messages.GuiUpdateMessage]
+    before = list(handlers)
+    guard_gui_updates(playground.server._websock_server)
+    assert handlers == before and all(getattr(h, "guarded", False) for h in handlers)
