@@ -24,6 +24,7 @@ import websockets.sync.client
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.cli import main as cli_main
+from visplan.kernel import KERNEL_ENV
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS, STATUS_MARK, status_text
 from visplan_app.plan import compute_plan
@@ -70,8 +71,10 @@ def default_doc() -> dict:
 
 
 def endless_doc() -> dict:
-    """A scenario whose plan runs to the step limit (200,000 steps, about 4 s here): the drone
-    crawls at a millimetre per second towards a goal metres away."""
+    """A scenario whose plan runs to the step limit (200,000 steps, about 4 s here with the
+    field's Python reference, which :func:`endless_room` selects: the C kernel flies them in a
+    few hundredths of a second): the drone crawls at a millimetre per second towards a goal
+    metres away."""
     doc = default_doc()
     doc["name"] = "endless"
     doc["input_bounds"] = [0.001, 0.001, 0.001, 0.001]
@@ -246,7 +249,8 @@ class RecordedCompute:
         return plan
 
 
-def endless_room(tmp_path, time_limit_s: float):
+def endless_room(tmp_path, time_limit_s: float, monkeypatch):
+    monkeypatch.setenv(KERNEL_ENV, "python")
     compute = RecordedCompute()
     app = Playground(default_doc(), tmp_path, port=free_port(), compute=compute, time_limit_s=time_limit_s)
     editor, editor_handle = connect(app)
@@ -270,8 +274,8 @@ def scrub_while_planning(app: Playground, watcher: Handle) -> float:
     return answered_s
 
 
-def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp_path):
-    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=600.0)
+def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp_path, monkeypatch):
+    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, 600.0, monkeypatch)
     try:
         app.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
@@ -290,10 +294,10 @@ def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp
 
 
 @pytest.mark.slow
-def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(tmp_path):
+def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(tmp_path, monkeypatch):
     # A limit the scrub fits in: with the plan computed in the server's own process (as here,
     # to record how it ended), a scrub waits on the interpreter lock and takes about half a second.
-    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, time_limit_s=2.0)
+    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, 2.0, monkeypatch)
     try:
         app.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
