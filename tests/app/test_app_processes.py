@@ -17,6 +17,7 @@ import pytest
 
 from tests.app.test_app_hostile import Handle, connect, default_doc, endless_doc
 from tests.browser.support import free_port
+from visplan.kernel import KERNEL_ENV
 from visplan.scenario import ScenarioError
 from visplan_app.panels import status_text
 from visplan_app.plan import InvalidEdit, ObjectRef, parse_document
@@ -101,7 +102,8 @@ def planning_for(state: PlaygroundState, seconds: float) -> bool:
 
 
 @pytest.mark.slow
-def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_room_scrubs(tmp_path):
+def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_room_scrubs(tmp_path, monkeypatch):
+    monkeypatch.setenv(KERNEL_ENV, "python")  # the endless plan crawls for seconds only in Python
     app = Playground(default_doc(), tmp_path, port=free_port(), time_limit_s=1.5)
     editor = watcher = None
     try:
@@ -219,7 +221,8 @@ def test_a_baseline_never_holds_up_the_next_plan_and_a_newer_edit_gives_it_up(tm
 
 
 @pytest.mark.slow
-def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path):
+def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path, monkeypatch):
+    monkeypatch.setenv(KERNEL_ENV, "python")  # the endless plan crawls for seconds only in Python
     with planned_room(tmp_path) as (state, pool):
         state.record(ReplaceDocument(endless_doc(), "test"))
         assert wait_for(lambda: planning_for(state, 0.3), 60.0)
