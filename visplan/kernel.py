@@ -92,7 +92,9 @@ def extension(kernel: str | None = None) -> Any | None:
         return None
     module, why = _extension()
     if module is None:
-        warnings.warn(f"{why}: the field runs in Python", KernelUnavailable, stacklevel=3)
+        # Said once per process, on one line: a warning at no source line prints none under it.
+        warnings.warn_explicit(f"{why}: the field runs in Python", KernelUnavailable, "visplan", 0,
+                               module=__name__, registry=globals().setdefault("__warningregistry__", {}))
     return module
 
 
