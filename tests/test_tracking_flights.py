@@ -158,3 +158,28 @@ def test_the_shipped_tracking_model_covers_what_the_study_flies(sim):
         assert np.all(tight.position_error_m(flight["demand"]) >= flight["position_error_m"] - 1e-9)
         allowance = np.degrees(tight.bearing_allowance_rad(flight["demand"], flight["distance_m"][:, None])[:, 0])
         assert np.all(allowance >= flight["tracking_bearing_deg"] - 1e-6)
+
+
+@pytest.mark.slow
+def test_planned_without_a_margin_a_flight_is_written_only_where_it_keeps_every_poi_in_view(sim):
+    """The batch planned with ``tracking_margin`` [0, 0]: what the export writes keeps every PoI
+    in the tilted camera when flown; what it refuses it refuses for the view, and at least one
+    of those, flown anyway (without the view check), loses its PoI."""
+    from visplan.export.tracking import CRAZYFLIE_TRACKING
+    from visplan.scenario import PlannerParams
+
+    lost_when_refused = 0
+    for kind, scn in plans():
+        bare = replace(scn, planner=PlannerParams(), name=f"{scn.name}-bare")
+        traj = _plan(bare)
+        fit = fit_trajectory(traj)
+        if not fit.ok:
+            assert "view" in fit.reason and "plan with planner.tracking_margin" in fit.reason, (bare.name, fit.reason)
+        for disturbance in DISTURBANCES:
+            flown = fly_trajectory(traj, sim, disturbance=disturbance, tracking=CRAZYFLIE_TRACKING if fit.ok else None)
+            worst = max(_tilted_fov_margins(bare, flown).values())
+            if fit.ok:
+                assert worst <= 0.0, (bare.name, kind, disturbance, worst)
+            else:
+                lost_when_refused += worst > 0.0
+    assert lost_when_refused >= 1

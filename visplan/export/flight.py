@@ -53,6 +53,9 @@ GRAVITY_M_S2 = 9.81
 DYNAMIC_FAULTS = ("input", "acceleration", "jerk", "view")
 """Faults that a slower clock or a further stop cures; every other one needs finer pieces."""
 
+LIMIT_FAULTS = ("input", "acceleration", "jerk")
+"""The dynamic faults of what the Crazyflie can fly at all (the view aside)."""
+
 PLAN_FAULTS = ("view_rest",)
 """Faults of the plan itself that no fit cures: the fit is refused at once."""
 
@@ -345,7 +348,7 @@ def _turns_near(plan: PlanSamples, sigma: float, input_bounds: np.ndarray, windo
 
 
 def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: PlanSamples,
-            input_bounds: np.ndarray, options: FitOptions) -> bool:
+            input_bounds: np.ndarray, options: FitOptions, names: Sequence[str] = DYNAMIC_FAULTS) -> bool:
     """Cure the fit's dynamic faults: a further stop at a cruise peak, else a slower leg.
 
     Returns whether anything changed (nothing can when every faulty leg is at the slowest
@@ -353,7 +356,7 @@ def _retime(check: FlightCheck, schedule: _Schedule, retiming: Retiming, plan: P
     """
     # Per faulty leg: its worst dynamic fault (value, flight time, whether it lies in cruise).
     faulty_legs: dict[int, tuple[float, float, bool]] = {}
-    for name in DYNAMIC_FAULTS:
+    for name in names:
         if name not in check.margins:
             continue  # the view, when it was not checked
         values = check.margins[name]
@@ -456,8 +459,13 @@ def fit_flight(
             if check.ok and _parts_fit(parts, options):
                 uploads = tuple(poly.part(a, b) for a, b in parts)
                 return FlightFit(poly, retiming, check, attempts, "", uploads, plan_max_margins)
+            # A fault of the plan itself is refused once the flight keeps its limits: the margin
+            # that the refusal names is then that of a flight the Crazyflie can fly.
+            limits = [name for name in check.failures if name in LIMIT_FAULTS]
             if any(name in PLAN_FAULTS for name in check.failures):
-                break
+                if not limits or not _retime(check, schedule, retiming, plan, input_bounds, options, limits):
+                    break
+                continue
             # Geometric faults need finer pieces. Dynamic ones are re-timed: finer pieces would
             # follow the plan's corners and its velocity steps more closely, sharpening them.
             geometric = [name for name in check.failures if name not in DYNAMIC_FAULTS]
