@@ -278,7 +278,10 @@ class Panel:
     """One browser: its GUI and scene, its room, and what was last drawn for it.
 
     ``home``: the room the browser edits (where a fork goes); ``room``: the room it shows, its
-    home or, while ``following``, the followed one. ``lock`` keeps the room's planner thread and
+    home or, while ``following``, the followed one. ``framed_view``: the camera position and
+    aspect its view was last framed for; ``framing_shown``: the page has since reported that
+    camera, at the size of view it reports now; ``handled``: it has dragged a handle (its view is
+    then never framed again but by *Reset view*). ``lock`` keeps the room's planner thread and
     the view thread from drawing into this browser at once. ``named_file``: the scenario name
     its file name box last followed; ``overwrite``: the existing file a first Save asked about,
     and until when a second Save overwrites it.
@@ -298,6 +301,8 @@ class Panel:
     drawn_status: tuple | None = None
     framed_workspace: object = None
     framed_view: tuple[np.ndarray, float] | None = None
+    framing_shown: bool = False
+    handled: bool = False
     selected: ObjectRef | None = None
     camera_seen: bool = False
     view_plan: object = None
@@ -404,6 +409,7 @@ class Playground:
         while not self._stopped.wait(min(STATUS_TICK_S, unload_period_s)):
             self._show_planning()
             self.pool.note_overdue()
+            self.pool.save_waiting()
             if time.monotonic() >= next_unload_s:
                 self.rooms.unload_idle()
                 next_unload_s = time.monotonic() + unload_period_s
@@ -588,6 +594,8 @@ class Playground:
         if panel is None or panel.room is None:
             return
         panel.selected = target
+        if not typed:
+            panel.handled = True
         # viser passes on whatever pose the page sends: a non-finite one is dropped, and a
         # position is held inside the workspace (where every object of a scenario must be).
         position = np.asarray(position_m, dtype=float)
@@ -810,7 +818,7 @@ class Playground:
         """Look at the whole workspace of the browser's room again, as a new page does."""
         panel = self.panels.get(client.client_id)
         if panel is not None and panel.room is not None:
-            panel.framed_view = _frame(client, panel.room.state.published.doc)
+            _frame_panel(panel, panel.room.state.published.doc)
 
     def set_playing(self, client_id: int, playing: bool) -> None:
         view = self.views.get(client_id)
@@ -868,7 +876,10 @@ class Playground:
                 workspace = doc.get("workspace")
                 if workspace != panel.framed_workspace:
                     # A page yet to report its camera is framed when it does (_camera_reported).
-                    panel.framed_view = _frame(panel.client, doc) if panel.camera_seen else None
+                    if panel.camera_seen:
+                        _frame_panel(panel, doc)
+                    else:
+                        panel.framed_view = None
                     panel.framed_workspace = workspace
                 scene.rebuild_objects(doc, frames, editable=not panel.following)
                 panel.drawn_objects = objects
@@ -1039,6 +1050,12 @@ def _frame(client: viser.ClientHandle, doc: dict) -> tuple[np.ndarray, float] | 
     return np.asarray(framing[0]), aspect
 
 
+def _frame_panel(panel: Panel, doc: dict) -> None:
+    """Frame a browser's view (:func:`_frame`); the page has yet to show it."""
+    panel.framed_view = _frame(panel.client, doc)
+    panel.framing_shown = False
+
+
 #: A view whose aspect changed by more than this share is framed again (a panel docking beside
 #: it changes it by a third; a scroll bar, by a percent, is not worth moving the camera for).
 RESHAPED = 0.05
@@ -1048,17 +1065,22 @@ def _camera_reported(panel: Panel) -> None:
     """A page reported its camera: frame its workspace if that waited for the camera, or again
     when the view changed shape while the camera still stands where it was framed (a new page
     reports its full width before the panel docks beside the canvas, and a resized window
-    deserves the same care); a camera the user has moved is left alone."""
+    deserves the same care); a camera the user has moved is left alone, and so is the camera of
+    a page that has dragged a handle: a page slow to lay itself out (software WebGL on a busy
+    machine) reports its docked shape seconds late, maybe while its first drag is under way, and
+    the view would jump under the mouse."""
     with panel.lock:
         panel.camera_seen = True
         framed, doc = panel.framed_view, panel.drawn_doc
         if doc is None:
             return
         camera = panel.client.camera
-        if framed is None:
-            panel.framed_view = _frame(panel.client, doc)
-        elif abs(camera.aspect / framed[1] - 1.0) >= RESHAPED and np.linalg.norm(np.asarray(camera.position) - framed[0]) < 1e-3:
-            panel.framed_view = _frame(panel.client, doc)
+        at_framing = framed is not None and bool(np.linalg.norm(np.asarray(camera.position) - framed[0]) < 1e-3)
+        reshaped = framed is not None and abs(camera.aspect / framed[1] - 1.0) >= RESHAPED
+        if framed is None or (reshaped and at_framing and not panel.handled and not panel.scene.dragging):
+            _frame_panel(panel, doc)
+        else:
+            panel.framing_shown = at_framing and not reshaped
 
 
 def _framing(

@@ -1,18 +1,21 @@
 """The first view of a page and "Reset view": the whole workspace inside the canvas the docked
-panel leaves free, and error labels short enough to stay on it."""
+panel leaves free, framed again when the panel docks but never under a drag, and error labels
+short enough to stay on it."""
 
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.layers import ERROR_LABEL_CHARS, error_label_text
 from visplan_app.panels import PANEL_WIDTH_PX
-from visplan_app.server import fit_view
+from visplan_app.server import NARROWEST_VIEW_ASPECT, Panel, _camera_reported, _framing, fit_view
 
 
 def _pixels(position, look_at, points, fov_v_rad: float, width_px: float, height_px: float) -> np.ndarray:
@@ -69,3 +72,63 @@ def test_long_error_labels_are_cut_and_point_at_the_status():
     label = error_label_text(long)
     assert label.endswith("(see status)") and len(label) <= ERROR_LABEL_CHARS + len("⚠  (see status)")
     assert long.startswith(label[2:].split("…")[0])
+
+
+class _Camera:
+    """What a page reports of its camera, and what the server sets on it (viser's ``CameraHandle``)."""
+
+    def __init__(self, position, width_px: int, height_px: int):
+        self.position, self.look_at, self.up_direction = np.asarray(position, dtype=float), np.zeros(3), None
+        self.fov = math.radians(75.0)
+        self.image_width, self.image_height = width_px, height_px
+
+    @property
+    def aspect(self) -> float:
+        return self.image_width / self.image_height
+
+
+def _report(panel: Panel, width_px: int, height_px: int, position=None) -> None:
+    """The page reports its view's size and where its camera stands (where it was put, by default)."""
+    camera = panel.client.camera
+    camera.image_width, camera.image_height = width_px, height_px
+    if position is not None:
+        camera.position = np.asarray(position, dtype=float)
+    _camera_reported(panel)
+
+
+def _docking_page(scene_dragging=()):
+    doc = scenario_to_dict(load_bundled_scenario("default"))
+    initial = _framing(doc, math.radians(75.0), NARROWEST_VIEW_ASPECT)[0]
+    panel = Panel(SimpleNamespace(camera=_Camera(initial, 1024, 768)), None, SimpleNamespace(dragging=set(scene_dragging)))  # type: ignore[arg-type]
+    panel.drawn_doc = doc
+    return panel, doc
+
+
+def test_a_page_is_framed_for_its_docked_view_and_says_when_it_shows_that_view():
+    panel, doc = _docking_page()
+    _report(panel, 1024, 768)
+    assert panel.framed_view is not None and panel.framed_view[1] == 1024 / 768 and not panel.framing_shown
+    _report(panel, 1024, 768)
+    assert panel.framing_shown, "the page reported the camera it was framed to"
+    # The panel docks: framed again for the narrower view, which the page has yet to show.
+    _report(panel, 664, 768)
+    assert panel.framed_view[1] == 664 / 768 and not panel.framing_shown
+    np.testing.assert_allclose(panel.client.camera.position, _framing(doc, math.radians(75.0), 664 / 768)[0])
+    # A report sent before the page took the new camera does not count as showing it.
+    _report(panel, 664, 768, position=_framing(doc, math.radians(75.0), 1024 / 768)[0])
+    assert not panel.framing_shown
+    _report(panel, 664, 768, position=panel.framed_view[0])
+    assert panel.framing_shown
+
+
+@pytest.mark.parametrize("how", ["dragging", "dragged"])
+def test_a_page_that_drags_a_handle_is_not_framed_again_when_it_docks_late(how):
+    """A page slow to lay itself out reports its docked shape seconds late, maybe during its
+    first drag: the camera must not jump under the mouse."""
+    panel, _doc = _docking_page(scene_dragging=("start",) if how == "dragging" else ())
+    _report(panel, 1024, 768)
+    framed = panel.framed_view
+    panel.handled = how == "dragged"
+    _report(panel, 664, 768)
+    assert panel.framed_view is framed and not panel.framing_shown
+    np.testing.assert_allclose(panel.client.camera.position, framed[0])

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from visplan_app.panels import PANEL_WIDTH_PX
+
 CHROMIUM = "/usr/bin/chromium"
 
 #: The marks of every browser test module (``pytestmark = BROWSER_TESTS``).
@@ -215,6 +217,35 @@ def view_drawn(app, client) -> bool:
     """The browser's own view (drone, camera, field, charts) has been drawn once."""
     panel = app.panels.get(client.client_id)
     return panel is not None and panel.view_plan is not None
+
+
+def view_framed(page, app, client) -> bool:
+    """The page shows the view the server framed for it, laid out as it stays: the panel docked
+    beside the 3-D canvas, the canvas's shape reported, and the framed camera reported back."""
+    panel = app.panels.get(client.client_id)
+    box = scene_canvas(page).bounding_box()
+    if panel is None or box is None or box["width"] > page.viewport_size["width"] - PANEL_WIDTH_PX + 2:
+        return False
+    camera = client.camera
+    reported_aspect = camera.image_width / max(camera.image_height, 1)
+    return panel.framing_shown and abs(reported_aspect * box["height"] / box["width"] - 1.0) < 0.01
+
+
+def wait_for_framed_view(page, app, client, timeout_s: float = 60.0) -> bool:
+    """Wait for :func:`view_framed`. A page slow to lay itself out (software WebGL on a busy
+    machine) reports its docked shape seconds after it has drawn the scene, and is framed again
+    then; a drag begun before would see the camera jump. The mouse hovers over the canvas's
+    corner meanwhile: a page renders, and so reports where its camera went, only when something
+    asks it for a frame."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if view_framed(page, app, client):
+            return True
+        box = scene_canvas(page).bounding_box()
+        if box is not None:
+            page.mouse.move(box["x"] + 4 + (time.monotonic() % 1.0), box["y"] + 4)
+        page.wait_for_timeout(100)
+    return view_framed(page, app, client)
 
 
 def open_session(app, browser, errors: list[str], settle_ms: int = 2500, query: str = "", viewport: dict | None = None):
