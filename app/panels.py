@@ -510,13 +510,15 @@ def make_client_gui(
     gui.add_html(STICKY_STATUS_CSS, order=-1)
     status = gui.add_markdown(STATUS_MARK + "Planning ...", order=0)
     room_status, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers)
-    with gui.add_folder("Timeline", order=10):
+    # The onboard camera's picture, what a lesson is about, and the timeline that plays it come
+    # first, right under the status: in sight of a 1024 x 768 window whatever is opened below.
+    with gui.add_folder("Camera view", order=1):
+        camera = gui.add_image(np.zeros((*camera_shape, 3), dtype=np.uint8), label="Onboard camera", format="jpeg")
+    with gui.add_folder("Timeline", order=2):
         time_slider = gui.add_slider("Time [s]", 0.0, 1.0, 0.02, 0.0)
         play = gui.add_button("Play", icon=viser.Icon.PLAYER_PLAY)
         pause = gui.add_button("Pause", icon=viser.Icon.PLAYER_PAUSE)
         why = gui.add_markdown("")
-    with gui.add_folder("Camera view", order=20):
-        camera = gui.add_image(np.zeros((*camera_shape, 3), dtype=np.uint8), label="Onboard camera", format="jpeg")
     with gui.add_folder("Charts", order=30, expand_by_default=False):
         empty = (np.array([0.0, 1.0]),) + tuple(np.zeros(2) for _ in range(7))
         inputs_chart = gui.add_uplot(

@@ -1,6 +1,6 @@
 """The playground in the hand, in headless chromium with real mouse events: every kind of handle
 dragged at the two narrowest supported window sizes moves its object and not the camera, the
-whole workspace and the goal are in view, a plan of an edit never waits for a slow baseline,
+whole workspace and the goal are in view and the whole onboard camera picture in the window, a plan of an edit never waits for a slow baseline,
 Pause stops a playback at once, and the gvg overlay counts the input bound it breaks.
 
 One server for the module; each test works in a room of its own, so that none depends on what
@@ -21,6 +21,7 @@ from tests.browser.support import (
     open_session,
     page_pixel,
     scene_canvas,
+    wait_for_framed_view,
     wait_until,
 )
 from visplan_app.layers import GIZMO_PX
@@ -67,13 +68,22 @@ def _session(app, browser, size: dict, room: str):
     errors: list[str] = []
     page, client = open_session(app, browser, errors, query=f"?room={room}", viewport=size)
     assert wait_for(lambda: _room(app, client).state.settled(), 60.0)
+    # Every test here aims the mouse through the camera the server framed the page to.
+    assert wait_for_framed_view(page, app, client), "the page shows the view framed for it"
     return page, client, errors
 
 
 @pytest.mark.parametrize("size", SIZES, ids=lambda s: f"{s['width']}x{s['height']}")
-def test_the_workspace_and_the_goal_are_in_the_free_part_of_the_window(app, browser, size):
+def test_the_workspace_the_goal_and_the_whole_camera_picture_are_in_sight(app, browser, size):
     page, client, errors = _session(app, browser, size, f"view{size['width']}")
     try:
+        picture = page.get_by_text("Onboard camera", exact=True).locator("xpath=following::img[1]").bounding_box()
+        assert picture is not None
+        assert 0 <= picture["x"] and picture["x"] + picture["width"] <= size["width"], picture
+        assert 0 <= picture["y"] and picture["y"] + picture["height"] <= size["height"], picture
+        # Near its own size (the tag readable), not shrunk to a thumbnail.
+        resolution = _room(app, client).state.document()["camera"]["resolution"]
+        assert picture["width"] >= 0.95 * resolution[0] and picture["height"] >= 0.95 * resolution[1], picture
         box = scene_canvas(page).bounding_box()
         # The panel is docked beside the 3-D view, not over it.
         assert box["width"] <= size["width"] - PANEL_WIDTH_PX + 2
