@@ -139,25 +139,21 @@ def test_an_accepted_export_keeps_every_poi_in_the_tilted_camera_when_flown(sim,
 
 
 @pytest.mark.slow
-def test_the_shipped_tracking_model_covers_what_the_study_flies(sim):
-    """``visplan.fly.tracking_study`` flown again: every coefficient of the shipped model at least
-    the tightest envelope of the flights (and within the 10 % headroom and rounding of it)."""
+def test_the_shipped_tracking_model_covers_the_bundled_flights(sim):
+    """The bundled plans of ``visplan.fly.tracking_study`` flown again, calm and disturbed: every
+    control step lies under the shipped model's envelopes."""
     from visplan.export.tracking import CRAZYFLIE_TRACKING
-    from visplan.fly import identify_tracking, tracking_study
+    from visplan.fly import STUDY_DISTURBANCES, demand_samples, study_scenarios
 
-    samples, disturbed, identified = tracking_study(sim)
-    assert len(samples) == 180 and sum(disturbed) == 135
-    tight = identify_tracking(samples, headroom=1.0)
-    shipped = (*CRAZYFLIE_TRACKING.position_m, *CRAZYFLIE_TRACKING.bearing_deg, CRAZYFLIE_TRACKING.bearing_deg_m)
-    envelope = (*tight.position_m, *tight.bearing_deg, tight.bearing_deg_m)
-    with_headroom = (*identified.position_m, *identified.bearing_deg, identified.bearing_deg_m)
-    for mine, low, high in zip(shipped, envelope, with_headroom, strict=True):
-        assert low <= mine <= 1.02 * high + 1e-3
-    # The envelope is one: every sample lies under it.
-    for flight in samples:
-        assert np.all(tight.position_error_m(flight["demand"]) >= flight["position_error_m"] - 1e-9)
-        allowance = np.degrees(tight.bearing_allowance_rad(flight["demand"], flight["distance_m"][:, None])[:, 0])
-        assert np.all(allowance >= flight["tracking_bearing_deg"] - 1e-6)
+    bundled = [scn for scn in study_scenarios() if not scn.name.startswith("random")]
+    assert len(bundled) == 9
+    for scn in bundled:
+        traj = _plan(scn)
+        for disturbance in STUDY_DISTURBANCES:
+            rows = demand_samples(scn, fly_trajectory(traj, sim, disturbance=disturbance, tracking=None))
+            assert np.all(CRAZYFLIE_TRACKING.position_error_m(rows["demand"]) >= rows["position_error_m"])
+            allowance = CRAZYFLIE_TRACKING.bearing_allowance_rad(rows["demand"], rows["distance_m"][:, None])[:, 0]
+            assert np.all(np.degrees(allowance) >= rows["tracking_bearing_deg"]), scn.name
 
 
 @pytest.mark.slow

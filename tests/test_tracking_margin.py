@@ -352,3 +352,25 @@ def test_the_export_states_the_margin_and_refuses_a_poi_too_near_the_edge_for_th
     assert needed, report
     assert "the plan keeps planner.tracking_margin [0.06, 0.14]" in report
     assert 5.0 <= float(needed.group(1)) <= 15.0 and 5.0 <= float(needed.group(2)) <= 14.0
+
+
+def test_identify_tracking_finds_the_envelope_of_its_samples():
+    from visplan.fly import identify_tracking
+
+    rng = np.random.default_rng(4)
+    samples = []
+    for _ in range(3):
+        demand = rng.uniform(0.0, [1.5, 2.0, 10.0], (400, 3))
+        distance = rng.uniform(0.5, 4.0, 400)
+        # Below the envelopes (0.03 + 0.02 v + 0.01 a) m and (2 + 1 v + 0.5 / d) deg, some on them.
+        on = rng.random(400) < 0.1
+        scale = np.where(on, 1.0, rng.uniform(0.2, 1.0, 400))
+        samples.append({"demand": demand, "distance_m": distance,
+                        "position_error_m": scale * (0.03 + 0.02 * demand[:, 0] + 0.01 * demand[:, 1]),
+                        "tracking_bearing_deg": scale * (2.0 + demand[:, 0] + 0.5 / distance),
+                        "level_bearing_deg": np.zeros((400, 2))})
+    model = identify_tracking(samples, headroom=1.0)
+    np.testing.assert_allclose(model.position_m, (0.03, 0.02, 0.01, 0.0), atol=1e-6)
+    np.testing.assert_allclose((*model.bearing_deg, model.bearing_deg_m), (2.0, 1.0, 0.0, 0.0, 0.5), atol=1e-5)
+    doubled = identify_tracking(samples, headroom=2.0)
+    np.testing.assert_allclose(doubled.position_m, 2.0 * np.asarray(model.position_m), atol=1e-9)
