@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 
 import numpy as np
 import pytest
@@ -204,6 +205,9 @@ def test_fly_command_exit_codes(sim, tmp_path, capsys):
     assert fly_file(path, stdout=out, sim=sim) == 0
     report = out.getvalue()
     assert "tracking error: max" in report and "no violation on the flown states" in report
+    assert "tracking margin this flight needs" in report
+    allowance = re.search(r"closest to the export's allowance ([0-9.]+) of ([0-9.]+) deg", report)
+    assert allowance and float(allowance.group(1)) <= float(allowance.group(2)), report
     stderr = io.StringIO()
     assert fly_file(tmp_path / "missing.json", stderr=stderr) == 2
     assert len(stderr.getvalue().splitlines()) == 1 and "missing.json" in stderr.getvalue()

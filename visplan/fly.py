@@ -424,9 +424,10 @@ def fly_trajectory(traj: Trajectory, sim: CrazyflieSim, options: FitOptions = Fi
                     traj.time_to_goal, tracking)
 
 
-def format_flight(flown: FlownFlight, model: FlightModel) -> str:
-    """What ``visplan fly`` prints after the fit's report: the simulation, the tracking, the time
-    to the goal and the worst margins on the flown states."""
+def format_flight(flown: FlownFlight, model: FlightModel, scn: Scenario | None = None) -> str:
+    """What ``visplan fly`` prints after the fit's report: the simulation, the tracking (with
+    ``scn``, against the tracking model's allowance too), the time to the goal and the worst
+    margins on the flown states."""
     tr = flown.tracking
     flown_s = flown.t_s[-1] + flown.t_s[1]
     ttg = "not reached" if flown.time_to_goal_s is None else f"{flown.time_to_goal_s:.2f} s"
@@ -438,6 +439,7 @@ def format_flight(flown: FlownFlight, model: FlightModel) -> str:
         f"tracking error: max {tr['max_m'] * 100:.2f} cm, p95 {tr['p95_m'] * 100:.2f} cm; yaw max "
         f"{tr['yaw_max_deg']:.2f} deg, p95 {tr['yaw_p95_deg']:.2f} deg; PoI bearing in the camera off by up to "
         f"{tr['bearing_h_max_deg']:.2f} deg across, {tr['bearing_v_max_deg']:.2f} deg up or down",
+        *_allowance_lines(scn, flown),
         f"time to goal: {ttg} from the start of the flight (the flight lasts {flown.flight_s:.2f} s{plan_ttg})",
         "margins on the flown states (max; positive = violated; fov_* with the camera tilted with the body, "
         "*_level with it level):",
@@ -449,6 +451,21 @@ def format_flight(flown: FlownFlight, model: FlightModel) -> str:
     lines.append("VIOLATED " + ", ".join(f"{k} by {v:.4f} m" for k, v in violated.items()) if violated
                  else "no violation on the flown states")
     return "\n".join(lines)
+
+
+def _allowance_lines(scn: Scenario | None, flown: FlownFlight) -> list[str]:
+    """The flown bearing off the commanded camera against what the export allowed for."""
+    if scn is None:
+        return []
+    rows = demand_samples(scn, flown)
+    if not rows["distance_m"].size:
+        return []
+    allowed = np.degrees(CRAZYFLIE_TRACKING.bearing_allowance_rad(rows["demand"], rows["distance_m"][:, None])[:, 0])
+    beyond = int(np.sum(rows["tracking_bearing_deg"] > allowed))
+    worst = int(np.argmax(rows["tracking_bearing_deg"] - allowed))
+    return [f"PoI bearing off the commanded (tilted) camera: max {rows['tracking_bearing_deg'].max():.2f} deg; "
+            f"closest to the export's allowance {rows['tracking_bearing_deg'][worst]:.2f} of {allowed[worst]:.2f} deg"
+            + (f"; beyond it at {beyond} of {len(allowed)} steps" if beyond else "")]
 
 
 def fly_file(
@@ -480,7 +497,7 @@ def fly_file(
         print(f"{traj_path}: refused: {fit.reason}", file=stderr)
         return 1
     flown = fly_trajectory(traj, sim or CrazyflieSim(model), options, disturbance)
-    print(format_flight(flown, model), file=stdout)
+    print(format_flight(flown, model, traj.scenario), file=stdout)
     return 0 if flown.time_to_goal_s is not None and not flown.violations() else 1
 
 
