@@ -761,9 +761,14 @@ def tracking_figure(samples: Sequence[dict[str, np.ndarray]], disturbed: Sequenc
                 ax.set_ylabel("PoI bearing off the level camera [deg]")
             ax.set_xlabel(label)
             ax.legend(loc="upper left", fontsize=8, markerscale=4)
-    fig.suptitle("crazyflow cf2x_L250 under Mellinger: every 7th control step of each flight")
-    fig.savefig(path, dpi=110)
+    fig.suptitle("crazyflow cf2x_L250 under Mellinger: every 7th control step of each of the 180 flights")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=80)
     plt.close(fig)
+    from PIL import Image
+
+    # Tens of thousands of dots: a 64-colour palette keeps the file a fraction of the size.
+    Image.open(buffer).convert("RGB").quantize(colors=64).save(path, format="PNG", optimize=True)
 
 
 def margin_rows(margins: Sequence[tuple[float, float]] = ((0.0, 0.0), RECOMMENDED_TRACKING_MARGIN)) -> list[dict]:
