@@ -111,7 +111,7 @@ class FitOptions:
     stop: one step of a plan at 50 Hz, so that a tight turn can be flown as straight moves
     from rest to rest, one plan step each."""
     max_stops: int = 24
-    """Further stops the re-timing may add to cure acceleration and jerk peaks; a mission's
+    """Further stops the re-timing may add to cure acceleration, jerk and view faults; a mission's
     waypoints, the plan's sharp turns and the joints between uploads come on top."""
     initial_piece_s: float = 2.0
     """Piece duration of the first, coarsest fit (s)."""
@@ -294,7 +294,7 @@ class _Schedule:
         return Retiming.make(self.stops, [c[0] for c in clocks], [c[1] for c in clocks])
 
     further: int = 0
-    """Stops added to cure acceleration and jerk peaks (what ``FitOptions.max_stops`` counts)."""
+    """Stops added to cure dynamic faults (what ``FitOptions.max_stops`` counts)."""
 
     def add_stop(self, sigma: float, options: FitOptions, further: bool = True) -> bool:
         """Make the plan time ``sigma`` a stop, if it keeps ``min_stop_gap_s`` from the others
