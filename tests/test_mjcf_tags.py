@@ -185,3 +185,13 @@ def test_the_mjcf_cameras_see_the_planners_field_of_view_in_both_axes(half_fov_h
         sx, sy = model.cam_sensorsize[cam]
         assert math.atan(0.5 * sx / fx) == pytest.approx(half_fov_h, abs=1e-6)
         assert math.atan(0.5 * sy / fy) == pytest.approx(half_fov_v, abs=1e-6)
+
+
+def test_a_tag_above_a_low_obstacle_is_not_mounted_on_its_face():
+    box = [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]
+    scn = _scenario(obstacles=[{"id": "low", "polygon": box, "height": 1.0}],
+                    pois=[{"id": "high", "position": [0.5, -0.02, 1.5], "tag_id": 0, "tag_size": 0.16},
+                          {"id": "side", "position": [0.5, -0.02, 0.5], "tag_id": 1, "tag_size": 0.16}])
+    mounts, model, data = _model(scn)
+    assert mounts["high"].support == "" and mounts["side"].support == "obstacle:low"
+    _check_cards(scn, mounts, model, data)

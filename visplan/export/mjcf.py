@@ -106,14 +106,15 @@ def tag_mounts(
 ) -> dict[str, TagMount]:
     """Each tag's card, placed from the scene's geometry.
 
-    A tag within :data:`MOUNT_DISTANCE_M` of a face (an obstacle's or a workspace wall; the
-    distance compared to :data:`GEOMETRY_TOL_M`, so a tag placed exactly that far is mounted
-    whatever the rounding of its coordinates) is mounted on the nearest one: the card's back
-    flush on that face, facing out of it, slid along it where it would overhang the face's end. Any other stands free just behind the PoI, facing the
-    mean position of the plan's states that watch it (the start without a plan, or if it is
-    never watched). A free card that would reach into an obstacle or through a wall is turned
-    to face out of the nearest face it enters, and where even that card would not be clear
-    (at a corner), mounted on that face.
+    A tag within :data:`MOUNT_DISTANCE_M` of a face that reaches up to it (an obstacle's or a
+    workspace wall; the distance compared to :data:`GEOMETRY_TOL_M`, so a tag placed exactly
+    that far is mounted whatever the rounding of its coordinates) is mounted on the nearest
+    one: the card's back flush on that face, facing out of it, slid along it where it would
+    overhang the face's end. Any other stands free just behind the PoI, facing the mean position
+    of the plan's states that watch it (the start without a plan, or if it is never watched). A
+    free card that would reach into an obstacle or through a wall is turned to face out of the
+    nearest face it enters, and where even that card would not be clear (at a corner), mounted
+    on that face.
     """
     faces = _faces(scn)
     mounts = {}
@@ -121,8 +122,10 @@ def tag_mounts(
         p = np.asarray(poi.position, dtype=float)
         half_side = 0.5 * printed_side_m(poi.tag_size)
         placed = sorted(((_face_distance(p[:2], a, b), name, a, b) for name, a, b in faces), key=lambda f: f[0])
-        distance, name, a, b = placed[0]
-        if distance <= MOUNT_DISTANCE_M + GEOMETRY_TOL_M:
+        # A face to mount on reaches the PoI's height (a PoI above a low obstacle is not on it).
+        reach = [f for f in placed if _face_top(scn, f[1]) >= p[2]]
+        if reach and reach[0][0] <= MOUNT_DISTANCE_M + GEOMETRY_TOL_M:
+            _, name, a, b = reach[0]
             mounts[poi.id] = _mounted(p, name, a, b, half_side)
             continue
         facing = _free_card(p, _viewpoint_direction(scn, poi.id, p, states, active_pois))
@@ -134,6 +137,14 @@ def tag_mounts(
             facing = turned if clear else _mounted(p, name, a, b, half_side)
         mounts[poi.id] = facing
     return mounts
+
+
+def _face_top(scn: Scenario, support: str) -> float:
+    """Height (m) of the face's top: its obstacle's, or the ceiling for a wall."""
+    kind, _, name = support.partition(":")
+    if kind == "wall":
+        return scn.workspace.ceiling
+    return next(o for o in scn.obstacles if o.id == name).top(scn.workspace)
 
 
 def _face_distance(p_xy: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
