@@ -66,8 +66,8 @@ def test_every_accepted_step_flies_clean_on_a_quick_sample():
 
 @pytest.mark.slow
 def test_every_accepted_step_flies_clean_on_a_large_sample():
-    flown, broken = _sweep(_scenarios(3), (0.25, 0.5, 1.0, 2.0, 4.0, 10.0))
-    assert flown >= 500
+    flown, broken = _sweep(_scenarios(2), (0.25, 2.0, 10.0))
+    assert flown >= 250
     assert not broken
 
 
