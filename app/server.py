@@ -410,6 +410,7 @@ class Playground:
             self._show_planning()
             self.pool.note_overdue()
             self.pool.save_waiting()
+            self.pool.save_waiting()
             if time.monotonic() >= next_unload_s:
                 self.rooms.unload_idle()
                 next_unload_s = time.monotonic() + unload_period_s

@@ -45,6 +45,7 @@ import sys
 import threading
 import time
 import traceback
+import weakref
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -65,6 +66,15 @@ from visplan_app.state import (
     obstacle_frames,
     write_json,
 )
+
+#: An edit that has waited this long behind a plan in progress is handed to the autosave by the
+#: server's housekeeping (every 0.25 s) without waiting for the plan (s). With the writes (a
+#: document is checked and written in 0.4 s for 9,000 vertices here, one at a time), a server
+#: killed outright (SIGKILL) keeps every edit older than ``AUTOSAVE_BOUND_S``.
+WAITING_SAVE_S = 0.25
+
+#: Every edit older than this is in the room's autosave (s; docs/limits.md).
+AUTOSAVE_BOUND_S = 2.0
 
 #: What a drag preview may take to plan (s). It should be on screen within one frame of a
 #: 30 fps page, and its way there (the planner process's pipe, the drawing) and a drag's wait
@@ -378,6 +388,11 @@ class PlannerPool:
         ]
         self._baseline_thread = threading.Thread(target=self._run_baselines, name="visplan-baseline", daemon=True)
         self._autosaver = Autosaver(self._autosave)
+        # Keeps the rooms' batches and their waiting edits handed to the autosave in the order
+        # they were made (an older document handed over last would stay on disc until the next edit).
+        self._saving = threading.Lock()
+        # Per room, the last waiting edit whose document was handed to the autosave.
+        self._waiting_saved: weakref.WeakKeyDictionary[PlaygroundState, object] = weakref.WeakKeyDictionary()
 
     @property
     def stopping(self) -> bool:
@@ -418,6 +433,30 @@ class PlannerPool:
                 mark_slow(state.workdir, doc, now_s - started_s)
             except OSError as error:
                 print(f"visplan serve: {error}", file=sys.stderr)
+
+    def save_waiting(self) -> None:
+        """Hand the autosave the document of each room whose edits have waited
+        :data:`WAITING_SAVE_S` behind a plan: its document with them applied (to copies; its
+        planner's turn applies them as usual), so that a kill loses no edit older than
+        :data:`AUTOSAVE_BOUND_S` however long the plan takes."""
+        now_s = time.monotonic()
+        with self._cond:
+            waiting = [*self._running, *self._queue]
+        for state in waiting:
+            with self._saving:
+                with state.lock:
+                    pending, doc, frames = list(state.pending), state.doc, dict(state.frames)
+                if not pending or now_s - pending[0][1] < WAITING_SAVE_S or self._waiting_saved.get(state) is pending[-1][0]:
+                    continue
+                self._waiting_saved[state] = pending[-1][0]
+                for edit, _ in pending:
+                    if isinstance(edit, (Undo, Redo)):
+                        break  # a step through the history is the planner's turn to take
+                    try:
+                        doc, _ = apply_edit(doc, frames, edit)
+                    except Exception:  # noqa: BLE001 - take_batch drops an edit that does not fit too
+                        continue
+                self._autosaver.put(state, doc)
 
     def flush(self, state: PlaygroundState) -> None:
         """Apply the room's queued edits to its document without planning (at shutdown, once
@@ -486,8 +525,11 @@ class PlannerPool:
 
     def _turn(self, state: PlaygroundState) -> None:
         """One room's turn: its queued edits, else the refinement that came due."""
-        with state.lock:
-            batch = take_batch(state)
+        with self._saving:
+            with state.lock:
+                batch = take_batch(state)
+            if batch is not None and batch.doc_changed:
+                self._autosaver.put(state, batch.doc)
         if batch is not None:
             with self._cond:
                 interrupted = state in self._interrupted
@@ -496,7 +538,6 @@ class PlannerPool:
                 paused, state.paused = state.paused, None
             if batch.doc_changed:
                 self.view.publish(state, Update(scene=True, plan=False))
-                self._autosaver.put(state, batch.doc)
             if paused is not None:
                 self._set_result(state, batch.version, error=paused, target=None)
                 return

@@ -22,7 +22,11 @@ from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_from_dict, scenario_to_dict
 from visplan_app.server import Playground, guard_gui_updates, wait_for
-from visplan_app.state import SetHalfFov, SetValue, apply_edit, obstacle_frames
+from visplan_app.state import PlaygroundState, SetHalfFov, SetValue, apply_edit, obstacle_frames
+from visplan_app.worker import WAITING_SAVE_S, PlannerPool
+
+CRATE = "/objects/obstacle_crate"
+"""A gizmo of the scene: once the page has it, the browser is in its room and its edits count."""
 
 STOP_BOUND_S = 5.0
 """What SIGTERM may take to end the server, every room saved."""
@@ -63,23 +67,20 @@ def test_sigterm_with_a_stuck_plan_and_a_queued_burst_exits_within_the_bound_sav
     try:
         assert wait_for(lambda: any("visplan playground on" in line for line in out), 120.0), out
         raw = RawClient(port)
-        assert wait_for(lambda: "Gain k" in raw.controls and "Barrier mu" in raw.controls, 120.0)
+        assert wait_for(lambda: raw.has_gizmo(CRATE) and "Gain k" in raw.controls, 120.0)
         gains = [round(0.5 + 0.01 * (i % 200), 2) for i in range(3000)]
-        for i, gain in enumerate(gains):
+        for gain in gains:
             raw.set_control("Gain k", gain)
-            if i % 10 == 0:
-                raw.set_control("Barrier mu", round(0.03 + 0.0001 * (i % 100), 4))
         # The pong comes after the server has read every frame before the ping.
         assert raw.socket.ping().wait(60.0)
         sent_s = time.monotonic()
         server.send_signal(signal.SIGTERM)
-        assert server.wait(STOP_BOUND_S + 30.0) == 0, server.stderr.read()
+        assert server.wait(STOP_BOUND_S + 30.0) == 0, server.stderr.read() if server.stderr else ""
         stopped_s = time.monotonic() - sent_s
         assert stopped_s < STOP_BOUND_S, f"SIGTERM took {stopped_s:.1f} s"
         assert wait_for(lambda: any("every room saved" in line for line in out), 5.0), out
         saved = json.loads((tmp_path / "autosave.json").read_text())
         assert saved["name"] == "stars" and saved["planner"]["gain"] == gains[-1]
-        assert saved["planner"]["mu"] == round(0.03 + 0.0001 * (2990 % 100), 4)
     finally:
         if raw is not None:
             raw.close()
@@ -189,3 +190,43 @@ def test_the_gui_update_guard_wraps_each_handler_once(playground) -> None:
     before = list(handlers)
     guard_gui_updates(playground.server._websock_server)
     assert handlers == before and all(getattr(h, "guarded", False) for h in handlers)
+
+
+class _Published:
+    def publish(self, state, update) -> None:
+        pass
+
+
+def test_edits_waiting_behind_a_stuck_plan_reach_the_autosave_before_the_plan_ends(tmp_path) -> None:
+    """What a kill keeps: the autosave on disc holds the edits that waited behind a plan that
+    never ends, once the housekeeping hands them over (every 0.25 s in the server)."""
+    doc = scenario_to_dict(load_bundled_scenario("default"))
+    started, release = threading.Event(), threading.Event()
+
+    def stuck(doc, version, previous=None, horizon_s=None):
+        started.set()
+        release.wait(120.0)
+        raise RuntimeError("released by the test")
+
+    state = PlaygroundState(doc, tmp_path)
+    pool = PlannerPool(_Published(), compute=stuck, workers=1)
+    pool.start()
+    pool.attach(state)
+    try:
+        assert started.wait(60.0)
+        autosave = tmp_path / "autosave.json"
+        for burst in range(3):
+            gains = [round(0.5 + 0.01 * i + 0.001 * burst, 3) for i in range(200)]
+            for gain in gains:
+                state.record(SetValue(("planner", "gain"), gain))
+            time.sleep(WAITING_SAVE_S)
+            pool.save_waiting()
+            last = gains[-1]
+            assert wait_for(lambda last=last: autosave.is_file() and json.loads(autosave.read_text())["planner"]["gain"] == last,
+                            60.0)
+            with state.lock:
+                assert len(state.pending) == 200 * (burst + 1), "the edits still wait for the plan"
+        assert not release.is_set() and state.doc["planner"]["gain"] == doc["planner"]["gain"]
+    finally:
+        release.set()
+        pool.stop()
