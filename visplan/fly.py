@@ -71,9 +71,9 @@ class Disturbance:
         for name in ("position_noise_m", "gust_force_n"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a number >= 0, got {value}")
+                raise VisplanError(f"must be a number >= 0, got {value}", name)
         if not (math.isfinite(self.gust_duration_s) and self.gust_duration_s > 0.0):
-            raise ValueError(f"gust_duration_s must be a positive number, got {self.gust_duration_s}")
+            raise VisplanError(f"must be a positive number, got {self.gust_duration_s}", "gust_duration_s")
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ class FlightModel:
 
     def __post_init__(self) -> None:
         if self.sim_hz % self.control_hz:
-            raise ValueError(f"sim_hz ({self.sim_hz}) must be a multiple of control_hz ({self.control_hz})")
+            raise VisplanError(f"{self.sim_hz} must be a multiple of control_hz ({self.control_hz})", "sim_hz")
 
 
 @dataclass(frozen=True)

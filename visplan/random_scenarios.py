@@ -17,6 +17,7 @@ import shapely
 from shapely.affinity import rotate, translate
 from shapely.geometry import Polygon, box
 
+from visplan.errors import VisplanError, echo
 from visplan.fields import horizontal, vertical
 from visplan.fields.cvf import Planner, PlanningError
 from visplan.scenario import Camera, Obstacle, PlannerParams, Poi, Scenario, Workspace
@@ -62,8 +63,8 @@ def random_scenario(
 
     ``planner``: its planner parameters; the start and goal keep to their working set and
     tracking margin."""
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if not isinstance(kind, str) or kind not in KINDS:
+        raise VisplanError(f"expected one of {', '.join(KINDS)}, got {echo(kind)}", "kind")
     rng = np.random.default_rng(seed)
     ws = Workspace((-4.0, -4.0, 0.0), (4.0, 4.0, 2.5))
     for _ in range(max_tries):
