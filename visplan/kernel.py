@@ -263,7 +263,8 @@ class KernelPlanner:
         temporary array)."""
         w = self._new("double[4]")
         self._velocity(self.view, [x, y, z, psi], w)
-        return tuple(self._unpack(w, 4))
+        vx, vy, vz, wyaw = self._unpack(w, 4)
+        return vx, vy, vz, wyaw
 
     def velocity_batch(self, Y: np.ndarray) -> np.ndarray:
         """The field at states ``(N, 4)`` already checked; large batches on two threads."""

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
 
@@ -454,6 +454,8 @@ class Planner:
         :meth:`velocity` and :meth:`velocity_batch` (:mod:`visplan.kernel`)."""
         self._kernel: kernel_module.KernelPlanner | None = None
         self._chosen_kernel: tuple[kernel_module.KernelPlanner | None] | None = None
+        self._field: Callable[[float, float, float, float], tuple[float, float, float, float]] | None = None
+        """What :meth:`velocity` calls once a state is checked (the kernel's or the reference's)."""
         self.scene = scene if scene is not None else SceneGeometry(scn)
         _check_tracking_margin(self.scene)
         segment = segment if segment is not None else scn.segments()[0]
@@ -528,6 +530,7 @@ class Planner:
         state = self.__dict__.copy()
         state["_kernel"] = None
         state["_chosen_kernel"] = None
+        state["_field"] = None
         return state
 
     def kernel(self, module) -> kernel_module.KernelPlanner:
@@ -780,13 +783,17 @@ class Planner:
         numbers, a position more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one within
         :data:`MIN_BEARING_DISTANCE_M` of straight above or below a watched PoI (no bearing to it)."""
         state = self._state(y)
-        c_kernel = self._c_kernel()
-        return c_kernel.velocity(*state) if c_kernel is not None else self._velocity(*state)
+        if self._field is None:
+            c_kernel = self._c_kernel()
+            self._field = c_kernel.velocity if c_kernel is not None else self._velocity
+        return self._field(*state)
 
     def _state(self, y, field: str = "y") -> tuple[float, float, float, float]:
         """``y`` as four floats, checked as :meth:`velocity` says (errors name ``field``)."""
         expected = "expected a state [x, y, z, yaw] of 4 real numbers"
-        if isinstance(y, np.ndarray):
+        if type(y) in (tuple, list) and len(y) == 4 and all(type(v) is float for v in y):
+            x, yy, z, psi = y  # the common case, four floats: the checks below only need finiteness
+        elif isinstance(y, np.ndarray):
             if y.shape != (4,):
                 raise PlanningError(field, f"{expected}, got an array of shape {y.shape}")
             if y.dtype.kind not in "iuf":
@@ -797,10 +804,11 @@ class Planner:
             raise PlanningError(field, f"{expected}, got {len(y)} values")
         elif not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in y):
             raise PlanningError(field, f"{expected}, got {y!r:.80}")
-        try:
-            x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
-        except OverflowError:
-            raise PlanningError(field, f"{expected}, got a number too large for a float: {y!r:.80}") from None
+        if type(y) not in (tuple, list) or not all(type(v) is float for v in y):
+            try:
+                x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
+            except OverflowError:
+                raise PlanningError(field, f"{expected}, got a number too large for a float: {y!r:.80}") from None
         if not (math.isfinite(x) and math.isfinite(yy) and math.isfinite(z) and math.isfinite(psi)):
             raise PlanningError(field, f"expected finite numbers, got [{x}, {yy}, {z}, {psi}]")
         lo, hi = self._reach_box
