@@ -64,6 +64,11 @@ static vp_real wrap_angle(vp_real angle) {
 
 /* ------------------------------------------------------------------ nearest boundary */
 
+/* Entry k of a bucket array stored in 16 or 32 bits. */
+static int32_t bucket_index(const vp_features *f, const void *array, int64_t k) {
+    return f->index_bytes == 2 ? (int32_t)((const uint16_t *)array)[k] : ((const int32_t *)array)[k];
+}
+
 /* BoundaryFeatures._cell along one axis: int() truncates toward zero, then the index is clamped
  * to the grid; compared before the cast, so that no value (a corrupt blob's) overflows it. */
 static int32_t grid_index(vp_real v, vp_real origin, vp_real cell_m, int32_t n) {
@@ -80,8 +85,9 @@ static int features_nearest(const vp_features *f, vp_real x, vp_real y, vp_real 
     int32_t cell = grid_index(x, f->origin_x, f->cell_m, f->ni) * f->nj + grid_index(y, f->origin_y, f->cell_m, f->nj);
     vp_real best_d2 = VP_INF, best_cx = 0, best_cy = 0, best_t = 0;
     int32_t best = -1;
-    for (int32_t k = f->bucket_start[cell]; k < f->bucket_start[cell + 1]; k++) {
-        int32_t s = f->bucket_items[k];
+    int32_t end = bucket_index(f, f->bucket_start, cell + 1);
+    for (int32_t k = bucket_index(f, f->bucket_start, cell); k < end; k++) {
+        int32_t s = bucket_index(f, f->bucket_items, k);
         const vp_real *row = f->seg + 10 * s;
         vp_real ax = row[0], ay = row[1], ex = row[2] - ax, ey = row[3] - ay;
         vp_real len2 = ex * ex + ey * ey;
@@ -702,25 +708,31 @@ static int reals_ok(const pools_t *b, int32_t off, int64_t count) {
     return off >= 0 && count >= 0 && (int64_t)off + count <= b->n_reals;
 }
 
-/* features record: n_seg, seg off, ni, nj, bucket_start off, bucket_items off, n_items, params off */
+/* features record: n_seg, seg off, ni, nj, bucket_start off, bucket_items off, n_items, params
+ * off, index bytes (2 or 4: the bucket arrays' entries, packed in the ints pool) */
 static int open_features(const pools_t *b, int32_t rec, vp_features *f) {
-    if (!ints_ok(b, rec, 8)) return VP_ERR_BLOB;
+    if (!ints_ok(b, rec, 9)) return VP_ERR_BLOB;
     const int32_t *r = b->ints + rec;
     int64_t n_cells = (int64_t)r[2] * r[3];
-    if (r[0] < 0 || r[2] < 1 || r[3] < 1 || !reals_ok(b, r[1], 10 * (int64_t)r[0]) || !ints_ok(b, r[4], n_cells + 1) ||
-        !ints_ok(b, r[5], r[6]) || !reals_ok(b, r[7], 4))
+    int32_t bytes = r[8];
+    if (r[0] < 0 || r[2] < 1 || r[3] < 1 || r[6] < 0 || (bytes != 2 && bytes != 4) ||
+        !reals_ok(b, r[1], 10 * (int64_t)r[0]) || !ints_ok(b, r[4], ((n_cells + 1) * bytes + 3) / 4) ||
+        !ints_ok(b, r[5], ((int64_t)r[6] * bytes + 3) / 4) || !reals_ok(b, r[7], 4))
         return VP_ERR_BLOB;
     f->n_seg = r[0];
     f->seg = b->reals + r[1];
     f->ni = r[2];
     f->nj = r[3];
+    f->index_bytes = bytes;
     f->bucket_start = b->ints + r[4];
     f->bucket_items = b->ints + r[5];
-    if (f->bucket_start[0] != 0 || f->bucket_start[n_cells] != r[6]) return VP_ERR_BLOB;
+    if (bucket_index(f, f->bucket_start, 0) != 0 || bucket_index(f, f->bucket_start, n_cells) != r[6]) return VP_ERR_BLOB;
     for (int64_t c = 0; c < n_cells; c++)
-        if (f->bucket_start[c + 1] < f->bucket_start[c]) return VP_ERR_BLOB;
-    for (int32_t k = 0; k < r[6]; k++)
-        if (f->bucket_items[k] < 0 || f->bucket_items[k] >= f->n_seg) return VP_ERR_BLOB;
+        if (bucket_index(f, f->bucket_start, c + 1) < bucket_index(f, f->bucket_start, c)) return VP_ERR_BLOB;
+    for (int32_t k = 0; k < r[6]; k++) {
+        int32_t s = bucket_index(f, f->bucket_items, k);
+        if (s < 0 || s >= f->n_seg) return VP_ERR_BLOB;
+    }
     const vp_real *q = b->reals + r[7];
     f->origin_x = q[0];
     f->origin_y = q[1];

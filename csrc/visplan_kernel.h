@@ -23,7 +23,7 @@ typedef double vp_real;
 #endif
 
 #define VP_MAGIC 0x314B5056 /* "VPK1" */
-#define VP_VERSION 1
+#define VP_VERSION 2
 #define VP_MAX_POIS 16
 #define VP_N_PARAMS 32
 
@@ -38,13 +38,15 @@ typedef double vp_real;
 
 /* Nearest-boundary queries on a union of polygons (visplan.geometry.BoundaryFeatures):
  * segments (ax, ay, bx, by, nx, ny, pseudo-normal at a (2), at b (2)), normals into the
- * excluded side; a grid of buckets in CSR form, cell (i, j) at i * nj + j. */
+ * excluded side; a grid of buckets in CSR form, cell (i, j) at i * nj + j, its indices in 16
+ * bits where they fit (index_bytes 2) or 32 (4). */
 typedef struct {
     int32_t n_seg;
     const vp_real *seg;
     int32_t ni, nj;
-    const int32_t *bucket_start;
-    const int32_t *bucket_items;
+    int32_t index_bytes;
+    const void *bucket_start;
+    const void *bucket_items;
     vp_real origin_x, origin_y, cell_m, range_m;
 } vp_features;
 

@@ -40,7 +40,7 @@ KERNEL_ENV = "VISPLAN_KERNEL"
 KERNELS = ("c", "python")
 
 MAGIC = 0x314B5056
-VERSION = 1
+VERSION = 2
 N_PARAMS = 32
 MAX_POIS = 16
 
@@ -120,6 +120,15 @@ class _Pools:
         self.n_ints += len(arr)
         return offset
 
+    def add_indices(self, values, narrow: bool) -> int:
+        """Non-negative indices as int32, or as uint16 packed two to an int32 (``narrow``)."""
+        if not narrow:
+            return self.add_ints(values)
+        packed = np.ascontiguousarray(values, dtype=np.uint16).ravel()
+        padded = np.zeros(2 * ((len(packed) + 1) // 2), dtype=np.uint16)
+        padded[: len(packed)] = packed
+        return self.add_ints(padded.view(np.int32))
+
     def add_reals(self, values) -> int:
         arr = np.ascontiguousarray(values, dtype=np.float64).ravel()
         offset = self.n_reals
@@ -188,9 +197,12 @@ def _pack_features(pools: _Pools, module: Any, cache: PackCache, features: Bound
         return pools.records[key]
     buckets = cache.buckets(module.lib, module.ffi, features)
     ox, oy, cell_m, ni, nj = features.grid
+    # 16-bit indices where every one fits: they are most of a vehicle's blob.
+    narrow = max(len(buckets.items), len(features.segments)) <= np.iinfo(np.uint16).max
     record = pools.add_ints([
-        len(features.segments), pools.add_reals(features.segments), ni, nj, pools.add_ints(buckets.start),
-        pools.add_ints(buckets.items), len(buckets.items), pools.add_reals([ox, oy, cell_m, features.range_m]),
+        len(features.segments), pools.add_reals(features.segments), ni, nj, pools.add_indices(buckets.start, narrow),
+        pools.add_indices(buckets.items, narrow), len(buckets.items), pools.add_reals([ox, oy, cell_m, features.range_m]),
+        2 if narrow else 4,
     ])
     pools.records[key] = record
     return record

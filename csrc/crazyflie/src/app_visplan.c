@@ -20,7 +20,7 @@
 
 #include "visplan_kernel.h"
 
-#define BLOB_MAX_BYTES (96 * 1024)
+#define BLOB_MAX_BYTES (64 * 1024)
 #define PERIOD_MS 20
 #define SETPOINT_PRIORITY 3
 
