@@ -48,7 +48,7 @@ def simulate(scn: Scenario, planner: str = "cvf", **options: Any) -> Trajectory:
         raise VisplanError(f"expected a visplan.Scenario, got {type(scn).__name__}", "scn")
     validate_scenario(scn)
     if not isinstance(planner, str) or planner not in CONTROLLERS:
-        raise VisplanError(f"expected one of {', '.join(CONTROLLERS)}, got {echo(planner)}", "planner")
+        raise ScenarioError("planner", f"unknown planner {echo(planner)}; choose from {', '.join(CONTROLLERS)}")
     for name, value in options.items():
         kinds = _SIMULATE_OPTIONS.get(name)
         if kinds is None:

@@ -7,6 +7,7 @@ reported and replaced."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import signal
 import time
@@ -251,9 +252,12 @@ def test_a_failure_in_a_planner_process_names_its_exception_and_an_invalid_edit_
         assert invalid.value.target == ObjectRef("poi", "tag0") and "PoI 'tag0'" in str(invalid.value)
         with pytest.raises(ScenarioError, match="unknown planner"):
             processes.run_baseline(parse_document(default_doc()), "no-such-planner")
+        # A scenario the caller cannot have built (visplan.simulate refuses one that is not a
+        # Scenario as bad input): a bug in the child, not an input.
+        broken = dataclasses.replace(parse_document(default_doc()), planner=None)  # type: ignore[arg-type]
         with pytest.raises(ChildFailed) as failed:
-            processes.run_baseline(None, "naive")  # type: ignore[arg-type] - a bug, not an input
-        assert failed.value.kind == "AttributeError" and "planner" in str(failed.value)
+            processes.run_baseline(broken, "naive")
+        assert failed.value.kind == "AttributeError" and "NoneType" in str(failed.value)
         assert len(sum(processes.pids(), [])) == 1, "a failure leaves the process serving"
         plan = processes.compute_plan(default_doc(), 2)
         assert plan.final and plan.version == 2
