@@ -179,10 +179,35 @@ def _limit_docs(base: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         ("40 PoIs", with_(lambda d: d.update(pois=[{"id": f"p{k}", "position": [-3.5 + 0.15 * k, -3.5, 1.0]} for k in range(40)]))),
         ("camera.resolution = 10**400", with_(lambda d: d.setdefault("camera", {}).update(resolution=[10**400, 324]))),
         ("1e308 coordinates", with_(lambda d: d["obstacles"][0].update(polygon=[[1e308, 1e308], [-1e308, 1e308], [0.0, -1e308]]) if d.get("obstacles") else d.update(start=[1e308] * 4))),
+        ("120,000 obstacles", with_(lambda d: d.update(obstacles=[{"id": f"o{k}", "polygon": [[-3, -3], [-2, -3], [-3, -2]]}
+                                                                  for k in range(120_000)]))),
+        ("a 500,000-vertex outline", with_(lambda d: d.update(obstacles=[{"id": "o", "polygon": [[k, 0] for k in range(500_000)]}]))),
+        ("a mission leg watching no PoI", with_(lambda d: d.update(mission=[{"goal": d["goal"], "pois": []}]))),
+        ("an unknown PoI of a megabyte", with_(lambda d: d.update(mission=[{"goal": d["goal"], "pois": ["x" * 1_000_000]}]))),
+        ("planner.dt = 1e308", with_(lambda d: d.setdefault("planner", {}).update(dt=1e308, t_max=1.7e308))),
     ]
 
 
 # ------------------------------------------------------------------------------- the cases
+
+
+def _big_sweeps() -> list[dict[str, Any]]:
+    """Sweep blocks far past the sizes a sweep takes (docs/sweeps.md)."""
+    return [
+        {"scenarios": [{"bundled": "default"}], "planners": ["cvf"],
+         "grid": {"planner.gain": [0.1 + 1e-4 * i for i in range(10_000)], "standoff": [0.2 + 1e-4 * i for i in range(12_000)]}},
+        {"scenarios": [{"random": {"count": 10**11}}], "planners": ["cvf"]},
+        {"scenarios": [{"random": {"kinds": ["crossing"], "count": 10**5}}], "planners": ["cvf"]},
+        {"start_grid": {"scenario": {"bundled": "fig13_two_pois"}, "spacing_m": 1e-4}, "planners": ["cvf"]},
+    ]
+
+
+def _stretched(traj: dict[str, Any], dt_s: float) -> dict[str, Any]:
+    """A valid trajectory with its step stretched to ``dt_s``: the same states, a far longer flight."""
+    doc = copy.deepcopy(traj)
+    doc["dt"] = dt_s
+    doc["t"] = [k * dt_s for k in range(len(doc["t"]))]
+    return doc
 
 
 def _write(folder: Path, name: str, data: str | bytes) -> Path:
@@ -294,6 +319,7 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, heavy: bool = Fa
             add(cls, _trajectory_command(rng, path, folder, f"{cls[0]}{damage[0]}{k}", heavy))
             cases[-1].id += f" {name}: {what}"
     long_name = folder / ("n" * 300 + ".json")
+    stretched = _write(folder, "long.traj.json", _dumps(_stretched(trajectories["fig6_fov45"], 100.0)))
     options = [
         ["export", str(good), "--format", "setpoints-csv", "--out", str(folder / "r.csv"), "--rate", "1e9"],
         ["export", str(good), "--format", "setpoints-csv", "--out", str(folder / "r.csv"), "--rate", "nan"],
@@ -315,6 +341,13 @@ def make_cases(folder: Path, counts: dict[str, int], seed: int, heavy: bool = Fa
         ["sweep", str(good), "--out", str(folder / ("n" * 300))],
         ["sweep-report", str(folder / "missing")],
         ["sweep-report", str(good)],
+        ["fly", str(good), "--seed", "-5"],
+        *(["sweep", str(_write(folder, f"big{k}.json", json.dumps({"blocks": [block]}))), "--out", str(folder / f"big{k}")]
+          for k, block in enumerate(_big_sweeps())),
+        *([command, str(stretched), *extra] for command, extra in (
+            ("film", ["--out", str(folder / "long.mp4")]),
+            ("export", ["--format", "setpoints-csv", "--out", str(folder / "long.csv")]),
+            ("fly", []))),
     ]
     for k in range(counts.get("options", 0)):
         add("options", options[k % len(options)])

@@ -18,11 +18,11 @@ import pytest
 
 from tests import cli_fuzz
 
-QUICK = {"scenario-value": 3, "scenario-text": 2, "scenario-limits": 13, "trajectory-value": 3,
-         "trajectory-text": 2, "options": 20, "ascii-terminal": 1, "disk-full": 2}
+QUICK = {"scenario-value": 3, "scenario-text": 2, "scenario-limits": 18, "trajectory-value": 3,
+         "trajectory-text": 2, "options": 28, "ascii-terminal": 1, "disk-full": 2}
 """Every class and every stated limit, in a few seconds: the quick loop's share."""
-LARGE = {"scenario-value": 40, "scenario-text": 20, "scenario-limits": 13, "trajectory-value": 40,
-         "trajectory-text": 20, "options": 20, "ascii-terminal": 6, "disk-full": 8}
+LARGE = {"scenario-value": 40, "scenario-text": 20, "scenario-limits": 18, "trajectory-value": 40,
+         "trajectory-text": 20, "options": 28, "ascii-terminal": 6, "disk-full": 8}
 """About three minutes here; ``benchmarks/fuzz_cli.py --scale N`` runs N times as many."""
 
 
@@ -51,7 +51,7 @@ def test_every_command_survives_the_quick_mutations(tmp_path):
     assert not _leftovers(tmp_path)
     # The limits are refused naming the field, whatever command reads the file.
     limits = [r for r in results if r["cls"] == "scenario-limits" and r["code"] == 2]
-    assert len(limits) >= 11 and all(cli_fuzz.names_a_field(r) for r in limits)
+    assert len(limits) >= 16 and all(cli_fuzz.names_a_field(r) for r in limits)
     assert all(r["code"] == 2 for r in results if r["cls"] == "disk-full")
 
 
