@@ -16,7 +16,8 @@ import pytest
 
 from tests.checker import check_trajectory_json
 from tests.conftest import ROOT, SCENARIO_DIR, bundled_scenario_paths
-from visplan.cli import COMMANDS, OPTIONAL_PACKAGES, PLANNERS, build_parser, main
+from visplan.baselines import CONTROLLERS
+from visplan.cli import COMMANDS, OPTIONAL_PACKAGES, build_parser, main
 
 DEFAULT = SCENARIO_DIR / "default.json"
 FIG6 = SCENARIO_DIR / "fig6_fov45.json"
@@ -54,10 +55,31 @@ def test_every_documented_command_is_there() -> None:
         "serve", "run", "check", "compare", "report", "film", "export", "fly", "review", "sweep",
         "sweep-report", "bench"
     }
-    assert PLANNERS == ("cvf", "naive", "gvg", "occmpc", "straight")
     args = build_parser().parse_args(["serve"])
     assert (args.host, args.port, args.scenario) == ("127.0.0.1", 8080, None)
     assert args.workdir == Path("~/.visplan")
+
+
+def _choices(parser, command: str, option: str) -> tuple[str, ...]:
+    sub = next(a for a in parser._actions if a.dest == "command").choices[command]
+    return tuple(next(a for a in sub._actions if option in a.option_strings).choices)
+
+
+def test_the_planner_options_offer_the_registry_as_it_is_when_the_parser_is_built(monkeypatch) -> None:
+    assert _choices(build_parser(), "run", "--planner") == tuple(CONTROLLERS)
+    monkeypatch.setitem(CONTROLLERS, "mine", CONTROLLERS["naive"])
+    parser = build_parser()
+    for command, option in (("run", "--planner"), ("compare", "--planners")):
+        assert _choices(parser, command, option) == tuple(CONTROLLERS) and "mine" in tuple(CONTROLLERS)
+    assert parser.parse_args(["run", "x.json", "--planner", "mine"]).planner == "mine"
+
+
+def test_the_sweep_docs_list_the_registered_planners() -> None:
+    text = (ROOT / "docs" / "sweeps.md").read_text(encoding="utf-8")
+    row = next(line for line in text.splitlines() if line.startswith("| `planners` |"))
+    listed = re.search(r"registered names \(((?:`[^`]+`(?:, )?)+)", row)
+    assert listed is not None, row
+    assert tuple(re.findall(r"`([^`]+)`", listed.group(1))) == tuple(CONTROLLERS)
 
 
 @pytest.mark.parametrize(

@@ -30,7 +30,6 @@ from visplan.fields.cvf import PlanningError
 from visplan.metrics import VIOLATION_TOL
 from visplan.scenario import Scenario, ScenarioError, load_scenario
 
-PLANNERS = tuple(CONTROLLERS)
 EXPORT_FORMATS = ("crazyswarm-csv", "setpoints-csv", "mjcf")
 FILM_SUFFIXES = (".mp4", ".gif")
 OPTIONAL_PACKAGES = {"casadi": "mpc", "matplotlib": "report", "crazyflow": "sim", "dask": "sweep",
@@ -120,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Visibility-aware planning for a camera drone (docs/formats.md).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    # Read when the parser is built: a planner registered after this module's import is offered.
+    planners = tuple(CONTROLLERS)
 
     p = sub.add_parser("serve", help="the browser playground")
     p.add_argument("scenario", nargs="?", type=Path, metavar="SCENARIO",
@@ -145,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="simulate a scenario and write the trajectory")
     p.add_argument("scenario", type=Path, metavar="SCENARIO")
-    p.add_argument("--planner", choices=PLANNERS, default="cvf",
+    p.add_argument("--planner", choices=planners, default="cvf",
                    help="controller to fly (default %(default)s)")
     p.add_argument("--out", type=Path, metavar="F", help="trajectory file to write")
 
@@ -155,8 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("compare", help="every planner on one scenario: table and figures")
     p.add_argument("scenario", type=Path, metavar="SCENARIO")
     p.add_argument("--out", type=Path, required=True, metavar="DIR")
-    p.add_argument("--planners", nargs="+", choices=PLANNERS, metavar="PLANNER",
-                   help=f"subset to run (default all: {' '.join(PLANNERS)})")
+    p.add_argument("--planners", nargs="+", choices=planners, metavar="PLANNER",
+                   help=f"subset to run (default all: {' '.join(planners)})")
 
     p = sub.add_parser("report", help="regenerate the evaluation report from the bundled scenarios")
     p.add_argument("--out", type=Path, default=Path("docs"), metavar="DIR",
