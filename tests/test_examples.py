@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +22,7 @@ def run_example(name: str, *args: str, cwd: Path) -> subprocess.CompletedProcess
 
 
 def test_the_examples_are_numbered_and_explained() -> None:
-    assert [p.name[:3] for p in NUMBERED] == ["01_", "02_", "03_", "04_", "05_"]
+    assert [p.name[:3] for p in NUMBERED] == ["01_", "02_", "03_", "04_", "05_", "06_"]
     for path in [*NUMBERED, EXAMPLES / "fly_with_cflib.py"]:
         doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8")))
         assert doc is not None and len(doc) > 300, path.name
@@ -76,3 +77,18 @@ def test_sweep_prints_one_row_per_run(tmp_path) -> None:
     lines = done.stdout.splitlines()
     assert lines[0] == "12 runs"
     assert len([line for line in lines[2:] if " done " in line]) == 12
+
+
+def test_a_planner_registered_outside_the_package_flies_through_run_compare_and_a_sweep(tmp_path) -> None:
+    done = run_example("06_own_planner.py", "--out", "own", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert "visplan run: exit code 0" in done.stdout and "visplan compare: exit code 0" in done.stdout
+    traj = json.loads((tmp_path / "own" / "lookat.json").read_text())
+    assert traj["planner"] == "lookat" and traj["reached"]
+    rows = {row["planner"]: row for row in json.loads((tmp_path / "own" / "compare" / "table.json").read_text())["rows"]}
+    assert list(rows) == ["cvf", "naive", "lookat"]
+    # Its yaw follows the point's bearing: it keeps the point in view where the naive field loses it.
+    assert rows["lookat"]["max_violation"]["fov_h"] < 0.0 < rows["naive"]["max_violation"]["fov_h"]
+    swept = dict(re.findall(r"^sweep, (\w+): 3 of 3 runs done; largest occlusion margin (\S+) m", done.stdout, re.M))
+    # Random crossing scenarios: the CVF keeps the point in sight, the planner blind to occlusion does not.
+    assert float(swept["cvf"]) < 0.0 < float(swept["lookat"])
