@@ -22,6 +22,20 @@ PoI at the origin), ``off_s`` and ``off_g`` the start and goal yaws' offsets fro
 The yaw rate is whatever this policy asks for: it is never clipped, so the method's known
 weakness (Fig. 11b) shows as an input violation.
 
+Source: the first baseline of Fig. 11 in the paper visplan implements, "Real-time Visibility-aware Planning for Micro Aerial Vehicles under Limited Field of View
+and Occlusion Constraints", after
+J.-B. Hayet, H. Carlos, C. Esteves and R. Murrieta-Cid, "Motion Planning for Maintaining
+Landmarks Visibility with a Differential Drive Robot", Robotics and Autonomous Systems, 2014
+(first as J.-B. Hayet, C. Esteves and R. Murrieta-Cid, "A Motion Planner for Maintaining
+Landmark Visibility with a Differential Drive Robot", Algorithmic Foundations of Robotics VIII,
+WAFR 2008). The graph is the generalized Voronoi graph of H. Choset and J. Burdick,
+"Sensor-Based Exploration: The Hierarchical Generalized Voronoi Graph", The International
+Journal of Robotics Research 19(2), 2000.
+
+Demo: ``visplan run assets/scenarios/fig11_one_obstacle.json --planner gvg`` (it reaches the
+goal, its yaw rate beyond the bound: ``input`` violated), or
+``python examples/03_compare.py --planners cvf gvg``.
+
 Units: metres, seconds, radians; ``xy`` arrays are ``(N, 2)``, world frame.
 """
 

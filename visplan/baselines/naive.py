@@ -3,6 +3,15 @@
 No FoV, height-band or occlusion reasoning: it shows what the CVF prevents. The yaw error is
 wrapped so that it turns the short way; the bound is the CVF's direction-preserving one, so the
 two differ only in the field.
+
+Source: the naive attraction field of Fig. 6 in the paper visplan implements, "Real-time Visibility-aware Planning for Micro Aerial Vehicles under Limited Field of View
+and Occlusion Constraints"; the
+attractive term of a potential field, as in O. Khatib, "Real-Time Obstacle Avoidance for
+Manipulators and Mobile Robots", The International Journal of Robotics Research 5(1), 1986.
+
+Demo: ``visplan run assets/scenarios/fig6_fov45.json --planner naive`` (the point leaves the
+45 degree field of view: ``fov_h`` violated), or beside the CVF,
+``python examples/03_compare.py --scenario fig6_fov45 --planners cvf naive``.
 """
 
 from __future__ import annotations

@@ -30,6 +30,18 @@ multipliers of the hard-constrained problem (bounded by the tracking cost's grad
 tens here) makes the soft problem return the hard solution whenever one exists, while it
 stays solvable when none does. The weights are fixed a priori, not fitted to any scenario.
 
+Source: the second baseline of Fig. 11 in the paper visplan implements, "Real-time Visibility-aware Planning for Micro Aerial Vehicles under Limited Field of View
+and Occlusion Constraints"
+("Occlusion MPC", FoV and occlusion as soft constraints of an MPC, its reference the straight
+way to the goal). The formulation above is this module's reading of that description, in the
+family of perception-aware MPC such as D. Falanga, P. Foehn, P. Lu and D. Scaramuzza, "PAMPC:
+Perception-Aware Model Predictive Control for Quadrotors", IEEE/RSJ IROS 2018.
+
+Demo (CasADi: ``pip install '.[mpc]'``; some seconds):
+``visplan run assets/scenarios/fig11_one_obstacle.json --planner occmpc`` (it keeps the point in
+sight and stalls short of the goal, exit code 1: docs/evaluation.md), or
+``python examples/03_compare.py --planners cvf occmpc``.
+
 Units: metres, seconds, radians.
 """
 

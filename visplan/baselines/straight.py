@@ -17,6 +17,16 @@ Choices where the paper is silent:
   linear slow-down near the goal, at rest there;
 * the yaw tracks the bearing to the PoI plus the constant offset that the goal's yaw has from the
   goal's bearing, so that it arrives at the goal's yaw; the rate is ``gain * error``, clipped.
+
+Source: the baseline of the first hardware scenario (Fig. 14) in the paper visplan implements,
+"Real-time Visibility-aware Planning for Micro Aerial Vehicles under Limited Field of View
+and Occlusion Constraints"; the shortest path through the visibility graph of T. Lozano-Pérez and
+M. A. Wesley, "An Algorithm for Planning Collision-Free Paths Among Polyhedral Obstacles",
+Communications of the ACM 22(10), 1979.
+
+Demo: ``visplan run assets/scenarios/hw1_waypoints.json --planner straight`` (the points drop
+out of view behind the obstacles and off the field of view's edges), or
+``python examples/03_compare.py --scenario hw1_waypoints --planners cvf straight``.
 """
 
 from __future__ import annotations
