@@ -265,3 +265,16 @@ def test_fly_refuses_a_negative_seed(tmp_path) -> None:
     done = run_visplan("fly", path.name, "--seed", "-5", cwd=tmp_path)
     assert done.returncode == 2 and len(done.stderr.splitlines()) == 1
     assert "--seed: must be at least 0, got -5" in done.stderr
+
+
+def test_a_trajectory_of_enormous_steps_is_refused_on_one_line_before_numpy_can_warn(tmp_path) -> None:
+    """``dt = 1e308`` beside an ordinary clock: the clock check's products would overflow."""
+    path = _sparse_trajectory(tmp_path, 0.02, 60)
+    d = json.loads(path.read_text())
+    d["dt"] = 1e308
+    path.write_text(json.dumps(d))
+    for command in ("fly", "film"):
+        done = run_visplan(command, path.name, *(["--out", "f.gif"] if command == "film" else []), cwd=tmp_path)
+        assert done.returncode == 2
+        assert done.stderr.count("\n") == 1 and "Warning" not in done.stderr
+        assert "dt: at most 4000 s" in done.stderr

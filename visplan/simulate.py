@@ -26,6 +26,7 @@ from visplan.atomic import write_atomic
 from visplan.baselines import CONTROLLERS
 from visplan.fields.horizontal import wrap_angle
 from visplan.scenario import (
+    MAX_FLIGHT_S,
     MAX_ID_CHARS,
     MAX_STEPS,
     MAX_WORKSPACE_SIDE_M,
@@ -33,6 +34,7 @@ from visplan.scenario import (
     NonFinite,
     Scenario,
     ScenarioError,
+    check_flight_time,
     check_text,
     parse_json,
     read_text_file,
@@ -141,6 +143,10 @@ class Trajectory:
             raise ScenarioError("t", "empty; a run holds at least its start")
         if len(t) > MAX_STEPS + 1:
             raise ScenarioError("t", f"{len(t)} times; at most {MAX_STEPS + 1} (docs/limits.md)")
+        # Before the clock check, whose products a step of 1e308 s would overflow.
+        if not dt <= MAX_FLIGHT_S:
+            raise ScenarioError("dt", f"at most {MAX_FLIGHT_S:g} s (docs/limits.md), got {dt:g}")
+        check_flight_time(dt, len(t) - 1)
         off_clock = np.abs(t - dt * np.arange(len(t))) > 1e-6 * dt * np.maximum(1.0, np.arange(len(t)))
         if np.any(off_clock):
             k = int(np.argmax(off_clock))
