@@ -286,7 +286,8 @@ def test_union_matches_the_exact_test_to_a_millimetre():
         vo = multi.virtual_obstacles(pois, ah, av, WORKSPACE)
         points = rng.uniform(-2.0, 2.0, (100_000, 2))
         points = points[_far_from(vo.union, points, 1e-3)]
-        exact = multi.feasible(points, pois, ah, av, WORKSPACE.floor, WORKSPACE.ceiling)
+        psi_lo, psi_hi = multi.admissible_yaw_intervals(points, pois, ah, av, WORKSPACE.floor, WORKSPACE.ceiling)
+        exact = psi_hi >= psi_lo
         assert np.array_equal(shapely.contains_xy(vo.union, points[:, 0], points[:, 1]), ~exact)
 
 
@@ -313,13 +314,14 @@ def test_admissible_yaw_interval_is_the_set_the_search_finds():
         assert np.all(seen == expected)
 
 
-def test_feasible_is_the_interval_being_non_empty_and_handles_few_pois():
+def test_the_admissible_yaw_interval_handles_few_pois():
     points = np.array([[0.0, 0.0], [1.0, 1.0], [0.5, 0.0]])
     psi_lo, psi_hi = multi.admissible_yaw_intervals(points, np.zeros((0, 3)), 0.7, 0.5, 0.0, 2.0)
     assert np.all(psi_hi - psi_lo == pytest.approx(2.0 * math.pi))
     one = np.array([[0.5, 0.0, 1.0]])
     # Everywhere but on the PoI itself, a single PoI is seen.
-    assert multi.feasible(points, one, 0.7, 0.5, 0.0, 2.0).tolist() == [True, True, False]
+    psi_lo, psi_hi = multi.admissible_yaw_intervals(points, one, 0.7, 0.5, 0.0, 2.0)
+    assert (psi_hi >= psi_lo).tolist() == [True, True, False]
     vo = multi.virtual_obstacles(one, 0.7, 0.5, WORKSPACE)
     assert vo.union.is_empty and vo.build_time_s >= 0.0
 

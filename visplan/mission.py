@@ -51,7 +51,6 @@ class MissionPlanner:
         # Waypoints keep this far inside the free set (the first that leaves a path wins), so
         # that the yaw window and the height band are still wide there.
         self.insets_m = (0.25, 0.12, 0.05, 0.02, 0.008, 0.003, 0.0015)
-        self._free: dict[frozenset, object] = {}
 
     def free_set(self, poi_ids):
         """Positions the planner may use while watching ``poi_ids``: the scene's working set."""

@@ -242,14 +242,6 @@ def admissible_yaw_intervals(
     return yaw.psi_lo, yaw.psi_hi
 
 
-def feasible(
-    p_xy, pois_xyz, half_fov_h: float, half_fov_v: float, z_floor: float, z_ceiling: float
-) -> np.ndarray:
-    """``(N,)`` bool: whether some yaw and height see every PoI from ``p_xy`` ``(N, 2)`` [m]."""
-    psi_lo, psi_hi = admissible_yaw_intervals(p_xy, pois_xyz, half_fov_h, half_fov_v, z_floor, z_ceiling)
-    return psi_hi >= psi_lo
-
-
 def _bisect(inside_xy: np.ndarray, outside_xy: np.ndarray, is_inside) -> np.ndarray:
     """Points where segments ``(M, 2) -> (M, 2)`` leave the set ``is_inside((M, 2)) -> (M,)``."""
     a, b = inside_xy.copy(), outside_xy.copy()

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from visplan.fields.cvf import bound_scale
 from visplan.fields.horizontal import wrap_angle
 
 
@@ -33,4 +34,4 @@ class NaiveController:
         error = self.goal - np.asarray(y, dtype=float)
         error[3] = wrap_angle(error[3])
         w = self.gain * error
-        return w / max(1.0, float(np.max(np.abs(w) / self.bounds)))
+        return w / bound_scale(w, self.bounds)

@@ -37,6 +37,7 @@ import numpy as np
 import shapely
 from shapely.ops import nearest_points
 
+from visplan.fields.cvf import bound_scale
 from visplan.fields.horizontal import wrap_angle
 from visplan.geometry import obstacle_polygons
 from visplan.graphs import distances
@@ -134,7 +135,7 @@ class StraightController:
         if leg_m > 0.0 and math.isfinite(length_m):
             v[:2] = self.gain * length_m * leg / leg_m
         v[2] = self.gain * (self.goal[2] - y[2])
-        v[:3] /= max(1.0, float(np.max(np.abs(v[:3]) / self.bounds[:3])))
+        v[:3] /= bound_scale(v[:3], self.bounds[:3])
         yaw_ref = self.goal[3] if self.poi_xy is None else self._bearing(y[:2]) + self.yaw_offset
         v[3] = float(np.clip(self.gain * wrap_angle(yaw_ref - y[3]), -self.bounds[3], self.bounds[3]))
         return v

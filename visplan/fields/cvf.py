@@ -26,6 +26,7 @@ import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
+from operator import truediv
 
 import numpy as np
 import shapely
@@ -55,6 +56,20 @@ class PlanningError(VisplanError):
 
     def __init__(self, field: str, message: str):
         super().__init__(message, field)
+
+
+def bound_scale(w: Sequence[float] | Sequence[np.ndarray] | np.ndarray, bounds: Sequence[float] | np.ndarray):
+    """``max(1, |w_0| / wbar_0, |w_1| / wbar_1, ...)``: what an input ``w`` is divided by to keep
+    within the input bounds ``wbar``, every component by the same factor so that the direction
+    is kept (and with it the yaw's match to the motion); 1 for an input within them.
+
+    ``w``: the input's components, numbers (the factor is a number) or arrays over as many
+    states (an array of factors); ``bounds``: one positive bound per component, in its unit."""
+    if isinstance(w[0], np.ndarray):
+        return np.maximum.reduce([np.ones_like(w[0]), *map(truediv, map(abs, w), bounds)])
+    # Numbers stay Python numbers: the field's Python reference asks for this at every step, and
+    # numpy on four numbers would cost several times the arithmetic.
+    return max(1.0, *map(truediv, map(abs, w), bounds))
 
 
 def _check_tracking_margin(scene: SceneGeometry) -> None:
@@ -237,7 +252,6 @@ class SceneGeometry:
         self.ws_max_xy = tuple(float(v) for v in scn.workspace.max[:2])
         self.obstacle_polygons = geometry.obstacle_polygons(scn.obstacles)
         union = shapely.union_all(self.obstacle_polygons) if self.obstacle_polygons else shapely.Polygon()
-        self.obstacle_union = union
         tracking_m, tracking_rad = (float(v) for v in scn.planner.tracking_margin)
         self.tracking_m = tracking_m
         """The tracking margin's distance [m]: kept beyond every metric constraint and line of sight."""
@@ -855,8 +869,7 @@ class Planner:
             rate_hi,
             *self._height_law,
         )
-        b = self.bounds
-        scale = max(1.0, abs(fx) / b[0], abs(fy) / b[1], abs(z_rate) / b[2], abs(yaw_rate) / b[3])
+        scale = bound_scale((fx, fy, z_rate, yaw_rate), self.bounds)
         return fx / scale, fy / scale, z_rate / scale, yaw_rate / scale
 
     def _modulated_planar(self, x: float, yy: float, fx: float, fy: float) -> tuple[float, float]:
@@ -949,9 +962,7 @@ class Planner:
             float(self.params.eps_z),
             float(self.params.restore_rate),
         )
-        b = self.bounds
-        scale = np.maximum.reduce([np.ones_like(fx), np.abs(fx) / b[0], np.abs(fy) / b[1], np.abs(z_rate) / b[2], np.abs(yaw_rate) / b[3]])
-        scale = np.where(ok, scale, np.inf)
+        scale = np.where(ok, bound_scale((fx, fy, z_rate, yaw_rate), self.bounds), np.inf)
         return np.stack([fx / scale, fy / scale, z_rate / scale, yaw_rate / scale], axis=-1)
 
     def _modulated_planar_batch(self, P: np.ndarray, f: np.ndarray) -> np.ndarray:
