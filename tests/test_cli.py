@@ -18,6 +18,7 @@ from tests.checker import check_trajectory_json
 from tests.conftest import ROOT, SCENARIO_DIR, bundled_scenario_paths
 from visplan.baselines import CONTROLLERS
 from visplan.cli import COMMANDS, OPTIONAL_PACKAGES, build_parser, main
+from visplan.random_scenarios import KINDS
 
 DEFAULT = SCENARIO_DIR / "default.json"
 FIG6 = SCENARIO_DIR / "fig6_fov45.json"
@@ -74,12 +75,18 @@ def test_the_planner_options_offer_the_registry_as_it_is_when_the_parser_is_buil
     assert parser.parse_args(["run", "x.json", "--planner", "mine"]).planner == "mine"
 
 
-def test_the_sweep_docs_list_the_registered_planners() -> None:
-    text = (ROOT / "docs" / "sweeps.md").read_text(encoding="utf-8")
-    row = next(line for line in text.splitlines() if line.startswith("| `planners` |"))
-    listed = re.search(r"registered names \(((?:`[^`]+`(?:, )?)+)", row)
+def _listed(row: str, before: str) -> tuple[str, ...]:
+    """The names written as a list of code spans right after ``before`` in ``row``."""
+    listed = re.search(re.escape(before) + r"((?:`[^`]+`(?:, )?)+)", row)
     assert listed is not None, row
-    assert tuple(re.findall(r"`([^`]+)`", listed.group(1))) == tuple(CONTROLLERS)
+    return tuple(re.findall(r"`([^`]+)`", listed.group(1)))
+
+
+def test_the_sweep_docs_list_the_registered_planners_and_the_random_kinds() -> None:
+    rows = {line.split("|")[1].strip(): line for line in
+            (ROOT / "docs" / "sweeps.md").read_text(encoding="utf-8").splitlines() if line.startswith("| `")}
+    assert _listed(rows["`planners`"], "registered names (") == tuple(CONTROLLERS)
+    assert _listed(rows["`scenarios`"], "`kinds` among ") == KINDS
 
 
 @pytest.mark.parametrize(
