@@ -5,8 +5,9 @@ different scenes, so nothing is drawn in the server's shared scene. A room's pla
 draws its objects and plan layers into each of its browsers, and the view thread draws each
 browser's own drone with its camera frustum, vector field and teaching layer (at its time on
 the timeline); the browser's lock keeps the two from interleaving. The plan's layers hang
-under ``/layers/<name>`` frames, so hiding a frame hides its layer. A follower's scene has the
-objects without gizmos (it cannot edit).
+under ``/layers/<name>`` frames, so hiding a frame hides its layer. Only the object a browser
+has chosen has its handles drawn whole; the others, and every object in a follower's scene, a
+grab target (a follower's drag is refused, saying so next to the object).
 """
 
 from __future__ import annotations
@@ -197,11 +198,12 @@ class BrowserScene:
 
     client: viser.ClientHandle
     on_move: MoveCallback
-    gizmos: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
+    gizmos: dict[ObjectRef, viser.TransformControlsHandle] = field(default_factory=dict)
     yaw_rings: dict[ObjectRef, viser.TransformControlsHandle | viser.FrameHandle] = field(default_factory=dict)
     lifts: dict[ObjectRef, float] = field(default_factory=dict)
     dragging: set[ObjectRef] = field(default_factory=set)
     error_label: viser.LabelHandle | None = None
+    notice_label: viser.LabelHandle | None = None
     region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
     baseline_path: viser.LineSegmentsHandle | None = None
     layer_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
@@ -211,6 +213,8 @@ class BrowserScene:
     frustum: viser.CameraFrustumHandle | None = None
     frustum_key: tuple | None = None
     editable: bool = True
+    chosen: ObjectRef | None = None
+    """The object whose handles are drawn whole; every other one has a grab target only."""
 
     def __post_init__(self) -> None:
         # The default light's shadows would lie on the floor beside the occluded regions the
@@ -250,6 +254,7 @@ class BrowserScene:
         self.lifts.clear()
         self.dragging.clear()
         self.error_label = None
+        self.notice_label = None
         self.draw_workspace(doc)
         ceiling = _float3(doc.get("workspace", {}).get("max"), (4.0, 4.0, 2.5))[2]
         for obstacle in doc.get("obstacles", []):
@@ -270,8 +275,9 @@ class BrowserScene:
                 opacity=0.85,
                 position=(0.0, 0.0, -top),
             )
-            # Below the top, so that the name does not sit on the gizmo's handles.
-            scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, -0.25))
+            # Beside the handle, not on it: left of it and a little below the top (the gizmo's
+            # arrows and square point along +x and +y, and up).
+            scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, -0.25), anchor="center-right")
         p_start = _float3(doc.get("start", [0, 0, 0, 0])[:3])
         wall_normals = _wall_normals(doc)
         for poi in doc.get("pois", []):
@@ -291,7 +297,7 @@ class BrowserScene:
                 side,
                 wxyz=meshes.facing_quat(facing),
             )
-            scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, 0.5 * side + 0.08))
+            scene.add_label(f"{gizmo.name}/name", key, position=(0.0, 0.0, -0.5 * side), anchor="top-right")
         drone = meshes.crazyflie_mesh(DRONE_SCALE)
         poses: list[tuple[ObjectRef, Any, str, tuple[int, int, int]]] = [
             (ObjectRef("start"), doc.get("start"), "start", _START_RGB)
@@ -316,14 +322,34 @@ class BrowserScene:
             )
             # A stem from the handle down to its drone says whose handle it is.
             scene.add_line_segments(f"{gizmo.name}/stem", np.array([[[0.0, 0.0, 0.0], [0.0, 0.0, -lift_m]]]), rgb, thickness=0.01)
-            scene.add_label(f"{gizmo.name}/name", title, position=(0.0, 0.0, 0.12 - lift_m))
+            # At the drone model, left of it: the handle floats above, its arrows to the right.
+            scene.add_label(f"{gizmo.name}/name", title, position=(0.0, 0.0, -lift_m), anchor="center-right")
+
+    def take(self, target: ObjectRef | None, doc: dict, frames: dict[str, ObstacleFrame]) -> bool:
+        """Choose ``target`` (or no object): draw the objects of ``doc`` anew, its handles whole,
+        each object where its handles stand now (this browser's last drag may not be in ``doc``
+        yet); whether the choice changed."""
+        if target == self.chosen:
+            return False
+        standing = {t: (node.position, self.yaw_rings.get(t, node).wxyz) for t, node in self.gizmos.items()}
+        self.chosen = target
+        self.rebuild_objects(doc, frames, self.editable)
+        for t, (position, wxyz) in standing.items():
+            node = self.gizmos.get(t)
+            if node is not None:
+                node.position = position
+                self.yaw_rings.get(t, node).wxyz = wxyz
+        return True
 
     def _gizmo(self, target: ObjectRef, position, yaw: float, **options):
-        """The object's node: a transform gizmo to drag, or a plain frame for a follower."""
-        if not self.editable:
-            node = self.client.scene.add_frame(node_of(target), show_axes=False, position=position, wxyz=meshes.quat_z(yaw))
-            self.gizmos[target] = node
-            return node
+        """The object's node: a transform gizmo to drag, its arrows and rings for the chosen
+        object, a grab target for the others (and for every object of a follower, whose drag
+        the server refuses and undoes, so that it does not orbit the camera unexplained)."""
+        if not self.editable or target != self.chosen:
+            # Nine objects' arrows and rings hid the scene: an object not chosen keeps only the
+            # gizmo's square in the floor's plane, of the same fixed screen size, which a press
+            # takes (and a drag moves over the floor).
+            options = {"active_axes": (True, True, False), "disable_axes": True, "disable_rotations": True}
         gizmo = self.client.scene.add_transform_controls(
             node_of(target), position=position, wxyz=meshes.quat_z(yaw), depth_test=False, fixed=True, scale=GIZMO_PX,
             **options,
@@ -338,9 +364,9 @@ class BrowserScene:
 
     def _yaw_ring(self, target: ObjectRef, gizmo, yaw_rad: float):
         """A pose's heading: a ring about the vertical alone, under its handle, turning the drone
-        model hung below it (a plain frame for a follower)."""
+        model hung below it (a plain frame for a follower and for a pose not chosen)."""
         name, wxyz = f"{gizmo.name}/yaw", meshes.quat_z(yaw_rad)
-        if not self.editable:
+        if not self.editable or target != self.chosen:
             ring = self.client.scene.add_frame(name, show_axes=False, wxyz=wxyz)
         else:
             ring = self.client.scene.add_transform_controls(
@@ -401,15 +427,30 @@ class BrowserScene:
             if target.kind != "poi":
                 self.yaw_rings.get(target, node).wxyz = meshes.quat_z(yaw_rad)
 
+    def show_notice(self, target: ObjectRef, text: str) -> None:
+        """A note next to an object, above its handle (a refused drag says why), until the
+        objects are drawn anew."""
+        name = f"{self.gizmos[target].name}/notice" if target in self.gizmos else None
+        if self.notice_label is not None and self.notice_label.name == name:
+            return
+        if self.notice_label is not None:
+            self.notice_label.remove()
+            self.notice_label = None
+        if name is not None:
+            self.notice_label = self.client.scene.add_label(name, f"🔒 {text}", position=(0.0, 0.0, 0.15), anchor="bottom-right")
+
     def show_error(self, target: ObjectRef | None, message: str | None) -> None:
         """Put the message of an invalid edit next to its object (or remove the old one)."""
         if self.error_label is not None:
             self.error_label.remove()
             self.error_label = None
+        self.notice_label = None
         if message is None or target is None or target not in self.gizmos:
             return
+        # Under the object (a pose's: under its drone model), clear of its handle and its name.
+        below_m = self.lifts.get(target, 0.3) + 0.15
         self.error_label = self.client.scene.add_label(
-            f"{self.gizmos[target].name}/error", error_label_text(message), position=(0.0, 0.0, 0.3), anchor="bottom-center"
+            f"{self.gizmos[target].name}/error", error_label_text(message), position=(0.0, 0.0, -below_m), anchor="top-center"
         )
 
     def draw_plan(self, plan: Plan) -> None:

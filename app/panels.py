@@ -117,6 +117,8 @@ class Handlers(Protocol):
     def set_playing(self, client_id: int, playing: bool) -> None: ...
     def set_layer(self, client_id: int, name: str, on: bool) -> None: ...
     def reset_view(self, client: viser.ClientHandle) -> None: ...
+    def enter_home(self, client: viser.ClientHandle) -> None: ...
+    def fix_pose(self, client: viser.ClientHandle) -> None: ...
 
 
 @dataclass
@@ -124,8 +126,11 @@ class ClientGui:
     """Every control of one browser. ``editing`` lists those a follower may not use."""
 
     status: viser.GuiMarkdownHandle
+    layout: viser.GuiMarkdownHandle
+    fix_pose: viser.GuiButtonHandle
     room_status: viser.GuiMarkdownHandle
     room_name: viser.GuiTextHandle
+    try_again: viser.GuiButtonHandle
     fork: viser.GuiButtonHandle
     unfollow: viser.GuiButtonHandle
     time: viser.GuiSliderHandle
@@ -174,6 +179,7 @@ def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     gui = client.gui
     with gui.add_folder("Room", order=5):
         room_status = gui.add_markdown("")
+        try_again = gui.add_button("Try again", visible=False, hint="Enter your room, once the server has a room free.")
         room_name = gui.add_text("Room name", initial_value="")
         join = gui.add_button("Join room", hint="Edit the scenario of the room named above (made if new).")
         follow = gui.add_button("Follow room", hint="Watch the room named above read-only, as it is edited.")
@@ -183,6 +189,10 @@ def _room_folder(client: viser.ClientHandle, handlers: Handlers):
         redo = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, hint="Ctrl+Shift+Z")
     undo_key = gui.add_command("Undo", hotkey="Z", modifier="cmd/ctrl")
     redo_key = gui.add_command("Redo", hotkey="Z", modifier="cmd/ctrl+shift")
+
+    @try_again.on_click
+    def _(event) -> None:
+        handlers.enter_home(client)
 
     @join.on_click
     def _(event) -> None:
@@ -210,7 +220,7 @@ def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     redo.on_click(redo_now)
     undo_key.on_trigger(undo_now)
     redo_key.on_trigger(redo_now)
-    return room_status, room_name, fork, unfollow, (undo, redo)
+    return room_status, try_again, room_name, fork, unfollow, (undo, redo)
 
 
 def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str], order: threading.Lock):
@@ -243,7 +253,9 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
     with gui.add_folder("Objects", order=60, expand_by_default=False):
         add_obstacle = gui.add_button("Add obstacle")
         add_poi = gui.add_button("Add PoI")
-        object_choice = gui.add_dropdown("Object", [NO_OBJECT], hint="Dragging a handle chooses its object too.")
+        object_choice = gui.add_dropdown(
+            "Object", [NO_OBJECT], hint="The chosen object's handles are drawn whole; a press on another one's square takes it."
+        )
         pose = tuple(gui.add_number(label, 0.0, step=step) for label, step in POSE_FIELDS)
         place = gui.add_button("Apply pose", hint="Put the object at the pose typed above.")
         delete = gui.add_button("Delete object", hint="Obstacles and PoIs; the start and goals stay.")
@@ -509,7 +521,11 @@ def make_client_gui(
     main.set_width(PANEL_WIDTH_PX)
     gui.add_html(STICKY_STATUS_CSS, order=-1)
     status = gui.add_markdown(STATUS_MARK + "Planning ...", order=0)
-    room_status, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers)
+    # Under the status: how near each pose is to breaking a constraint, and for one that breaks
+    # one, the move to the nearest admissible pose.
+    layout = gui.add_markdown("", order=0.5)
+    fix_pose = gui.add_button("Move to the nearest admissible pose", visible=False, order=0.6, color="orange")
+    room_status, try_again, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers)
     # The onboard camera's picture, what a lesson is about, and the timeline that plays it come
     # first, right under the status: in sight of a 1024 x 768 window whatever is opened below.
     with gui.add_folder("Camera view", order=1):
@@ -562,6 +578,10 @@ def make_client_gui(
     def _(event) -> None:
         handlers.reset_view(client)
 
+    @fix_pose.on_click
+    def _(event) -> None:
+        handlers.fix_pose(client)
+
     @play.on_click
     def _(event) -> None:
         handlers.set_playing(client_id, True)
@@ -577,8 +597,11 @@ def make_client_gui(
     )
     return ClientGui(
         status=status,
+        layout=layout,
+        fix_pose=fix_pose,
         room_status=room_status,
         room_name=room_name,
+        try_again=try_again,
         fork=fork,
         unfollow=unfollow,
         time=time_slider,
@@ -599,7 +622,7 @@ def make_client_gui(
         bounds=bounds,
         planner=planner,
         baseline=baseline,
-        editing=(*editing, *history_buttons),
+        editing=(*editing, *history_buttons, fix_pose),
     )
 
 
@@ -617,7 +640,8 @@ def sync_room_gui(gui: ClientGui, doc: dict, saved_files: list[str], baseline: s
                 _sync_slider(gui, slider, float(doc["planner"][name]))
     except (KeyError, IndexError, TypeError, ValueError):
         pass
-    options = list(object_options(doc).values()) or [NO_OBJECT]
+    # Led by no object, so that choosing the first object is a change the page reports.
+    options = [NO_OBJECT, *object_options(doc).values()]
     if tuple(options) != tuple(gui.object_choice.options):
         gui.object_choice.options = options
     saved = saved_files or ["(none)"]
@@ -640,6 +664,15 @@ def show_pose(gui: ClientGui, option: str, target: ObjectRef, pose: tuple[tuple[
             number.value = shown
     gui.pose[2].disabled = target.kind == "obstacle"
     gui.pose[3].disabled = target.kind == "poi"
+
+
+def show_outside(gui: ClientGui, message: str | None) -> None:
+    """Say in the status and the Room folder why the page is in no room, with *Try again*
+    (``None``: it is in one again)."""
+    gui.try_again.visible = message is not None
+    if message is not None:
+        gui.status.content = f"{STATUS_MARK}**⚠ {message}**"
+        gui.room_status.content = f"**⚠ {message}**"
 
 
 def set_read_only(gui: ClientGui, read_only: bool) -> None:

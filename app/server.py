@@ -46,6 +46,7 @@ from visplan.scenario import (
     scenario_to_dict,
 )
 from visplan_app.layers import LAYERS, BrowserScene
+from visplan_app.layout import check_text, nearest_admissible, pose_checks
 from visplan_app.panels import (
     FOV_RANGE_DEG,
     PANEL_WIDTH_PX,
@@ -59,6 +60,7 @@ from visplan_app.panels import (
     object_options,
     room_text,
     set_read_only,
+    show_outside,
     show_pose,
     status_text,
     sync_room_gui,
@@ -273,6 +275,17 @@ def _run_script(client: viser.ClientHandle, source: str) -> None:
     client._websock_connection.queue_message(viser_messages.RunJavascriptMessage(source=source))
 
 
+@dataclass(frozen=True)
+class Fix:
+    """A pose that breaks a constraint, and the nearest admissible pose (``x, y, z, yaw``) at
+    ``distance_m`` (:func:`visplan_app.layout.nearest_admissible`)."""
+
+    target: ObjectRef
+    title: str
+    pose: tuple[float, float, float, float]
+    distance_m: float
+
+
 @dataclass
 class Panel:
     """One browser: its GUI and scene, its room, and what was last drawn for it.
@@ -310,6 +323,8 @@ class Panel:
     named_file: object = None
     detail_drawn_s: float = -math.inf
     drawn_image: tuple[object, int] | None = None
+    fix: Fix | None = None
+    drawn_layout: tuple[int, bool] | None = None
     overwrite: tuple[str, float] | None = None
 
 
@@ -348,6 +363,7 @@ class Playground:
         self.views = Views(self._draw_view, self._duration_of)
         self.panels: dict[int, Panel] = {}
         self._renderers: dict[str, tuple[object, Renderer]] = {}
+        self._layouts: dict[str, tuple[dict, bool, str, Fix | None]] = {}
         self._stopped = threading.Event()
         self._janitor = threading.Thread(target=self._housekeeping, name="visplan-rooms", daemon=True)
         self.server.on_client_connect(self._connect)
@@ -409,7 +425,6 @@ class Playground:
         while not self._stopped.wait(min(STATUS_TICK_S, unload_period_s)):
             self._show_planning()
             self.pool.note_overdue()
-            self.pool.save_waiting()
             self.pool.save_waiting()
             if time.monotonic() >= next_unload_s:
                 self.rooms.unload_idle()
@@ -504,11 +519,21 @@ class Playground:
         if follow:
             self.follow(client, follow)
         if panel.room is None:
-            try:
-                self._enter(panel, panel.home, following=False)
-            except RoomLimit as error:
-                self._notify(client, "Room", f"{error}; you are in the default room")
-                self._enter(panel, DEFAULT_ROOM, following=False)
+            self.enter_home(client)
+
+    def enter_home(self, client: viser.ClientHandle) -> None:
+        """Enter the browser's own room; past the room limit the page stays out of every room,
+        saying why, with *Try again* (putting it into the default room would have every
+        student past the limit edit one shared scenario)."""
+        panel = self.panels.get(client.client_id)
+        if panel is None or panel.room is not None:
+            return
+        try:
+            self._enter(panel, panel.home, following=False)
+        except RoomLimit as error:
+            show_outside(panel.gui, f"{error}. You are in no room: *Try again* once a room is free.")
+            return
+        show_outside(panel.gui, None)
 
     def _read_query(self, client: viser.ClientHandle) -> str | None:
         key = json.dumps(_VISER_STORAGE_PREFIX + QUERY_KEY)
@@ -541,7 +566,7 @@ class Playground:
             panel.following = following
             if not following:
                 panel.home = name
-            panel.drawn_objects = panel.drawn_plan = panel.drawn_status = panel.drawn_doc = None
+            panel.drawn_objects = panel.drawn_plan = panel.drawn_status = panel.drawn_doc = panel.drawn_layout = None
             panel.view_plan = None
             set_read_only(panel.gui, following)
             panel.gui.room_name.value = name
@@ -571,7 +596,7 @@ class Playground:
         if panel is None or panel.room is None:
             return None
         if panel.following:
-            self._notify(client, "Read-only", f"you follow room {panel.room.name}; fork it into your room to edit")
+            self._notify(client, "Read-only", read_only_text(panel.room.name))
             return None
         return panel.room.state
 
@@ -594,6 +619,9 @@ class Playground:
         panel = self.panels.get(client.client_id)
         if panel is None or panel.room is None:
             return
+        if panel.following:
+            self._refuse_drag(panel, target, final)
+            return
         panel.selected = target
         if not typed:
             panel.handled = True
@@ -606,6 +634,38 @@ class Playground:
         x, y, z = (float(v) for v in np.clip(position, box[0], box[1]))
         mover = None if typed else client.client_id
         self._record(client, MoveObject(target, (x, y, z), float(yaw_rad), final, mover))
+        if final:
+            # A press on an object's grab target takes it (once released: its handle is redrawn).
+            self._take(panel, target)
+
+    def _refuse_drag(self, panel: Panel, target: ObjectRef, final: bool) -> None:
+        """A follower dragged an object's grab target: say next to the object that the room is
+        read-only, and once the mouse is released put the object back where the room has it."""
+        room = panel.room
+        if room is None:
+            return
+        if final:
+            with panel.lock:
+                panel.drawn_objects = None
+            self._sync(panel)
+            self._notify(panel.client, "Read-only", read_only_text(room.name))
+        with panel.lock, panel.client.atomic():
+            if panel.room is room:
+                panel.scene.show_notice(target, read_only_text(room.name))
+
+    def _take(self, panel: Panel, target: ObjectRef | None) -> None:
+        """Draw the handles of ``target`` whole in this browser, the other objects' as grab targets."""
+        room = panel.room
+        if room is None:
+            return
+        with room.state.lock:
+            doc, frames = room.state.published.doc, room.state.published.frames
+        with panel.lock, panel.client.atomic():
+            if panel.room is not room or not panel.scene.take(target, doc, frames):
+                return
+            # The error's label went with the old handles.
+            panel.drawn_status = None
+        self._sync(panel)
 
     def preset(self, client: viser.ClientHandle, name: str) -> None:
         # The dropdown's value is whatever the page sends: only a bundled name is looked up.
@@ -717,11 +777,13 @@ class Playground:
         self._record(client, DeleteObject(target))
 
     def select(self, client: viser.ClientHandle, option: str) -> None:
-        """Show the pose of the object the Object dropdown names in the pose fields."""
+        """Take the object the Object dropdown names (its handles drawn whole; none for no
+        object) and show its pose in the pose fields."""
         panel = self.panels.get(client.client_id)
         if panel is None or panel.room is None:
             return
         target = self._chosen(panel, option)
+        self._take(panel, target)
         if target is not None:
             with panel.lock:
                 panel.selected = target
@@ -869,6 +931,10 @@ class Playground:
             plan, error, target = published.plan, published.error, published.error_target
             saving = published.autosave_error
             baseline = state.baseline
+            # The nearest admissible pose is looked for once nothing more is coming for the
+            # document (planned to the end or refused), not at every step of a drag.
+            layout_key = (id(doc), published.final_version >= state.doc_version)
+        layout = self._layout(room.name, doc, layout_key[1]) if panel.drawn_layout != layout_key else None
         with panel.lock, panel.client.atomic():
             if panel.room is not room:
                 return
@@ -890,6 +956,14 @@ class Playground:
             if moved:
                 scene.move_objects(moved)
                 panel.drawn_poses.update(moved)
+            if layout is not None:
+                text, fix = layout
+                panel.gui.layout.content = f"<small>{text}</small>" if text else ""
+                panel.fix = fix
+                if fix is not None:
+                    panel.gui.fix_pose.label = f"Move {fix.title} to the nearest admissible pose ({fix.distance_m:.2f} m away)"
+                panel.gui.fix_pose.visible = fix is not None
+                panel.drawn_layout = layout_key
             if panel.drawn_doc is not doc:
                 sync_room_gui(panel.gui, doc, room.saved(), baseline)
                 panel.drawn_doc = doc
@@ -906,6 +980,35 @@ class Playground:
                 scene.show_error(target, error)
                 panel.gui.status.content = status_text(plan, error, autosave_error=saving)
                 panel.drawn_status = shown
+
+    def _layout(self, room: str, doc: dict, settled: bool) -> tuple[str, Fix | None]:
+        """The *Check my layout* line of a room's document and, once ``settled``, the fix of its
+        first pose that breaks a constraint (computed once per document, for every browser of
+        the room)."""
+        cached = self._layouts.get(room)
+        if cached is not None and cached[0] is doc and cached[1] == settled:
+            return cached[2], cached[3]
+        try:
+            scn = parse_document(doc)
+        except InvalidEdit:
+            return "", None
+        checks = pose_checks(scn)
+        fix = None
+        broken = next((check for check in checks if not check.admissible), None)
+        found = None if broken is None or not settled else nearest_admissible(scn, broken)
+        if broken is not None and found is not None:
+            fix = Fix(broken.target, broken.title, found[0], found[1])
+        self._layouts[room] = (doc, settled, check_text(checks), fix)
+        return check_text(checks), fix
+
+    def fix_pose(self, client: viser.ClientHandle) -> None:
+        """Move the pose that breaks a constraint to the nearest admissible pose, as a typed pose."""
+        panel = self.panels.get(client.client_id)
+        fix = None if panel is None else panel.fix
+        if fix is None or self._editable_state(client) is None:
+            return
+        x, y, z, yaw_rad = fix.pose
+        self._moved(fix.target, client, (x, y, z), yaw_rad, True, typed=True)
 
     # ------------------------------------------------------------ the view thread
     def _duration_of(self, client_id: int) -> float:
@@ -981,6 +1084,11 @@ class Playground:
                 panel.detail_drawn_s = now_s
             panel.view_plan = plan
             panel.drawn_t_s = t_s
+
+
+def read_only_text(room: str) -> str:
+    """What a follower is told when it tries to edit the room it follows."""
+    return f"read-only: you follow room {room} — Fork into my room to edit"
 
 
 def _workspace_box(doc: dict) -> tuple[np.ndarray, np.ndarray] | None:

@@ -8,13 +8,14 @@ import math
 
 import numpy as np
 import pytest
+import viser
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.app.test_app_hostile import connect as raw_connect
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.layers import HANDLE_APART_M, HANDLE_LIFT_M, handle_lift_m
+from visplan_app.layers import GIZMO_PX, HANDLE_APART_M, HANDLE_LIFT_M, handle_lift_m
 from visplan_app.plan import ObjectRef
 from visplan_app.server import Playground, wait_for
 
@@ -101,5 +102,33 @@ def test_the_start_is_not_deleted_and_the_user_is_told(app):
         app.delete(handle, "start")
         assert handle.notes and "start" in handle.notes[-1][1]
         assert app.state.document() == before
+    finally:
+        raw.close()
+
+
+def _whole(node) -> bool:
+    """A transform gizmo with its arrows (not a grab target's square alone)."""
+    return isinstance(node, viser.TransformControlsHandle) and not node.disable_axes
+
+
+def test_only_the_chosen_object_has_whole_handles_and_taking_another_keeps_every_object_in_place(app):
+    raw, handle = connect(app)
+    try:
+        scene = app.panels[handle.client_id].scene
+        assert scene.gizmos and not any(_whole(node) for node in scene.gizmos.values()), "nothing chosen yet"
+        for node in scene.gizmos.values():
+            # A grab target: the gizmo's square in the floor's plane, of the same fixed screen size.
+            assert isinstance(node, viser.TransformControlsHandle) and node.disable_rotations
+            assert tuple(node.active_axes) == (True, True, False) and node.scale == GIZMO_PX
+        assert not any(isinstance(ring, viser.TransformControlsHandle) for ring in scene.yaw_rings.values())
+        for option, target in (("goal", ObjectRef("goal")), ("obstacle: crate", ObjectRef("obstacle", "crate"))):
+            standing = {t: np.array(node.position) for t, node in scene.gizmos.items()}
+            app.select(handle, option)
+            assert scene.chosen == target
+            assert [t for t, node in scene.gizmos.items() if _whole(node)] == [target]
+            rings = [t for t, ring in scene.yaw_rings.items() if isinstance(ring, viser.TransformControlsHandle)]
+            assert rings == ([target] if target.kind == "goal" else [])
+            for t, node in scene.gizmos.items():
+                np.testing.assert_allclose(node.position, standing[t])
     finally:
         raw.close()

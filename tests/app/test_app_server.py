@@ -4,15 +4,18 @@ download, and rooms: independent, followed read-only, forked."""
 from __future__ import annotations
 
 import json
+import time
 
+import numpy as np
 import pytest
 
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app import server
+from visplan_app.plan import ObjectRef
 from visplan_app.rooms import RoomLimit, RoomLimits
-from visplan_app.server import Playground, page_query, wait_for
+from visplan_app.server import Playground, page_query, read_only_text, wait_for
 from visplan_app.state import scenario_file, suggested_file_name
 
 
@@ -171,9 +174,20 @@ def test_rooms_follow_and_fork(app):
         assert wait_for(lambda: room_t.state.settled() and room_o.state.settled(), 120.0)
         panel_f = app.panels[follower_handle.client_id]
         assert panel_f.following and panel_f.room is room_t and panel_f.home == "student"
-        assert wait_for(lambda: teacher.has_gizmo(CRATE), 60.0)
-        assert not follower.has_gizmo(CRATE), "a follower gets no gizmo to drag"
+        assert wait_for(lambda: teacher.has_gizmo(CRATE) and follower.has_gizmo(CRATE), 60.0)
         other_plan, other_doc = room_o.state.published.plan, room_o.state.document()
+
+        # A follower's drag of an object's grab target is refused, said next to the object and undone.
+        crate = ObjectRef("obstacle", "crate")
+        at = np.array(panel_f.scene.gizmos[crate].position)
+        teacher_doc = room_t.state.document()
+        follower.drag(CRATE, at + (0.0, 0.45, 0.0), phase="start")
+        follower.drag(CRATE, at + (0.0, 0.45, 0.0), phase="end")
+        assert wait_for(lambda: panel_f.scene.notice_label is not None, 30.0)
+        assert panel_f.scene.notice_label.text.endswith(read_only_text("teacher"))
+        assert panel_f.scene.notice_label.name.startswith("/objects/obstacle_crate/")
+        assert wait_for(lambda: np.allclose(panel_f.scene.gizmos[crate].position, at), 30.0), "put back"
+        assert room_t.state.document() == teacher_doc
 
         teacher.drag(CRATE, (0.0, 0.45, 1.0), phase="start")
         teacher.drag(CRATE, (0.0, 0.45, 1.0), phase="end")
@@ -208,3 +222,24 @@ def test_past_the_room_limit_a_browser_is_told_and_stays_where_it_is(app, browse
     title, body = browser.notes[-1]
     assert title == "Room" and "rooms are open, the limit" in body
     assert app.panels[browser.client_id].room.name == "default"
+
+
+def test_past_the_room_limit_a_new_page_stays_out_of_every_room_with_try_again(app):
+    """A page whose room cannot be opened is not put into the default room (every student past
+    the limit would edit one scenario): it is in no room, says why, and offers *Try again*."""
+    known = set(app.panels)
+    raw = RawClient(app.port, "?room=late-student")
+    try:
+        assert wait_for(lambda: set(app.panels) - known and "rooms are open" in app.panels[max(set(app.panels) - known)].gui.status.content, 60.0)
+        panel = app.panels[max(set(app.panels) - known)]
+        assert panel.room is None and panel.gui.try_again.visible
+        assert "Try again" in panel.gui.status.content and "rooms are open" in panel.gui.room_status.content
+        assert all(panel.client.client_id not in room.browsers for room in app.rooms.loaded.values())
+        app.enter_home(panel.client)
+        assert panel.room is None and panel.gui.try_again.visible, "still full"
+        # A room is freed: Try again enters the page's own room.
+        assert app.rooms.unload_idle(now_s=time.monotonic() + 1e6)
+        app.enter_home(panel.client)
+        assert panel.room is not None and panel.room.name == "late-student" and not panel.gui.try_again.visible
+    finally:
+        raw.close()

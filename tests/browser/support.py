@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from visplan_app.panels import PANEL_WIDTH_PX
+from visplan_app.layers import GIZMO_PX
+from visplan_app.panels import PANEL_WIDTH_PX, object_options
 
 CHROMIUM = "/usr/bin/chromium"
 
@@ -93,7 +94,8 @@ def canvas_pixels(page) -> np.ndarray:
 
 
 def element_pixels(page, locator) -> np.ndarray:
-    """An element's pixels (H, W, 3), as shown on the page."""
+    """An element's pixels (H, W, 3), as shown on the page (scrolled into view first)."""
+    locator.scroll_into_view_if_needed()
     return _page_pixels(page, locator.bounding_box())
 
 
@@ -144,14 +146,67 @@ def page_pixel(page, client, p_world) -> np.ndarray:
     return np.array([box["x"] + u, box["y"] + v])
 
 
-def drag_handle(page, app, client, target, distance_px: float = 60.0, grab_px: float = 44.0) -> float:
-    """Press on an object's handle ``grab_px`` out along its +x arrow (a handle smaller than
-    that cannot be taken there), pull ``distance_px`` along the arrow, release: :func:`drag`."""
-    handle = np.asarray(app.panels[client.client_id].scene.gizmos[target].position, dtype=float)
+#: drei's PivotControls draws a gizmo's x arrow in this colour (``#ff2060``).
+X_ARROW_RGB = (255, 32, 96)
+
+
+def _x_arrow_pixels(page, app, client, target) -> int:
+    """Pixels of the x arrow's colour along an object's +x arrow (a few spots, as a label drawn
+    over part of it may hide the rest)."""
+    count = 0
+    for out_px in (0.3 * GIZMO_PX, 0.45 * GIZMO_PX, 0.6 * GIZMO_PX, 0.75 * GIZMO_PX):
+        x, y = _handle_grab(page, app, client, target, out_px)
+        clip = {"x": x - 4, "y": y - 4, "width": 9, "height": 9}
+        patch = np.asarray(Image.open(io.BytesIO(page.screenshot(clip=clip))).convert("RGB")).astype(int)
+        # Near that colour only: the field's counter-clockwise arrows, (210, 40, 40), lie within 60.
+        count += int(np.sum(np.max(np.abs(patch - np.array(X_ARROW_RGB)), axis=-1) < 30))
+    return count
+
+
+def _handle_grab(page, app, client, target, grab_px: float) -> np.ndarray:
+    """The page point ``grab_px`` out along an object's +x arrow from its handle's centre."""
+    panel = app.panels[client.client_id]
+    # Under the browser's lock: a redraw of its objects empties the gizmos before it fills them.
+    with panel.lock:
+        handle = np.asarray(panel.scene.gizmos[target].position, dtype=float)
     centre = page_pixel(page, client, handle)
     along = page_pixel(page, client, handle + (0.05, 0.0, 0.0)) - centre
+    return centre + grab_px * along / np.linalg.norm(along)
+
+
+def take_handle(page, app, client, target, timeout_s: float = 30.0) -> None:
+    """Choose an object in the *Objects* folder by mouse (unless it is the chosen one) and wait
+    until the page draws its x arrow: only the chosen object's handles have arrows, the others
+    a grab target."""
+    scene = app.panels[client.client_id].scene
+    if scene.chosen == target:
+        return
+    before = _x_arrow_pixels(page, app, client, target)
+    # The folder is left as it was found (a test may open it itself), the column scrolled back.
+    opened = not page.get_by_text("Object", exact=True).first.is_visible()
+    if opened:
+        page.get_by_text("Objects", exact=True).first.click()
+    choose(page, "Object", object_options(scene_doc(app, client))[target])
+    if opened:
+        page.get_by_text("Objects", exact=True).first.click()
+    page.get_by_text("Camera view", exact=True).first.scroll_into_view_if_needed()
+    assert wait_until(page, lambda: scene.chosen == target, timeout_s), f"{target} taken"
+    assert wait_until(page, lambda: _x_arrow_pixels(page, app, client, target) > before, timeout_s), f"{target}'s x arrow drawn"
+
+
+def scene_doc(app, client) -> dict:
+    """The document a browser's room last published (what its scene is drawn from)."""
+    return app.panels[client.client_id].room.state.published.doc
+
+
+def drag_handle(page, app, client, target, distance_px: float = 60.0, grab_px: float = 44.0) -> float:
+    """Take an object (:func:`take_handle`), press on its handle ``grab_px`` out along its +x
+    arrow (a handle smaller than that cannot be taken there), pull ``distance_px`` along the
+    arrow, release: :func:`drag`."""
+    take_handle(page, app, client, target)
+    grab = _handle_grab(page, app, client, target, grab_px)
+    along = _handle_grab(page, app, client, target, grab_px + 1.0) - grab
     along /= np.linalg.norm(along)
-    grab = centre + grab_px * along
     return drag(page, tuple(grab), tuple(grab + distance_px * along), step_ms=50)
 
 

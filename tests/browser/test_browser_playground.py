@@ -25,6 +25,7 @@ from tests.browser.support import (
     project,
     scene_canvas,
     set_number,
+    take_handle,
     wait_until,
 )
 from visplan_app.layers import error_label_text, node_of
@@ -117,6 +118,7 @@ def test_dragging_an_obstacle_gizmo_replans(app, session):
     page, errors, client = session
     scn = app.state.published.plan.scenario
     obstacle = scn.obstacles[0]
+    take_handle(page, app, client, ObjectRef("obstacle", obstacle.id))
     gizmo = app.panels[client.client_id].scene.gizmos[ObjectRef("obstacle", obstacle.id)]
     origin = np.asarray(gizmo.position, dtype=float)
     # Pull the obstacle 0.3 m along the gizmo axis that points most directly away from the PoI:
