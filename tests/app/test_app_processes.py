@@ -1,5 +1,6 @@
-"""Plans and baselines in planner processes: an endless plan in one room yields to an edit and
-to the time limit while a browser in another room scrubs (within 200 ms, as the issue asks); a
+"""Plans and baselines in planner processes: a plan far past the time limit (nine 1,000-vertex
+stars, whatever kernel flies it: the planner processes fork from a server that keeps the
+environment it started with) in one room yields to an edit and to the time limit while a browser in another room scrubs (within 200 ms, as the issue asks); a
 geometry build that no step check reaches is stopped at the limit; a baseline never holds up
 the plan of the next edit and is given up for it; a planner process killed from outside is
 reported and replaced."""
@@ -16,9 +17,9 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from tests.app.test_app_hostile import Handle, connect, default_doc, endless_doc
+from tests.app.test_app_bounded import stars_doc
+from tests.app.test_app_hostile import Handle, connect, default_doc
 from tests.browser.support import free_port
-from visplan.kernel import KERNEL_ENV
 from visplan.scenario import ScenarioError
 from visplan_app.panels import status_text
 from visplan_app.plan import InvalidEdit, ObjectRef, parse_document
@@ -103,8 +104,7 @@ def planning_for(state: PlaygroundState, seconds: float) -> bool:
 
 
 @pytest.mark.slow
-def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_room_scrubs(tmp_path, monkeypatch):
-    monkeypatch.setenv(KERNEL_ENV, "python")  # the endless plan crawls for seconds only in Python
+def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_room_scrubs(tmp_path):
     app = Playground(default_doc(), tmp_path, port=free_port(), time_limit_s=1.5)
     editor = watcher = None
     try:
@@ -115,7 +115,7 @@ def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_r
         assert wait_for(lambda: room_a.settled() and room_b.settled(), 120.0)
         scrubs = []
 
-        room_a.record(ReplaceDocument(endless_doc(), "test"))
+        room_a.record(ReplaceDocument(stars_doc(), "test"))
         assert wait_for(lambda: planning_for(room_a, 0.3), 60.0)
         (working,), _ = app.pool.processes.pids()
         scrubs += scrub_while(app, watcher_handle, room_a, 10)
@@ -124,7 +124,7 @@ def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_r
         assert room_a.published.error is None and not (tmp_path / SLOW_MARK).exists()
         assert working not in sum(app.pool.processes.pids(), []), "the endless plan's process was killed"
 
-        room_a.record(ReplaceDocument(endless_doc(), "test"))
+        room_a.record(ReplaceDocument(stars_doc(), "test"))
         assert wait_for(lambda: planning_for(room_a, 0.3), 60.0)
         scrubs += scrub_while(app, watcher_handle, room_a, 10)
         assert wait_for(lambda: room_a.settled(), 60.0)
@@ -222,10 +222,9 @@ def test_a_baseline_never_holds_up_the_next_plan_and_a_newer_edit_gives_it_up(tm
 
 
 @pytest.mark.slow
-def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path, monkeypatch):
-    monkeypatch.setenv(KERNEL_ENV, "python")  # the endless plan crawls for seconds only in Python
+def test_a_planner_process_killed_from_outside_is_reported_and_replaced(tmp_path):
     with planned_room(tmp_path) as (state, pool):
-        state.record(ReplaceDocument(endless_doc(), "test"))
+        state.record(ReplaceDocument(stars_doc(), "test"))
         assert wait_for(lambda: planning_for(state, 0.3), 60.0)
         (working,), idle = pool.processes.pids()
         os.kill(working, signal.SIGKILL)
