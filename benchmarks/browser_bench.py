@@ -47,6 +47,7 @@ from tests.browser.support import (  # noqa: E402
     open_session,
     scene_canvas,
     view_drawn,
+    wait_for_framed_view,
     wait_until,
 )
 from visplan.scenario import bundled_scenarios, load_bundled_scenario, scenario_to_dict  # noqa: E402
@@ -325,11 +326,26 @@ def _shoot(page, path: Path) -> Path:
     return path
 
 
+#: The two narrowest windows the playground is laid out for; the first view is shot at each.
+FIRST_VIEW_SIZES = ({"width": 1024, "height": 768}, {"width": 1280, "height": 800})
+
+
 def take_screenshots(app, browser, out: Path) -> list[Path]:
-    """The playground as a user sees it: overview, mid-flight with charts, baseline overlay."""
+    """The playground as a user sees it: the first view at 1024x768 and 1280x800, overview,
+    mid-flight with charts, baseline overlay, an invalid edit, virtual obstacles."""
     out.mkdir(parents=True, exist_ok=True)
     written = []
     errors: list[str] = []
+    for size in FIRST_VIEW_SIZES:
+        page, client = open_session(app, browser, errors, viewport=size)
+        wait_for_framed_view(page, app, client)
+        close = page.locator(".mantine-Notification-closeButton")
+        if close.count():
+            close.first.click()
+            page.wait_for_timeout(500)
+        page.screenshot(path=str(out / f"playground_first_view_{size['width']}x{size['height']}.png"))
+        written.append(out / f"playground_first_view_{size['width']}x{size['height']}.png")
+        page.close()
     known = set(app.server.get_clients())
     page = open_page(browser, f"http://127.0.0.1:{app.port}", errors)
     page.set_viewport_size({"width": 1600, "height": 1000})
