@@ -11,9 +11,11 @@ and is ignored. A follower's edit controls are disabled (:func:`set_read_only`).
 from __future__ import annotations
 
 import math
-import threading
+import traceback
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Protocol
 
 import numpy as np
@@ -152,6 +154,8 @@ class ClientGui:
     planner: dict[str, viser.GuiSliderHandle]
     baseline: viser.GuiDropdownHandle
     editing: tuple = ()
+    edits: EditQueue = field(default_factory=lambda: EditQueue())
+    """The queue this browser's control changes are acted on from (closed when it leaves)."""
     # The document's value each scenario slider was last set to (by label).
     synced: dict[str, float] = field(default_factory=dict)
 
@@ -160,22 +164,66 @@ def _user(event) -> bool:
     return event.client_id is not None
 
 
-def _on_edit(handle, order: threading.Lock, act: Callable[[], None]) -> None:
-    """Call ``act`` when the page changes ``handle`` (not when the app sets it).
+class EditQueue:
+    """One browser's changes of its controls, acted on one at a time in the order its messages
+    came, with the values they carried.
 
-    viser runs callbacks on a thread pool, so the callbacks of two quick changes may run out of
-    order; ``act`` reads the control itself, under one lock per browser, so that the value
-    recorded last is the control's last value."""
+    viser awaits a coroutine callback on its event loop, in message order, right after it has set
+    the control to the message's value; it runs a plain one on its thread pool, later and in no
+    set order, where a control read then may hold a value a redraw has put back (a Load preset
+    press undid a gain edit sent after it; a Delete press deleted the object a later drag had
+    chosen). So a callback here reads the controls at once, on the event loop, and queues the
+    call it makes of them (``read() -> call``) on a thread of this browser's own: a file or a
+    room loaded there holds up no other browser."""
 
-    def changed(event) -> None:
-        if _user(event):
-            with order:
-                act()
+    def __init__(self) -> None:
+        self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="visplan-edits")
 
-    handle.on_update(changed)
+    def submit(self, call: Callable[[], None]) -> None:
+        try:
+            self._thread.submit(call).add_done_callback(_report_failure)
+        except RuntimeError:  # closed: the browser has gone
+            return
+
+    def callback(self, read: Callable[[], Callable[[], None]]):
+        """An update callback that reads the controls (``read``) when the page changed one (not
+        the app) and queues the call it returns."""
+
+        async def changed(event) -> None:
+            if not _user(event):
+                return
+            try:
+                call = read()
+            except Exception:  # a bug of the panel's, not of the message: viser's loop goes on
+                traceback.print_exc()
+                return
+            self.submit(call)
+
+        return changed
+
+    def close(self, wait: bool = False) -> None:
+        """Take no more changes; those queued are still acted on (``wait``: before returning)."""
+        self._thread.shutdown(wait=wait)
 
 
-def _room_folder(client: viser.ClientHandle, handlers: Handlers):
+def _report_failure(done: Future) -> None:
+    error = done.exception() if not done.cancelled() else None
+    if error is not None:
+        traceback.print_exception(error)
+
+
+def _on_edit(handle, order: EditQueue, read: Callable[[], Callable[[], None]]) -> None:
+    """When the page changes ``handle`` (not when the app sets it), make the call ``read``
+    returns from the controls' values then, in order with the browser's other changes."""
+    handle.on_update(order.callback(read))
+
+
+def _on_press(button: viser.GuiButtonHandle, order: EditQueue, read: Callable[[], Callable[[], None]]) -> None:
+    """When the page presses ``button``, make the call ``read`` returns, as :func:`_on_edit` does."""
+    button.on_click(order.callback(read))
+
+
+def _room_folder(client: viser.ClientHandle, handlers: Handlers, order: EditQueue):
     gui = client.gui
     with gui.add_folder("Room", order=5):
         room_status = gui.add_markdown("")
@@ -190,40 +238,24 @@ def _room_folder(client: viser.ClientHandle, handlers: Handlers):
     undo_key = gui.add_command("Undo", hotkey="Z", modifier="cmd/ctrl")
     redo_key = gui.add_command("Redo", hotkey="Z", modifier="cmd/ctrl+shift")
 
-    @try_again.on_click
-    def _(event) -> None:
-        handlers.enter_home(client)
+    _on_press(try_again, order, lambda: partial(handlers.enter_home, client))
 
-    @join.on_click
-    def _(event) -> None:
-        handlers.join(client, room_name.value)
+    _on_press(join, order, lambda: partial(handlers.join, client, room_name.value))
 
-    @follow.on_click
-    def _(event) -> None:
-        handlers.follow(client, room_name.value)
+    _on_press(follow, order, lambda: partial(handlers.follow, client, room_name.value))
 
-    @fork.on_click
-    def _(event) -> None:
-        handlers.fork(client)
+    _on_press(fork, order, lambda: partial(handlers.fork, client))
 
-    @unfollow.on_click
-    def _(event) -> None:
-        handlers.unfollow(client)
+    _on_press(unfollow, order, lambda: partial(handlers.unfollow, client))
 
-    def undo_now(event) -> None:
-        handlers.undo(client)
-
-    def redo_now(event) -> None:
-        handlers.redo(client)
-
-    undo.on_click(undo_now)
-    redo.on_click(redo_now)
-    undo_key.on_trigger(undo_now)
-    redo_key.on_trigger(redo_now)
+    _on_press(undo, order, lambda: partial(handlers.undo, client))
+    _on_press(redo, order, lambda: partial(handlers.redo, client))
+    undo_key.on_trigger(lambda event: order.submit(partial(handlers.undo, client)))
+    redo_key.on_trigger(lambda event: order.submit(partial(handlers.redo, client)))
     return room_status, try_again, room_name, fork, unfollow, (undo, redo)
 
 
-def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str], order: threading.Lock):
+def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: list[str], order: EditQueue):
     gui = client.gui
     with gui.add_folder("Scenario", order=50, expand_by_default=False):
         preset = gui.add_dropdown("Preset", presets or ["(none)"], initial_value=(presets or ["(none)"])[0])
@@ -234,21 +266,13 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
         save = gui.add_button("Save")
         download = gui.add_button("Download JSON")
 
-    @load_preset.on_click
-    def _(event) -> None:
-        handlers.preset(client, preset.value)
+    _on_press(load_preset, order, lambda: partial(handlers.preset, client, preset.value))
 
-    @load_saved.on_click
-    def _(event) -> None:
-        handlers.load_file(client, saved.value)
+    _on_press(load_saved, order, lambda: partial(handlers.load_file, client, saved.value))
 
-    @save.on_click
-    def _(event) -> None:
-        handlers.save_file(client, file_name.value)
+    _on_press(save, order, lambda: partial(handlers.save_file, client, file_name.value))
 
-    @download.on_click
-    def _(event) -> None:
-        handlers.download(client)
+    _on_press(download, order, lambda: partial(handlers.download, client))
 
     with gui.add_folder("Objects", order=60, expand_by_default=False):
         add_obstacle = gui.add_button("Add obstacle")
@@ -260,37 +284,32 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
         place = gui.add_button("Apply pose", hint="Put the object at the pose typed above.")
         delete = gui.add_button("Delete object", hint="Obstacles and PoIs; the start and goals stay.")
 
-    @add_obstacle.on_click
-    def _(event) -> None:
-        handlers.add_obstacle(client)
+    _on_press(add_obstacle, order, lambda: partial(handlers.add_obstacle, client))
 
-    @add_poi.on_click
-    def _(event) -> None:
-        handlers.add_poi(client)
+    _on_press(add_poi, order, lambda: partial(handlers.add_poi, client))
 
-    @delete.on_click
-    def _(event) -> None:
-        handlers.delete(client, object_choice.value)
+    _on_press(delete, order, lambda: partial(handlers.delete, client, object_choice.value))
 
-    _on_edit(object_choice, order, lambda: handlers.select(client, object_choice.value))
+    _on_edit(object_choice, order, lambda: partial(handlers.select, client, object_choice.value))
 
-    @place.on_click
-    def _(event) -> None:
+    def place_now() -> Callable[[], None]:
         x, y, z, yaw_deg = (float(field.value) for field in pose)
-        handlers.place(client, object_choice.value, (x, y, z, yaw_deg))
+        return partial(handlers.place, client, object_choice.value, (x, y, z, yaw_deg))
+
+    _on_press(place, order, place_now)
 
     with gui.add_folder("Camera and bounds", order=70, expand_by_default=False):
         half_fov_h = gui.add_slider("Half FoV h [deg]", *FOV_RANGE_DEG, 0.5, 45.0)
         half_fov_v = gui.add_slider("Half FoV v [deg]", *FOV_RANGE_DEG, 0.5, 30.0)
         bounds = tuple(gui.add_slider(label, lo, hi, step, lo) for _, label, lo, hi, step in BOUND_SLIDERS)
 
-    _on_edit(half_fov_h, order, lambda: handlers.set_half_fov(client, "h", math.radians(half_fov_h.value)))
-    _on_edit(half_fov_v, order, lambda: handlers.set_half_fov(client, "v", math.radians(half_fov_v.value)))
+    _on_edit(half_fov_h, order, lambda: partial(handlers.set_half_fov, client, "h", math.radians(half_fov_h.value)))
+    _on_edit(half_fov_v, order, lambda: partial(handlers.set_half_fov, client, "v", math.radians(half_fov_v.value)))
     for (index, *_limits), slider in zip(BOUND_SLIDERS, bounds):
         _on_edit(
             slider,
             order,
-            lambda i=index, s=slider: handlers.set_value(
+            lambda i=index, s=slider: partial(handlers.set_value, 
                 client, ("input_bounds", i), math.radians(s.value) if i == 3 else float(s.value)
             ),
         )
@@ -300,12 +319,12 @@ def _scenario_folders(client: viser.ClientHandle, handlers: Handlers, presets: l
         for name, label, lo, hi, step in PLANNER_SLIDERS:
             planner[name] = gui.add_slider(label, lo, hi, step, lo)
     for name, slider in planner.items():
-        _on_edit(slider, order, lambda n=name, s=slider: handlers.set_value(client, ("planner", n), float(s.value)))
+        _on_edit(slider, order, lambda n=name, s=slider: partial(handlers.set_value, client, ("planner", n), float(s.value)))
 
     with gui.add_folder("Compare", order=90, expand_by_default=False):
         baseline = gui.add_dropdown("Baseline", (NO_BASELINE, *baseline_names()), initial_value=NO_BASELINE)
     _on_edit(
-        baseline, order, lambda: handlers.set_baseline(client, None if baseline.value == NO_BASELINE else baseline.value)
+        baseline, order, lambda: partial(handlers.set_baseline, client, None if baseline.value == NO_BASELINE else baseline.value)
     )
 
     editing = (load_preset, load_saved, save, add_obstacle, add_poi, place, delete, half_fov_h, half_fov_v, *bounds, *planner.values(), baseline)
@@ -525,7 +544,8 @@ def make_client_gui(
     # one, the move to the nearest admissible pose.
     layout = gui.add_markdown("", order=0.5)
     fix_pose = gui.add_button("Move to the nearest admissible pose", visible=False, order=0.6, color="orange")
-    room_status, try_again, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers)
+    order = EditQueue()
+    room_status, try_again, room_name, fork, unfollow, history_buttons = _room_folder(client, handlers, order)
     # The onboard camera's picture, what a lesson is about, and the timeline that plays it come
     # first, right under the status: in sight of a 1024 x 768 window whatever is opened below.
     with gui.add_folder("Camera view", order=1):
@@ -571,27 +591,18 @@ def make_client_gui(
             gui.add_markdown(f"<small>{text}</small>")
         gui.add_image(legend_image(), label="Legend", format="png")
 
-    order = threading.Lock()
-    _on_edit(time_slider, order, lambda: handlers.set_time(client_id, float(time_slider.value)))
+    _on_edit(time_slider, order, lambda: partial(handlers.set_time, client_id, float(time_slider.value)))
 
-    @reset_view.on_click
-    def _(event) -> None:
-        handlers.reset_view(client)
+    _on_press(reset_view, order, lambda: partial(handlers.reset_view, client))
 
-    @fix_pose.on_click
-    def _(event) -> None:
-        handlers.fix_pose(client)
+    _on_press(fix_pose, order, lambda: partial(handlers.fix_pose, client))
 
-    @play.on_click
-    def _(event) -> None:
-        handlers.set_playing(client_id, True)
+    _on_press(play, order, lambda: partial(handlers.set_playing, client_id, True))
 
-    @pause.on_click
-    def _(event) -> None:
-        handlers.set_playing(client_id, False)
+    _on_press(pause, order, lambda: partial(handlers.set_playing, client_id, False))
 
     for name, checkbox in layers.items():
-        _on_edit(checkbox, order, lambda n=name, c=checkbox: handlers.set_layer(client_id, n, bool(c.value)))
+        _on_edit(checkbox, order, lambda n=name, c=checkbox: partial(handlers.set_layer, client_id, n, bool(c.value)))
     preset, file_name, saved, object_choice, pose, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
         _scenario_folders(client, handlers, presets, order)
     )
@@ -623,6 +634,7 @@ def make_client_gui(
         planner=planner,
         baseline=baseline,
         editing=(*editing, *history_buttons, fix_pose),
+        edits=order,
     )
 
 

@@ -407,9 +407,13 @@ class Playground:
                 asyncio.run_coroutine_threadsafe(asyncio.sleep(0), loop).result(5.0)
             except TimeoutError:
                 print("visplan serve: the server's event loop did not answer; stopping it anyway", file=sys.stderr)
+        # The changes those messages made are acted on from each browser's queue: before the
+        # browsers are disconnected, which would leave an edit no room to go to.
+        for panel in list(self.panels.values()):
+            panel.gui.edits.close(wait=True)
         self.server.stop()
-        # viser runs GUI callbacks on its thread pool and stop() does not wait for them; each
-        # only records an edit, so waiting for those already queued is short.
+        # viser runs its other callbacks on its thread pool and stop() does not wait for them;
+        # each only records an edit, so waiting for those already queued is short.
         self.server._thread_executor.shutdown(wait=True)
         with self.rooms.lock:
             rooms = list(self.rooms.loaded.values())
@@ -547,6 +551,8 @@ class Playground:
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         panel = self.panels.pop(client.client_id, None)
+        if panel is not None:
+            panel.gui.edits.close()
         self.rooms.forget(client.client_id)
         self.views.drop(client.client_id)
         if panel is not None and panel.room is not None:
