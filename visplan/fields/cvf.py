@@ -805,8 +805,9 @@ class Planner:
     def _state(self, y, field: str = "y") -> tuple[float, float, float, float]:
         """``y`` as four floats, checked as :meth:`velocity` says (errors name ``field``)."""
         expected = "expected a state [x, y, z, yaw] of 4 real numbers"
-        if type(y) in (tuple, list) and len(y) == 4 and all(type(v) is float for v in y):
-            x, yy, z, psi = y  # the common case, four floats: the checks below only need finiteness
+        if type(y) in (tuple, list) and len(y) == 4 and all(isinstance(v, float) for v in y):
+            # The common case, four floats (numpy's float64 among them): only finiteness is left.
+            x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
         elif isinstance(y, np.ndarray):
             if y.shape != (4,):
                 raise PlanningError(field, f"{expected}, got an array of shape {y.shape}")
@@ -818,7 +819,7 @@ class Planner:
             raise PlanningError(field, f"{expected}, got {len(y)} values")
         elif not all(isinstance(v, numbers.Real) and not isinstance(v, (bool, np.bool_)) for v in y):
             raise PlanningError(field, f"{expected}, got {y!r:.80}")
-        if type(y) not in (tuple, list) or not all(type(v) is float for v in y):
+        if type(y) not in (tuple, list) or not all(isinstance(v, float) for v in y):
             try:
                 x, yy, z, psi = float(y[0]), float(y[1]), float(y[2]), float(y[3])
             except OverflowError:
