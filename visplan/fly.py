@@ -362,7 +362,7 @@ def fly_plan(
                       active_pois=[list(a) for a in active_pois], reached=True, time_to_goal=plan_time_to_goal_s)
     fit = fit_trajectory(traj, options, tracking)
     if not fit.ok:
-        raise ValueError(f"refused: {fit.reason}")
+        raise VisplanError(f"refused: {fit.reason}", "trajectory")
     model = sim.model
     dt = 1.0 / model.control_hz
     floor_z = float(scn.workspace.min[2])

@@ -44,6 +44,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiLineString, Polygon, box
 
+from visplan.errors import VisplanError
 from visplan.fields.horizontal import wrap_angle_batch, yaw_window_batch
 from visplan.scenario import Camera, Workspace
 
@@ -85,7 +86,7 @@ def pair_region(q_i_xy, q_j_xy, half_fov_h: float, tol_m: float = 1e-4) -> Polyg
     q_i = np.asarray(q_i_xy, dtype=float)[:2]
     q_j = np.asarray(q_j_xy, dtype=float)[:2]
     if not 0.0 < half_fov_h < 0.5 * math.pi:
-        raise ValueError(f"half_fov_h must lie in (0, pi/2) rad, got {half_fov_h}")
+        raise VisplanError(f"half_fov_h must lie in (0, pi/2) rad, got {half_fov_h}")
     chord = q_j - q_i
     c = float(np.hypot(*chord))
     if c == 0.0:

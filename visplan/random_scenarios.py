@@ -89,7 +89,7 @@ def random_scenario(
         if pair is not None:
             start, goal = pair
             return replace(base, start=start, goal=goal)
-    raise RuntimeError(f"no admissible {kind} scenario found for seed {seed}")
+    raise VisplanError(f"no admissible {kind} scenario found for seed {seed}", "seed")
 
 
 
@@ -209,4 +209,4 @@ def random_multi_scenario(seed: int, n_pois: int = 2, n_obstacles: tuple[int, in
         except PlanningError:
             continue
         return candidate
-    raise RuntimeError(f"no admissible {n_pois}-PoI scenario found for seed {seed}")
+    raise VisplanError(f"no admissible {n_pois}-PoI scenario found for seed {seed}", "seed")

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from visplan.atomic import write_atomic
+from visplan.errors import VisplanError
 from visplan.export.poly import N_COEFFS, PiecewisePoly
 
 AXES = ("x", "y", "z", "yaw")
@@ -62,7 +63,7 @@ def write_csv_parts(
     """Write each part to its file (see :func:`part_paths`) and remove the stale ones; returns
     the paths written and the paths removed."""
     if any(part.n_pieces < 2 for part in parts):
-        raise ValueError("every part needs at least two pieces (PiecewisePoly.part makes them)")
+        raise VisplanError("every part needs at least two pieces (PiecewisePoly.part makes them)")
     paths = part_paths(out_path, len(parts))
     for path, part in zip(paths, parts, strict=True):
         write_atomic(path, format_csv(part))

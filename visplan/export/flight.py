@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from visplan.errors import VisplanError
 from visplan.export.poly import PiecewisePoly, PlanSamples, Retiming, fit_piecewise
 from visplan.export.tracking import ViewCheck, ViewReport, view_margins
 from visplan.metrics import VIOLATION_TOL
@@ -127,21 +128,21 @@ class FitOptions:
 
     def __post_init__(self) -> None:
         if self.max_pieces_per_upload < 2 or self.max_uploads < 1:
-            raise ValueError("the budget needs at least 2 pieces per upload and 1 upload")
+            raise VisplanError("the budget needs at least 2 pieces per upload and 1 upload")
         if self.max_uploads > 1 and self.max_pieces_per_upload < 4:
-            raise ValueError("double-buffered uploads need at least 4 pieces per upload (2 per part)")
+            raise VisplanError("double-buffered uploads need at least 4 pieces per upload (2 per part)")
         if not self.slowdowns or min(self.slowdowns) < 1.0 or list(self.slowdowns) != sorted(self.slowdowns):
-            raise ValueError(f"slowdowns must be increasing and >= 1, got {self.slowdowns}")
+            raise VisplanError(f"slowdowns must be increasing and >= 1, got {self.slowdowns}")
         if not self.ramp_scales or self.ramp_scales[0] != 1.0 or list(self.ramp_scales) != sorted(self.ramp_scales):
-            raise ValueError(f"ramp_scales must increase from 1, got {self.ramp_scales}")
+            raise VisplanError(f"ramp_scales must increase from 1, got {self.ramp_scales}")
         if self.continuity not in (2, 3):
-            raise ValueError(f"continuity must be 2 (acceleration) or 3 (jerk), got {self.continuity}")
+            raise VisplanError(f"continuity must be 2 (acceleration) or 3 (jerk), got {self.continuity}")
         for name in ("max_acceleration_m_s2", "max_jerk_m_s3"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
-                raise ValueError(f"{name} must be a positive number, got {value}")
+                raise VisplanError(f"{name} must be a positive number, got {value}")
         if self.max_acceleration_m_s2 >= GRAVITY_M_S2:
-            raise ValueError(f"max_acceleration_m_s2 must stay below g = {GRAVITY_M_S2} m/s^2 "
+            raise VisplanError(f"max_acceleration_m_s2 must stay below g = {GRAVITY_M_S2} m/s^2 "
                              f"(a Crazyflie cannot push down), got {self.max_acceleration_m_s2}")
 
     @property

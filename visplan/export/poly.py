@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from visplan.errors import VisplanError
+
 N_COEFFS = 8
 """Coefficients per axis and piece: the firmware's polynomials are of degree 7."""
 
@@ -55,12 +57,12 @@ class PiecewisePoly:
         durations = np.asarray(self.durations_s, dtype=float)
         coeffs = np.asarray(self.coeffs, dtype=float)
         if durations.ndim != 1 or coeffs.shape != (durations.size, N_AXES, N_COEFFS):
-            raise ValueError(
+            raise VisplanError(
                 f"coeffs must be (P, {N_AXES}, {N_COEFFS}) for P = {durations.size} durations, "
                 f"got {coeffs.shape}"
             )
         if durations.size == 0 or not np.all(durations > 0.0):
-            raise ValueError("a piecewise polynomial needs at least one piece, each of positive duration")
+            raise VisplanError("a piecewise polynomial needs at least one piece, each of positive duration")
         object.__setattr__(self, "durations_s", durations)
         object.__setattr__(self, "coeffs", coeffs)
 
@@ -129,7 +131,7 @@ def fit_piecewise(
     n_vars = N_COEFFS * n_pieces
     n_cons = (continuity + 1) * (n_pieces - 1) + (continuity + 1) * len(rest)
     if n_cons > n_vars:
-        raise ValueError(f"C{continuity} with {len(rest)} rests leaves no freedom to {n_pieces} pieces")
+        raise VisplanError(f"C{continuity} with {len(rest)} rests leaves no freedom to {n_pieces} pieces")
 
     gram = np.zeros((n_pieces, N_COEFFS, N_COEFFS))
     rhs = np.zeros((n_pieces, N_COEFFS, N_AXES))
@@ -215,11 +217,11 @@ class Retiming:
         ``slowdown`` and ``ramp_s``: one for every leg, or one per leg."""
         stops = tuple(float(v) for v in stops_s)
         if len(stops) < 2 or stops[0] != 0.0 or not all(b > a for a, b in zip(stops, stops[1:])):
-            raise ValueError(f"stops must increase from 0, got {stops}")
+            raise VisplanError(f"stops must increase from 0, got {stops}")
         per_leg = np.broadcast_to(np.asarray(slowdown, dtype=float), (len(stops) - 1,))
         ramps = np.broadcast_to(np.asarray(ramp_s, dtype=float), (len(stops) - 1,))
         if np.any(per_leg < 1.0) or np.any(ramps <= 0.0):
-            raise ValueError("need positive ramps and slowdowns >= 1")
+            raise VisplanError("need positive ramps and slowdowns >= 1")
         return cls(stops, tuple(float(v) for v in per_leg), tuple(float(v) for v in ramps))
 
     @property
@@ -307,9 +309,9 @@ class PlanSamples:
         t_s = np.asarray(t_s, dtype=float)
         states = np.array(states, dtype=float)
         if t_s.ndim != 1 or t_s.size < 2 or states.shape != (t_s.size, N_AXES):
-            raise ValueError(f"need t (M,) and state (M, 4) with M >= 2, got {t_s.shape} and {states.shape}")
+            raise VisplanError(f"need t (M,) and state (M, 4) with M >= 2, got {t_s.shape} and {states.shape}")
         if not np.all(np.diff(t_s) > 0.0):
-            raise ValueError("trajectory times must increase")
+            raise VisplanError("trajectory times must increase")
         states[:, 3] = np.unwrap(states[:, 3])
         return cls(t_s - t_s[0], states)
 

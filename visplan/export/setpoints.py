@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from visplan.errors import VisplanError
 from visplan.export.poly import PiecewisePoly
 
 MAX_RATE_HZ = 1000.0
@@ -28,7 +29,7 @@ SETPOINT_COLUMNS = (
 def sample_setpoints(poly: PiecewisePoly, rate_hz: float) -> np.ndarray:
     """``(N, 14)`` rows of :data:`SETPOINT_COLUMNS` every ``1 / rate_hz`` s, the end included."""
     if not (math.isfinite(rate_hz) and 0.0 < rate_hz <= MAX_RATE_HZ):
-        raise ValueError(f"rate must be a number of Hz in (0, {MAX_RATE_HZ:g}], got {rate_hz}")
+        raise VisplanError(f"rate must be a number of Hz in (0, {MAX_RATE_HZ:g}], got {rate_hz}")
     n_steps = math.floor(poly.duration_s * rate_hz + 1e-9)
     t_s = np.arange(n_steps + 1) / rate_hz
     if t_s[-1] < poly.duration_s:
