@@ -95,8 +95,10 @@ def test_a_sweep_through_a_real_scheduler(tmp_path) -> None:
 
 
 def test_a_sweep_killed_partway_and_started_again_stores_every_run_once(tmp_path) -> None:
+    # Enough runs that rows flushed once a second are on disk before the last run is flown: the
+    # C kernel flies each in a few hundredths of a second.
     spec = _spec(tmp_path, {"name": "resume", "blocks": [{
-        "scenarios": [{"random": {"kinds": ["crossing", "opposite"], "count": 4, "seed": 0}}],
+        "scenarios": [{"random": {"kinds": ["crossing", "opposite"], "count": 30, "seed": 0}}],
         "planners": ["cvf", "naive", "straight"], "grid": {"planner.t_max": 40.0}}]})
     out = tmp_path / "out"
     total = len(load_spec(spec).runs)
