@@ -296,8 +296,9 @@ def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp
 @pytest.mark.slow
 def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(tmp_path, monkeypatch):
     # A limit the scrub fits in: with the plan computed in the server's own process (as here,
-    # to record how it ended), a scrub waits on the interpreter lock and takes about half a second.
-    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, 2.0, monkeypatch)
+    # to record how it ended), a scrub waits on the interpreter lock and takes about half a second;
+    # and one well short of the crawl, which the Python reference flies in about 2.7 s here.
+    app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, 1.5, monkeypatch)
     try:
         app.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
@@ -307,7 +308,7 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
         print(f"\nscrub answered in {1e3 * answered_s:.0f} ms during the plan")
         published = app.state.published
         assert compute.outcomes[-1] == ("endless", "Cancelled")
-        assert "time limit of 2 s" in published.error and published.plan.scenario.name == "default"
+        assert "time limit of 1.5 s" in published.error and published.plan.scenario.name == "default"
         assert wait_for(lambda: "time limit" in panel.gui.status.content and "planning..." not in panel.gui.status.content, 30.0)
         assert (tmp_path / SLOW_MARK).is_file()
         assert json.loads((tmp_path / "autosave.json").read_text())["name"] == "endless"
