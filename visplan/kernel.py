@@ -55,13 +55,18 @@ class KernelUnavailable(UserWarning):
     """The C kernel could not be used: the field runs in Python."""
 
 
+def source_checkout() -> Path:
+    """Where a checkout keeps the kernel's C source, beside the package (absent when installed)."""
+    return Path(__file__).resolve().parent.parent / "csrc"
+
+
 def _extension() -> tuple[Any, str | None]:
     """The compiled extension, or ``None`` and why not."""
     try:
         import _visplan_kernel  # ty: ignore[unresolved-import]
     except ImportError as err:
         return None, f"the C kernel is not built ({err}); pip install . builds it"
-    source = Path(__file__).resolve().parent.parent / "csrc"
+    source = source_checkout()
     if (source / "visplan_kernel.c").is_file():
         import hashlib
 

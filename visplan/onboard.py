@@ -34,7 +34,9 @@ QEMU_TIMEOUT_S = 120.0
 
 def source_folder() -> Path:
     """The repository's ``csrc/`` beside the package, or :class:`VisplanError` without one."""
-    folder = Path(__file__).resolve().parent.parent / "csrc"
+    from visplan.kernel import source_checkout
+
+    folder = source_checkout()
     if not (folder / "visplan_kernel.c").is_file():
         raise VisplanError(f"the kernel's C source is not at {folder}: run from a checkout of the repository")
     return folder
