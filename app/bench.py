@@ -24,10 +24,11 @@ import numpy as np
 
 import visplan
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.plan import ObjectRef
-from visplan_app.processes import PlanProcesses
-from visplan_app.server import Playground, wait_for
-from visplan_app.state import MoveObject, obstacle_frames
+
+from .plan import ObjectRef
+from .processes import PlanProcesses
+from .server import Playground, wait_for
+from .state import MoveObject, obstacle_frames
 
 
 def _free_port() -> int:

@@ -23,8 +23,9 @@ import numpy as np
 import viser
 
 from visplan.tags import tag_mounts
-from visplan_app import meshes
-from visplan_app.plan import (
+
+from . import meshes
+from .plan import (
     YAW_CCW_RGB,
     YAW_CW_RGB,
     Field,
@@ -34,8 +35,8 @@ from visplan_app.plan import (
     parse_document,
     vector_field,
 )
-from visplan_app.state import ObstacleFrame
-from visplan_app.teaching import WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, Teaching, teaching_view
+from .state import ObstacleFrame
+from .teaching import WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, Teaching, teaching_view
 
 #: The drone is drawn this many times life size: a 92 mm quadrotor is a speck in a room.
 DRONE_SCALE = 3.0

@@ -19,7 +19,8 @@ import numpy as np
 
 from visplan.metrics import VIOLATION_TOL, trajectory_margins
 from visplan.scenario import Scenario
-from visplan_app.plan import ObjectRef
+
+from .plan import ObjectRef
 
 #: The rings of the nearest-pose search: this far apart (m), this far out at most (m), and this
 #: many candidates around each (a ring of radius r, 2 pi r / count apart: 2 cm at 10 cm out).

@@ -23,9 +23,10 @@ import viser
 import viser.uplot
 
 from visplan.metrics import VIOLATION_TOL, step_margins, worst_margins
-from visplan_app.layers import LAYER_DEFAULTS, LAYERS, legend_image
-from visplan_app.plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
-from visplan_app.state import half_fovs
+
+from .layers import LAYER_DEFAULTS, LAYERS, legend_image
+from .plan import MARGIN_KEYS, ObjectRef, Plan, baseline_names
+from .state import half_fovs
 
 #: Title and help of each layer's toggle, by name (from :data:`visplan_app.layers.LAYERS`).
 LAYER_HELP = {layer.name: (layer.title, layer.help) for layer in LAYERS}

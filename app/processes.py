@@ -43,7 +43,8 @@ from typing import Protocol
 from visplan.errors import VisplanError
 from visplan.scenario import Scenario
 from visplan.simulate import Cancelled, stop_when
-from visplan_app.plan import BaselineRun, Plan, VirtualLayer, compute_plan, run_baseline
+
+from .plan import BaselineRun, Plan, VirtualLayer, compute_plan, run_baseline
 
 #: How often a thread waiting on a child looks at its stop check (s): a tenth of the shortest
 #: grace a run is given before it yields, and cheap (a poll of a pipe).

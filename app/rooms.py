@@ -22,8 +22,9 @@ from pathlib import Path
 
 from visplan.atomic import WriteError
 from visplan.errors import VisplanError
-from visplan_app.plan import InvalidEdit, parse_document
-from visplan_app.state import History, PlaygroundState, remove_left_temps, saved_scenarios, slow_mark, write_json
+
+from .plan import InvalidEdit, parse_document
+from .state import History, PlaygroundState, remove_left_temps, saved_scenarios, slow_mark, write_json
 
 DEFAULT_ROOM = "default"
 

@@ -45,9 +45,10 @@ from visplan.scenario import (
     load_scenario,
     scenario_to_dict,
 )
-from visplan_app.layers import LAYERS, BrowserScene
-from visplan_app.layout import check_text, nearest_admissible, pose_checks
-from visplan_app.panels import (
+
+from .layers import LAYERS, BrowserScene
+from .layout import check_text, nearest_admissible, pose_checks
+from .panels import (
     FOV_RANGE_DEG,
     PANEL_WIDTH_PX,
     ClientGui,
@@ -65,9 +66,9 @@ from visplan_app.panels import (
     status_text,
     sync_room_gui,
 )
-from visplan_app.plan import InvalidEdit, ObjectRef, baseline_names, parse_document
-from visplan_app.rooms import DEFAULT_ROOM, Room, RoomLimit, RoomLimits, Rooms, room_name
-from visplan_app.state import (
+from .plan import InvalidEdit, ObjectRef, baseline_names, parse_document
+from .rooms import DEFAULT_ROOM, Room, RoomLimit, RoomLimits, Rooms, room_name
+from .state import (
     AddObstacle,
     AddPoi,
     DeleteObject,
@@ -85,8 +86,8 @@ from visplan_app.state import (
     suggested_file_name,
     write_json,
 )
-from visplan_app.views import ClientView, Views
-from visplan_app.worker import PLAN_TIME_LIMIT_S, PlannerPool, Update
+from .views import ClientView, Views
+from .worker import PLAN_TIME_LIMIT_S, PlannerPool, Update
 
 DEFAULT_PRESET = "default"
 

@@ -33,7 +33,8 @@ import shapely
 from visplan.atomic import write_atomic
 from visplan.errors import VisplanError
 from visplan.scenario import AI_DECK_INTRINSICS, AI_DECK_RESOLUTION, MAX_NAME_CHARS, Camera, id_slug
-from visplan_app.plan import ObjectRef, Plan
+
+from .plan import ObjectRef, Plan
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,8 @@ import numpy as np
 
 from visplan.camera import fov_margins
 from visplan.fields.vertical import height_band
-from visplan_app.plan import Plan
+
+from .plan import Plan
 
 #: Radius (m) of the yaw-window arc around the drone's floor point.
 ARC_RADIUS_M = 0.6

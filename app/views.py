@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from visplan_app.layers import LAYER_DEFAULTS
+from .layers import LAYER_DEFAULTS
 
 #: How often playing timelines advance (s); the software-rendered page draws at about 10 fps.
 PLAYBACK_TICK_S = 0.1

@@ -52,9 +52,10 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from visplan.simulate import Cancelled
-from visplan_app.plan import BaselineRun, InvalidEdit, Plan, parse_document
-from visplan_app.processes import ChildDied, ChildFailed, PlanProcesses, bounded
-from visplan_app.state import (
+
+from .plan import BaselineRun, InvalidEdit, Plan, parse_document
+from .processes import ChildDied, ChildFailed, PlanProcesses, bounded
+from .state import (
     MoveObject,
     PlaygroundState,
     Redo,
