@@ -5,7 +5,7 @@
 
 A planner is a factory ``factory(scenario, segment) -> controller`` whose controller has
 ``velocity(t_s, y) -> (4,)``, the input ``[vx, vy, vz, wyaw]`` (m/s, rad/s) held over
-``[t_s, t_s + dt)``; one entry ``CONTROLLERS[name] = Planner(factory, colour)`` in
+``[t_s, t_s + dt)``; one entry ``CONTROLLERS[name] = PlannerEntry(factory, colour)`` in
 ``visplan.baselines`` registers it, and from then on every list of planners in this process
 offers it. Here the planner ``lookat`` flies straight at the segment's goal and turns its yaw
 to the bearing of the segment's first point of interest (plus the offset the goal's yaw has
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from visplan.baselines import CONTROLLERS, Planner
+from visplan.baselines import CONTROLLERS, PlannerEntry
 from visplan.fields.horizontal import wrap_angle
 from visplan.scenario import MissionSegment, Scenario
 
@@ -67,7 +67,7 @@ class LookAtController:
 
 def register() -> None:
     """Add ``lookat`` to the registry of this process (again: replaced by the same)."""
-    CONTROLLERS["lookat"] = Planner(LookAtController, "tab:brown")
+    CONTROLLERS["lookat"] = PlannerEntry(LookAtController, "tab:brown")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,6 +1,6 @@
 """The planners by name: the CVF and the baselines of the paper's evaluation.
 
-Each entry of :data:`CONTROLLERS` is a :class:`Planner`: a factory that builds a
+Each entry of :data:`CONTROLLERS` is a :class:`PlannerEntry`: a factory that builds a
 :class:`Controller` for one mission segment, with the colour its runs have in every figure.
 A controller has ``velocity(t_s, y) -> (4,)``, the input applied over ``[t, t + dt)``. Only the
 CVF carries the discrete guard; the baselines run as they are, so that their violations show.
@@ -29,7 +29,7 @@ class Controller(Protocol):
 
 
 @dataclass(frozen=True)
-class Planner:
+class PlannerEntry:
     """A planner in the registry: ``build(scenario, segment)`` makes its controller;
     ``colour`` (a matplotlib colour) draws its runs, ``None`` for the figures' own cycle."""
 
@@ -41,10 +41,9 @@ class Planner:
 
 
 def _cvf(scn: Scenario, segment: MissionSegment) -> Controller:
-    from visplan.fields.cvf import CvfController
-    from visplan.fields.cvf import Planner as CvfPlanner
+    from visplan.fields.cvf import CvfController, Planner
 
-    return CvfController(CvfPlanner(scn, segment), scn.planner.dt)
+    return CvfController(Planner(scn, segment), scn.planner.dt)
 
 
 def _naive(scn: Scenario, segment: MissionSegment) -> Controller:
@@ -72,14 +71,14 @@ def _straight(scn: Scenario, segment: MissionSegment) -> Controller:
 
 
 # The paper's colours where it has them (Fig. 11: proposed blue, GVG red, OccMPC purple).
-CONTROLLERS: dict[str, Planner] = {
-    "cvf": Planner(_cvf, "tab:blue"),
-    "naive": Planner(_naive, "tab:green"),
-    "gvg": Planner(_gvg, "tab:red"),
-    "occmpc": Planner(_occmpc, "tab:purple"),
-    "straight": Planner(_straight, "tab:orange"),
+CONTROLLERS: dict[str, PlannerEntry] = {
+    "cvf": PlannerEntry(_cvf, "tab:blue"),
+    "naive": PlannerEntry(_naive, "tab:green"),
+    "gvg": PlannerEntry(_gvg, "tab:red"),
+    "occmpc": PlannerEntry(_occmpc, "tab:purple"),
+    "straight": PlannerEntry(_straight, "tab:orange"),
 }
-"""Planner name -> :class:`Planner`. A sweep's ``module:function`` planner joins it in the
+"""Planner name -> :class:`PlannerEntry`. A sweep's ``module:function`` planner joins it in the
 process that flies it."""
 
 

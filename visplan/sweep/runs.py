@@ -21,7 +21,7 @@ import numpy as np
 
 import visplan
 from visplan import metrics
-from visplan.baselines import CONTROLLERS, Planner
+from visplan.baselines import CONTROLLERS, PlannerEntry
 from visplan.compare import VIOLATIONS, VISIBILITY, path_length_m
 from visplan.fields.cvf import PlanningError
 from visplan.metrics import VIOLATION_TOL
@@ -125,7 +125,7 @@ def execute_run(run: RunSpec, cache: OrderedDict | None = None) -> dict[str, Any
     try:
         if run.planner not in CONTROLLERS:
             # A module:function planner joins the registry of the process that flies it.
-            CONTROLLERS[run.planner] = Planner(custom_planner(run.planner))
+            CONTROLLERS[run.planner] = PlannerEntry(custom_planner(run.planner))
         traj = visplan.simulate(scn, planner=run.planner)
     except (PlanningError, ScenarioError) as err:
         return {**failed_row(run, "refused", str(err)), **facts}
