@@ -241,11 +241,15 @@ def test_the_demand_is_the_largest_value_within_the_window(values, window_s, dt)
     t = np.arange(values.size) * dt
     model = TrackingModel(window_s=window_s)
     demand = model.demand(t, values, 2.0 * values, values[::-1].copy())
+    # A sample a rounding error from the window's edge may fall either side of it (t[k] - w and
+    # t[j] - t[k] round differently): the demand lies between the maxima over the window 1e-12 s
+    # narrower and 1e-12 s wider, and equals both wherever no sample sits on the edge.
     for k in range(values.size):
+        inside = np.abs(t - t[k]) <= window_s - 1e-12
+        inside[k] = True
         near = np.abs(t - t[k]) <= window_s + 1e-12
-        assert demand[k, 0] == values[near].max()
-        assert demand[k, 1] == 2.0 * values[near].max()
-        assert demand[k, 2] == values[::-1][near].max()
+        for column, series in enumerate((values, 2.0 * values, values[::-1])):
+            assert series[inside].max() <= demand[k, column] <= series[near].max()
 
 
 @given(direction=arrays(np.float64, 3, elements=st.floats(-1.0, 1.0)), axis=arrays(np.float64, 3, elements=st.floats(-1.0, 1.0)),
