@@ -26,8 +26,37 @@ _CAMERA_OPTIONS = ("distortion", "blur", "noise", "rng")
 
 
 def camera_view(scn: Scenario, y: Sequence[float] | np.ndarray, **options: Any) -> np.ndarray:
-    """Synthetic greyscale image ``(H, W) uint8`` seen from state ``y`` (see
-    :func:`visplan.render.camera_view`, which checks every argument)."""
+    """The synthetic onboard camera's greyscale picture from a state.
+
+    The scene as the camera sees it (pinhole, looking along the heading): the floor, the
+    obstacles' prisms and each PoI's AprilTag marker (:func:`visplan.render.camera_view`,
+    which checks every argument; build a :class:`visplan.render.Renderer` for many frames).
+
+    Args:
+        scn: the scenario.
+        y: the camera's state ``[x, y, z, yaw]`` (m, rad).
+        **options: ``distortion`` (five plumb-bob coefficients or ``None``), ``blur`` (px),
+            ``noise`` (grey levels), ``rng`` (a ``numpy.random.Generator`` for the noise).
+
+    Returns:
+        The picture ``(H, W)`` ``uint8``, of the scenario's camera resolution.
+
+    Raises:
+        VisplanError: naming the argument: another kind of ``scn``, a bad ``y``, an unknown
+            option or a value out of its range.
+
+    Examples:
+        >>> import visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> scn = load_bundled_scenario("default")
+        >>> image = visplan.camera_view(scn, scn.start)
+        >>> image.shape, image.dtype.name, bool((visplan.camera_view(scn, scn.start) == image).all())
+        ((324, 324), 'uint8', True)
+        >>> visplan.camera_view(scn, scn.start, zoom=2)
+        Traceback (most recent call last):
+        ...
+        visplan.errors.VisplanError: zoom: unknown option of camera_view (it takes distortion, blur, noise, rng)
+    """
     from visplan.render import camera_view as render_view
 
     for name in options:
@@ -37,12 +66,42 @@ def camera_view(scn: Scenario, y: Sequence[float] | np.ndarray, **options: Any) 
 
 
 def simulate(scn: Scenario, planner: str = "cvf", **options: Any) -> Trajectory:
-    """Fly the scenario ``scn`` with the controller ``planner`` (one of
-    ``visplan.baselines.CONTROLLERS``) and return the run (see :func:`visplan.simulate.simulate`
-    for ``options``: ``scene``, ``guarded``, ``guard_bound``, ``kernel``).
+    """Fly a scenario's whole mission with a registered planner.
 
     The arguments are checked first: anything but a valid scenario, a known planner and
-    options of the right kinds raises :class:`VisplanError` naming the argument.
+    options of the right kinds raises :class:`VisplanError` naming the argument. The CVF's
+    run checks its start and goal and flies with the discrete guard; a baseline flies as it
+    is, so that its violations show in the metrics.
+
+    Args:
+        scn: the scenario.
+        planner: a name in ``visplan.baselines.CONTROLLERS`` (``cvf``, ``naive``, ``gvg``,
+            ``occmpc``, ``straight`` and any registered since).
+        **options: ``scene`` (a shared :class:`visplan.fields.cvf.SceneGeometry`),
+            ``guarded`` and ``guard_bound`` (bools), ``kernel`` (``"c"``, ``"python"`` or
+            ``None``); :func:`visplan.simulate.simulate` says what each does.
+
+    Returns:
+        The run, with every constraint's margin per step in ``traj.margins``.
+
+    Raises:
+        ScenarioError: an invalid scenario or an unknown planner.
+        PlanningError: a start or goal the CVF refuses, naming it and the constraint.
+        VisplanError: an unknown option or one of the wrong kind.
+
+    Examples:
+        >>> import visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> scn = load_bundled_scenario("fig6_fov45")
+        >>> cvf, naive = visplan.simulate(scn), visplan.simulate(scn, planner="naive")
+        >>> cvf.reached, cvf.metrics["max_violation"]["fov_h"] <= 0.0  # the PoI stays in view
+        (True, True)
+        >>> naive.metrics["max_violation"]["fov_h"] > 0.0  # the naive field loses it
+        True
+        >>> visplan.simulate(scn, planner="fast")
+        Traceback (most recent call last):
+        ...
+        visplan.scenario.ScenarioError: planner: unknown planner 'fast'; choose from cvf, naive, ...
     """
     if not isinstance(scn, Scenario):
         raise VisplanError(f"expected a visplan.Scenario, got {type(scn).__name__}", "scn")

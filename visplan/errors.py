@@ -40,6 +40,21 @@ class VisplanError(ValueError):
     ``None`` when the message names what it is about itself; ``path`` is the file the input
     came from, when it came from one. ``str(err)`` is ``"field: message"`` (or the message
     alone); :meth:`located` puts the file in front.
+
+    It is a ``ValueError``, so code that caught that before the family existed still does.
+
+    Args:
+        message: what is wrong.
+        field: what it is wrong with, or ``None``.
+        path: the file the input came from, or ``None``.
+
+    Examples:
+        >>> import visplan
+        >>> err = visplan.VisplanError("must be positive, got -1.0", "standoff", "room.json")
+        >>> str(err), err.located()
+        ('standoff: must be positive, got -1.0', 'room.json: standoff: must be positive, got -1.0')
+        >>> isinstance(visplan.ScenarioError("standoff", "..."), visplan.VisplanError)
+        True
     """
 
     def __init__(self, message: str, field: str | None = None, path: str | os.PathLike[str] | None = None) -> None:
@@ -57,13 +72,25 @@ class VisplanError(ValueError):
         return _restore, (type(self), self.args), self.__dict__
 
     def with_path(self, path: str | os.PathLike[str]) -> Self:
-        """The same error, located in the file ``path``."""
+        """The same error, located in a file.
+
+        Args:
+            path: the file the input came from.
+
+        Returns:
+            A copy of this error with ``path`` set (this one is left as it was).
+        """
         located = copy.copy(self)
         located.path = os.fspath(path)
         return located
 
     def located(self) -> str:
-        """One line naming the file (when known) and the field: ``"a.json: start: ..."``."""
+        """The error on one line, as the command line prints it.
+
+        Returns:
+            ``"a.json: start: ..."``: the file (when known and not the field itself), the
+            field (when there is one) and the message.
+        """
         if self.path is None or self.path == self.field:
             return str(self)
         return f"{self.path}: {self}"

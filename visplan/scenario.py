@@ -86,6 +86,21 @@ class ScenarioError(VisplanError):
     ``field`` is a path into the file (``pois[0].position``, ``planner.dt``) or, for a
     file that cannot be read or parsed, the file name. ``path`` is the file the scenario
     came from, when it came from one. ``str(err)`` is ``"field: message"``.
+
+    Args:
+        field: the path into the file of the value at fault, or the file name.
+        message: what is wrong with it.
+        path: the file, when the scenario came from one.
+
+    Examples:
+        >>> import dataclasses, visplan
+        >>> from visplan.scenario import load_bundled_scenario, validate_scenario
+        >>> scn = dataclasses.replace(load_bundled_scenario("default"), standoff=-1.0)
+        >>> try:
+        ...     validate_scenario(scn)
+        ... except visplan.ScenarioError as err:
+        ...     print(repr(err.field), "|", err)
+        'standoff' | standoff: must be positive, got -1.0
     """
 
     field: str
@@ -374,7 +389,39 @@ def _tuple_length(hint: Any) -> int | None:
 
 @dataclass(frozen=True, kw_only=True)
 class Scenario:
-    """A whole scenario file. Build one with keywords; change one with ``replace``."""
+    """A whole scenario file. Build one with keywords; change one with ``replace``.
+
+    Sequences given (lists, arrays) are kept as tuples of floats, so a scenario is hashable and
+    equal to its loaded twin. Building one checks nothing: :func:`validate_scenario` does, and
+    :func:`load_scenario`, :func:`save_scenario` and :func:`visplan.simulate` call it.
+
+    Args:
+        workspace: the box the robot flies in.
+        input_bounds: ``wbar`` ``(vx, vy, vz, wyaw)`` [m/s, rad/s].
+        standoff: the radius kept from every PoI in the floor plan [m].
+        pois: the points that must stay in view.
+        start: the state ``[x, y, z, yaw]`` (m, m, m, rad) the run starts from.
+        goal: the state it ends at, when there is no ``mission``.
+        name: shown in the playground and the reports.
+        camera: default, the AI-deck's forward grey camera.
+        vehicle_radius: how far the robot's centre keeps from every obstacle [m].
+        obstacles: vertical prisms on the floor.
+        mission: legs, each to its goal watching its PoIs; default one leg ``start -> goal``.
+        planner: the planner's parameters (each with its default).
+
+    Examples:
+        >>> import visplan
+        >>> from visplan.scenario import Obstacle, Poi, Workspace
+        >>> scn = visplan.Scenario(
+        ...     workspace=Workspace(min=(-4, -4, 0), max=(4, 4, 2.5)), input_bounds=(0.5, 0.5, 0.2, 0.3),
+        ...     standoff=0.3, pois=(Poi("tag0", (3, 0, 1), tag_id=0),),
+        ...     obstacles=(Obstacle("box", ((0.5, -0.5), (1.5, -0.5), (1.5, 0.5), (0.5, 0.5))),),
+        ...     start=[-3, 2.5, 1, -0.4], goal=[2, 2.5, 1.2, -0.6])
+        >>> scn.start, scn.poi_ids
+        ((-3.0, 2.5, 1.0, -0.4), ('tag0',))
+        >>> scn.segments()[0].pois  # one leg watching every PoI
+        ('tag0',)
+    """
 
     workspace: Workspace
     input_bounds: tuple[float, float, float, float]
@@ -406,7 +453,11 @@ class Scenario:
         object.__setattr__(self, "mission", tuple(self.mission))
 
     def segments(self) -> tuple[MissionSegment, ...]:
-        """The legs to fly: the mission, or one leg to ``goal`` watching every PoI."""
+        """The legs to fly.
+
+        Returns:
+            The mission, or one leg to ``goal`` watching every PoI.
+        """
         if self.mission:
             return self.mission
         return (MissionSegment(goal=self.goal, pois=self.poi_ids),)
@@ -417,27 +468,59 @@ class Scenario:
         return tuple(p.id for p in self.pois)
 
     def poi(self, poi_id: str) -> Poi:
-        """The PoI with id ``poi_id``; ``ScenarioError`` naming ``poi_id`` and the known ids
-        otherwise."""
+        """The PoI of an id.
+
+        Args:
+            poi_id: the PoI's ``id``.
+
+        Returns:
+            The PoI.
+
+        Raises:
+            ScenarioError: field ``poi_id``, with the known ids, for an id that is not here.
+        """
         for p in self.pois:
             if p.id == poi_id:
                 return p
         raise _unknown_id("poi_id", poi_id, self.poi_ids)
 
     def obstacle(self, obstacle_id: str) -> Obstacle:
-        """The obstacle with id ``obstacle_id``; ``ScenarioError`` naming ``obstacle_id``
-        otherwise."""
+        """The obstacle of an id.
+
+        Args:
+            obstacle_id: the obstacle's ``id``.
+
+        Returns:
+            The obstacle.
+
+        Raises:
+            ScenarioError: field ``obstacle_id``, with the known ids, for an id that is not here.
+        """
         for o in self.obstacles:
             if o.id == obstacle_id:
                 return o
         raise _unknown_id("obstacle_id", obstacle_id, tuple(o.id for o in self.obstacles))
 
     def with_poi(self, poi: Poi) -> Scenario:
-        """A copy with the PoI of ``poi.id`` replaced by ``poi``, or ``poi`` appended."""
+        """A copy with one PoI changed or added.
+
+        Args:
+            poi: replaces the PoI of its ``id``, or is appended when there is none.
+
+        Returns:
+            The new scenario (not validated).
+        """
         return dataclasses.replace(self, pois=_replace_by_id(self.pois, poi))
 
     def with_obstacle(self, obstacle: Obstacle) -> Scenario:
-        """A copy with the obstacle of ``obstacle.id`` replaced, or ``obstacle`` appended."""
+        """A copy with one obstacle changed or added.
+
+        Args:
+            obstacle: replaces the obstacle of its ``id``, or is appended when there is none.
+
+        Returns:
+            The new scenario (not validated).
+        """
         return dataclasses.replace(self, obstacles=_replace_by_id(self.obstacles, obstacle))
 
 
@@ -1035,10 +1118,31 @@ def dumps_scenario(scn: Scenario) -> str:
 
 
 def save_scenario(scn: Scenario, path: str | os.PathLike[str]) -> Path:
-    """Validate ``scn`` and write it to ``path`` atomically; returns the path.
+    """Validate a scenario and write its file atomically.
 
     A reader (or an autosave interrupted half-way) never sees a truncated scenario
-    (:func:`visplan.atomic.write_atomic`; ``WriteError`` when it cannot be written).
+    (:func:`visplan.atomic.write_atomic`): the text goes to a temporary file beside ``path``,
+    renamed once whole.
+
+    Args:
+        scn: the scenario.
+        path: the file to write (``visplan-scenario`` version 1, docs/formats.md).
+
+    Returns:
+        The path written.
+
+    Raises:
+        ScenarioError: the first problem :func:`validate_scenario` finds (nothing is written).
+        visplan.atomic.WriteError: the file cannot be written (the previous one stays whole).
+
+    Examples:
+        >>> import pathlib, tempfile, visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> scn = load_bundled_scenario("fig6_fov45")
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = visplan.save_scenario(scn, pathlib.Path(tmp) / "fov45.json")
+        ...     print(path.name, visplan.load_scenario(path) == scn)
+        fov45.json True
     """
     return write_atomic(path, dumps_scenario(scn))
 
@@ -1113,7 +1217,33 @@ def read_text_file(path: str | os.PathLike[str], max_bytes: int) -> str:
 
 
 def load_scenario(path: str | os.PathLike[str]) -> Scenario:
-    """Read and validate the scenario file at ``path``; ``ScenarioError`` naming the field."""
+    """Read and validate a scenario file.
+
+    Admissibility is not checked: a start or goal that breaks a constraint still loads, so
+    that it can be shown and fixed (``visplan check`` says which constraint and by how much).
+
+    Args:
+        path: the file (``visplan-scenario`` version 1, docs/formats.md; at most
+            :data:`MAX_FILE_BYTES`).
+
+    Returns:
+        The scenario, defaults filled in.
+
+    Raises:
+        ScenarioError: naming the field at fault (``obstacles[2].polygon``), or the file for
+            one that cannot be read or is not JSON; ``err.path`` is the file.
+
+    Examples:
+        >>> import pathlib, tempfile, visplan
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = pathlib.Path(tmp) / "bad.json"
+        ...     _ = path.write_text('{"format": "visplan-scenario", "version": 1}')
+        ...     try:
+        ...         visplan.load_scenario(path)
+        ...     except visplan.ScenarioError as err:
+        ...         print(err, "| in", pathlib.Path(err.path).name)
+        workspace: missing | in bad.json
+    """
     return parse_scenario_text(read_text_file(path, MAX_FILE_BYTES), os.fspath(path))
 
 

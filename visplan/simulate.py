@@ -75,7 +75,34 @@ TRAJECTORY_VERSION = 1
 @dataclass
 class Trajectory:
     """A simulated run: ``state[k]`` at ``t[k]``; ``input[k]`` applied over ``[t[k], t[k+1])``
-    (one fewer input than states); ``active_pois[k]`` the PoIs watched at ``t[k]``."""
+    (one fewer input than states); ``active_pois[k]`` the PoIs watched at ``t[k]``.
+
+    :func:`visplan.simulate` and :func:`load_trajectory` make one; its file is the
+    ``visplan-trajectory`` of docs/formats.md (:meth:`to_json`, :meth:`from_json`).
+
+    Args:
+        scenario: the scenario flown.
+        planner: the registered planner's name (``visplan.baselines.CONTROLLERS``).
+        dt: the fixed step [s].
+        t: times ``(N,)`` [s], ``t[k] = k * dt``.
+        state: states ``(N, 4)`` ``[x, y, z, yaw]`` (m, rad).
+        input: inputs ``(N - 1, 4)`` ``[vx, vy, vz, wyaw]`` (m/s, rad/s).
+        active_pois: the ids of the PoIs watched at each state.
+        reached: whether the last goal was reached within ``t_max``.
+        time_to_goal: when it was [s], else ``None``.
+        metrics: ``max_violation`` per constraint (positive: broken) and the update times.
+        update_times_s: each step's controller time [s] (not stored in the file).
+        margins: each constraint's margin per step (not stored in the file).
+
+    Examples:
+        >>> import visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> traj = visplan.simulate(load_bundled_scenario("fig6_fov45"))
+        >>> traj.reached, traj.state.shape, traj.input.shape, traj.dt, float(traj.t[1])
+        (True, (668, 4), (667, 4), 0.02, 0.02)
+        >>> traj.metrics["max_violation"]["fov_h"] < 0  # the PoI stayed inside the horizontal FoV
+        True
+    """
 
     scenario: Scenario
     planner: str
@@ -93,7 +120,11 @@ class Trajectory:
     not stored in the file, which keeps only their maxima."""
 
     def to_json(self) -> dict:
-        """The trajectory file's content as a JSON-ready dict."""
+        """The trajectory file's content.
+
+        Returns:
+            A dict of JSON types (docs/formats.md), the scenario whole inside it.
+        """
         return {
             "format": TRAJECTORY_FORMAT,
             "version": TRAJECTORY_VERSION,
@@ -111,12 +142,33 @@ class Trajectory:
 
     @classmethod
     def from_json(cls, d: dict) -> Trajectory:
-        """Read a trajectory dict; raises :class:`ScenarioError` naming the bad field.
+        """Read a trajectory dict (:meth:`to_json`'s, or a file's JSON).
 
         Checks what every reader relies on: the scenario; ``t`` evenly spaced by ``dt`` from 0
         (docs/formats.md: the step is fixed) and at most ``MAX_STEPS`` steps; one state of four
         finite numbers per time, near the workspace, the yaw wrapped to [-pi, pi]; one input
         fewer (or none); one ``active_pois`` entry per state naming the scenario's PoIs.
+
+        Args:
+            d: the trajectory's JSON object.
+
+        Returns:
+            The trajectory, without per-step ``margins`` and ``update_times_s``.
+
+        Raises:
+            ScenarioError: naming the field at fault (``t[1]``, ``scenario.pois[0].position``).
+
+        Examples:
+            >>> import visplan
+            >>> from visplan.scenario import load_bundled_scenario
+            >>> d = visplan.simulate(load_bundled_scenario("fig6_fov45")).to_json()
+            >>> visplan.Trajectory.from_json(d).reached
+            True
+            >>> d["t"][1] = 0.5
+            >>> visplan.Trajectory.from_json(d)
+            Traceback (most recent call last):
+            ...
+            visplan.scenario.ScenarioError: t[1]: expected 1 * dt = 0.02 s (the step is fixed), got 0.5
         """
         if not isinstance(d, dict) or d.get("format") != TRAJECTORY_FORMAT:
             raise ScenarioError("format", f"expected {TRAJECTORY_FORMAT!r}")
@@ -266,7 +318,28 @@ def _active_pois(value, n_states: int, known: set[str]) -> list[list[str]]:
 
 def save_trajectory(traj: Trajectory, path: str | os.PathLike) -> Path:
     """Write a trajectory file atomically: a crash or a full disk half-way leaves the previous
-    file whole (:func:`visplan.atomic.write_atomic`; ``WriteError`` when it cannot be written)."""
+    file whole (:func:`visplan.atomic.write_atomic`).
+
+    Args:
+        traj: the run.
+        path: the file to write (``visplan-trajectory`` version 1, docs/formats.md).
+
+    Returns:
+        The path written.
+
+    Raises:
+        visplan.atomic.WriteError: the file cannot be written.
+
+    Examples:
+        >>> import pathlib, tempfile, visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> traj = visplan.simulate(load_bundled_scenario("fig6_fov45"), planner="naive")
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = visplan.save_trajectory(traj, pathlib.Path(tmp) / "naive.json")
+        ...     again = visplan.load_trajectory(path)
+        >>> again.planner, bool((again.state == traj.state).all()), again.metrics == traj.metrics
+        ('naive', True, True)
+    """
     return write_atomic(path, json.dumps(traj.to_json()) + "\n")
 
 
@@ -275,7 +348,28 @@ MAX_TRAJECTORY_BYTES = 100_000_000
 
 
 def load_trajectory(path: str | os.PathLike) -> Trajectory:
-    """Read a trajectory file; errors (:class:`ScenarioError`) name the file and the field."""
+    """Read a trajectory file (what ``visplan run --out`` and :func:`save_trajectory` write).
+
+    Args:
+        path: the file (at most :data:`MAX_TRAJECTORY_BYTES`).
+
+    Returns:
+        The trajectory, as :meth:`Trajectory.from_json` reads it.
+
+    Raises:
+        ScenarioError: naming the field (``state[12][3]``) and, in ``err.path``, the file.
+
+    Examples:
+        >>> import pathlib, tempfile, visplan
+        >>> with tempfile.TemporaryDirectory() as tmp:
+        ...     path = pathlib.Path(tmp) / "run.json"
+        ...     _ = path.write_text('{"format": "visplan-trajectory", "version": 2}')
+        ...     try:
+        ...         visplan.load_trajectory(path)
+        ...     except visplan.ScenarioError as err:
+        ...         print(err, "| in", pathlib.Path(err.path).name)
+        version: expected 1, got 2 | in run.json
+    """
     source = os.fspath(path)
     d = parse_json(read_text_file(path, MAX_TRAJECTORY_BYTES), source)
     try:

@@ -50,7 +50,23 @@ BATCH_STATES = 65_536
 
 
 class PlanningError(VisplanError):
-    """A start or goal the planner refuses; ``field`` names it (``start``, ``goal``, ...)."""
+    """A start, a goal or a state the planner refuses; ``field`` names it (``start``, ``goal``,
+    ``y``, ``Y[3]``, ...).
+
+    Args:
+        field: what is refused, as the caller named it.
+        message: why, with the constraint and by how much where there is one.
+
+    Examples:
+        >>> import math, visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> planner = visplan.Planner(load_bundled_scenario("default"))
+        >>> try:
+        ...     planner.check_start([-2.6, -2.5, 0.8, 0.902 - math.pi])  # facing away from the tag
+        ... except visplan.PlanningError as err:
+        ...     print(err.field, "|", err.message[:60])
+        start | not admissible: fov_h: PoI 'tag0' out of the horizontal FoV
+    """
 
     field: str
 
@@ -455,6 +471,32 @@ class Planner:
     Everything the planner keeps (its window, its height band, the admissibility tests of its
     guard, its start and goal checks) is the exact constraint tightened by the scenario's
     tracking margin (:class:`SceneGeometry`); metrics stay exact.
+
+    Building one checks nothing of the start or the goal: :meth:`check_start` and
+    :meth:`check_goal` do, and :func:`visplan.simulate` calls them before it flies.
+
+    Args:
+        scn: the scenario (obstacles, PoIs, camera, bounds, planner parameters).
+        segment: the leg to plan, its goal and watched PoIs; default ``scn.segments()[0]``.
+        reference_xy: ``(x, y)`` [m] of the modulation cell's reference point; default the
+            PoI's position for one PoI, else the goal's.
+        scene: the scenario's shared :class:`SceneGeometry`; default, built here.
+        kernel: ``"c"``, ``"python"`` or ``None`` (``$VISPLAN_KERNEL``, else ``"c"``): who
+            computes :meth:`velocity` and :meth:`velocity_batch`.
+
+    Raises:
+        PlanningError: field ``planner.tracking_margin``, for a tracking margin that leaves no
+            field of view or no room to fly in.
+
+    Examples:
+        >>> import visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> scn = load_bundled_scenario("default")
+        >>> planner = visplan.Planner(scn)
+        >>> planner.goal == scn.goal, planner.poi_ids
+        (True, ('tag0',))
+        >>> planner.velocity(scn.goal)  # at the goal the field is still
+        (0.0, 0.0, 0.0, 0.0)
     """
 
     def __init__(
@@ -792,10 +834,40 @@ class Planner:
 
     # -------------------------------------------------------------- the field
     def velocity(self, y: Sequence[float] | np.ndarray) -> tuple[float, float, float, float]:
-        """The bounded input ``w = [vx, vy, vz, wyaw]`` at state ``y = [x, y, z, yaw]`` (m, rad;
-        scalar path). Raises :class:`PlanningError` (field ``y``) for anything but four finite
-        numbers, a position more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one within
-        :data:`MIN_BEARING_DISTANCE_M` of straight above or below a watched PoI (no bearing to it)."""
+        """The bounded input ``w = [vx, vy, vz, wyaw]`` at one state (the scalar path).
+
+        It returns a tuple of four floats, where a controller's ``velocity(t_s, y)``
+        (:class:`CvfController`, :class:`visplan.baselines.Controller`) returns an array: this
+        is the field's hot path, about 2 us a call through the C kernel, and building an array
+        from the kernel's four floats would add about 0.25 us (15 %) to every call; the guard
+        and the simulation's loop use the floats as they are. ``np.asarray(w)`` makes one.
+
+        Args:
+            y: the state ``[x, y, z, yaw]`` (m, m, m, rad): four finite real numbers, a
+                sequence or an array of shape ``(4,)``.
+
+        Returns:
+            ``(vx, vy, vz, wyaw)`` (m/s, m/s, m/s, rad/s), each within the scenario's
+            ``input_bounds`` (the whole vector scaled by one factor, so its direction is kept).
+
+        Raises:
+            PlanningError: field ``y``, for anything but four finite real numbers, a position
+                more than ``MAX_WORKSPACE_SIDE_M`` outside the workspace, or one within
+                :data:`MIN_BEARING_DISTANCE_M` of straight above or below a watched PoI (no
+                bearing to it).
+
+        Examples:
+            >>> import visplan
+            >>> from visplan.scenario import load_bundled_scenario
+            >>> scn = load_bundled_scenario("default")
+            >>> w = visplan.Planner(scn).velocity(scn.start)
+            >>> [round(v, 3) for v in w]  # full speed along x, the yaw turning with the motion
+            [0.5, 0.087, 0.058, 0.102]
+            >>> visplan.Planner(scn).velocity([0.0, 0.0, 1.0])
+            Traceback (most recent call last):
+            ...
+            visplan.fields.cvf.PlanningError: y: expected a state [x, y, z, yaw] of 4 real numbers, got 3 values
+        """
         state = self._state(y)
         if self._field is None:
             c_kernel = self._c_kernel()
@@ -902,11 +974,32 @@ class Planner:
         return fx, fy
 
     def velocity_batch(self, Y: np.ndarray) -> np.ndarray:
-        """:meth:`velocity` over states ``(N, 4)`` (or one ``(4,)``), vectorised; returns ``(N, 4)``.
+        """:meth:`velocity` over many states, vectorised.
 
-        Works through :data:`BATCH_STATES` states at a time, so that its memory beyond the
-        result does not grow with ``N``. Raises :class:`PlanningError` (field ``Y`` or ``Y[i]``)
-        as :meth:`velocity` does, for another shape or the first bad state."""
+        On the C kernel the values are exactly :meth:`velocity`'s; on the Python reference they
+        agree to 1e-9 away from the switches of the hybrid height law. Works through
+        :data:`BATCH_STATES` states at a time, so that its memory beyond the result does not
+        grow with ``N``.
+
+        Args:
+            Y: states ``(N, 4)`` (or one ``(4,)``) of real numbers ``[x, y, z, yaw]`` (m, rad).
+
+        Returns:
+            The inputs ``(N, 4)`` [m/s, rad/s], row ``i`` at state ``Y[i]``.
+
+        Raises:
+            PlanningError: field ``Y`` for another shape or kind of array, ``Y[i]`` for the
+                first state :meth:`velocity` would refuse.
+
+        Examples:
+            >>> import visplan
+            >>> from visplan.scenario import load_bundled_scenario
+            >>> scn = load_bundled_scenario("default")
+            >>> planner = visplan.Planner(scn)
+            >>> W = planner.velocity_batch([scn.start, scn.goal])
+            >>> W.shape, W[0].tolist() == list(planner.velocity(scn.start)), W[1].tolist()
+            ((2, 4), True, [0.0, 0.0, 0.0, 0.0])
+        """
         try:
             Y = np.asarray(Y)
         except (TypeError, ValueError, OverflowError):
@@ -1001,6 +1094,23 @@ class CvfController:
     last position they were checked at within which they are known to hold
     (:meth:`Planner.planar_clearance`; ``guard_bound=True``): the guard decides the same either
     way.
+
+    Args:
+        planner: the CVF of the segment to fly.
+        dt_s: the simulation's fixed step [s] (the guard checks the state one step ahead).
+        max_halvings: halvings of the input tried before holding still.
+        guarded: ``False`` flies the field without the guard.
+        guard_bound: ``False`` checks every constraint at every step.
+
+    Examples:
+        >>> import visplan
+        >>> from visplan.scenario import load_bundled_scenario
+        >>> scn = load_bundled_scenario("default")
+        >>> controller = visplan.CvfController(visplan.Planner(scn), scn.planner.dt)
+        >>> controller.velocity(0.0, scn.start).round(3)
+        array([0.5  , 0.087, 0.058, 0.102])
+        >>> controller.guard_interventions  # the field kept every constraint by itself
+        0
     """
 
     def __init__(
@@ -1019,11 +1129,30 @@ class CvfController:
         """``(x, y, radius)`` [m]: a disc where the planar constraints hold (none at first)."""
 
     def velocity(self, t_s: float, y) -> np.ndarray:
+        """The guarded input over ``[t_s, t_s + dt_s)`` (:class:`visplan.baselines.Controller`).
+
+        Args:
+            t_s: the time [s] (unused: the field depends on the state alone).
+            y: the state ``[x, y, z, yaw]`` (m, rad), already checked (the simulation's own).
+
+        Returns:
+            ``[vx, vy, vz, wyaw]`` (m/s, rad/s), shape ``(4,)``: the field's input, halved as
+            often as the guard needed (zero when no halving keeps the state admissible).
+        """
         w = self.planner._velocity(float(y[0]), float(y[1]), float(y[2]), float(y[3]))
         return np.array(self.guard(y, w) if self.guarded else w)
 
     def guard(self, y, w) -> tuple[float, float, float, float]:
-        """The largest ``w / 2^j`` whose step keeps the state admissible."""
+        """The largest ``w / 2^j`` whose step keeps the state admissible.
+
+        Args:
+            y: the state ``[x, y, z, yaw]`` (m, rad).
+            w: the input to apply over one step ``dt_s`` [m/s, rad/s].
+
+        Returns:
+            ``w`` itself, ``w / 2^j`` for the smallest ``j <= max_halvings`` whose step stays
+            admissible without crossing the yaw barrier's pole, or zeros.
+        """
         planner = self.planner
         chi = planner.chi
         xi_now = None
