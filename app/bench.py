@@ -62,7 +62,7 @@ def drag_replan_ms(drags: int = 60, scenario: str = "default") -> dict[str, floa
     with tempfile.TemporaryDirectory() as workdir, processes, contextlib.redirect_stdout(io.StringIO()):
         app = Playground(doc, Path(workdir), host="127.0.0.1", port=_free_port(), compute=compute)
         try:
-            state = app.state
+            state = app.default_room.state
             if not wait_for(lambda: state.settled(), 120.0):
                 raise RuntimeError(f"the first plan did not finish: {state.published.error}")
             key = str(doc["obstacles"][0]["id"])

@@ -116,9 +116,9 @@ class Handlers(Protocol):
     def follow(self, client: viser.ClientHandle, name: str) -> None: ...
     def fork(self, client: viser.ClientHandle) -> None: ...
     def unfollow(self, client: viser.ClientHandle) -> None: ...
-    def set_time(self, client_id: int, t_s: float) -> None: ...
-    def set_playing(self, client_id: int, playing: bool) -> None: ...
-    def set_layer(self, client_id: int, name: str, on: bool) -> None: ...
+    def set_time(self, client: viser.ClientHandle, t_s: float) -> None: ...
+    def set_playing(self, client: viser.ClientHandle, playing: bool) -> None: ...
+    def set_layer(self, client: viser.ClientHandle, name: str, on: bool) -> None: ...
     def reset_view(self, client: viser.ClientHandle) -> None: ...
     def enter_home(self, client: viser.ClientHandle) -> None: ...
     def fix_pose(self, client: viser.ClientHandle) -> None: ...
@@ -533,7 +533,6 @@ def make_client_gui(
     """Every folder of one browser: status, room, timeline, camera view, charts, layers, and the
     scenario's controls (filled in later by :func:`sync_room_gui`)."""
     gui = client.gui
-    client_id = client.client_id
     # The controls sit in a column beside the 3-D view, not over it, and the status in a panel of
     # its own above them, so that no folder opened below can scroll it out of sight.
     main = gui.main_panel
@@ -592,18 +591,18 @@ def make_client_gui(
             gui.add_markdown(f"<small>{text}</small>")
         gui.add_image(legend_image(), label="Legend", format="png")
 
-    _on_edit(time_slider, order, lambda: partial(handlers.set_time, client_id, float(time_slider.value)))
+    _on_edit(time_slider, order, lambda: partial(handlers.set_time, client, float(time_slider.value)))
 
     _on_press(reset_view, order, lambda: partial(handlers.reset_view, client))
 
     _on_press(fix_pose, order, lambda: partial(handlers.fix_pose, client))
 
-    _on_press(play, order, lambda: partial(handlers.set_playing, client_id, True))
+    _on_press(play, order, lambda: partial(handlers.set_playing, client, True))
 
-    _on_press(pause, order, lambda: partial(handlers.set_playing, client_id, False))
+    _on_press(pause, order, lambda: partial(handlers.set_playing, client, False))
 
     for name, checkbox in layers.items():
-        _on_edit(checkbox, order, lambda n=name, c=checkbox: partial(handlers.set_layer, client_id, n, bool(c.value)))
+        _on_edit(checkbox, order, lambda n=name, c=checkbox: partial(handlers.set_layer, client, n, bool(c.value)))
     preset, file_name, saved, object_choice, pose, half_fov_h, half_fov_v, bounds, planner, baseline, editing = (
         _scenario_folders(client, handlers, presets, order)
     )

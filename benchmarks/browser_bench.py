@@ -58,7 +58,7 @@ from visplan_app.state import MoveObject, ReplaceDocument, SetBaseline, obstacle
 
 
 def _settled(app) -> bool:
-    return app.state.settled()
+    return app.default_room.state.settled()
 
 
 def measure_load(doc: dict, rooms: int, per_room: int, seconds: float) -> dict[str, float]:
@@ -113,7 +113,7 @@ def measure_view_updates(app, page, client, updates: int) -> dict[str, float]:
 
 
 def measure_updates(app, page, updates: int) -> dict[str, float]:
-    doc = app.state.document()
+    doc = app.default_room.state.document()
     obstacle = doc["obstacles"][0]
     key = str(obstacle["id"])
     ox, oy = obstacle_frames(doc)[key].origin_xy
@@ -124,7 +124,7 @@ def measure_updates(app, page, updates: int) -> dict[str, float]:
         before = canvas_pixels(page)
         offset = -0.15 if i % 2 == 0 else 0.0
         t0 = time.perf_counter()
-        app.state.record(MoveObject(ObjectRef("obstacle", key), (ox, oy + offset, 0.0), 0.0, final=False))
+        app.default_room.state.record(MoveObject(ObjectRef("obstacle", key), (ox, oy + offset, 0.0), 0.0, final=False))
         samples.append(_until_changed(page, before, t0, shot_s))
     return {
         "median_ms": 1e3 * statistics.median(samples),
@@ -315,7 +315,7 @@ def _expand(page, folder: str) -> None:
 
 def _move_obstacle(app, key: str, x_m: float, y_m: float, yaw_rad: float) -> None:
     """Move an obstacle as a released drag would (every browser's gizmo follows the edit)."""
-    app.state.record(MoveObject(ObjectRef("obstacle", key), (x_m, y_m, 0.0), yaw_rad, final=True))
+    app.default_room.state.record(MoveObject(ObjectRef("obstacle", key), (x_m, y_m, 0.0), yaw_rad, final=True))
 
 
 def _shoot(page, path: Path) -> Path:
@@ -360,7 +360,7 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
         page.wait_for_timeout(500)
     written.append(_shoot(page, out / "playground_overview.png"))
 
-    duration = app.state.published.plan.duration_s
+    duration = app.default_room.state.published.plan.duration_s
     app.views.update(client.client_id, t_s=0.55 * duration)
     _expand(page, "Charts")
     page.get_by_text("Camera view", exact=True).first.click()
@@ -370,22 +370,22 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     page.get_by_text("Camera view", exact=True).first.click()
     _expand(page, "Charts")
 
-    app.state.record(SetBaseline("naive"))
-    assert wait_until(page, lambda: app.state.published.plan.baseline is not None, 120.0)
+    app.default_room.state.record(SetBaseline("naive"))
+    assert wait_until(page, lambda: app.default_room.state.published.plan.baseline is not None, 120.0)
     page.wait_for_timeout(2500)
     written.append(_shoot(page, out / "playground_baseline_overlay.png"))
-    app.state.record(SetBaseline(None))
+    app.default_room.state.record(SetBaseline(None))
 
     # An invalid edit: the crate pushed over so that it hides the PoI from the goal.
-    doc = app.state.document()
+    doc = app.default_room.state.document()
     key = str(doc["obstacles"][0]["id"])
     ox, oy = obstacle_frames(doc)[key].origin_xy
     _move_obstacle(app, key, ox + 0.9, oy, 0.3)
-    assert wait_until(page, lambda: app.state.published.error is not None, 60.0)
+    assert wait_until(page, lambda: app.default_room.state.published.error is not None, 60.0)
     page.wait_for_timeout(2500)
     written.append(_shoot(page, out / "playground_invalid_edit.png"))
     _move_obstacle(app, key, ox, oy, 0.0)
-    assert wait_until(page, lambda: app.state.published.error is None, 60.0)
+    assert wait_until(page, lambda: app.default_room.state.published.error is None, 60.0)
 
     several = [
         name
@@ -394,11 +394,11 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     ]
     several.sort(key=lambda name: "virtual" not in name)
     if several:
-        app.state.record(ReplaceDocument(scenario_to_dict(load_bundled_scenario(several[0])), "preset"))
-        assert wait_until(page, lambda: app.state.document()["name"] == several[0] and _settled(app), 120.0)
+        app.default_room.state.record(ReplaceDocument(scenario_to_dict(load_bundled_scenario(several[0])), "preset"))
+        assert wait_until(page, lambda: app.default_room.state.document()["name"] == several[0] and _settled(app), 120.0)
         page.wait_for_timeout(3000)
         written.append(_shoot(page, out / "playground_virtual_obstacles.png"))
-        app.state.record(ReplaceDocument(scenario_to_dict(load_bundled_scenario(DEFAULT_PRESET)), "preset"))
+        app.default_room.state.record(ReplaceDocument(scenario_to_dict(load_bundled_scenario(DEFAULT_PRESET)), "preset"))
     page.close()
     if errors:
         print("console errors while taking screenshots:", *errors, sep="\n  ", file=sys.stderr)
@@ -439,7 +439,7 @@ def main(argv=None) -> int:
         app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
         browser = launch(playwright)
         try:
-            assert wait_for(lambda: app.state.published.plans_done >= 1, 120.0)
+            assert wait_for(lambda: app.default_room.state.published.plans_done >= 1, 120.0)
             errors: list[str] = []
             page, client = open_session(app, browser, errors, settle_ms=2000)
             drags = measure_mouse_drags(app, page, client, args.drags)

@@ -21,8 +21,9 @@ from viser import _messages as viser_messages
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_from_dict, scenario_to_dict
-from visplan_app.server import Playground, guard_gui_updates, wait_for
+from visplan_app.server import Playground, wait_for
 from visplan_app.state import PlaygroundState, SetHalfFov, SetValue, apply_edit, obstacle_frames
+from visplan_app.viser_adapter import guard_gui_updates
 from visplan_app.worker import WAITING_SAVE_S, PlannerPool
 
 CRATE = "/objects/obstacle_crate"
@@ -168,7 +169,7 @@ def test_gui_values_of_the_wrong_type_are_dropped_without_a_traceback(playground
     raw = RawClient(playground.port)
     try:
         assert wait_for(lambda: {"Gain k", "File name", "Load preset"} <= set(raw.controls), 120.0)
-        assert wait_for(lambda: playground.state.settled(), 120.0)
+        assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
         for label in ("Gain k", "Barrier mu", "File name", "Load preset", "Max vx [m/s]", "Time [s]"):
             for value in ("abc", [1, 2], {"a": 1}, None, [[]]):
                 raw.set_control(label, value)
@@ -177,7 +178,7 @@ def test_gui_values_of_the_wrong_type_are_dropped_without_a_traceback(playground
         raw.send("GuiUpdateMessage", uuid=gain, updates={"no_such_property": 1, "value": 1.5})
         raw.set_control("Gain k", 1.25)
         assert raw.socket.ping().wait(30.0)
-        assert wait_for(lambda: playground.state.settled() and playground.state.document()["planner"]["gain"] == 1.25,
+        assert wait_for(lambda: playground.default_room.state.settled() and playground.default_room.state.document()["planner"]["gain"] == 1.25,
                         120.0)
     finally:
         raw.close()

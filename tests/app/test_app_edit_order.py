@@ -14,13 +14,13 @@ def test_a_preset_press_then_a_slider_edit_leave_the_slider_s_value(tmp_path):
     raw = None
     try:
         raw, _ = connect(app)
-        assert wait_for(lambda: app.state.settled() and {"Load preset", "Gain k"} <= set(raw.controls), 120.0)
+        assert wait_for(lambda: app.default_room.state.settled() and {"Load preset", "Gain k"} <= set(raw.controls), 120.0)
         for k in range(8):
             gain = round(1.05 + 0.1 * k, 2)
             raw.set_control("Load preset", True)
             raw.set_control("Gain k", gain)
             assert raw.socket.ping().wait(30.0)
-            assert wait_for(lambda g=gain: app.state.settled() and app.state.document()["planner"]["gain"] == g, 60.0), (
+            assert wait_for(lambda g=gain: app.default_room.state.settled() and app.default_room.state.document()["planner"]["gain"] == g, 60.0), (
                 f"round {k}: the preset, pressed first, undid the gain {gain} sent after it"
             )
     finally:

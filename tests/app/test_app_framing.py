@@ -13,9 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
+from visplan_app.browsers import Panel
+from visplan_app.framing import NARROWEST_VIEW_ASPECT, camera_reported, fit_view, framing
 from visplan_app.layers import ERROR_LABEL_CHARS, error_label_text
 from visplan_app.panels import PANEL_WIDTH_PX
-from visplan_app.server import NARROWEST_VIEW_ASPECT, Panel, _camera_reported, _framing, fit_view
 
 
 def _pixels(position, look_at, points, fov_v_rad: float, width_px: float, height_px: float) -> np.ndarray:
@@ -93,12 +94,12 @@ def _report(panel: Panel, width_px: int, height_px: int, position=None) -> None:
     camera.image_width, camera.image_height = width_px, height_px
     if position is not None:
         camera.position = np.asarray(position, dtype=float)
-    _camera_reported(panel)
+    camera_reported(panel)
 
 
 def _docking_page(scene_dragging=()):
     doc = scenario_to_dict(load_bundled_scenario("default"))
-    initial = _framing(doc, math.radians(75.0), NARROWEST_VIEW_ASPECT)[0]
+    initial = framing(doc, math.radians(75.0), NARROWEST_VIEW_ASPECT)[0]
     panel = Panel(SimpleNamespace(camera=_Camera(initial, 1024, 768)), None, SimpleNamespace(dragging=set(scene_dragging)))  # type: ignore[arg-type]
     panel.drawn_doc = doc
     return panel, doc
@@ -113,9 +114,9 @@ def test_a_page_is_framed_for_its_docked_view_and_says_when_it_shows_that_view()
     # The panel docks: framed again for the narrower view, which the page has yet to show.
     _report(panel, 664, 768)
     assert panel.framed_view[1] == 664 / 768 and not panel.framing_shown
-    np.testing.assert_allclose(panel.client.camera.position, _framing(doc, math.radians(75.0), 664 / 768)[0])
+    np.testing.assert_allclose(panel.client.camera.position, framing(doc, math.radians(75.0), 664 / 768)[0])
     # A report sent before the page took the new camera does not count as showing it.
-    _report(panel, 664, 768, position=_framing(doc, math.radians(75.0), 1024 / 768)[0])
+    _report(panel, 664, 768, position=framing(doc, math.radians(75.0), 1024 / 768)[0])
     assert not panel.framing_shown
     _report(panel, 664, 768, position=panel.framed_view[0])
     assert panel.framing_shown

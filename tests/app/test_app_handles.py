@@ -45,7 +45,7 @@ def test_pose_handles_stand_above_their_poses_and_apart_from_each_other(points):
 @pytest.fixture
 def app(tmp_path):
     playground = Playground(scenario_to_dict(load_bundled_scenario("hw1_waypoints")), tmp_path, port=free_port())
-    assert wait_for(lambda: playground.state.settled(), 120.0)
+    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
     yield playground
     playground.stop()
 
@@ -54,7 +54,7 @@ def test_coincident_start_and_goal_get_two_handles_over_their_models(app):
     raw, handle = connect(app)
     try:
         scene = app.panels[handle.client_id].scene
-        doc = app.state.document()
+        doc = app.default_room.state.document()
         start, goal = scene.gizmos[ObjectRef("start")], scene.gizmos[ObjectRef("goal")]
         assert np.linalg.norm(np.subtract(doc["start"][:3], doc["goal"][:3])) < 0.1, "the scenario's start and goal coincide"
         assert np.linalg.norm(np.subtract(start.position, goal.position)) >= HANDLE_APART_M - 1e-9
@@ -71,25 +71,25 @@ def test_a_typed_pose_moves_the_object_exactly_and_its_handle_in_every_browser(a
     raw, handle = connect(app)
     other, other_handle = connect(app)
     try:
-        app.select(handle, "goal")
+        app.edits.select(handle, "goal")
         gui = app.panels[handle.client_id].gui
-        doc = app.state.document()
+        doc = app.default_room.state.document()
         assert [field.value for field in gui.pose[:3]] == pytest.approx([round(v, 3) for v in doc["goal"][:3]])
-        app.place(handle, "goal", (0.5, -0.25, 1.2, 90.0))
-        assert wait_for(lambda: app.state.settled() and app.state.document()["goal"][:3] == [0.5, -0.25, 1.2], 60.0)
-        assert app.state.document()["goal"][3] == pytest.approx(math.pi / 2)
+        app.edits.place(handle, "goal", (0.5, -0.25, 1.2, 90.0))
+        assert wait_for(lambda: app.default_room.state.settled() and app.default_room.state.document()["goal"][:3] == [0.5, -0.25, 1.2], 60.0)
+        assert app.default_room.state.document()["goal"][3] == pytest.approx(math.pi / 2)
         for h in (handle, other_handle):
             scene = app.panels[h.client_id].scene
             assert wait_for(lambda s=scene: np.allclose(s.object_pose(ObjectRef("goal"))[0], (0.5, -0.25, 1.2)), 10.0)
-        assert app.state.published.error is None or "goal" in app.state.published.error
+        assert app.default_room.state.published.error is None or "goal" in app.default_room.state.published.error
 
-        first = app.state.document()["obstacles"][0]
-        app.select(handle, f"obstacle: {first['id']}")
+        first = app.default_room.state.document()["obstacles"][0]
+        app.edits.select(handle, f"obstacle: {first['id']}")
         assert gui.pose[2].disabled and not gui.pose[3].disabled, "an obstacle's height is not its handle's"
         (x, y, _), _ = app.panels[handle.client_id].scene.object_pose(ObjectRef("obstacle", first["id"]))
-        app.place(handle, f"obstacle: {first['id']}", (x + 0.1, y, 0.0, 0.0))
+        app.edits.place(handle, f"obstacle: {first['id']}", (x + 0.1, y, 0.0, 0.0))
         moved = np.asarray(first["polygon"]) + (0.1, 0.0)
-        assert wait_for(lambda: app.state.settled() and np.allclose(app.state.document()["obstacles"][0]["polygon"], moved), 60.0)
+        assert wait_for(lambda: app.default_room.state.settled() and np.allclose(app.default_room.state.document()["obstacles"][0]["polygon"], moved), 60.0)
     finally:
         raw.close()
         other.close()
@@ -98,10 +98,10 @@ def test_a_typed_pose_moves_the_object_exactly_and_its_handle_in_every_browser(a
 def test_the_start_is_not_deleted_and_the_user_is_told(app):
     raw, handle = connect(app)
     try:
-        before = app.state.document()
-        app.delete(handle, "start")
+        before = app.default_room.state.document()
+        app.edits.delete(handle, "start")
         assert handle.notes and "start" in handle.notes[-1][1]
-        assert app.state.document() == before
+        assert app.default_room.state.document() == before
     finally:
         raw.close()
 
@@ -123,7 +123,7 @@ def test_only_the_chosen_object_has_whole_handles_and_taking_another_keeps_every
         assert not any(isinstance(ring, viser.TransformControlsHandle) for ring in scene.yaw_rings.values())
         for option, target in (("goal", ObjectRef("goal")), ("obstacle: crate", ObjectRef("obstacle", "crate"))):
             standing = {t: np.array(node.position) for t, node in scene.gizmos.items()}
-            app.select(handle, option)
+            app.edits.select(handle, option)
             assert scene.chosen == target
             assert [t for t, node in scene.gizmos.items() if _whole(node)] == [target]
             rings = [t for t, ring in scene.yaw_rings.items() if isinstance(ring, viser.TransformControlsHandle)]

@@ -26,10 +26,11 @@ from tests.browser.support import free_port
 from visplan.cli import main as cli_main
 from visplan.kernel import KERNEL_ENV
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
+from visplan_app.network import OriginPolicy
 from visplan_app.panels import BOUND_SLIDERS, FOV_RANGE_DEG, PLANNER_SLIDERS, STATUS_MARK, status_text
 from visplan_app.plan import compute_plan
 from visplan_app.rooms import RoomLimits, Rooms
-from visplan_app.server import OriginPolicy, Playground, wait_for
+from visplan_app.server import Playground, wait_for
 from visplan_app.state import (
     SLOW_MARK,
     History,
@@ -115,7 +116,7 @@ def test_a_raw_client_reads_and_writes_nothing_outside_the_workdir_and_values_ke
     raw = None
     try:
         raw, handle = connect(app)
-        assert wait_for(lambda: app.state.settled() and raw.has_gizmo(CRATE) and "Barrier mu" in raw.controls, 120.0)
+        assert wait_for(lambda: app.default_room.state.settled() and raw.has_gizmo(CRATE) and "Barrier mu" in raw.controls, 120.0)
         opens.active = True
         escapes = [
             "../outside/secret",
@@ -147,12 +148,12 @@ def test_a_raw_client_reads_and_writes_nothing_outside_the_workdir_and_values_ke
         raw.set_control("Time [s]", float("nan"))
         raw.drag(CRATE, (float("nan"), 0.0, 0.0), phase="start")
         raw.drag(CRATE, (1e9, -1e9, 0.5), phase="end")
-        doc_of = app.state.document
+        doc_of = app.default_room.state.document
         assert wait_for(
             lambda: doc_of()["planner"]["mu"] == MU_RANGE[1]
             and doc_of()["input_bounds"][0] == VX_RANGE[0]
             and doc_of()["camera"].get("half_fov_h") == pytest.approx(math.radians(FOV_RANGE_DEG[1]))
-            and app.state.settled(),
+            and app.default_room.state.settled(),
             120.0,
         )
         # A last round trip, so that every message above has been handled.
@@ -255,19 +256,19 @@ def endless_room(tmp_path, time_limit_s: float, monkeypatch):
     app = Playground(default_doc(), tmp_path, port=free_port(), compute=compute, time_limit_s=time_limit_s)
     editor, editor_handle = connect(app)
     watcher, watcher_handle = connect(app)
-    assert wait_for(lambda: app.state.settled(), 120.0)
+    assert wait_for(lambda: app.default_room.state.settled(), 120.0)
     (tmp_path / "scenarios" / "endless.json").write_text(json.dumps(endless_doc()))
     return app, compute, (editor, editor_handle), (watcher, watcher_handle)
 
 
 def scrub_while_planning(app: Playground, watcher: Handle) -> float:
     """Scrub the watcher's timeline while the room plans; the seconds until it is drawn."""
-    published = app.state.published
+    published = app.default_room.state.published
     assert wait_for(lambda: published.planning_since_s is not None and time.monotonic() - published.planning_since_s > 0.3, 60.0)
     panel = app.panels[watcher.client_id]
     t_s = round(0.5 * published.plan.duration_s, 2)
     start = time.monotonic()
-    app.set_time(watcher.client_id, t_s)
+    app.edits.set_time(panel.client, t_s)
     assert wait_for(lambda: panel.drawn_t_s == t_s, 30.0)
     answered_s = time.monotonic() - start
     assert published.planning_since_s is not None, "the scrub was drawn while the plan still ran"
@@ -277,15 +278,15 @@ def scrub_while_planning(app: Playground, watcher: Handle) -> float:
 def test_an_endless_plan_yields_to_a_newer_edit_while_another_browser_scrubs(tmp_path, monkeypatch):
     app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, 600.0, monkeypatch)
     try:
-        app.load_file(editor_handle, "endless.json")
+        app.edits.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
         started = time.monotonic()
-        app.preset(editor_handle, "default")
-        assert wait_for(lambda: app.state.settled() and app.state.published.plan.scenario.name == "default", 120.0)
+        app.edits.preset(editor_handle, "default")
+        assert wait_for(lambda: app.default_room.state.settled() and app.default_room.state.published.plan.scenario.name == "default", 120.0)
         print(f"\nscrub answered in {1e3 * answered_s:.0f} ms during the plan; the newer edit planned "
               f"{time.monotonic() - started:.2f} s after it came")
         assert ("endless", "Cancelled") in compute.outcomes and ("endless", "done") not in compute.outcomes
-        assert app.state.published.error is None
+        assert app.default_room.state.published.error is None
         assert not (tmp_path / SLOW_MARK).exists(), "a plan given up for an edit is not one that ran too long"
     finally:
         editor.close()
@@ -300,13 +301,13 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
     # and one well short of the crawl, which the Python reference flies in about 2.7 s here.
     app, compute, (editor, editor_handle), (watcher, watcher_handle) = endless_room(tmp_path, 1.5, monkeypatch)
     try:
-        app.load_file(editor_handle, "endless.json")
+        app.edits.load_file(editor_handle, "endless.json")
         answered_s = scrub_while_planning(app, watcher_handle)
         panel = app.panels[watcher_handle.client_id]
         assert wait_for(lambda: "planning..." in panel.gui.status.content, 30.0)
-        assert wait_for(lambda: app.state.settled(), 120.0)
+        assert wait_for(lambda: app.default_room.state.settled(), 120.0)
         print(f"\nscrub answered in {1e3 * answered_s:.0f} ms during the plan")
-        published = app.state.published
+        published = app.default_room.state.published
         assert compute.outcomes[-1] == ("endless", "Cancelled")
         assert "time limit of 1.5 s" in published.error and published.plan.scenario.name == "default"
         assert wait_for(lambda: "time limit" in panel.gui.status.content and "planning..." not in panel.gui.status.content, 30.0)
@@ -321,12 +322,12 @@ def test_an_endless_plan_stops_at_the_time_limit_and_a_restart_opens_it_paused(t
     doc = json.loads((tmp_path / "autosave.json").read_text())
     again = Playground(doc, tmp_path, port=free_port(), compute=compute, time_limit_s=1.0)
     try:
-        assert wait_for(lambda: again.state.settled(), 60.0)
+        assert wait_for(lambda: again.default_room.state.settled(), 60.0)
         assert compute.outcomes == [], "the document that ran past the limit is not planned at start"
-        assert again.state.published.error.startswith("planning is paused")
-        assert again.state.published.doc["name"] == "endless", "it is shown, to be edited"
-        again.state.record(ReplaceDocument(default_doc(), "preset default"))
-        assert wait_for(lambda: again.state.settled() and compute.outcomes == [("default", "done")], 60.0)
+        assert again.default_room.state.published.error.startswith("planning is paused")
+        assert again.default_room.state.published.doc["name"] == "endless", "it is shown, to be edited"
+        again.default_room.state.record(ReplaceDocument(default_doc(), "preset default"))
+        assert wait_for(lambda: again.default_room.state.settled() and compute.outcomes == [("default", "done")], 60.0)
     finally:
         again.stop()
 
@@ -479,18 +480,18 @@ def test_ids_that_would_share_a_scene_node_or_cannot_be_sent_are_refused_and_oth
     raw = None
     try:
         raw, handle = connect(app)
-        assert wait_for(lambda: app.state.settled() and raw.has_gizmo(CRATE), 120.0)
+        assert wait_for(lambda: app.default_room.state.settled() and raw.has_gizmo(CRATE), 120.0)
         for name, ids in (("clash", ("a.b", "a_b")), ("surrogate", ("\ud800", "b")), ("apart", ("a.b", "a-b"))):
             doc = default_doc()
             doc["name"] = name
             doc["obstacles"][0]["id"], doc["obstacles"][1]["id"] = ids
             (tmp_path / "scenarios" / f"{name}.json").write_text(json.dumps(doc))
         for name in ("clash", "surrogate"):
-            app.load_file(handle, name)
+            app.edits.load_file(handle, name)
             title, body = handle.notes[-1]
             assert title == "Load failed" and "obstacles[" in body and body.isprintable()
-        app.load_file(handle, "apart")
-        assert wait_for(lambda: app.state.settled() and app.state.document()["name"] == "apart", 120.0)
+        app.edits.load_file(handle, "apart")
+        assert wait_for(lambda: app.default_room.state.settled() and app.default_room.state.document()["name"] == "apart", 120.0)
         assert wait_for(lambda: raw.has_gizmo("/objects/obstacle_a_b") and raw.has_gizmo("/objects/obstacle_a-b"), 60.0)
         assert not raw.closed.is_set() and raw.errors == []
     finally:

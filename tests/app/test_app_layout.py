@@ -78,7 +78,7 @@ def test_the_nearest_admissible_pose_is_admissible_and_nothing_nearer_is(dx_m):
 @pytest.fixture
 def app(tmp_path):
     playground = Playground(scenario_to_dict(load_bundled_scenario("default")), tmp_path, port=free_port())
-    assert wait_for(lambda: playground.state.settled(), 120.0)
+    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
     yield playground
     playground.stop()
 
@@ -89,22 +89,22 @@ def test_one_click_moves_an_inadmissible_goal_to_the_offered_pose_and_the_plan_f
         panel = app.panels[handle.client_id]
         assert wait_for(lambda: "Check my layout: start: " in panel.gui.layout.content, 30.0)
         assert not panel.gui.fix_pose.visible
-        before_plan = app.state.published.plan
-        app.state.record(ReplaceDocument(_crate_pushed(0.0), "start"))
-        doc = app.state.document()
+        before_plan = app.default_room.state.published.plan
+        app.default_room.state.record(ReplaceDocument(_crate_pushed(0.0), "start"))
+        doc = app.default_room.state.document()
         ox, oy = obstacle_frames(doc)["crate"].origin_xy
-        app.state.record(MoveObject(ObjectRef("obstacle", "crate"), (ox + 0.9, oy, 0.0), 0.0, final=True))
-        assert wait_for(lambda: app.state.settled() and app.state.published.error is not None, 60.0), app.state.document()["obstacles"]
+        app.default_room.state.record(MoveObject(ObjectRef("obstacle", "crate"), (ox + 0.9, oy, 0.0), 0.0, final=True))
+        assert wait_for(lambda: app.default_room.state.settled() and app.default_room.state.published.error is not None, 60.0), app.default_room.state.document()["obstacles"]
         assert wait_for(lambda: panel.fix is not None and panel.gui.fix_pose.visible, 30.0)
         assert "goal" in panel.gui.fix_pose.label and " m away)" in panel.gui.fix_pose.label
         assert "broken by" in panel.gui.layout.content
-        kept = app.state.published.plan
+        kept = app.default_room.state.published.plan
         assert kept is not None and kept.version <= before_plan.version + 1, "the last valid plan stays"
         fix = panel.fix
-        app.fix_pose(handle)
-        assert wait_for(lambda: app.state.settled() and app.state.published.error is None, 60.0), app.state.published.error
-        assert app.state.document()["goal"] == pytest.approx(list(fix.pose))
+        app.edits.fix_pose(handle)
+        assert wait_for(lambda: app.default_room.state.settled() and app.default_room.state.published.error is None, 60.0), app.default_room.state.published.error
+        assert app.default_room.state.document()["goal"] == pytest.approx(list(fix.pose))
         assert wait_for(lambda: not panel.gui.fix_pose.visible and "broken" not in panel.gui.layout.content, 30.0)
-        assert copy.deepcopy(app.state.published.plan.scenario.goal) == pytest.approx(fix.pose)
+        assert copy.deepcopy(app.default_room.state.published.plan.scenario.goal) == pytest.approx(fix.pose)
     finally:
         raw.close()

@@ -42,7 +42,7 @@ def rss_mb() -> float:
 def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: float = 10.0) -> dict:
     """Drive ``app`` with raw clients from a child process; the child's summary, plus the RSS
     samples (MB, one a second) taken here meanwhile."""
-    crate = app.state.document()["obstacles"][0]
+    crate = app.default_room.state.document()["obstacles"][0]
     origin = np.mean(np.asarray(crate["polygon"], dtype=float), axis=0)
     samples: list[float] = []
     done = threading.Event()
@@ -72,7 +72,7 @@ def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: flo
 def app(tmp_path):
     doc = scenario_to_dict(load_bundled_scenario("default"))
     playground = Playground(doc, tmp_path, port=free_port())
-    assert wait_for(lambda: playground.state.settled(), 120.0)
+    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
     yield playground
     playground.stop()
 

@@ -57,7 +57,7 @@ def scrub(app: Playground, handle: Handle, t_s: float) -> float:
     """Set a browser's timeline to ``t_s``; the seconds until it is drawn."""
     panel = app.panels[handle.client_id]
     started = time.monotonic()
-    app.set_time(handle.client_id, t_s)
+    app.edits.set_time(panel.client, t_s)
     assert wait_for(lambda: panel.drawn_t_s == t_s, 30.0, 0.001)
     return time.monotonic() - started
 
@@ -110,7 +110,7 @@ def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_r
     try:
         editor, _ = connect(app)
         watcher, watcher_handle = connect(app, "?room=other")
-        room_a, room_b = app.state, app.room("other").state
+        room_a, room_b = app.default_room.state, app.room("other").state
         assert app.panels[watcher_handle.client_id].room.state is room_b
         assert wait_for(lambda: room_a.settled() and room_b.settled(), 120.0)
         scrubs = []
@@ -152,7 +152,7 @@ def test_a_geometry_build_past_the_time_limit_is_stopped_and_the_server_answers(
     watcher = None
     try:
         watcher, handle = connect(app)
-        state = app.state
+        state = app.default_room.state
         assert wait_for(state.settled, 120.0)
         state.record(ReplaceDocument(doc, "test"))
         assert wait_for(lambda: state.published.planning_since_s is not None, 30.0, 0.001)
@@ -192,7 +192,7 @@ def test_a_baseline_never_holds_up_the_next_plan_and_a_newer_edit_gives_it_up(tm
     client = None
     try:
         client, handle = connect(app)
-        state = app.state
+        state = app.default_room.state
         panel = app.panels[handle.client_id]
         assert wait_for(state.settled, 120.0)
         state.record(SetBaseline("occmpc"))

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from visplan.cli import main as cli_main
-from visplan_app.server import is_loopback, served_url
+from visplan_app.network import is_loopback, served_url
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -12,10 +12,12 @@ import pytest
 from tests.browser.rawclient import RawClient
 from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app import server
+from visplan_app import edits
+from visplan_app.browsers import read_only_text
+from visplan_app.network import page_query
 from visplan_app.plan import ObjectRef
 from visplan_app.rooms import RoomLimit, RoomLimits
-from visplan_app.server import Playground, page_query, read_only_text, wait_for
+from visplan_app.server import Playground, wait_for
 from visplan_app.state import scenario_file, suggested_file_name
 
 
@@ -39,7 +41,7 @@ class Handle:
 def app(tmp_path_factory):
     doc = scenario_to_dict(load_bundled_scenario("default"))
     playground = Playground(doc, tmp_path_factory.mktemp("workdir"), port=free_port(), limits=RoomLimits(max_rooms=5))
-    assert wait_for(lambda: playground.state.settled(), 120.0)
+    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
     yield playground
     playground.stop()
 
@@ -65,16 +67,16 @@ def test_the_page_query_names_the_room_and_the_followed_room():
 
 
 def test_save_and_load_stay_inside_the_scenarios_folder(app, browser):
-    app.save_file(browser, "mine")
+    app.edits.save_file(browser, "mine")
     saved = app.workdir / "scenarios" / "mine.json"
-    assert json.loads(saved.read_text()) == app.state.document()
+    assert json.loads(saved.read_text()) == app.default_room.state.document()
     assert browser.notes[-1][0] == "Saved"
     for name in ("../evil", "/tmp/evil.json", "..\\evil"):
-        app.save_file(browser, name)
+        app.edits.save_file(browser, name)
         assert browser.notes[-1][0] == "Save failed"
     assert not (app.workdir / "evil.json").exists() and not (app.workdir.parent / "evil.json").exists()
     assert sorted(p.name for p in (app.workdir / "scenarios").iterdir()) == ["mine.json"]
-    app.load_file(browser, "../autosave")
+    app.edits.load_file(browser, "../autosave")
     assert browser.notes[-1][0] == "Load failed"
     gui = app.panels[browser.client_id].gui
     assert "saved" in gui.saved.label.lower() and "mine.json" in gui.saved.options
@@ -82,24 +84,24 @@ def test_save_and_load_stay_inside_the_scenarios_folder(app, browser):
 
 def test_save_asks_before_it_overwrites_and_a_failed_write_shows_no_server_path(app, browser, monkeypatch):
     target = app.workdir / "scenarios" / "twice.json"
-    app.save_file(browser, "twice")
-    assert browser.notes[-1][0] == "Saved" and json.loads(target.read_text()) == app.state.document()
+    app.edits.save_file(browser, "twice")
+    assert browser.notes[-1][0] == "Saved" and json.loads(target.read_text()) == app.default_room.state.document()
     target.write_text("{}")
-    app.save_file(browser, "twice")
+    app.edits.save_file(browser, "twice")
     title, body = browser.notes[-1]
     assert title == "Overwrite?" and "scenarios/twice.json exists" in body and "press Save again" in body
     assert target.read_text() == "{}", "nothing is overwritten on the first Save"
-    app.save_file(browser, "twice")
-    assert browser.notes[-1][0] == "Saved" and json.loads(target.read_text()) == app.state.document()
+    app.edits.save_file(browser, "twice")
+    assert browser.notes[-1][0] == "Saved" and json.loads(target.read_text()) == app.default_room.state.document()
     target.write_text("{}")
-    monkeypatch.setattr(server, "OVERWRITE_WINDOW_S", 0.0)
-    app.save_file(browser, "twice")
-    app.save_file(browser, "twice")
+    monkeypatch.setattr(edits, "OVERWRITE_WINDOW_S", 0.0)
+    app.edits.save_file(browser, "twice")
+    app.edits.save_file(browser, "twice")
     assert browser.notes[-1][0] == "Overwrite?" and target.read_text() == "{}", "a late second Save asks again"
     monkeypatch.undo()
     (app.workdir / "scenarios" / "folder.json").mkdir()
-    app.save_file(browser, "folder")
-    app.save_file(browser, "folder")
+    app.edits.save_file(browser, "folder")
+    app.edits.save_file(browser, "folder")
     title, body = browser.notes[-1]
     assert title == "Save failed" and body.startswith("scenarios/folder.json: ")
     assert str(app.workdir) not in body and ".tmp" not in body and "Errno" not in body
@@ -110,18 +112,18 @@ def test_the_file_name_follows_the_loaded_scenario_in_each_browser(app, browser)
     try:
         gui, other_gui = app.panels[browser.client_id].gui, app.panels[other.client_id].gui
         assert wait_for(lambda: other_gui.file_name.value == "default", 30.0)
-        app.preset(browser, "fig6_fov45")
+        app.edits.preset(browser, "fig6_fov45")
         name = scenario_to_dict(load_bundled_scenario("fig6_fov45"))["name"]
         assert wait_for(lambda: gui.file_name.value == suggested_file_name({"name": name}), 60.0)
         assert other_gui.file_name.value == "default", "another room's browser keeps its own name"
         other_gui.file_name.value = "my_copy"
-        app.preset(other, "default")
+        app.edits.preset(other, "default")
         assert wait_for(lambda: app.room("names").state.settled(), 60.0)
         assert other_gui.file_name.value == "my_copy", "the same scenario name leaves a typed name alone"
     finally:
         raw.close()
-        app.preset(browser, "default")
-        assert wait_for(lambda: app.state.document()["name"] == "default" and app.state.settled(), 120.0)
+        app.edits.preset(browser, "default")
+        assert wait_for(lambda: app.default_room.state.document()["name"] == "default" and app.default_room.state.settled(), 120.0)
 
 
 @pytest.mark.parametrize(
@@ -137,29 +139,29 @@ def test_suggested_file_names_are_names_the_save_accepts(name, stem, tmp_path):
 def test_load_replaces_the_scenario_of_the_room(app, browser):
     other = scenario_to_dict(load_bundled_scenario("fig6_fov45"))
     (app.workdir / "scenarios" / "other.json").write_text(json.dumps(other))
-    app.load_file(browser, "other")
-    assert wait_for(lambda: app.state.document()["name"] == other["name"] and app.state.settled(), 120.0)
-    assert app.state.published.plan.scenario.name == other["name"]
-    app.preset(browser, "default")
-    assert wait_for(lambda: app.state.document()["name"] == "default" and app.state.settled(), 120.0)
+    app.edits.load_file(browser, "other")
+    assert wait_for(lambda: app.default_room.state.document()["name"] == other["name"] and app.default_room.state.settled(), 120.0)
+    assert app.default_room.state.published.plan.scenario.name == other["name"]
+    app.edits.preset(browser, "default")
+    assert wait_for(lambda: app.default_room.state.document()["name"] == "default" and app.default_room.state.settled(), 120.0)
 
 
 def test_a_broken_file_is_refused_with_its_field(app, browser):
     bad = scenario_to_dict(load_bundled_scenario("default"))
     bad["pois"][0]["position"] = ["high", 0, 1]
     (app.workdir / "scenarios" / "bad.json").write_text(json.dumps(bad))
-    before = app.state.document()
-    app.load_file(browser, "bad")
+    before = app.default_room.state.document()
+    app.edits.load_file(browser, "bad")
     title, body = browser.notes[-1]
     assert title == "Load failed" and "pois[0].position" in body
-    assert app.state.document() == before
+    assert app.default_room.state.document() == before
 
 
 def test_download_sends_the_current_scenario_as_json(app, browser):
-    app.download(browser)
+    app.edits.download(browser)
     filename, content = browser.files[-1]
     assert filename == "default.json"
-    assert json.loads(content) == app.state.document()
+    assert json.loads(content) == app.default_room.state.document()
 
 
 CRATE = "/objects/obstacle_crate"
@@ -197,9 +199,9 @@ def test_rooms_follow_and_fork(app):
         assert room_o.state.published.plan is other_plan and room_o.state.document() == other_doc
 
         # A follower's edit is refused; a fork copies the room and is its own afterwards.
-        app.add_obstacle(follower_handle)
+        app.edits.add_obstacle(follower_handle)
         assert follower_handle.notes[-1][0] == "Read-only"
-        app.fork(follower_handle)
+        app.edits.fork(follower_handle)
         room_s = app.room("student")
         assert wait_for(lambda: room_s.state.settled() and room_s.state.document() == room_t.state.document(), 120.0)
         assert not panel_f.following and panel_f.room is room_s
@@ -218,7 +220,7 @@ def test_past_the_room_limit_a_browser_is_told_and_stays_where_it_is(app, browse
     with pytest.raises(RoomLimit):
         for i in range(10):
             app.room(f"fill{i}")
-    app.join(browser, "one-too-many")
+    app.edits.join(browser, "one-too-many")
     title, body = browser.notes[-1]
     assert title == "Room" and "rooms are open, the limit" in body
     assert app.panels[browser.client_id].room.name == "default"

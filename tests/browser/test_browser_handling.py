@@ -39,7 +39,7 @@ HANDLED = [ObjectRef("start"), ObjectRef("goal"), ObjectRef("poi", "tag0"), Obje
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     playground = start_playground(None, "127.0.0.1", free_port(), tmp_path_factory.mktemp("workdir"))
-    assert wait_for(lambda: playground.state.published.plans_done >= 1, 120.0), playground.state.published.error
+    assert wait_for(lambda: playground.default_room.state.published.plans_done >= 1, 120.0), playground.default_room.state.published.error
     yield playground
     playground.stop()
 

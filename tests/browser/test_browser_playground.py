@@ -56,7 +56,7 @@ def fault() -> SwitchableFault:
 @pytest.fixture(scope="module")
 def app(tmp_path_factory, fault):
     playground = start_playground(None, "127.0.0.1", free_port(), tmp_path_factory.mktemp("workdir"), compute=fault)
-    assert wait_for(lambda: playground.state.published.plans_done >= 1, 120.0), playground.state.published.error
+    assert wait_for(lambda: playground.default_room.state.published.plans_done >= 1, 120.0), playground.default_room.state.published.error
     yield playground
     playground.stop()
 
@@ -71,7 +71,7 @@ def session(app, browser):
 
 
 def _settled(app) -> bool:
-    return app.state.settled()
+    return app.default_room.state.settled()
 
 
 def _expand(page, folder: str) -> None:
@@ -116,7 +116,7 @@ def test_page_loads_without_errors_and_draws_the_scene(session):
 
 def test_dragging_an_obstacle_gizmo_replans(app, session):
     page, errors, client = session
-    scn = app.state.published.plan.scenario
+    scn = app.default_room.state.published.plan.scenario
     obstacle = scn.obstacles[0]
     take_handle(page, app, client, ObjectRef("obstacle", obstacle.id))
     gizmo = app.panels[client.client_id].scene.gizmos[ObjectRef("obstacle", obstacle.id)]
@@ -126,18 +126,18 @@ def test_dragging_an_obstacle_gizmo_replans(app, session):
     away = origin[:2] - np.asarray(scn.pois[0].position[:2])
     axis = int(np.argmax(np.abs(away)))
     e_axis = np.eye(3)[axis]
-    before_plan = app.state.published.plan
+    before_plan = app.default_room.state.published.plan
     before_pixels = canvas_pixels(page)
     box = scene_canvas(page).bounding_box()
     grab = project(client, origin + 0.45 * e_axis, box["width"], box["height"])
     drop = project(client, origin + (0.45 + 0.3 * np.sign(away[axis])) * e_axis, box["width"], box["height"])
     drag(page, (box["x"] + grab[0], box["y"] + grab[1]), (box["x"] + drop[0], box["y"] + drop[1]))
-    assert wait_until(page, lambda: _settled(app) and app.state.published.plan is not before_plan, 60.0)
+    assert wait_until(page, lambda: _settled(app) and app.default_room.state.published.plan is not before_plan, 60.0)
     moved = np.asarray(gizmo.position, dtype=float)
     assert (moved[axis] - origin[axis]) * np.sign(away[axis]) > 0.15, "the gizmo moved along its axis"
     assert abs(moved[1 - axis] - origin[1 - axis]) < 1e-6
-    plan = app.state.published.plan
-    assert app.state.published.error is None
+    plan = app.default_room.state.published.plan
+    assert app.default_room.state.published.error is None
     assert plan.scenario.obstacle(obstacle.id).polygon != obstacle.polygon
     n = min(len(plan.state), len(before_plan.state))
     assert len(plan.state) != len(before_plan.state) or not np.allclose(plan.state[:n], before_plan.state[:n])
@@ -153,7 +153,7 @@ def test_moving_the_timeline_changes_the_camera_image(app, session):
     page, errors, client = session
     image = _camera_image(page)
     before = element_pixels(page, image)
-    duration = app.state.published.plan.duration_s
+    duration = app.default_room.state.published.plan.duration_s
     set_number(page, "Time [s]", round(0.6 * duration, 2))
     assert wait_until(page, lambda: app.panels[client.client_id].drawn_t_s not in (None, 0.0), 20.0)
     assert app.views.get(client.client_id).t_s == pytest.approx(round(0.6 * duration, 2), abs=0.05)
@@ -163,15 +163,15 @@ def test_moving_the_timeline_changes_the_camera_image(app, session):
 def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
     page, errors, client = session
     _expand(page, "Camera and bounds")
-    good = app.state.published.plan
+    good = app.default_room.state.published.plan
     original = round(float(np.degrees(good.scenario.camera.half_fov_h)), 1)
     # A 6 degree half FoV: no yaw keeps the PoI in view from the start and the goal.
     set_number(page, "Half FoV h [deg]", 6)
-    assert wait_until(page, lambda: app.state.published.error is not None, 30.0)
-    message = app.state.published.error
-    target = app.state.published.error_target
+    assert wait_until(page, lambda: app.default_room.state.published.error is not None, 30.0)
+    message = app.default_room.state.published.error
+    target = app.default_room.state.published.error_target
     assert "fov_h" in message and target in (ObjectRef("start"), ObjectRef("goal"))
-    assert app.state.published.plan is good
+    assert app.default_room.state.published.plan is good
     shown = message.split(" (")[0]
     assert wait_until(page, lambda: page.get_by_text(shown).count() >= 1, 20.0), "the panel shows it"
     # Next to the object: a scene label under the gizmo of the object the message names, its
@@ -180,7 +180,7 @@ def test_an_invalid_edit_shows_its_message_and_keeps_the_plan(app, session):
     assert label is not None and label.name.startswith(node_of(target) + "/")
     assert label.text == error_label_text(message)
     set_number(page, "Half FoV h [deg]", original)
-    assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
+    assert wait_until(page, lambda: app.default_room.state.published.error is None and _settled(app), 60.0)
     assert wait_until(page, lambda: page.get_by_text(shown).count() == 0, 20.0)
 
 
@@ -192,7 +192,7 @@ def test_two_browsers_in_one_room_see_the_same_scene(app, browser, session):
         before_2 = canvas_pixels(page_2)
         page.get_by_text("Objects", exact=True).first.click()
         page.get_by_role("button", name="Add obstacle", exact=True).click()
-        assert wait_until(page, lambda: "obstacle1" in {o["id"] for o in app.state.document()["obstacles"]}, 20.0)
+        assert wait_until(page, lambda: "obstacle1" in {o["id"] for o in app.default_room.state.document()["obstacles"]}, 20.0)
         assert wait_until(page_2, lambda: ObjectRef("obstacle", "obstacle1") in app.panels[client_2.client_id].scene.gizmos, 20.0)
         assert wait_until(page_2, lambda: changed_fraction(before_2, canvas_pixels(page_2)) > 0.002, 20.0)
         # Layer toggles are each browser's own.
@@ -204,27 +204,27 @@ def test_two_browsers_in_one_room_see_the_same_scene(app, browser, session):
         assert wait_until(page_2, lambda: changed_fraction(before_2, canvas_pixels(page_2)) > 0.002, 20.0)
         assert errors_2 == []
     finally:
-        app.state.record(DeleteObject(ObjectRef("obstacle", "obstacle1")))
+        app.default_room.state.record(DeleteObject(ObjectRef("obstacle", "obstacle1")))
         page_2.close()
-    assert wait_until(page, lambda: _settled(app) and app.state.published.error is None, 60.0)
+    assert wait_until(page, lambda: _settled(app) and app.default_room.state.published.error is None, 60.0)
     assert wait_for(lambda: len(app.views.views) == 1, 20.0), "the second browser's view is dropped"
 
 
 def test_a_forced_fault_in_a_replan_leaves_the_server_serving(app, browser, session, fault):
     page, errors, client = session
     _expand(page, "Planner")
-    faults_before = app.state.published.faults
+    faults_before = app.default_room.state.published.faults
     fault.armed.set()
     try:
         set_number(page, "Gain k", 1.3)
-        assert wait_until(page, lambda: app.state.published.faults > faults_before, 30.0)
+        assert wait_until(page, lambda: app.default_room.state.published.faults > faults_before, 30.0)
         assert wait_until(page, lambda: page.get_by_text("re-plan failed", exact=False).count() >= 1, 20.0)
     finally:
         fault.armed.clear()
     assert app.pool.is_alive()
     set_number(page, "Gain k", 1.1)
-    assert wait_until(page, lambda: app.state.published.error is None and _settled(app), 60.0)
-    assert app.state.published.plan.scenario.planner.gain == pytest.approx(1.1)
+    assert wait_until(page, lambda: app.default_room.state.published.error is None and _settled(app), 60.0)
+    assert app.default_room.state.published.plan.scenario.planner.gain == pytest.approx(1.1)
     errors_2: list[str] = []
     page_2 = open_page(browser, f"http://127.0.0.1:{app.port}", errors_2)
     try:

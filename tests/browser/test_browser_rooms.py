@@ -20,7 +20,7 @@ pytestmark = BROWSER_TESTS
 @pytest.fixture(scope="module")
 def app(tmp_path_factory):
     playground = start_playground(None, "127.0.0.1", free_port(), tmp_path_factory.mktemp("workdir"))
-    assert wait_for(lambda: playground.state.settled(), 120.0), playground.state.published.error
+    assert wait_for(lambda: playground.default_room.state.settled(), 120.0), playground.default_room.state.published.error
     yield playground
     playground.stop()
 
@@ -63,7 +63,7 @@ def test_the_address_puts_each_page_in_its_room(app, pages):
 def test_a_follower_sees_the_teachers_edit_and_the_other_room_does_not(app, pages):
     (teacher_page, teacher), (student_page, student), errors = pages
     room = app.room("teacher")
-    other_plan, other_doc = app.state.published.plan, app.state.document()
+    other_plan, other_doc = app.default_room.state.published.plan, app.default_room.state.document()
     before_student = canvas_pixels(student_page)
     _open_objects(teacher_page)
     _click(teacher_page, "Add obstacle")
@@ -72,7 +72,7 @@ def test_a_follower_sees_the_teachers_edit_and_the_other_room_does_not(app, page
     assert wait_until(student_page, lambda: student_panel.drawn_plan is room.state.published.plan, 30.0)
     assert ObjectRef("obstacle", "obstacle1") in student_panel.scene.gizmos
     assert wait_until(student_page, lambda: changed_fraction(before_student, canvas_pixels(student_page)) > 0.002, 20.0)
-    assert app.state.published.plan is other_plan and app.state.document() == other_doc
+    assert app.default_room.state.published.plan is other_plan and app.default_room.state.document() == other_doc
     assert errors == []
 
 
