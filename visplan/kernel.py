@@ -86,7 +86,7 @@ def selected(kernel: str | None = None) -> str:
     value = kernel if kernel is not None else os.environ.get(KERNEL_ENV, "c")
     if value not in KERNELS:
         field = "kernel" if kernel is not None else KERNEL_ENV
-        raise VisplanError(f"{field}: expected one of {', '.join(KERNELS)}, got {value!r:.40}")
+        raise VisplanError(f"expected one of {', '.join(KERNELS)}, got {value!r:.40}", field)
     return value
 
 
