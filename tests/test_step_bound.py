@@ -14,7 +14,7 @@ import visplan
 from tests.checker import check_trajectory
 from tests.legal_cases import CATEGORIES, legal_case, legal_mission
 from visplan.cli import main
-from visplan.fields.cvf import PlanningError, check_step
+from visplan.fields.cvf import PlanningError, SceneGeometry, check_step
 from visplan.scenario import bundled_scenarios, load_bundled_scenario, save_scenario
 
 
@@ -45,9 +45,11 @@ def _sweep(scenarios, gains) -> tuple[int, list]:
             for dt in sorted({0.02, 0.5 * longest, longest}):
                 trial = _with(scn, gain, dt)
                 check_step(trial)
+                # One geometry for both flights of a trial: it depends on the scenario alone.
+                scene = SceneGeometry(trial)
                 for guarded in (True, False):
                     try:
-                        traj = visplan.simulate(trial, guarded=guarded)
+                        traj = visplan.simulate(trial, scene=scene, guarded=guarded)
                     except PlanningError as err:
                         assert err.field != "planner.dt"
                         continue
