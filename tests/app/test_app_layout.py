@@ -1,6 +1,8 @@
 """*Check my layout* and the move to the nearest admissible pose: the margins recomputed apart
 with ``visplan.metrics.violated``, no admissible pose nearer than the one offered, and the
-playground's button that makes an inadmissible goal admissible again in one click."""
+playground's button that makes an inadmissible goal admissible again in one click; the floor
+picture of why a pose is excluded, its regions recomputed apart with shapely and the metrics,
+updated in place in a browser's scene and gone once the pose is admissible."""
 
 from __future__ import annotations
 
@@ -9,15 +11,33 @@ import math
 
 import numpy as np
 import pytest
+import shapely
+import viser
+from shapely.geometry.base import BaseGeometry
 
 from tests.app.test_app_hostile import connect
 from tests.browser.support import free_port
 from visplan.metrics import violated
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.layout import RING_STEP_M, SPARE_M, check_text, nearest_admissible, pose_checks
+from visplan_app.exclusion import ExclusionNodes
+from visplan_app.layers import _WEDGE_RGB
+from visplan_app.layout import (
+    ADMISSIBLE_RGB,
+    BROKEN_RGB,
+    MARK_RADIUS_M,
+    NEAR_RGB,
+    RING_STEP_M,
+    SPARE_M,
+    WEDGE_RGB,
+    check_text,
+    exclusion_picture,
+    nearest_admissible,
+    pose_checks,
+)
 from visplan_app.plan import ObjectRef, parse_document
 from visplan_app.server import Playground, wait_for
 from visplan_app.state import MoveObject, ReplaceDocument, obstacle_frames
+from visplan_app.teaching import BAND_RGB
 
 
 def _crate_pushed(dx_m: float) -> dict:
@@ -108,3 +128,169 @@ def test_one_click_moves_an_inadmissible_goal_to_the_offered_pose_and_the_plan_f
         assert copy.deepcopy(app.default_room.state.published.plan.scenario.goal) == pytest.approx(fix.pose)
     finally:
         raw.close()
+
+
+def _crate_shadow(scn, poi_id: str) -> BaseGeometry:
+    """The crate's shadow from a PoI, built apart: the crate is convex, so what it hides is the
+    convex hull of its corners and of those corners pushed far away from the PoI, clipped to the
+    workspace."""
+    corners = np.asarray(scn.obstacle("crate").polygon, dtype=float)
+    p_poi = np.asarray(scn.poi(poi_id).position[:2], dtype=float)
+    away = (corners - p_poi) / np.linalg.norm(corners - p_poi, axis=1, keepdims=True)
+    hull = shapely.MultiPoint(np.vstack([corners, corners + 100.0 * away])).convex_hull
+    return hull.intersection(shapely.box(*scn.workspace.min[:2], *scn.workspace.max[:2]))
+
+
+def _drawn_region(exclusion) -> BaseGeometry:
+    """The floor region a picture fills: the union of its triangles."""
+    corners = exclusion.fill_world[exclusion.fill_faces][:, :, :2]
+    return shapely.union_all(shapely.polygons(corners))
+
+
+def _lines_of(exclusion, rgb) -> np.ndarray:
+    """A picture's segments drawn in one colour."""
+    return exclusion.lines_world[np.all(exclusion.line_rgbs[:, 0] == np.asarray(rgb), axis=1)]
+
+
+def _with_goal(goal) -> dict:
+    doc = scenario_to_dict(load_bundled_scenario("default"))
+    doc["goal"] = [float(v) for v in goal]
+    return doc
+
+
+def test_the_start_the_crate_hides_the_poi_from_is_drawn_inside_the_crates_shadow():
+    scn = parse_document(_crate_pushed(-0.6))
+    checks = pose_checks(scn)
+    start = checks[0]
+    assert not start.admissible and start.closest == "occlusion" and checks[1].admissible
+    found = nearest_admissible(scn, start)
+    assert found is not None
+    picture = exclusion_picture(scn, checks, (start.target, found[0]))
+    # The goal keeps half a metre to spare: only the start is drawn.
+    assert [e.target for e in picture] == [ObjectRef("start")]
+    why = picture[0]
+    assert why.broken and why.constraint == "occlusion" and why.fill_rgb == BROKEN_RGB
+    assert why.label == f"start: crate hides tag0 (by {start.margin:.2f} m)"
+    region = _drawn_region(why)
+    assert region.contains(shapely.Point(scn.start[:2])), "the refused start lies in the drawn region"
+    shadow = _crate_shadow(scn, "tag0")
+    assert region.symmetric_difference(shadow).area < 1e-6 * shadow.area, "the region is the crate's shadow"
+    assert not region.contains(shapely.Point(scn.goal[:2]))
+    assert np.all(why.fill_world[:, 2] > scn.workspace.min[2]), "on the floor, above it"
+    # The pose is ringed in the same red, and a faint line runs to the pose the fix offers.
+    ring = _lines_of(why, BROKEN_RGB)
+    assert np.any(np.abs(np.linalg.norm(ring[:, 0, :2] - scn.start[:2], axis=1) - MARK_RADIUS_M) < 1e-9)
+    assert why.fix_world[0, 0, :2] == pytest.approx(scn.start[:2])
+    assert why.fix_world[0, 1, :2] == pytest.approx(found[0][:2])
+
+
+@pytest.mark.parametrize("turn_rad", [1.3, math.pi])
+def test_a_goal_turned_away_is_drawn_with_its_fov_wedge_and_the_bearing_outside_it(turn_rad):
+    goal = load_bundled_scenario("default").goal
+    scn = parse_document(_with_goal((*goal[:3], goal[3] + turn_rad)))
+    checks = pose_checks(scn)
+    assert not checks[1].admissible and checks[1].closest == "fov_h"
+    (why,) = exclusion_picture(scn, checks)
+    assert why.target == ObjectRef("goal") and "tag0 out of the FoV" in why.label
+    assert why.fill_rgb == WEDGE_RGB == _WEDGE_RGB, "the teaching layer's wedge colour"
+    x, y, _, yaw = scn.goal
+    poi = np.asarray(scn.poi("tag0").position, dtype=float)
+    bearing = math.atan2(poi[1] - y, poi[0] - x)
+    wedge = _drawn_region(why)
+    half = scn.camera.half_fov_h
+    for r_m in (0.3, 1.0, 2.5):
+        assert not wedge.contains(shapely.Point(x + r_m * math.cos(bearing), y + r_m * math.sin(bearing))), r_m
+        for heading in (yaw - 0.95 * half, yaw, yaw + 0.95 * half):
+            assert wedge.contains(shapely.Point(x + r_m * math.cos(heading), y + r_m * math.sin(heading))), (r_m, heading)
+    bearing_line = _lines_of(why, BROKEN_RGB)[0]
+    assert bearing_line[:, :2] == pytest.approx(np.array([[x, y], poi[:2]]))
+    # The green arc: headings that would see the PoI (recomputed with the metrics).
+    arc = _lines_of(why, ADMISSIBLE_RGB).reshape(-1, 3)
+    assert len(arc)
+    for point in arc:
+        heading = math.atan2(point[1] - y, point[0] - x)
+        assert not violated(scn, (x, y, scn.goal[2], heading), ("tag0",)), heading
+
+
+def test_a_goal_too_low_to_see_the_poi_is_drawn_with_the_height_band_at_it():
+    scn = parse_document(_with_goal((0.0, 2.0, 0.1, math.pi / 2)))
+    checks = pose_checks(scn)
+    assert checks[1].closest == "fov_v" and not checks[1].admissible
+    (why,) = exclusion_picture(scn, checks)
+    band = _lines_of(why, BAND_RGB)
+    upright = band[np.abs(band[:, 0, 2] - band[:, 1, 2]) > 1e-9]
+    (z_lo, z_hi), = np.sort(upright[:, :, 2], axis=1)
+    assert upright[0, :, :2] == pytest.approx(np.array([[0.0, 2.0], [0.0, 2.0]]))
+    assert not z_lo <= 0.1 <= z_hi
+    for z_m, seen in ((z_lo + 0.01, True), (z_hi - 0.01, True), (z_lo - 0.01, False)):
+        assert bool(violated(scn, (0.0, 2.0, z_m, math.pi / 2), ("tag0",))) != seen, z_m
+
+
+def test_a_goal_in_the_stand_off_disc_or_the_crate_is_drawn_with_the_disc_or_the_grown_crate():
+    scn = parse_document(_with_goal((0.0, 2.8, 1.2, math.pi / 2)))
+    (why,) = exclusion_picture(scn, pose_checks(scn))
+    disc = _drawn_region(why)
+    poi = shapely.Point(scn.poi("tag0").position[:2])
+    assert why.constraint == "standoff" and disc.contains(shapely.Point(scn.goal[:2]))
+    assert disc.area == pytest.approx(math.pi * scn.standoff**2, rel=0.01)
+    assert shapely.hausdorff_distance(shapely.get_exterior_ring(disc), poi) == pytest.approx(scn.standoff)
+    scn = parse_document(_with_goal((0.0, 0.6, 1.2, math.pi / 2)))
+    (why,) = exclusion_picture(scn, pose_checks(scn))
+    grown = _drawn_region(why)
+    crate = shapely.Polygon(scn.obstacle("crate").polygon)
+    assert why.constraint == "collision" and "hits crate" in why.label
+    assert grown.contains(crate) and crate.buffer(scn.vehicle_radius + 1e-6).contains(grown)
+
+
+def test_a_goal_nearly_at_a_wall_is_drawn_in_orange_with_that_wall():
+    scn = parse_document(_with_goal((3.97, -3.0, 1.4, 1.9)))
+    (why,) = exclusion_picture(scn, pose_checks(scn))
+    assert not why.broken and why.constraint == "workspace" and why.label == "goal: 0.03 m from the wall x = 4 m"
+    wall = _lines_of(why, NEAR_RGB)[0]
+    assert wall[:, :2] == pytest.approx(np.array([[4.0, -4.0], [4.0, 4.0]]))
+    assert len(why.fill_faces) == 0
+
+
+def test_nothing_is_drawn_once_the_refused_pose_is_moved_where_the_fix_puts_it():
+    assert exclusion_picture(load_bundled_scenario("default"), pose_checks(load_bundled_scenario("default"))) == ()
+    doc = _crate_pushed(-0.6)
+    scn = parse_document(doc)
+    found = nearest_admissible(scn, pose_checks(scn)[0])
+    assert found is not None
+    doc["start"] = list(found[0])
+    fixed = parse_document(doc)
+    assert pose_checks(fixed)[0].admissible and exclusion_picture(fixed, pose_checks(fixed)) == ()
+
+
+def test_a_browsers_picture_is_updated_in_place_and_removed_once_nothing_is_excluded():
+    server = viser.ViserServer(port=free_port(), verbose=False)
+    try:
+        nodes = ExclusionNodes()
+        scn = parse_document(_crate_pushed(-0.6))
+        checks = pose_checks(scn)
+        found = nearest_admissible(scn, checks[0])
+        assert found is not None
+        nodes.draw(server.scene, exclusion_picture(scn, checks, (checks[0].target, found[0])))
+        names = {f"/layers/layout/start/{part}" for part in ("region", "why", "fix", "label")}
+        assert set(nodes.nodes) == names
+        first = dict(nodes.nodes)
+        scn = parse_document(_crate_pushed(-0.8))
+        picture = exclusion_picture(scn, pose_checks(scn))
+        nodes.draw(server.scene, picture)
+        assert set(nodes.nodes) == names - {"/layers/layout/start/fix"}
+        for name, handle in nodes.nodes.items():
+            assert handle is first[name], f"{name} updated in place"
+        region = nodes.nodes["/layers/layout/start/region"]
+        assert isinstance(region, viser.MeshHandle)
+        assert np.asarray(region.vertices) == pytest.approx(picture[0].fill_world)
+        label = nodes.nodes["/layers/layout/start/label"]
+        assert isinstance(label, viser.LabelHandle) and label.text == picture[0].label
+        with pytest.raises(RuntimeError):
+            first["/layers/layout/start/fix"].visible = True
+        nodes.draw(server.scene, ())
+        assert nodes.nodes == {}
+        for handle in first.values():
+            with pytest.raises(RuntimeError):
+                handle.visible = True
+    finally:
+        server.stop()
