@@ -31,6 +31,7 @@ from visplan.scenario import Scenario, bundled_scenarios, load_bundled_scenario,
 
 from .browsers import Panel, notify
 from .edits import EditHandlers
+from .flight import Flight, add_flight_folder
 from .framing import camera_reported, framing
 from .layers import BrowserScene
 from .network import POLICY_VIOLATION, OriginPolicy, check_address, is_loopback, page_query, served_url
@@ -127,6 +128,7 @@ class Playground:
         self.rooms.open(DEFAULT_ROOM, doc)
         self.views = Views(self.drawer.draw, self.drawer.duration_of)
         self.panels: dict[int, Panel] = {}
+        self.flights: dict[int, Flight] = {}
         self._stopped = threading.Event()
         self._janitor = threading.Thread(target=self._housekeeping, name="visplan-rooms", daemon=True)
         self.server.on_client_connect(self._connect)
@@ -239,6 +241,9 @@ class Playground:
         self.panels[client_id] = panel
         client.camera.on_update(lambda _camera: camera_reported(panel))
         self.views.add(client_id)
+        self.flights[client_id] = add_flight_folder(
+            client, lambda: panel.room.state.published.plan if panel.room is not None else None,
+            camera_shape=(int(resolution[1]), int(resolution[0])))
         # The GUI is up while the page reports its address; then the browser enters its room.
         home, follow = page_query(self._read_query(client))
         if client_id not in self.panels:
@@ -284,6 +289,9 @@ class Playground:
             panel.gui.edits.close()
         self.rooms.forget(client.client_id)
         self.views.drop(client.client_id)
+        flight = self.flights.pop(client.client_id, None)
+        if flight is not None:
+            flight.close()
         if panel is not None and panel.room is not None:
             self.rooms.leave(panel.room, client.client_id)
             self._announce(panel.room)
