@@ -11,6 +11,7 @@ from typing import Literal
 import numpy as np
 import viser
 
+from .exclusion import ExclusionNodes
 from .layers import BrowserScene
 from .panels import ClientGui, object_options, show_pose
 from .plan import ObjectRef
@@ -53,6 +54,7 @@ class Panel:
     drawn_poses: dict = field(default_factory=dict)
     drawn_doc: dict | None = None
     drawn_plan: object = None
+    drawn_layers: dict[str, object] = field(default_factory=dict)
     drawn_status: tuple | None = None
     framed_workspace: object = None
     framed_view: tuple[np.ndarray, float] | None = None
@@ -67,6 +69,7 @@ class Panel:
     drawn_image: tuple[object, int] | None = None
     fix: Fix | None = None
     drawn_layout: tuple[int, bool] | None = None
+    exclusion: ExclusionNodes = field(default_factory=ExclusionNodes)
     overwrite: tuple[str, float] | None = None
 
 

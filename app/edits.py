@@ -341,6 +341,10 @@ class EditHandlers:
 
     def set_layer(self, client: viser.ClientHandle, name: str, on: bool) -> None:
         self.app.views.update(client.client_id, layers={name: on})
+        panel = self.app.panels.get(client.client_id)
+        if on and panel is not None:
+            # A room layer this browser had off is drawn from the room's plan now.
+            self.app.sync.sync(panel)
 
     def fix_pose(self, client: viser.ClientHandle) -> None:
         """Move the pose that breaks a constraint to the nearest admissible pose, as a typed pose."""

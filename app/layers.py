@@ -16,6 +16,7 @@ import math
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any, Literal
 
 import cv2
@@ -24,7 +25,8 @@ import viser
 
 from visplan.tags import tag_mounts
 
-from . import meshes
+from . import layout, meshes
+from . import viser_adapter as adapter
 from .plan import (
     YAW_CCW_RGB,
     YAW_CW_RGB,
@@ -37,6 +39,7 @@ from .plan import (
 )
 from .state import ObstacleFrame
 from .teaching import WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, Teaching, teaching_view
+from .viser_adapter import Node, SceneFeed
 
 #: The drone is drawn this many times life size: a 92 mm quadrotor is a speck in a room.
 DRONE_SCALE = 3.0
@@ -205,10 +208,7 @@ class BrowserScene:
     dragging: set[ObjectRef] = field(default_factory=set)
     error_label: viser.LabelHandle | None = None
     notice_label: viser.LabelHandle | None = None
-    region_outlines: list[viser.LineSegmentsHandle] = field(default_factory=list)
-    baseline_path: viser.LineSegmentsHandle | None = None
     layer_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
-    segment_frames: dict[str, viser.FrameHandle] = field(default_factory=dict)
     segment_shown: int = 0
     drone: viser.FrameHandle | None = None
     frustum: viser.CameraFrustumHandle | None = None
@@ -217,7 +217,11 @@ class BrowserScene:
     chosen: ObjectRef | None = None
     """The object whose handles are drawn whole; every other one has a grab target only."""
 
+    feed: SceneFeed = field(init=False)
+    """The layers' nodes this browser has (:class:`visplan_app.viser_adapter.SceneFeed`)."""
+
     def __post_init__(self) -> None:
+        self.feed = SceneFeed(self.client)
         # The default light's shadows would lie on the floor beside the occluded regions the
         # layers draw, and they are most of the cost of a frame in a software-rendered page
         # (three cascades of shadow maps rendered anew each frame).
@@ -454,93 +458,15 @@ class BrowserScene:
             f"{self.gizmos[target].name}/error", error_label_text(message), position=(0.0, 0.0, -below_m), anchor="top-center"
         )
 
-    def draw_plan(self, plan: Plan) -> None:
-        """Every room layer of a room's plan (:data:`LAYERS`); call inside ``client.atomic()``."""
-        for layer in LAYERS:
-            if layer.scope == "room":
-                layer.draw(self, plan)
-        for name in [n for n in self.segment_frames if int(n.rsplit("seg", 1)[1]) >= len(plan.region_watched)]:
-            self.segment_frames.pop(name).remove()
-
-    def draw_regions(self, plan: Plan) -> None:
-        """Each PoI's occlusion-free region outlined, and each segment's watched region filled."""
-        scene = self.client.scene
-        lines, fills = plan.drawing.get("regions", lambda: (
-            [meshes.polygon_outline(region, 0.01 + 0.004 * index) for index, (_, region) in enumerate(plan.regions)],
-            [meshes.polygon_fill(region, 0.004) for region in plan.region_watched],
-        ))
-        outlines = [
-            scene.add_line_segments(
-                f"/layers/regions/poi_{index}", segments, _REGION_RGBS[index % len(_REGION_RGBS)], thickness=0.025
-            )
-            for index, segments in enumerate(lines)
-        ]
-        for stale in self.region_outlines[len(outlines):]:
-            stale.remove()
-        self.region_outlines = outlines
-        for k, fill in enumerate(fills):
-            self._segment_frame("regions", k)
-            self._fill(f"/layers/regions/seg{k}/watched", fill, _WATCHED_FILL_RGB, 0.3)
-
-    def draw_virtual(self, plan: Plan) -> None:
-        """Each segment's virtual obstacles: no yaw, no height, or not both together."""
-        scene = self.client.scene
-        for k, parts in enumerate(plan.drawing.get("virtual", lambda: [_virtual_parts(v) for v in plan.virtual])):
-            self._segment_frame("virtual", k)
-            for name, rgb, fill, outline in parts:
-                self._fill(f"/layers/virtual/seg{k}/{name}", fill, rgb, 0.35)
-                scene.add_line_segments(f"/layers/virtual/seg{k}/{name}_outline", outline, rgb, thickness=0.02)
-
-    def draw_trajectory(self, plan: Plan) -> None:
-        """The planned flight, and its shadow on the floor."""
-        scene = self.client.scene
-        p_world = plan.drawing.get("path", lambda: thinned_path(plan.state[:, :3]))
-        if len(p_world) < 2:
-            return
-        scene.add_line_segments(
-            "/layers/trajectory/path", np.stack([p_world[:-1], p_world[1:]], axis=1), _TRAJECTORY_RGB, thickness=0.02
-        )
-        # Its shadow on the floor, where the regions and virtual obstacles are drawn: in
-        # perspective the path in the air seems to cross areas it only passes over.
-        track = p_world.copy()
-        track[:, 2] = plan.scenario.workspace.min[2] + 0.015
-        scene.add_line_segments(
-            "/layers/trajectory/ground_track", np.stack([track[:-1], track[1:]], axis=1), _TRACK_RGB, thickness=0.012
-        )
-
-    def _fill(self, name: str, mesh: tuple[np.ndarray, np.ndarray], rgb, opacity: float) -> None:
-        vertices, faces = mesh
-        self.client.scene.add_mesh_simple(
-            name,
-            vertices if len(faces) else np.zeros((3, 3)),
-            faces if len(faces) else np.zeros((1, 3), dtype=np.int64),
-            color=rgb,
-            opacity=opacity,
-            side="double",
-            visible=bool(len(faces)),
-        )
-
-    def _segment_frame(self, layer: str, k: int) -> None:
-        """The frame of segment ``k``'s part of ``layer``, which every browser shows only while
-        its timeline is in that segment."""
-        name = f"/layers/{layer}/seg{k}"
-        self.segment_frames[name] = self.client.scene.add_frame(name, show_axes=False, visible=k == self.segment_shown)
-
-    def draw_baseline(self, plan: Plan) -> None:
-        """The baseline chosen under Compare, red where it breaks a constraint."""
-        # Drawn afresh each time (never recoloured in place), removed when there is none.
-        if self.baseline_path is not None:
-            self.baseline_path.remove()
-            self.baseline_path = None
-        run = plan.baseline
-        if run is None or len(run.p_world) < 2:
-            return
-        segments = np.stack([run.p_world[:-1], run.p_world[1:]], axis=1)
-        bad = run.violated[:-1] | run.violated[1:]
-        colors = np.where(bad[:, None, None], np.array(_BASELINE_BAD_RGB), np.array(_BASELINE_OK_RGB))
-        self.baseline_path = self.client.scene.add_line_segments(
-            "/layers/baseline/path", segments, np.broadcast_to(colors, segments.shape).astype(np.uint8), thickness=0.04
-        )
+    def show_layer(self, name: str, nodes: list[Node]) -> None:
+        """Show a layer's nodes (built once for every browser, :attr:`Layer.nodes`) in place of
+        what this browser had of it: a node it has is updated in place, one it has as it is
+        is not sent, one no longer there is removed. A segment's frame (``/layers/<name>/seg<k>``)
+        is shown only while this browser's timeline is in that segment."""
+        for node in nodes:
+            segment = _segment_of(node.name)
+            self.feed.put(node, None if segment is None else segment == self.segment_shown)
+        self.feed.keep_only(f"/layers/{name}/", {node.name for node in nodes})
 
     def set_layers(self, layers: dict[str, bool]) -> None:
         for name, handle in self.layer_frames.items():
@@ -551,12 +477,14 @@ class BrowserScene:
     def show_segment(self, segment: int) -> None:
         """Show the watched region and virtual obstacles of the segment the timeline is in."""
         self.segment_shown = segment
-        for name, handle in self.segment_frames.items():
-            visible = name.endswith(f"/seg{segment}")
-            if handle.visible != visible:
-                handle.visible = visible
+        for name in self.feed.names("/layers/"):
+            shown = _segment_of(name)
+            if shown is not None:
+                self.feed.set_visible(name, shown == segment)
 
-    def draw_drone(self, plan: Plan, y: np.ndarray, image: np.ndarray | None) -> None:
+    def draw_drone(self, plan: Plan, y: np.ndarray, image: np.ndarray, encoded: tuple[str, bytes]) -> None:
+        """The drone at state ``y``, its camera's frustum showing ``image`` (``encoded`` once
+        for every browser, :func:`visplan_app.viser_adapter.encode_image`)."""
         scene = self.client.scene
         position, wxyz = drone_pose(y)
         if self.drone is None:
@@ -580,54 +508,119 @@ class BrowserScene:
                 wxyz=meshes.quat_from_matrix(meshes.R_body_cam()),
             )
             self.frustum_key = key
-        elif image is not None:
-            self.frustum.image = image
+        else:
+            adapter.set_encoded_image(self.frustum, image, encoded, "_image_data")
 
-    def draw_field(self, vector_field: Field) -> None:
-        scene = self.client.scene
-        # Each arrow a shaft and two barbs of one line node: a few hundred arrows as round
-        # shafts and cones would give a software-rendered page some 25 000 triangles to draw
-        # each frame.
-        scene.add_line_segments(
-            "/layers/field/arrows",
-            field_arrow_segments(vector_field.arrows) if len(vector_field.arrows) else np.zeros((1, 2, 3)),
-            np.repeat(vector_field.colors, 3, axis=0)[:, None, :].repeat(2, axis=1) if len(vector_field.arrows) else (0, 0, 0),
-            thickness=_FIELD_LINE_PX,
-            thickness_units="screen",
-            visible=bool(len(vector_field.arrows)),
-        )
-        scene.add_point_cloud(
-            "/layers/field/blocked",
-            vector_field.blocked if len(vector_field.blocked) else np.zeros((0, 3)),
-            _BLOCKED_RGB,
-            point_size=0.05,
-            point_shape="circle",
-        )
 
-    def draw_teaching(self, teaching: Teaching) -> None:
-        """The FoV wedge and yaw-window arc on the floor, and the vertical band at the drone."""
-        scene = self.client.scene
-        n = len(teaching.wedge)
-        faces = np.column_stack([np.zeros(n - 2, dtype=np.int64), np.arange(1, n - 1), np.arange(2, n)])
-        scene.add_mesh_simple(
-            "/layers/teaching/wedge", teaching.wedge, faces, color=_WEDGE_RGB, opacity=0.35, side="double"
+def _segment_of(name: str) -> int | None:
+    """``k`` when ``name`` is the frame of segment ``k`` of a layer (``/layers/<name>/seg<k>``)."""
+    parts = name.split("/")
+    if len(parts) == 4 and parts[3].startswith("seg") and parts[3][3:].isdigit():
+        return int(parts[3][3:])
+    return None
+
+
+def _fill(name: str, fill: tuple[np.ndarray, np.ndarray], rgb, opacity: float) -> Node:
+    vertices, faces = fill
+    if not len(faces):
+        # An empty region: a node to update in place once it is not, hidden meanwhile.
+        return adapter.mesh(name, np.zeros((3, 3)), np.zeros((1, 3), dtype=np.int64), rgb, opacity, visible=False)
+    return adapter.mesh(name, vertices, faces, rgb, opacity)
+
+
+def regions_nodes(plan: Plan) -> list[Node]:
+    """Each PoI's occlusion-free region outlined, and each segment's watched region filled."""
+    lines = [meshes.polygon_outline(region, 0.01 + 0.004 * index) for index, (_, region) in enumerate(plan.regions)]
+    nodes = [
+        adapter.line_segments(f"/layers/regions/poi_{index}", segments, _REGION_RGBS[index % len(_REGION_RGBS)], 0.025)
+        for index, segments in enumerate(lines)
+    ]
+    for k, region in enumerate(plan.region_watched):
+        nodes.append(adapter.frame(f"/layers/regions/seg{k}"))
+        nodes.append(_fill(f"/layers/regions/seg{k}/watched", meshes.polygon_fill(region, 0.004), _WATCHED_FILL_RGB, 0.3))
+    return nodes
+
+
+def virtual_nodes(plan: Plan) -> list[Node]:
+    """Each segment's virtual obstacles: no yaw, no height, or not both together."""
+    nodes = []
+    for k, virtual in enumerate(plan.virtual):
+        nodes.append(adapter.frame(f"/layers/virtual/seg{k}"))
+        for name, rgb, fill, outline in _virtual_parts(virtual):
+            nodes.append(_fill(f"/layers/virtual/seg{k}/{name}", fill, rgb, 0.35))
+            nodes.append(adapter.line_segments(f"/layers/virtual/seg{k}/{name}_outline", outline, rgb, 0.02))
+    return nodes
+
+
+def trajectory_nodes(plan: Plan) -> list[Node]:
+    """The planned flight, and its shadow on the floor."""
+    p_world = thinned_path(plan.state[:, :3])
+    if len(p_world) < 2:
+        return []
+    # Its shadow on the floor, where the regions and virtual obstacles are drawn: in
+    # perspective the path in the air seems to cross areas it only passes over.
+    track = p_world.copy()
+    track[:, 2] = plan.scenario.workspace.min[2] + 0.015
+    return [
+        adapter.line_segments("/layers/trajectory/path", np.stack([p_world[:-1], p_world[1:]], axis=1), _TRAJECTORY_RGB, 0.02),
+        adapter.line_segments("/layers/trajectory/ground_track", np.stack([track[:-1], track[1:]], axis=1), _TRACK_RGB, 0.012),
+    ]
+
+
+def baseline_nodes(plan: Plan) -> list[Node]:
+    """The baseline chosen under Compare, red where it breaks a constraint."""
+    run = plan.baseline
+    if run is None or len(run.p_world) < 2:
+        return []
+    segments = np.stack([run.p_world[:-1], run.p_world[1:]], axis=1)
+    bad = run.violated[:-1] | run.violated[1:]
+    colors = np.where(bad[:, None, None], np.array(_BASELINE_BAD_RGB), np.array(_BASELINE_OK_RGB))
+    return [adapter.line_segments("/layers/baseline/path", segments, np.broadcast_to(colors, segments.shape), 0.04)]
+
+
+def field_nodes(vector_field: Field) -> list[Node]:
+    """The field's arrows at the drone's height, and the grid points where no yaw and height sees
+    every watched PoI."""
+    # Each arrow a shaft and two barbs of one line node: a few hundred arrows as round shafts
+    # and cones would give a software-rendered page some 25 000 triangles to draw each frame.
+    if len(vector_field.arrows):
+        colors = np.repeat(vector_field.colors, 3, axis=0)[:, None, :].repeat(2, axis=1)
+        arrows = adapter.line_segments(
+            "/layers/field/arrows", field_arrow_segments(vector_field.arrows), colors, _FIELD_LINE_PX, "screen"
         )
-        scene.add_line_segments("/layers/teaching/window", teaching.arc, teaching.arc_colors, thickness=0.05)
-        band = teaching.band if len(teaching.band) else np.zeros((1, 2, 3))
-        scene.add_line_segments(
-            "/layers/teaching/band", band, teaching.band_colors if len(teaching.band) else (0, 0, 0),
-            thickness=0.05, visible=bool(len(teaching.band)),
-        )
+    else:
+        arrows = adapter.line_segments("/layers/field/arrows", np.zeros((1, 2, 3)), (0, 0, 0), _FIELD_LINE_PX, "screen", visible=False)
+    blocked = vector_field.blocked if len(vector_field.blocked) else np.zeros((0, 3))
+    return [arrows, adapter.point_cloud("/layers/field/blocked", blocked, _BLOCKED_RGB, 0.05)]
+
+
+def teaching_nodes(teaching: Teaching) -> list[Node]:
+    """The FoV wedge and yaw-window arc on the floor, and the vertical band at the drone."""
+    n = len(teaching.wedge)
+    faces = np.column_stack([np.zeros(n - 2, dtype=np.int64), np.arange(1, n - 1), np.arange(2, n)])
+    shown = bool(len(teaching.band))
+    return [
+        adapter.mesh("/layers/teaching/wedge", teaching.wedge, faces, _WEDGE_RGB, 0.35),
+        adapter.line_segments("/layers/teaching/window", teaching.arc, teaching.arc_colors, 0.05),
+        adapter.line_segments(
+            "/layers/teaching/band", teaching.band if shown else np.zeros((1, 2, 3)),
+            teaching.band_colors if shown else (0, 0, 0), 0.05, visible=shown,
+        ),
+    ]
 
 
 @dataclass(frozen=True)
 class Layer:
     """One layer of the playground: its toggle, and how it is drawn.
 
-    ``scope`` ``"room"``: drawn from the room's plan into every browser of the room when it is
-    re-planned, ``draw(scene, plan)``; ``"browser"``: drawn for one browser at its timeline's
-    step ``k`` by the view thread, ``draw(scene, compute(plan, k))`` (``compute`` runs outside the
-    browser's lock). A new layer is one record in :data:`LAYERS`.
+    ``scope`` ``"room"``: its nodes are built from the room's plan, ``nodes(plan)``, once for all
+    the browsers of the room, when the first of them that shows the layer needs them (a layer no
+    browser shows costs nothing); ``"browser"``: for one browser at its timeline's step ``k`` by
+    the view thread, ``nodes(compute(plan, k))`` (once per plan and step, whichever browsers are
+    there; ``compute`` runs outside the browser's lock), and ``panel(gui, data)`` shows what it
+    says in the panel. ``nodes`` ``None``: the room's sync draws it from the document, not from
+    a plan. Every node is named under ``/layers/<name>/``. A new layer is one record in
+    :data:`LAYERS`.
     """
 
     name: str
@@ -638,10 +631,15 @@ class Layer:
     default: bool
     """Whether it is on for a new browser."""
     scope: Literal["room", "browser"]
-    draw: Callable[[BrowserScene, Any], None]
+    nodes: Callable[[Any], list[Node]] | None
     compute: Callable[[Plan, int], Any] | None = None
+    panel: Callable[[Any, Any], None] | None = None
     legend: tuple[tuple[tuple[int, int, int], str], ...] = ()
     """Its colours and what each means, for the legend."""
+
+
+def _show_why(gui: Any, teaching: Teaching) -> None:
+    gui.why.content = teaching.why
 
 
 def _field_at(plan: Plan, k: int) -> Field:
@@ -655,7 +653,7 @@ LAYERS: tuple[Layer, ...] = (
         "rate (red counter-clockwise, blue clockwise). Each arrow's yaw sits at the same place in "
         "its own FoV window (the yaws that keep every watched PoI in view) as the drone's does now. "
         "Grey dot: no yaw and height there sees every watched PoI.",
-        default=True, scope="browser", draw=BrowserScene.draw_field, compute=_field_at,
+        default=True, scope="browser", nodes=field_nodes, compute=_field_at,
         legend=((YAW_CCW_RGB, "arrow turning left (yaw rate at its bound)"), (YAW_CW_RGB, "arrow turning right"),
                 (_BLOCKED_RGB, "dot: no yaw and height sees every PoI")),
     ),
@@ -663,7 +661,7 @@ LAYERS: tuple[Layer, ...] = (
         "regions", "Occlusion-free regions",
         "Coloured outline per PoI: where an obstacle does not hide it (outside lies its occluded "
         "region, the obstacles' shadows). Green fill: the intersection over the watched PoIs.",
-        default=True, scope="room", draw=BrowserScene.draw_regions,
+        default=True, scope="room", nodes=regions_nodes,
         legend=((_REGION_RGBS[0], "occlusion-free region of a PoI (one colour each)"),
                 (_WATCHED_FILL_RGB, "fill: seen by every watched PoI")),
     ),
@@ -673,7 +671,7 @@ LAYERS: tuple[Layer, ...] = (
         "obstacle is there; the planner avoids these like walls. Purple: their bearings span more "
         "than the FoV (no yaw); orange: two PoIs' height bands never meet (no height); pink: "
         "each test passes alone but not together.",
-        default=True, scope="room", draw=BrowserScene.draw_virtual,
+        default=True, scope="room", nodes=virtual_nodes,
         legend=((_VIRTUAL_H_RGB, "virtual: bearings wider than the FoV"), (_VIRTUAL_V_RGB, "virtual: height bands apart"),
                 (_VIRTUAL_J_RGB, "virtual: both together")),
     ),
@@ -681,7 +679,7 @@ LAYERS: tuple[Layer, ...] = (
         "trajectory", "Planned trajectory",
         "Blue: the CVF run from start to goal, re-planned on every edit; pale blue: its shadow on "
         "the floor, to read it against the regions drawn there.",
-        default=True, scope="room", draw=BrowserScene.draw_trajectory,
+        default=True, scope="room", nodes=trajectory_nodes,
         legend=((_TRAJECTORY_RGB, "CVF flight"), (_TRACK_RGB, "its shadow on the floor")),
     ),
     Layer(
@@ -689,7 +687,7 @@ LAYERS: tuple[Layer, ...] = (
         "The baseline chosen under Compare, black where it keeps every constraint, red where it "
         "breaks one (any the trajectory metrics count: FoV, in front, line of sight, collision, "
         "stand-off, workspace, input bounds).",
-        default=True, scope="room", draw=BrowserScene.draw_baseline,
+        default=True, scope="room", nodes=baseline_nodes,
         legend=((_BASELINE_OK_RGB, "baseline keeping every constraint"), (_BASELINE_BAD_RGB, "baseline breaking one")),
     ),
     Layer(
@@ -700,9 +698,21 @@ LAYERS: tuple[Layer, ...] = (
         "red beyond its pole (xi below chi), black the heading now; the green vertical band at the "
         "drone: the heights that keep every watched PoI in the vertical field of view. The "
         "Timeline folder says which constraint is closest to active.",
-        default=True, scope="browser", draw=BrowserScene.draw_teaching, compute=teaching_view,
+        default=True, scope="browser", nodes=teaching_nodes, compute=teaching_view, panel=_show_why,
         legend=((_WEDGE_RGB, "camera's FoV on the floor"), (WINDOW_FREE_RGB, "yaw window, barrier idle; height band"),
                 (WINDOW_BARRIER_RGB, "yaw window, barrier pushing back"), (WINDOW_POLE_RGB, "yaw window beyond the pole")),
+    ),
+    Layer(
+        "layout", "Why a pose is excluded",
+        "For a start, waypoint or goal that breaks a constraint (red), or has less than 5 cm to spare "
+        "on it (orange), what excludes it, on the floor: the shadow of the obstacle that hides the "
+        "PoI, the camera's FoV wedge (yellow) with the bearing to the PoI outside it and the yaws that "
+        "would see it (green arc), the height band at the pose (green), the stand-off disc, the "
+        "obstacle grown by the vehicle's radius, or the wall; a faint green line runs to the nearest "
+        "admissible pose, where Move ... to the nearest admissible pose puts it.",
+        default=True, scope="room", nodes=None,
+        legend=((layout.BROKEN_RGB, "what excludes a pose"), (layout.NEAR_RGB, "what nearly excludes one"),
+                (layout.WEDGE_RGB, "the pose's FoV; green: the yaws that see"), (layout.FIX_RGB, "to the nearest admissible pose")),
     ),
 )
 """The playground's layers, in the order of their toggles."""
@@ -729,6 +739,32 @@ def legend_image(layers: tuple[Layer, ...] = LAYERS, width_px: int = 320) -> np.
         cv2.rectangle(image, (10, top + 3), (30, top + 14), (90, 90, 90), thickness=1)
         cv2.putText(image, text, (38, top + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (40, 40, 40), 1, cv2.LINE_AA)
     return image
+
+
+#: The layers drawn from a room's plan (the layout layer follows the document instead).
+ROOM_LAYERS = tuple(layer for layer in LAYERS if layer.scope == "room" and layer.nodes is not None)
+
+
+#: The layers drawn for each browser at its timeline's step.
+BROWSER_LAYERS = tuple(layer for layer in LAYERS if layer.scope == "browser" and layer.nodes is not None)
+
+
+def room_nodes(plan: Plan, layer: Layer) -> list[Node]:
+    """A room layer's nodes of ``plan``, built by the first browser that needs them."""
+    assert layer.nodes is not None
+    return plan.drawing.get(("nodes", layer.name), partial(layer.nodes, plan))
+
+
+def browser_nodes(plan: Plan, k: int, layer: Layer) -> tuple[Any, list[Node]]:
+    """A browser layer's data and nodes at step ``k`` of ``plan``, built once for the browsers there."""
+    nodes, compute = layer.nodes, layer.compute
+    assert nodes is not None and compute is not None
+
+    def build() -> tuple[Any, list[Node]]:
+        data = compute(plan, k)
+        return data, nodes(data)
+
+    return plan.drawing.get((layer.name, k), build)
 
 
 LAYER_NAMES = tuple(layer.name for layer in LAYERS)

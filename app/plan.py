@@ -81,13 +81,17 @@ class DrawingMemo:
     Holds the ``capacity`` latest values; a plan sent between processes arrives without them.
     """
 
-    def __init__(self, capacity: int = 16) -> None:
+    def __init__(self, capacity: int = 64) -> None:
         self.capacity = capacity
         self._values: OrderedDict[Hashable, Any] = OrderedDict()
         self._lock = threading.Lock()
 
     def __reduce__(self) -> tuple[Any, ...]:
         return DrawingMemo, (self.capacity,)
+
+    def __contains__(self, key: Hashable) -> bool:
+        with self._lock:
+            return key in self._values
 
     def get(self, key: Hashable, compute: Callable[[], Any]) -> Any:
         """``compute()``, or what it gave the last time ``key`` was asked for."""

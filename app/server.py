@@ -310,6 +310,7 @@ class Playground:
             if not following:
                 panel.home = name
             panel.drawn_objects = panel.drawn_plan = panel.drawn_status = panel.drawn_doc = panel.drawn_layout = None
+            panel.drawn_layers = {}
             panel.view_plan = None
             set_read_only(panel.gui, following)
             panel.gui.room_name.value = name

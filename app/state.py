@@ -194,6 +194,44 @@ def _copied_along(doc: dict, path: tuple[Any, ...]) -> dict:
     return top
 
 
+def _index_of(items: Any, key: str) -> int | None:
+    return next((i for i, item in enumerate(items or []) if isinstance(item, dict) and str(item.get("id")) == key), None)
+
+
+def _moved(doc: dict, frames: dict[str, ObstacleFrame], edit: MoveObject) -> dict:
+    """The document with ``edit``'s object at its new pose (copied along its path only)."""
+    kind, key = edit.target.kind, edit.target.key
+    if kind == "obstacle":
+        index = _index_of(doc.get("obstacles"), key)
+        if index is None or key not in frames:
+            return doc
+        doc = _copied_along(doc, ("obstacles", index))
+        doc["obstacles"][index]["polygon"] = frames[key].placed(edit.position[0], edit.position[1], edit.yaw_rad)
+    elif kind == "poi":
+        index = _index_of(doc.get("pois"), key)
+        if index is None:
+            return doc
+        doc = _copied_along(doc, ("pois", index))
+        doc["pois"][index]["position"] = [float(v) for v in edit.position]
+    elif kind == "start":
+        doc = dict(doc)
+        _set_pose4(doc, "start", edit.position, edit.yaw_rad)
+    elif kind == "goal":
+        if _goal_equals_last_mission(doc):
+            doc = _copied_along(doc, ("mission", len(doc["mission"]) - 1))
+            _set_pose4(doc["mission"][-1], "goal", edit.position, edit.yaw_rad)
+        else:
+            doc = dict(doc)
+        _set_pose4(doc, "goal", edit.position, edit.yaw_rad)
+    elif kind == "mission":
+        index = int(key)
+        # A waypoint that another browser has just removed is no longer there to move.
+        if 0 <= index < len(doc.get("mission") or []):
+            doc = _copied_along(doc, ("mission", index))
+            _set_pose4(doc["mission"][index], "goal", edit.position, edit.yaw_rad)
+    return doc
+
+
 def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple[dict, bool]:
     """The document after ``edit`` and whether the set of drawn objects changed.
 
@@ -220,30 +258,10 @@ def apply_edit(doc: dict, frames: dict[str, ObstacleFrame], edit: Edit) -> tuple
         camera["half_fov_h"], camera["half_fov_v"] = half_fovs(camera)
         camera["half_fov_" + edit.axis] = float(edit.value_rad)
         return doc, False
-    doc = copy.deepcopy(doc)
     if isinstance(edit, MoveObject):
-        kind, key = edit.target.kind, edit.target.key
-        if kind == "obstacle":
-            for obstacle in doc.get("obstacles", []):
-                if str(obstacle.get("id")) == key and key in frames:
-                    obstacle["polygon"] = frames[key].placed(edit.position[0], edit.position[1], edit.yaw_rad)
-        elif kind == "poi":
-            for poi in doc.get("pois", []):
-                if str(poi.get("id")) == key:
-                    poi["position"] = [float(v) for v in edit.position]
-        elif kind == "start":
-            _set_pose4(doc, "start", edit.position, edit.yaw_rad)
-        elif kind == "goal":
-            if _goal_equals_last_mission(doc):
-                _set_pose4(doc["mission"][-1], "goal", edit.position, edit.yaw_rad)
-            _set_pose4(doc, "goal", edit.position, edit.yaw_rad)
-        elif kind == "mission":
-            mission = doc.get("mission") or []
-            index = int(key)
-            # A waypoint that another browser has just removed is no longer there to move.
-            if 0 <= index < len(mission):
-                _set_pose4(mission[index], "goal", edit.position, edit.yaw_rad)
-        return doc, False
+        # A drag sends tens of moves a second per browser: each copies only what it changes.
+        return _moved(doc, frames, edit), False
+    doc = copy.deepcopy(doc)
     if isinstance(edit, ReplaceDocument):
         return _rebuilt(copy.deepcopy(edit.doc), frames)
     if isinstance(edit, AddObstacle):

@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING
 
 from .browsers import Fix, Panel, show_selected
 from .framing import frame_panel
-from .layout import check_text, nearest_admissible, pose_checks
+from .layers import ROOM_LAYERS, room_nodes
+from .layout import Exclusion, check_text, exclusion_picture, nearest_admissible, pose_checks
 from .panels import status_text, sync_room_gui
 from .plan import InvalidEdit, parse_document
 from .state import PlaygroundState, suggested_file_name
@@ -27,7 +28,7 @@ class RoomSync:
 
     def __init__(self, app: Playground):
         self.app = app
-        self.layouts: dict[str, tuple[dict, bool, str, Fix | None]] = {}
+        self.layouts: dict[str, tuple[dict, bool, str, Fix | None, tuple[Exclusion, ...]]] = {}
 
     # ------------------------------------------------- publish (planner threads)
     def publish(self, state: PlaygroundState, update: Update) -> None:
@@ -82,7 +83,8 @@ class RoomSync:
                 scene.move_objects(moved)
                 panel.drawn_poses.update(moved)
             if layout is not None:
-                text, fix = layout
+                text, fix, picture = layout
+                panel.exclusion.draw(panel.client.scene, picture)
                 panel.gui.layout.content = f"<small>{text}</small>" if text else ""
                 panel.fix = fix
                 if fix is not None:
@@ -97,8 +99,14 @@ class RoomSync:
                     # A new scenario in the room (a preset, a file, a fork) is offered under its own name.
                     panel.gui.file_name.value = suggested_file_name(doc)
                     panel.named_file = doc.get("name")
-            if plan is not None and panel.drawn_plan is not plan:
-                scene.draw_plan(plan)
+            if plan is not None:
+                # A room layer is built once per plan for the whole room, and only when a browser
+                # that shows it needs it: a layer every browser has off costs nothing.
+                shown = self.app.views.layers(panel.client.client_id)
+                for layer in ROOM_LAYERS:
+                    if shown.get(layer.name, layer.default) and panel.drawn_layers.get(layer.name) is not plan:
+                        scene.show_layer(layer.name, room_nodes(plan, layer))
+                        panel.drawn_layers[layer.name] = plan
                 panel.drawn_plan = plan
             shown = (error, target, id(plan), objects, saving)
             if shown != panel.drawn_status:
@@ -106,25 +114,26 @@ class RoomSync:
                 panel.gui.status.content = status_text(plan, error, autosave_error=saving)
                 panel.drawn_status = shown
 
-    def layout(self, room: str, doc: dict, settled: bool) -> tuple[str, Fix | None]:
-        """The *Check my layout* line of a room's document and, once ``settled``, the fix of its
-        first pose that breaks a constraint (computed once per document, for every browser of
-        the room)."""
+    def layout(self, room: str, doc: dict, settled: bool) -> tuple[str, Fix | None, tuple[Exclusion, ...]]:
+        """The *Check my layout* line of a room's document, once ``settled`` the fix of its
+        first pose that breaks a constraint, and the floor picture of why its poses are excluded
+        (computed once per document, for every browser of the room)."""
         cached = self.layouts.get(room)
         if cached is not None and cached[0] is doc and cached[1] == settled:
-            return cached[2], cached[3]
+            return cached[2], cached[3], cached[4]
         try:
             scn = parse_document(doc)
         except InvalidEdit:
-            return "", None
+            return "", None, ()
         checks = pose_checks(scn)
         fix = None
         broken = next((check for check in checks if not check.admissible), None)
         found = None if broken is None or not settled else nearest_admissible(scn, broken)
         if broken is not None and found is not None:
             fix = Fix(broken.target, broken.title, found[0], found[1])
-        self.layouts[room] = (doc, settled, check_text(checks), fix)
-        return check_text(checks), fix
+        picture = exclusion_picture(scn, checks, None if fix is None else (fix.target, fix.pose))
+        self.layouts[room] = (doc, settled, check_text(checks), fix, picture)
+        return check_text(checks), fix, picture
 
     def show_planning(self) -> None:
         now_s = time.monotonic()

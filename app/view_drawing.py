@@ -11,7 +11,8 @@ import numpy as np
 
 from visplan.render import Renderer
 
-from .layers import LAYERS
+from . import viser_adapter as adapter
+from .layers import BROWSER_LAYERS, browser_nodes
 from .panels import input_chart_data, margin_chart_data, margin_chart_scales
 from .rooms import Room
 from .views import ClientView
@@ -68,11 +69,15 @@ class ViewDrawer:
         # (viser draws on for that long after every change). The scene, the charts and the slider
         # follow at PLAYBACK_DETAIL_S, the camera view, a GUI image, at every tick.
         detailed = not view.playing or replanned or now_s - panel.detail_drawn_s >= PLAYBACK_DETAIL_S
-        drawn = {
-            layer.name: (layer, plan.drawing.get((layer.name, k), partial(layer.compute, plan, k)))
-            for layer in LAYERS
-            if detailed and layer.scope == "browser" and layer.compute is not None and view.layers.get(layer.name, True)
-        }
+        drawn = [(layer, browser_nodes(plan, k, layer)) for layer in BROWSER_LAYERS if detailed and view.layers.get(layer.name, True)]
+        new_image = panel.drawn_image is None or panel.drawn_image[0] is not plan or panel.drawn_image[1] != k
+        # Encoded once per plan and step, for every browser there (the GUI image and the
+        # frustum encode alike: viser's defaults).
+        encoded = plan.drawing.get(("encoded camera", k), partial(adapter.encode_image, image, panel.gui.camera))
+        charts = (
+            plan.drawing.get(("charts", t_s), lambda: (input_chart_data(plan, t_s), margin_chart_data(plan, t_s)))
+            if detailed else None
+        )
         with panel.lock:
             if panel.room is not room:
                 return
@@ -85,24 +90,24 @@ class ViewDrawer:
                     gui.time.max = max(plan.duration_s, plan.scenario.planner.dt)
                     gui.time.step = plan.scenario.planner.dt
                     gui.margins_chart.scales = margin_chart_scales(plan)
-                if detailed:
+                if charts is not None:
                     gui.time.value = float(t_s)
-                    gui.inputs_chart.data = input_chart_data(plan, t_s)
-                    gui.margins_chart.data = margin_chart_data(plan, t_s)
+                    gui.inputs_chart.data, gui.margins_chart.data = charts
                 # Sent only when it shows another step: the page swaps a GUI image's address as it
                 # applies it, and one applied right after another can cut the first one's load short.
-                if panel.drawn_image is None or panel.drawn_image[0] is not plan or panel.drawn_image[1] != k:
-                    gui.camera.image = image
+                if new_image:
+                    adapter.set_encoded_image(gui.camera, image, encoded, "_data")
                     panel.drawn_image = (plan, k)
-                if "teaching" in drawn:
-                    gui.why.content = drawn["teaching"][1].why
+                for layer, (data, _) in drawn:
+                    if layer.panel is not None:
+                        layer.panel(gui, data)
             if detailed:
                 with panel.client.atomic():
                     scene.set_layers(view.layers)
                     scene.show_segment(plan.segment_at(k))
-                    scene.draw_drone(plan, y, image)
-                    for layer, data in drawn.values():
-                        layer.draw(scene, data)
+                    scene.draw_drone(plan, y, image, encoded)
+                    for layer, (_, nodes) in drawn:
+                        scene.show_layer(layer.name, nodes)
                 panel.detail_drawn_s = now_s
             panel.view_plan = plan
             panel.drawn_t_s = t_s

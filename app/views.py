@@ -81,6 +81,12 @@ class Views:
             view = self.views.get(client_id)
             return copy.deepcopy(view) if view is not None else None
 
+    def layers(self, client_id: int) -> dict[str, bool]:
+        """The layer switches of a browser (the defaults for one not known)."""
+        with self.lock:
+            view = self.views.get(client_id)
+            return dict(view.layers) if view is not None else dict(LAYER_DEFAULTS)
+
     def update(self, client_id: int, **changes: Any) -> None:
         """Change a browser's view (``t_s``, ``playing``, or ``layers={name: on}``) and redraw it."""
         with self._changed:

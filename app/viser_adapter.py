@@ -9,9 +9,14 @@ them, or wait for the callbacks it runs on its thread pool.
 
 from __future__ import annotations
 
+import copy
+import hashlib
+from collections import Counter
 from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 import viser
 from viser import _messages as viser_messages
 
@@ -119,3 +124,171 @@ def storage_key(key: str) -> str:
 def wait_for_callbacks(server: viser.ViserServer) -> None:
     """Wait for the callbacks viser runs on its thread pool (``stop()`` does not)."""
     server._thread_executor.shutdown(wait=True)
+
+
+# ------------------------------------------------------------------ shared scene nodes
+# A room's layers are the same in every browser of the room: their messages are built once
+# (``Node``) and each browser's ``SceneFeed`` sends them, stamped with that browser's scope,
+# updating a node it has in place and skipping one it has as it is. viser's SceneApi builds,
+# validates and copies a node's arrays per browser and per add; its handles hold per-browser
+# state the feed does not need.
+
+
+def _frozen(array: np.ndarray) -> np.ndarray:
+    # A node's arrays go to many browsers' queues by reference: nothing may change them later.
+    array.flags.writeable = False
+    return array
+
+
+def _token(value: Any) -> Any:
+    # What a property is compared by: an array by its content's digest (two plans of one
+    # geometry build equal arrays anew; hashing them once per room beats sending them to every
+    # browser), anything else by value.
+    if isinstance(value, np.ndarray):
+        return (value.dtype.str, value.shape, hashlib.blake2b(value.tobytes(), digest_size=16).digest())
+    return value
+
+
+@dataclass(frozen=True, eq=False)
+class Node:
+    """A scene node's content, built once for every browser that shows it: the message that
+    creates it (a template, never queued itself: each browser's copy carries its own scope),
+    whether it is shown, and a token per property to tell a changed one."""
+
+    message: Any
+    visible: bool = True
+    tokens: dict[str, Any] = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "tokens", {key: _token(value) for key, value in vars(self.message.props).items()})
+
+    @property
+    def name(self) -> str:
+        return self.message.name
+
+    @property
+    def props(self) -> dict[str, Any]:
+        return vars(self.message.props)
+
+
+def line_segments(
+    name: str, points: np.ndarray, colors, thickness: float, thickness_units: str = "world", visible: bool = True
+) -> Node:
+    """Segments ``points`` ``(N, 2, 3)`` (m) in one colour ``(3,)`` or one per point ``(N, 2, 3)``
+    (0-255), as ``scene.add_line_segments`` draws them."""
+    points32 = np.asarray(points, dtype=np.float32)
+    if points32.ndim != 3 or points32.shape[1:] != (2, 3):
+        raise ValueError(f"{name}: points of shape {points32.shape}, not (N, 2, 3)")
+    colors8 = np.asarray(colors, dtype=np.uint8)
+    if colors8.shape not in ((3,), points32.shape):
+        raise ValueError(f"{name}: colours of shape {colors8.shape}, not (3,) or {points32.shape}")
+    props = viser_messages.LineSegmentsProps(
+        points=_frozen(points32), thickness=float(thickness), colors=_frozen(colors8), scale=1.0,
+        thickness_units=thickness_units,  # type: ignore[arg-type]
+    )
+    return Node(viser_messages.LineSegmentsMessage(name=name, props=props), visible)
+
+
+def mesh(
+    name: str, vertices: np.ndarray, faces: np.ndarray, rgb, opacity: float | None = None, side: str = "double",
+    visible: bool = True,
+) -> Node:
+    """A mesh of one colour, as ``scene.add_mesh_simple`` draws it (no shadows: the scene's light
+    casts none)."""
+    props = viser_messages.MeshProps(
+        vertices=_frozen(np.asarray(vertices, dtype=np.float32)), faces=_frozen(np.asarray(faces, dtype=np.uint32)),
+        color=(int(rgb[0]), int(rgb[1]), int(rgb[2])), wireframe=False, opacity=opacity, flat_shading=False,
+        side=side, material="standard", scale=1.0, cast_shadow=False, receive_shadow=False,  # type: ignore[arg-type]
+    )
+    return Node(viser_messages.MeshMessage(name=name, props=props), visible)
+
+
+def point_cloud(name: str, points: np.ndarray, rgb, point_size: float, point_shape: str = "circle") -> Node:
+    """Points ``(N, 3)`` (m) of one colour, as ``scene.add_point_cloud`` draws them."""
+    props = viser_messages.PointCloudProps(
+        points=_frozen(np.asarray(points, dtype=np.float32).reshape(-1, 3)), colors=_frozen(np.asarray(rgb, dtype=np.uint8)),
+        point_size=float(point_size), point_shape=point_shape, precision="float32", scale=1.0,  # type: ignore[arg-type]
+        point_shading="flat",
+    )
+    return Node(viser_messages.PointCloudMessage(name=name, props=props))
+
+
+def frame(name: str, visible: bool = True) -> Node:
+    """A frame with no axes drawn, to hang nodes under (hiding it hides them)."""
+    props = viser_messages.FrameProps(
+        show_axes=False, axes_length=0.5, axes_radius=0.025, origin_radius=0.05, origin_color=(236, 236, 0), scale=1.0
+    )
+    return Node(viser_messages.FrameMessage(name=name, props=props), visible)
+
+
+class SceneFeed:
+    """The shared nodes one browser has been sent, and what each held: :meth:`put` sends a new
+    node whole, only the changed properties of a node it has, and nothing for a node it has as
+    it is. Call under the browser's lock (one thread at a time). ``counts``: messages by kind
+    (``create``, ``update``, ``visibility``, ``remove``) and nodes left as they were
+    (``unchanged``), for tests and benchmarks."""
+
+    def __init__(self, client: viser.ClientHandle):
+        self._owner = client.scene._owner_id
+        self._connection = client._websock_connection
+        self._sent: dict[str, tuple[type, dict[str, Any]]] = {}
+        """Name -> the node's message type and the tokens of the properties it was sent."""
+        self._visible: dict[str, bool] = {}
+        self.counts: Counter[str] = Counter()
+
+    def _queue(self, message: Any, kind: str) -> None:
+        message.owner = self._owner
+        self._connection.queue_message(message)
+        self.counts[kind] += 1
+
+    def put(self, node: Node, visible: bool | None = None) -> None:
+        """Send ``node`` (shown as it says, or as ``visible`` says for this browser)."""
+        name, props = node.name, node.props
+        sent = self._sent.get(name)
+        if sent is None or sent[0] is not type(node.message):
+            self._queue(copy.copy(node.message), "create")
+            self._visible[name] = True
+        else:
+            changed = {key: props[key] for key, token in node.tokens.items() if sent[1].get(key) != token}
+            if changed:
+                self._queue(viser_messages.SceneNodeUpdateMessage(name, changed), "update")
+            else:
+                self.counts["unchanged"] += 1
+        self._sent[name] = (type(node.message), node.tokens)
+        self.set_visible(name, node.visible if visible is None else visible)
+
+    def set_visible(self, name: str, visible: bool) -> None:
+        """Show or hide a node this feed has sent (nothing is sent when it already is so)."""
+        if name in self._sent and self._visible.get(name) != visible:
+            self._queue(viser_messages.SetSceneNodeVisibilityMessage(name, visible), "visibility")
+            self._visible[name] = visible
+
+    def names(self, prefix: str) -> list[str]:
+        """The names sent under ``prefix`` (a folder: ``/layers/regions/``)."""
+        return [name for name in self._sent if name.startswith(prefix)]
+
+    def keep_only(self, prefix: str, names: set[str]) -> None:
+        """Remove the nodes sent under ``prefix`` that are not in ``names``, children first (the
+        page does not remove a node's children with it)."""
+        gone = sorted((n for n in self.names(prefix) if n not in names), key=lambda n: n.count("/"), reverse=True)
+        for name in gone:
+            self._queue(viser_messages.RemoveSceneNodeMessage(name), "remove")
+            del self._sent[name]
+            self._visible.pop(name, None)
+
+
+def encode_image(image: np.ndarray, handle: Any) -> tuple[str, bytes]:
+    """``image`` encoded as ``handle`` (a GUI image or a camera frustum) would encode it, to be
+    given to several handles by :func:`set_encoded_image`."""
+    from viser._scene_api import _encode_image_binary
+
+    return _encode_image_binary(image, handle._user_format, jpeg_quality=handle._jpeg_quality)
+
+
+def set_encoded_image(handle: Any, image: np.ndarray, encoded: tuple[str, bytes], data_prop: str) -> None:
+    """Show an image encoded once (:func:`encode_image`) in a GUI image (``data_prop``
+    ``"_data"``) or a camera frustum (``"_image_data"``): what its ``image`` setter does, but
+    the encoding."""
+    handle._image = image
+    handle._format = encoded[0]
+    setattr(handle, data_prop, encoded[1])

@@ -77,6 +77,7 @@ def measure_load(doc: dict, rooms: int, per_room: int, seconds: float) -> dict[s
             app.stop()
     p50, p95 = percentiles_ms(samples)
     rss = result["rss_mb"]
+    edits_per_client = [result["sent"][f"load{r}"] for r in range(rooms) for _ in range(per_room)]
     return {
         "p50_ms": p50,
         "p95_ms": p95,
@@ -85,6 +86,39 @@ def measure_load(doc: dict, rooms: int, per_room: int, seconds: float) -> dict[s
         "errors": float(len(result["errors"])),
         "rss_start_mb": rss[len(rss) // 3] if rss else float("nan"),
         "rss_end_mb": rss[-1] if rss else float("nan"),
+        "cpu_share": result["cpu_share"],
+        # Per browser, per edit made in its room (every browser of a room receives each of them).
+        "kb_per_edit": 1e-3 * float(np.mean([b / max(e, 1) for b, e in zip(result["bytes"], edits_per_client)])),
+        "messages_per_edit": float(np.mean([m / max(e, 1) for m, e in zip(result["received"], edits_per_client)])),
+    }
+
+
+def measure_follow(doc: dict, followers: int, seconds: float) -> dict[str, float]:
+    """A teacher's drags at 10 Hz to every follower's scene: p50/p95 (ms) over the drags of the
+    time until the last of ``followers`` had the object at the drag's pose, and a plan drawn
+    after it; what each follower received per drag; the server's CPU share and memory."""
+    with tempfile.TemporaryDirectory() as workdir:
+        app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
+        try:
+            assert wait_for(lambda: _settled(app), 120.0)
+            result = run_load(app, 1, 1, seconds, followers=followers)
+            room = app.room("class")
+            wait_for(room.state.settled, 120.0)
+            server_s = [s for kind, s in room.state.published.latency_s if kind == "preview"]
+        finally:
+            app.stop()
+    pose_p50, pose_p95 = percentiles_ms(result["every_follower_pose_s"])
+    plan_p50, plan_p95 = percentiles_ms(result["every_follower_plan_s"])
+    server_p50, server_p95 = percentiles_ms(server_s)
+    rss = result["rss_mb"]
+    drags = max(result["drags"], 1)
+    return {
+        "pose_p50_ms": pose_p50, "pose_p95_ms": pose_p95, "plan_p50_ms": plan_p50, "plan_p95_ms": plan_p95,
+        "server_p50_ms": server_p50, "server_p95_ms": server_p95, "drags": float(result["drags"]),
+        "missing": float(result["missing"]), "errors": float(len(result["errors"])), "cpu_share": result["cpu_share"],
+        "rss_start_mb": rss[len(rss) // 3] if rss else float("nan"), "rss_end_mb": rss[-1] if rss else float("nan"),
+        "kb_per_edit": 1e-3 * float(np.mean(result["bytes"])) / drags,
+        "messages_per_edit": float(np.mean(result["received"])) / drags,
     }
 
 
@@ -405,6 +439,47 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     return written
 
 
+def _print_drag() -> None:
+    drag = drag_replan_ms()
+    print(
+        f"Drag to preview p50 {drag['preview_p50_ms']:.1f} ms, p95 {drag['preview_p95_ms']:.1f} ms (goal p95 <= 30); "
+        f"release to final p50 {drag['final_p50_ms']:.1f} ms, p95 {drag['final_p95_ms']:.1f} ms (goal p95 <= 50); "
+        f"planning CPU: preview p50 {drag['preview_cpu_p50_ms']:.1f} ms, full p50 {drag['final_cpu_p50_ms']:.1f} ms",
+        flush=True,
+    )
+
+
+def _print_load(doc: dict, seconds: float) -> None:
+    single = None
+    for rooms, per_room in ((1, 1), (2, 2), (6, 4)) if seconds > 0 else ():
+        load = measure_load(doc, rooms, per_room, seconds)
+        single = single or load["p95_ms"]
+        print(
+            f"Load {rooms} rooms x {per_room} clients at 10 Hz for {seconds:g} s: drag to drawn plan "
+            f"p50 {load['p50_ms']:.0f} ms, p95 {load['p95_ms']:.0f} ms ({load['p95_ms'] / single:.1f}x the single "
+            f"client; goal 6 x 4 <= 2x); {load['sent']:.0f} drags sent; {load['errors']:.0f} errors; server CPU "
+            f"{100 * load['cpu_share']:.0f} % of a core, RSS {load['rss_start_mb']:.0f} -> {load['rss_end_mb']:.0f} MB; "
+            f"per browser per edit {load['kb_per_edit']:.1f} kB in {load['messages_per_edit']:.1f} messages",
+            flush=True,
+        )
+
+
+def _print_class(doc: dict, followers: int, seconds: float) -> None:
+    if seconds <= 0:
+        return
+    run = measure_follow(doc, followers, seconds)
+    print(
+        f"Class: 1 teacher dragging at 10 Hz, {followers} followers, {seconds:g} s, {run['drags']:.0f} drags: to every "
+        f"follower's scene p50 {run['pose_p50_ms']:.0f} ms, p95 {run['pose_p95_ms']:.0f} ms (the object moved), "
+        f"p50 {run['plan_p50_ms']:.0f} ms, p95 {run['plan_p95_ms']:.0f} ms (a plan drawn after it; goal p95 <= 500); "
+        f"drag to plan queued for all, on the server, p50 {run['server_p50_ms']:.0f} ms, p95 {run['server_p95_ms']:.0f} ms; "
+        f"{run['missing']:.0f} follower-drags never seen; {run['errors']:.0f} errors; server CPU {100 * run['cpu_share']:.0f} % "
+        f"of a core, RSS {run['rss_start_mb']:.0f} -> {run['rss_end_mb']:.0f} MB; per follower per drag "
+        f"{run['kb_per_edit']:.1f} kB in {run['messages_per_edit']:.1f} messages",
+        flush=True,
+    )
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=12, help="samples (default %(default)s)")
@@ -413,28 +488,22 @@ def main(argv=None) -> int:
     parser.add_argument("--screenshots", type=Path, default=None, help="also write PNGs into this folder")
     parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
     parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run, 0 for none (default %(default)s)")
+    parser.add_argument("--class-size", type=int, default=30, help="followers of the teacher's room in the class run (default %(default)s)")
+    parser.add_argument("--parts", default="drag,load,class,page", help="which parts to run, comma-separated (default %(default)s)")
     args = parser.parse_args(argv)
+    parts = set(args.parts.split(","))
     from playwright.sync_api import sync_playwright
 
     doc = scenario_to_dict(load_bundled_scenario(args.scenario))
-    drag = drag_replan_ms()
-    print(
-        f"Drag to preview p50 {drag['preview_p50_ms']:.1f} ms, p95 {drag['preview_p95_ms']:.1f} ms (goal p95 <= 30); "
-        f"release to final p50 {drag['final_p50_ms']:.1f} ms, p95 {drag['final_p95_ms']:.1f} ms (goal p95 <= 50); "
-        f"planning CPU: preview p50 {drag['preview_cpu_p50_ms']:.1f} ms, full p50 {drag['final_cpu_p50_ms']:.1f} ms",
-        flush=True,
-    )
-    single = None
-    for rooms, per_room in ((1, 1), (2, 2), (6, 4)) if args.load_seconds > 0 else ():
-        load = measure_load(doc, rooms, per_room, args.load_seconds)
-        single = single or load["p95_ms"]
-        print(
-            f"Load {rooms} rooms x {per_room} clients at 10 Hz for {args.load_seconds:g} s: drag to drawn plan "
-            f"p50 {load['p50_ms']:.0f} ms, p95 {load['p95_ms']:.0f} ms ({load['p95_ms'] / single:.1f}x the single "
-            f"client; {load['sent']:.0f} drags sent; "
-            f"{load['errors']:.0f} errors; server RSS {load['rss_start_mb']:.0f} -> {load['rss_end_mb']:.0f} MB)",
-            flush=True,
-        )
+    if "drag" in parts:
+        _print_drag()
+    if "load" in parts:
+        _print_load(doc, args.load_seconds)
+    if "class" in parts:
+        _print_class(doc, args.class_size, args.load_seconds)
+    if "page" not in parts:
+        return 0
+
     with tempfile.TemporaryDirectory() as workdir, sync_playwright() as playwright:
         app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
         browser = launch(playwright)

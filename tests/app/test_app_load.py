@@ -39,9 +39,11 @@ def rss_mb() -> float:
     return float("nan")
 
 
-def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: float = 10.0) -> dict:
-    """Drive ``app`` with raw clients from a child process; the child's summary, plus the RSS
-    samples (MB, one a second) taken here meanwhile."""
+def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: float = 10.0, followers: int = 0) -> dict:
+    """Drive ``app`` with raw clients from a child process (``rooms x per_room`` dragging, or
+    with ``followers`` one teacher dragging and that many following its room); the child's
+    summary, plus the RSS samples (MB, one a second) and the server process's CPU seconds
+    taken here meanwhile."""
     crate = app.default_room.state.document()["obstacles"][0]
     origin = np.mean(np.asarray(crate["polygon"], dtype=float), axis=0)
     samples: list[float] = []
@@ -56,8 +58,9 @@ def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: flo
     command = [
         sys.executable, "-m", "tests.browser.rawclient", "--port", str(app.port), "--rooms", str(rooms),
         "--per-room", str(per_room), "--hz", str(hz), "--seconds", str(seconds), "--gizmo", CRATE,
-        "--origin", str(origin[0]), str(origin[1]), "0.0", "--amplitude", "0.04",
+        "--origin", str(origin[0]), str(origin[1]), "0.0", "--amplitude", "0.04", "--followers", str(followers),
     ]
+    cpu_s, wall_s = time.process_time(), time.monotonic()
     try:
         out = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=seconds + 240.0, check=True)
     finally:
@@ -65,6 +68,7 @@ def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: flo
         sampler.join()
     result = json.loads(out.stdout.strip().splitlines()[-1])
     result["rss_mb"] = samples
+    result["cpu_share"] = (time.process_time() - cpu_s) / (time.monotonic() - wall_s)
     return result
 
 

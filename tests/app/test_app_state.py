@@ -117,6 +117,29 @@ def test_waypoint_move_changes_only_its_segment(doc):
     assert new["mission"][1] == doc["mission"][1] and new["goal"] == doc["goal"]
 
 
+def test_no_move_changes_the_document_it_starts_from_and_each_shares_what_it_leaves(doc):
+    poi = doc["pois"][0]["id"]
+    doc["mission"] = [{"goal": [-1.0, -2.0, 1.0, 1.0], "pois": [poi]}, {"goal": list(doc["goal"]), "pois": [poi]}]
+    frames = obstacle_frames(doc)
+    obstacle = doc["obstacles"][0]["id"]
+    moves = [
+        MoveObject(ObjectRef("obstacle", obstacle), (0.3, 0.2, 0.0), 0.4, False),
+        MoveObject(ObjectRef("poi", poi), (0.5, 3.2, 1.0), 0.0, False),
+        MoveObject(ObjectRef("start"), (-1.0, -2.0, 1.1), 0.25, False),
+        MoveObject(ObjectRef("goal"), (1.0, 2.0, 1.3), -0.5, False),
+        MoveObject(ObjectRef("mission", "0"), (-1.5, -2.5, 1.1), 1.2, False),
+    ]
+    for move in moves:
+        before = copy.deepcopy(doc)
+        new, _ = apply_edit(doc, frames, move)
+        assert doc == before, f"{move.target} changed the document it was applied to"
+        assert new != doc
+        # The history holds every document: what a move did not touch is the same object.
+        assert new["camera"] is doc["camera"] and new["planner"] is doc["planner"]
+        if move.target.kind != "obstacle":
+            assert new["obstacles"] is doc["obstacles"]
+
+
 def test_add_and_delete_objects_keep_the_document_loadable(doc):
     frames = obstacle_frames(doc)
     new, rebuilt = apply_edit(doc, frames, AddObstacle())

@@ -8,8 +8,9 @@ thread (zstd-compressed msgpack, binary arrays left undecoded).
 
     python -m tests.browser.rawclient --port P --rooms 6 --per-room 4 --hz 10 --seconds 60
 
-runs that many clients dragging an obstacle back and forth each (see :func:`drag_load`) and
-prints a JSON summary; the load test and the benchmark run it in a process of its own, so that
+runs that many clients dragging an obstacle back and forth each (see :func:`drag_load`), and
+``--followers 30`` one teacher dragging while 30 clients follow its room (:func:`follow_load`),
+and prints a JSON summary; the load test and the benchmark run it in a process of its own, so that
 decoding the server's messages does not compete with the server for the same interpreter.
 """
 
@@ -20,11 +21,15 @@ import json
 import math
 import threading
 import time
+from collections import Counter
 
 import msgspec.msgpack
 import viser
 import websockets.sync.client
 import zstandard
+
+#: The planned flight's node: a message naming it is a new plan drawn.
+PATH_NODE = "/layers/trajectory/path"
 
 
 def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor) -> list[dict]:
@@ -39,8 +44,11 @@ def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor) -> list
 class RawClient:
     """One websocket client of a viser server on 127.0.0.1 (see the module docstring)."""
 
-    def __init__(self, port: int, query: str = ""):
+    def __init__(self, port: int, query: str = "", watch: str | None = None):
+        """``watch``: a scene node whose position updates (and the plan's path updates) are
+        recorded with their arrival times, for :func:`follow_load`."""
         self.query = query
+        self.watch = watch
         self.socket = websockets.sync.client.connect(
             f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=30
         )
@@ -48,6 +56,12 @@ class RawClient:
         self.gizmos: dict[str, str] = {}
         self.controls: dict[str, str] = {}
         self.received = 0
+        self.bytes = 0
+        self.kinds: Counter[str] = Counter()
+        self.log: list[tuple[str, str | None]] = []
+        """Every message's type and the scene node it names, in order."""
+        self.positions: list[tuple[float, tuple[float, float]]] = []
+        self.paths: list[float] = []
         self.notes: list[tuple[str, str]] = []
         self.errors: list[str] = []
         self.closed = threading.Event()
@@ -75,6 +89,8 @@ class RawClient:
         decompressor = zstandard.ZstdDecompressor()
         try:
             for frame in self.socket:
+                with self.lock:
+                    self.bytes += len(frame)
                 for message in decode_frame(frame, decompressor):
                     self._handle(message)
         except websockets.exceptions.ConnectionClosedOK:
@@ -88,6 +104,12 @@ class RawClient:
         kind = message.get("type")
         with self.lock:
             self.received += 1
+            self.kinds[str(kind)] += 1
+            self.log.append((str(kind), message.get("name")))
+            if self.watch is not None and message.get("name") == self.watch and kind == "SetPositionMessage":
+                self.positions.append((time.monotonic(), (float(message["position"][0]), float(message["position"][1]))))
+            elif message.get("name") == PATH_NODE:
+                self.paths.append(time.monotonic())
             if kind == "TransformControlsMessage":
                 self.gizmos[message["name"]] = message.get("owner", "")
             elif kind == "NotificationShowMessage":
@@ -182,6 +204,67 @@ def drag_load(port: int, rooms: int, per_room: int, hz: float, seconds: float, g
         "sent": sent,
         "last": {room: list(pose) for room, pose in last.items()},
         "received": [client.received for _, client in clients],
+        "bytes": [client.bytes for _, client in clients],
+        "kinds": dict(sum((client.kinds for _, client in clients), Counter())),
+        "errors": errors,
+        "seconds": time.monotonic() - start,
+    }
+
+
+def follow_load(port: int, followers: int, hz: float, seconds: float, gizmo: str, origin, amplitude_m: float) -> dict:
+    """One teacher in room ``class`` dragging ``gizmo`` at ``hz`` for ``seconds`` while
+    ``followers`` clients follow that room. For each drag, the time until every follower had
+    the object there (or at a later drag's pose: the server sends the newest pose, not every
+    one), and until every follower had a plan drawn after that (a message naming the path);
+    besides what each received."""
+    teacher = RawClient(port, "?room=class")
+    students = [RawClient(port, f"?room=s{i}&follow=class", watch=gizmo) for i in range(followers)]
+    errors = []
+    if not (wait_until(lambda: teacher.has_gizmo(gizmo), 120.0) and all(wait_until(lambda c=c: c.has_gizmo(gizmo), 120.0) for c in students)):
+        errors.append(f"not every client received gizmo {gizmo}")
+    sent: list[tuple[float, tuple[float, float]]] = []
+    start = time.monotonic()
+    period_s = 1.0 / hz
+    tick = 0
+    if not errors:
+        teacher.drag(gizmo, origin, phase="start")
+        while time.monotonic() - start < seconds:
+            phase_rad = 2.0 * math.pi * tick * period_s / 4.0
+            position = (origin[0], origin[1] + amplitude_m * math.sin(phase_rad) + 1e-6 * tick, origin[2])
+            sent.append((time.monotonic(), (float(position[0]), float(position[1]))))
+            teacher.drag(gizmo, position)
+            tick += 1
+            time.sleep(max(0.0, start + tick * period_s - time.monotonic()))
+        teacher.drag(gizmo, sent[-1][1] + (origin[2],), phase="end")
+    time.sleep(2.0)
+    pose_s, plan_s, missing = [], [], 0
+    order = {xy: k for k, (_, xy) in enumerate(sent)}
+    for k, (t_sent, _) in enumerate(sent[:-5]):
+        worst_pose, worst_plan = 0.0, 0.0
+        for client in students:
+            with client.lock:
+                arrived = next((t for t, xy in client.positions if order.get(xy, -1) >= k), None)
+                planned = None if arrived is None else next((t for t in client.paths if t >= arrived), None)
+            if arrived is None or planned is None:
+                missing += 1
+                continue
+            worst_pose = max(worst_pose, arrived - t_sent)
+            worst_plan = max(worst_plan, planned - t_sent)
+        pose_s.append(worst_pose)
+        plan_s.append(worst_plan)
+    for client in (teacher, *students):
+        errors.extend(client.errors)
+        client.close()
+    return {
+        "clients": 1 + len(students),
+        "drags": len(sent),
+        "every_follower_pose_s": pose_s,
+        "every_follower_plan_s": plan_s,
+        "missing": missing,
+        "bytes": [client.bytes for client in students],
+        "received": [client.received for client in students],
+        "teacher_bytes": teacher.bytes,
+        "kinds": dict(sum((client.kinds for client in students), Counter())),
         "errors": errors,
         "seconds": time.monotonic() - start,
     }
@@ -197,8 +280,12 @@ def main(argv=None) -> int:
     parser.add_argument("--gizmo", required=True, help="scene name of the gizmo every client drags")
     parser.add_argument("--origin", type=float, nargs=3, required=True, help="the gizmo's pose to drag around")
     parser.add_argument("--amplitude", type=float, default=0.05, help="drag amplitude along y (m)")
+    parser.add_argument("--followers", type=int, default=0, help="instead: one teacher and this many followers")
     args = parser.parse_args(argv)
-    result = drag_load(args.port, args.rooms, args.per_room, args.hz, args.seconds, args.gizmo, args.origin, args.amplitude)
+    if args.followers:
+        result = follow_load(args.port, args.followers, args.hz, args.seconds, args.gizmo, args.origin, args.amplitude)
+    else:
+        result = drag_load(args.port, args.rooms, args.per_room, args.hz, args.seconds, args.gizmo, args.origin, args.amplitude)
     print(json.dumps(result))
     return 0
 
