@@ -41,7 +41,6 @@ import cv2
 import numpy as np
 import viser
 import viser.uplot
-from viser import _messages as viser_messages
 
 from visplan.crosscheck import detect_tags, tag_detector
 from visplan.errors import echo
@@ -65,8 +64,9 @@ from visplan.review.report import nearest_frame, worst_visibility
 from visplan.simulate import Trajectory
 
 from . import meshes
+from . import viser_adapter as adapter
 from .layers import DRONE_SCALE, PATH_SPACING_M
-from .panels import _downsample, _with_cursor
+from .panels import downsample, with_cursor
 from .plan import Plan
 
 MAX_UPLOAD_BYTES = 100_000_000
@@ -390,11 +390,11 @@ def flight_chart_data(reviewed: Reviewed, t_now: float, max_points: int = 400) -
     """The charted margins over the states checked (m, positive = violated), a zero line and the
     cursor at ``t_now``; a margin that does not apply (no PoI watched) runs along the bottom."""
     result = reviewed.review
-    idx = _downsample(len(result.t_s), max_points)
+    idx = downsample(len(result.t_s), max_points)
     low, high = reviewed.chart_range
     series = [np.nan_to_num(np.asarray(result.margins[name], dtype=float)[idx], nan=low, posinf=high, neginf=low)
               for name in charted(result)]
-    return _with_cursor(result.t_s[idx], [*series, np.zeros(len(idx))], t_now, low, high)
+    return with_cursor(result.t_s[idx], [*series, np.zeros(len(idx))], t_now, low, high)
 
 
 def summary_text(reviewed: Reviewed) -> str:
@@ -621,29 +621,6 @@ def _make_gui(client: viser.ClientHandle, order: float, camera_shape: tuple[int,
                      columns, again, clear, time_slider, onboard, chart)
 
 
-def _refuse_large_uploads(client: viser.ClientHandle, button: viser.GuiUploadButtonHandle, limit_bytes: int,
-                          refused: Callable[[str, int], None]) -> None:
-    """Refuse an upload to ``button`` that declares more than ``limit_bytes`` before viser buffers
-    any of it: viser keeps a whole upload in memory, and has no limit of its own. The page is
-    told the transfer is over (so its button is free again) and ``refused(name, size)`` says why."""
-    connection = client._websock_connection
-    handlers = connection._incoming_handlers.get(viser_messages.FileTransferStartUpload, [])
-    uuid = button._impl.uuid
-    for i, handler in enumerate(handlers):
-        if getattr(handler, "__self__", None) is not client.gui:
-            continue
-
-        def checked(client_id, message, handler=handler) -> None:
-            size = message.size_bytes
-            if message.source_component_uuid == uuid and not (isinstance(size, int) and 0 <= size <= limit_bytes):
-                connection.queue_message(viser_messages.FileTransferPartAck(uuid, message.transfer_uuid, 0, 0))
-                refused(str(message.filename), size if isinstance(size, int) else -1)
-                return
-            handler(client_id, message)
-
-        handlers[i] = checked
-
-
 class Flight:
     """One browser's flight: its folder, the upload it shows (and one waiting for a *Review*), its
     scene nodes under ``/flight``, and the threads that review and draw it.
@@ -671,7 +648,7 @@ class Flight:
         self.path_node: viser.LineSegmentsHandle | None = None
         self.drone_node: viser.FrameHandle | None = None
         self.closed = False
-        _refuse_large_uploads(client, self.gui.upload, MAX_UPLOAD_BYTES, self._refuse_size)
+        adapter.limit_uploads(client, self.gui.upload, MAX_UPLOAD_BYTES, self._refuse_size)
         self.gui.upload.on_upload(self._uploaded)
         self.gui.again.on_click(self._again)
         self.gui.clear.on_click(self._clear)
@@ -684,7 +661,7 @@ class Flight:
             return
         file = self.gui.upload.value
         # viser keeps the last upload's bytes in the button's state; the job holds them now.
-        self.gui.upload._impl.value = viser.UploadedFile("", b"")
+        adapter.forget_upload(self.gui.upload)
         self._start(file.name, file.content, fresh=True)
 
     async def _again(self, event) -> None:

@@ -455,13 +455,13 @@ def status_text(
 
 
 
-def _downsample(n: int, max_points: int) -> np.ndarray:
+def downsample(n: int, max_points: int) -> np.ndarray:
     if n <= max_points:
         return np.arange(n)
     return np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
 
 
-def _with_cursor(t_s: np.ndarray, series: list[np.ndarray], t_now: float, low: float, high: float):
+def with_cursor(t_s: np.ndarray, series: list[np.ndarray], t_now: float, low: float, high: float):
     """Data with a vertical cursor at ``t_now``: two extra samples where the cursor series
     jumps from ``low`` to ``high``; it runs along ``low`` (the chart's bottom) elsewhere."""
     k = int(np.searchsorted(t_s, t_now))
@@ -485,12 +485,12 @@ def input_chart_data(plan: Plan, t_now: float, max_points: int = 400) -> tuple[n
     n = len(plan.input)
     if n == 0:
         return (np.array([0.0, 1.0]), *[np.zeros(2)] * 7)
-    idx = _downsample(n, max_points)
+    idx = downsample(n, max_points)
     t_s = plan.t_s[:n][idx]
     bounds = np.asarray(plan.scenario.input_bounds, dtype=float)
     ratios = [plan.input[idx, i] / bounds[i] for i in range(4)]
     ones = np.ones(len(t_s))
-    return _with_cursor(t_s, [*ratios, ones, -ones], t_now, -1.2, 1.2)
+    return with_cursor(t_s, [*ratios, ones, -ones], t_now, -1.2, 1.2)
 
 
 def margin_chart_range(plan: Plan) -> tuple[float, float]:
@@ -514,12 +514,12 @@ def margin_chart_scales(plan: Plan | None) -> dict[str, viser.uplot.Scale]:
 
 def margin_chart_data(plan: Plan, t_now: float, max_points: int = 400) -> tuple[np.ndarray, ...]:
     """The constraint margins (m, positive = violated) over time, a zero line and the cursor."""
-    idx = _downsample(len(plan.t_s), max_points)
+    idx = downsample(len(plan.t_s), max_points)
     t_s = plan.t_s[idx]
     series = [np.asarray(plan.margins.get(name, np.zeros(len(plan.t_s))), dtype=float)[idx] for name in MARGIN_KEYS]
     series = [np.nan_to_num(s, nan=0.0, posinf=0.0, neginf=0.0) for s in series]
     low, high = margin_chart_range(plan)
-    return _with_cursor(t_s, [*series, np.zeros(len(t_s))], t_now, low, high)
+    return with_cursor(t_s, [*series, np.zeros(len(t_s))], t_now, low, high)
 
 
 def _cursor_series() -> viser.uplot.Series:

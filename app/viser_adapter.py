@@ -292,3 +292,31 @@ def set_encoded_image(handle: Any, image: np.ndarray, encoded: tuple[str, bytes]
     handle._image = image
     handle._format = encoded[0]
     setattr(handle, data_prop, encoded[1])
+
+
+def limit_uploads(client: viser.ClientHandle, button: viser.GuiUploadButtonHandle, limit_bytes: int,
+                          refused: Callable[[str, int], None]) -> None:
+    """Refuse an upload to ``button`` that declares more than ``limit_bytes`` before viser buffers
+    any of it: viser keeps a whole upload in memory, and has no limit of its own. The page is
+    told the transfer is over (so its button is free again) and ``refused(name, size)`` says why."""
+    connection = client._websock_connection
+    handlers = connection._incoming_handlers.get(viser_messages.FileTransferStartUpload, [])
+    uuid = button._impl.uuid
+    for i, handler in enumerate(handlers):
+        if getattr(handler, "__self__", None) is not client.gui:
+            continue
+
+        def checked(client_id, message, handler=handler) -> None:
+            size = message.size_bytes
+            if message.source_component_uuid == uuid and not (isinstance(size, int) and 0 <= size <= limit_bytes):
+                connection.queue_message(viser_messages.FileTransferPartAck(uuid, message.transfer_uuid, 0, 0))
+                refused(str(message.filename), size if isinstance(size, int) else -1)
+                return
+            handler(client_id, message)
+
+        handlers[i] = checked
+
+
+def forget_upload(button: viser.GuiUploadButtonHandle) -> None:
+    """Drop the last upload's bytes, which viser keeps in the button's state."""
+    button._impl.value = viser.UploadedFile("", b"")

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import base64
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
@@ -439,6 +440,51 @@ def take_screenshots(app, browser, out: Path) -> list[Path]:
     return written
 
 
+def measure_class_page(doc: dict, browser, followers: int, drags: int, viewport: dict) -> dict[str, dict[str, float]]:
+    """Mouse-up to changed pixels of a real page (the teacher, in the default room) while
+    ``followers`` raw clients follow its room."""
+    with tempfile.TemporaryDirectory() as workdir:
+        app = Playground(doc, Path(workdir), host="127.0.0.1", port=free_port())
+        watchers = None
+        try:
+            assert wait_for(lambda: _settled(app), 120.0)
+            errors: list[str] = []
+            page, client = open_session(app, browser, errors, settle_ms=2000, viewport=viewport)
+            watchers = subprocess.Popen(
+                [sys.executable, "-m", "tests.browser.rawclient", "--port", str(app.port), "--followers", str(followers),
+                 "--watch", "default", "--seconds", "600"],
+                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )
+            assert wait_for(lambda: len(app.default_room.browsers) == followers + 1, 120.0)
+            page.wait_for_timeout(3000)
+            result = measure_mouse_drags(app, page, client, drags)
+            page.close()
+            return result
+        finally:
+            if watchers is not None:
+                watchers.kill()
+                watchers.wait()
+            app.stop()
+
+
+def _print_class_page(doc: dict, followers: int, drags: int) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as playwright:
+        browser = launch(playwright)
+        try:
+            for width, height in ((1024, 768), (1280, 800)):
+                drags_ms = measure_class_page(doc, browser, followers, drags, {"width": width, "height": height})
+                print(
+                    f"Class page at {width}x{height}, {followers} followers watching: mouse-up to changed pixels "
+                    + "; ".join(f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms" for kind, d in drags_ms.items())
+                    + " (goal p95 <= 1000)",
+                    flush=True,
+                )
+        finally:
+            browser.close()
+
+
 def _print_drag() -> None:
     drag = drag_replan_ms()
     print(
@@ -489,7 +535,9 @@ def main(argv=None) -> int:
     parser.add_argument("--scenario", default="default", help="bundled scenario (default %(default)s)")
     parser.add_argument("--load-seconds", type=float, default=60.0, help="duration of each load run, 0 for none (default %(default)s)")
     parser.add_argument("--class-size", type=int, default=30, help="followers of the teacher's room in the class run (default %(default)s)")
-    parser.add_argument("--parts", default="drag,load,class,page", help="which parts to run, comma-separated (default %(default)s)")
+    parser.add_argument(
+        "--parts", default="drag,load,class,class-page,page", help="which parts to run, comma-separated (default %(default)s)"
+    )
     args = parser.parse_args(argv)
     parts = set(args.parts.split(","))
     from playwright.sync_api import sync_playwright
@@ -501,6 +549,8 @@ def main(argv=None) -> int:
         _print_load(doc, args.load_seconds)
     if "class" in parts:
         _print_class(doc, args.class_size, args.load_seconds)
+    if "class-page" in parts:
+        _print_class_page(doc, args.class_size, args.drags)
     if "page" not in parts:
         return 0
 

@@ -270,6 +270,17 @@ def follow_load(port: int, followers: int, hz: float, seconds: float, gizmo: str
     }
 
 
+def watch_load(port: int, followers: int, room: str, seconds: float) -> dict:
+    """``followers`` clients following ``room`` for ``seconds``, doing nothing but receive (a
+    class watching a page that drags); what each received."""
+    students = [RawClient(port, f"?room=w{i}&follow={room}") for i in range(followers)]
+    time.sleep(seconds)
+    errors = [e for client in students for e in client.errors]
+    for client in students:
+        client.close()
+    return {"clients": len(students), "bytes": [c.bytes for c in students], "received": [c.received for c in students], "errors": errors}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--port", type=int, required=True)
@@ -277,12 +288,15 @@ def main(argv=None) -> int:
     parser.add_argument("--per-room", type=int, default=4)
     parser.add_argument("--hz", type=float, default=10.0)
     parser.add_argument("--seconds", type=float, default=60.0)
-    parser.add_argument("--gizmo", required=True, help="scene name of the gizmo every client drags")
-    parser.add_argument("--origin", type=float, nargs=3, required=True, help="the gizmo's pose to drag around")
+    parser.add_argument("--gizmo", default="/objects/obstacle_crate", help="scene name of the gizmo every client drags")
+    parser.add_argument("--origin", type=float, nargs=3, default=(0.0, 0.0, 0.0), help="the gizmo's pose to drag around")
     parser.add_argument("--amplitude", type=float, default=0.05, help="drag amplitude along y (m)")
     parser.add_argument("--followers", type=int, default=0, help="instead: one teacher and this many followers")
+    parser.add_argument("--watch", default=None, help="with --followers: only follow this room, no teacher")
     args = parser.parse_args(argv)
-    if args.followers:
+    if args.followers and args.watch:
+        result = watch_load(args.port, args.followers, args.watch, args.seconds)
+    elif args.followers:
         result = follow_load(args.port, args.followers, args.hz, args.seconds, args.gizmo, args.origin, args.amplitude)
     else:
         result = drag_load(args.port, args.rooms, args.per_room, args.hz, args.seconds, args.gizmo, args.origin, args.amplitude)
