@@ -157,6 +157,8 @@ class Node:
 
     message: Any
     visible: bool = True
+    position: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Where it sits in its parent's frame (m)."""
     tokens: dict[str, Any] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -213,6 +215,16 @@ def point_cloud(name: str, points: np.ndarray, rgb, point_size: float, point_sha
     return Node(viser_messages.PointCloudMessage(name=name, props=props))
 
 
+def label(name: str, text: str, position: tuple[float, float, float], anchor: str = "top-center") -> Node:
+    """Text at ``position`` (m), a fixed size on screen, as ``scene.add_label`` draws it."""
+    props = viser_messages.LabelProps(
+        text=text, font_size_mode="screen", font_screen_scale=1.0, font_scene_height=0.075, depth_test=False,
+        anchor=anchor,  # type: ignore[arg-type]
+    )
+    p = (float(position[0]), float(position[1]), float(position[2]))
+    return Node(viser_messages.LabelMessage(name=name, props=props), position=p)
+
+
 def frame(name: str, visible: bool = True) -> Node:
     """A frame with no axes drawn, to hang nodes under (hiding it hides them)."""
     props = viser_messages.FrameProps(
@@ -233,6 +245,7 @@ class SceneFeed:
         self._connection = client._websock_connection
         self._sent: dict[str, tuple[type, dict[str, Any]]] = {}
         """Name -> the node's message type and the tokens of the properties it was sent."""
+        self._position: dict[str, tuple[float, float, float]] = {}
         self._visible: dict[str, bool] = {}
         self.counts: Counter[str] = Counter()
 
@@ -248,6 +261,7 @@ class SceneFeed:
         if sent is None or sent[0] is not type(node.message):
             self._queue(copy.copy(node.message), "create")
             self._visible[name] = True
+            self._position.pop(name, None)
         else:
             changed = {key: props[key] for key, token in node.tokens.items() if sent[1].get(key) != token}
             if changed:
@@ -255,6 +269,9 @@ class SceneFeed:
             else:
                 self.counts["unchanged"] += 1
         self._sent[name] = (type(node.message), node.tokens)
+        if self._position.get(name, (0.0, 0.0, 0.0)) != node.position:
+            self._queue(viser_messages.SetPositionMessage(name, node.position), "update")
+            self._position[name] = node.position
         self.set_visible(name, node.visible if visible is None else visible)
 
     def set_visible(self, name: str, visible: bool) -> None:
@@ -275,6 +292,7 @@ class SceneFeed:
             self._queue(viser_messages.RemoveSceneNodeMessage(name), "remove")
             del self._sent[name]
             self._visible.pop(name, None)
+            self._position.pop(name, None)
 
 
 def encode_image(image: np.ndarray, handle: Any) -> tuple[str, bytes]:

@@ -280,11 +280,11 @@ async () => {
 """
 
 
-def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, float]:
+def measure_playback(app, browser, browsers: int, seconds: float, pauses: int = 10) -> dict[str, float]:
     """``browsers`` pages, each playing the flight of its own view: camera pictures the server
     sent and pictures the page showed a second per page (median over pages), animation frames a
     second, the JPEG's size, and the time from a mouse click on Pause (the page's own
-    pointer-down timestamp) to the server's view stopping."""
+    pointer-down timestamp) to the server's view stopping, p50 and p95 over ``pauses`` plays."""
     pages = []
     try:
         for _ in range(browsers):
@@ -326,9 +326,17 @@ def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, f
             frames.append(sum(t0 <= t <= t1 for t in seen["frames"]) / (t1 - t0))
         sent = [len(steps) / (t1 - t0) for steps in sent_steps]
         jpeg_bytes = pages[0][0].evaluate(_CAMERA_JPEG_BYTES)
+        # Pause, while the other pages play on: from the page's own pointer-down to the server's
+        # view stopped, over several plays.
         page, client = pages[0]
-        pause = page.get_by_role("button", name="Pause", exact=True)
-        pause_s = click_latency_s(page, pause, lambda: not app.views.get(client.client_id).playing, 30.0)
+        play, pause = (page.get_by_role("button", name=name, exact=True) for name in ("Play", "Pause"))
+        pause_s = []
+        for _ in range(pauses):
+            if not app.views.get(client.client_id).playing:
+                play.click()
+                assert wait_until(page, lambda: app.views.get(client.client_id).playing, 30.0)
+            page.wait_for_timeout(600)
+            pause_s.append(click_latency_s(page, pause, lambda: not app.views.get(client.client_id).playing, 30.0))
     finally:
         for page, _client in pages:
             page.close()
@@ -339,7 +347,8 @@ def measure_playback(app, browser, browsers: int, seconds: float) -> dict[str, f
         "shown_min_per_s": float(np.min(shown)),
         "frames_per_s": float(np.median(frames)),
         "jpeg_kb": jpeg_bytes / 1e3,
-        "pause_ms": 1e3 * pause_s,
+        "pause_p50_ms": 1e3 * float(np.median(pause_s)),
+        "pause_p95_ms": 1e3 * float(np.percentile(pause_s, 95)),
     }
 
 
@@ -450,13 +459,14 @@ def measure_class_page(doc: dict, browser, followers: int, drags: int, viewport:
             assert wait_for(lambda: _settled(app), 120.0)
             errors: list[str] = []
             page, client = open_session(app, browser, errors, settle_ms=2000, viewport=viewport)
-            watchers = subprocess.Popen(
-                [sys.executable, "-m", "tests.browser.rawclient", "--port", str(app.port), "--followers", str(followers),
-                 "--watch", "default", "--seconds", "600"],
-                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            )
-            assert wait_for(lambda: len(app.default_room.browsers) == followers + 1, 120.0)
-            page.wait_for_timeout(3000)
+            if followers:
+                watchers = subprocess.Popen(
+                    [sys.executable, "-m", "tests.browser.rawclient", "--port", str(app.port), "--followers", str(followers),
+                     "--watch", "default", "--seconds", "600"],
+                    cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                )
+                assert wait_for(lambda: len(app.default_room.browsers) == followers + 1, 120.0)
+                page.wait_for_timeout(3000)
             result = measure_mouse_drags(app, page, client, drags)
             page.close()
             return result
@@ -467,22 +477,20 @@ def measure_class_page(doc: dict, browser, followers: int, drags: int, viewport:
             app.stop()
 
 
-def _print_class_page(doc: dict, followers: int, drags: int) -> None:
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        browser = launch(playwright)
-        try:
-            for width, height in ((1024, 768), (1280, 800)):
-                drags_ms = measure_class_page(doc, browser, followers, drags, {"width": width, "height": height})
-                print(
-                    f"Class page at {width}x{height}, {followers} followers watching: mouse-up to changed pixels "
-                    + "; ".join(f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms" for kind, d in drags_ms.items())
-                    + " (goal p95 <= 1000)",
-                    flush=True,
-                )
-        finally:
-            browser.close()
+def _print_page_drags(doc: dict, browser, followers: int, drags: int) -> None:
+    for width, height in ((1024, 768), (1280, 800)):
+        drags_ms = measure_class_page(doc, browser, followers, drags, {"width": width, "height": height})
+        print(
+            f"Page at {width}x{height}, {followers} followers watching, {drags} real mouse drags of each handle: "
+            "mouse-up to changed pixels (screencast frame timestamps) "
+            + "; ".join(
+                f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms"
+                + (f" ({d['unchanged']} releases changed nothing the previews had not shown)" if d["unchanged"] else "")
+                for kind, d in drags_ms.items()
+            )
+            + (" (goal p95 <= 1000)" if followers else ""),
+            flush=True,
+        )
 
 
 def _print_drag() -> None:
@@ -550,7 +558,12 @@ def main(argv=None) -> int:
     if "class" in parts:
         _print_class(doc, args.class_size, args.load_seconds)
     if "class-page" in parts:
-        _print_class_page(doc, args.class_size, args.drags)
+        with sync_playwright() as playwright:
+            browser = launch(playwright)
+            try:
+                _print_page_drags(doc, browser, args.class_size, args.drags)
+            finally:
+                browser.close()
     if "page" not in parts:
         return 0
 
@@ -560,19 +573,7 @@ def main(argv=None) -> int:
         try:
             assert wait_for(lambda: app.default_room.state.published.plans_done >= 1, 120.0)
             errors: list[str] = []
-            page, client = open_session(app, browser, errors, settle_ms=2000)
-            drags = measure_mouse_drags(app, page, client, args.drags)
-            print(
-                f"Mouse-up to changed pixels of the 3-D view ({args.drags} real mouse drags each, screencast "
-                "frame timestamps): "
-                + "; ".join(
-                    f"{kind} median {d['median_ms']:.0f} ms, p95 {d['p95_ms']:.0f} ms"
-                    + (f" ({d['unchanged']} releases changed nothing the previews had not shown)" if d["unchanged"] else "")
-                    for kind, d in drags.items()
-                ),
-                flush=True,
-            )
-            page.close()
+            _print_page_drags(doc, browser, 0, args.drags)
             for browsers in (1, 6):
                 play = measure_playback(app, browser, browsers, args.play_seconds)
                 print(
@@ -580,7 +581,8 @@ def main(argv=None) -> int:
                     f"{play['sent_per_s']:.1f}/s per browser (slowest {play['sent_min_per_s']:.1f}/s), shown "
                     f"{play['shown_per_s']:.1f}/s per browser (median; slowest {play['shown_min_per_s']:.1f}/s; "
                     f"goal >= 8), animation frames {play['frames_per_s']:.1f}/s, JPEG {play['jpeg_kb']:.1f} kB "
-                    f"(goal <= 60); Pause click to playback stopped {play['pause_ms']:.0f} ms (goal <= 200)",
+                    f"(goal <= 60); Pause click to playback stopped p50 {play['pause_p50_ms']:.0f} ms, p95 {play['pause_p95_ms']:.0f} ms "
+                    "(goal p95 <= 200)",
                     flush=True,
                 )
             page, client = open_session(app, browser, errors, settle_ms=2000)
