@@ -57,6 +57,7 @@ def _lines(stream, into: list[str]) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.alone
 def test_sigterm_with_a_stuck_plan_and_a_queued_burst_exits_within_the_bound_saving_every_edit(tmp_path) -> None:
     (tmp_path / "autosave.json").write_text(json.dumps(stars_doc()))
     port = free_port()

@@ -70,7 +70,7 @@ def _margins(scn, check):
     return [v for name, v in state_margins(scn, check.state, check.pois).items() if name != "input"]
 
 
-@pytest.mark.parametrize("dx_m", [0.9, 1.1])
+@pytest.mark.parametrize("dx_m", [0.9, pytest.param(1.1, marks=pytest.mark.slow)])
 def test_the_nearest_admissible_pose_is_admissible_and_nothing_nearer_is(dx_m):
     scn = parse_document(_crate_pushed(dx_m))
     broken = [c for c in pose_checks(scn) if not c.admissible]

@@ -104,6 +104,7 @@ def planning_for(state: PlaygroundState, seconds: float) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.alone
 def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_room_scrubs(tmp_path):
     app = Playground(default_doc(), tmp_path, port=free_port(), time_limit_s=1.5)
     editor = watcher = None
@@ -144,6 +145,7 @@ def test_an_endless_plan_yields_to_an_edit_and_to_the_time_limit_while_another_r
 
 
 @pytest.mark.slow
+@pytest.mark.alone
 def test_a_geometry_build_past_the_time_limit_is_stopped_and_the_server_answers(tmp_path):
     doc = star_doc()
     parse_document(doc)  # the loader takes it

@@ -146,6 +146,7 @@ def test_a_crate_dragged_while_occmpc_computes_is_planned_before_the_baseline_en
         page.close()
 
 
+@pytest.mark.alone
 def test_pause_during_playback_stops_within_half_a_second(app, browser):
     page, client, errors = _session(app, browser, SIZES[0], "play")
     try:
