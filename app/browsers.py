@@ -11,7 +11,6 @@ from typing import Literal
 import numpy as np
 import viser
 
-from .exclusion import ExclusionNodes
 from .layers import BrowserScene
 from .panels import ClientGui, object_options, show_pose
 from .plan import ObjectRef
@@ -69,7 +68,6 @@ class Panel:
     drawn_image: tuple[object, int] | None = None
     fix: Fix | None = None
     drawn_layout: tuple[int, bool] | None = None
-    exclusion: ExclusionNodes = field(default_factory=ExclusionNodes)
     overwrite: tuple[str, float] | None = None
 
 

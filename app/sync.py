@@ -7,12 +7,14 @@ import time
 from typing import TYPE_CHECKING
 
 from .browsers import Fix, Panel, show_selected
+from .exclusion import LAYOUT_LAYER, exclusion_nodes
 from .framing import frame_panel
 from .layers import ROOM_LAYERS, room_nodes
-from .layout import Exclusion, check_text, exclusion_picture, nearest_admissible, pose_checks
+from .layout import check_text, exclusion_picture, nearest_admissible, pose_checks
 from .panels import status_text, sync_room_gui
 from .plan import InvalidEdit, parse_document
 from .state import PlaygroundState, suggested_file_name
+from .viser_adapter import Node
 from .worker import Update
 
 if TYPE_CHECKING:
@@ -28,7 +30,7 @@ class RoomSync:
 
     def __init__(self, app: Playground):
         self.app = app
-        self.layouts: dict[str, tuple[dict, bool, str, Fix | None, tuple[Exclusion, ...]]] = {}
+        self.layouts: dict[str, tuple[dict, bool, str, Fix | None, list[Node]]] = {}
 
     # ------------------------------------------------- publish (planner threads)
     def publish(self, state: PlaygroundState, update: Update) -> None:
@@ -84,7 +86,7 @@ class RoomSync:
                 panel.drawn_poses.update(moved)
             if layout is not None:
                 text, fix, picture = layout
-                panel.exclusion.draw(panel.client.scene, picture)
+                scene.show_layer(LAYOUT_LAYER, picture)
                 panel.gui.layout.content = f"<small>{text}</small>" if text else ""
                 panel.fix = fix
                 if fix is not None:
@@ -114,7 +116,7 @@ class RoomSync:
                 panel.gui.status.content = status_text(plan, error, autosave_error=saving)
                 panel.drawn_status = shown
 
-    def layout(self, room: str, doc: dict, settled: bool) -> tuple[str, Fix | None, tuple[Exclusion, ...]]:
+    def layout(self, room: str, doc: dict, settled: bool) -> tuple[str, Fix | None, list[Node]]:
         """The *Check my layout* line of a room's document, once ``settled`` the fix of its
         first pose that breaks a constraint, and the floor picture of why its poses are excluded
         (computed once per document, for every browser of the room)."""
@@ -124,14 +126,14 @@ class RoomSync:
         try:
             scn = parse_document(doc)
         except InvalidEdit:
-            return "", None, ()
+            return "", None, []
         checks = pose_checks(scn)
         fix = None
         broken = next((check for check in checks if not check.admissible), None)
         found = None if broken is None or not settled else nearest_admissible(scn, broken)
         if broken is not None and found is not None:
             fix = Fix(broken.target, broken.title, found[0], found[1])
-        picture = exclusion_picture(scn, checks, None if fix is None else (fix.target, fix.pose))
+        picture = exclusion_nodes(exclusion_picture(scn, checks, None if fix is None else (fix.target, fix.pose)))
         self.layouts[room] = (doc, settled, check_text(checks), fix, picture)
         return check_text(checks), fix, picture
 

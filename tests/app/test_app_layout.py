@@ -8,19 +8,20 @@ from __future__ import annotations
 
 import copy
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import shapely
-import viser
 from shapely.geometry.base import BaseGeometry
 
 from tests.app.test_app_hostile import connect
+from tests.app.test_app_scene_feed import feed_of
 from tests.browser.support import free_port
 from visplan.metrics import violated
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
-from visplan_app.exclusion import ExclusionNodes
-from visplan_app.layers import _WEDGE_RGB
+from visplan_app.exclusion import exclusion_nodes
+from visplan_app.layers import _WEDGE_RGB, BrowserScene
 from visplan_app.layout import (
     ADMISSIBLE_RGB,
     BROKEN_RGB,
@@ -118,6 +119,8 @@ def test_one_click_moves_an_inadmissible_goal_to_the_offered_pose_and_the_plan_f
         assert wait_for(lambda: panel.fix is not None and panel.gui.fix_pose.visible, 30.0)
         assert "goal" in panel.gui.fix_pose.label and " m away)" in panel.gui.fix_pose.label
         assert "broken by" in panel.gui.layout.content
+        # The floor shows why, with the line to the pose the button offers.
+        assert {"/layers/layout/goal/region", "/layers/layout/goal/fix"} <= set(panel.scene.feed.names("/layers/layout/"))
         kept = app.default_room.state.published.plan
         assert kept is not None and kept.version <= before_plan.version + 1, "the last valid plan stays"
         fix = panel.fix
@@ -125,6 +128,7 @@ def test_one_click_moves_an_inadmissible_goal_to_the_offered_pose_and_the_plan_f
         assert wait_for(lambda: app.default_room.state.settled() and app.default_room.state.published.error is None, 60.0), app.default_room.state.published.error
         assert app.default_room.state.document()["goal"] == pytest.approx(list(fix.pose))
         assert wait_for(lambda: not panel.gui.fix_pose.visible and "broken" not in panel.gui.layout.content, 30.0)
+        assert panel.scene.feed.names("/layers/layout/") == [], "nothing is drawn once the goal is admissible"
         assert copy.deepcopy(app.default_room.state.published.plan.scenario.goal) == pytest.approx(fix.pose)
     finally:
         raw.close()
@@ -262,35 +266,34 @@ def test_nothing_is_drawn_once_the_refused_pose_is_moved_where_the_fix_puts_it()
     assert pose_checks(fixed)[0].admissible and exclusion_picture(fixed, pose_checks(fixed)) == ()
 
 
+def _show(feed, nodes) -> list[str]:
+    """Show a picture's nodes through a browser's feed, as the room's sync does: the kinds of the
+    messages it sent for them."""
+    before = len(feed._connection.messages)
+    BrowserScene.show_layer(SimpleNamespace(feed=feed, segment_shown=0), "layout", nodes)  # type: ignore[arg-type]
+    return [type(m).__name__ for m in feed._connection.messages[before:]]
+
+
 def test_a_browsers_picture_is_updated_in_place_and_removed_once_nothing_is_excluded():
-    server = viser.ViserServer(port=free_port(), verbose=False)
-    try:
-        nodes = ExclusionNodes()
-        scn = parse_document(_crate_pushed(-0.6))
-        checks = pose_checks(scn)
-        found = nearest_admissible(scn, checks[0])
-        assert found is not None
-        nodes.draw(server.scene, exclusion_picture(scn, checks, (checks[0].target, found[0])))
-        names = {f"/layers/layout/start/{part}" for part in ("region", "why", "fix", "label")}
-        assert set(nodes.nodes) == names
-        first = dict(nodes.nodes)
-        scn = parse_document(_crate_pushed(-0.8))
-        picture = exclusion_picture(scn, pose_checks(scn))
-        nodes.draw(server.scene, picture)
-        assert set(nodes.nodes) == names - {"/layers/layout/start/fix"}
-        for name, handle in nodes.nodes.items():
-            assert handle is first[name], f"{name} updated in place"
-        region = nodes.nodes["/layers/layout/start/region"]
-        assert isinstance(region, viser.MeshHandle)
-        assert np.asarray(region.vertices) == pytest.approx(picture[0].fill_world)
-        label = nodes.nodes["/layers/layout/start/label"]
-        assert isinstance(label, viser.LabelHandle) and label.text == picture[0].label
-        with pytest.raises(RuntimeError):
-            first["/layers/layout/start/fix"].visible = True
-        nodes.draw(server.scene, ())
-        assert nodes.nodes == {}
-        for handle in first.values():
-            with pytest.raises(RuntimeError):
-                handle.visible = True
-    finally:
-        server.stop()
+    feed, sent = feed_of()
+    scn = parse_document(_crate_pushed(-0.6))
+    checks = pose_checks(scn)
+    found = nearest_admissible(scn, checks[0])
+    assert found is not None
+    nodes = exclusion_nodes(exclusion_picture(scn, checks, (checks[0].target, found[0])))
+    base = "/layers/layout/start"
+    assert {node.name for node in nodes} == {base, *(f"{base}/{part}" for part in ("region", "why", "fix", "label"))}
+    assert _show(feed, nodes).count("SceneNodeUpdateMessage") == 0
+    # The crate pushed further: the same nodes, their changed properties sent in place; the line
+    # to the fix (not looked for yet) removed.
+    scn = parse_document(_crate_pushed(-0.8))
+    picture = exclusion_picture(scn, pose_checks(scn))
+    kinds = _show(feed, exclusion_nodes(picture))
+    assert set(kinds) == {"SceneNodeUpdateMessage", "RemoveSceneNodeMessage"}, kinds
+    updates = {m.name: m.updates for m in sent.messages if type(m).__name__ == "SceneNodeUpdateMessage"}
+    assert np.asarray(updates[f"{base}/region"]["vertices"]) == pytest.approx(picture[0].fill_world)
+    assert updates[f"{base}/label"] == {"text": picture[0].label}
+    assert [m.name for m in sent.messages[-1:]] == [f"{base}/fix"]
+    # The start admissible again: every node of the picture removed, children before the frame.
+    assert _show(feed, exclusion_nodes(())) == ["RemoveSceneNodeMessage"] * 4
+    assert sent.messages[-1].name == base and feed.names("/layers/layout/") == []
