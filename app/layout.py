@@ -14,7 +14,7 @@ less than :data:`NEAR_M` to spare on it, the region or line on the floor that ex
 obstacle's shadow for the PoI, the FoV wedge and the bearing outside it, the height band at the
 pose, the stand-off disc, the obstacle grown by the vehicle radius, the workspace wall), in the
 teaching views' colours, with a short label and a faint line to the nearest admissible pose. It
-returns plain arrays; ``visplan_app.exclusion`` puts them into a browser's scene.
+returns plain arrays; ``visplan_app.exclusion`` makes them the scene nodes each browser is sent.
 """
 
 from __future__ import annotations
