@@ -10,6 +10,7 @@ them, or wait for the callbacks it runs on its thread pool.
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 from collections import Counter
 from collections.abc import Awaitable, Callable
@@ -19,6 +20,7 @@ from typing import Any
 import numpy as np
 import viser
 from viser import _messages as viser_messages
+from viser.infra._messages import is_binary_placeholder
 
 #: viser's client prefixes the keys of ``client.local_storage`` with this.
 _VISER_STORAGE_PREFIX = "viser-user:"
@@ -134,6 +136,44 @@ def wait_for_callbacks(server: viser.ViserServer) -> None:
 # state the feed does not need.
 
 
+def _placed(value: Any, offset: int) -> Any:
+    """``value`` (a serializable dict) with its binary placeholders' indices moved by ``offset``."""
+    if is_binary_placeholder(value):
+        return {**value, "__binary_index": value["__binary_index"] + offset}
+    if isinstance(value, dict):
+        return {key: _placed(item, offset) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return [_placed(item, offset) for item in value]
+    return value
+
+
+def _encode_once(message: Any) -> Any:
+    """``message`` turned into a template whose wire form is computed here, once: each browser's
+    copy (``copy.copy``, its own ``owner``) hands viser's sender that form, placed in the batch
+    it goes out in, instead of walking the message's properties again per browser."""
+    buffers: list[memoryview] = []
+    fields = message.as_serializable_dict(buffers)
+    message.__class__ = _encoded_class(type(message))
+    message.__dict__["_wire"] = (fields, tuple(buffers))
+    return message
+
+
+@functools.cache
+def _encoded_class(base: type) -> type:
+    def as_serializable_dict(self, binary_buffers: list[memoryview] | None = None) -> dict[str, Any]:
+        if binary_buffers is None:
+            return base.as_serializable_dict(self, binary_buffers)
+        fields, buffers = self.__dict__["_wire"]
+        out = _placed(fields, len(binary_buffers)) if buffers and binary_buffers else dict(fields)
+        binary_buffers.extend(buffers)
+        out["owner"] = self.owner
+        return out
+
+    # A name starting with "_" keeps it out of viser's registry of message types by name; the
+    # wire form names the base type.
+    return type(f"_Encoded{base.__name__}", (base,), {"as_serializable_dict": as_serializable_dict, "__module__": __name__})
+
+
 def _frozen(array: np.ndarray) -> np.ndarray:
     # A node's arrays go to many browsers' queues by reference: nothing may change them later.
     array.flags.writeable = False
@@ -161,8 +201,20 @@ class Node:
     """Where it sits in its parent's frame (m)."""
     tokens: dict[str, Any] = field(init=False)
 
+    _updates: dict[frozenset[str], Any] = field(init=False, default_factory=dict)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "tokens", {key: _token(value) for key, value in vars(self.message.props).items()})
+        _encode_once(self.message)
+
+    def update(self, keys: frozenset[str]) -> Any:
+        """The message that sets the properties ``keys`` to this node's (encoded once, shared by
+        every browser that lacks just those)."""
+        message = self._updates.get(keys)
+        if message is None:
+            message = _encode_once(viser_messages.SceneNodeUpdateMessage(self.name, {key: self.props[key] for key in keys}))
+            self._updates[keys] = message
+        return message
 
     @property
     def name(self) -> str:
@@ -256,16 +308,16 @@ class SceneFeed:
 
     def put(self, node: Node, visible: bool | None = None) -> None:
         """Send ``node`` (shown as it says, or as ``visible`` says for this browser)."""
-        name, props = node.name, node.props
+        name = node.name
         sent = self._sent.get(name)
         if sent is None or sent[0] is not type(node.message):
             self._queue(copy.copy(node.message), "create")
             self._visible[name] = True
             self._position.pop(name, None)
         else:
-            changed = {key: props[key] for key, token in node.tokens.items() if sent[1].get(key) != token}
+            changed = frozenset(key for key, token in node.tokens.items() if sent[1].get(key) != token)
             if changed:
-                self._queue(viser_messages.SceneNodeUpdateMessage(name, changed), "update")
+                self._queue(copy.copy(node.update(changed)), "update")
             else:
                 self.counts["unchanged"] += 1
         self._sent[name] = (type(node.message), node.tokens)

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from viser import _messages as viser_messages
 
 from visplan_app import viser_adapter as adapter
 
@@ -30,7 +31,8 @@ def segments(offset: float = 0.0) -> np.ndarray:
 
 
 def kinds(recorder: Recorder) -> list[str]:
-    return [type(m).__name__ for m in recorder.messages]
+    """The type each message goes out as (what the page reads)."""
+    return [m.as_serializable_dict([])["type"] for m in recorder.messages]
 
 
 def test_a_node_is_created_once_then_sent_only_what_changed():
@@ -63,6 +65,22 @@ def test_every_message_carries_the_browsers_scope_and_the_template_is_never_sent
         node.props["vertices"][0, 0] = 1.0
 
 
+def test_each_copy_goes_out_as_viser_would_send_it_though_its_wire_form_was_built_once():
+    feed, sent = feed_of("5")
+    node = adapter.line_segments("/layers/t/path", segments(0.2), np.full((2, 2, 3), 9), 0.02)
+    feed.put(node)
+    feed.put(adapter.line_segments("/layers/t/path", segments(0.7), np.full((2, 2, 3), 9), 0.02))
+    create, update = sent.messages
+    plain = viser_messages.LineSegmentsMessage(name=node.name, props=node.message.props)
+    plain.owner = "5"
+    plain_update = viser_messages.SceneNodeUpdateMessage("/layers/t/path", dict(update.updates), owner="5")
+    for message, reference in ((create, plain), (update, plain_update)):
+        # In a batch that already holds another message's array: the indices move past it.
+        ours, theirs = [memoryview(b"x" * 8)], [memoryview(b"x" * 8)]
+        assert message.as_serializable_dict(ours) == reference.as_serializable_dict(theirs)
+        assert [bytes(b) for b in ours] == [bytes(b) for b in theirs]
+
+
 def test_visibility_position_and_removal():
     feed, sent = feed_of()
     feed.put(adapter.frame("/layers/v/seg1"), visible=False)
@@ -76,7 +94,7 @@ def test_visibility_position_and_removal():
     assert kinds(sent)[4:] == ["SceneNodeUpdateMessage", "SetPositionMessage"]
     feed.put(adapter.frame("/layers/v/seg0"))
     feed.keep_only("/layers/v/", {"/layers/v/seg0"})
-    removed = [m.name for m in sent.messages if type(m).__name__ == "RemoveSceneNodeMessage"]
+    removed = [m.name for m, kind in zip(sent.messages, kinds(sent)) if kind == "RemoveSceneNodeMessage"]
     assert removed == ["/layers/v/seg1/why", "/layers/v/seg1"], "children before their frame"
     assert feed.names("/layers/v/") == ["/layers/v/seg0"]
     # Once removed, the same name is created anew, not updated.
