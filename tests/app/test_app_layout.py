@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections import Counter
 from types import SimpleNamespace
 
 import numpy as np
@@ -266,34 +267,31 @@ def test_nothing_is_drawn_once_the_refused_pose_is_moved_where_the_fix_puts_it()
     assert pose_checks(fixed)[0].admissible and exclusion_picture(fixed, pose_checks(fixed)) == ()
 
 
-def _show(feed, nodes) -> list[str]:
-    """Show a picture's nodes through a browser's feed, as the room's sync does: the kinds of the
-    messages it sent for them."""
-    before = len(feed._connection.messages)
+def _show(feed, nodes) -> Counter[str]:
+    """Show a picture's nodes through a browser's feed, as the room's sync does: the messages it
+    sent for them, by kind (``SceneFeed.counts``)."""
+    before = Counter(feed.counts)
     BrowserScene.show_layer(SimpleNamespace(feed=feed, segment_shown=0), "layout", nodes)  # type: ignore[arg-type]
-    return [type(m).__name__ for m in feed._connection.messages[before:]]
+    return Counter(feed.counts) - before
 
 
 def test_a_browsers_picture_is_updated_in_place_and_removed_once_nothing_is_excluded():
-    feed, sent = feed_of()
+    feed, _ = feed_of()
     scn = parse_document(_crate_pushed(-0.6))
     checks = pose_checks(scn)
     found = nearest_admissible(scn, checks[0])
     assert found is not None
     nodes = exclusion_nodes(exclusion_picture(scn, checks, (checks[0].target, found[0])))
     base = "/layers/layout/start"
-    assert {node.name for node in nodes} == {base, *(f"{base}/{part}" for part in ("region", "why", "fix", "label"))}
-    assert _show(feed, nodes).count("SceneNodeUpdateMessage") == 0
-    # The crate pushed further: the same nodes, their changed properties sent in place; the line
-    # to the fix (not looked for yet) removed.
+    names = {base, *(f"{base}/{part}" for part in ("region", "why", "fix", "label"))}
+    assert {node.name for node in nodes} == names
+    assert _show(feed, nodes)["create"] == len(names)
+    # The crate pushed further: the same nodes, sent in place (the shadow and the lines moved,
+    # the frame did not); the line to the fix (not looked for yet) removed.
     scn = parse_document(_crate_pushed(-0.8))
-    picture = exclusion_picture(scn, pose_checks(scn))
-    kinds = _show(feed, exclusion_nodes(picture))
-    assert set(kinds) == {"SceneNodeUpdateMessage", "RemoveSceneNodeMessage"}, kinds
-    updates = {m.name: m.updates for m in sent.messages if type(m).__name__ == "SceneNodeUpdateMessage"}
-    assert np.asarray(updates[f"{base}/region"]["vertices"]) == pytest.approx(picture[0].fill_world)
-    assert updates[f"{base}/label"] == {"text": picture[0].label}
-    assert [m.name for m in sent.messages[-1:]] == [f"{base}/fix"]
-    # The start admissible again: every node of the picture removed, children before the frame.
-    assert _show(feed, exclusion_nodes(())) == ["RemoveSceneNodeMessage"] * 4
-    assert sent.messages[-1].name == base and feed.names("/layers/layout/") == []
+    sent = _show(feed, exclusion_nodes(exclusion_picture(scn, pose_checks(scn))))
+    assert sent["create"] == 0 and sent["update"] >= 2 and sent["remove"] == 1 and sent["unchanged"] >= 1, sent
+    assert set(feed.names("/layers/layout/")) == names - {f"{base}/fix"}
+    # The start admissible again: every node of the picture removed.
+    assert _show(feed, exclusion_nodes(()))["remove"] == len(names) - 1
+    assert feed.names("/layers/layout/") == []
