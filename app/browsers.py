@@ -66,6 +66,7 @@ class Panel:
     named_file: object = None
     detail_drawn_s: float = -math.inf
     drawn_image: tuple[object, int] | None = None
+    drawn_charts: object = None
     fix: Fix | None = None
     drawn_layout: tuple[int, bool] | None = None
     overwrite: tuple[str, float] | None = None

@@ -213,6 +213,7 @@ class BrowserScene:
     drone: viser.FrameHandle | None = None
     frustum: viser.CameraFrustumHandle | None = None
     frustum_key: tuple | None = None
+    drone_pose: tuple | None = None
     editable: bool = True
     chosen: ObjectRef | None = None
     """The object whose handles are drawn whole; every other one has a grab target only."""
@@ -491,9 +492,12 @@ class BrowserScene:
             self.drone = scene.add_frame("/drone", show_axes=False, position=position, wxyz=wxyz)
             body = meshes.crazyflie_mesh(DRONE_SCALE)
             scene.add_mesh_simple("/drone/body", body.vertices, body.faces, color=(30, 30, 40))
-        else:
+        elif self.drone_pose != (position, wxyz):
+            # viser's setters compare with tolerances (a numpy call each): a class of followers
+            # watching one step would pay them per browser for nothing.
             self.drone.position = position
             self.drone.wxyz = wxyz
+        self.drone_pose = (position, wxyz)
         camera = plan.scenario.camera
         key = (camera.half_fov_v, camera.width, camera.height)
         fov_v = 2.0 * math.atan(0.5 * camera.height / camera.fy)

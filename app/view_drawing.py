@@ -92,7 +92,11 @@ class ViewDrawer:
                     gui.margins_chart.scales = margin_chart_scales(plan)
                 if charts is not None:
                     gui.time.value = float(t_s)
-                    gui.inputs_chart.data, gui.margins_chart.data = charts
+                    # The same data as last time is not looked at again (viser compares it array
+                    # by array before it decides not to send it).
+                    if panel.drawn_charts is not charts:
+                        gui.inputs_chart.data, gui.margins_chart.data = charts
+                        panel.drawn_charts = charts
                 # Sent only when it shows another step: the page swaps a GUI image's address as it
                 # applies it, and one applied right after another can cut the first one's load short.
                 if new_image:
