@@ -38,7 +38,7 @@ from .plan import (
     vector_field,
 )
 from .state import ObstacleFrame
-from .teaching import WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, Teaching, teaching_view
+from .teaching import WEDGE_RGB, WINDOW_BARRIER_RGB, WINDOW_FREE_RGB, WINDOW_POLE_RGB, Teaching, teaching_view
 from .viser_adapter import Node, SceneFeed
 
 #: The drone is drawn this many times life size: a 92 mm quadrotor is a speck in a room.
@@ -58,7 +58,6 @@ _BASELINE_BAD_RGB = (230, 30, 30)
 _BLOCKED_RGB = (150, 150, 150)
 _START_RGB = (30, 150, 60)
 _GOAL_RGB = (200, 60, 30)
-_WEDGE_RGB = (250, 200, 60)
 
 #: ``(target, client, position_world_m, yaw_rad, final)``: a browser moved an object's handle;
 #: the pose is the object's own (a pose handle's lift taken off).
@@ -604,7 +603,7 @@ def teaching_nodes(teaching: Teaching) -> list[Node]:
     faces = np.column_stack([np.zeros(n - 2, dtype=np.int64), np.arange(1, n - 1), np.arange(2, n)])
     shown = bool(len(teaching.band))
     return [
-        adapter.mesh("/layers/teaching/wedge", teaching.wedge, faces, _WEDGE_RGB, 0.35),
+        adapter.mesh("/layers/teaching/wedge", teaching.wedge, faces, WEDGE_RGB, 0.35),
         adapter.line_segments("/layers/teaching/window", teaching.arc, teaching.arc_colors, 0.05),
         adapter.line_segments(
             "/layers/teaching/band", teaching.band if shown else np.zeros((1, 2, 3)),
@@ -703,7 +702,7 @@ LAYERS: tuple[Layer, ...] = (
         "drone: the heights that keep every watched PoI in the vertical field of view. The "
         "Timeline folder says which constraint is closest to active.",
         default=True, scope="browser", nodes=teaching_nodes, compute=teaching_view, panel=_show_why,
-        legend=((_WEDGE_RGB, "camera's FoV on the floor"), (WINDOW_FREE_RGB, "yaw window, barrier idle; height band"),
+        legend=((WEDGE_RGB, "camera's FoV on the floor"), (WINDOW_FREE_RGB, "yaw window, barrier idle; height band"),
                 (WINDOW_BARRIER_RGB, "yaw window, barrier pushing back"), (WINDOW_POLE_RGB, "yaw window beyond the pole")),
     ),
     Layer(
@@ -716,7 +715,7 @@ LAYERS: tuple[Layer, ...] = (
         "admissible pose, where Move ... to the nearest admissible pose puts it.",
         default=True, scope="room", nodes=None,
         legend=((layout.BROKEN_RGB, "what excludes a pose"), (layout.NEAR_RGB, "what nearly excludes one"),
-                (layout.WEDGE_RGB, "the pose's FoV; green: the yaws that see"), (layout.FIX_RGB, "to the nearest admissible pose")),
+                (WEDGE_RGB, "the pose's FoV; green: the yaws that see"), (layout.FIX_RGB, "to the nearest admissible pose")),
     ),
 )
 """The playground's layers, in the order of their toggles."""

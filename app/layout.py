@@ -38,6 +38,7 @@ from .teaching import (
     BAND_RGB,
     FLOOR_LIFT_M,
     WEDGE_MAX_M,
+    WEDGE_RGB,
     WINDOW_BARRIER_RGB,
     WINDOW_FREE_RGB,
     WINDOW_POLE_RGB,
@@ -146,11 +147,10 @@ MARK_RADIUS_M = 0.15
 #: The teaching views' colours: red for a broken constraint (the yaw window beyond its pole),
 #: orange for one nearly broken (the barrier pushing back), green for what is admissible (the
 #: yaw window the barrier leaves alone, the height band), and the camera's FoV wedge in the
-#: teaching layer's yellow (``visplan_app.layers._WEDGE_RGB``).
+#: teaching layer's yellow.
 BROKEN_RGB = WINDOW_POLE_RGB
 NEAR_RGB = WINDOW_BARRIER_RGB
 ADMISSIBLE_RGB = WINDOW_FREE_RGB
-WEDGE_RGB = (250, 200, 60)
 #: The line to the nearest admissible pose: a pale green, faint beside the picture.
 FIX_RGB = (150, 205, 165)
 

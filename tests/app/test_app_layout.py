@@ -22,7 +22,7 @@ from tests.browser.support import free_port
 from visplan.metrics import violated
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.exclusion import exclusion_nodes
-from visplan_app.layers import _WEDGE_RGB, BrowserScene
+from visplan_app.layers import BrowserScene
 from visplan_app.layout import (
     ADMISSIBLE_RGB,
     BROKEN_RGB,
@@ -197,7 +197,7 @@ def test_a_goal_turned_away_is_drawn_with_its_fov_wedge_and_the_bearing_outside_
     assert not checks[1].admissible and checks[1].closest == "fov_h"
     (why,) = exclusion_picture(scn, checks)
     assert why.target == ObjectRef("goal") and "tag0 out of the FoV" in why.label
-    assert why.fill_rgb == WEDGE_RGB == _WEDGE_RGB, "the teaching layer's wedge colour"
+    assert why.fill_rgb == WEDGE_RGB, "the teaching layer's wedge colour"
     x, y, _, yaw = scn.goal
     poi = np.asarray(scn.poi("tag0").position, dtype=float)
     bearing = math.atan2(poi[1] - y, poi[0] - x)
