@@ -30,8 +30,7 @@ import threading
 import traceback
 import zipfile
 import zlib
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path, PurePosixPath
@@ -263,24 +262,6 @@ def optional_seconds(text: str, option: str) -> float | None:
     return value
 
 
-@contextmanager
-def _bag_reader(path: Path) -> Iterator[Any]:
-    """``rosbags``' reader on a bag folder, or on an ``.mcap`` or ``.db3`` file alone (rosbags reads
-    either storage without its ``metadata.yaml``); its refusals as ``LogError``."""
-    try:
-        from rosbags.highlevel import AnyReader, AnyReaderError
-        from rosbags.rosbag2 import ReaderError
-        from rosbags.serde import SerdeError
-        from rosbags.typesys import Stores, TypesysError, get_typestore
-    except ImportError:
-        raise LogError("reading a rosbag2 needs rosbags: pip install 'visplan[review]'") from None
-    try:
-        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-            yield reader
-    except (AnyReaderError, ReaderError, SerdeError, TypesysError) as err:
-        raise LogError(f"not a readable rosbag2: {err}") from None
-
-
 def read_log(upload: Upload, options: FlightOptions,
              on_topics: Callable[[tuple[str, ...]], None] = lambda topics: None) -> FlightLog:
     """The upload's poses and camera frames; ``on_topics`` is told a bag's pose topics (the
@@ -289,8 +270,8 @@ def read_log(upload: Upload, options: FlightOptions,
         on_topics(())
         log = read_csv(upload.log_path, parse_column_map(options.columns))
     else:
-        with _bag_reader(upload.log_path) as reader:
-            found, _ = logs._candidates(reader, options.world_frame)
+        with logs.open_bag(upload.log_path) as reader:
+            found, _ = logs.pose_topics(reader, options.world_frame)
             on_topics(tuple(c.name for c in found))
             topic = child_frame = None
             if options.topic is not None:
@@ -298,7 +279,7 @@ def read_log(upload: Upload, options: FlightOptions,
                 if chosen is None:
                     raise LogError(f"{echo(options.topic)} is not a pose topic of this log", "--topic")
                 topic, child_frame = chosen.topic, chosen.child_frame
-            log = logs._read_pose_topic(reader, topic, child_frame, options.world_frame)
+            log = logs.read_pose_topic(reader, topic, child_frame, options.world_frame)
     if upload.frames_dir is not None:
         log = dataclasses.replace(log, camera_frames=read_camera_frames(upload.frames_dir))
     return log

@@ -13,6 +13,7 @@ import math
 import os
 import re
 from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
@@ -146,7 +147,10 @@ def _bag_samples(stamps_ns: list[int], p: list, q: list, source: str, frame_id: 
 
 
 @dataclass(frozen=True)
-class _Candidate:
+class PoseTopic:
+    """A topic of a bag that holds poses (``child_frame``: the body's frame for ``/tf``); lower
+    ``rank`` first (``PoseStamped``, ``Odometry``, other types with a pose, ``/tf``)."""
+
     topic: str
     msgtype: str
     child_frame: str | None
@@ -160,12 +164,31 @@ class _Candidate:
 
 def _bag_path(path: Path) -> Path | None:
     """What ``rosbags`` opens for ``path``: a bag's folder (the one of a ``.db3`` or ``.mcap``
-    file inside it), or an ``.mcap`` file alone; ``None`` when ``path`` is no bag."""
+    file inside it), or an ``.mcap`` or ``.db3`` file alone (rosbags reads either storage
+    without its ``metadata.yaml``); ``None`` when ``path`` is no bag."""
     if path.is_dir():
         return path if (path / "metadata.yaml").is_file() else None
     if path.suffix in (".db3", ".mcap") and (path.parent / "metadata.yaml").is_file():
         return path.parent
-    return path if path.suffix == ".mcap" else None
+    return path if path.suffix in (".db3", ".mcap") else None
+
+
+@contextmanager
+def open_bag(path: Path) -> Iterator[Any]:
+    """``rosbags``' reader on what :func:`_bag_path` found for a path (ROS 2 Humble's types
+    where the bag stores none); its refusals as ``LogError``."""
+    try:
+        from rosbags.highlevel import AnyReader, AnyReaderError
+        from rosbags.rosbag2 import ReaderError
+        from rosbags.serde import SerdeError
+        from rosbags.typesys import Stores, TypesysError, get_typestore
+    except ImportError:
+        raise LogError("reading a rosbag2 needs rosbags: pip install 'visplan[review]'") from None
+    try:
+        with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            yield reader
+    except (AnyReaderError, ReaderError, SerdeError, TypesysError) as err:
+        raise LogError(f"not a readable rosbag2: {err}") from None
 
 
 def read_bag(path: str | os.PathLike[str], topic: str | None = None, child_frame: str | None = None,
@@ -180,19 +203,11 @@ def read_bag(path: str | os.PathLike[str], topic: str | None = None, child_frame
     relative to ``world_frame``; several at the first level found are refused, naming them.
     Types the bag stores its definitions of are read with those; ROS 2 Humble's otherwise.
     """
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.rosbag2 import ReaderError
-    from rosbags.serde import SerdeError
-    from rosbags.typesys import Stores, TypesysError, get_typestore
-
     bag = _bag_path(Path(path))
     if bag is None:
-        raise LogError("not a rosbag2 (a folder with metadata.yaml, or an .mcap file)")
-    try:
-        with AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
-            return _read_pose_topic(reader, topic, child_frame, world_frame)
-    except (AnyReaderError, ReaderError, SerdeError, TypesysError) as err:
-        raise LogError(f"not a readable rosbag2: {err}") from None
+        raise LogError("not a rosbag2 (a folder with metadata.yaml, or an .mcap or .db3 file)")
+    with open_bag(bag) as reader:
+        return read_pose_topic(reader, topic, child_frame, world_frame)
 
 
 def _messages(reader: Any, connections: Sequence[Any]) -> Iterator[tuple[Any, int, Any]]:
@@ -200,7 +215,7 @@ def _messages(reader: Any, connections: Sequence[Any]) -> Iterator[tuple[Any, in
         yield connection, received_ns, reader.deserialize(raw, connection.msgtype)
 
 
-def _candidates(reader: Any, world_frame: str) -> tuple[list[_Candidate], set[str]]:
+def pose_topics(reader: Any, world_frame: str) -> tuple[list[PoseTopic], set[str]]:
     """The topics (and ``/tf`` frames moved relative to ``world_frame``) that hold poses, best
     first, and the parent frames of the ``/tf`` frames that are not."""
     found, other_parents = [], set()
@@ -210,20 +225,23 @@ def _candidates(reader: Any, world_frame: str) -> tuple[list[_Candidate], set[st
         if connection.msgtype == TF_MESSAGE:
             links = {(t.child_frame_id, t.header.frame_id) for _, _, msg in _messages(reader, [connection])
                      for t in msg.transforms}
-            found += [_Candidate(connection.topic, TF_MESSAGE, child, 3) for child, parent in links
+            found += [PoseTopic(connection.topic, TF_MESSAGE, child, 3) for child, parent in links
                       if parent.lstrip("/") == world_frame.lstrip("/")]
             other_parents |= {parent for _, parent in links if parent.lstrip("/") != world_frame.lstrip("/")}
             continue
         _, _, first = next(_messages(reader, [connection]))
         if _pose_fields(first) is not None:
             rank = {POSE_STAMPED: 0, ODOMETRY: 1}.get(connection.msgtype, 2)
-            found.append(_Candidate(connection.topic, connection.msgtype, None, rank))
+            found.append(PoseTopic(connection.topic, connection.msgtype, None, rank))
     return sorted(set(found), key=lambda c: (c.rank, c.topic, c.child_frame or "")), other_parents
 
 
-def _read_pose_topic(reader: Any, topic: str | None, child_frame: str | None, world_frame: str) -> FlightLog:
+def read_pose_topic(reader: Any, topic: str | None, child_frame: str | None, world_frame: str) -> FlightLog:
+    """The poses of ``topic`` (and ``child_frame`` for ``/tf``) in an open bag
+    (:func:`open_bag`), or by default the one :func:`pose_topics` ranks first (see
+    :func:`read_bag`)."""
     if topic is None:
-        found, other_parents = _candidates(reader, world_frame)
+        found, other_parents = pose_topics(reader, world_frame)
         if not found and other_parents:
             raise LogError(f"no pose topic, and /tf moves no frame relative to the world frame {world_frame!r} "
                            f"(only relative to {', '.join(map(repr, sorted(other_parents)))}; --log-frame names "
