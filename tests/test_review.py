@@ -220,11 +220,11 @@ def test_every_message_kind_and_storage_reads_the_same_poses(synthetic, tmp_path
     np.testing.assert_allclose(log.p_log, state[:, :3], atol=1e-12)
     np.testing.assert_allclose(np.cos(log.yaw_rad - state[:, 3]), 1.0, atol=1e-12)
     assert log.frame_id == "world" and log.quat_xyzw is not None
-    if storage == "mcap":
-        # An MCAP file alone (an upload) reads as its bag.
-        alone = tmp_path / "alone.mcap"
-        alone.write_bytes(next((tmp_path / "bag").glob("*.mcap")).read_bytes())
-        np.testing.assert_array_equal(load_log(alone, child_frame=child).p_log, log.p_log)
+    # The storage file alone (an upload, a file copied off the vehicle's computer) reads as its bag.
+    suffix = ".mcap" if storage == "mcap" else ".db3"
+    alone = tmp_path / f"alone{suffix}"
+    alone.write_bytes(next((tmp_path / "bag").glob(f"*{suffix}")).read_bytes())
+    np.testing.assert_array_equal(load_log(alone, child_frame=child).p_log, log.p_log)
 
 
 def test_the_default_topic_is_found_and_ambiguity_refused(synthetic, tmp_path):
