@@ -47,7 +47,9 @@ def percentiles_ms(samples_s) -> tuple[float, float]:
 
 
 def drag_replan_ms(drags: int = 60, scenario: str = "default") -> dict[str, float]:
-    """Drag-to-preview and release-to-final latencies (p50, p95 ms), server side."""
+    """Drag-step-to-plan and release-to-final latencies (p50, p95 ms), server side; a drag's
+    step counts as a preview whether its plan is cut to the preview's horizon or, fitting the
+    budget, whole."""
     doc = scenario_to_dict(load_bundled_scenario(scenario))
     computed: list[tuple[bool, float, float]] = []
     # The planner processes the playground plans in, as it does by default, seen from here.

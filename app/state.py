@@ -520,7 +520,9 @@ class Published:
     last valid plan (``plan_final``: planned to the end, not a drag preview), ``drawn_version`` the
     document version of the plan last drawn, ``final_version`` the last document version planned
     to the end or refused (so nothing more is coming for it), ``latency_s`` recent (kind, seconds) from an edit's
-    arrival to the plan drawn for it, kind ``"preview"`` or ``"final"``. ``planning_since_s``
+    arrival to the plan drawn for it, kind ``"preview"`` (a drag's step, however far its plan
+    went), ``"final"`` (an edit that ends: a release, a value) or ``"refined"`` (the whole plan
+    after a drag rests). ``planning_since_s``
     (``time.monotonic``) while a plan is in progress, ``baseline_running`` (planner, since) while
     a baseline runs; ``autosave_error`` the last failure to write the room's files, until a
     write succeeds.

@@ -25,12 +25,16 @@ if TYPE_CHECKING:
 STATUS_TICK_S = 0.25
 
 
+#: How often a room's *Check my layout* line follows a drag (s).
+LAYOUT_PERIOD_S = 0.2
+
+
 class RoomSync:
     """Where the planners publish a room's news (:class:`visplan_app.worker.View`)."""
 
     def __init__(self, app: Playground):
         self.app = app
-        self.layouts: dict[str, tuple[dict, bool, str, Fix | None, list[Node]]] = {}
+        self.layouts: dict[str, tuple[dict, bool, str, Fix | None, list[Node], float]] = {}
 
     # ------------------------------------------------- publish (planner threads)
     def publish(self, state: PlaygroundState, update: Update) -> None:
@@ -121,7 +125,13 @@ class RoomSync:
         first pose that breaks a constraint, and the floor picture of why its poses are excluded
         (computed once per document, for every browser of the room)."""
         cached = self.layouts.get(room)
+        now_s = time.monotonic()
         if cached is not None and cached[0] is doc and cached[1] == settled:
+            return cached[2], cached[3], cached[4]
+        # A drag makes a document per step, tens a second in a busy room: its line follows at
+        # LAYOUT_PERIOD_S (the status says at once when a step is refused), and is exact again
+        # once the room settles.
+        if cached is not None and not settled and not cached[1] and now_s - cached[5] < LAYOUT_PERIOD_S:
             return cached[2], cached[3], cached[4]
         try:
             scn = parse_document(doc)
@@ -134,7 +144,7 @@ class RoomSync:
         if broken is not None and found is not None:
             fix = Fix(broken.target, broken.title, found[0], found[1])
         picture = exclusion_nodes(exclusion_picture(scn, checks, None if fix is None else (fix.target, fix.pose)))
-        self.layouts[room] = (doc, settled, check_text(checks), fix, picture)
+        self.layouts[room] = (doc, settled, check_text(checks), fix, picture, now_s)
         return check_text(checks), fix, picture
 
     def show_planning(self) -> None:

@@ -544,7 +544,9 @@ class PlannerPool:
                 return
             if batch.doc_changed or interrupted:
                 horizon = None if batch.final else preview_horizon_s(self._last_full(state), self.preview_budget_s)
-                kind = "final" if horizon is None else "preview"
+                # Named by what the user did, not by how far the plan went: a drag's step whose
+                # whole flight fits the preview's budget is still a drag's step.
+                kind = "final" if batch.final else "preview"
                 plan = self._plan(state, batch.doc, batch.version, horizon, batch.arrivals_s, kind)
                 if plan is not None and not plan.final:
                     with self._cond:
