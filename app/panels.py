@@ -11,6 +11,7 @@ and is ignored. A follower's edit controls are disabled (:func:`set_read_only`).
 from __future__ import annotations
 
 import math
+import threading
 import traceback
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -165,6 +166,11 @@ def _user(event) -> bool:
     return event.client_id is not None
 
 
+#: The longest a browser's first changes wait for it to enter its room (s): longer than the
+#: server waits for the page's address (``visplan_app.server.QUERY_TIMEOUT_S``).
+OPEN_TIMEOUT_S = 40.0
+
+
 class EditQueue:
     """One browser's changes of its controls, acted on one at a time in the order its messages
     came, with the values they carried.
@@ -179,10 +185,21 @@ class EditQueue:
 
     def __init__(self) -> None:
         self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="visplan-edits")
+        self._open = threading.Event()
+
+    def open(self) -> None:
+        """Act on the changes: the browser is in its room (or has been told it is in none). A
+        page shows its controls while the server still waits for its address, and a change made
+        then waits for the room it was made in, instead of finding none and being lost."""
+        self._open.set()
 
     def submit(self, call: Callable[[], None]) -> None:
+        def when_open() -> None:
+            self._open.wait(OPEN_TIMEOUT_S)
+            call()
+
         try:
-            self._thread.submit(call).add_done_callback(_report_failure)
+            self._thread.submit(when_open).add_done_callback(_report_failure)
         except RuntimeError:  # closed: the browser has gone
             return
 
@@ -204,6 +221,7 @@ class EditQueue:
 
     def close(self, wait: bool = False) -> None:
         """Take no more changes; those queued are still acted on (``wait``: before returning)."""
+        self._open.set()
         self._thread.shutdown(wait=wait)
 
 

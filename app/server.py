@@ -258,6 +258,7 @@ class Playground:
             self.edits.follow(client, follow)
         if panel.room is None:
             self.enter_home(client)
+        panel.gui.edits.open()
 
     def enter_home(self, client: viser.ClientHandle) -> None:
         """Enter the browser's own room; past the room limit the page stays out of every room,

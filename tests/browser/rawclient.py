@@ -44,11 +44,14 @@ def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor) -> list
 class RawClient:
     """One websocket client of a viser server on 127.0.0.1 (see the module docstring)."""
 
-    def __init__(self, port: int, query: str = "", watch: str | None = None):
+    def __init__(self, port: int, query: str = "", watch: str | None = None, hold_query: bool = False):
         """``watch``: a scene node whose position updates (and the plan's path updates) are
-        recorded with their arrival times, for :func:`follow_load`."""
+        recorded with their arrival times, for :func:`follow_load`. ``hold_query``: the request
+        for the page's query waits for :meth:`answer_query` (a page slow to answer)."""
         self.query = query
         self.watch = watch
+        self.hold_query = hold_query
+        self.held: list[str] = []
         self.socket = websockets.sync.client.connect(
             f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None, open_timeout=30
         )
@@ -122,7 +125,18 @@ class RawClient:
                 if label:
                     self.controls[label] = message["uuid"]
         if kind == "LocalStorageGetItemRequestMessage":
-            self.send("LocalStorageGetItemResponseMessage", value=self.query, error=None, request_uuid=message["request_uuid"])
+            if self.hold_query:
+                with self.lock:
+                    self.held.append(message["request_uuid"])
+            else:
+                self.send("LocalStorageGetItemResponseMessage", value=self.query, error=None, request_uuid=message["request_uuid"])
+
+    def answer_query(self) -> None:
+        """Answer the requests for the page's query held so far."""
+        with self.lock:
+            held, self.held = self.held, []
+        for request in held:
+            self.send("LocalStorageGetItemResponseMessage", value=self.query, error=None, request_uuid=request)
 
     def has_gizmo(self, name: str) -> bool:
         with self.lock:
