@@ -24,7 +24,6 @@ from .state import (
     AddPoi,
     DeleteObject,
     MoveObject,
-    PlaygroundState,
     Redo,
     ReplaceDocument,
     SetBaseline,
@@ -54,20 +53,25 @@ class EditHandlers:
         self.app = app
 
     # ------------------------------------------------------- handlers (record)
-    def _editable_state(self, client: viser.ClientHandle) -> PlaygroundState | None:
-        """The state of the room this browser may edit, or ``None`` (told why) if following."""
+    def _in_room(self, client: viser.ClientHandle) -> Panel | None:
+        """The browser's panel while it shows a room."""
         panel = self.app.panels.get(client.client_id)
-        if panel is None or panel.room is None:
-            return None
-        if panel.following:
+        return panel if panel is not None and panel.room is not None else None
+
+    def _editing(self, client: viser.ClientHandle) -> Panel | None:
+        """The browser's panel if it may edit the room it shows, or ``None`` (a follower is told why)."""
+        panel = self._in_room(client)
+        if panel is not None and panel.following:
+            assert panel.room is not None
             notify(client, "Read-only", read_only_text(panel.room.name))
             return None
-        return panel.room.state
+        return panel
 
     def _record(self, client: viser.ClientHandle, edit) -> None:
-        state = self._editable_state(client)
-        if state is not None:
-            state.record(edit)
+        panel = self._editing(client)
+        if panel is not None:
+            assert panel.room is not None
+            panel.room.state.record(edit)
 
     def moved(
         self,
@@ -80,7 +84,7 @@ class EditHandlers:
     ) -> None:
         """A browser moved an object's handle, or ``typed`` its pose (then its own handle is
         moved too, not only the other browsers'): record the move."""
-        panel = self.app.panels.get(client.client_id)
+        panel = self._in_room(client)
         if panel is None or panel.room is None:
             return
         if panel.following:
@@ -144,8 +148,8 @@ class EditHandlers:
         self._record(client, ReplaceDocument(doc, f"preset {name}"))
 
     def load_file(self, client: viser.ClientHandle, name: str) -> None:
-        panel = self.app.panels.get(client.client_id)
-        if panel is None or panel.room is None or self._editable_state(client) is None:
+        panel = self._editing(client)
+        if panel is None or panel.room is None:
             return
         try:
             path = scenario_file(panel.room.workdir, name)
@@ -158,8 +162,8 @@ class EditHandlers:
         self._record(client, ReplaceDocument(doc, f"scenarios/{path.name}"))
 
     def save_file(self, client: viser.ClientHandle, name: str) -> None:
-        panel = self.app.panels.get(client.client_id)
-        if panel is None or panel.room is None or self._editable_state(client) is None:
+        panel = self._editing(client)
+        if panel is None or panel.room is None:
             return
         room = panel.room
         doc = room.state.document()
@@ -198,7 +202,7 @@ class EditHandlers:
         notify(client, "Saved", f"scenarios/{path.name}", color="green")
 
     def download(self, client: viser.ClientHandle) -> None:
-        panel = self.app.panels.get(client.client_id)
+        panel = self._in_room(client)
         if panel is None or panel.room is None:
             return
         doc = panel.room.state.document()
@@ -229,7 +233,7 @@ class EditHandlers:
     def delete(self, client: viser.ClientHandle, option: str) -> None:
         """Delete the obstacle or PoI the Object dropdown names (``"obstacle: ID"``), if it is
         one of the room's objects now; the start and the goals are not deleted."""
-        panel = self.app.panels.get(client.client_id)
+        panel = self._in_room(client)
         if panel is None or panel.room is None:
             return
         target = self._chosen(panel, option)
@@ -243,7 +247,7 @@ class EditHandlers:
     def select(self, client: viser.ClientHandle, option: str) -> None:
         """Take the object the Object dropdown names (its handles drawn whole; none for no
         object) and show its pose in the pose fields."""
-        panel = self.app.panels.get(client.client_id)
+        panel = self._in_room(client)
         if panel is None or panel.room is None:
             return
         target = self._chosen(panel, option)
@@ -256,8 +260,8 @@ class EditHandlers:
     def place(self, client: viser.ClientHandle, option: str, pose: tuple[float, float, float, float]) -> None:
         """Put the object the Object dropdown names at a typed pose (``x, y, z`` in m, yaw in
         degrees), as a released drag would; this browser's handle moves there too."""
-        panel = self.app.panels.get(client.client_id)
-        if panel is None or panel.room is None or self._editable_state(client) is None:
+        panel = self._editing(client)
+        if panel is None or panel.room is None:
             return
         target = self._chosen(panel, option)
         if target is None:
@@ -350,7 +354,7 @@ class EditHandlers:
         """Move the pose that breaks a constraint to the nearest admissible pose, as a typed pose."""
         panel = self.app.panels.get(client.client_id)
         fix = None if panel is None else panel.fix
-        if fix is None or self._editable_state(client) is None:
+        if fix is None or self._editing(client) is None:
             return
         x, y, z, yaw_rad = fix.pose
         self.moved(fix.target, client, (x, y, z), yaw_rad, True, typed=True)
