@@ -12,9 +12,8 @@ import viser
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.app.conftest import settled_playground
 from tests.app.test_app_hostile import connect as raw_connect
-from tests.browser.support import free_port
-from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.layers import GIZMO_PX, HANDLE_APART_M, HANDLE_LIFT_M, handle_lift_m
 from visplan_app.plan import ObjectRef
 from visplan_app.server import Playground, wait_for
@@ -44,10 +43,8 @@ def test_pose_handles_stand_above_their_poses_and_apart_from_each_other(points):
 
 @pytest.fixture
 def app(tmp_path):
-    playground = Playground(scenario_to_dict(load_bundled_scenario("hw1_waypoints")), tmp_path, port=free_port())
-    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
-    yield playground
-    playground.stop()
+    with settled_playground(tmp_path, "hw1_waypoints") as playground:
+        yield playground
 
 
 def test_coincident_start_and_goal_get_two_handles_over_their_models(app):

@@ -18,7 +18,6 @@ from shapely.geometry.base import BaseGeometry
 
 from tests.app.test_app_hostile import connect
 from tests.app.test_app_scene_feed import feed_of
-from tests.browser.support import free_port
 from visplan.metrics import violated
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.exclusion import exclusion_nodes
@@ -37,7 +36,7 @@ from visplan_app.layout import (
     pose_checks,
 )
 from visplan_app.plan import ObjectRef, parse_document
-from visplan_app.server import Playground, wait_for
+from visplan_app.server import wait_for
 from visplan_app.state import MoveObject, ReplaceDocument, obstacle_frames
 from visplan_app.teaching import BAND_RGB
 
@@ -95,14 +94,6 @@ def test_the_nearest_admissible_pose_is_admissible_and_nothing_nearer_is(dx_m):
             px, py = x + radius_m * math.cos(angle), y + radius_m * math.sin(angle)
             for heading in (yaw, math.atan2(poi[1] - py, poi[0] - px)):
                 assert max(_margins(scn, _at(broken[0], (px, py, z, heading)))) > -SPARE_M, (px, py, heading)
-
-
-@pytest.fixture
-def app(tmp_path):
-    playground = Playground(scenario_to_dict(load_bundled_scenario("default")), tmp_path, port=free_port())
-    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
-    yield playground
-    playground.stop()
 
 
 def test_one_click_moves_an_inadmissible_goal_to_the_offered_pose_and_the_plan_follows(app):

@@ -23,7 +23,6 @@ import pytest
 import shapely
 
 from tests.browser.rawclient import RawClient
-from tests.browser.support import free_port
 from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.server import Playground, wait_for
 from visplan_app.state import SetValue
@@ -70,15 +69,6 @@ def run_load(app: Playground, rooms: int, per_room: int, seconds: float, hz: flo
     result["rss_mb"] = samples
     result["cpu_share"] = (time.process_time() - cpu_s) / (time.monotonic() - wall_s)
     return result
-
-
-@pytest.fixture
-def app(tmp_path):
-    doc = scenario_to_dict(load_bundled_scenario("default"))
-    playground = Playground(doc, tmp_path, port=free_port())
-    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
-    yield playground
-    playground.stop()
 
 
 @pytest.mark.slow

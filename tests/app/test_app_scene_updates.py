@@ -13,8 +13,6 @@ import time
 import pytest
 
 from tests.browser.rawclient import RawClient
-from tests.browser.support import free_port
-from visplan.scenario import load_bundled_scenario, scenario_to_dict
 from visplan_app.layers import LAYERS
 from visplan_app.plan import ObjectRef
 from visplan_app.server import Playground, wait_for
@@ -22,14 +20,6 @@ from visplan_app.state import MoveObject, SetValue
 
 CREATES = {"LineSegmentsMessage", "MeshMessage", "PointCloudMessage", "FrameMessage"}
 TITLE = {layer.name: layer.title for layer in LAYERS}
-
-
-@pytest.fixture
-def app(tmp_path):
-    playground = Playground(scenario_to_dict(load_bundled_scenario("default")), tmp_path, port=free_port())
-    assert wait_for(lambda: playground.default_room.state.settled(), 120.0)
-    yield playground
-    playground.stop()
 
 
 def _panels_of(app: Playground, room: str, count: int) -> list:
