@@ -65,7 +65,7 @@ from visplan.simulate import Trajectory
 from . import meshes
 from . import viser_adapter as adapter
 from .layers import DRONE_SCALE, PATH_SPACING_M
-from .panels import downsample, with_cursor
+from .panels import add_margin_chart, downsample, with_cursor
 from .plan import Plan
 
 MAX_UPLOAD_BYTES = 100_000_000
@@ -95,7 +95,6 @@ UNCHECKED_RGB = (150, 215, 235)
 """The flown path outside the states checked (the take-off and landing)."""
 FLOWN_DRONE_RGB = (0, 120, 160)
 _TAG_RGB = (40, 220, 60)
-_CHART_STROKES = ("#d62728", "#ff7f0e", "#8c564b", "#1f77b4", "#7f7f7f", "#17becf")
 _CHART_LABELS = ("FoV h", "FoV v", "in front", "occlusion", "collision", "stand-off")
 TILTED_MARGINS = ("fov_h", "fov_v", "front", "occlusion", "collision", "standoff")
 """The margins charted (``margins`` of :class:`visplan.review.FlightReview`), the camera tilted
@@ -569,18 +568,8 @@ def _make_gui(client: viser.ClientHandle, order: float, camera_shape: tuple[int,
                                      hint="Seconds from the log's time zero (the take-off); not the plan's Timeline.")
         onboard = gui.add_image(np.zeros((*camera_shape, 3), dtype=np.uint8), label="Onboard: synthetic | real frame",
                                 format="jpeg")
-        empty = (np.array([0.0, 1.0]),) + tuple(np.zeros(2) for _ in range(len(_CHART_LABELS) + 2))
-        chart = gui.add_uplot(
-            empty,
-            (viser.uplot.Series(label="t [s]"),
-             *[viser.uplot.Series(label=label, stroke=stroke, width=1.5) for label, stroke in
-               zip(_CHART_LABELS, _CHART_STROKES)],
-             viser.uplot.Series(label="violated above", stroke="#999999", dash=(4.0, 4.0), width=1.0),
-             viser.uplot.Series(label="now", stroke="#000000", width=1.5)),
-            title="Flown margins [m] (> 0 violated)",
-            scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)},
-            aspect=1.6,
-        )
+        chart = add_margin_chart(gui, _CHART_LABELS, "Flown margins [m] (> 0 violated)",
+                                 {"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(auto=True)})
         gui.add_markdown(LEGEND)
         with gui.add_folder("Log options", expand_by_default=False):
             topic = gui.add_dropdown("Pose topic", [AUTOMATIC_TOPIC], initial_value=AUTOMATIC_TOPIC,

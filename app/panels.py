@@ -495,7 +495,7 @@ def with_cursor(t_s: np.ndarray, series: list[np.ndarray], t_now: float, low: fl
 
 INPUT_SERIES = ("vx", "vy", "vz", "yaw rate")
 _INPUT_STROKES = ("#d62728", "#2ca02c", "#1f77b4", "#9467bd")
-_MARGIN_STROKES = ("#d62728", "#ff7f0e", "#8c564b", "#1f77b4", "#7f7f7f")
+_MARGIN_STROKES = ("#d62728", "#ff7f0e", "#8c564b", "#1f77b4", "#7f7f7f", "#17becf")
 
 
 def input_chart_data(plan: Plan, t_now: float, max_points: int = 400) -> tuple[np.ndarray, ...]:
@@ -544,6 +544,27 @@ def _cursor_series() -> viser.uplot.Series:
     return viser.uplot.Series(label="now", stroke="#000000", width=1.5)
 
 
+def add_margin_chart(
+    gui: viser.GuiApi, labels: tuple[str, ...], title: str, scales: dict[str, viser.uplot.Scale]
+) -> viser.GuiUplotHandle:
+    """A chart of constraint margins over time: one series per label (one colour each, the same
+    in every margin chart), the line above which a constraint is violated, and the cursor at
+    the time shown (data as :func:`margin_chart_data` gives it)."""
+    empty = (np.array([0.0, 1.0]),) + tuple(np.zeros(2) for _ in range(len(labels) + 2))
+    return gui.add_uplot(
+        empty,
+        (
+            viser.uplot.Series(label="t [s]"),
+            *[viser.uplot.Series(label=label, stroke=stroke, width=1.5) for label, stroke in zip(labels, _MARGIN_STROKES, strict=False)],
+            viser.uplot.Series(label="violated above", stroke="#999999", dash=(4.0, 4.0), width=1.0),
+            _cursor_series(),
+        ),
+        title=title,
+        scales=scales,
+        aspect=1.6,
+    )
+
+
 
 def make_client_gui(
     client: viser.ClientHandle, handlers: Handlers, presets: list[str], camera_shape: tuple[int, int]
@@ -588,19 +609,7 @@ def make_client_gui(
             scales={"x": viser.uplot.Scale(time=False, auto=True), "y": viser.uplot.Scale(range=(-1.2, 1.2))},
             aspect=1.6,
         )
-        empty = (np.array([0.0, 1.0]),) + tuple(np.zeros(2) for _ in range(len(MARGIN_KEYS) + 2))
-        margins_chart = gui.add_uplot(
-            empty,
-            (
-                viser.uplot.Series(label="t [s]"),
-                *[viser.uplot.Series(label=name, stroke=stroke, width=1.5) for name, stroke in zip(MARGIN_KEYS, _MARGIN_STROKES)],
-                viser.uplot.Series(label="violated above", stroke="#999999", dash=(4.0, 4.0), width=1.0),
-                _cursor_series(),
-            ),
-            title="Constraint margins [m] (> 0 violated)",
-            scales=margin_chart_scales(None),
-            aspect=1.6,
-        )
+        margins_chart = add_margin_chart(gui, MARGIN_KEYS, "Constraint margins [m] (> 0 violated)", margin_chart_scales(None))
     layers = {}
     with gui.add_folder("Layers", order=40):
         reset_view = gui.add_button("Reset view", icon=viser.Icon.FOCUS_CENTERED, hint="Look at the whole workspace again.")
